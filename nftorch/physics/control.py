@@ -1,0 +1,157 @@
+"""Control laws, paper eq. (7)-(11): navigation field -> longitudinal acceleration and turn rate.
+
+A control law is a callable ``law(state, field, goal) -> ControlOutput`` on internal units, batched
+over ``(B, A)``. It is a swappable component: laws live in the registry ``CONTROL_LAWS`` and a new
+one is a class plus a line (:func:`register_control_law`).
+
+The acceleration is returned split as ``a = forcing - damping * u`` so that the integrator can treat
+the (possibly very stiff, near other aircraft) damping implicitly; see :mod:`nftorch.physics.dynamics`.
+
+Built-in laws (``p_i = [cos theta_i, sin theta_i] . (q_i - q_id)``, ``sgn`` as eq. (9), ``J_i`` the
+unit heading vector, ``K_z = |grad Phi_i|^2 + |q_i - q_id|^2``)::
+
+    "dnf"            a = -u (|grad Phi . J| + M) - K_b u - sgn(p) K_u K_z
+    "dnf-saturated"  a = -u (|grad Phi . J| + M) - K_b u - sgn(p) K_u tanh(K_z / l^2)
+    theta_nh = atan2(sgn(p) Phi_y, sgn(p) Phi_x)                                           (11)
+    omega    = -K_theta wrap(theta - theta_nh)                                            (7b)
+
+``"dnf"`` is model.md's reconstruction of the damaged eq. (7a); ``"dnf-saturated"`` (the default)
+saturates the goal-seeking term so that the speed the law settles at depends on the goal distance
+only within ~``l`` of the goal and is bounded by ``K_u / (K_b + M)`` far from it: that is what lets
+the MPC hold the speed envelope with reachable goals. With ``forward_only=True`` (default) ``sgn(p)``
+is taken as -1 (forward flight) in both the speed term and ``theta_nh``: an aircraft that has passed
+its goal turns back instead of flying backwards. ``forward_only=False`` is the printed unicycle law.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, NamedTuple
+
+import torch
+
+from ..errors import ConfigError
+from ..units import wrap_angle
+from .field import FieldEval
+
+
+class ControlOutput(NamedTuple):
+    """``a = forcing - damping * u`` and ``omega``, each ``(B, A)``, internal units (per minute)."""
+
+    forcing: torch.Tensor
+    damping: torch.Tensor
+    omega: torch.Tensor
+
+
+@dataclass(frozen=True)
+class ControlGains:
+    """Gains of eq. (7), internal units (lengths / workspace radius, time in minutes).
+
+    Attributes:
+        k_u: goal-seeking gain ``K_u`` (normalised length / min^2).
+        k_b: speed damping ``K_b`` (1/min).
+        k_theta: heading gain ``K_theta`` (1/min).
+        m: cross-term bound ``M`` of eq. (8) (1/min).
+        length_scale: ``l`` of the saturated law (normalised length).
+        forward_only: take ``sgn(p) = -1`` always (no reversing).
+    """
+
+    k_u: float = 0.09
+    k_b: float = 3.0
+    k_theta: float = 1.0
+    m: float = 0.1
+    length_scale: float = 1.0 / 3.0
+    forward_only: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("k_u", "k_b", "k_theta", "length_scale"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"control gain {name} must be a positive finite number, got {value!r}")
+        if not (isinstance(self.m, (int, float)) and math.isfinite(self.m) and self.m >= 0):
+            raise ConfigError(f"control gain m must be a non-negative finite number, got {self.m!r}")
+
+
+def _heading_and_sign(state: torch.Tensor, field: FieldEval, goal: torch.Tensor, forward_only: bool):
+    """Unit heading ``J`` (B, A, 2), ``sgn(p)`` (B, A) and ``theta_nh`` (B, A), eq. (9)-(11)."""
+    theta = state[..., 2]
+    heading = torch.stack((torch.cos(theta), torch.sin(theta)), -1)
+    if forward_only:
+        sign = torch.full_like(theta, -1.0)
+    else:
+        p = (heading * (state[..., :2] - goal)).sum(-1)
+        sign = torch.where(p >= 0, torch.ones_like(p), -torch.ones_like(p))
+    gx, gy = field.grad[..., 0], field.grad[..., 1]
+    # atan2 of a zero gradient (exactly at the goal) has no direction and a NaN derivative: keep the
+    # current heading there (double-where so the unused branch never sees (0, 0)).
+    degenerate = (gx * gx + gy * gy) < 1e-30
+    safe_x = torch.where(degenerate, heading[..., 0], sign * gx)
+    safe_y = torch.where(degenerate, heading[..., 1], sign * gy)
+    theta_nh = torch.atan2(safe_y, safe_x)
+    return heading, sign, theta_nh
+
+
+class DipolarNFLaw:
+    """Eq. (7)-(11) with the reconstructed goal-seeking term ``-sgn(p) K_u K_z`` (model.md)."""
+
+    name = "dnf"
+
+    def __init__(self, gains: ControlGains | None = None):
+        self.gains = gains or ControlGains()
+
+    def goal_term(self, k_z: torch.Tensor) -> torch.Tensor:
+        return self.gains.k_u * k_z
+
+    def __call__(self, state: torch.Tensor, field: FieldEval, goal: torch.Tensor) -> ControlOutput:
+        g = self.gains
+        heading, sign, theta_nh = _heading_and_sign(state, field, goal, g.forward_only)
+        d = state[..., :2] - goal
+        k_z = (field.grad * field.grad).sum(-1) + (d * d).sum(-1)
+        damping = (field.grad * heading).sum(-1).abs() + g.m + g.k_b
+        forcing = -sign * self.goal_term(k_z)
+        omega = -g.k_theta * wrap_angle(state[..., 2] - theta_nh)
+        return ControlOutput(forcing, damping, omega)
+
+    def cruise_speed(self) -> float:
+        """Upper bound of the settled speed far from the goal (normalised / min), or inf."""
+        return math.inf
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.gains})"
+
+
+class SaturatedDipolarNFLaw(DipolarNFLaw):
+    """Eq. (7) with the goal-seeking term saturated: ``-sgn(p) K_u tanh(K_z / l^2)``."""
+
+    name = "dnf-saturated"
+
+    def goal_term(self, k_z: torch.Tensor) -> torch.Tensor:
+        return self.gains.k_u * torch.tanh(k_z / self.gains.length_scale**2)
+
+    def cruise_speed(self) -> float:
+        return self.gains.k_u / (self.gains.k_b + self.gains.m)
+
+
+ControlLaw = Callable[[torch.Tensor, FieldEval, torch.Tensor], ControlOutput]
+
+CONTROL_LAWS: dict[str, type[DipolarNFLaw]] = {}
+
+
+def register_control_law(cls):
+    """Class decorator / function adding a law class to :data:`CONTROL_LAWS` under ``cls.name``."""
+    CONTROL_LAWS[cls.name] = cls
+    return cls
+
+
+register_control_law(DipolarNFLaw)
+register_control_law(SaturatedDipolarNFLaw)
+
+
+def make_control_law(name: str, gains: ControlGains | None = None) -> DipolarNFLaw:
+    """Build a registered control law by name."""
+    try:
+        cls = CONTROL_LAWS[name]
+    except KeyError:
+        raise ConfigError(f"unknown control law {name!r}; known: {sorted(CONTROL_LAWS)}") from None
+    return cls(gains)

@@ -1,0 +1,401 @@
+"""Scenarios: aircraft, their destinations and the circular workspace they fly in.
+
+Interface units only (see :mod:`nftorch.units`): nm, kt, headings in degrees, mathematical
+convention (counter-clockwise from +x = east). The workspace is the disc of radius
+``workspace_radius_nm`` centred on the origin.
+
+JSON format (``load_scenario`` / ``Scenario.save``), exactly these keys::
+
+    {"name": "paper3", "workspace_radius_nm": 300.0, "speed_limits_kt": [366.0, 540.0],
+     "aircraft": [{"id": "AC1", "x_nm": 0.0, "y_nm": 200.0, "heading_deg": 270.0,
+                   "speed_kt": 454.0, "dest_x_nm": 0.0, "dest_y_nm": -200.0,
+                   "dest_heading_deg": 270.0, "radius_nm": 2.5}]}
+
+``speed_limits_kt`` defaults to ``[366, 540]``; per aircraft, ``dest_heading_deg`` defaults to the
+bearing from start to destination (or the initial heading if they coincide) and ``radius_nm`` (the
+protected radius r_i; aircraft i and j must stay ``r_i + r_j`` apart) to 2.5. Headings are kept as
+given (any finite number). A scenario is refused with :class:`ScenarioError` if a protected disc
+at a start or destination is not strictly inside the workspace, or protected discs overlap at the
+start. Destinations may coincide; start may equal destination.
+
+Built-ins (usable by name in :func:`resolve_scenario`): ``paper3``, ``paper6``, ``ring-N``
+(:func:`ring`) and ``random-N-sSEED`` (:func:`random_encounter`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import math
+import numbers
+import os
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import torch
+
+from .errors import ScenarioError
+from .units import deg_to_rad
+
+MAX_WORKSPACE_NM = 1e5
+MAX_SPEED_KT = 5000.0
+MAX_AIRCRAFT = 1000
+MAX_FILE_BYTES = 10 * 1024 * 1024
+DEFAULT_SPEED_LIMITS_KT = (366.0, 540.0)
+DEFAULT_RADIUS_NM = 2.5
+
+_AC_REQUIRED = ("id", "x_nm", "y_nm", "heading_deg", "speed_kt", "dest_x_nm", "dest_y_nm")
+_AC_KEYS = _AC_REQUIRED + ("dest_heading_deg", "radius_nm")
+_TOP_REQUIRED = ("name", "workspace_radius_nm", "aircraft")
+_TOP_KEYS = ("name", "workspace_radius_nm", "speed_limits_kt", "aircraft")
+
+
+def _real(value: Any, where: str, key: str) -> float:
+    """``value`` as a finite float, or ScenarioError naming ``where`` and ``key``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise ScenarioError(f"{where}: {key} must be a number, got {type(value).__name__} {value!r:.60}")
+    try:
+        result = float(value)
+    except (OverflowError, ValueError, TypeError):
+        raise ScenarioError(f"{where}: {key} is not representable as a float") from None
+    if not math.isfinite(result):
+        raise ScenarioError(f"{where}: {key} must be finite, got {result}")
+    return result
+
+
+def _bearing_deg(dx: float, dy: float) -> float:
+    """Bearing of ``(dx, dy)`` in degrees in [0, 360), mathematical convention."""
+    b = math.degrees(math.atan2(dy, dx)) % 360.0
+    return 0.0 if b >= 360.0 else b
+
+
+def _label(ac_id: Any, index: int | None = None) -> str:
+    if isinstance(ac_id, str) and ac_id.strip():
+        return f"aircraft {ac_id!r:.80}"
+    return f"aircraft[{index}]" if index is not None else "aircraft (invalid id)"
+
+
+def _check_keys(d: Mapping, required: tuple, allowed: tuple, where: str) -> None:
+    for key in d:
+        if key not in allowed:
+            raise ScenarioError(f"{where}: unknown key {key!r:.60} (allowed: {', '.join(allowed)})")
+    for key in required:
+        if key not in d:
+            raise ScenarioError(f"{where}: missing key {key!r}")
+
+
+@dataclass(frozen=True)
+class Aircraft:
+    """One aircraft: start state, destination pose and protected radius (interface units)."""
+
+    id: str
+    x_nm: float
+    y_nm: float
+    heading_deg: float
+    speed_kt: float
+    dest_x_nm: float
+    dest_y_nm: float
+    dest_heading_deg: float
+    radius_nm: float = DEFAULT_RADIUS_NM
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.id, str) or not self.id.strip():
+            raise ScenarioError(f"aircraft id must be a non-empty string, got {self.id!r:.60}")
+        where = _label(self.id)
+        for f in dataclasses.fields(self)[1:]:
+            object.__setattr__(self, f.name, _real(getattr(self, f.name), where, f.name))
+        if not 0.0 < self.speed_kt <= MAX_SPEED_KT:
+            raise ScenarioError(f"{where}: speed_kt must be in (0, {MAX_SPEED_KT:g}] kt, got {self.speed_kt}")
+        if not 0.0 < self.radius_nm <= MAX_WORKSPACE_NM:
+            raise ScenarioError(f"{where}: radius_nm must be in (0, {MAX_WORKSPACE_NM:g}] nm, got {self.radius_nm}")
+
+    @classmethod
+    def from_dict(cls, d: Any, index: int | None = None) -> "Aircraft":
+        """Build from a JSON-style dict; ``index`` names the aircraft if its id is unusable."""
+        if not isinstance(d, Mapping):
+            raise ScenarioError(f"{_label(None, index)}: must be an object, got {type(d).__name__}")
+        where = _label(d.get("id"), index)
+        _check_keys(d, _AC_REQUIRED, _AC_KEYS, where)
+        if not isinstance(d["id"], str) or not d["id"].strip():
+            raise ScenarioError(f"{where}: id must be a non-empty string, got {d['id']!r:.60}")
+        vals = {k: _real(d[k], where, k) for k in _AC_KEYS[1:] if k in d}
+        if "dest_heading_deg" not in vals:
+            dx, dy = vals["dest_x_nm"] - vals["x_nm"], vals["dest_y_nm"] - vals["y_nm"]
+            vals["dest_heading_deg"] = _bearing_deg(dx, dy) if (dx or dy) else vals["heading_deg"]
+        return cls(id=d["id"], **vals)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-style dict with every key."""
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named set of aircraft in a workspace disc of radius ``workspace_radius_nm`` (validated)."""
+
+    name: str
+    workspace_radius_nm: float
+    aircraft: tuple[Aircraft, ...]
+    speed_limits_kt: tuple[float, float] = DEFAULT_SPEED_LIMITS_KT
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str):
+            raise ScenarioError(f"name must be a string, got {type(self.name).__name__}")
+        R = _real(self.workspace_radius_nm, "scenario", "workspace_radius_nm")
+        if not 0.0 < R <= MAX_WORKSPACE_NM:
+            raise ScenarioError(f"workspace_radius_nm must be in (0, {MAX_WORKSPACE_NM:g}] nm, got {R}")
+        object.__setattr__(self, "workspace_radius_nm", R)
+        lim = self.speed_limits_kt
+        if not isinstance(lim, (list, tuple)) or len(lim) != 2:
+            raise ScenarioError(f"speed_limits_kt must be a list [lo, hi], got {lim!r:.60}")
+        lo, hi = (_real(v, "scenario", "speed_limits_kt") for v in lim)
+        if not 0.0 < lo < hi <= MAX_SPEED_KT:
+            raise ScenarioError(f"speed_limits_kt must satisfy 0 < lo < hi <= {MAX_SPEED_KT:g}, got [{lo}, {hi}]")
+        object.__setattr__(self, "speed_limits_kt", (lo, hi))
+        acs = self.aircraft
+        if not isinstance(acs, (list, tuple)) or not acs:
+            raise ScenarioError("aircraft must be a non-empty list")
+        if len(acs) > MAX_AIRCRAFT:
+            raise ScenarioError(f"aircraft: {len(acs)} aircraft, at most {MAX_AIRCRAFT} supported")
+        object.__setattr__(self, "aircraft", tuple(acs))
+        seen: set[str] = set()
+        for i, ac in enumerate(acs):
+            if not isinstance(ac, Aircraft):
+                raise ScenarioError(f"aircraft[{i}] must be an Aircraft, got {type(ac).__name__}")
+            if ac.id in seen:
+                raise ScenarioError(f"aircraft {ac.id!r}: duplicate id")
+            seen.add(ac.id)
+            for what, x, y in (("start", ac.x_nm, ac.y_nm), ("destination", ac.dest_x_nm, ac.dest_y_nm)):
+                if not math.hypot(x, y) + ac.radius_nm < R:
+                    raise ScenarioError(
+                        f"aircraft {ac.id!r}: {what} ({x}, {y}) nm with protected radius {ac.radius_nm} nm "
+                        f"lies outside the workspace of radius {R} nm")
+        q = np.array([[ac.x_nm, ac.y_nm] for ac in acs])
+        r = np.array([ac.radius_nm for ac in acs])
+        dist = np.hypot(q[:, None, 0] - q[None, :, 0], q[:, None, 1] - q[None, :, 1])
+        bad = np.argwhere(np.triu(dist <= r[:, None] + r[None, :], k=1))
+        if len(bad):
+            i, j = bad[0]
+            a, b = acs[i], acs[j]
+            raise ScenarioError(
+                f"aircraft {a.id!r} and {b.id!r}: protected zones overlap at the start "
+                f"(distance {dist[i, j]:.6g} nm <= {a.radius_nm + b.radius_nm:.6g} nm)")
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "Scenario":
+        """Build and validate from a JSON-style dict (see the module docstring for the format)."""
+        if not isinstance(d, Mapping):
+            raise ScenarioError(f"scenario must be a JSON object, got {type(d).__name__}")
+        _check_keys(d, _TOP_REQUIRED, _TOP_KEYS, "scenario")
+        acs = d["aircraft"]
+        if not isinstance(acs, (list, tuple)):
+            raise ScenarioError(f"aircraft must be a list, got {type(acs).__name__}")
+        return cls(
+            name=d["name"],
+            workspace_radius_nm=d["workspace_radius_nm"],
+            aircraft=tuple(Aircraft.from_dict(a, i) for i, a in enumerate(acs)),
+            speed_limits_kt=d.get("speed_limits_kt", DEFAULT_SPEED_LIMITS_KT),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-style dict with every key (``Scenario.from_dict(s.to_dict()) == s``)."""
+        return {"name": self.name, "workspace_radius_nm": self.workspace_radius_nm,
+                "speed_limits_kt": list(self.speed_limits_kt),
+                "aircraft": [ac.to_dict() for ac in self.aircraft]}
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write as JSON (indent 2) atomically (temp file in the same directory + ``os.replace``)."""
+        path = Path(path)
+        text = json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
+        tmp = None
+        try:
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except OSError as e:
+            if tmp is not None and os.path.exists(tmp):
+                os.unlink(tmp)
+            raise ScenarioError(f"{path}: cannot write scenario: {e.strerror or e}") from None
+        return path
+
+    def with_name(self, name: str) -> "Scenario":
+        return dataclasses.replace(self, name=name)
+
+    @property
+    def n_aircraft(self) -> int:
+        return len(self.aircraft)
+
+    @property
+    def ids(self) -> tuple[str, ...]:
+        return tuple(ac.id for ac in self.aircraft)
+
+    def initial_state(self, dtype: torch.dtype = torch.float64, device: Any = None) -> torch.Tensor:
+        """``(A, 4)`` physical ``[x_nm, y_nm, heading_rad, speed_kt]`` (heading not wrapped)."""
+        rows = [[a.x_nm, a.y_nm, deg_to_rad(a.heading_deg), a.speed_kt] for a in self.aircraft]
+        return torch.tensor(rows, dtype=dtype, device=device)
+
+    def destinations(self, dtype: torch.dtype = torch.float64, device: Any = None) -> torch.Tensor:
+        """``(A, 3)`` physical ``[x_nm, y_nm, heading_rad]`` (heading not wrapped)."""
+        rows = [[a.dest_x_nm, a.dest_y_nm, deg_to_rad(a.dest_heading_deg)] for a in self.aircraft]
+        return torch.tensor(rows, dtype=dtype, device=device)
+
+    def radii(self, dtype: torch.dtype = torch.float64, device: Any = None) -> torch.Tensor:
+        """``(A,)`` protected radii in nm."""
+        return torch.tensor([a.radius_nm for a in self.aircraft], dtype=dtype, device=device)
+
+    def direct_distance_nm(self) -> tuple[float, ...]:
+        """Straight-line start-to-destination distance of each aircraft, nm."""
+        return tuple(math.hypot(a.dest_x_nm - a.x_nm, a.dest_y_nm - a.y_nm) for a in self.aircraft)
+
+
+def _reject_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    d: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in d:
+            raise ScenarioError(f"duplicate key {k!r:.60}")
+        d[k] = v
+    return d
+
+
+def load_scenario(path: str | os.PathLike) -> Scenario:
+    """Read and validate a JSON scenario file; every failure is a ScenarioError naming the path."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: scenario file not found") from None
+    except OSError as e:
+        raise ScenarioError(f"{path}: cannot read scenario file: {e.strerror or e}") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise ScenarioError(f"{path}: scenario file larger than {MAX_FILE_BYTES} bytes")
+    try:
+        doc = json.loads(data, object_pairs_hook=_reject_duplicate_keys)
+        return Scenario.from_dict(doc)
+    except ScenarioError as e:
+        raise ScenarioError(f"{path}: {e}") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, int digits
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ScenarioError(f"{path}: invalid JSON: {msg}") from None
+
+
+# --------------------------------------------------------------------- built-in scenarios
+def _ring_aircraft(n: int, radius_nm: float, speed_kt: float) -> list[Aircraft]:
+    out = []
+    for k in range(n):
+        b = 90.0 + 360.0 * k / n
+        x = round(radius_nm * math.cos(math.radians(b)), 9) + 0.0
+        y = round(radius_nm * math.sin(math.radians(b)), 9) + 0.0
+        h = (b + 180.0) % 360.0
+        out.append(Aircraft(f"AC{k + 1}", x, y, h, speed_kt, -x + 0.0, -y + 0.0, h))
+    return out
+
+
+def ring(n: int, radius_nm: float = 200.0, speed_kt: float = 454.0,
+         workspace_radius_nm: float = 300.0) -> Scenario:
+    """``n`` aircraft evenly spaced on a circle (first at bearing 90 deg), each flying through the
+    centre to the antipodal point; name ``ring-{n}``."""
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or not 1 <= n <= MAX_AIRCRAFT:
+        raise ScenarioError(f"ring: n must be an integer in [1, {MAX_AIRCRAFT}], got {n!r:.60}")
+    if not _real(radius_nm, "ring", "radius_nm") > 0.0:
+        raise ScenarioError(f"ring: radius_nm must be > 0, got {radius_nm}")
+    return Scenario(f"ring-{n}", workspace_radius_nm, tuple(_ring_aircraft(int(n), radius_nm, speed_kt)))
+
+
+def paper3() -> Scenario:
+    """Three A321s at 454 kt at bearings 90, 210, 330 deg on a 200 nm circle, crossing the centre."""
+    return ring(3).with_name("paper3")
+
+
+def paper6() -> Scenario:
+    """``paper3`` plus AC4..AC6 flying AC1..AC3's routes in reverse."""
+    fwd = paper3().aircraft
+    rev = []
+    for k, a in enumerate(fwd):
+        h = (a.heading_deg + 180.0) % 360.0
+        rev.append(Aircraft(f"AC{len(fwd) + k + 1}", a.dest_x_nm, a.dest_y_nm, h, a.speed_kt,
+                            a.x_nm, a.y_nm, h, a.radius_nm))
+    return Scenario("paper6", 300.0, fwd + tuple(rev))
+
+
+def random_encounter(n_aircraft: int, seed: int, *, workspace_radius_nm: float = 300.0,
+                     speed_range_kt: tuple[float, float] = (420.0, 480.0),
+                     min_separation_nm: float = 20.0, radius_nm: float = DEFAULT_RADIUS_NM,
+                     max_attempts: int = 10000) -> Scenario:
+    """Seeded converging encounter, name ``random-{n}-s{seed}``.
+
+    Starts lie in the annulus ``[R/2, 5R/6]`` (150-250 nm for R = 300); each destination is the
+    reflection of the start through a random point within ``2R/15`` (40 nm) of the centre, pulled
+    in to keep a margin ``max(R/30, 2 radius_nm)`` from the boundary. Heading = bearing to the
+    destination = destination heading; speed uniform in ``speed_range_kt``. Starts are pairwise
+    ``>= min_separation_nm`` apart, and so are destinations (rejection sampling, deterministic).
+    """
+    for v, nm in ((n_aircraft, "n_aircraft"), (seed, "seed")):
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0:
+            raise ScenarioError(f"random_encounter: {nm} must be a non-negative integer, got {v!r:.60}")
+    if not 1 <= n_aircraft <= MAX_AIRCRAFT:
+        raise ScenarioError(f"random_encounter: n_aircraft must be in [1, {MAX_AIRCRAFT}], got {n_aircraft}")
+    R = _real(workspace_radius_nm, "random_encounter", "workspace_radius_nm")
+    if not 0.0 < R <= MAX_WORKSPACE_NM:
+        raise ScenarioError(f"random_encounter: workspace_radius_nm must be in (0, {MAX_WORKSPACE_NM:g}], got {R}")
+    rng = np.random.default_rng(int(seed))
+    reach = R - max(R / 30.0, 2.0 * radius_nm)
+    routes: list[tuple[np.ndarray, np.ndarray]] = []
+    for attempt in itertools.count():
+        if len(routes) == n_aircraft:
+            break
+        if attempt == max_attempts:
+            raise ScenarioError(f"random_encounter: could not place {n_aircraft} aircraft "
+                                f"{min_separation_nm} nm apart in {max_attempts} attempts")
+        rho, phi, c_rho, c_phi = rng.uniform(size=4) * [R / 3.0, 2 * math.pi, 1.0, 2 * math.pi]
+        start = (R / 2.0 + rho) * np.array([math.cos(phi), math.sin(phi)])
+        centre = 2.0 * R / 15.0 * math.sqrt(c_rho) * np.array([math.cos(c_phi), math.sin(c_phi)])
+        dest = 2.0 * centre - start  # |dest| >= R/2 - 4R/15 > 0
+        dest *= min(1.0, reach / float(np.hypot(*dest)))
+        if all(np.hypot(*(start - s)) >= min_separation_nm and np.hypot(*(dest - d)) >= min_separation_nm
+               for s, d in routes):
+            routes.append((start, dest))
+    speeds = rng.uniform(*speed_range_kt, size=n_aircraft)
+    acs = []
+    for k, ((sx, sy), (dx, dy)) in enumerate(routes):
+        h = _bearing_deg(float(dx - sx), float(dy - sy))
+        acs.append(Aircraft(f"AC{k + 1}", float(sx), float(sy), h, float(speeds[k]),
+                            float(dx), float(dy), h, radius_nm))
+    return Scenario(f"random-{n_aircraft}-s{seed}", R, tuple(acs))
+
+
+#: fixed built-in names -> factories; ``ring-N`` and ``random-N-sSEED`` are parsed by pattern
+BUILTIN_SCENARIOS: dict[str, Callable[[], Scenario]] = {"paper3": paper3, "paper6": paper6}
+_RING_RE = re.compile(r"ring-(\d{1,6})")
+_RANDOM_RE = re.compile(r"random-(\d{1,6})-s(\d{1,18})")
+BUILTIN_NAMES = tuple(BUILTIN_SCENARIOS) + ("ring-N", "random-N-sSEED")
+
+
+def resolve_scenario(spec: str | os.PathLike | Scenario) -> Scenario:
+    """A Scenario passes through; a built-in name (``paper3``, ``paper6``, ``ring-N``,
+    ``random-N-sSEED``) is built; anything else is read as a JSON file path. Built-in names take
+    precedence over files of the same name."""
+    if isinstance(spec, Scenario):
+        return spec
+    if isinstance(spec, os.PathLike):
+        return load_scenario(spec)
+    if not isinstance(spec, str):
+        raise ScenarioError(f"scenario must be a name, path or Scenario, got {type(spec).__name__}")
+    if spec in BUILTIN_SCENARIOS:
+        return BUILTIN_SCENARIOS[spec]()
+    if m := _RING_RE.fullmatch(spec):
+        return ring(int(m.group(1)))
+    if m := _RANDOM_RE.fullmatch(spec):
+        return random_encounter(int(m.group(1)), int(m.group(2)))
+    if spec and os.path.exists(spec):
+        return load_scenario(spec)
+    raise ScenarioError(f"unknown scenario {spec!r:.200}: not a built-in ({', '.join(BUILTIN_NAMES)}) "
+                        f"and no such file")

@@ -1,0 +1,156 @@
+"""The closed loop of one scenario: model configuration, and the pure navigation-function run.
+
+:class:`ModelConfig` gathers everything about the on-board closed loop (field, control law, gains,
+integration step, arrival radius ``Delta``) in interface units where it has them;
+:func:`build_closed_loop` turns it and a :class:`~nftorch.scenario.Scenario` into the internal
+:class:`~nftorch.rollout.ClosedLoop`. :func:`simulate` flies every aircraft straight at its final
+destination with the navigation-function law alone (paper section V.A, Fig. 3-4).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+
+from .errors import ConfigError
+from .metrics import Metrics, compute_metrics
+from .physics.control import ControlGains, make_control_law
+from .physics.field import FieldParams
+from .rollout import ClosedLoop, Trajectory, check_finite, rollout
+from .scenario import Scenario
+from .units import state_to_internal
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The on-board closed loop.
+
+    Attributes:
+        law: registered control-law name (``"dnf-saturated"`` default, ``"dnf"``).
+        gains: control gains (internal units, see :class:`ControlGains`).
+        field: navigation-function parameters (internal units).
+        dt_min: integration step in minutes.
+        arrival_radius_nm: ``Delta``: an aircraft within it of its destination has arrived and
+            leaves the sector.
+    """
+
+    law: str = "dnf-saturated"
+    gains: ControlGains = field(default_factory=ControlGains)
+    field: FieldParams = field(default_factory=FieldParams)
+    dt_min: float = 0.1
+    arrival_radius_nm: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.dt_min, (int, float)) and math.isfinite(self.dt_min) and 0 < self.dt_min <= 1.0):
+            raise ConfigError(f"dt_min must be in (0, 1] minutes, got {self.dt_min!r}")
+        if not (isinstance(self.arrival_radius_nm, (int, float)) and 0 < self.arrival_radius_nm < 100):
+            raise ConfigError(f"arrival_radius_nm must be in (0, 100) nm, got {self.arrival_radius_nm!r}")
+        make_control_law(self.law, self.gains)  # validates the name
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def build_closed_loop(
+    scenario: Scenario, model: ModelConfig | None = None, dtype: torch.dtype = torch.float64, device=None
+) -> ClosedLoop:
+    """The internal closed loop of ``scenario`` under ``model``."""
+    model = model or ModelConfig()
+    r = scenario.workspace_radius_nm
+    dest = scenario.destinations(dtype=dtype, device=device)
+    dest = torch.cat((dest[:, :2] / r, dest[:, 2:]), -1)
+    return ClosedLoop(
+        radii=scenario.radii(dtype=dtype, device=device) / r,
+        destinations=dest,
+        length_scale_nm=r,
+        arrival_radius=model.arrival_radius_nm / r,
+        field=model.field,
+        law=make_control_law(model.law, model.gains),
+        dt=model.dt_min,
+    )
+
+
+def initial_state(scenario: Scenario, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+    """``(1, A, 4)`` internal initial state of ``scenario``."""
+    return state_to_internal(scenario.initial_state(dtype=dtype, device=device), scenario.workspace_radius_nm)[None]
+
+
+def concat_trajectories(parts: list[Trajectory]) -> Trajectory:
+    """Join consecutive trajectories (each starting where the previous ended) into one."""
+    first = parts[0]
+    return Trajectory(
+        states=torch.cat([first.states] + [p.states[:, :, 1:] for p in parts[1:]], 2),
+        inputs=torch.cat([p.inputs for p in parts], 2),
+        active=torch.cat([first.active] + [p.active[:, :, 1:] for p in parts[1:]], 2),
+        goals=torch.cat([p.goals for p in parts], 2),
+        dt=first.dt,
+        steps_per_segment=first.steps_per_segment,
+        length_scale_nm=first.length_scale_nm,
+    )
+
+
+@dataclass
+class SimulationResult:
+    """A pure navigation-function run: the executed trajectory and its metrics."""
+
+    scenario: Scenario
+    model: ModelConfig
+    trajectory: Trajectory
+    metrics: Metrics
+    minutes: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scenario": self.scenario.to_dict(),
+            "mode": "navigation-function",
+            "model": self.model.to_dict(),
+            "minutes": self.minutes,
+            "metrics": self.metrics.to_dict(),
+        }
+
+
+def simulate(
+    scenario: Scenario,
+    minutes: float = 300.0,
+    model: ModelConfig | None = None,
+    chunk_min: float = 10.0,
+    dtype: torch.dtype = torch.float64,
+    progress: bool = False,
+) -> SimulationResult:
+    """Fly ``scenario`` with the navigation-function law towards the final destinations.
+
+    Stops at ``minutes`` or when every aircraft has arrived, whichever is first.
+    """
+    if not (isinstance(minutes, (int, float)) and math.isfinite(minutes) and minutes > 0):
+        raise ConfigError(f"minutes must be a positive number, got {minutes!r}")
+    model = model or ModelConfig()
+    started = time.perf_counter()
+    loop = build_closed_loop(scenario, model, dtype)
+    goals = loop.destinations[None, :, None, :]  # (1, A, 1, 3)
+    steps_per_chunk = max(1, round(chunk_min / model.dt_min))
+    n_chunks = math.ceil(minutes / (steps_per_chunk * model.dt_min))
+    state, active = initial_state(scenario, dtype), None
+    parts = []
+    chunks = range(n_chunks)
+    if progress:
+        from tqdm.auto import tqdm
+
+        chunks = tqdm(chunks, desc=f"simulate {scenario.name}", unit="chunk")
+    with torch.no_grad():
+        for _ in chunks:
+            part = rollout(loop, state, goals, 1, steps_per_chunk, active0=active)
+            check_finite(part, scenario.ids, where="simulate")
+            parts.append(part)
+            state, active = part.states[:, :, -1], part.active[:, :, -1]
+            if not active.any():
+                break
+    traj = concat_trajectories(parts)
+    metrics = compute_metrics(
+        traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt, scenario.direct_distance_nm()
+    )
+    metrics.wall_time_s = time.perf_counter() - started
+    return SimulationResult(scenario, model, traj, metrics, minutes=traj.n_steps * model.dt_min)

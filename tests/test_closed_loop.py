@@ -1,0 +1,135 @@
+"""The control law, the integrator and the batched rollout (eq. (2), (7)-(11))."""
+
+import math
+
+import pytest
+import torch
+
+from nftorch.errors import ConfigError
+from nftorch.physics.control import CONTROL_LAWS, ControlGains, make_control_law
+from nftorch.physics.field import navigation_field
+from nftorch.rollout import rollout
+from nftorch.scenario import paper3, random_encounter
+from nftorch.simulation import ModelConfig, build_closed_loop, initial_state, simulate
+
+F64 = torch.float64
+
+
+def test_law_is_finite_exactly_at_the_goal_and_with_zero_speed():
+    sc = paper3()
+    loop = build_closed_loop(sc)
+    x0 = initial_state(sc).clone()
+    x0[..., 3] = 0.0
+    goal = x0[..., :2].clone()  # every aircraft sits on its goal
+    heading = torch.zeros(1, 3, dtype=F64)
+    x0.requires_grad_(True)
+    field = navigation_field(x0[..., :2], goal, heading, loop.radii, loop.field)
+    for name in CONTROL_LAWS:
+        out = make_control_law(name)(x0, field, goal)
+        total = sum(t.sum() for t in out)
+        (g,) = torch.autograd.grad(total, x0, retain_graph=True)
+        assert all(torch.isfinite(t).all() for t in out) and torch.isfinite(g).all(), name
+
+
+def test_unknown_law_and_bad_gains_are_refused():
+    with pytest.raises(ConfigError, match="unknown control law"):
+        make_control_law("nope")
+    with pytest.raises(ConfigError, match="k_u"):
+        ControlGains(k_u=-1.0)
+    with pytest.raises(ConfigError, match="k_theta"):
+        ModelConfig(gains=ControlGains(k_theta=20.0), dt_min=0.1) and build_closed_loop(paper3(), ModelConfig(gains=ControlGains(k_theta=20.0)))
+
+
+def test_saturated_law_bounds_the_far_field_speed():
+    """Far goals cannot command absurd speeds: u* <= K_u / (K_b + M)."""
+    law = make_control_law("dnf-saturated")
+    cap_kt = law.cruise_speed() * 300.0 * 60.0
+    assert 500.0 < cap_kt < 560.0
+    sc = paper3()
+    loop = build_closed_loop(sc)
+    x0 = initial_state(sc)
+    far_goal = -x0[0, :, :2].unsqueeze(0) * 1.0  # the antipodal point, 400 nm away
+    goals = torch.cat((far_goal, x0[..., 2:3]), -1).unsqueeze(2)
+    traj = rollout(loop, x0, goals, 1, 100)
+    assert traj.speeds_kt.max() <= cap_kt + 1e-6
+
+
+def test_batched_rollout_equals_one_candidate_at_a_time():
+    sc = random_encounter(4, seed=3)
+    loop = build_closed_loop(sc)
+    gen = torch.Generator().manual_seed(0)
+    x0 = initial_state(sc).expand(5, -1, -1).clone()
+    x0[..., 3] *= 1 + 0.1 * torch.rand(5, 4, generator=gen, dtype=F64)
+    goals = (torch.rand(5, 4, 2, 3, generator=gen, dtype=F64) - 0.5) * 1.2
+    batched = rollout(loop, x0, goals, 2, 30)
+    for b in range(5):
+        single = rollout(loop, x0[b : b + 1], goals[b : b + 1], 2, 30)
+        torch.testing.assert_close(batched.states[b : b + 1], single.states, rtol=1e-12, atol=1e-12)
+
+
+def test_rollout_is_differentiable_end_to_end():
+    sc = paper3()
+    loop = build_closed_loop(sc)
+    x0 = initial_state(sc)
+    goals = torch.cat((x0[..., :2] * 0.5, x0[..., 2:3]), -1).unsqueeze(2).repeat(1, 1, 2, 1)
+    goals.requires_grad_(True)
+    traj = rollout(loop, x0, goals, 2, 20)
+    loss = traj.states[:, :, -1, :2].square().sum() + traj.states[..., 3].mean()
+    (g,) = torch.autograd.grad(loss, goals)
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_integration_step_converges_at_first_order(seed):
+    """dt = 0.1 min against a dt = 0.0125 min reference over 30 minutes: under 1 nm, halving with dt.
+
+    (Symmetric encounters such as paper3 pass through a bifurcation, where any step size picks a
+    side; convergence is a property of the regular cases checked here.)
+    """
+    sc = random_encounter(4, seed)
+    ref = simulate(sc, 30.0, ModelConfig(dt_min=0.0125)).trajectory.positions_nm[0, :, -1]
+    err = {dt: float((simulate(sc, 30.0, ModelConfig(dt_min=dt)).trajectory.positions_nm[0, :, -1] - ref).norm(dim=-1).max())
+           for dt in (0.1, 0.05)}
+    assert err[0.1] < 1.0
+    assert 1.6 < err[0.1] / err[0.05] < 2.8, err
+
+
+def test_arrived_aircraft_leave_the_sector():
+    sc = paper3()
+    res = simulate(sc, 200.0)
+    traj = res.trajectory
+    arrival = traj.arrival_step()[0]
+    assert (arrival <= traj.n_steps).all()
+    for i in range(3):
+        k = int(arrival[i])
+        frozen = traj.states[0, i, k:]
+        assert torch.equal(frozen, frozen[:1].expand_as(frozen))
+        assert not traj.active[0, i, k:].any()
+
+
+def test_paper3_pure_navigation_function_reproduces_fig3_4():
+    """No loss of separation; speeds decay far below 366 kt as the aircraft approach their goals."""
+    res = simulate(paper3(), 300.0)
+    m = res.metrics
+    assert m.los_count == 0 and m.min_separation_nm > 50.0
+    assert m.all_arrived
+    assert m.min_speed_kt < 0.5 * 366.0
+    # the law only brakes near the goal: the speed in the last two minutes before arrival is low
+    traj = res.trajectory
+    for i, k in enumerate(traj.arrival_step()[0].tolist()):
+        assert float(traj.speeds_kt[0, i, k - 20 : k].mean()) < 250.0
+
+
+def test_forward_only_never_flies_backwards():
+    for seed in range(3):
+        traj = simulate(random_encounter(6, seed), 120.0).trajectory
+        assert (traj.speeds_kt[traj.active] >= 0).all()
+
+
+@pytest.mark.parametrize("n_aircraft", [2, 3, 5, 8])
+def test_random_encounters_pure_closed_loop_keep_separation(n_aircraft):
+    for seed in range(5):
+        sc = random_encounter(n_aircraft, seed=100 + seed)
+        m = simulate(sc, 150.0).metrics
+        assert m.los_count == 0, (sc.name, m.los_events)
+        assert math.isfinite(m.min_separation_nm)
