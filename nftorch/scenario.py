@@ -31,7 +31,6 @@ import math
 import numbers
 import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -209,22 +208,15 @@ class Scenario:
                 "aircraft": [ac.to_dict() for ac in self.aircraft]}
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write as JSON (indent 2) atomically (temp file in the same directory + ``os.replace``)."""
+        """Write as JSON (indent 2) atomically (see :func:`nftorch.io.atomic_write_text`)."""
+        from .io import atomic_write_text
+
         path = Path(path)
         text = json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
-        tmp = None
         try:
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
+            return atomic_write_text(path, text)
         except OSError as e:
-            if tmp is not None and os.path.exists(tmp):
-                os.unlink(tmp)
             raise ScenarioError(f"{path}: cannot write scenario: {e.strerror or e}") from None
-        return path
 
     def with_name(self, name: str) -> "Scenario":
         return dataclasses.replace(self, name=name)

@@ -132,7 +132,8 @@ def simulate(
     loop = build_closed_loop(scenario, model, dtype)
     goals = loop.destinations[None, :, None, :]  # (1, A, 1, 3)
     steps_per_chunk = max(1, round(chunk_min / model.dt_min))
-    n_chunks = math.ceil(minutes / (steps_per_chunk * model.dt_min))
+    total_steps = max(1, round(minutes / model.dt_min))
+    n_chunks = math.ceil(total_steps / steps_per_chunk)
     state, active = initial_state(scenario, dtype), None
     parts = []
     chunks = range(n_chunks)
@@ -141,8 +142,9 @@ def simulate(
 
         chunks = tqdm(chunks, desc=f"simulate {scenario.name}", unit="chunk")
     with torch.no_grad():
-        for _ in chunks:
-            part = rollout(loop, state, goals, 1, steps_per_chunk, active0=active)
+        for c in chunks:
+            n_steps = min(steps_per_chunk, total_steps - c * steps_per_chunk)
+            part = rollout(loop, state, goals, 1, n_steps, active0=active)
             check_finite(part, scenario.ids, where="simulate")
             parts.append(part)
             state, active = part.states[:, :, -1], part.active[:, :, -1]

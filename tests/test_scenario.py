@@ -141,9 +141,12 @@ def test_round_trip(factory, tmp_path):
     assert load_scenario(p).name == "other"
 
 
-def test_save_to_missing_dir(tmp_path):
-    with pytest.raises(ScenarioError, match="nodir"):
-        paper3().save(tmp_path / "nodir" / "s.json")
+def test_save_creates_missing_dirs_and_reports_unwritable_paths(tmp_path):
+    path = paper3().save(tmp_path / "nodir" / "s.json")
+    assert load_scenario(path) == paper3()
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(ScenarioError, match="afile"):
+        paper3().save(tmp_path / "afile" / "s.json")
 
 
 def test_defaults_applied():

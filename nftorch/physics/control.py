@@ -57,8 +57,8 @@ class ControlGains:
         forward_only: take ``sgn(p) = -1`` always (no reversing).
     """
 
-    k_u: float = 0.09
-    k_b: float = 3.0
+    k_u: float = 0.18
+    k_b: float = 6.0
     k_theta: float = 1.0
     m: float = 0.1
     length_scale: float = 1.0 / 3.0

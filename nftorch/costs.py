@@ -1,0 +1,158 @@
+"""MPC costs, paper eq. (12)-(14), on batched trajectories (interface units: nm, kt, rad).
+
+Every cost sees the constraint check of :func:`constraint_violation`: a candidate is *feasible* when
+every aircraft, at every substep while it is flying (substeps 1..K; the initial state is given),
+keeps its speed inside the envelope, never loses separation, and (if a turn-rate limit is set)
+turns no faster than it. ``D(i)`` is the distance of aircraft ``i`` from its final destination at
+the end of the horizon, 0 once it has arrived (it has left the sector).
+
+    "feasibility"        (12)  1 if feasible else 100
+    "distance"           (13)  sum_i D(i) if feasible else inf
+    "straightness"       (14)  sum_i D(i) (prod_j |dtheta_ij|)^(1/N) if feasible else inf
+    "straightness-reg"         sum_i D(i) (prod_j (|dtheta_ij| + eps_theta))^(1/N) if feasible else inf
+
+``dtheta_ij`` is the heading change of aircraft ``i`` over segment ``j`` in radians (net turn of the
+continuous heading). In the literal (14) a single straight segment zeroes an aircraft's term
+whatever its distance; the regularised form adds ``eps_theta`` (default 1 degree) to every factor.
+A new cost is a class with ``__call__(traj, ctx) -> CostEval`` registered with :func:`register_cost`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+
+from .errors import ConfigError
+from .rollout import Trajectory
+
+
+@dataclass(frozen=True)
+class CostContext:
+    """What the costs compare a trajectory against (interface units).
+
+    destinations_nm: ``(A, 2)``; radii_nm: ``(A,)``; speed_limits_kt: ``(lo, hi)``;
+    turn_rate_limit: rad/min or None; check_separation: count a loss of separation as infeasible.
+    """
+
+    destinations_nm: torch.Tensor
+    radii_nm: torch.Tensor
+    speed_limits_kt: tuple[float, float]
+    turn_rate_limit: float | None = None
+    check_separation: bool = True
+
+
+class CostEval(NamedTuple):
+    """``value`` ``(B,)`` the cost (inf where infeasible for (13)-(14)); ``feasible`` ``(B,)`` bool;
+    ``violation`` ``(B,)`` >= 0, how far from feasible (kt-minutes of envelope excess plus heavily
+    weighted separation and turn-rate excess), used to rank candidates when none is feasible."""
+
+    value: torch.Tensor
+    feasible: torch.Tensor
+    violation: torch.Tensor
+
+
+def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
+    """``(B,)`` total constraint violation; 0 exactly when the candidate is feasible."""
+    flying = traj.active[:, :, :-1]  # flying at the start of each substep -> sample k+1 counts
+    speed = traj.speeds_kt[:, :, 1:]
+    lo, hi = ctx.speed_limits_kt
+    excess = (lo - speed).clamp_min(0) + (speed - hi).clamp_min(0)
+    total = torch.where(flying, excess, torch.zeros_like(excess)).sum((1, 2)) * traj.dt
+    if ctx.turn_rate_limit is not None:
+        over = (traj.inputs[..., 1].abs() - ctx.turn_rate_limit).clamp_min(0)
+        total = total + 1e3 * torch.where(flying, over, torch.zeros_like(over)).sum((1, 2)) * traj.dt
+    if ctx.check_separation and traj.states.shape[1] > 1:
+        pos = traj.positions_nm[:, :, 1:]  # (B, A, K, 2)
+        fl = flying
+        diff = pos.unsqueeze(2) - pos.unsqueeze(1)  # (B, A, A, K, 2)
+        dist = torch.linalg.vector_norm(diff, dim=-1)
+        limit = (ctx.radii_nm.unsqueeze(0) + ctx.radii_nm.unsqueeze(1)).to(dist).unsqueeze(-1)
+        both = fl.unsqueeze(2) & fl.unsqueeze(1)
+        n = pos.shape[1]
+        offdiag = ~torch.eye(n, dtype=torch.bool, device=pos.device).unsqueeze(-1)
+        intrusion = torch.where(both & offdiag, (limit - dist).clamp_min(0), torch.zeros_like(dist))
+        total = total + 1e3 * intrusion.sum((1, 2, 3)) * traj.dt
+    return total
+
+
+def final_distances_nm(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
+    """``(B, A)`` distance to the final destination at the end of the horizon, 0 once arrived."""
+    final = traj.positions_nm[:, :, -1]
+    d = torch.linalg.vector_norm(final - ctx.destinations_nm.to(final), dim=-1)
+    return torch.where(traj.active[:, :, -1], d, torch.zeros_like(d))
+
+
+def heading_changes(traj: Trajectory) -> torch.Tensor:
+    """``(B, A, N)`` ``|theta(t + jT) - theta(t + (j-1)T)|`` in radians (continuous heading)."""
+    theta = traj.segment_boundaries()[..., 2]
+    return (theta[..., 1:] - theta[..., :-1]).abs()
+
+
+class FeasibilityCost:
+    """Eq. (12): 1 if feasible, else 100."""
+
+    name = "feasibility"
+
+    def __call__(self, traj: Trajectory, ctx: CostContext) -> CostEval:
+        violation = constraint_violation(traj, ctx)
+        feasible = violation == 0
+        value = torch.where(feasible, torch.ones_like(violation), torch.full_like(violation, 100.0))
+        return CostEval(value, feasible, violation)
+
+
+class DistanceCost:
+    """Eq. (13): sum of distances to destination at the end of the horizon, inf if infeasible."""
+
+    name = "distance"
+
+    def performance(self, traj: Trajectory, ctx: CostContext) -> torch.Tensor:
+        return final_distances_nm(traj, ctx).sum(-1)
+
+    def __call__(self, traj: Trajectory, ctx: CostContext) -> CostEval:
+        violation = constraint_violation(traj, ctx)
+        feasible = violation == 0
+        perf = self.performance(traj, ctx)
+        return CostEval(torch.where(feasible, perf, torch.full_like(perf, math.inf)), feasible, violation)
+
+
+class StraightnessCost(DistanceCost):
+    """Eq. (14) literal: distance times the geometric mean of per-segment heading changes."""
+
+    name = "straightness"
+    eps_theta = 0.0
+
+    def performance(self, traj: Trajectory, ctx: CostContext) -> torch.Tensor:
+        dtheta = heading_changes(traj) + self.eps_theta
+        # geometric mean in log space; log(0) = -inf -> mean 0, exactly as the literal product
+        geo = torch.exp(torch.log(dtheta).mean(-1))
+        return (final_distances_nm(traj, ctx) * geo).sum(-1)
+
+
+class RegularisedStraightnessCost(StraightnessCost):
+    """Eq. (14) with every heading-change factor offset by ``eps_theta`` = 1 degree."""
+
+    name = "straightness-reg"
+    eps_theta = math.radians(1.0)
+
+
+COSTS: dict[str, type] = {}
+
+
+def register_cost(cls):
+    """Add a cost class to :data:`COSTS` under ``cls.name`` (usable as a decorator)."""
+    COSTS[cls.name] = cls
+    return cls
+
+
+for _cls in (FeasibilityCost, DistanceCost, StraightnessCost, RegularisedStraightnessCost):
+    register_cost(_cls)
+
+
+def make_cost(name: str):
+    try:
+        return COSTS[name]()
+    except KeyError:
+        raise ConfigError(f"unknown cost {name!r}; known: {sorted(COSTS)}") from None

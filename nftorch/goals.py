@@ -1,0 +1,94 @@
+"""The MPC's decision variable ``Theta``: intermediate goals, parameterised on a compact domain.
+
+For every aircraft and horizon segment the planner chooses ``z = (z_range, z_bearing)`` in the unit
+square ``[0, 1]^2`` (so ``Theta`` is a ``(A, N, 2)`` point of a compact cube, as the annealing
+theory needs, and a uniform proposal is density 1). At the start of segment ``s`` of a rollout,
+with the aircraft at ``q`` and its final destination at bearing ``psi_dest``::
+
+    range   = r_min + z_range * (r_max - r_min)
+    psi     = psi_ref + (2 z_bearing - 1) * delta_max      psi_ref: bearing to destination or heading
+    goal    = q + range * [cos psi, sin psi]   pulled back along the ray to stay inside the workspace
+    theta_d = psi                                          desired heading at the intermediate goal
+
+so every goal is reachable ("relative to the aircraft's predicted position"): it is placed from
+where the rollout says the aircraft will be when the segment starts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .errors import ConfigError
+from .rollout import ClosedLoop
+
+
+@dataclass(frozen=True)
+class GoalDomain:
+    """The compact goal domain (interface units).
+
+    Attributes:
+        range_nm: ``(r_min, r_max)``, distance of the goal ahead of the aircraft.
+        bearing_deg: ``delta_max``, half-width of the bearing window.
+        reference: ``"destination"`` (window centred on the bearing to the final destination) or
+            ``"heading"`` (centred on the current heading).
+        margin_nm: goals stay this far inside the workspace boundary (beyond the protected radius).
+    """
+
+    range_nm: tuple[float, float] = (20.0, 150.0)
+    bearing_deg: float = 30.0
+    reference: str = "destination"
+    margin_nm: float = 5.0
+
+    def __post_init__(self) -> None:
+        lo, hi = self.range_nm
+        if not (0 < lo < hi <= 1e4):
+            raise ConfigError(f"goal range_nm must satisfy 0 < min < max, got {self.range_nm!r}")
+        if not (0 < self.bearing_deg <= 180):
+            raise ConfigError(f"goal bearing_deg must be in (0, 180], got {self.bearing_deg!r}")
+        if self.reference not in ("destination", "heading"):
+            raise ConfigError(f"goal reference must be 'destination' or 'heading', got {self.reference!r}")
+        if not (self.margin_nm >= 0):
+            raise ConfigError(f"goal margin_nm must be >= 0, got {self.margin_nm!r}")
+
+
+def goals_from_params(
+    z: torch.Tensor, state: torch.Tensor, loop: ClosedLoop, domain: GoalDomain
+) -> torch.Tensor:
+    """Goals ``(B, A, 3)`` ``[x, y, theta_d]`` (internal units) for one segment.
+
+    Args:
+        z: ``(B, A, 2)`` parameters in ``[0, 1]^2``.
+        state: ``(B, A, 4)`` internal states at the start of the segment.
+    """
+    scale = loop.length_scale_nm
+    r_min, r_max = domain.range_nm[0] / scale, domain.range_nm[1] / scale
+    q = state[..., :2]
+    if domain.reference == "destination":
+        to_dest = loop.destinations[:, :2] - q
+        psi_ref = torch.atan2(to_dest[..., 1], to_dest[..., 0])
+    else:
+        psi_ref = state[..., 2]
+    psi = psi_ref + (2.0 * z[..., 1] - 1.0) * math.radians(domain.bearing_deg)
+    rng = r_min + z[..., 0] * (r_max - r_min)
+    e = torch.stack((torch.cos(psi), torch.sin(psi)), -1)
+    # keep the goal inside the disc of radius rho: largest t <= range with |q + t e| <= rho
+    rho = 1.0 - loop.radii - domain.margin_nm / scale  # (A,)
+    qe = (q * e).sum(-1)
+    disc = (qe * qe - (q * q).sum(-1) + rho * rho).clamp_min(0.0)
+    t_max = (-qe + torch.sqrt(disc)).clamp_min(0.0)
+    t = torch.minimum(rng, t_max)
+    goal = q + t.unsqueeze(-1) * e
+    return torch.cat((goal, psi.unsqueeze(-1)), -1)
+
+
+class ParamGoals:
+    """``goal_fn`` for :func:`nftorch.rollout.rollout` from parameters ``z`` ``(B, A, N, 2)``."""
+
+    def __init__(self, z: torch.Tensor, loop: ClosedLoop, domain: GoalDomain):
+        self.z, self.loop, self.domain = z, loop, domain
+
+    def __call__(self, segment: int, state: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+        return goals_from_params(self.z[:, :, segment], state, self.loop, self.domain)

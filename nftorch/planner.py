@@ -1,0 +1,360 @@
+"""The ground MPC of Tables 1-2: plan intermediate goals every T minutes, apply the first segment.
+
+    planner = MPCPlanner(MPCConfig(cost="distance", samples=300, seed=0))
+    result = planner.run(resolve_scenario("paper3"))          # RunResult
+    plan, info = planner.plan(scenario, state_nm_kt)          # one MPC step
+
+One MPC step (:meth:`MPCPlanner.plan`): draw ``samples`` goal sequences ``Theta`` from the proposal
+``g`` (candidate 0 is the previous plan shifted by one segment when ``warm_start`` is on), roll all
+of them out in one batch over the horizon ``N T``, score them with the cost, run the annealing chain
+over the scores and return the best chain state. :meth:`MPCPlanner.run` applies the first segment
+of each plan to the aircraft (re-simulated in float64 from the true state), until every aircraft
+is within ``Delta`` of its destination or ``max_minutes`` have passed.
+
+Arrived aircraft leave the sector: they are frozen and removed from everyone's field, their rows in
+``trajectory.csv`` end, and their cost terms are 0. If no candidate of a step is feasible, the step
+*falls back* to the candidate with the smallest constraint violation (flagged in ``PlanInfo`` and
+counted in ``RunResult.fallback_steps``), never a crash.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from .costs import CostContext, make_cost
+from .errors import ConfigError
+from .goals import GoalDomain, ParamGoals, goals_from_params
+from .metrics import Metrics, compute_metrics
+from .proposals import PlanContext, make_proposal
+from .rollout import ClosedLoop, Trajectory, check_finite, rollout
+from .sampler import AnnealingSchedule, annealing_sampler
+from .scenario import Scenario
+from .simulation import ModelConfig, build_closed_loop, concat_trajectories, initial_state
+from .units import bank_limited_turn_rate, state_to_internal
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Planner settings.
+
+    Attributes:
+        sampling_time_min: ``T``, minutes between plans (each horizon segment lasts T).
+        horizon: ``N``, segments per plan.
+        samples: proposals per MPC step (``maxsteps`` of Table 2).
+        cost: registered cost name (``feasibility`` (12), ``distance`` (13), ``straightness`` (14),
+            ``straightness-reg``).
+        proposal: registered proposal name (``uniform``) or a proposal object.
+        acceptance: ``correct`` or ``printed`` Metropolis-Hastings ratio (see sampler).
+        annealing: the schedule of the exponent ``J``.
+        warm_start: candidate 0 of each step is the previous best plan shifted by one segment.
+        domain: the compact goal domain.
+        turn_rate_limit_bank_deg: if set, a bank-limited turn-rate constraint (omega <= g tan(phi)/V
+            at the nominal 454 kt) makes candidates that exceed it infeasible.
+        max_minutes: time cap of :meth:`MPCPlanner.run`.
+        seed: seed of the planner's own ``torch.Generator``.
+        dtype: ``float32`` or ``float64`` for the candidate rollouts (execution is float64).
+        device: torch device of the candidate rollouts.
+        model: the on-board closed loop (field, law, gains, dt, Delta).
+    """
+
+    sampling_time_min: float = 3.0
+    horizon: int = 6
+    samples: int = 300
+    cost: str = "distance"
+    proposal: Any = "uniform"
+    acceptance: str = "correct"
+    annealing: AnnealingSchedule = field(default_factory=AnnealingSchedule)
+    warm_start: bool = True
+    domain: GoalDomain = field(default_factory=GoalDomain)
+    turn_rate_limit_bank_deg: float | None = None
+    max_minutes: float = 240.0
+    seed: int = 0
+    dtype: str = "float32"
+    device: str = "cpu"
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+    def __post_init__(self) -> None:
+        def positive(name, kind=(int, float)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, kind) or not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a positive {'integer' if kind is int else 'number'}, got {v!r}")
+
+        positive("sampling_time_min")
+        positive("horizon", int)
+        positive("samples", int)
+        positive("max_minutes")
+        if self.horizon > 50:
+            raise ConfigError(f"horizon must be at most 50 segments, got {self.horizon}")
+        if self.samples > 1_000_000:
+            raise ConfigError(f"samples must be at most 1e6, got {self.samples}")
+        steps = self.sampling_time_min / self.model.dt_min
+        if abs(steps - round(steps)) > 1e-9:
+            raise ConfigError(
+                f"sampling_time_min={self.sampling_time_min} must be a multiple of dt_min={self.model.dt_min}"
+            )
+        make_cost(self.cost)
+        if self.acceptance not in ("correct", "printed"):
+            raise ConfigError(f"acceptance must be 'correct' or 'printed', got {self.acceptance!r}")
+        if self.dtype not in _DTYPES:
+            raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if self.turn_rate_limit_bank_deg is not None and not (0 < self.turn_rate_limit_bank_deg < 80):
+            raise ConfigError(f"turn_rate_limit_bank_deg must be in (0, 80), got {self.turn_rate_limit_bank_deg!r}")
+
+    @property
+    def steps_per_segment(self) -> int:
+        return round(self.sampling_time_min / self.model.dt_min)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(replace(self, proposal="uniform"))
+        d["proposal"] = self.proposal if isinstance(self.proposal, str) else getattr(self.proposal, "name", "custom")
+        return d
+
+
+@dataclass
+class Plan:
+    """One MPC step's chosen goal sequence (interface units).
+
+    z: ``(A, N, 2)`` goal parameters; goals_nm: ``(A, N, 2)`` and goal_headings_deg: ``(A, N)``
+    as predicted by the rollout of the chosen candidate; predicted: that candidate's trajectory.
+    """
+
+    z: torch.Tensor
+    goals_nm: torch.Tensor
+    goal_headings_deg: torch.Tensor
+    predicted: Trajectory
+
+
+@dataclass
+class PlanInfo:
+    """Diagnostics of one MPC step."""
+
+    best_cost: float
+    best_index: int
+    cost_history: list[float]
+    acceptance_rate: float
+    feasible_count: int
+    fallback: bool
+    rollout_time_s: float
+    chain_time_s: float
+    plan_time_s: float
+
+    def to_dict(self, history: bool = False) -> dict[str, Any]:
+        d = asdict(self)
+        if not history:
+            d.pop("cost_history")
+        return d
+
+
+@dataclass
+class RunResult:
+    """A closed-loop MPC run."""
+
+    scenario: Scenario
+    config: MPCConfig
+    trajectory: Trajectory
+    metrics: Metrics
+    applied_goals_nm: torch.Tensor  # (A, steps, 3) [x_nm, y_nm, theta_d rad] applied each MPC step
+    plan_infos: list[PlanInfo]
+    plan_time_s: float
+    complete: bool = True
+
+    @property
+    def mpc_steps(self) -> int:
+        return len(self.plan_infos)
+
+    @property
+    def fallback_steps(self) -> list[int]:
+        return [k for k, info in enumerate(self.plan_infos) if info.fallback]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scenario": self.scenario.to_dict(),
+            "mode": "mpc",
+            "complete": self.complete,
+            "planner": self.config.to_dict(),
+            "mpc_steps": self.mpc_steps,
+            "plan_time_s": self.plan_time_s,
+            "fallback_steps": self.fallback_steps,
+            "metrics": self.metrics.to_dict(),
+            "steps": [info.to_dict() for info in self.plan_infos],
+        }
+
+
+class MPCPlanner:
+    """The ground MPC with the randomized optimiser of Table 2 (see the module docstring)."""
+
+    def __init__(self, config: MPCConfig | None = None, *, generator: torch.Generator | None = None, **overrides):
+        config = config or MPCConfig()
+        if overrides:
+            try:
+                config = replace(config, **overrides)
+            except TypeError as exc:
+                raise ConfigError(f"unknown planner option: {exc}") from None
+        self.config = config
+        self.proposal = make_proposal(config.proposal)
+        self.cost = make_cost(config.cost)
+        self.generator = generator or torch.Generator(device="cpu").manual_seed(config.seed)
+        self.dtype = _DTYPES[config.dtype]
+        self._loops: dict[tuple, ClosedLoop] = {}
+
+    # -- helpers -------------------------------------------------------------------------------
+    def _loop(self, scenario: Scenario, dtype: torch.dtype) -> ClosedLoop:
+        key = (id(scenario), dtype)
+        if key not in self._loops:
+            self._loops[key] = build_closed_loop(scenario, self.config.model, dtype, self.config.device)
+        return self._loops[key]
+
+    def _cost_context(self, scenario: Scenario) -> CostContext:
+        limit = None
+        if self.config.turn_rate_limit_bank_deg is not None:
+            limit = bank_limited_turn_rate(self.config.turn_rate_limit_bank_deg, 454.0)
+        dest = scenario.destinations(dtype=self.dtype, device=self.config.device)[:, :2]
+        return CostContext(dest, scenario.radii(dtype=self.dtype, device=self.config.device),
+                           scenario.speed_limits_kt, turn_rate_limit=limit)
+
+    def evaluate(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor, active: torch.Tensor | None = None):
+        """Roll out candidates ``z`` ``(B, A, N, 2)`` from internal ``state`` ``(A, 4)``; (traj, CostEval)."""
+        loop = self._loop(scenario, self.dtype)
+        cfg = self.config
+        x0 = state.to(self.dtype).unsqueeze(0).expand(z.shape[0], -1, -1)
+        act = None if active is None else active.unsqueeze(0).expand(z.shape[0], -1)
+        traj = rollout(loop, x0, ParamGoals(z.to(self.dtype), loop, cfg.domain), cfg.horizon, cfg.steps_per_segment, act)
+        return traj, self.cost(traj, self._cost_context(scenario))
+
+    # -- one MPC step --------------------------------------------------------------------------
+    def plan(
+        self,
+        scenario: Scenario,
+        state: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
+        previous: torch.Tensor | None = None,
+        *,
+        internal: bool = False,
+    ) -> tuple[Plan, PlanInfo]:
+        """Plan one MPC step.
+
+        Args:
+            scenario: the scenario (destinations, radii, envelope, workspace).
+            state: ``(A, 4)`` current states ``[x_nm, y_nm, heading_rad, speed_kt]`` (or internal
+                units with ``internal=True``); default the scenario's initial state.
+            active: ``(A,)`` bool, aircraft still flying (default all).
+            previous: ``(A, N, 2)`` previous plan's ``z`` for the warm start.
+        """
+        cfg = self.config
+        started = time.perf_counter()
+        if state is None:
+            state = initial_state(scenario, torch.float64)[0]
+        elif not internal:
+            state = state_to_internal(torch.as_tensor(state, dtype=torch.float64), scenario.workspace_radius_nm)
+        if state.shape != (scenario.n_aircraft, 4):
+            raise ConfigError(f"state must be ({scenario.n_aircraft}, 4), got {tuple(state.shape)}")
+        if active is None:
+            active = torch.ones(scenario.n_aircraft, dtype=torch.bool)
+        loop = self._loop(scenario, self.dtype)
+        context = PlanContext(state.to(self.dtype), active, loop.destinations, loop.radii, cfg.horizon,
+                              scenario.workspace_radius_nm)
+        with torch.inference_mode():
+            z, log_g = self.proposal.sample(context, cfg.samples, self.generator)
+            if cfg.warm_start and previous is not None:
+                shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1).to(z)
+                z = torch.cat((shifted.unsqueeze(0), z[1:]), 0)
+                log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0)).to(log_g), log_g[1:]))
+            traj, ev = self.evaluate(scenario, state, z, active)
+            t_roll = time.perf_counter()
+            chain = annealing_sampler(ev.value, log_g, self.generator, cfg.annealing, cfg.acceptance)
+            feasible_count = int(ev.feasible.sum())
+            best = chain.best
+            fallback = feasible_count == 0
+            if fallback:
+                best = int(torch.argmin(ev.violation))
+            t_chain = time.perf_counter()
+        values = ev.value.double().cpu().numpy()
+        info = PlanInfo(
+            best_cost=float(values[best]),
+            best_index=best,
+            cost_history=[float(v) for v in values[chain.states]],
+            acceptance_rate=chain.acceptance_rate,
+            feasible_count=feasible_count,
+            fallback=fallback,
+            rollout_time_s=t_roll - started,
+            chain_time_s=t_chain - t_roll,
+            plan_time_s=time.perf_counter() - started,
+        )
+        chosen = Trajectory(
+            states=traj.states[best : best + 1].clone(),
+            inputs=traj.inputs[best : best + 1].clone(),
+            active=traj.active[best : best + 1].clone(),
+            goals=traj.goals[best : best + 1].clone(),
+            dt=traj.dt,
+            steps_per_segment=traj.steps_per_segment,
+            length_scale_nm=traj.length_scale_nm,
+        )
+        plan = Plan(
+            z=z[best].clone(),
+            goals_nm=chosen.goals_nm[0],
+            goal_headings_deg=torch.rad2deg(chosen.goals[0, :, :, 2]),
+            predicted=chosen,
+        )
+        return plan, info
+
+    # -- the closed loop of Table 2 --------------------------------------------------------------
+    def run(self, scenario: Scenario, progress: bool = True) -> RunResult:
+        """Run the MPC closed loop on ``scenario`` (see the module docstring)."""
+        cfg = self.config
+        started = time.perf_counter()
+        plant = self._loop(scenario, torch.float64)
+        state = initial_state(scenario, torch.float64)[0]
+        active = torch.ones(scenario.n_aircraft, dtype=torch.bool)
+        max_steps = math.ceil(cfg.max_minutes / cfg.sampling_time_min)
+        parts: list[Trajectory] = []
+        infos: list[PlanInfo] = []
+        applied = []
+        previous = None
+        complete = True
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=max_steps, desc=f"MPC {scenario.name}", unit="step", leave=False)
+        try:
+            for _ in range(max_steps):
+                if not active.any():
+                    break
+                plan, info = self.plan(scenario, state, active, previous, internal=True)
+                infos.append(info)
+                previous = plan.z
+                with torch.inference_mode():
+                    z = plan.z.to(torch.float64).unsqueeze(0)
+                    part = rollout(plant, state.unsqueeze(0), ParamGoals(z, plant, cfg.domain), 1,
+                                   cfg.steps_per_segment, active.unsqueeze(0))
+                check_finite(part, scenario.ids, where=f"MPC step {len(infos) - 1}")
+                parts.append(part)
+                applied.append(part.goals[0, :, 0])
+                state, active = part.states[0, :, -1], part.active[0, :, -1]
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(cost=f"{info.best_cost:.1f}", flying=int(active.sum()))
+        except KeyboardInterrupt:
+            complete = False
+            if not parts:
+                raise
+        finally:
+            if bar is not None:
+                bar.close()
+        traj = concat_trajectories(parts)
+        metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64),
+                                  scenario.speed_limits_kt, scenario.direct_distance_nm())
+        metrics.wall_time_s = time.perf_counter() - started
+        goals = torch.stack(applied, 1)
+        goals = torch.cat((goals[..., :2] * scenario.workspace_radius_nm, goals[..., 2:]), -1)
+        return RunResult(scenario, cfg, traj, metrics, goals, infos, sum(i.plan_time_s for i in infos), complete)

@@ -1,0 +1,127 @@
+"""The randomized optimiser of Table 2: an independence Metropolis-Hastings chain over ``Theta``.
+
+Proposals ``Theta~ ~ g`` do not depend on the chain state, so all of one MPC step's proposals are
+drawn and rolled out in one batch first; the chain then runs over their costs. With target
+``pi(Theta) ~ C(Theta)^-J`` the acceptance probability is::
+
+    "correct":  rho_k = min{1, (C_{k-1} / C~)^J_k * g(Theta_{k-1}) / g(Theta~)}
+    "printed":  rho_k = min{1, (C_{k-1} / C~)^J_k * g(Theta~) / g(Theta_{k-1})}     (Table 2 as printed)
+
+They agree for a uniform ``g`` (the paper's case); for a non-uniform ``g`` only "correct" leaves
+``pi`` invariant (the printed ratio has the proposal ratio inverted). Computed in log space. Costs
+of 0 and infinity are handled explicitly: when both ``C_{k-1}`` and ``C~`` are infinite (or both 0)
+the cost ratio is taken as 1, so the chain still moves by the proposal ratio; an infinite ``C~``
+against a finite ``C_{k-1}`` is never accepted, a finite one against an infinite one always.
+``J_k`` follows an annealing schedule; ``J = 1`` constant reproduces Table 2.
+The best *state of the chain* (lowest cost among ``Theta_0 .. Theta_K``) is returned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from .errors import ConfigError
+
+
+@dataclass(frozen=True)
+class AnnealingSchedule:
+    """Exponent ``J_k`` of the target ``C^-J`` at chain step ``k`` of ``K``.
+
+    kind: ``"constant"`` (``J_k = j_start``), ``"linear"`` (``j_start`` -> ``j_end``) or
+    ``"geometric"`` (``j_start (j_end / j_start)^(k/K)``).
+    """
+
+    kind: str = "constant"
+    j_start: float = 1.0
+    j_end: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("constant", "linear", "geometric"):
+            raise ConfigError(f"annealing kind must be constant, linear or geometric, got {self.kind!r}")
+        for name in ("j_start", "j_end"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"annealing {name} must be a positive number, got {v!r}")
+
+    def exponents(self, n_steps: int) -> np.ndarray:
+        frac = np.arange(n_steps) / max(1, n_steps - 1)
+        if self.kind == "constant":
+            return np.full(n_steps, float(self.j_start))
+        if self.kind == "linear":
+            return self.j_start + (self.j_end - self.j_start) * frac
+        return self.j_start * (self.j_end / self.j_start) ** frac
+
+
+class ChainResult(NamedTuple):
+    """states: ``(K,)`` index of the candidate the chain is at after each step (step 0 = ``Theta_0``);
+    accepted: ``(K,)`` bool (step 0 counts as accepted); best: candidate index of the best chain
+    state; acceptance_rate: accepted moves / proposed moves."""
+
+    states: np.ndarray
+    accepted: np.ndarray
+    best: int
+    acceptance_rate: float
+
+
+def log_cost_ratio(c_prev: float, c_new: float) -> float:
+    """``log(C_{k-1} / C~)`` with the conventions for 0 and inf (module docstring)."""
+    if c_prev == c_new:  # covers inf/inf and 0/0
+        return 0.0
+    if math.isinf(c_new) or c_prev == 0.0:
+        return -math.inf
+    if math.isinf(c_prev) or c_new == 0.0:
+        return math.inf
+    return math.log(c_prev) - math.log(c_new)
+
+
+def annealing_sampler(
+    costs: torch.Tensor | np.ndarray,
+    log_g: torch.Tensor | np.ndarray,
+    generator: torch.Generator,
+    schedule: AnnealingSchedule = AnnealingSchedule(),
+    acceptance: str = "correct",
+) -> ChainResult:
+    """Run the chain over candidates ``0..K-1`` in order; candidate 0 is ``Theta_0``.
+
+    Args:
+        costs: ``(K,)`` costs ``C >= 0`` (inf allowed) of the candidates.
+        log_g: ``(K,)`` proposal log-densities of the candidates.
+        generator: source of the acceptance uniforms.
+        schedule: the annealing schedule of ``J``.
+        acceptance: ``"correct"`` or ``"printed"``.
+    """
+    if acceptance not in ("correct", "printed"):
+        raise ConfigError(f"acceptance must be 'correct' or 'printed', got {acceptance!r}")
+    c = np.asarray(torch.as_tensor(costs).detach().cpu().double())
+    lg = np.asarray(torch.as_tensor(log_g).detach().cpu().double())
+    if c.ndim != 1 or c.shape != lg.shape or c.size == 0:
+        raise ConfigError(f"costs and log_g must be equal-length 1-D, got {c.shape} and {lg.shape}")
+    if np.isnan(c).any() or (c < 0).any():
+        raise ConfigError("costs must be >= 0 (inf allowed) and not NaN")
+    n = c.size
+    j = schedule.exponents(n)
+    log_u = np.log(torch.rand(n, generator=generator, dtype=torch.float64).numpy())
+    sign = 1.0 if acceptance == "correct" else -1.0
+    states = np.zeros(n, dtype=np.int64)
+    accepted = np.zeros(n, dtype=bool)
+    accepted[0] = True
+    cur = 0
+    for k in range(1, n):
+        if not math.isfinite(lg[k]):  # outside the support of g: cannot have been proposed
+            states[k] = cur
+            continue
+        ratio = log_cost_ratio(c[cur], c[k])
+        cost_term = 0.0 if ratio == 0.0 else j[k] * ratio
+        log_rho = cost_term + sign * (lg[cur] - lg[k])  # lg[cur] is finite: cur was accepted
+        if log_rho >= 0 or log_u[k] < log_rho:
+            cur = k
+            accepted[k] = True
+        states[k] = cur
+    chain_costs = c[states]
+    best = int(states[int(np.argmin(chain_costs))])
+    return ChainResult(states, accepted, best, float(accepted[1:].mean()) if n > 1 else 0.0)
