@@ -10,6 +10,9 @@ with the aircraft at ``q`` and its final destination at bearing ``psi_dest``::
     goal    = q + range * [cos psi, sin psi]   pulled back along the ray to stay inside the workspace
     theta_d = psi                                          desired heading at the intermediate goal
 
+and, with ``capture`` on, ``psi = psi_dest`` whenever ``range`` reaches past the destination (the
+final approach: the aircraft is aimed through its destination and leaves the sector there).
+
 so every goal is reachable ("relative to the aircraft's predicted position"): it is placed from
 where the rollout says the aircraft will be when the segment starts.
 """
@@ -35,12 +38,17 @@ class GoalDomain:
         reference: ``"destination"`` (window centred on the bearing to the final destination) or
             ``"heading"`` (centred on the current heading).
         margin_nm: goals stay this far inside the workspace boundary (beyond the protected radius).
+        capture: when a sampled range reaches past the final destination (and the window is
+            centred on it), aim exactly at the destination: the goal then lies on the ray through
+            the destination, beyond it, so the aircraft passes through ``Delta`` at cruise speed
+            and leaves the sector (the final approach).
     """
 
     range_nm: tuple[float, float] = (20.0, 150.0)
     bearing_deg: float = 30.0
     reference: str = "destination"
     margin_nm: float = 5.0
+    capture: bool = True
 
     def __post_init__(self) -> None:
         lo, hi = self.range_nm
@@ -73,6 +81,8 @@ def goals_from_params(
         psi_ref = state[..., 2]
     psi = psi_ref + (2.0 * z[..., 1] - 1.0) * math.radians(domain.bearing_deg)
     rng = r_min + z[..., 0] * (r_max - r_min)
+    if domain.capture and domain.reference == "destination":
+        psi = torch.where(rng >= torch.linalg.vector_norm(to_dest, dim=-1), psi_ref, psi)
     e = torch.stack((torch.cos(psi), torch.sin(psi)), -1)
     # keep the goal inside the disc of radius rho: largest t <= range with |q + t e| <= rho
     rho = 1.0 - loop.radii - domain.margin_nm / scale  # (A,)
