@@ -1,0 +1,125 @@
+"""Costs (12)-(14) and the constraint check, against hand-computed values."""
+
+import math
+
+import pytest
+import torch
+
+from nftorch.costs import COSTS, CostContext, constraint_violation, heading_changes, make_cost, register_cost
+from nftorch.errors import ConfigError
+from nftorch.rollout import Trajectory
+from nftorch.units import MIN_PER_HOUR
+
+R = 300.0  # length scale of the hand-made trajectories (nm)
+
+
+def make_traj(positions_nm, speeds_kt, headings_rad, active=None, steps_per_segment=1, dt=1.0, omega=None):
+    """A (B=len, A, K+1) trajectory from nested lists in interface units."""
+    pos = torch.tensor(positions_nm, dtype=torch.float64) / R  # (B, A, K+1, 2)
+    speed = torch.tensor(speeds_kt, dtype=torch.float64) / (MIN_PER_HOUR * R)
+    theta = torch.tensor(headings_rad, dtype=torch.float64)
+    states = torch.cat((pos, theta.unsqueeze(-1), speed.unsqueeze(-1)), -1)
+    b, a, k1 = speed.shape
+    inputs = torch.zeros(b, a, k1 - 1, 2, dtype=torch.float64)
+    if omega is not None:
+        inputs[..., 1] = torch.tensor(omega, dtype=torch.float64)
+    act = torch.ones(b, a, k1, dtype=torch.bool) if active is None else torch.tensor(active)
+    goals = torch.zeros(b, a, (k1 - 1) // steps_per_segment, 3, dtype=torch.float64)
+    return Trajectory(states, inputs, act, goals, dt, steps_per_segment, R)
+
+
+CTX = CostContext(
+    destinations_nm=torch.tensor([[100.0, 0.0], [0.0, 100.0]], dtype=torch.float64),
+    radii_nm=torch.tensor([2.5, 2.5], dtype=torch.float64),
+    speed_limits_kt=(366.0, 540.0),
+)
+
+# two aircraft, three samples (two segments of one substep), far apart
+POS = [[[[0, 0], [30, 0], [60, 0]], [[0, -50], [0, -20], [0, 10]]]]
+HEAD = [[[0.0, 0.1, 0.3], [math.pi / 2, math.pi / 2 + 0.2, math.pi / 2 + 0.25]]]
+
+
+def test_feasibility_cost_12():
+    ok = make_traj(POS, [[[454, 400, 500], [454, 450, 460]]], HEAD)
+    slow = make_traj(POS, [[[454, 360, 500], [454, 450, 460]]], HEAD)
+    initial_only = make_traj(POS, [[[300, 400, 500], [454, 450, 460]]], HEAD)  # the given state is not judged
+    cost = make_cost("feasibility")
+    assert float(cost(ok, CTX).value) == 1.0
+    assert float(cost(slow, CTX).value) == 100.0
+    assert float(cost(initial_only, CTX).value) == 1.0
+
+
+def test_distance_cost_13():
+    traj = make_traj(POS, [[[454, 400, 500], [454, 450, 460]]], HEAD)
+    ev = make_cost("distance")(traj, CTX)
+    assert float(ev.value) == pytest.approx(40.0 + 90.0)
+    fast = make_traj(POS, [[[454, 400, 541], [454, 450, 460]]], HEAD)
+    assert math.isinf(float(make_cost("distance")(fast, CTX).value))
+
+
+def test_distance_is_zero_for_an_arrived_aircraft_and_its_speed_no_longer_counts():
+    # aircraft 1 arrives at sample 1 (its arrival sample was flown and counts); frozen after it
+    traj = make_traj(POS, [[[454, 400, 500], [454, 450, 0]]], HEAD, active=[[[True, True, True], [True, False, False]]])
+    ev = make_cost("distance")(traj, CTX)
+    assert float(ev.value) == pytest.approx(40.0)
+
+
+def test_straightness_cost_14_literal_and_regularised():
+    traj = make_traj(POS, [[[454, 400, 500], [454, 450, 460]]], HEAD)
+    geo0 = math.sqrt(0.1 * 0.2)
+    geo1 = math.sqrt(0.2 * 0.05)
+    assert float(make_cost("straightness")(traj, CTX).value) == pytest.approx(40 * geo0 + 90 * geo1)
+    e = math.radians(1.0)
+    expected = 40 * math.sqrt((0.1 + e) * (0.2 + e)) + 90 * math.sqrt((0.2 + e) * (0.05 + e))
+    assert float(make_cost("straightness-reg")(traj, CTX).value) == pytest.approx(expected)
+    torch.testing.assert_close(heading_changes(traj)[0], torch.tensor([[0.1, 0.2], [0.2, 0.05]], dtype=torch.float64))
+
+
+def test_literal_straightness_is_zeroed_by_one_straight_segment():
+    head = [[[0.0, 0.0, 0.3], [math.pi / 2, math.pi / 2 + 0.2, math.pi / 2 + 0.25]]]
+    traj = make_traj(POS, [[[454, 400, 500], [454, 450, 460]]], head)
+    value = float(make_cost("straightness")(traj, CTX).value)
+    assert value == pytest.approx(90 * math.sqrt(0.2 * 0.05))  # aircraft 0 contributes nothing
+    assert float(make_cost("straightness-reg")(traj, CTX).value) > value
+
+
+def test_loss_of_separation_is_infeasible():
+    pos = [[[[0, 0], [30, 0], [60, 0]], [[0, -50], [28, 2], [0, 10]]]]  # 2.8 nm apart at sample 1 (< 5)
+    traj = make_traj(pos, [[[454, 400, 500], [454, 450, 460]]], HEAD)
+    assert float(constraint_violation(traj, CTX)) > 0
+    assert math.isinf(float(make_cost("distance")(traj, CTX).value))
+    no_sep = CostContext(CTX.destinations_nm, CTX.radii_nm, CTX.speed_limits_kt, check_separation=False)
+    assert float(constraint_violation(traj, no_sep)) == 0
+
+
+def test_turn_rate_limit():
+    traj = make_traj(POS, [[[454, 400, 500], [454, 450, 460]]], HEAD, omega=[[[0.1, 0.5], [0.0, 0.0]]])
+    limited = CostContext(CTX.destinations_nm, CTX.radii_nm, CTX.speed_limits_kt, turn_rate_limit=0.3)
+    assert float(constraint_violation(traj, CTX)) == 0
+    assert float(constraint_violation(traj, limited)) > 0
+
+
+def test_violation_ranks_candidates():
+    speeds = [[[454, 360, 500], [454, 450, 460]], [[454, 300, 500], [454, 450, 460]]]
+    traj = make_traj(POS * 2, speeds, HEAD * 2)
+    v = constraint_violation(traj, CTX)
+    assert 0 < float(v[0]) < float(v[1])
+    assert float(v[0]) == pytest.approx(6.0)  # 6 kt below the envelope for one 1-minute substep
+
+
+def test_registry():
+    assert {"feasibility", "distance", "straightness", "straightness-reg"} <= set(COSTS)
+    with pytest.raises(ConfigError, match="unknown cost"):
+        make_cost("nope")
+
+    @register_cost
+    class Zero:
+        name = "zero-test"
+
+        def __call__(self, traj, ctx):
+            return make_cost("feasibility")(traj, ctx)
+
+    try:
+        assert isinstance(make_cost("zero-test"), Zero)
+    finally:
+        COSTS.pop("zero-test")

@@ -1,0 +1,147 @@
+"""The MPC planner: API, reproducibility, fallback, goal domain, and the paper's section V behaviour."""
+
+import math
+
+import pytest
+import torch
+
+from nftorch import GoalDomain, MPCConfig, MPCPlanner, ModelConfig, paper3, paper6, random_encounter
+from nftorch.errors import ConfigError
+from nftorch.goals import goals_from_params
+from nftorch.scenario import Scenario
+from nftorch.simulation import build_closed_loop, initial_state
+
+SMALL = dict(samples=24, horizon=3, max_minutes=15.0)
+
+
+def test_plan_returns_goals_and_info():
+    sc = paper3()
+    plan, info = MPCPlanner(**SMALL).plan(sc)
+    assert plan.z.shape == (3, 3, 2) and plan.goals_nm.shape == (3, 3, 2) and plan.goal_headings_deg.shape == (3, 3)
+    assert ((plan.z >= 0) & (plan.z <= 1)).all()
+    assert 0 <= info.feasible_count <= 24 and 0 <= info.acceptance_rate <= 1
+    assert len(info.cost_history) == 24
+    assert info.best_cost == min(info.cost_history)
+    assert info.plan_time_s >= info.rollout_time_s > 0
+
+
+def test_plan_accepts_a_physical_state():
+    sc = paper3()
+    state = sc.initial_state()
+    state[:, 3] = 480.0
+    plan, _ = MPCPlanner(**SMALL).plan(sc, state)
+    assert torch.allclose(plan.predicted.speeds_kt[0, :, 0].double(), torch.full((3,), 480.0, dtype=torch.float64))
+    with pytest.raises(ConfigError, match="state must be"):
+        MPCPlanner(**SMALL).plan(sc, state[:2])
+
+
+def test_same_seed_same_run_and_different_seed_differs():
+    sc = random_encounter(3, seed=11)
+    a = MPCPlanner(seed=5, **SMALL).run(sc, progress=False)
+    b = MPCPlanner(seed=5, **SMALL).run(sc, progress=False)
+    c = MPCPlanner(seed=6, **SMALL).run(sc, progress=False)
+    assert torch.equal(a.trajectory.states, b.trajectory.states)
+    assert [i.best_cost for i in a.plan_infos] == [i.best_cost for i in b.plan_infos]
+    assert not torch.equal(a.trajectory.states, c.trajectory.states)
+
+
+def test_an_explicit_generator_is_used():
+    sc = paper3()
+    g1 = torch.Generator().manual_seed(9)
+    g2 = torch.Generator().manual_seed(9)
+    p1, _ = MPCPlanner(generator=g1, **SMALL).plan(sc)
+    p2, _ = MPCPlanner(generator=g2, seed=123, **SMALL).plan(sc)
+    assert torch.equal(p1.z, p2.z)
+
+
+def test_warm_start_puts_the_shifted_previous_plan_first():
+    sc = paper3()
+    planner = MPCPlanner(**SMALL)
+    previous = torch.rand(3, 3, 2, generator=torch.Generator().manual_seed(0))
+    gen_state = planner.generator.get_state()
+    plan, info = planner.plan(sc, previous=previous)
+    planner.generator.set_state(gen_state)
+    shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1)
+    traj, ev = planner.evaluate(sc, initial_state(sc)[0], shifted.unsqueeze(0))
+    assert info.cost_history[0] == pytest.approx(float(ev.value[0]))
+
+
+def test_no_feasible_candidate_falls_back_and_is_flagged():
+    base = paper3().to_dict()
+    base["speed_limits_kt"] = [600.0, 700.0]  # unreachable for this law
+    sc = Scenario.from_dict(base)
+    result = MPCPlanner(**SMALL).run(sc, progress=False)
+    assert result.fallback_steps == list(range(result.mpc_steps))
+    assert all(info.feasible_count == 0 for info in result.plan_infos)
+    assert result.metrics.los_count == 0
+    assert torch.isfinite(result.trajectory.states).all()
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError, match="samples"):
+        MPCConfig(samples=0)
+    with pytest.raises(ConfigError, match="horizon"):
+        MPCConfig(horizon=2.5)
+    with pytest.raises(ConfigError, match="multiple of dt_min"):
+        MPCConfig(sampling_time_min=0.25)
+    with pytest.raises(ConfigError, match="unknown cost"):
+        MPCConfig(cost="fastest")
+    with pytest.raises(ConfigError, match="dtype"):
+        MPCConfig(dtype="float16")
+    with pytest.raises(ConfigError, match="unknown planner option"):
+        MPCPlanner(sampels=3)
+    with pytest.raises(ConfigError, match="goal range"):
+        GoalDomain(range_nm=(50.0, 10.0))
+
+
+def test_goals_stay_in_the_compact_domain_and_inside_the_workspace():
+    sc = random_encounter(6, seed=2)
+    loop = build_closed_loop(sc)
+    state = initial_state(sc).expand(500, -1, -1)
+    z = torch.rand(500, 6, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    domain = GoalDomain(capture=False)
+    goals = goals_from_params(z, state, loop, domain)
+    dist_nm = (goals[..., :2] - state[..., :2]).norm(dim=-1) * sc.workspace_radius_nm
+    assert (dist_nm <= domain.range_nm[1] + 1e-6).all()
+    limit = 1.0 - loop.radii - domain.margin_nm / sc.workspace_radius_nm
+    assert (goals[..., :2].norm(dim=-1) <= limit + 1e-9).all()
+    # bearing window around the bearing to the destination
+    to_dest = loop.destinations[:, :2] - state[..., :2]
+    off = torch.remainder(goals[..., 2] - torch.atan2(to_dest[..., 1], to_dest[..., 0]) + math.pi, 2 * math.pi) - math.pi
+    assert (off.abs() <= math.radians(domain.bearing_deg) + 1e-9).all()
+
+
+def test_capture_aims_through_the_destination():
+    sc = paper3()
+    loop = build_closed_loop(sc)
+    state = initial_state(sc).clone()
+    state[..., :2] = loop.destinations[:, :2] * 0.9  # 20 nm short of the destination
+    z = torch.tensor([[[1.0, 0.0]] * 3], dtype=torch.float64)  # longest range, extreme bearing
+    goal = goals_from_params(z, state, loop, GoalDomain())
+    to_dest = loop.destinations[:, :2] - state[0, :, :2]
+    torch.testing.assert_close(goal[0, :, 2], torch.atan2(to_dest[:, 1], to_dest[:, 0]))
+
+
+def test_paper3_distance_cost_reproduces_section_vb():
+    """Cost (13), 300 samples: all arrive within 60 min, no LoS, speeds inside [366, 540] en route."""
+    result = MPCPlanner(cost="distance", samples=300, seed=0).run(paper3(), progress=False)
+    m = result.metrics
+    assert m.all_arrived and max(m.arrival_time_min.values()) < 60.0
+    assert m.los_count == 0
+    assert m.speed_violation_fraction == 0.0 and 366.0 <= m.min_speed_kt and m.max_speed_kt <= 540.0
+    assert result.fallback_steps == []
+
+
+def test_paper6_straightness_cost_reproduces_section_vc():
+    result = MPCPlanner(cost="straightness", samples=300, seed=0).run(paper6(), progress=False)
+    m = result.metrics
+    assert m.all_arrived and m.los_count == 0
+    assert m.speed_violation_fraction == 0.0
+
+
+def test_float64_planning_agrees_with_float32_on_the_outcome():
+    sc = paper3()
+    r32 = MPCPlanner(dtype="float32", **SMALL).run(sc, progress=False)
+    r64 = MPCPlanner(dtype="float64", **SMALL).run(sc, progress=False)
+    assert r32.mpc_steps == r64.mpc_steps
+    assert r64.metrics.los_count == 0 and r32.metrics.los_count == 0

@@ -1,0 +1,125 @@
+"""The independence Metropolis-Hastings chain of Table 2 against known targets."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from nftorch.errors import ConfigError
+from nftorch.sampler import AnnealingSchedule, annealing_sampler, log_cost_ratio
+
+N_BINS = 20
+
+
+def _cost(z):
+    return 1.0 + 4.0 * z**2
+
+
+def _target_hist(j, support_max=1.0):
+    """Binned pi(z) ~ C(z)^-J on [0, 1] (zero beyond support_max), by fine quadrature."""
+    z = (np.arange(200_000) + 0.5) / 200_000
+    w = _cost(z) ** -j * (z < support_max)
+    hist = np.bincount(np.minimum((z * N_BINS).astype(int), N_BINS - 1), weights=w, minlength=N_BINS)
+    return hist / hist.sum()
+
+
+def _chain_hist(z, chain):
+    states = z[chain.states[1000:]]  # drop burn-in
+    hist = np.bincount(np.minimum((states * N_BINS).astype(int), N_BINS - 1), minlength=N_BINS)
+    return hist / hist.sum()
+
+
+def _draws(kind, n, seed):
+    gen = np.random.default_rng(seed)
+    u = gen.random(n)
+    if kind == "uniform":
+        return u, np.zeros(n)
+    z = 1.0 - np.sqrt(u)  # density g(z) = 2 (1 - z) on [0, 1]: Beta(1, 2)
+    return z, np.log(2 * (1.0 - z))
+
+
+@pytest.mark.parametrize("kind", ["uniform", "beta12"])
+@pytest.mark.parametrize("j", [1.0, 3.0])
+def test_chain_samples_the_target_pi_proportional_to_cost_power_minus_j(kind, j):
+    z, log_g = _draws(kind, 120_000, seed=1)
+    chain = annealing_sampler(_cost(z), log_g, torch.Generator().manual_seed(0), AnnealingSchedule("constant", j, j))
+    tv = 0.5 * np.abs(_chain_hist(z, chain) - _target_hist(j)).sum()
+    assert tv < 0.02, tv
+
+
+def test_printed_ratio_is_biased_for_a_non_uniform_proposal():
+    """Table 2 as printed inverts g's ratio: it then targets pi * g^2, not pi (fine for uniform g)."""
+    z, log_g = _draws("beta12", 120_000, seed=2)
+    gen = torch.Generator().manual_seed(0)
+    printed = annealing_sampler(_cost(z), log_g, gen, acceptance="printed")
+    tv = 0.5 * np.abs(_chain_hist(z, printed) - _target_hist(1.0)).sum()
+    assert tv > 0.1, tv
+    zu, lu = _draws("uniform", 50_000, seed=3)
+    a = annealing_sampler(_cost(zu), lu, torch.Generator().manual_seed(5), acceptance="printed")
+    b = annealing_sampler(_cost(zu), lu, torch.Generator().manual_seed(5), acceptance="correct")
+    assert np.array_equal(a.states, b.states)
+
+
+def test_infinite_costs_are_never_entered_and_are_left():
+    z, log_g = _draws("uniform", 60_000, seed=4)
+    cost = np.where(z > 0.7, np.inf, _cost(z))
+    cost[0] = np.inf  # the chain starts infeasible
+    chain = annealing_sampler(cost, log_g, torch.Generator().manual_seed(1))
+    first_finite = int(np.argmax(np.isfinite(cost)))
+    assert (chain.states[first_finite:] == chain.states[first_finite:]).all()
+    assert np.isfinite(cost[chain.states[first_finite:]]).all()
+    tv = 0.5 * np.abs(_chain_hist(z, chain) - _target_hist(1.0, support_max=0.7)).sum()
+    assert tv < 0.03, tv
+
+
+def test_all_infinite_costs_do_not_crash_and_move_by_the_proposal_ratio():
+    costs = np.full(100, np.inf)
+    chain = annealing_sampler(costs, np.zeros(100), torch.Generator().manual_seed(0))
+    assert chain.acceptance_rate == 1.0 and chain.best in range(100)
+
+
+def test_best_state_is_the_lowest_cost_chain_state():
+    gen = np.random.default_rng(7)
+    costs = gen.random(500) + 0.1
+    chain = annealing_sampler(costs, np.zeros(500), torch.Generator().manual_seed(3))
+    assert costs[chain.best] == costs[chain.states].min()
+    # with a uniform g a better proposal is always accepted, so the best chain state is the best proposal
+    assert chain.best == int(np.argmin(costs))
+
+
+def test_log_cost_ratio_conventions():
+    assert log_cost_ratio(math.inf, math.inf) == 0.0
+    assert log_cost_ratio(0.0, 0.0) == 0.0
+    assert log_cost_ratio(1.0, math.inf) == -math.inf
+    assert log_cost_ratio(math.inf, 1.0) == math.inf
+    assert log_cost_ratio(0.0, 1.0) == -math.inf
+    assert log_cost_ratio(1.0, 0.0) == math.inf
+    assert log_cost_ratio(2.0, 1.0) == pytest.approx(math.log(2.0))
+
+
+def test_annealing_schedules():
+    assert np.allclose(AnnealingSchedule().exponents(4), 1.0)
+    assert np.allclose(AnnealingSchedule("linear", 1.0, 4.0).exponents(4), [1, 2, 3, 4])
+    assert np.allclose(AnnealingSchedule("geometric", 1.0, 8.0).exponents(4), [1, 2, 4, 8])
+    with pytest.raises(ConfigError, match="annealing kind"):
+        AnnealingSchedule("cubic")
+    with pytest.raises(ConfigError, match="j_end"):
+        AnnealingSchedule("linear", 1.0, -1.0)
+
+
+def test_increasing_j_concentrates_the_chain_on_low_costs():
+    z, log_g = _draws("uniform", 20_000, seed=5)
+    flat = annealing_sampler(_cost(z), log_g, torch.Generator().manual_seed(0))
+    hot = annealing_sampler(_cost(z), log_g, torch.Generator().manual_seed(0), AnnealingSchedule("linear", 1.0, 50.0))
+    assert _cost(z[hot.states[-5000:]]).mean() < _cost(z[flat.states[-5000:]]).mean()
+
+
+def test_bad_inputs_are_refused():
+    gen = torch.Generator().manual_seed(0)
+    with pytest.raises(ConfigError, match="acceptance"):
+        annealing_sampler(np.ones(3), np.zeros(3), gen, acceptance="nope")
+    with pytest.raises(ConfigError, match="NaN"):
+        annealing_sampler(np.array([1.0, np.nan]), np.zeros(2), gen)
+    with pytest.raises(ConfigError, match="equal-length"):
+        annealing_sampler(np.ones(3), np.zeros(2), gen)
