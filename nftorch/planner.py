@@ -32,6 +32,7 @@ from .errors import ConfigError
 from .goals import GoalDomain, ParamGoals, goals_from_params
 from .metrics import Metrics, compute_metrics
 from .proposals import PlanContext, make_proposal
+from .refine import RefineConfig, refine, soft_cost
 from .rollout import ClosedLoop, Trajectory, check_finite, rollout
 from .sampler import AnnealingSchedule, annealing_sampler
 from .scenario import Scenario
@@ -63,6 +64,7 @@ class MPCConfig:
         dtype: ``float32`` or ``float64`` for the candidate rollouts (execution is float64).
         device: torch device of the candidate rollouts.
         model: the on-board closed loop (field, law, gains, dt, Delta).
+        refine: gradient refinement of the best sampled plans (off with ``steps = 0``).
     """
 
     sampling_time_min: float = 3.0
@@ -80,6 +82,7 @@ class MPCConfig:
     dtype: str = "float32"
     device: str = "cpu"
     model: ModelConfig = field(default_factory=ModelConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
     def __post_init__(self) -> None:
         def positive(name, kind=(int, float)):
@@ -147,6 +150,9 @@ class PlanInfo:
     rollout_time_s: float
     chain_time_s: float
     plan_time_s: float
+    sampled_cost: float = math.nan
+    refined: bool = False
+    refine_time_s: float = 0.0
 
     def to_dict(self, history: bool = False) -> dict[str, Any]:
         d = asdict(self)
@@ -222,14 +228,37 @@ class MPCPlanner:
         return CostContext(dest, scenario.radii(dtype=self.dtype, device=self.config.device),
                            scenario.speed_limits_kt, turn_rate_limit=limit)
 
-    def evaluate(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor, active: torch.Tensor | None = None):
-        """Roll out candidates ``z`` ``(B, A, N, 2)`` from internal ``state`` ``(A, 4)``; (traj, CostEval)."""
+    def predict(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor, active: torch.Tensor | None = None) -> Trajectory:
+        """Roll out candidates ``z`` ``(B, A, N, 2)`` from internal ``state`` ``(A, 4)`` over the horizon."""
         loop = self._loop(scenario, self.dtype)
         cfg = self.config
         x0 = state.to(self.dtype).unsqueeze(0).expand(z.shape[0], -1, -1)
         act = None if active is None else active.unsqueeze(0).expand(z.shape[0], -1)
-        traj = rollout(loop, x0, ParamGoals(z.to(self.dtype), loop, cfg.domain), cfg.horizon, cfg.steps_per_segment, act)
+        return rollout(loop, x0, ParamGoals(z.to(self.dtype), loop, cfg.domain), cfg.horizon, cfg.steps_per_segment, act)
+
+    def evaluate(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor, active: torch.Tensor | None = None):
+        """Candidates' trajectories and hard costs: ``(Trajectory, CostEval)``."""
+        traj = self.predict(scenario, state, z, active)
         return traj, self.cost(traj, self._cost_context(scenario))
+
+    def _refine(self, scenario, state, active, z, traj, ev, best):
+        """Safeguarded refinement of the ``top_k`` best candidates; returns (z, traj, value, refined)."""
+        cfg = self.config.refine
+        ctx = self._cost_context(scenario)
+        order = _ranking(ev.value, ev.violation)
+        top = order[: min(cfg.top_k, len(order))]
+        refined_z, _ = refine(
+            z[top], lambda zz: soft_cost(self.config.cost, self.predict(scenario, state, zz, active), ctx, cfg.temps), cfg
+        )
+        with torch.no_grad():
+            r_traj, r_ev = self.evaluate(scenario, state, refined_z, active)
+        # each refined plan replaces its sampled origin only if it is not worse under the hard cost
+        keep = [k for k in range(len(top)) if _not_worse(r_ev, k, ev, int(top[k]))]
+        if keep:
+            k = min(keep, key=lambda i: (float(r_ev.value[i]), float(r_ev.violation[i])))
+            if _not_worse(r_ev, k, ev, best):
+                return refined_z[k], _select(r_traj, k), float(r_ev.value[k]), True
+        return z[best], _select(traj, best), float(ev.value[best]), False
 
     # -- one MPC step --------------------------------------------------------------------------
     def plan(
@@ -279,28 +308,27 @@ class MPCPlanner:
                 best = int(torch.argmin(ev.violation))
             t_chain = time.perf_counter()
         values = ev.value.double().cpu().numpy()
+        if cfg.refine.steps > 0:
+            chosen_z, chosen, best_cost, refined = self._refine(scenario, state, active, z, traj, ev, best)
+        else:
+            chosen_z, chosen, best_cost, refined = z[best], _select(traj, best), float(values[best]), False
+        t_refine = time.perf_counter()
         info = PlanInfo(
-            best_cost=float(values[best]),
+            best_cost=best_cost,
             best_index=best,
             cost_history=[float(v) for v in values[chain.states]],
             acceptance_rate=chain.acceptance_rate,
             feasible_count=feasible_count,
-            fallback=fallback,
+            fallback=fallback and not (refined and math.isfinite(best_cost)),
             rollout_time_s=t_roll - started,
             chain_time_s=t_chain - t_roll,
-            plan_time_s=time.perf_counter() - started,
-        )
-        chosen = Trajectory(
-            states=traj.states[best : best + 1].clone(),
-            inputs=traj.inputs[best : best + 1].clone(),
-            active=traj.active[best : best + 1].clone(),
-            goals=traj.goals[best : best + 1].clone(),
-            dt=traj.dt,
-            steps_per_segment=traj.steps_per_segment,
-            length_scale_nm=traj.length_scale_nm,
+            plan_time_s=t_refine - started,
+            sampled_cost=float(values[best]),
+            refined=refined,
+            refine_time_s=t_refine - t_chain,
         )
         plan = Plan(
-            z=z[best].clone(),
+            z=chosen_z.detach().clone(),
             goals_nm=chosen.goals_nm[0],
             goal_headings_deg=torch.rad2deg(chosen.goals[0, :, :, 2]),
             predicted=chosen,
@@ -358,3 +386,31 @@ class MPCPlanner:
         goals = torch.stack(applied, 1)
         goals = torch.cat((goals[..., :2] * scenario.workspace_radius_nm, goals[..., 2:]), -1)
         return RunResult(scenario, cfg, traj, metrics, goals, infos, sum(i.plan_time_s for i in infos), complete)
+
+
+def _select(traj: Trajectory, index: int) -> Trajectory:
+    """Candidate ``index`` of ``traj`` as a detached one-candidate trajectory."""
+    sl = slice(index, index + 1)
+    return Trajectory(
+        states=traj.states[sl].detach().clone(),
+        inputs=traj.inputs[sl].detach().clone(),
+        active=traj.active[sl].clone(),
+        goals=traj.goals[sl].detach().clone(),
+        dt=traj.dt,
+        steps_per_segment=traj.steps_per_segment,
+        length_scale_nm=traj.length_scale_nm,
+    )
+
+
+def _ranking(value: torch.Tensor, violation: torch.Tensor) -> list[int]:
+    """Candidate indices, best first: by cost, ties (and infinities) broken by violation."""
+    keys = list(zip(value.double().tolist(), violation.double().tolist()))
+    return sorted(range(len(keys)), key=keys.__getitem__)
+
+
+def _not_worse(ev_a, i: int, ev_b, j: int) -> bool:
+    """Is candidate ``i`` of ``ev_a`` not worse than ``j`` of ``ev_b`` (cost, then violation)?"""
+    va, vb = float(ev_a.value[i]), float(ev_b.value[j])
+    if va != vb:
+        return va < vb
+    return float(ev_a.violation[i]) <= float(ev_b.violation[j])

@@ -1,0 +1,109 @@
+"""Softened costs and the safeguarded gradient refinement."""
+
+import math
+
+import pytest
+import torch
+
+from nftorch import MPCPlanner, paper3
+from nftorch.costs import make_cost
+from nftorch.errors import ConfigError
+from nftorch.refine import RefineConfig, SoftCostTemps, hinge, huber_abs, refine, soft_cost
+from nftorch.simulation import initial_state
+
+
+def test_hinge_and_huber_abs_are_c1_and_exact_outside_their_band():
+    x = torch.linspace(-2, 2, 401, dtype=torch.float64, requires_grad=True)
+    h = hinge(x, 0.5)
+    assert (h[x <= 0] == 0).all()
+    torch.testing.assert_close(h[x >= 0.5], x[x >= 0.5] - 0.25)
+    (g,) = torch.autograd.grad(h.sum(), x)
+    assert (g.diff().abs() <= 0.01 / 0.5 + 1e-9).all()  # slope changes by at most dx/tau: no jump
+    a = huber_abs(x, 0.1)
+    torch.testing.assert_close(a[x.abs() >= 0.1], x.abs()[x.abs() >= 0.1])
+
+
+@pytest.mark.parametrize("cost", ["distance", "straightness", "straightness-reg", "feasibility"])
+def test_surrogate_equals_hard_cost_on_feasible_plans_with_margin(cost):
+    planner = MPCPlanner(samples=64, horizon=2, cost=cost, dtype="float64")
+    sc = paper3()
+    z = torch.rand(64, 3, 2, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    traj, ev = planner.evaluate(sc, initial_state(sc)[0], z)
+    soft = soft_cost(cost, traj, planner._cost_context(sc))
+    # feasible with margin: every speed at least tau inside the envelope
+    speeds = traj.speeds_kt[:, :, 1:]
+    margin = ((speeds > 366 + 5) & (speeds < 540 - 5)).flatten(1).all(-1)
+    straight_ok = torch.ones_like(margin)
+    if cost.startswith("straightness"):
+        from nftorch.costs import heading_changes
+
+        straight_ok = (heading_changes(traj) >= math.radians(0.5)).flatten(1).all(-1)
+    mask = ev.feasible & margin & straight_ok
+    assert mask.sum() >= 5
+    torch.testing.assert_close(soft[mask], ev.value[mask], rtol=1e-9, atol=1e-9)
+    assert (soft[~ev.feasible] > 0).all() and torch.isfinite(soft).all()
+
+
+def test_gradcheck_through_a_small_rollout_and_softened_cost():
+    planner = MPCPlanner(samples=2, horizon=2, sampling_time_min=0.5, cost="distance", dtype="float64")
+    sc = paper3()
+    state = initial_state(sc)[0]
+    ctx = planner._cost_context(sc)
+    z = torch.tensor([[[[0.4, 0.6], [0.5, 0.3]]] * 3], dtype=torch.float64, requires_grad=True)
+
+    def f(zz):
+        return soft_cost("distance", planner.predict(sc, state, zz), ctx, SoftCostTemps())
+
+    assert torch.autograd.gradcheck(f, (z,), eps=1e-6, atol=1e-4, rtol=1e-3)
+
+
+def test_refinement_lowers_the_softened_cost_from_a_non_stationary_sampled_optimum():
+    planner = MPCPlanner(samples=32, cost="distance", dtype="float64")
+    sc = paper3()
+    state = initial_state(sc)[0]
+    ctx = planner._cost_context(sc)
+    z = torch.rand(32, 3, 6, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    traj, ev = planner.evaluate(sc, state, z)
+    best = int(torch.argmin(ev.value))
+
+    def objective(zz):
+        return soft_cost("distance", planner.predict(sc, state, zz), ctx)
+
+    start = objective(z[best : best + 1])
+    zz = z[best : best + 1].clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(objective(zz).sum(), zz)
+    assert g.abs().max() > 1e-3  # the sampled optimum is not a stationary point
+    refined, history = refine(z[best : best + 1], objective, RefineConfig(steps=8, lr=0.2))
+    assert float(objective(refined)) < float(start)
+    assert ((refined > 0) & (refined < 1)).all()
+    assert len(history) == 8
+
+
+def test_safeguard_refinement_never_worsens_a_step():
+    sc = paper3()
+    for seed in range(3):
+        base = MPCPlanner(samples=24, horizon=3, seed=seed)
+        ref = MPCPlanner(samples=24, horizon=3, seed=seed, refine=RefineConfig(steps=3, top_k=3, lr=2.0))
+        _, info0 = base.plan(sc)
+        plan, info1 = ref.plan(sc)
+        assert info1.sampled_cost == info0.best_cost  # same samples
+        assert info1.best_cost <= info0.best_cost
+        _, ev = ref.evaluate(sc, initial_state(sc)[0], plan.z.unsqueeze(0))
+        assert float(ev.value[0]) == pytest.approx(info1.best_cost, rel=1e-6)
+
+
+def test_refine_config_validation():
+    with pytest.raises(ConfigError, match="steps"):
+        RefineConfig(steps=-1)
+    with pytest.raises(ConfigError, match="lr"):
+        RefineConfig(lr=0.0)
+    with pytest.raises(ConfigError, match="optimizer"):
+        RefineConfig(optimizer="sgd")
+    with pytest.raises(ConfigError, match="surrogate"):
+        soft_cost("nope", None, None)
+
+
+def test_lbfgs_runs():
+    planner = MPCPlanner(samples=8, horizon=2, refine=RefineConfig(steps=3, optimizer="lbfgs", lr=0.5, top_k=2))
+    _, info = planner.plan(paper3())
+    assert math.isfinite(info.best_cost)
