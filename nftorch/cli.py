@@ -44,6 +44,39 @@ def _out_dir(path: str) -> Path:
     return out
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def _nonnegative_int(text: str) -> int:
+    """argparse type: an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
+    return value
+
+
 def _fmt(value, spec: str = ".1f", none: str = "n/a") -> str:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return none
@@ -126,12 +159,158 @@ def _run_field(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ------------------------------------------------------------------------------------ run
+def _configure_run(p: argparse.ArgumentParser) -> None:
+    from .costs import COSTS
+    from .planner import MPCConfig
+
+    d = MPCConfig()
+    p.add_argument("--scenario", required=True, metavar="S",
+                   help="built-in name (paper3, paper6, ring-N, random-N-sSEED) or JSON scenario file")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    p.add_argument("--cost", choices=sorted(COSTS), default="distance",
+                   help="MPC cost: feasibility (12), distance (13), straightness (14), straightness-reg "
+                        "(default distance)")
+    p.add_argument("--samples", type=_positive_int, default=300, metavar="K",
+                   help="proposals per MPC step (default 300)")
+    p.add_argument("--seed", type=_nonnegative_int, default=0, help="planner random seed (default 0)")
+    p.add_argument("--horizon", type=_positive_int, default=d.horizon, metavar="N",
+                   help=f"horizon segments per plan (default {d.horizon})")
+    p.add_argument("--sampling-time", type=_positive_float, default=d.sampling_time_min, metavar="MIN",
+                   help=f"minutes between plans, T (default {d.sampling_time_min:g})")
+    p.add_argument("--max-minutes", type=_positive_float, default=d.max_minutes, metavar="M",
+                   help=f"simulated time limit in minutes (default {d.max_minutes:g}; "
+                        "stops early once all have arrived)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default=d.dtype,
+                   help=f"precision of the candidate rollouts (default {d.dtype}; execution is float64)")
+    p.add_argument("--acceptance", choices=("correct", "printed"), default=d.acceptance,
+                   help=f"Metropolis-Hastings acceptance ratio of the annealing chain (default {d.acceptance})")
+    p.add_argument("--no-warm-start", action="store_true",
+                   help="do not seed each step with the previous plan shifted by one segment")
+    p.add_argument("--turn-rate-bank-deg", type=_positive_float, default=None, metavar="DEG",
+                   help="reject plans turning faster than a bank angle of DEG degrees allows (default off)")
+    p.add_argument("--no-plots", action="store_true", help="write result.json and trajectory.csv only")
+
+
+def format_run_summary(result: Mapping) -> str:
+    """The planner lines of a ``nftorch run`` summary (``RunResult.to_dict()`` keys)."""
+    cfg = result.get("planner", {})
+    steps = result.get("mpc_steps", 0)
+    plan_time = result.get("plan_time_s")
+    per_step = plan_time / steps if steps and isinstance(plan_time, (int, float)) else None
+    fallback = result.get("fallback_steps") or []
+    lines = [f"planner: cost {cfg.get('cost')}, {cfg.get('samples')} samples, horizon {cfg.get('horizon')} "
+             f"x {_fmt(cfg.get('sampling_time_min'), 'g')} min, seed {cfg.get('seed')}",
+             f"MPC steps: {steps}; plan time {_fmt(plan_time, '.2f')} s ({_fmt(per_step, '.3f')} s/step); "
+             f"fallback steps: " + (f"{len(fallback)} ({', '.join(map(str, fallback[:10]))}"
+                                     + (", ..." if len(fallback) > 10 else "") + ")" if fallback else "none")]
+    if not result.get("complete", True):
+        lines.append("run interrupted: partial result")
+    return "\n".join(lines)
+
+
+def _run_run(args: argparse.Namespace) -> int:
+    from .io import write_run
+    from .planner import MPCConfig, MPCPlanner
+    from .scenario import resolve_scenario
+
+    config = MPCConfig(
+        sampling_time_min=args.sampling_time, horizon=args.horizon, samples=args.samples, cost=args.cost,
+        acceptance=args.acceptance, warm_start=not args.no_warm_start,
+        turn_rate_limit_bank_deg=args.turn_rate_bank_deg, max_minutes=args.max_minutes, seed=args.seed,
+        dtype=args.dtype)
+    scenario = resolve_scenario(args.scenario)
+    out = _out_dir(args.out)
+    result = MPCPlanner(config).run(scenario, progress=True)  # KeyboardInterrupt before any step: 130
+    summary = result.to_dict()
+    traj = result.trajectory
+    summary.setdefault("minutes", round((traj.states.shape[2] - 1) * traj.dt, 9))
+    write_run(out, summary, traj, scenario, goals_nm=result.applied_goals_nm[..., :2], plots=not args.no_plots)
+    print(format_summary(summary))
+    print(format_run_summary(summary))
+    print(f"output: {out}")
+    if not result.complete:
+        print(f"{PROG}: interrupted after {result.mpc_steps} MPC step(s); partial result written to {out}",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_OK
+
+
+# -------------------------------------------------------------------------------- animate
+def _configure_animate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", metavar="DIR", help="run directory (trajectory.csv and result.json, from run or simulate)")
+    p.add_argument("--out", default=None, metavar="PATH", help="GIF file (default DIR/animation.gif)")
+    p.add_argument("--fps", type=_positive_float, default=10.0, help="frames per second (default 10)")
+    p.add_argument("--every-min", type=_positive_float, default=1.0, metavar="M",
+                   help="simulated minutes between frames (default 1)")
+
+
+def _load_run_dir(run_dir: Path):
+    """``(result dict, Scenario, tracks)`` of a run directory; ConfigError naming the bad file."""
+    import csv
+    import json
+
+    from .errors import ScenarioError
+    from .io import RUN_FILES, read_trajectory_csv
+    from .scenario import Scenario
+
+    if not run_dir.is_dir():
+        raise ConfigError(f"{run_dir}: no such run directory")
+    csv_path, json_path = run_dir / RUN_FILES["trajectory"], run_dir / RUN_FILES["result"]
+    for path in (json_path, csv_path):
+        if not path.is_file():
+            raise ConfigError(f"{path}: missing (not a run directory written by 'nftorch run' or 'simulate')")
+    try:
+        result = json.loads(json_path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{json_path}: not valid JSON ({e})") from None
+    if not isinstance(result, dict) or "scenario" not in result:
+        raise ConfigError(f"{json_path}: not a run result (no \"scenario\" object)")
+    try:
+        scenario = Scenario.from_dict(result["scenario"])
+    except ScenarioError as e:
+        raise ConfigError(f"{json_path}: bad scenario: {e}") from None
+    try:
+        tracks = read_trajectory_csv(csv_path)
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise ConfigError(f"{csv_path}: not a trajectory CSV ({e})") from None
+    if not tracks:
+        raise ConfigError(f"{csv_path}: no trajectory rows")
+    return result, scenario, tracks
+
+
+def _run_animate(args: argparse.Namespace) -> int:
+    from . import plots
+
+    run_dir = Path(args.dir)
+    result, scenario, tracks = _load_run_dir(run_dir)
+    out = Path(args.out) if args.out else run_dir / "animation.gif"
+    if out.is_dir():
+        raise ConfigError(f"--out {out}: is a directory")
+    if set(tracks) != set(scenario.ids):
+        raise ConfigError(f"{run_dir / 'trajectory.csv'}: aircraft {sorted(tracks)} do not match the scenario "
+                          f"of result.json {sorted(scenario.ids)}")
+    metrics = result.get("metrics")
+    arrival = metrics.get("arrival_time_min") if isinstance(metrics, dict) else None
+    n_frames = len(plots.animation_times(tracks, args.every_min))
+    path = plots.animate_run(tracks, scenario, out, fps=args.fps, every_min=args.every_min,
+                             arrival_time_min=arrival if isinstance(arrival, dict) else None,
+                             title=f"{scenario.name}" + (f" ({result['mode']})" if isinstance(result.get("mode"), str)
+                                                          and result.get("mode") else ""))
+    print(f"wrote {path} ({n_frames} frames, {n_frames / args.fps:.1f} s at {args.fps:g} fps)")
+    return EXIT_OK
+
+
 #: subcommand name -> Command; add entries here
 COMMANDS: dict[str, Command] = {
     "simulate": Command("fly a scenario with the navigation-function law alone (no ground planner)",
                         _configure_simulate, _run_simulate),
     "field": Command("plot a single aircraft's dipolar navigation function (paper Fig. 1)",
                      _configure_field, _run_field),
+    "run": Command("fly a scenario with the ground MPC planner choosing intermediate goals",
+                   _configure_run, _run_run),
+    "animate": Command("write an animated GIF of a run directory",
+                       _configure_animate, _run_animate),
 }
 
 

@@ -173,6 +173,17 @@ class RunResult:
     plan_infos: list[PlanInfo]
     plan_time_s: float
     complete: bool = True
+    applied_z: torch.Tensor | None = None  # (steps, A, N, 2) the chosen plan's z at every MPC step
+
+    def step_states(self) -> torch.Tensor:
+        """``(steps, A, 4)`` internal states the MPC planned from at each step."""
+        idx = torch.arange(self.mpc_steps) * self.config.steps_per_segment
+        return self.trajectory.states[0, :, idx].transpose(0, 1)
+
+    def step_active(self) -> torch.Tensor:
+        """``(steps, A)`` which aircraft were flying at each MPC step."""
+        idx = torch.arange(self.mpc_steps) * self.config.steps_per_segment
+        return self.trajectory.active[0, :, idx].transpose(0, 1)
 
     @property
     def mpc_steps(self) -> int:
@@ -347,6 +358,7 @@ class MPCPlanner:
         parts: list[Trajectory] = []
         infos: list[PlanInfo] = []
         applied = []
+        zs: list[torch.Tensor] = []
         previous = None
         complete = True
         bar = None
@@ -361,6 +373,7 @@ class MPCPlanner:
                 plan, info = self.plan(scenario, state, active, previous, internal=True)
                 infos.append(info)
                 previous = plan.z
+                zs.append(plan.z)
                 with torch.inference_mode():
                     z = plan.z.to(torch.float64).unsqueeze(0)
                     part = rollout(plant, state.unsqueeze(0), ParamGoals(z, plant, cfg.domain), 1,
@@ -385,7 +398,8 @@ class MPCPlanner:
         metrics.wall_time_s = time.perf_counter() - started
         goals = torch.stack(applied, 1)
         goals = torch.cat((goals[..., :2] * scenario.workspace_radius_nm, goals[..., 2:]), -1)
-        return RunResult(scenario, cfg, traj, metrics, goals, infos, sum(i.plan_time_s for i in infos), complete)
+        return RunResult(scenario, cfg, traj, metrics, goals, infos, sum(i.plan_time_s for i in infos), complete,
+                         applied_z=torch.stack(zs[: len(parts)]))
 
 
 def _select(traj: Trajectory, index: int) -> Trajectory:

@@ -394,3 +394,190 @@ def plot_field(path: PathLike, k: float | None = None, eps_nh: float | None = No
     ax.set_title(literal(title) if title else f"Dipolar navigation function, no obstacles (k = {params.k:g}, "
                           rf"$\epsilon_{{nh}}$ = {params.eps_nh:g})" + "\nstreamlines of $-\\nabla\\Phi$")
     return savefig_atomic(fig, path)
+
+
+# ------------------------------------------------------------------------------- animation
+#: the most frames :func:`animate_run` renders (a larger --every-min keeps a long run below it)
+MAX_ANIMATION_FRAMES = 3000
+
+
+def animation_times(tracks: Any, every_min: float = 1.0) -> np.ndarray:
+    """Frame times (min) of an animation of ``tracks`` (``{id: (n, 5)}`` rows of a trajectory CSV,
+    see :func:`nftorch.io.read_trajectory_csv`): ``t0, t0 + every_min, ...`` and the last time."""
+    if not (isinstance(every_min, (int, float)) and math.isfinite(every_min) and every_min > 0):
+        raise ConfigError(f"animation: every_min must be a positive number of minutes, got {every_min!r}")
+    rows = [np.asarray(r, dtype=np.float64) for r in dict(tracks).values()]
+    rows = [r for r in rows if r.ndim == 2 and r.shape[0] > 0]
+    if not rows:
+        raise ConfigError("animation: the trajectory has no rows")
+    t0 = min(float(r[0, 0]) for r in rows)
+    t1 = max(float(r[-1, 0]) for r in rows)
+    n = int(math.floor((t1 - t0) / every_min + 1e-9)) + 1
+    if n > MAX_ANIMATION_FRAMES:
+        raise ConfigError(f"animation: {n} frames at one every {every_min:g} min over {t1 - t0:g} min; "
+                          f"at most {MAX_ANIMATION_FRAMES} (use a larger every_min)")
+    times = t0 + every_min * np.arange(n)
+    if t1 - times[-1] > 1e-6:
+        times = np.append(times, t1)
+    return times
+
+
+def animate_run(tracks: Any, scenario: Any, path: PathLike, *, fps: float = 10.0, every_min: float = 1.0,
+                arrival_time_min: Any = None, title: str | None = None, dpi: int = 80) -> Path:
+    """An animated GIF of a run: each aircraft's trail, its position (a triangle pointing along its
+    heading) with the protected zone of radius ``r_i`` to scale (red while the aircraft has lost
+    separation), start (o) and destination (x) markers, the workspace circle, and the time and
+    current minimum separation in the title. One frame every ``every_min`` simulated minutes plus
+    the last instant, ``fps`` frames per second.
+
+    ``tracks`` is ``{id: (n, 5) [t_min, x_nm, y_nm, heading_deg, speed_kt]}`` (the rows of
+    ``trajectory.csv``, :func:`nftorch.io.read_trajectory_csv`) with exactly ``scenario``'s ids.
+    An aircraft is drawn until its last row; it has arrived there when ``arrival_time_min[id]`` is
+    a number or its rows end before the last time of the run. Written atomically; returns ``path``.
+    """
+    import os
+    import tempfile
+
+    import matplotlib.colors
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from .io import atomic_write_bytes
+
+    path = Path(path)
+    if path.suffix.lower() != ".gif":
+        raise ConfigError(f"{path}: the animation must be a .gif file")
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and 0 < fps <= 100):
+        raise ConfigError(f"animation: fps must be in (0, 100], got {fps!r}")
+    tracks = dict(tracks)
+    ids = list(scenario.ids)
+    if set(tracks) != set(ids):
+        extra, missing = sorted(set(tracks) - set(ids)), sorted(set(ids) - set(tracks))
+        raise ConfigError(f"animation: trajectory aircraft do not match scenario {scenario.name!r}"
+                          + (f"; not in the scenario: {', '.join(extra)}" if extra else "")
+                          + (f"; no rows for: {', '.join(missing)}" if missing else ""))
+    rows = [np.asarray(tracks[i], dtype=np.float64) for i in ids]
+    for i, r in zip(ids, rows):
+        if r.ndim != 2 or r.shape[0] == 0 or r.shape[1] != 5:
+            raise ConfigError(f"animation: aircraft {i!r} has no usable trajectory rows")
+        if not np.isfinite(r).all():
+            raise ConfigError(f"animation: aircraft {i!r} has non-finite trajectory values")
+        if np.any(np.diff(r[:, 0]) <= 0):
+            raise ConfigError(f"animation: aircraft {i!r}: trajectory times are not increasing")
+    times = animation_times(dict(zip(ids, rows)), every_min)
+    t_end = times[-1]
+    arrival = dict(arrival_time_min or {})
+    arrived = np.array([arrival.get(i) is not None or r[-1, 0] < t_end - 1e-6 for i, r in zip(ids, rows)])
+    radii = np.array([ac.radius_nm for ac in scenario.aircraft])
+    n = len(ids)
+    colors = _colors(n)
+    R = scenario.workspace_radius_nm
+
+    fig = Figure(figsize=(7.5, 6.0), dpi=dpi)
+    ax = fig.add_axes((0.09, 0.08, 0.66, 0.82))
+    ax.add_patch(Circle((0, 0), R, fill=False, color="0.4", lw=1.0))
+    trails, markers, zones = [], [], []
+    for a, ac in enumerate(scenario.aircraft):
+        c = colors[a]
+        ax.plot(ac.x_nm, ac.y_nm, "o", color=c, ms=5, mec="k", mew=0.5, alpha=0.6, zorder=3)
+        ax.plot(ac.dest_x_nm, ac.dest_y_nm, "x", color=c, ms=8, mew=2.0, zorder=3)
+        trails.append(ax.plot([], [], color=c, lw=1.4, label=literal(ac.id), zorder=2)[0])
+        markers.append(ax.plot([], [], ls="", color=c, ms=7, mec="k", mew=0.6, zorder=5)[0])
+        zone = Circle((0, 0), radii[a], fc=(*c[:3], 0.35), ec=c, lw=1.0, zorder=6, visible=False)
+        ax.add_patch(zone)
+        zones.append(zone)
+    lim = 1.05 * R
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (nm)")
+    ax.set_ylabel("y (nm)")
+    ax.grid(True, lw=0.3, alpha=0.5)
+    handles, _ = ax.get_legend_handles_labels()
+    handles += [Line2D([], [], ls="", marker="o", color="0.6", mec="k", mew=0.5, label="start"),
+                Line2D([], [], ls="", marker="x", color="0.3", mew=2.0, label="destination"),
+                Line2D([], [], ls="", marker="o", color="0.5", alpha=0.35, ms=9,
+                       label="protected zone r_i\n(to scale; red: lost\nseparation)")]
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8,
+              ncols=_legend_cols(len(handles)), frameon=False)
+    heading_title = literal(title or f"{scenario.name}")
+
+    def draw(t: float) -> None:
+        pos = np.full((n, 2), np.nan)
+        for a, r in enumerate(rows):
+            k = int(np.searchsorted(r[:, 0], t + 1e-9, side="right"))
+            flying = r[0, 0] <= t + 1e-9 and (t <= r[-1, 0] + 1e-9) and not (arrived[a] and t > r[-1, 0] + 1e-9)
+            if k == 0:
+                trails[a].set_data([], [])
+            else:
+                x, y = r[:k, 1], r[:k, 2]
+                if k < len(r) and t > r[k - 1, 0] + 1e-9:  # between two rows: interpolate
+                    w = (t - r[k - 1, 0]) / (r[k, 0] - r[k - 1, 0])
+                    xy = (1 - w) * r[k - 1, 1:3] + w * r[k, 1:3]
+                    x, y = np.append(x, xy[0]), np.append(y, xy[1])
+                trails[a].set_data(x, y)
+                trails[a].set_alpha(1.0 if flying else 0.45)
+            if flying and k > 0:
+                pos[a] = (trails[a].get_xdata()[-1], trails[a].get_ydata()[-1])
+                markers[a].set_data([pos[a, 0]], [pos[a, 1]])
+                markers[a].set_marker((3, 0, r[k - 1, 3] - 90.0))
+                markers[a].set_visible(True)
+                zones[a].set_center(tuple(pos[a]))
+                zones[a].set_visible(True)
+            else:
+                markers[a].set_visible(False)
+                zones[a].set_visible(False)
+        live = np.flatnonzero(np.isfinite(pos[:, 0]))
+        sep_text = ""
+        lost = np.zeros(n, dtype=bool)
+        if len(live) > 1:
+            p = pos[live]
+            d = np.hypot(p[:, None, 0] - p[None, :, 0], p[:, None, 1] - p[None, :, 1])
+            np.fill_diagonal(d, np.inf)
+            close = d < radii[live][:, None] + radii[live][None, :]
+            lost[live] = close.any(1)
+            sep_text = f", min separation {d.min():.1f} nm"
+        for a in range(n):
+            c = matplotlib.colors.to_rgba("tab:red") if lost[a] else colors[a]
+            zones[a].set_facecolor((*c[:3], 0.35))
+            zones[a].set_edgecolor(c)
+        title_artist.set_text(f"{heading_title}: t = {t:.1f} min\n{len(live)}/{n} flying{sep_text}")
+
+    # blitting: the static background (axes, ticks, legend, markers) is rendered once; each frame
+    # restores it and draws only the moving artists (several times faster than full redraws)
+    canvas = FigureCanvasAgg(fig)
+    title_artist = ax.set_title(" \n ", fontsize=10)
+    dynamic = [*trails, *markers, *zones, title_artist]
+    for art in dynamic:
+        art.set_animated(True)
+    canvas.draw()
+    background = canvas.copy_from_bbox(fig.bbox)
+    writer = _blit_pillow_writer()(fps=fps)
+    with tempfile.TemporaryDirectory(prefix="nftorch-gif-") as tmp:
+        tmp_path = os.path.join(tmp, "animation.gif")
+        writer.setup(fig, tmp_path, dpi=fig.dpi)
+        for t in times:
+            draw(float(t))
+            canvas.restore_region(background)
+            for art in dynamic:
+                fig.draw_artist(art)
+            writer.grab_canvas(canvas)
+        writer.finish()
+        with open(tmp_path, "rb") as f:
+            data = f.read()
+    return atomic_write_bytes(path, data)
+
+
+def _blit_pillow_writer():
+    from matplotlib.animation import PillowWriter
+    from PIL import Image
+
+    class BlitPillowWriter(PillowWriter):
+        """PillowWriter taking frames from an already drawn Agg canvas (no full redraw), quantised
+        to a 255-colour palette with the fast octree method."""
+
+        def grab_canvas(self, canvas) -> None:
+            w, h = canvas.get_width_height(physical=True)
+            im = Image.frombuffer("RGBA", (w, h), canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
+            self._frames.append(im.convert("RGB").quantize(255, method=Image.Quantize.FASTOCTREE))
+
+    return BlitPillowWriter
