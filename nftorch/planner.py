@@ -22,13 +22,14 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
 
 from .costs import CostContext, make_cost
 from .errors import ConfigError
+from .faults import Fault, GroundLink, parse_fault
 from .goals import GoalDomain, ParamGoals, goals_from_params
 from .metrics import Metrics, compute_metrics
 from .proposals import PlanContext, make_proposal
@@ -174,6 +175,7 @@ class RunResult:
     plan_time_s: float
     complete: bool = True
     applied_z: torch.Tensor | None = None  # (steps, A, N, 2) the chosen plan's z at every MPC step
+    faults: dict | None = None  # fault specs and per-step uplink events (nftorch.faults)
 
     def step_states(self) -> torch.Tensor:
         """``(steps, A, 4)`` internal states the MPC planned from at each step."""
@@ -204,6 +206,7 @@ class RunResult:
             "fallback_steps": self.fallback_steps,
             "metrics": self.metrics.to_dict(),
             "steps": [info.to_dict() for info in self.plan_infos],
+            **({"faults": self.faults} if self.faults is not None else {}),
         }
 
 
@@ -347,17 +350,31 @@ class MPCPlanner:
         return plan, info
 
     # -- the closed loop of Table 2 --------------------------------------------------------------
-    def run(self, scenario: Scenario, progress: bool = True) -> RunResult:
-        """Run the MPC closed loop on ``scenario`` (see the module docstring)."""
+    def run(
+        self,
+        scenario: Scenario,
+        progress: bool = True,
+        faults: Sequence[Fault | str] = (),
+        fault_seed: int = 0,
+    ) -> RunResult:
+        """Run the MPC closed loop on ``scenario`` (see the module docstring).
+
+        Args:
+            faults: ground-link / surveillance faults (:mod:`nftorch.faults`), as ``Fault`` objects
+                or spec strings such as ``"link-loss:6-15"``.
+            fault_seed: seed of the surveillance-noise generator (separate from the planner's).
+        """
         cfg = self.config
         started = time.perf_counter()
+        faults = tuple(parse_fault(f) if isinstance(f, str) else f for f in faults)
+        link = GroundLink(faults, scenario.ids, cfg.horizon)
+        noise_gen = torch.Generator().manual_seed(fault_seed)
         plant = self._loop(scenario, torch.float64)
         state = initial_state(scenario, torch.float64)[0]
         active = torch.ones(scenario.n_aircraft, dtype=torch.bool)
         max_steps = math.ceil(cfg.max_minutes / cfg.sampling_time_min)
         parts: list[Trajectory] = []
         infos: list[PlanInfo] = []
-        applied = []
         zs: list[torch.Tensor] = []
         previous = None
         complete = True
@@ -367,20 +384,21 @@ class MPCPlanner:
 
             bar = tqdm(total=max_steps, desc=f"MPC {scenario.name}", unit="step", leave=False)
         try:
-            for _ in range(max_steps):
+            for step in range(max_steps):
                 if not active.any():
                     break
-                plan, info = self.plan(scenario, state, active, previous, internal=True)
-                infos.append(info)
+                t_min = step * cfg.sampling_time_min
+                surveyed = link.perceive(state, t_min, scenario.workspace_radius_nm, noise_gen) if faults else state
+                plan, info = self.plan(scenario, surveyed, active, previous, internal=True)
                 previous = plan.z
-                zs.append(plan.z)
+                goals_now = link.deliver(step, t_min, plan.predicted.goals[0].to(torch.float64), plant.destinations)
                 with torch.inference_mode():
-                    z = plan.z.to(torch.float64).unsqueeze(0)
-                    part = rollout(plant, state.unsqueeze(0), ParamGoals(z, plant, cfg.domain), 1,
+                    part = rollout(plant, state.unsqueeze(0), goals_now[None, :, None, :], 1,
                                    cfg.steps_per_segment, active.unsqueeze(0))
-                check_finite(part, scenario.ids, where=f"MPC step {len(infos) - 1}")
+                check_finite(part, scenario.ids, where=f"MPC step {step}")
+                infos.append(info)
+                zs.append(plan.z)
                 parts.append(part)
-                applied.append(part.goals[0, :, 0])
                 state, active = part.states[0, :, -1], part.active[0, :, -1]
                 if bar is not None:
                     bar.update(1)
@@ -396,10 +414,10 @@ class MPCPlanner:
         metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64),
                                   scenario.speed_limits_kt, scenario.direct_distance_nm())
         metrics.wall_time_s = time.perf_counter() - started
-        goals = torch.stack(applied, 1)
+        goals = traj.goals[0]  # (A, steps, 3) the goals actually flown
         goals = torch.cat((goals[..., :2] * scenario.workspace_radius_nm, goals[..., 2:]), -1)
         return RunResult(scenario, cfg, traj, metrics, goals, infos, sum(i.plan_time_s for i in infos), complete,
-                         applied_z=torch.stack(zs[: len(parts)]))
+                         applied_z=torch.stack(zs), faults=link.record() if faults else None)
 
 
 def _select(traj: Trajectory, index: int) -> Trajectory:

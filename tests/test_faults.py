@@ -1,0 +1,99 @@
+"""Degraded operation: each ground fault changes the run the way it says; safety stays on board."""
+
+import math
+
+import pytest
+import torch
+
+from nftorch import MPCPlanner, paper3, random_encounter
+from nftorch.errors import ConfigError
+from nftorch.faults import Fault, GroundLink, parse_fault
+
+SMALL = dict(samples=16, horizon=3, max_minutes=24.0)
+
+
+def _goal_changes(result):
+    """(steps,) bool per aircraft: did the flown goal change at this MPC step? -> (A, steps)"""
+    g = result.applied_goals_nm[..., :2]
+    return (g[:, 1:] - g[:, :-1]).norm(dim=-1) > 1e-9
+
+
+def test_parse_fault_specs():
+    assert parse_fault("link-loss:6-15") == Fault("link-loss", 6.0, 15.0)
+    assert parse_fault("link-loss:0-30:AC2,AC3").aircraft == ("AC2", "AC3")
+    assert parse_fault("stale:2:3-9") == Fault("stale", 3.0, 9.0, delay_steps=2)
+    assert parse_fault("no-plan:AC1").aircraft == ("AC1",)
+    assert parse_fault("noise:2,3,10").sigma == (2.0, 3.0, 10.0)
+    for bad in ("storm:1", "link-loss:9-3", "link-loss:abc", "stale:x", "noise:1,2", "no-plan", "noise:-1,0,0"):
+        with pytest.raises(ConfigError, match="fault"):
+            parse_fault(bad)
+
+
+def test_unknown_aircraft_in_a_fault_is_refused():
+    with pytest.raises(ConfigError, match="unknown aircraft"):
+        MPCPlanner(**SMALL).run(paper3(), progress=False, faults=["no-plan:AC9"])
+
+
+def test_link_loss_means_no_new_goals_in_the_window():
+    sc = paper3()
+    result = MPCPlanner(**SMALL).run(sc, progress=False, faults=["link-loss:6-15"])
+    events = result.faults["uplink"]
+    for e in events:
+        blocked = 6.0 <= e["t_min"] < 15.0
+        assert all((v == "blocked") == blocked for v in e["uplink"].values())
+    # during the loss the aircraft fly the last received sequence (goals 1, 2 of the step-1 plan),
+    # then, once it is used up (horizon 3), their final destinations
+    goals = result.applied_goals_nm[..., :2]
+    dest = sc.destinations()[:, :2]
+    torch.testing.assert_close(goals[:, 4], dest)  # step 4 (t=12): age 3 >= horizon -> destination
+    assert result.faults["faults"][0]["kind"] == "link-loss"
+    assert result.metrics.los_count == 0
+
+
+def test_no_plan_aircraft_flies_to_its_destination_while_others_get_plans():
+    sc = paper3()
+    result = MPCPlanner(**SMALL).run(sc, progress=False, faults=["no-plan:AC2"])
+    goals = result.applied_goals_nm[..., :2]
+    dest = sc.destinations()[:, :2]
+    assert torch.allclose(goals[1], dest[1].expand_as(goals[1]))
+    assert not torch.allclose(goals[0], dest[0].expand_as(goals[0]))
+
+
+def test_stale_plans_are_applied_late():
+    sc = paper3()
+    fresh = MPCPlanner(seed=3, **SMALL).run(sc, progress=False)
+    stale = MPCPlanner(seed=3, **SMALL).run(sc, progress=False, faults=["stale:1"])
+    # step 0: nothing has arrived yet -> final destinations
+    torch.testing.assert_close(stale.applied_goals_nm[:, 0, :2], sc.destinations()[:, :2])
+    assert fresh.applied_goals_nm[:, 0, :2].sub(sc.destinations()[:, :2]).norm() > 1.0
+    events = [set(e["uplink"].values()) for e in stale.faults["uplink"]]
+    assert events[0] == {"waiting"} and events[1] == {"delayed"}
+
+
+def test_noisy_surveillance_is_reproducible_under_a_seed():
+    sc = paper3()
+    a = MPCPlanner(**SMALL).run(sc, progress=False, faults=["noise:2,3,10"], fault_seed=1)
+    b = MPCPlanner(**SMALL).run(sc, progress=False, faults=["noise:2,3,10"], fault_seed=1)
+    c = MPCPlanner(**SMALL).run(sc, progress=False, faults=["noise:2,3,10"], fault_seed=2)
+    clean = MPCPlanner(**SMALL).run(sc, progress=False)
+    assert torch.equal(a.trajectory.states, b.trajectory.states)
+    assert not torch.equal(a.trajectory.states, c.trajectory.states)
+    assert not torch.equal(a.trajectory.states, clean.trajectory.states)
+
+
+def test_ground_link_bookkeeping():
+    link = GroundLink((Fault("link-loss", 3.0, 9.0),), ("A", "B"), horizon=2)
+    dest = torch.zeros(2, 3, dtype=torch.float64)
+    plans = [torch.full((2, 2, 3), float(k + 1), dtype=torch.float64) for k in range(5)]
+    plans = [p + torch.tensor([0.0, 0.5]).view(1, 2, 1) for p in plans]  # goal j of plan k = k+1+j/2
+    flown = [link.deliver(k, 3.0 * k, plans[k], dest)[:, 0].tolist() for k in range(5)]
+    assert flown == [[1.0, 1.0], [1.5, 1.5], [0.0, 0.0], [4.0, 4.0], [5.0, 5.0]]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_link_loss_sweep_keeps_separation(seed):
+    sc = random_encounter(4 + seed % 3, seed=300 + seed)
+    result = MPCPlanner(samples=16, horizon=3, max_minutes=60.0, seed=seed).run(
+        sc, progress=False, faults=["link-loss:3-30"]
+    )
+    assert result.metrics.los_count == 0
