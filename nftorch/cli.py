@@ -169,8 +169,8 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                    help="built-in name (paper3, paper6, ring-N, random-N-sSEED) or JSON scenario file")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--cost", choices=sorted(COSTS), default="distance",
-                   help="MPC cost: feasibility (12), distance (13), straightness (14), straightness-reg "
-                        "(default distance)")
+                   help="MPC cost, any registered in nftorch.costs.COSTS: feasibility (eq. 12), distance (13), "
+                        "straightness (14), straightness-reg, ... (default distance)")
     p.add_argument("--samples", type=_positive_int, default=300, metavar="K",
                    help="proposals per MPC step (default 300)")
     p.add_argument("--seed", type=_nonnegative_int, default=0, help="planner random seed (default 0)")
