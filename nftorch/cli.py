@@ -189,6 +189,18 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                    help="do not seed each step with the previous plan shifted by one segment")
     p.add_argument("--turn-rate-bank-deg", type=_positive_float, default=None, metavar="DEG",
                    help="reject plans turning faster than a bank angle of DEG degrees allows (default off)")
+    p.add_argument("--refine-steps", type=_nonnegative_int, default=0, metavar="S",
+                   help="gradient-refinement steps on the best sampled plans each MPC step (default 0: off)")
+    p.add_argument("--refine-top-k", type=_positive_int, default=4, metavar="K",
+                   help="how many of the best sampled plans are refined (default 4)")
+    p.add_argument("--refine-lr", type=_positive_float, default=0.3, metavar="LR",
+                   help="refinement learning rate in logit space (default 0.3)")
+    p.add_argument("--proposal", default="uniform", metavar="P",
+                   help="proposal g: 'uniform' (paper) or a learned-proposal checkpoint .pt (loaded weights-only)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="ground-link/surveillance fault, repeatable: link-loss:START-END[:AC1,AC2], "
+                        "stale:DELAY[:START-END][:IDS], no-plan:AC1[,AC2], noise:POS_NM,HDG_DEG,SPD_KT")
+    p.add_argument("--fault-seed", type=_nonnegative_int, default=0, help="seed of the surveillance noise (default 0)")
     p.add_argument("--no-plots", action="store_true", help="write result.json and trajectory.csv only")
 
 
@@ -214,14 +226,22 @@ def _run_run(args: argparse.Namespace) -> int:
     from .planner import MPCConfig, MPCPlanner
     from .scenario import resolve_scenario
 
+    from .faults import check_faults, parse_fault
+    from .refine import RefineConfig
+
     config = MPCConfig(
         sampling_time_min=args.sampling_time, horizon=args.horizon, samples=args.samples, cost=args.cost,
         acceptance=args.acceptance, warm_start=not args.no_warm_start,
         turn_rate_limit_bank_deg=args.turn_rate_bank_deg, max_minutes=args.max_minutes, seed=args.seed,
-        dtype=args.dtype)
+        dtype=args.dtype, proposal=args.proposal,
+        refine=RefineConfig(steps=args.refine_steps, top_k=args.refine_top_k, lr=args.refine_lr))
+    faults = tuple(parse_fault(spec) for spec in args.fault)
+    planner = MPCPlanner(config)  # loads (and validates) a proposal checkpoint before any work
     scenario = resolve_scenario(args.scenario)
+    check_faults(faults, scenario.ids)
     out = _out_dir(args.out)
-    result = MPCPlanner(config).run(scenario, progress=True)  # KeyboardInterrupt before any step: 130
+    # KeyboardInterrupt before any step: 130
+    result = planner.run(scenario, progress=True, faults=faults, fault_seed=args.fault_seed)
     summary = result.to_dict()
     traj = result.trajectory
     summary.setdefault("minutes", round((traj.states.shape[2] - 1) * traj.dt, 9))

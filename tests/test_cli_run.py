@@ -252,3 +252,18 @@ def test_animate_bad_directories_are_one_line_errors(tmp_path, capsys, run_dir):
     with pytest.raises(SystemExit) as e:
         main(["animate", str(run_dir), "--fps", "0"])
     assert e.value.code == 2
+
+
+def test_refinement_faults_and_proposal_options(tmp_path, capsys):
+    out = tmp_path / "rf"
+    assert _run(out, "--refine-steps", "2", "--refine-top-k", "2", "--fault", "link-loss:3-6",
+                "--fault", "noise:1,1,5", "--fault-seed", "3") == 0
+    result = _strict_json(out / "result.json")
+    assert result["planner"]["refine"]["steps"] == 2 and result["planner"]["refine"]["top_k"] == 2
+    assert [f["kind"] for f in result["faults"]["faults"]] == ["link-loss", "noise"]
+    assert any(set(e["uplink"].values()) == {"blocked"} for e in result["faults"]["uplink"])
+    capsys.readouterr()
+    assert _run(tmp_path / "bad", "--fault", "no-plan:AC9") == 2
+    _one_error_line(capsys.readouterr().err, "AC9")
+    assert _run(tmp_path / "bad2", "--proposal", str(tmp_path / "missing.pt")) == 2
+    _one_error_line(capsys.readouterr().err, "missing.pt")
