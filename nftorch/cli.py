@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
-from .errors import ConfigError, NFTorchError
+from .errors import ConfigError, NFTorchError, NumericalError
 
 PROG = "nftorch"
 EXIT_OK, EXIT_OS_ERROR, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -241,7 +241,15 @@ def _run_run(args: argparse.Namespace) -> int:
     check_faults(faults, scenario.ids)
     out = _out_dir(args.out)
     # KeyboardInterrupt before any step: 130
-    result = planner.run(scenario, progress=True, faults=faults, fault_seed=args.fault_seed)
+    try:
+        result = planner.run(scenario, progress=True, faults=faults, fault_seed=args.fault_seed)
+    except NumericalError as exc:
+        partial = getattr(exc, "partial", None)
+        if partial is not None:  # save what was executed, then report the one-line error
+            summary = partial.to_dict()
+            write_run(out, summary, partial.trajectory, scenario, goals_nm=partial.applied_goals_nm[..., :2],
+                      plots=not args.no_plots)
+        raise
     summary = result.to_dict()
     traj = result.trajectory
     summary.setdefault("minutes", round((traj.states.shape[2] - 1) * traj.dt, 9))

@@ -14,7 +14,10 @@ is within ``Delta`` of its destination or ``max_minutes`` have passed.
 Arrived aircraft leave the sector: they are frozen and removed from everyone's field, their rows in
 ``trajectory.csv`` end, and their cost terms are 0. If no candidate of a step is feasible, the step
 *falls back* to the candidate with the smallest constraint violation (flagged in ``PlanInfo`` and
-counted in ``RunResult.fallback_steps``), never a crash.
+counted in ``RunResult.fallback_steps``), never a crash. If a non-finite value ever appears in
+the executed closed loop, :meth:`MPCPlanner.run` raises :class:`~nftorch.errors.NumericalError`
+naming the MPC step, the aircraft and the quantity, with the run so far (``complete=False``) as its
+``partial`` attribute.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import numpy as np
 import torch
 
 from .costs import CostContext, make_cost
-from .errors import ConfigError
+from .errors import ConfigError, NumericalError
 from .faults import Fault, GroundLink, parse_fault
 from .goals import GoalDomain, ParamGoals, goals_from_params
 from .metrics import Metrics, compute_metrics
@@ -176,6 +179,7 @@ class RunResult:
     complete: bool = True
     applied_z: torch.Tensor | None = None  # (steps, A, N, 2) the chosen plan's z at every MPC step
     faults: dict | None = None  # fault specs and per-step uplink events (nftorch.faults)
+    error: str | None = None  # why the run stopped early (a NumericalError), if it did
 
     def step_states(self) -> torch.Tensor:
         """``(steps, A, 4)`` internal states the MPC planned from at each step."""
@@ -200,6 +204,7 @@ class RunResult:
             "scenario": self.scenario.to_dict(),
             "mode": "mpc",
             "complete": self.complete,
+            **({"error": self.error} if self.error else {}),
             "planner": self.config.to_dict(),
             "mpc_steps": self.mpc_steps,
             "plan_time_s": self.plan_time_s,
@@ -313,6 +318,11 @@ class MPCPlanner:
                 z = torch.cat((shifted.unsqueeze(0), z[1:]), 0)
                 log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0)).to(log_g), log_g[1:]))
             traj, ev = self.evaluate(scenario, state, z, active)
+            finite = torch.isfinite(traj.states).flatten(1).all(-1)
+            if not bool(finite.all()):  # a non-finite candidate is an infeasible candidate
+                inf = torch.full_like(ev.value, math.inf)
+                ev = type(ev)(torch.where(finite, ev.value, inf), ev.feasible & finite,
+                              torch.where(finite, ev.violation, inf))
             t_roll = time.perf_counter()
             chain = annealing_sampler(ev.value, log_g, self.generator, cfg.annealing, cfg.acceptance)
             feasible_count = int(ev.feasible.sum())
@@ -378,6 +388,7 @@ class MPCPlanner:
         zs: list[torch.Tensor] = []
         previous = None
         complete = True
+        numerical: NumericalError | None = None
         bar = None
         if progress:
             from tqdm.auto import tqdm
@@ -395,7 +406,11 @@ class MPCPlanner:
                 with torch.inference_mode():
                     part = rollout(plant, state.unsqueeze(0), goals_now[None, :, None, :], 1,
                                    cfg.steps_per_segment, active.unsqueeze(0))
-                check_finite(part, scenario.ids, where=f"MPC step {step}")
+                try:
+                    check_finite(part, scenario.ids, where=f"MPC step {step}", start_time_min=t_min)
+                except NumericalError as exc:
+                    numerical = exc
+                    break
                 infos.append(info)
                 zs.append(plan.z)
                 parts.append(part)
@@ -410,14 +425,22 @@ class MPCPlanner:
         finally:
             if bar is not None:
                 bar.close()
+        if numerical is not None and not parts:
+            raise numerical
         traj = concat_trajectories(parts)
         metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64),
                                   scenario.speed_limits_kt, scenario.direct_distance_nm())
         metrics.wall_time_s = time.perf_counter() - started
         goals = traj.goals[0]  # (A, steps, 3) the goals actually flown
         goals = torch.cat((goals[..., :2] * scenario.workspace_radius_nm, goals[..., 2:]), -1)
-        return RunResult(scenario, cfg, traj, metrics, goals, infos, sum(i.plan_time_s for i in infos), complete,
-                         applied_z=torch.stack(zs), faults=link.record() if faults else None)
+        result = RunResult(scenario, cfg, traj, metrics, goals, infos, sum(i.plan_time_s for i in infos),
+                           complete and numerical is None, applied_z=torch.stack(zs),
+                           faults=link.record() if faults else None,
+                           error=None if numerical is None else str(numerical))
+        if numerical is not None:
+            numerical.partial = result  # the run up to the last finite step, for the caller to save
+            raise numerical
+        return result
 
 
 def _select(traj: Trajectory, index: int) -> Trajectory:

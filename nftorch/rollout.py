@@ -14,15 +14,17 @@ Everything is a differentiable torch computation (no in-place updates of tensors
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, replace
-from typing import Callable, Union
+from typing import Callable, NamedTuple, Union
 
 import torch
+import torch.utils.checkpoint
 
 from .errors import ConfigError, NumericalError
-from .physics.control import ControlLaw, SaturatedDipolarNFLaw
-from .physics.dynamics import step
-from .physics.field import FieldParams, navigation_field
+from .physics.control import ControlLaw, ControlOutput, DipolarNFLaw, SaturatedDipolarNFLaw
+from .physics.dynamics import step_components
+from .physics.field import FieldConstants, FieldParams, field_components, field_constants, navigation_field
 from .units import nm_per_min_to_kt, rad_to_deg, wrap_angle
 
 GoalFn = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -129,6 +131,89 @@ class Trajectory:
         return torch.where(self.active, torch.full_like(idx, k1), idx).amin(-1)
 
 
+class _Loop(NamedTuple):
+    """Per-rollout constants of the hot loop (aircraft-first layout, see :func:`rollout`)."""
+
+    field: FieldConstants | None  # None: generic path (a custom control law)
+    law: ControlLaw
+    dt: float
+    dest_x: torch.Tensor  # (A, 1)
+    dest_y: torch.Tensor
+    delta2: float
+    radii: torch.Tensor
+    field_params: FieldParams
+
+
+def _fused_law(law) -> bool:
+    """True if ``law`` is a built-in law (or a subclass changing only ``goal_term``): the rollout
+    then evaluates it on components (:meth:`DipolarNFLaw.components`) without building states."""
+    return isinstance(law, DipolarNFLaw) and type(law).__call__ is DipolarNFLaw.__call__
+
+
+def _substep(lp: _Loop, carry: tuple, seg: tuple) -> tuple[tuple, torch.Tensor, torch.Tensor]:
+    """One closed-loop substep on components, aircraft first.
+
+    ``carry = (x, y, theta, u, cos theta, sin theta, active)``, each ``(A, B)``; ``seg`` the
+    segment's goal: ``(goal_x, goal_y, cos theta_d, sin theta_d)`` (each ``(A, B)``) on the fused
+    path, ``(goal (B, A, 3),)`` on the generic one. Returns the new carry and the applied
+    ``[a, omega]`` (0 for aircraft not flying). Arrived aircraft are frozen (``where``, so nothing
+    computed for them can leak into the trajectory) and leave the field from the next substep on.
+    """
+    x, y, theta, u, cos_t, sin_t, active = carry
+    if lp.field is not None:
+        goal_x, goal_y, normal_x, normal_y = seg
+        f = field_components(x, y, goal_x, goal_y, normal_x, normal_y, lp.field, active, inactive_own=False)
+        control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma)
+        new = step_components(x, y, theta, u, control, lp.dt)
+        omega = control.omega
+    else:  # any control law: (B, A, ...) states through the public interfaces
+        (goal,) = seg
+        state = torch.stack((x, y, theta, u), -1).transpose(0, 1)
+        field = navigation_field(state[..., :2], goal[..., :2], goal[..., 2], lp.radii, lp.field_params, active.t())
+        control = ControlOutput(*(c.t() for c in lp.law(state, field, goal[..., :2])))
+        new = step_components(x, y, theta, u, control, lp.dt)
+        omega = control.omega
+    x = torch.where(active, new.x, x)
+    y = torch.where(active, new.y, y)
+    theta = torch.where(active, new.theta, theta)
+    u = torch.where(active, new.u, u)
+    accel = torch.where(active, new.accel, 0.0)
+    omega = torch.where(active, omega, 0.0)
+    ex, ey = x - lp.dest_x, y - lp.dest_y
+    active = active & (torch.addcmul(ex * ex, ey, ey) >= lp.delta2)
+    # cos/sin of the new heading serve the next substep; for frozen aircraft they are never used
+    return (x, y, theta, u, new.cos_theta, new.sin_theta, active), accel, omega
+
+
+def _run_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tuple[tuple, list[tuple]]:
+    """``n_steps`` substeps; the carry and, per substep, ``(x, y, theta, u, accel, omega, active)``."""
+    out = []
+    for _ in range(n_steps):
+        carry, accel, omega = substep(lp, carry, seg)
+        out.append(carry[:4] + (accel, omega, carry[6]))
+    return carry, out
+
+
+def _checkpointed_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tuple[tuple, list[tuple]]:
+    """:func:`_run_chunk` under ``torch.utils.checkpoint``: only its inputs and outputs are kept for the
+    backward pass, its intermediates are recomputed then (outputs stacked ``(n_steps, A, B)``)."""
+
+    def run(*flat):
+        c, out = _run_chunk(lp, substep, n_steps, tuple(flat[:7]), tuple(flat[7:]))
+        return c + tuple(torch.stack(v) for v in zip(*out))
+
+    flat = torch.utils.checkpoint.checkpoint(run, *carry, *seg, use_reentrant=False)
+    return tuple(flat[:7]), [tuple(flat[7:])]
+
+
+def _compiled(substep):
+    """``torch.compile`` of the substep, or None where compilation is unavailable."""
+    try:
+        return torch.compile(substep, dynamic=False)
+    except Exception:  # noqa: BLE001 - e.g. no compiler, unsupported Python
+        return None
+
+
 def rollout(
     loop: ClosedLoop,
     x0: torch.Tensor,
@@ -136,6 +221,9 @@ def rollout(
     n_segments: int,
     steps_per_segment: int,
     active0: torch.Tensor | None = None,
+    *,
+    checkpoint: bool | int = False,
+    compile: bool = False,
 ) -> Trajectory:
     """Roll the closed loop out from ``x0`` ``(B, A, 4)`` over ``n_segments`` goal segments.
 
@@ -146,39 +234,83 @@ def rollout(
         n_segments: ``N``.
         steps_per_segment: substeps per segment (``T / dt``).
         active0: ``(B, A)`` bool, aircraft still flying at the start (default: all).
+        checkpoint: recompute instead of store (for the backward pass only; no effect without
+            autograd): ``True`` checkpoints each segment, an integer ``n`` each chunk of ``n``
+            substeps (``torch.utils.checkpoint``). Memory then grows with the trajectory only, at
+            the cost of a second forward pass during backward. Results are unchanged.
+        compile: evaluate the substep through ``torch.compile`` (falls back to eager, with a
+            warning, where compilation is unavailable). Off by default: see docs/performance.md.
 
     Returns:
         the :class:`Trajectory` (``K = n_segments * steps_per_segment`` substeps).
+
+    The loop runs on components in an aircraft-first layout (``(A, B)`` per quantity, ``(A, A, B)``
+    per pair): reductions over partners then run over a leading dimension, which is several times
+    faster than over a trailing one at the sizes of the MPC.
     """
     if x0.dim() != 3 or x0.shape[-1] != 4 or x0.shape[1] != loop.n_aircraft:
         raise ConfigError(f"initial states must be (B, {loop.n_aircraft}, 4), got {tuple(x0.shape)}")
     if isinstance(goals, torch.Tensor) and (goals.dim() != 4 or goals.shape[2] < n_segments or goals.shape[-1] != 3):
         raise ConfigError(f"goals must be (B, A, N>={n_segments}, 3), got {tuple(goals.shape)}")
+    if isinstance(checkpoint, bool) or checkpoint is None:
+        chunk = steps_per_segment if checkpoint else 0
+    elif isinstance(checkpoint, int) and checkpoint > 0:
+        chunk = checkpoint
+    else:
+        raise ConfigError(f"checkpoint must be a bool or a positive number of substeps, got {checkpoint!r}")
     batch = x0.shape[0]
-    active = torch.ones(batch, loop.n_aircraft, dtype=torch.bool, device=x0.device) if active0 is None else active0
     dest = loop.destinations[:, :2]
-    delta2 = loop.arrival_radius**2
-    active = active & (((x0[..., :2] - dest) ** 2).sum(-1) >= delta2)
+    fused = _fused_law(loop.law)
+    lp = _Loop(field_constants(loop.radii, loop.field) if fused else None, loop.law, loop.dt,
+               dest[:, :1], dest[:, 1:], loop.arrival_radius**2, loop.radii, loop.field)
+    substep = _substep
+    if compile:
+        substep = _compiled(_substep)
+        if substep is None:
+            warnings.warn("torch.compile is unavailable here: rollout runs eagerly", RuntimeWarning, stacklevel=2)
+            substep = _substep
 
-    state = x0
-    states, inputs, actives, applied = [x0], [], [active], []
+    x, y, theta, u = x0.permute(2, 1, 0).contiguous().unbind(0)  # (A, B) each
+    active = torch.ones_like(x, dtype=torch.bool) if active0 is None else active0.t().contiguous()
+    ex, ey = x - lp.dest_x, y - lp.dest_y
+    active = active & (torch.addcmul(ex * ex, ey, ey) >= lp.delta2)
+    carry = (x, y, theta, u, torch.cos(theta), torch.sin(theta), active)
+    pieces = [tuple(v.unsqueeze(0) for v in (x, y, theta, u)) + (None, None, active.unsqueeze(0))]
+    steps: list[tuple] = []  # per substep (not checkpointed) or per chunk (stacked)
+    applied = []
+    grad_mode = torch.is_grad_enabled() and not torch.is_inference_mode_enabled()
     for segment in range(n_segments):
-        goal = goals[:, :, segment] if isinstance(goals, torch.Tensor) else goals(segment, state, active)
+        if isinstance(goals, torch.Tensor):
+            goal = goals[:, :, segment]
+        else:
+            state = torch.stack(tuple(v.t() for v in carry[:4]), -1)
+            goal = goals(segment, state, carry[6].t())
         applied.append(goal)
-        goal_xy, goal_heading = goal[..., :2], goal[..., 2]
-        for _ in range(steps_per_segment):
-            field = navigation_field(state[..., :2], goal_xy, goal_heading, loop.radii, loop.field, active)
-            new_state, u_in = step(state, loop.law(state, field, goal_xy), loop.dt)
-            keep = active.unsqueeze(-1)
-            state = torch.where(keep, new_state, state)
-            inputs.append(torch.where(keep, u_in, torch.zeros_like(u_in)))
-            active = active & (((state[..., :2] - dest) ** 2).sum(-1) >= delta2)
-            states.append(state)
-            actives.append(active)
+        seg = tuple(goal.permute(2, 1, 0).contiguous().unbind(0)) if fused else (goal,)
+        if fused:
+            gx, gy, heading = seg
+            seg = (gx, gy, torch.cos(heading), torch.sin(heading))
+        done = 0
+        while done < steps_per_segment:
+            n = steps_per_segment - done if chunk == 0 else min(chunk, steps_per_segment - done)
+            if chunk and grad_mode:
+                carry, out = _checkpointed_chunk(lp, substep, n, carry, seg)
+                pieces.extend(out)
+            else:
+                carry, out = _run_chunk(lp, substep, n, carry, seg)
+                steps.extend(out)
+            done += n
+        if steps:  # keep the order of pieces: flush per-substep outputs
+            pieces.append(tuple(torch.stack(v) for v in zip(*steps)))
+            steps = []
+
+    def gather(i: int) -> torch.Tensor:  # (K or K + 1, A, B) -> (B, A, K or K + 1)
+        return torch.cat([p[i] for p in pieces if p[i] is not None]).permute(2, 1, 0)
+
     return Trajectory(
-        states=torch.stack(states, 2),
-        inputs=torch.stack(inputs, 2),
-        active=torch.stack(actives, 2),
+        states=torch.stack([gather(i) for i in range(4)], -1),
+        inputs=torch.stack([gather(4), gather(5)], -1),
+        active=gather(6).contiguous(),
         goals=torch.stack(applied, 2),
         dt=loop.dt,
         steps_per_segment=steps_per_segment,
@@ -186,7 +318,9 @@ def rollout(
     )
 
 
-def check_finite(traj: Trajectory, ids: tuple[str, ...] | None = None, where: str = "rollout") -> None:
+def check_finite(
+    traj: Trajectory, ids: tuple[str, ...] | None = None, where: str = "rollout", start_time_min: float = 0.0
+) -> None:
     """Raise :class:`NumericalError` naming the aircraft, quantity and time of the first non-finite value."""
     names = ("x", "y", "heading", "speed")
     for quantity, tensor in (("state", traj.states), ("input", traj.inputs)):
@@ -196,7 +330,8 @@ def check_finite(traj: Trajectory, ids: tuple[str, ...] | None = None, where: st
             label = ids[a] if ids is not None else f"#{a}"
             comp = names[c] if quantity == "state" else ("acceleration", "turn rate")[c]
             raise NumericalError(
-                f"{where}: non-finite {comp} for aircraft {label!r} at t={k * traj.dt:.2f} min (candidate {b})"
+                f"{where}: non-finite {comp} for aircraft {label!r} at t={start_time_min + k * traj.dt:.2f} min"
+                + (f" (candidate {b})" if tensor.shape[0] > 1 else "")
             )
 
 

@@ -145,7 +145,7 @@ def simulate(
         for c in chunks:
             n_steps = min(steps_per_chunk, total_steps - c * steps_per_chunk)
             part = rollout(loop, state, goals, 1, n_steps, active0=active)
-            check_finite(part, scenario.ids, where="simulate")
+            check_finite(part, scenario.ids, where="simulate", start_time_min=c * steps_per_chunk * model.dt_min)
             parts.append(part)
             state, active = part.states[:, :, -1], part.active[:, :, -1]
             if not active.any():

@@ -392,7 +392,7 @@ def _corrupt(rng: random.Random) -> object:
 def test_fuzz_only_scenario_errors(tmp_path):
     rng = random.Random(1234)
     accepted = 0
-    for i in range(300):
+    for i in range(600):  # issue 7: at least 500 malformed documents
         doc = _corrupt(rng)
         text = json.dumps(doc)
         if i % 3 == 0:  # through the file path, sometimes truncated
@@ -410,4 +410,4 @@ def test_fuzz_only_scenario_errors(tmp_path):
         else:
             accepted += 1
             assert isinstance(s, Scenario) and Scenario.from_dict(s.to_dict()) == s
-    assert accepted < 300
+    assert accepted < 100

@@ -73,25 +73,6 @@ class ControlGains:
             raise ConfigError(f"control gain m must be a non-negative finite number, got {self.m!r}")
 
 
-def _heading_and_sign(state: torch.Tensor, field: FieldEval, goal: torch.Tensor, forward_only: bool):
-    """Unit heading ``J`` (B, A, 2), ``sgn(p)`` (B, A) and ``theta_nh`` (B, A), eq. (9)-(11)."""
-    theta = state[..., 2]
-    heading = torch.stack((torch.cos(theta), torch.sin(theta)), -1)
-    if forward_only:
-        sign = torch.full_like(theta, -1.0)
-    else:
-        p = (heading * (state[..., :2] - goal)).sum(-1)
-        sign = torch.where(p >= 0, torch.ones_like(p), -torch.ones_like(p))
-    gx, gy = field.grad[..., 0], field.grad[..., 1]
-    # atan2 of a zero gradient (exactly at the goal) has no direction and a NaN derivative: keep the
-    # current heading there (double-where so the unused branch never sees (0, 0)).
-    degenerate = (gx * gx + gy * gy) < 1e-30
-    safe_x = torch.where(degenerate, heading[..., 0], sign * gx)
-    safe_y = torch.where(degenerate, heading[..., 1], sign * gy)
-    theta_nh = torch.atan2(safe_y, safe_x)
-    return heading, sign, theta_nh
-
-
 class DipolarNFLaw:
     """Eq. (7)-(11) with the reconstructed goal-seeking term ``-sgn(p) K_u K_z`` (model.md)."""
 
@@ -103,15 +84,47 @@ class DipolarNFLaw:
     def goal_term(self, k_z: torch.Tensor) -> torch.Tensor:
         return self.gains.k_u * k_z
 
-    def __call__(self, state: torch.Tensor, field: FieldEval, goal: torch.Tensor) -> ControlOutput:
+    def components(
+        self,
+        theta: torch.Tensor,
+        cos_theta: torch.Tensor,
+        sin_theta: torch.Tensor,
+        grad_x: torch.Tensor,
+        grad_y: torch.Tensor,
+        dx: torch.Tensor,
+        dy: torch.Tensor,
+        gamma: torch.Tensor,
+    ) -> ControlOutput:
+        """The law on components of one shape (any, e.g. ``(A, B)`` in the rollout's hot path).
+
+        ``theta`` the heading and its cosine and sine (the unit heading ``J``), ``grad`` the field
+        gradient ``grad Phi_i``, ``d = q_i - q_id`` and ``gamma = |d|^2``. Same as ``__call__``.
+        """
         g = self.gains
-        heading, sign, theta_nh = _heading_and_sign(state, field, goal, g.forward_only)
-        d = state[..., :2] - goal
-        k_z = (field.grad * field.grad).sum(-1) + (d * d).sum(-1)
-        damping = (field.grad * heading).sum(-1).abs() + g.m + g.k_b
-        forcing = -sign * self.goal_term(k_z)
-        omega = -g.k_theta * wrap_angle(state[..., 2] - theta_nh)
+        g2 = torch.addcmul(grad_x * grad_x, grad_y, grad_y)
+        if g.forward_only:  # sgn(p) = -1
+            sign = None
+            sx, sy = -grad_x, -grad_y
+        else:
+            p = torch.addcmul(cos_theta * dx, sin_theta, dy)
+            sign = torch.where(p >= 0, 1.0, -1.0).to(theta.dtype)  # sgn(p), eq. (9)
+            sx, sy = sign * grad_x, sign * grad_y
+        # atan2 of a zero gradient (exactly at the goal) has no direction and a NaN derivative: keep the
+        # current heading there (double-where so the unused branch never sees (0, 0)).
+        degenerate = g2 < 1e-30
+        theta_nh = torch.atan2(torch.where(degenerate, sin_theta, sy), torch.where(degenerate, cos_theta, sx))
+        k_z = g2 + gamma
+        damping = torch.addcmul(grad_x * cos_theta, grad_y, sin_theta).abs() + (g.m + g.k_b)
+        term = self.goal_term(k_z)
+        forcing = term if sign is None else -sign * term
+        omega = -g.k_theta * wrap_angle(theta - theta_nh)
         return ControlOutput(forcing, damping, omega)
+
+    def __call__(self, state: torch.Tensor, field: FieldEval, goal: torch.Tensor) -> ControlOutput:
+        d = state[..., :2] - goal
+        theta = state[..., 2]
+        return self.components(theta, torch.cos(theta), torch.sin(theta), field.grad[..., 0], field.grad[..., 1],
+                               d[..., 0], d[..., 1], (d * d).sum(-1))
 
     def cruise_speed(self) -> float:
         """Upper bound of the settled speed far from the goal (normalised / min), or inf."""

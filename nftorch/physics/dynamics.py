@@ -18,9 +18,37 @@ for any ``dt``. The heading is explicit and needs ``K_theta dt < 1`` (checked by
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from .control import ControlOutput
+
+
+class StepComponents(NamedTuple):
+    """One integrator step on components (each of one shape, e.g. ``(A, B)``): the new
+    ``x, y, theta, u``, ``cos`` and ``sin`` of the new heading (reused by the next step's law) and the
+    applied acceleration ``(u+ - u) / dt``."""
+
+    x: torch.Tensor
+    y: torch.Tensor
+    theta: torch.Tensor
+    u: torch.Tensor
+    cos_theta: torch.Tensor
+    sin_theta: torch.Tensor
+    accel: torch.Tensor
+
+
+def step_components(
+    x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, u: torch.Tensor, control: ControlOutput, dt: float
+) -> StepComponents:
+    """The semi-implicit Euler step of the module docstring on components (the rollout's hot path)."""
+    u_new = torch.add(u, control.forcing, alpha=dt) / (1.0 + dt * control.damping)
+    theta_new = torch.add(theta, control.omega, alpha=dt)
+    cos_new, sin_new = torch.cos(theta_new), torch.sin(theta_new)
+    x_new = torch.addcmul(x, u_new, cos_new, value=dt)
+    y_new = torch.addcmul(y, u_new, sin_new, value=dt)
+    return StepComponents(x_new, y_new, theta_new, u_new, cos_new, sin_new, (u_new - u) / dt)
 
 
 def step(state: torch.Tensor, control: ControlOutput, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -30,10 +58,7 @@ def step(state: torch.Tensor, control: ControlOutput, dt: float) -> tuple[torch.
     acceleration ``(u+ - u) / dt``).
     """
     x, y, theta, u = state.unbind(-1)
-    u_new = (u + dt * control.forcing) / (1.0 + dt * control.damping)
-    theta_new = theta + dt * control.omega
-    x_new = x + dt * u_new * torch.cos(theta_new)
-    y_new = y + dt * u_new * torch.sin(theta_new)
-    new_state = torch.stack((x_new, y_new, theta_new, u_new), -1)
-    inputs = torch.stack(((u_new - u) / dt, control.omega), -1)
+    out = step_components(x, y, theta, u, control, dt)
+    new_state = torch.stack((out.x, out.y, out.theta, out.u), -1)
+    inputs = torch.stack((out.accel, control.omega), -1)
     return new_state, inputs

@@ -27,6 +27,7 @@ is defined. Singular factors are clamped at a tiny positive value, never divided
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -83,6 +84,156 @@ class FieldEval(NamedTuple):
     grad: torch.Tensor
 
 
+class FieldConstants(NamedTuple):
+    """What the field needs of the radii and parameters, prepared once per rollout (see
+    :func:`field_constants`); shapes broadcast against the aircraft-first layout ``(A, B)``.
+
+    Attributes:
+        params: the field parameters.
+        pair_offset: ``(A, A, 1)`` ``-(r_i + r_j)^2 / scale``, with ``+BIG`` on the diagonal so that
+            an aircraft is never its own obstacle (``scale = d_s^2`` for "sensing", 1 for "product").
+        inv_scale: ``1 / scale``.
+        boundary: ``(A, 1)`` ``(1 - r_i)^2``, the workspace term ``beta0 = boundary - |q|^2``.
+        far: an inactive aircraft is moved to ``(far, far)`` by the "sensing" coupling, where every
+            factor ``tanh`` involving it is exactly 1 (so it contributes exactly nothing).
+        offdiag: ``(A, A, 1)`` float, 0 on the diagonal ("product" coupling only, else None).
+        eps_nh: 0-d tensor ``epsilon_nh`` (for ``addcmul``).
+    """
+
+    params: FieldParams
+    pair_offset: torch.Tensor
+    inv_scale: float
+    boundary: torch.Tensor
+    far: float
+    offdiag: torch.Tensor | None
+    eps_nh: torch.Tensor
+
+
+class FieldComponents(NamedTuple):
+    """The field of every aircraft at its own position, aircraft first: each ``(A, B)``.
+
+    phi: ``Phi_i`` (None unless asked for); grad_x, grad_y: ``d Phi_i / d q_i``; dx, dy:
+    ``q_i - q_id``; gamma: ``|q_i - q_id|^2`` (the last three are reused by the control law).
+    """
+
+    phi: torch.Tensor | None
+    grad_x: torch.Tensor
+    grad_y: torch.Tensor
+    dx: torch.Tensor
+    dy: torch.Tensor
+    gamma: torch.Tensor
+
+
+#: diagonal / far-away offset of the scaled pair term: tanh of it is exactly 1 in float32 and float64
+_BIG = 1e6
+_LN2 = math.log(2.0)
+
+
+def field_constants(radii: torch.Tensor, params: FieldParams) -> FieldConstants:
+    """Prepare the per-scenario constants of :func:`field_components` from ``radii`` ``(A,)``."""
+    n = radii.shape[0]
+    scale = params.sensing_range**2 if params.coupling == "sensing" else 1.0
+    reach = (radii.unsqueeze(-1) + radii.unsqueeze(-2)) ** 2  # (A, A)
+    eye = torch.eye(n, dtype=torch.bool, device=radii.device)
+    pair_offset = torch.where(eye, torch.full_like(reach, _BIG), -reach / scale).unsqueeze(-1)
+    offdiag = (~eye).to(radii.dtype).unsqueeze(-1) if params.coupling == "product" else None
+    far = math.sqrt(_BIG * scale + 4.0)  # |q_i - (far, far)| >= far for |q_i| <= 1: beta / d_s^2 >= BIG
+    return FieldConstants(params, pair_offset, 1.0 / scale, ((1.0 - radii) ** 2).unsqueeze(-1), far, offdiag,
+                          torch.tensor(params.eps_nh, dtype=radii.dtype, device=radii.device))
+
+
+def field_components(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    goal_x: torch.Tensor,
+    goal_y: torch.Tensor,
+    normal_x: torch.Tensor,
+    normal_y: torch.Tensor,
+    consts: FieldConstants,
+    active: torch.Tensor | None = None,
+    need_phi: bool = False,
+    inactive_own: bool = True,
+) -> FieldComponents:
+    """Eq. (3) and its closed-form own-position gradient on components, aircraft first.
+
+    The hot path of the rollout: every argument is ``(A, B)`` (``A`` aircraft first, so that pair
+    terms ``(A, A, B)`` reduce over a leading dimension), ``normal`` is ``[cos, sin]`` of the goal
+    heading ``theta_id``. ``active`` ``(A, B)`` bool removes inactive aircraft from the others'
+    fields (by a mask on the pairs). With ``inactive_own=False`` the caller declares that it has no
+    use for the field *of* inactive aircraft (the rollout freezes them): with the "sensing"
+    coupling they are then simply moved to ``(far, far)``, where every factor coupling them to an
+    active aircraft is exactly 1 (no mask; their own values are then meaningless, but finite).
+    Otherwise the values
+    are those of :func:`navigation_field`.
+    """
+    params = consts.params
+    k = params.k
+    inv_scale = consts.inv_scale
+    # ---- proximity G_i = prod_j b_ij over (A, A, B) pairs i, j
+    px, py = x, y
+    pair_mask = None
+    if active is not None:
+        if consts.offdiag is None and not inactive_own:  # move them (all) to (far, far)
+            px, py = torch.where(active, x, consts.far), torch.where(active, y, consts.far)
+        else:  # partner j must be active (the diagonal is already taken care of by pair_offset)
+            pair_mask = active.to(x.dtype).unsqueeze(0)
+    pdx = px.unsqueeze(1) - px.unsqueeze(0)  # q_i - q_j
+    pdy = py.unsqueeze(1) - py.unsqueeze(0)
+    dist2 = torch.addcmul(pdx * pdx, pdy, pdy)
+    xs = torch.add(consts.pair_offset, dist2, alpha=inv_scale).clamp_min_(_TINY * inv_scale)  # beta / scale
+    if consts.offdiag is None:  # sensing: b = tanh(beta / d_s^2)
+        t = torch.tanh(xs)
+        if inv_scale <= 1.0:  # (d_s >= 1 only) tanh(x) can fall below the clamp
+            t = t.clamp_min(_TINY)
+        log_b = torch.log(t)
+        dlog_b = torch.reciprocal(t) - t  # d log tanh(x) / dx = 1 / (sinh x cosh x) = 1/t - t
+    else:  # product: b = beta
+        log_b = torch.log(xs).mul_(consts.offdiag)
+        dlog_b = torch.reciprocal(xs)
+    if pair_mask is not None:
+        log_b = log_b * pair_mask
+        dlog_b = dlog_b * pair_mask
+    log_g = log_b.sum(1)  # (A, B)
+    # grad_i log G_i = 2 sum_j (d log b / d beta) (q_i - q_j) = (2 / scale) * (glx, gly)
+    glx = (dlog_b * pdx).sum(1)
+    gly = (dlog_b * pdy).sum(1)
+
+    # ---- own terms: goal distance gamma, dipole H, workspace beta0
+    dx, dy = x - goal_x, y - goal_y
+    gamma = torch.addcmul(dx * dx, dy, dy)
+    proj = torch.addcmul(dx * normal_x, dy, normal_y)
+    h = torch.addcmul(consts.eps_nh, proj, proj)
+    beta0 = (consts.boundary - torch.addcmul(x * x, y, y)).clamp_min_(_TINY)
+    ch = proj / h  # grad log H = 2 ch n
+    rb0 = torch.reciprocal(beta0)  # grad log beta0 = -2 q / beta0
+    # half of grad log W = grad log H + grad log G + grad log beta0
+    hw_x = torch.addcmul(ch * normal_x, x, rb0, value=-1.0).add_(glx, alpha=inv_scale)
+    hw_y = torch.addcmul(ch * normal_y, y, rb0, value=-1.0).add_(gly, alpha=inv_scale)
+    log_w = torch.log(h * beta0).add_(log_g)
+
+    s = gamma
+    hs_x, hs_y = dx, dy  # half of grad s
+    if params.f_level > 0:
+        g_ratio = torch.exp(log_g) / params.f_threshold
+        inside = g_ratio < 1.0
+        zero = torch.zeros_like(g_ratio)
+        f = torch.where(inside, params.f_level * (1 - 3 * g_ratio**2 + 2 * g_ratio**3), zero)
+        # df/dG * G = 6 Y (G/X)^2 (G/X - 1); half of grad f = that * (glx, gly) / scale
+        df_g = torch.where(inside, (6 * params.f_level * inv_scale) * g_ratio**2 * (g_ratio - 1), zero)
+        s = s + f
+        hs_x = torch.addcmul(dx, df_g, glx)
+        hs_y = torch.addcmul(dy, df_g, gly)
+
+    log_s = torch.log(s.clamp_min(_TINY**2))
+    log_d = torch.logaddexp(k * log_s, log_w)
+    phi = torch.exp(log_s - log_d / k) if need_phi else None
+    # grad Phi = (W / D) D^(-1/k) (grad s - (s / k) grad log W)
+    factor2 = torch.exp(torch.add(log_w, log_d, alpha=-(1.0 + 1.0 / k)).add_(_LN2))  # twice (W / D) D^(-1/k)
+    grad_x = torch.addcmul(hs_x, s, hw_x, value=-1.0 / k) * factor2
+    grad_y = torch.addcmul(hs_y, s, hw_y, value=-1.0 / k) * factor2
+    return FieldComponents(phi, grad_x, grad_y, dx, dy, gamma)
+
+
 def pairwise_log_proximity(
     q: torch.Tensor, radii: torch.Tensor, active: torch.Tensor | None, params: FieldParams
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -100,10 +251,10 @@ def pairwise_log_proximity(
         dlog_b = 1.0 / beta  # d log b / d beta
     else:
         scale = params.sensing_range**2
-        x = beta / scale
-        log_b = torch.log(torch.tanh(x).clamp_min(_TINY))
-        # d log tanh(x) / d beta = 2 / (scale * sinh(2x)); sinh overflows to inf far away -> 0
-        dlog_b = 2.0 / (scale * torch.sinh(2.0 * x))
+        t = torch.tanh(beta / scale).clamp_min(_TINY)
+        log_b = torch.log(t)
+        # d log tanh(x) / d beta = 2 / (scale * sinh(2x)) = (1/t - t) / scale (no slow sinh)
+        dlog_b = (1.0 / t - t) / scale
     mask = ~torch.eye(n_aircraft, dtype=torch.bool, device=q.device)
     if active is not None:
         mask = mask & active.unsqueeze(-2)  # partner j must be active
@@ -135,38 +286,22 @@ def navigation_field(
 
     Returns:
         ``FieldEval(phi (B, A), grad (B, A, 2))``.
+
+    (Any leading batch shape works; the evaluation is :func:`field_components` on the transpose.)
     """
-    k = params.k
-    d = q - goal  # (B, A, 2)
-    gamma = (d * d).sum(-1)
-    normal = torch.stack((torch.cos(goal_heading), torch.sin(goal_heading)), -1)  # (B, A, 2)
-    proj = (d * normal).sum(-1)
-    h = params.eps_nh + proj * proj
-    grad_log_h = (2.0 * proj / h).unsqueeze(-1) * normal
+    shape = torch.broadcast_shapes(q.shape[:-1], goal.shape[:-1], goal_heading.shape)
+    n = shape[-1]
+    flat = (-1, n)
 
-    beta0 = ((1.0 - radii) ** 2 - (q * q).sum(-1)).clamp_min(_TINY)  # (B, A)
-    grad_log_beta0 = -2.0 * q / beta0.unsqueeze(-1)
+    def comp(t: torch.Tensor) -> torch.Tensor:  # (..., A) -> (A, B)
+        return t.expand(shape).reshape(flat).t()
 
-    log_g, grad_log_g = pairwise_log_proximity(q, radii, active, params)
-
-    s = gamma
-    grad_s = 2.0 * d
-    if params.f_level > 0:
-        g_ratio = torch.exp(log_g) / params.f_threshold
-        inside = g_ratio < 1.0
-        f = torch.where(inside, params.f_level * (1 - 3 * g_ratio**2 + 2 * g_ratio**3), torch.zeros_like(g_ratio))
-        # df/dG * G = 6 Y (G/X)^2 (G/X - 1)
-        df_g = torch.where(inside, 6 * params.f_level * g_ratio**2 * (g_ratio - 1), torch.zeros_like(g_ratio))
-        s = s + f
-        grad_s = grad_s + df_g.unsqueeze(-1) * grad_log_g
-
-    log_w = torch.log(h) + log_g + torch.log(beta0)
-    grad_log_w = grad_log_h + grad_log_g + grad_log_beta0
-    log_s = torch.log(s.clamp_min(_TINY**2))
-    log_d = torch.logaddexp(k * log_s, log_w)
-    phi = torch.exp(log_s - log_d / k)
-    factor = torch.exp(log_w - log_d - log_d / k)  # (W / D) * D^(-1/k)
-    grad = factor.unsqueeze(-1) * (grad_s - (s / k).unsqueeze(-1) * grad_log_w)
+    act = None if active is None else comp(active)
+    out = field_components(comp(q[..., 0]), comp(q[..., 1]), comp(goal[..., 0]), comp(goal[..., 1]),
+                           comp(torch.cos(goal_heading)), comp(torch.sin(goal_heading)),
+                           field_constants(radii, params), act, need_phi=True)
+    phi = out.phi.t().reshape(shape)
+    grad = torch.stack((out.grad_x.t(), out.grad_y.t()), -1).reshape(*shape, 2)
     return FieldEval(phi, grad)
 
 
