@@ -59,7 +59,9 @@ class MPCConfig:
         proposal: registered proposal name (``uniform``) or a proposal object.
         acceptance: ``correct`` or ``printed`` Metropolis-Hastings ratio (see sampler).
         annealing: the schedule of the exponent ``J``.
-        warm_start: candidate 0 of each step is the previous best plan shifted by one segment.
+        warm_start: candidate 0 of each step is the previous best plan shifted by one segment (at
+            the first step, the nominal plan: every goal at mid range on the bearing to the
+            destination).
         domain: the compact goal domain.
         turn_rate_limit_bank_deg: if set, a bank-limited turn-rate constraint (omega <= g tan(phi)/V
             at the nominal 454 kt) makes candidates that exceed it infeasible.
@@ -313,8 +315,11 @@ class MPCPlanner:
                               scenario.workspace_radius_nm)
         with torch.inference_mode():
             z, log_g = self.proposal.sample(context, cfg.samples, self.generator)
-            if cfg.warm_start and previous is not None:
-                shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1).to(z)
+            if cfg.warm_start:
+                if previous is None:  # first step: the nominal plan, straight at the destination at mid range
+                    shifted = torch.full_like(z[0], 0.5)
+                else:
+                    shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1).to(z)
                 z = torch.cat((shifted.unsqueeze(0), z[1:]), 0)
                 log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0)).to(log_g), log_g[1:]))
             traj, ev = self.evaluate(scenario, state, z, active)

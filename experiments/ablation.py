@@ -1,0 +1,238 @@
+"""Ablation: sampled against gradient-refined waypoints (and the learned proposal, when present).
+
+    python experiments/ablation.py                       # defaults: ~15 min on 2 cores
+    python experiments/ablation.py --quick --out /tmp/a  # tiny budget (smoke test)
+
+Methods (rows):
+
+    (a) sampler            the paper's sampler, ``samples`` proposals per step
+    (b) sampler+refine     (a) plus ``refine_steps`` Adam steps on the softened cost (top-k plans)
+    (c) sampler, same time the sampler alone with as many proposals as (b) costs in wall time
+                           (calibrated in this run on the first scenario)
+    (d) refine only        one candidate (the warm start: previous plan shifted, nominal plan at
+                           the first step) refined, no sampling
+    (e) learned-30 / -300  the learned proposal of checkpoints/proposal.pt, 30 and ``samples``
+                           proposals (only when the checkpoint exists)
+
+Two measurements:
+
+* **closed loop**: every method flies every scenario (paper3, paper6 and ``n_random`` seeded random
+  encounters, seeds printed); per method: true (hard) cost per MPC step (mean, median), last
+  arrival, extra path against the direct route, minimum separation, losses of separation, speed
+  violations, plan time per step. Closed loops diverge, so per-step costs are not from the same
+  states;
+* **same states**: every method plans one step from the identical states (the states method (a)
+  visited, every ``state_stride``-th step of every scenario); the per-step hard costs are then
+  directly comparable (ratio to (a), win rate).
+
+Writes ``table.md``, ``results.json`` and plots into ``--out`` and prints the table.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from matplotlib.figure import Figure
+from tqdm.auto import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import fmt, markdown_table, parse_args  # noqa: E402
+
+from nftorch import MPCConfig, MPCPlanner, paper3, paper6, random_encounter  # noqa: E402
+from nftorch import plots  # noqa: E402
+from nftorch.io import atomic_write_text, savefig_atomic, write_result_json  # noqa: E402
+from nftorch.refine import RefineConfig  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class Args:
+    """Ablation of the MPC optimiser: sampler, refinement, equal-time sampler, refinement alone."""
+
+    samples: int = 300
+    """proposals per MPC step for the sampler rows"""
+    refine_steps: int = 5
+    """Adam steps of the refinement rows"""
+    refine_top_k: int = 4
+    """best sampled plans refined per step"""
+    refine_lr: float = 0.3
+    """refinement learning rate (logit space)"""
+    n_random: int = 20
+    """seeded random encounters (3-6 aircraft) besides paper3 and paper6"""
+    first_seed: int = 500
+    """seed of the first random encounter"""
+    cost: str = "distance"
+    """MPC cost of every row"""
+    max_minutes: float = 120.0
+    """closed-loop time cap"""
+    state_stride: int = 4
+    """same-state comparison: every k-th step of method (a)'s runs"""
+    proposal: str = "checkpoints/proposal.pt"
+    """learned proposal checkpoint (rows skipped when missing)"""
+    seed: int = 0
+    """planner seed"""
+    out: str = "experiments/results/ablation"
+    """output directory"""
+    quick: bool = False
+    """tiny budget for the smoke test"""
+
+
+def scenarios(args: Args):
+    found = [paper3(), paper6()] if not args.quick else [paper3()]
+    for k in range(args.n_random if not args.quick else 1):
+        found.append(random_encounter(3 + k % 4, seed=args.first_seed + k))
+    return found
+
+
+def methods(args: Args, base: MPCConfig, same_time_samples: int | None) -> dict[str, MPCConfig]:
+    refine = RefineConfig(steps=args.refine_steps, top_k=args.refine_top_k, lr=args.refine_lr)
+    rows = {
+        "(a) sampler": base,
+        "(b) sampler+refine": replace(base, refine=refine),
+        "(d) refine only": replace(base, samples=1, refine=replace(refine, top_k=1)),
+    }
+    if same_time_samples is not None:
+        rows["(c) sampler, same time"] = replace(base, samples=same_time_samples)
+    checkpoint = ROOT / args.proposal if not Path(args.proposal).is_absolute() else Path(args.proposal)
+    if checkpoint.exists():
+        rows["(e) learned-30"] = replace(base, samples=30, proposal=str(checkpoint))
+        rows[f"(e) learned-{base.samples}"] = replace(base, proposal=str(checkpoint))
+    return dict(sorted(rows.items()))
+
+
+def summarise(runs) -> dict:
+    costs = [i.best_cost for r in runs for i in r.plan_infos]
+    finite = [c for c in costs if math.isfinite(c)]
+    last = [max(v for v in r.metrics.arrival_time_min.values()) if r.metrics.all_arrived else math.nan for r in runs]
+    extra = [v for r in runs for v in r.metrics.extra_path_fraction.values() if v is not None]
+    steps = sum(r.mpc_steps for r in runs)
+    return {
+        "cost_mean": statistics.fmean(finite) if finite else math.nan,
+        "cost_median": statistics.median(finite) if finite else math.nan,
+        "infeasible_steps": len(costs) - len(finite),
+        "fallback_steps": sum(len(r.fallback_steps) for r in runs),
+        "all_arrived": sum(r.metrics.all_arrived for r in runs),
+        "last_arrival_mean_min": float(np.nanmean(last)) if not all(math.isnan(v) for v in last) else math.nan,
+        "extra_path_mean": statistics.fmean(extra) if extra else math.nan,
+        "min_separation_nm": min(r.metrics.min_separation_nm for r in runs),
+        "los": sum(r.metrics.los_count for r in runs),
+        "speed_violation_mean": statistics.fmean(r.metrics.speed_violation_fraction for r in runs),
+        "plan_time_per_step_s": sum(r.plan_time_s for r in runs) / max(1, steps),
+        "mpc_steps": steps,
+    }
+
+
+def same_state_costs(config: MPCConfig, probes) -> list[float]:
+    """Best hard cost of one planning step from each probe (scenario, state, active, previous)."""
+    planner = MPCPlanner(config)
+    out = []
+    for sc, state, active, previous in probes:
+        _, info = planner.plan(sc, state, active, previous, internal=True)
+        out.append(info.best_cost)
+    return out
+
+
+def main(argv=None) -> int:
+    args = parse_args(Args, argv)
+    if args.quick:
+        args = replace(args, samples=16, refine_steps=2, refine_top_k=2, max_minutes=15.0, state_stride=2)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    horizon = 3 if args.quick else MPCConfig().horizon
+    base = MPCConfig(cost=args.cost, samples=args.samples, seed=args.seed, max_minutes=args.max_minutes,
+                     horizon=horizon)
+    scs = scenarios(args)
+    print("scenarios:", ", ".join(s.name for s in scs))
+
+    # calibrate (c): wall time of (b) against (a) on the first scenario
+    t0 = time.perf_counter()
+    calib_a = MPCPlanner(base).run(scs[0], progress=False)
+    t_a = calib_a.plan_time_s / calib_a.mpc_steps
+    calib_b = MPCPlanner(methods(args, base, None)["(b) sampler+refine"]).run(scs[0], progress=False)
+    t_b = calib_b.plan_time_s / calib_b.mpc_steps
+    same_time = max(args.samples, round(args.samples * t_b / t_a))
+    print(f"calibration: (a) {t_a:.3f} s/step, (b) {t_b:.3f} s/step -> (c) uses {same_time} samples")
+
+    rows = methods(args, base, same_time)
+    results: dict[str, list] = {}
+    bar = tqdm(total=len(rows) * len(scs), desc="ablation runs", unit="run")
+    for name, cfg in rows.items():
+        results[name] = []
+        for sc in scs:
+            results[name].append(MPCPlanner(cfg).run(sc, progress=False))
+            bar.update(1)
+    bar.close()
+
+    # same-state probes from method (a)'s runs
+    probes = []
+    for run in results["(a) sampler"]:
+        states, active = run.step_states(), run.step_active()
+        for k in range(0, run.mpc_steps, args.state_stride):
+            previous = run.applied_z[k - 1] if k > 0 else None
+            probes.append((run.scenario, states[k], active[k], previous))
+    same = {}
+    for name, cfg in tqdm(rows.items(), desc="same-state probes", unit="method"):
+        same[name] = same_state_costs(cfg, probes)
+    ref = np.array(same["(a) sampler"])
+
+    summary = {name: summarise(runs) for name, runs in results.items()}
+    for name in rows:
+        c = np.array(same[name])
+        ok = np.isfinite(c) & np.isfinite(ref) & (ref > 0)
+        summary[name]["same_state_cost_mean"] = float(np.mean(c[np.isfinite(c)])) if np.isfinite(c).any() else math.nan
+        summary[name]["same_state_ratio_median"] = float(np.median(c[ok] / ref[ok])) if ok.any() else math.nan
+        summary[name]["same_state_win_rate"] = float(np.mean(c[ok] < ref[ok] - 1e-9)) if ok.any() else math.nan
+        summary[name]["samples"] = rows[name].samples
+        summary[name]["refine_steps"] = rows[name].refine.steps
+
+    headers = ["method", "samples", "refine", "same-state cost", "ratio to (a)", "wins vs (a)",
+               "closed-loop cost/step mean", "median", "all arrived", "last arrival (min)", "extra path",
+               "min sep (nm)", "LoS", "speed viol.", "fallback steps", "plan s/step"]
+    table = [[name, s["samples"], s["refine_steps"], fmt(s["same_state_cost_mean"], ".1f"),
+              fmt(s["same_state_ratio_median"], ".3f"), fmt(100 * s["same_state_win_rate"], ".0f") + "%",
+              fmt(s["cost_mean"], ".1f"), fmt(s["cost_median"], ".1f"), f"{s['all_arrived']}/{len(scs)}",
+              fmt(s["last_arrival_mean_min"], ".1f"), fmt(100 * s["extra_path_mean"], ".1f") + "%",
+              fmt(s["min_separation_nm"], ".1f"), s["los"], fmt(100 * s["speed_violation_mean"], ".2f") + "%",
+              s["fallback_steps"], fmt(s["plan_time_per_step_s"], ".3f")]
+             for name, s in summary.items()]
+    md = [
+        "# Ablation: sampled against gradient-refined waypoints", "",
+        f"Command: `python experiments/ablation.py{' --quick' if args.quick else ''}`; cost `{args.cost}`, "
+        f"horizon {horizon}, {args.samples} samples, refinement {args.refine_steps} Adam steps on the top "
+        f"{args.refine_top_k}, lr {args.refine_lr}. (c) uses {same_time} samples (calibrated: (a) {t_a:.3f} s/step, "
+        f"(b) {t_b:.3f} s/step). Same-state probes: {len(probes)} planning steps from the states (a) visited.",
+        "", "Scenarios: " + ", ".join(s.name for s in scs), "",
+        markdown_table(headers, table), "",
+        "*same-state cost*: mean best hard cost of one planning step from identical states; *ratio to (a)*: "
+        "median of the per-state ratio; *wins*: share of states where the method found a strictly lower cost. "
+        "Closed-loop columns average over all MPC steps of all scenarios (different states per method).", "",
+    ]
+    atomic_write_text(out / "table.md", "\n".join(md) + "\n")
+    write_result_json(out / "results.json", {"args": vars(args), "summary": summary, "same_state": same,
+                                             "scenarios": [s.name for s in scs], "calibration": [t_a, t_b, same_time]})
+
+    fig = Figure(figsize=(9, 4.5), layout="constrained")
+    ax = fig.add_subplot()
+    names = list(rows)
+    data = [np.array(same[n])[np.isfinite(same[n])] for n in names]
+    ax.boxplot(data, tick_labels=names, showfliers=False)
+    ax.set_ylabel(f"best hard cost of one step, same states ({args.cost}, nm)")
+    ax.set_title("Per-step cost from identical states")
+    ax.tick_params(axis="x", rotation=20)
+    savefig_atomic(fig, out / "same_state_costs.png")
+    plots.plot_comparison_trajectories([(n, results[n][0].trajectory) for n in names], scs[0],
+                                       out / f"trajectories_{scs[0].name}.png")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
