@@ -232,12 +232,16 @@ class MPCPlanner:
         self.cost = make_cost(config.cost)
         self.generator = generator or torch.Generator(device="cpu").manual_seed(config.seed)
         self.dtype = _DTYPES[config.dtype]
-        self._loops: dict[tuple, ClosedLoop] = {}
+        self._loops: dict[tuple[Scenario, torch.dtype], ClosedLoop] = {}
 
     # -- helpers -------------------------------------------------------------------------------
     def _loop(self, scenario: Scenario, dtype: torch.dtype) -> ClosedLoop:
-        key = (id(scenario), dtype)
+        # keyed on the (frozen, hashable) scenario itself: an id() could be reused after the object is
+        # freed; only the most recent few scenarios are kept
+        key = (scenario, dtype)
         if key not in self._loops:
+            if len(self._loops) >= 8:
+                self._loops.pop(next(iter(self._loops)))
             self._loops[key] = build_closed_loop(scenario, self.config.model, dtype, self.config.device)
         return self._loops[key]
 

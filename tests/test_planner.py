@@ -145,3 +145,17 @@ def test_float64_planning_agrees_with_float32_on_the_outcome():
     r64 = MPCPlanner(dtype="float64", **SMALL).run(sc, progress=False)
     assert r32.mpc_steps == r64.mpc_steps
     assert r64.metrics.los_count == 0 and r32.metrics.los_count == 0
+
+
+def test_a_planner_reused_across_scenarios_rolls_out_the_right_one():
+    """Regression: the closed-loop cache was keyed on id(scenario), which Python reuses."""
+    from nftorch import ring
+
+    planner = MPCPlanner(samples=4, horizon=1)
+    for i in range(12):
+        sc = ring(3, radius_nm=100.0 + i)
+        loop = planner._loop(sc, planner.dtype)
+        expected = sc.destinations(dtype=planner.dtype)[:, :2] / sc.workspace_radius_nm
+        torch.testing.assert_close(loop.destinations[:, :2], expected)
+        del sc
+    assert len(planner._loops) <= 8

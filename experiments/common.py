@@ -1,0 +1,102 @@
+"""Small helpers shared by the experiment scripts (cleanrl style: one file per experiment).
+
+* :func:`parse_args`: a tiny argparse built from a ``@dataclass`` of options. Each field becomes
+  ``--field-name`` (``--field_name`` works too) typed from its annotation; the help text is the
+  string literal written right below the field (an attribute docstring)::
+
+      @dataclass
+      class Args:
+          samples: int = 300
+          \"\"\"proposals per MPC step\"\"\"
+          quick: bool = False
+          \"\"\"tiny budget (smoke test)\"\"\"
+
+      args = parse_args(Args)          # Args instance
+
+  A ``bool`` field defaulting to False is a flag (``--quick``); one defaulting to True gets
+  ``--no-name``. Supported types: bool, int, float, str.
+* :func:`markdown_table` and :func:`fmt`: formatting for result tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import math
+import textwrap
+import typing
+from typing import Any, Sequence
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """``{field: docstring}`` from the string literals written right below the fields of ``cls``."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError, SyntaxError):
+        return {}
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    docs = {}
+    for node, nxt in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def build_parser(cls: type, description: str | None = None) -> argparse.ArgumentParser:
+    """An ``argparse.ArgumentParser`` with one option per field of the dataclass ``cls``."""
+    hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    parser = argparse.ArgumentParser(description=description or (inspect.getdoc(cls) or "").split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        dashed, under = "--" + f.name.replace("_", "-"), "--" + f.name
+        names = [dashed] + ([under] if under != dashed else [])
+        help_text = docs.get(f.name, "")
+        if kind is bool:
+            if default:
+                parser.add_argument(*[n.replace("--", "--no-", 1) for n in names], dest=f.name,
+                                    action="store_false", help=help_text)
+            else:
+                parser.add_argument(*names, dest=f.name, action="store_true", help=help_text)
+        elif kind in (int, float, str):
+            parser.add_argument(*names, dest=f.name, type=kind, default=default, metavar=kind.__name__.upper(),
+                                help=help_text)
+        else:
+            raise TypeError(f"{cls.__name__}.{f.name}: unsupported option type {kind!r}")
+    return parser
+
+
+def parse_args(cls: type, argv: Sequence[str] | None = None, description: str | None = None):
+    """Parse ``argv`` (default ``sys.argv[1:]``) into an instance of the dataclass ``cls``."""
+    return cls(**vars(build_parser(cls, description).parse_args(argv)))
+
+
+def explicit_options(cls: type, argv: Sequence[str]) -> set[str]:
+    """Names of the fields of ``cls`` given explicitly on the command line ``argv``."""
+    given = {a.split("=", 1)[0] for a in argv if a.startswith("--")}
+    return {f.name for f in dataclasses.fields(cls)
+            if given & {"--" + f.name, "--" + f.name.replace("_", "-"), "--no-" + f.name.replace("_", "-"),
+                        "--no-" + f.name}}
+
+
+def fmt(value: Any, spec: str = ".1f", none: str = "n/a") -> str:
+    """``value`` formatted with ``spec``; None/NaN/inf as ``none``."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return none
+    return format(value, spec)
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A GitHub markdown table (cells converted with ``str``, ``|`` escaped)."""
+    def cell(v: Any) -> str:
+        return str(v).replace("|", "\\|").replace("\n", " ")
+
+    lines = ["| " + " | ".join(map(cell, headers)) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(map(cell, r)) + " |" for r in rows]
+    return "\n".join(lines)

@@ -1,0 +1,59 @@
+"""Smoke tests of the experiment scripts: each runs end to end on a tiny budget in a subprocess.
+
+To add a script, append one ``Case`` to ``CASES``: the script path (from the repository root),
+its arguments (``{out}`` is replaced by a fresh temporary directory), the files it must write
+there (glob patterns, each must match at least once) and, optionally, text some of them must contain.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@dataclass(frozen=True)
+class Case:
+    script: str
+    args: tuple[str, ...]
+    expect: tuple[str, ...]
+    contains: tuple[tuple[str, str], ...] = ()  # (file, text it must contain)
+    timeout_s: float = 120.0
+
+
+REPRODUCE_FIGS = tuple(f"fig{n:02d}_*.png" for n in range(1, 13))
+REPRODUCE_RUNS = ("nf_paper3", "mpc_paper3_feasibility", "mpc_paper3_distance", "mpc_paper3_straightness",
+                  "nf_paper6", "mpc_paper6_straightness")
+
+CASES = [
+    Case("experiments/reproduce_paper.py", ("--quick", "--out", "{out}"),
+         ("table.md", "results.json", "runs/*/result.json") + REPRODUCE_FIGS
+         + tuple(f"sep_{r}.png" for r in REPRODUCE_RUNS),
+         contains=(("table.md", "## Reading"),) + tuple(("table.md", f"| {r} |") for r in REPRODUCE_RUNS)),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[Path(c.script).stem for c in CASES])
+def test_experiment_script_runs(case: Case, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    args = [a.replace("{out}", str(out)) for a in case.args]
+    proc = subprocess.run([sys.executable, case.script, *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=case.timeout_s)
+    assert proc.returncode == 0, f"{case.script} exited {proc.returncode}\nstdout:\n{proc.stdout[-3000:]}\n" \
+                                 f"stderr:\n{proc.stderr[-3000:]}"
+    for pattern in case.expect:
+        matches = sorted(out.glob(pattern))
+        assert matches, f"{case.script}: nothing matches {pattern} in {out}"
+        for m in matches:
+            assert m.stat().st_size > 0, f"{m} is empty"
+            if m.suffix == ".png":
+                assert m.read_bytes()[:8] == PNG_MAGIC, f"{m} is not a PNG"
+    for name, text in case.contains:
+        assert text in (out / name).read_text(encoding="utf-8"), f"{case.script}: {name} lacks {text!r}"
+
