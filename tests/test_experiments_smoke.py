@@ -36,6 +36,10 @@ CASES = [
          ("table.md", "results.json", "runs/*/result.json") + REPRODUCE_FIGS
          + tuple(f"sep_{r}.png" for r in REPRODUCE_RUNS),
          contains=(("table.md", "## Reading"),) + tuple(("table.md", f"| {r} |") for r in REPRODUCE_RUNS)),
+    Case("experiments/ablation.py", ("--quick", "--out", "{out}", "--proposal", "none.pt"),
+         ("table.md", "results.json", "same_state_costs.png", "trajectories_*.png"),
+         contains=tuple(("table.md", f"| {m}") for m in ("(a) sampler", "(b) sampler+refine", "(c) sampler, same time",
+                                                        "(d) refine only"))),
 ]
 
 
