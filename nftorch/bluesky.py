@@ -9,12 +9,14 @@ The mapping (:class:`BlueSkyMapping`), used both by the run and by the export:
 
 * position: ``lat = y_nm * deg_per_nm``, ``lon = x_nm * deg_per_nm`` around (0, 0) with
   ``deg_per_nm = 1/60`` (1 nm = one arc-minute). BlueSky flies on a sphere of radius 6371 km, on
-  which one arc-minute is 1.000675 nm, and a degree of longitude shrinks with ``cos(lat)``. So a
-  BlueSky distance differs from the planar one by a factor in ``[0.99607, 1.000675]`` for
-  ``|y| <= 300 nm`` (``[0.99898, 1.000675]`` within 150 nm): an error of at most 0.40 % (0.02 nm on
-  a 5 nm separation). :func:`mapping_error_bounds` gives the numbers for any workspace. Positions
-  read back from BlueSky are mapped with the exact inverse, and every metric is computed in the
-  planar frame by :func:`nftorch.metrics.compute_metrics`, as for nftorch's own runs.
+  which one arc-minute is 1.000674 nm, and a degree of longitude shrinks with ``cos(lat)``. So a
+  BlueSky distance is the planar one times a factor in ``[0.99686, 1.000674]`` for
+  ``|y| <= 300 nm`` (``[0.99898, 1.000674]`` within 200 nm, where the built-ins fly): an error of
+  at most 0.31 % (0.10 %), i.e. 0.016 nm (0.005 nm) on a 5 nm separation, and BlueSky's 454 kt
+  covers 0.07 % fewer planar nm per hour. :func:`mapping_error_bounds` gives the numbers for any
+  workspace. Positions read back from BlueSky are mapped with the exact inverse, and every metric
+  is computed in the planar frame by :func:`nftorch.metrics.compute_metrics`, as for nftorch's
+  own runs.
 * heading: compass (clockwise from north) ``= (90 - mathematical) mod 360``.
 * altitude and speed: every aircraft at one flight level (FL330), with the scenario's speed as
   true airspeed: ``CRE`` takes a calibrated airspeed, computed with BlueSky's own ISA formulas
@@ -31,22 +33,31 @@ The mapping (:class:`BlueSkyMapping`), used both by the run and by the export:
 Traps of bluesky-simulator 1.1.1 and what :func:`run_bluesky` does about them
 (:data:`FAIR_SETTINGS`):
 
-* the compiled geo functions (``prefer_compiled = True`` in the shipped settings) return, in
-  ``kwikqdrdist_matrix``, the bearing from i to j also for the pair (j, i), which makes conflict
-  detection one-sided: the run writes its own settings file with ``prefer_compiled = False`` (the
-  Python geo functions are right) and selects the Python detector ``ASAS STATEBASED``; it checks
-  the bearing matrix of the functions in use before flying.
-* the OpenAP performance model caps the speeds MVP commands with CAS limits (MVP compares them
-  with ground speed), which leaves the [366, 540] kt TAS envelope at FL330; ``PERF OFF`` breaks
-  (it recurses or fails in 1.1.1). The run selects a small performance model of its own,
-  ``ENVELOPE``: a :class:`PerfBase` whose ``vmin``/``vmax`` are the scenario's TAS envelope, which
-  both MVP's cap and the commanded-speed limiter then enforce (no other limits; BlueSky's default
-  acceleration 2 m/s^2 and 25 deg bank).
+* the compiled geo functions (``prefer_compiled = True`` in the shipped settings): given the same
+  arrays for both position sets, as ``StateBased.detect`` passes them (ownship = intruder =
+  traffic), the compiled ``kwikqdrdist_matrix`` mirrors the bearing like the distance, so pair
+  (j, i) gets the bearing of (i, j) and conflict detection is one-sided (ring-8 under MVP: 5
+  losses of separation, down to 0.07 nm). The run writes its own settings file with
+  ``prefer_compiled = False`` (the Python geo functions are right), selects ``ASAS STATEBASED``,
+  and checks the bearings of the functions in use before flying. (The compiled detector
+  ``CSTATEBASED`` is right even with the compiled geo functions: the ``.scn`` export uses it.)
+* the OpenAP performance model: MVP caps the ground speed it commands with the model's
+  ``vmin``/``vmax``, which OpenAP holds as CAS (A321 in cruise: 136-323 kt), so every MVP speed
+  command at FL330 is at most 323 kt TAS, below the [366, 540] kt envelope (ring-8: 13 % of the
+  samples outside). ``PERF OFF`` breaks: before any aircraft exists it selects the bare
+  ``PerfBase``, and the next ``CRE`` recurses without end (RecursionError); with aircraft it
+  fails on an AttributeError. The run selects a performance model of its own, ``ENVELOPE``: a
+  ``PerfBase`` whose ``vmin``/``vmax`` are the scenario's TAS envelope, enforced by MVP's cap and
+  by the commanded-speed limiter (nothing else is limited; BlueSky's default acceleration 2 m/s^2
+  and bank 25 deg).
+* ``ZONER``, ``DTLOOK`` and ``RFACH`` set values of the *selected* detection/resolution
+  implementation: selecting one afterwards (``ASAS STATEBASED``) silently brings back the
+  settings-file defaults. The commands select the methods first, and the run checks the zone and
+  look-ahead in force.
 
-The ``.scn`` export (:func:`export_scn`) writes the same commands with timestamps, plus, optionally,
-nftorch's executed trajectory as waypoints with speeds; the file explains in comments the two
-settings a BlueSky user must change by hand (a ``.scn`` cannot: ``prefer_compiled`` and the
-performance model).
+The ``.scn`` export (:func:`export_scn`) writes the same commands with timestamps (``ASAS
+CSTATEBASED``), plus, optionally, nftorch's executed trajectory as waypoints with speeds; its
+comments explain the performance-model trap, which a ``.scn`` cannot avoid.
 """
 
 from __future__ import annotations
@@ -57,7 +68,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -76,7 +87,7 @@ BLUESKY_VERSION = "1.1.1"
 FAIR_SETTINGS: dict[str, Any] = {
     "prefer_compiled": False,  # the compiled kwikqdrdist_matrix has the bearing bug
     "performance_model": "openap",  # loaded, then replaced by ENVELOPE before any aircraft exists
-    "simdt": 0.5,  # s, simulation step (shipped 0.05: 10x slower, same result within 0.1 nm)
+    "simdt": 0.5,  # s (shipped 0.05: 10x slower; tracks within 0.6 nm, min separation within 0.4 nm)
     "asas_dt": 1.0,  # s, conflict detection/resolution interval (shipped default)
     "asas_dtlookahead": 300.0,  # s, look-ahead (shipped default; DTLOOK)
     "asas_pzh": 1000.0,  # ft, vertical half-height (all aircraft at one level)
@@ -241,8 +252,10 @@ def conflict_commands(scenario: Any, resolution: str = "MVP", dtlook_s: float = 
     if resolution not in ("MVP", "OFF"):
         raise ConfigError(f"resolution must be MVP or OFF, got {resolution!r}")
     r = max(a.radius_nm for a in scenario.aircraft)
-    return [f"ZONER {_num(2.0 * r, 6)}", "ZONEDH 1000", f"DTLOOK {_num(dtlook_s, 3)}",
-            f"ASAS {detection}", f"RESO {resolution}", f"RFACH {_num(rfach, 4)}"]
+    # methods first: ZONER/DTLOOK/RFACH set the *selected* implementation's values, and selecting
+    # another one afterwards (ASAS STATEBASED) brings back the settings-file defaults silently
+    return [f"ASAS {detection}", f"RESO {resolution}", f"ZONER {_num(2.0 * r, 6)}", "ZONEDH 1000",
+            f"DTLOOK {_num(dtlook_s, 3)}", f"RFACH {_num(rfach, 4)}"]
 
 
 # ------------------------------------------------------------------------------ .scn export
@@ -252,13 +265,13 @@ def _timestamp(t_s: float) -> str:
     return f"{int(h):02d}:{int(m):02d}:{s:05.2f}"
 
 
-def trajectory_waypoints(tracks: dict, scenario: Any, every_min: float = 3.0) -> dict[str, list]:
+def trajectory_waypoints(tracks: dict, scenario: Any, every_min: float = 0.5) -> dict[str, list]:
     """Waypoints along an executed trajectory, from :func:`nftorch.io.read_trajectory_csv` rows.
 
     For each aircraft: ``[(t_min, x_nm, y_nm, leg_tas_kt), ...]`` at ``t = every_min, 2
-    every_min, ...`` and at its last row (its arrival), where ``leg_tas_kt`` is the mean speed
-    from that waypoint's predecessor to it (BlueSky flies a waypoint's speed on the leg *after*
-    it, so the export shifts it by one)."""
+    every_min, ...`` and at its last row (its arrival), where ``leg_tas_kt`` is the speed of the
+    leg from the waypoint's predecessor (or the start) to it: flown distance over time (BlueSky
+    flies a waypoint's speed on the leg *after* it, so the export shifts it by one)."""
     import numpy as np
     from .errors import ConfigError
 
@@ -269,20 +282,25 @@ def trajectory_waypoints(tracks: dict, scenario: Any, every_min: float = 3.0) ->
             raise ConfigError(f"trajectory has no rows for aircraft {a.id!r}")
         t = rows[:, 0]
         marks = list(np.arange(t[0] + every_min, t[-1] - 1e-9, every_min)) + [t[-1]]
-        wps, prev = [], t[0]
+        wps, prev = [], 0
         for tm in marks:
             k = int(np.searchsorted(t, tm - 1e-9))
             k = min(k, len(t) - 1)
-            sel = (t >= prev - 1e-9) & (t <= t[k] + 1e-9)
-            wps.append((float(t[k]), float(rows[k, 1]), float(rows[k, 2]), float(rows[sel, 4].mean())))
-            prev = t[k]
+            sel = np.flatnonzero((t >= t[prev] - 1e-9) & (t <= t[k] + 1e-9))
+            if t[k] - t[prev] > 1e-9:  # flown distance / time: the speed that keeps the timing
+                dist = np.hypot(np.diff(rows[sel, 1]), np.diff(rows[sel, 2])).sum()
+                speed = 60.0 * dist / (t[k] - t[prev])
+            else:
+                speed = float(rows[k, 4])
+            wps.append((float(t[k]), float(rows[k, 1]), float(rows[k, 2]), float(speed)))
+            prev = k
         out[a.id] = wps
     return out
 
 
 def scn_text(scenario: Any, mapping: BlueSkyMapping | None = None, *, resolution: str = "MVP",
-             trajectory_csv: str | os.PathLike | None = None, waypoint_every_min: float = 3.0,
-             dtlook_s: float = 300.0, rfach: float = 1.05) -> str:
+             trajectory_csv: str | os.PathLike | None = None, waypoint_every_min: float = 0.5,
+             dtlook_s: float = 300.0, rfach: float = 1.05, detection: str = "CSTATEBASED") -> str:
     """The text of a BlueSky ``.scn`` file for ``scenario`` (see :func:`export_scn`)."""
     mapping = mapping or BlueSkyMapping()
     lo_kt, hi_kt = scenario.speed_limits_kt
@@ -295,46 +313,49 @@ def scn_text(scenario: Any, mapping: BlueSkyMapping | None = None, *, resolution
         f"#   BlueSky distance / planar distance in [{ratio_lo:.5f}, {ratio_hi:.6f}] within the workspace.",
         "# Headings: compass = (90 - mathematical) mod 360. Speeds: the scenario's speed as TAS at "
         f"FL{mapping.flight_level}, given to CRE as CAS (ISA).",
-        f"# Protected zone r_i + r_j (ZONER = 2 r); arrival: nftorch counts an aircraft as arrived "
+        "# Protected zone r_i + r_j (ZONER = 2 r); arrival: nftorch counts an aircraft as arrived "
         f"within {mapping.arrival_radius_nm:g} nm of its destination (BlueSky does not delete it).",
-        "# Before opening it, for a fair run set in BlueSky's settings.cfg:",
-        "#   prefer_compiled = False     (1.1.1's compiled kwikqdrdist_matrix gives pair (j, i) the",
-        "#                                bearing of (i, j): conflict detection becomes one-sided)",
-        f"#   and a performance model that keeps TAS in [{lo_kt:g}, {hi_kt:g}] kt: OpenAP caps MVP's "
-        "speeds with CAS limits,",
-        "#   and PERF OFF fails in 1.1.1 (nftorch's runs use their own ENVELOPE model, see nftorch.bluesky).",
+        "# Conflict detection: ASAS CSTATEBASED (compiled, correct). With the shipped settings",
+        "#   (prefer_compiled = True) ASAS STATEBASED / ASAS ON is one-sided in 1.1.1: the compiled",
+        "#   kwikqdrdist_matrix, given the same arrays twice, gives pair (j, i) the bearing of (i, j).",
+        f"# Speed envelope [{lo_kt:g}, {hi_kt:g}] kt TAS: BlueSky's OpenAP model caps MVP's speeds with "
+        "CAS limits (and the A321's MMO),",
+        "#   which leaves it; PERF OFF recurses at the next CRE in 1.1.1. nftorch's runs use their own",
+        "#   ENVELOPE performance model (see nftorch/bluesky.py).",
     ]
-    cmds = conflict_commands(scenario, resolution, dtlook_s, rfach) + aircraft_commands(scenario, mapping)
-    body = [f"{_timestamp(0.0)}>{c}" for c in cmds]
-    if trajectory_csv is not None:
+    setup = conflict_commands(scenario, resolution, dtlook_s, rfach, detection)
+    if trajectory_csv is None:
+        head.append("# Route: one waypoint at each destination.")
+        cmds = setup + aircraft_commands(scenario, mapping)
+    else:
         from .io import read_trajectory_csv
 
-        tracks = read_trajectory_csv(trajectory_csv)
-        wps = trajectory_waypoints(tracks, scenario, waypoint_every_min)
-        head.append(f"# Route: nftorch's executed trajectory from {Path(trajectory_csv).name}, a waypoint "
-                    f"every {waypoint_every_min:g} min with the speed (CAS) of the leg after it.")
-        body = [f"{_timestamp(0.0)}>{c}" for c in conflict_commands(scenario, resolution, dtlook_s, rfach)]
+        wps = trajectory_waypoints(read_trajectory_csv(trajectory_csv), scenario, waypoint_every_min)
+        head.append(f"# Route: nftorch's executed trajectory ({Path(trajectory_csv).name}): a waypoint every "
+                    f"{waypoint_every_min:g} min with the speed (CAS) of the leg after it, then the destination.")
         fl = f"FL{mapping.flight_level}"
+        cmds = list(setup)
         for a in scenario.aircraft:
             cs = bluesky_callsign(a.id)
-            lines = [c for c in aircraft_commands(dataclasses.replace(scenario, aircraft=(a,)), mapping)
-                     if not c.startswith("ADDWPT")]
-            body += [f"{_timestamp(0.0)}>{c}" for c in lines]
+            one = aircraft_commands(dataclasses.replace(scenario, aircraft=(a,)), mapping)
+            cmds += [c for c in one if not c.startswith("ADDWPT")]
             pts = wps[a.id]
+            cas = [tas_to_cas_kt(p[3], mapping.altitude_ft) for p in pts]
+            cmds.append(f"SPD {cs} {_num(cas[0], 2)}")
             for k, (_, x, y, _) in enumerate(pts):
                 lat, lon = mapping.to_latlon(x, y)
-                nxt = pts[k + 1][3] if k + 1 < len(pts) else pts[k][3]
-                spd = _num(tas_to_cas_kt(nxt, mapping.altitude_ft), 2)
-                body.append(f"{_timestamp(0.0)}>ADDWPT {cs} {_num(lat, 8)} {_num(lon, 8)} {fl} {spd}")
-            body.append(f"{_timestamp(0.0)}>VNAV {cs} ON")
-    else:
-        head.append("# Route: one waypoint at each destination.")
+                spd = cas[k + 1] if k + 1 < len(pts) else cas[k]
+                cmds.append(f"ADDWPT {cs} {_num(lat, 8)} {_num(lon, 8)} {fl} {_num(spd, 2)}")
+            dlat, dlon = mapping.to_latlon(a.dest_x_nm, a.dest_y_nm)
+            cmds.append(f"ADDWPT {cs} {_num(dlat, 8)} {_num(dlon, 8)} {fl}")
+            cmds.append(f"VNAV {cs} ON")
+    body = [f"{_timestamp(0.0)}>{c}" for c in cmds]
     return "\n".join(head + body + [f"{_timestamp(0.0)}>OP", ""])
 
 
 def export_scn(scenario: Any, path: str | os.PathLike, trajectory_csv: str | os.PathLike | None = None, *,
                mapping: BlueSkyMapping | None = None, resolution: str = "MVP",
-               waypoint_every_min: float = 3.0, dtlook_s: float = 300.0, rfach: float = 1.05) -> Path:
+               waypoint_every_min: float = 0.5, dtlook_s: float = 300.0, rfach: float = 1.05) -> Path:
     """Write ``scenario`` (a Scenario, built-in name or file) as a BlueSky ``.scn`` file, atomically.
 
     Every aircraft is created at t = 0 at one flight level with its TAS, and flies to its
@@ -352,43 +373,65 @@ def export_scn(scenario: Any, path: str | os.PathLike, trajectory_csv: str | os.
     return atomic_write_text(Path(path), text)
 
 
+def add_export_arguments(p) -> None:
+    """Add the ``export-scn`` arguments to an ``argparse`` parser (for ``nftorch export-scn``)."""
+    p.add_argument("scenario", help="built-in name (paper3, paper6, ring-N, random-N-sSEED) or scenario JSON file")
+    p.add_argument("-o", "--out", required=True, help="output .scn path")
+    p.add_argument("--trajectory", default=None, metavar="CSV",
+                   help="a run's trajectory.csv: fly nftorch's executed trajectory as waypoints")
+    p.add_argument("--waypoint-every", type=float, default=0.5, metavar="MIN",
+                   help="minutes between trajectory waypoints (default 0.5: BlueSky then keeps nftorch's "
+                        "separation; 3, the MPC segment, cuts corners)")
+    p.add_argument("--reso", choices=("MVP", "OFF"), default=None,
+                   help="BlueSky resolution in the file (default MVP, or OFF with --trajectory)")
+    p.add_argument("--flight-level", type=int, default=330, help="flight level of every aircraft (default 330)")
+    p.add_argument("--actype", default="A321", help="ICAO aircraft type (default A321)")
+    p.add_argument("--dtlook", type=float, default=300.0, metavar="S", help="conflict look-ahead, s (default 300)")
+
+
 def build_export_parser():
     import argparse
 
     p = argparse.ArgumentParser(prog="nftorch export-scn",
                                 description="Write a scenario (and optionally nftorch's executed trajectory) "
                                             "as a BlueSky .scn file.")
-    p.add_argument("scenario", help="built-in name (paper3, paper6, ring-N, random-N-sSEED) or scenario JSON file")
-    p.add_argument("-o", "--out", required=True, help="output .scn path")
-    p.add_argument("--trajectory", default=None, metavar="CSV",
-                   help="a run's trajectory.csv: fly nftorch's executed trajectory as waypoints")
-    p.add_argument("--waypoint-every", type=float, default=3.0, metavar="MIN",
-                   help="minutes between trajectory waypoints (default 3, the MPC segment)")
-    p.add_argument("--reso", choices=("MVP", "OFF"), default=None,
-                   help="BlueSky resolution in the file (default MVP, or OFF with --trajectory)")
-    p.add_argument("--flight-level", type=int, default=330, help="flight level of every aircraft (default 330)")
-    p.add_argument("--actype", default="A321", help="ICAO aircraft type (default A321)")
-    p.add_argument("--dtlook", type=float, default=300.0, metavar="S", help="conflict look-ahead, s (default 300)")
+    add_export_arguments(p)
     return p
 
 
+def run_export_scn(args) -> int:
+    """Run ``export-scn`` on parsed ``args``: prints the path, returns 0. Bad input raises an
+    :class:`~nftorch.errors.NFTorchError`, unwritable files an ``OSError`` (as ``nftorch.cli`` expects)."""
+    from .errors import ConfigError
+
+    if not (args.waypoint_every > 0 and math.isfinite(args.waypoint_every)):
+        raise ConfigError(f"--waypoint-every must be a positive number of minutes, got {args.waypoint_every}")
+    if not (args.dtlook > 0 and math.isfinite(args.dtlook)):
+        raise ConfigError(f"--dtlook must be a positive number of seconds, got {args.dtlook}")
+    if args.trajectory is not None and not Path(args.trajectory).is_file():
+        raise ConfigError(f"--trajectory {args.trajectory}: no such file")
+    reso = args.reso or ("OFF" if args.trajectory else "MVP")
+    mapping = BlueSkyMapping(flight_level=args.flight_level, actype=args.actype)
+    path = export_scn(args.scenario, args.out, args.trajectory, mapping=mapping, resolution=reso,
+                      waypoint_every_min=args.waypoint_every, dtlook_s=args.dtlook)
+    print(path)
+    return 0
+
+
 def export_scn_main(argv: Sequence[str] | None = None) -> int:
-    """``nftorch export-scn`` (see :func:`build_export_parser`); returns the exit code."""
+    """``nftorch export-scn`` as a function: returns the exit status (0; 2 bad input, 1 an
+    operating-system error), errors as one line on stderr."""
     from .errors import NFTorchError
 
     args = build_export_parser().parse_args(argv)
     try:
-        if not (args.waypoint_every > 0 and math.isfinite(args.waypoint_every)):
-            raise ValueError(f"--waypoint-every must be positive, got {args.waypoint_every}")
-        reso = args.reso or ("OFF" if args.trajectory else "MVP")
-        mapping = BlueSkyMapping(flight_level=args.flight_level, actype=args.actype)
-        path = export_scn(args.scenario, args.out, args.trajectory, mapping=mapping, resolution=reso,
-                          waypoint_every_min=args.waypoint_every, dtlook_s=args.dtlook)
-    except (NFTorchError, ValueError, OSError) as e:
+        return run_export_scn(args)
+    except NFTorchError as e:
         print(f"nftorch export-scn: error: {e}", file=sys.stderr)
         return 2
-    print(path)
-    return 0
+    except OSError as e:
+        print(f"nftorch export-scn: error: {e}", file=sys.stderr)
+        return 1
 
 
 # ------------------------------------------------------------------------ running BlueSky
@@ -457,14 +500,16 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
                 dtlook_s: float | None = None, python: str | None = None,
                 workdir: str | os.PathLike | None = None, timeout_s: float = 1800.0,
                 detection: str = "STATEBASED", perf: str = "ENVELOPE",
-                allow_traps: bool = False) -> BlueSkyRun:
+                allow_traps: bool = False, scn: str | os.PathLike | None = None) -> BlueSkyRun:
     """Fly ``scenario`` in BlueSky headless (a child process) with ``resolution`` ``MVP`` or
     ``OFF`` (the unresolved baseline) under :data:`FAIR_SETTINGS` (``settings`` overrides them),
     until every aircraft has arrived or ``max_minutes`` have passed.
 
     ``detection`` (``STATEBASED`` or the compiled ``CSTATEBASED``) and ``perf`` (``ENVELOPE``, or
     BlueSky's ``OPENAP``/``LEGACY``) choose BlueSky's implementations; the run refuses geo
-    functions with the bearing bug unless ``allow_traps`` (used to show what the traps do)."""
+    functions with the bearing bug unless ``allow_traps`` (used to show what the traps do).
+    With ``scn`` (a file from :func:`export_scn` of this scenario), BlueSky flies that file's
+    commands instead of the mapping's (its settings lines then come from the file)."""
     import subprocess
     import tempfile
 
@@ -503,13 +548,20 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
         "arrival_radius_nm": mapping.arrival_radius_nm,
         "max_minutes": float(max_minutes),
         "altitude_ft": mapping.altitude_ft,
+        "scn": str(Path(scn).resolve()) if scn is not None else None,
+        "expect_rpz_nm": [2.0 * a.radius_nm for a in scenario.aircraft] if len({a.radius_nm for a in scenario.aircraft}) > 1
+        else [2.0 * scenario.aircraft[0].radius_nm] * scenario.n_aircraft,
+        "expect_dtlook_s": float(dtlook_s),
     }
     with tempfile.TemporaryDirectory(prefix="nftorch-bluesky-") as tmp:
         jpath, opath = Path(tmp) / "job.json", Path(tmp) / "out.npz"
         jpath.write_text(json.dumps(job))
         env = dict(os.environ, MPLBACKEND="Agg")
         cmd = [python or sys.executable, str(Path(__file__).resolve()), "--worker", str(jpath), str(opath)]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
+        except subprocess.TimeoutExpired:
+            raise ConfigError(f"BlueSky run of {scenario.name!r} did not finish in {timeout_s:g} s") from None
         if proc.returncode != 0 or not opath.exists():
             tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-25:])
             raise ConfigError(f"BlueSky run failed (exit {proc.returncode}):\n{tail}")
@@ -562,7 +614,7 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
     job = json.loads(Path(job_path).read_text())
     workdir = Path(job["workdir"])
     workdir.mkdir(parents=True, exist_ok=True)
-    cfg = workdir / "nftorch-settings.cfg"
+    cfg = Path(job_path).with_name("settings.cfg")  # per run: runs may share the work directory
     _write_settings(cfg, job["settings"], workdir)
     t0 = time.perf_counter()
     log = io.StringIO()
@@ -602,10 +654,20 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
     run([f"PERF {job['perf']}"])
     if PerfBase.selected().__name__.upper() != job["perf"]:
         raise RuntimeError(f"performance model not selected: {PerfBase.selected().__name__}")
+    if job.get("scn"):
+        # a .scn file, parsed by BlueSky's own reader; all its commands are at t = 0 (IC would
+        # reset the simulator, and with it the performance model chosen above)
+        from bluesky.stack.simstack import readscn
+
+        lines = readscn(job["scn"])
+        if any(t != 0.0 for t, _ in lines):
+            raise RuntimeError("only .scn files with every command at 00:00:00 are supported")
+        job["commands"] = [c for _, c in lines if c.strip().upper() != "OP"]
     run(job["commands"])
-    # bearing check of the geo functions in use: (j, i) must be the reverse of (i, j)
-    q, _ = geo.kwikqdrdist_matrix(np.asmatrix([0.0, 1.0]), np.asmatrix([0.0, 0.0]),
-                                  np.asmatrix([0.0, 1.0]), np.asmatrix([0.0, 0.0]))
+    # bearing check of the geo functions in use, called as StateBased.detect calls them (ownship
+    # and intruder are the same arrays): the bearing of (j, i) must be that of (i, j) + 180
+    plat, plon = np.asmatrix(np.array([0.0, 1.0])), np.asmatrix(np.array([0.0, 0.0]))
+    q, _ = geo.kwikqdrdist_matrix(plat, plon, plat, plon)
     q = np.asarray(q)
     bearing_ok = abs(((q[1, 0] - q[0, 1]) % 360.0) - 180.0) < 1e-6
     traf = bs.traf
@@ -622,7 +684,7 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
         "bluesky_version": __import__("importlib.metadata").metadata.version(BLUESKY_DIST),
         "settings": job["settings"],
         "geo_functions": geo.kwikqdrdist_matrix.__module__,
-        "bearing_matrix_symmetric_ok": bool(bearing_ok),
+        "bearing_check_ok": bool(bearing_ok),
         "cd_method": type(cd._refobj if hasattr(cd, "_refobj") else cd).__name__,
         "cr_method": type(cr._refobj if hasattr(cr, "_refobj") else cr).__name__,
         "perf_model": PerfBase.selected().__name__,
@@ -639,6 +701,11 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
                          (np.asarray(traf.perf.vmax) / aero.kts).tolist()],
         "commands": job["commands"],
     }
+    want_rpz = np.asarray(job["expect_rpz_nm"])
+    if not np.allclose(report["rpz_nm"], want_rpz, atol=1e-9):
+        raise RuntimeError(f"protected zones {report['rpz_nm']} nm are not the requested {want_rpz.tolist()}")
+    if not np.allclose(report["dtlookahead_s"], job["expect_dtlook_s"], atol=1e-9):
+        raise RuntimeError(f"look-ahead {report['dtlookahead_s']} s is not the requested {job['expect_dtlook_s']}")
     if not bearing_ok and not job["allow_traps"]:
         raise RuntimeError(f"geo functions {report['geo_functions']} have the one-sided bearing bug")
     if abs(bs.sim.simdt - float(job["settings"]["simdt"])) > 1e-9:

@@ -339,7 +339,15 @@ COMMANDS: dict[str, Command] = {
                    _configure_run, _run_run),
     "animate": Command("write an animated GIF of a run directory",
                        _configure_animate, _run_animate),
+    "export-scn": Command("write a scenario (optionally a flown trajectory as waypoints) as a BlueSky .scn file",
+                          lambda p: _bluesky().add_export_arguments(p), lambda a: _bluesky().run_export_scn(a)),
 }
+
+
+def _bluesky():
+    from . import bluesky  # imports without BlueSky installed
+
+    return bluesky
 
 
 # ------------------------------------------------------------------------------------ main
