@@ -339,6 +339,8 @@ COMMANDS: dict[str, Command] = {
                    _configure_run, _run_run),
     "animate": Command("write an animated GIF of a run directory",
                        _configure_animate, _run_animate),
+    "bench": Command("benchmark rollouts and end-to-end runs (docs/performance.md); "
+                     "`nftorch bench --help` lists its options", lambda p: None, lambda a: 0),
     "export-scn": Command("write a scenario (optionally a flown trajectory as waypoints) as a BlueSky .scn file",
                           lambda p: _bluesky().add_export_arguments(p), lambda a: _bluesky().run_export_scn(a)),
 }
@@ -355,6 +357,9 @@ def build_parser(commands: Mapping[str, Command] = COMMANDS) -> argparse.Argumen
     """The argument parser with one subparser per entry of ``commands``."""
     parser = argparse.ArgumentParser(
         prog=PROG, description="Ground-assisted conflict resolution with dipolar navigation functions.")
+    parser.add_argument("--threads", type=_positive_int, default=1, metavar="N",
+                        help="torch intra-op threads (default 1: the rollouts' tensors are small, and on 2-core "
+                             "machines more threads were measured 40-250x slower under load; docs/performance.md)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, cmd in commands.items():
         p = sub.add_parser(name, help=cmd.help, description=cmd.help)
@@ -370,7 +375,15 @@ def _error(message: str) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bench"]:
+        from .bench import main as bench_main  # the benchmark has its own options
+
+        return bench_main(argv[1:])
     args = build_parser().parse_args(argv)  # usage errors: SystemExit(2) from argparse
+    import torch
+
+    torch.set_num_threads(args.threads)
     try:
         return args._run(args)
     except NFTorchError as e:

@@ -27,6 +27,7 @@ import torch
 
 from .errors import ConfigError
 from .rollout import Trajectory
+from .units import nm_per_min_to_kt
 
 
 @dataclass(frozen=True)
@@ -54,33 +55,51 @@ class CostEval(NamedTuple):
     violation: torch.Tensor
 
 
+#: elements of one time chunk of the pairwise separation check (bounds its memory, ~16 MB a tensor)
+_PAIR_CHUNK = 1 << 22
+
+
 def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
-    """``(B,)`` total constraint violation; 0 exactly when the candidate is feasible."""
+    """``(B,)`` total constraint violation; 0 exactly when the candidate is feasible.
+
+    The separation term runs over unordered pairs ``i < j`` (counted twice, as the ordered sum it
+    equals) in time chunks of at most ``_PAIR_CHUNK`` pair-samples, so that its memory stays
+    bounded at any ``B``, ``A`` and horizon; distances are taken in internal units, then scaled.
+    """
     flying = traj.active[:, :, :-1]  # flying at the start of each substep -> sample k+1 counts
-    speed = traj.speeds_kt[:, :, 1:]
+    states = traj.states[:, :, 1:]
+    dtype = states.dtype
+    fly = flying.to(dtype)
+    speed = states[..., 3] * nm_per_min_to_kt(traj.length_scale_nm)
     lo, hi = ctx.speed_limits_kt
-    excess = (lo - speed).clamp_min(0) + (speed - hi).clamp_min(0)
-    total = torch.where(flying, excess, torch.zeros_like(excess)).sum((1, 2)) * traj.dt
+    excess = (lo - speed).clamp_min_(0) + (speed - hi).clamp_min_(0)
+    total = (excess * fly).sum((1, 2)) * traj.dt
     if ctx.turn_rate_limit is not None:
-        over = (traj.inputs[..., 1].abs() - ctx.turn_rate_limit).clamp_min(0)
-        total = total + 1e3 * torch.where(flying, over, torch.zeros_like(over)).sum((1, 2)) * traj.dt
-    if ctx.check_separation and traj.states.shape[1] > 1:
-        pos = traj.positions_nm[:, :, 1:]  # (B, A, K, 2)
-        fl = flying
-        diff = pos.unsqueeze(2) - pos.unsqueeze(1)  # (B, A, A, K, 2)
-        dist = torch.linalg.vector_norm(diff, dim=-1)
-        limit = (ctx.radii_nm.unsqueeze(0) + ctx.radii_nm.unsqueeze(1)).to(dist).unsqueeze(-1)
-        both = fl.unsqueeze(2) & fl.unsqueeze(1)
-        n = pos.shape[1]
-        offdiag = ~torch.eye(n, dtype=torch.bool, device=pos.device).unsqueeze(-1)
-        intrusion = torch.where(both & offdiag, (limit - dist).clamp_min(0), torch.zeros_like(dist))
-        total = total + 1e3 * intrusion.sum((1, 2, 3)) * traj.dt
+        over = (traj.inputs[..., 1].abs() - ctx.turn_rate_limit).clamp_min_(0)
+        total = total + 1e3 * (over * fly).sum((1, 2)) * traj.dt
+    n = states.shape[1]
+    if ctx.check_separation and n > 1:
+        i, j = torch.triu_indices(n, n, 1, device=states.device)  # (P,) pairs i < j
+        radii = ctx.radii_nm.to(dtype)
+        limit = ((radii[i] + radii[j]) / traj.length_scale_nm).unsqueeze(-1)  # (P, 1), internal units
+        # an aircraft not flying is parked far outside the workspace, at its own spot (1e3 (i + 1), 0):
+        # its pairs are then never in conflict, without masking every pair
+        park = 1e3 * torch.arange(1, n + 1, dtype=dtype, device=states.device).unsqueeze(-1)  # (A, 1)
+        x = torch.where(flying, states[..., 0], park)  # (B, A, K)
+        y = torch.where(flying, states[..., 1], 0.0)
+        chunk = max(1, _PAIR_CHUNK // max(1, x.shape[0] * i.numel()))
+        intrusion = torch.zeros(x.shape[0], dtype=dtype, device=states.device)
+        for k in range(0, x.shape[-1], chunk):
+            xs, ys = x[..., k : k + chunk], y[..., k : k + chunk]
+            dist = torch.hypot(xs[:, i] - xs[:, j], ys[:, i] - ys[:, j])  # (B, P, chunk)
+            intrusion = intrusion + (limit - dist).clamp_min_(0).sum((1, 2))
+        total = total + (2e3 * traj.length_scale_nm * traj.dt) * intrusion
     return total
 
 
 def final_distances_nm(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
     """``(B, A)`` distance to the final destination at the end of the horizon, 0 once arrived."""
-    final = traj.positions_nm[:, :, -1]
+    final = traj.states[:, :, -1, :2] * traj.length_scale_nm  # only the last sample, not all positions_nm
     d = torch.linalg.vector_norm(final - ctx.destinations_nm.to(final), dim=-1)
     return torch.where(traj.active[:, :, -1], d, torch.zeros_like(d))
 

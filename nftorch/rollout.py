@@ -9,7 +9,15 @@ segment (used for goals relative to the aircraft's predicted position). An aircr
 within ``arrival_radius`` of its *final destination* has arrived: it leaves the sector, i.e. it is
 frozen in place and removed from every other aircraft's field from that substep on.
 
-Everything is a differentiable torch computation (no in-place updates of tensors that need grad).
+Everything is a differentiable torch computation (in-place updates only of fresh intermediates
+that autograd does not save).
+
+Performance (issue 6, docs/performance.md): the loop runs on components in an aircraft-first
+layout, ``(A, B)`` per quantity and ``(A, A, B)`` per pair, with the built-in control laws
+evaluated through :meth:`~nftorch.physics.control.DipolarNFLaw.components` (any other law goes
+through the public ``law(state, field, goal)`` interface). The trajectory tensors it returns are
+``(B, A, ...)`` views of ``(time, component, A, B)`` storage (not contiguous). Options:
+``checkpoint`` (recompute instead of store, for backward) and ``compile`` (``torch.compile``).
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ import torch
 import torch.utils.checkpoint
 
 from .errors import ConfigError, NumericalError
-from .physics.control import ControlLaw, ControlOutput, DipolarNFLaw, SaturatedDipolarNFLaw
+from .physics.control import ControlLaw, ControlOutput, DipolarNFLaw, LawScalars, SaturatedDipolarNFLaw
 from .physics.dynamics import step_components
 from .physics.field import FieldConstants, FieldParams, field_components, field_constants, navigation_field
 from .units import nm_per_min_to_kt, rad_to_deg, wrap_angle
@@ -79,7 +87,8 @@ class Trajectory:
     """A batch of closed-loop trajectories (internal units unless a name says otherwise).
 
     Attributes:
-        states: ``(B, A, K + 1, 4)`` ``[x, y, theta, u]`` at every substep, the initial state first.
+        states: ``(B, A, K + 1, 4)`` ``[x, y, theta, u]`` at every substep, the initial state first
+            (from :func:`rollout`: a non-contiguous view; ``.contiguous()`` if a layout matters).
         inputs: ``(B, A, K, 2)`` applied ``[a, omega]``.
         active: ``(B, A, K + 1)`` bool, False once an aircraft has arrived (or was inactive).
         goals: ``(B, A, N, 3)`` the goals ``[x, y, theta_d]`` flown in each segment.
@@ -131,15 +140,21 @@ class Trajectory:
         return torch.where(self.active, torch.full_like(idx, k1), idx).amin(-1)
 
 
+#: substeps per checkpointed chunk with ``rollout(..., checkpoint=True)``
+_CHECKPOINT_CHUNK = 10
+
+
 class _Loop(NamedTuple):
     """Per-rollout constants of the hot loop (aircraft-first layout, see :func:`rollout`)."""
 
     field: FieldConstants | None  # None: generic path (a custom control law)
     law: ControlLaw
+    law_scalars: LawScalars | None
     dt: float
     dest_x: torch.Tensor  # (A, 1)
     dest_y: torch.Tensor
-    delta2: float
+    delta2: torch.Tensor  # 0-d
+    zero: torch.Tensor  # 0-d
     radii: torch.Tensor
     field_params: FieldParams
 
@@ -148,6 +163,19 @@ def _fused_law(law) -> bool:
     """True if ``law`` is a built-in law (or a subclass changing only ``goal_term``): the rollout
     then evaluates it on components (:meth:`DipolarNFLaw.components`) without building states."""
     return isinstance(law, DipolarNFLaw) and type(law).__call__ is DipolarNFLaw.__call__
+
+
+def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
+    """The constants of the hot loop, once per rollout."""
+    fused = _fused_law(loop.law)
+    dest = loop.destinations[:, :2].to(dtype)
+
+    def scalar(v: float) -> torch.Tensor:
+        return torch.tensor(v, dtype=dtype, device=device)
+
+    return _Loop(field_constants(loop.radii.to(dtype), loop.field) if fused else None, loop.law,
+                 loop.law.scalars(dtype, device) if fused else None, loop.dt, dest[:, :1], dest[:, 1:],
+                 scalar(loop.arrival_radius**2), scalar(0.0), loop.radii, loop.field)
 
 
 def _substep(lp: _Loop, carry: tuple, seg: tuple) -> tuple[tuple, torch.Tensor, torch.Tensor]:
@@ -163,7 +191,7 @@ def _substep(lp: _Loop, carry: tuple, seg: tuple) -> tuple[tuple, torch.Tensor, 
     if lp.field is not None:
         goal_x, goal_y, normal_x, normal_y = seg
         f = field_components(x, y, goal_x, goal_y, normal_x, normal_y, lp.field, active, inactive_own=False)
-        control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma)
+        control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma, lp.law_scalars)
         new = step_components(x, y, theta, u, control, lp.dt)
         omega = control.omega
     else:  # any control law: (B, A, ...) states through the public interfaces
@@ -177,8 +205,8 @@ def _substep(lp: _Loop, carry: tuple, seg: tuple) -> tuple[tuple, torch.Tensor, 
     y = torch.where(active, new.y, y)
     theta = torch.where(active, new.theta, theta)
     u = torch.where(active, new.u, u)
-    accel = torch.where(active, new.accel, 0.0)
-    omega = torch.where(active, omega, 0.0)
+    accel = torch.where(active, new.accel, lp.zero)
+    omega = torch.where(active, omega, lp.zero)
     ex, ey = x - lp.dest_x, y - lp.dest_y
     active = active & (torch.addcmul(ex * ex, ey, ey) >= lp.delta2)
     # cos/sin of the new heading serve the next substep; for frozen aircraft they are never used
@@ -196,14 +224,14 @@ def _run_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tu
 
 def _checkpointed_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tuple[tuple, list[tuple]]:
     """:func:`_run_chunk` under ``torch.utils.checkpoint``: only its inputs and outputs are kept for the
-    backward pass, its intermediates are recomputed then (outputs stacked ``(n_steps, A, B)``)."""
+    backward pass, its intermediates are recomputed then."""
 
     def run(*flat):
         c, out = _run_chunk(lp, substep, n_steps, tuple(flat[:7]), tuple(flat[7:]))
-        return c + tuple(torch.stack(v) for v in zip(*out))
+        return c + tuple(torch.stack(v) for v in zip(*out))  # outputs stacked (n_steps, A, B)
 
     flat = torch.utils.checkpoint.checkpoint(run, *carry, *seg, use_reentrant=False)
-    return tuple(flat[:7]), [tuple(flat[7:])]
+    return tuple(flat[:7]), list(zip(*(t.unbind(0) for t in flat[7:])))
 
 
 def _compiled(substep):
@@ -235,9 +263,12 @@ def rollout(
         steps_per_segment: substeps per segment (``T / dt``).
         active0: ``(B, A)`` bool, aircraft still flying at the start (default: all).
         checkpoint: recompute instead of store (for the backward pass only; no effect without
-            autograd): ``True`` checkpoints each segment, an integer ``n`` each chunk of ``n``
-            substeps (``torch.utils.checkpoint``). Memory then grows with the trajectory only, at
-            the cost of a second forward pass during backward. Results are unchanged.
+            autograd): an integer ``n`` checkpoints each chunk of ``n`` substeps (chunks never
+            straddle segments; ``torch.utils.checkpoint``), ``True`` chunks of
+            ``min(steps_per_segment, 10)`` substeps (the best peak-memory / time trade-off
+            measured at B=1024, A=24, docs/performance.md), ``False`` or 0 off. Memory then grows
+            with the trajectory only, at the cost of a second forward pass during backward.
+            Values and gradients are unchanged.
         compile: evaluate the substep through ``torch.compile`` (falls back to eager, with a
             warning, where compilation is unavailable). Off by default: see docs/performance.md.
 
@@ -253,16 +284,13 @@ def rollout(
     if isinstance(goals, torch.Tensor) and (goals.dim() != 4 or goals.shape[2] < n_segments or goals.shape[-1] != 3):
         raise ConfigError(f"goals must be (B, A, N>={n_segments}, 3), got {tuple(goals.shape)}")
     if isinstance(checkpoint, bool) or checkpoint is None:
-        chunk = steps_per_segment if checkpoint else 0
-    elif isinstance(checkpoint, int) and checkpoint > 0:
+        chunk = min(steps_per_segment, _CHECKPOINT_CHUNK) if checkpoint else 0
+    elif isinstance(checkpoint, int) and checkpoint >= 0:
         chunk = checkpoint
     else:
-        raise ConfigError(f"checkpoint must be a bool or a positive number of substeps, got {checkpoint!r}")
-    batch = x0.shape[0]
-    dest = loop.destinations[:, :2]
+        raise ConfigError(f"checkpoint must be a bool or a number of substeps >= 0, got {checkpoint!r}")
     fused = _fused_law(loop.law)
-    lp = _Loop(field_constants(loop.radii, loop.field) if fused else None, loop.law, loop.dt,
-               dest[:, :1], dest[:, 1:], loop.arrival_radius**2, loop.radii, loop.field)
+    lp = _prepare(loop, x0.dtype, x0.device)
     substep = _substep
     if compile:
         substep = _compiled(_substep)
@@ -275,8 +303,7 @@ def rollout(
     ex, ey = x - lp.dest_x, y - lp.dest_y
     active = active & (torch.addcmul(ex * ex, ey, ey) >= lp.delta2)
     carry = (x, y, theta, u, torch.cos(theta), torch.sin(theta), active)
-    pieces = [tuple(v.unsqueeze(0) for v in (x, y, theta, u)) + (None, None, active.unsqueeze(0))]
-    steps: list[tuple] = []  # per substep (not checkpointed) or per chunk (stacked)
+    steps = [(x, y, theta, u, None, None, active)]  # per sample: (x, y, theta, u, accel, omega, active)
     applied = []
     grad_mode = torch.is_grad_enabled() and not torch.is_inference_mode_enabled()
     for segment in range(n_segments):
@@ -286,31 +313,27 @@ def rollout(
             state = torch.stack(tuple(v.t() for v in carry[:4]), -1)
             goal = goals(segment, state, carry[6].t())
         applied.append(goal)
-        seg = tuple(goal.permute(2, 1, 0).contiguous().unbind(0)) if fused else (goal,)
         if fused:
-            gx, gy, heading = seg
+            gx, gy, heading = goal.permute(2, 1, 0).contiguous().unbind(0)
             seg = (gx, gy, torch.cos(heading), torch.sin(heading))
+        else:
+            seg = (goal,)
         done = 0
         while done < steps_per_segment:
             n = steps_per_segment - done if chunk == 0 else min(chunk, steps_per_segment - done)
-            if chunk and grad_mode:
-                carry, out = _checkpointed_chunk(lp, substep, n, carry, seg)
-                pieces.extend(out)
-            else:
-                carry, out = _run_chunk(lp, substep, n, carry, seg)
-                steps.extend(out)
+            run = _checkpointed_chunk if chunk and grad_mode else _run_chunk
+            carry, out = run(lp, substep, n, carry, seg)
+            steps.extend(out)
             done += n
-        if steps:  # keep the order of pieces: flush per-substep outputs
-            pieces.append(tuple(torch.stack(v) for v in zip(*steps)))
-            steps = []
 
-    def gather(i: int) -> torch.Tensor:  # (K or K + 1, A, B) -> (B, A, K or K + 1)
-        return torch.cat([p[i] for p in pieces if p[i] is not None]).permute(2, 1, 0)
-
+    # one copy each into (K + 1, 4, A, B) / (K, 2, A, B) / (K + 1, A, B), returned as (B, A, ...) views
+    n_air, batch = x.shape
+    states = torch.stack([v for st in steps for v in st[:4]]).view(len(steps), 4, n_air, batch)
+    inputs = torch.stack([v for st in steps[1:] for v in st[4:6]]).view(len(steps) - 1, 2, n_air, batch)
     return Trajectory(
-        states=torch.stack([gather(i) for i in range(4)], -1),
-        inputs=torch.stack([gather(4), gather(5)], -1),
-        active=gather(6).contiguous(),
+        states=states.permute(3, 2, 0, 1),
+        inputs=inputs.permute(3, 2, 0, 1),
+        active=torch.stack([st[6] for st in steps]).permute(2, 1, 0),
         goals=torch.stack(applied, 2),
         dt=loop.dt,
         steps_per_segment=steps_per_segment,

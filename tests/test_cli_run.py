@@ -111,7 +111,9 @@ def test_same_seed_is_reproducible_and_another_seed_differs(tmp_path):
     dirs = {}
     for name, seed in (("a", "0"), ("b", "0"), ("c", "1")):
         dirs[name] = tmp_path / name
-        assert _run(dirs[name], "--seed", seed, "--no-plots") == 0
+        # without the warm start, so that every candidate is a seeded draw (with it, the nominal
+        # first-step plan can beat all 16 draws for any seed)
+        assert _run(dirs[name], "--seed", seed, "--no-plots", "--no-warm-start") == 0
     results = {k: _strip_timing(_strict_json(d / "result.json")) for k, d in dirs.items()}
     csvs = {k: (d / "trajectory.csv").read_bytes() for k, d in dirs.items()}
     assert results["a"] == results["b"]

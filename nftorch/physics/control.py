@@ -32,7 +32,6 @@ from typing import Callable, NamedTuple
 import torch
 
 from ..errors import ConfigError
-from ..units import wrap_angle
 from .field import FieldEval
 
 
@@ -73,6 +72,16 @@ class ControlGains:
             raise ConfigError(f"control gain m must be a non-negative finite number, got {self.m!r}")
 
 
+class LawScalars(NamedTuple):
+    """The law's constants as 0-d tensors of the loop's dtype (see :meth:`DipolarNFLaw.scalars`)."""
+
+    degenerate: torch.Tensor  # |grad Phi|^2 below which the gradient has no direction
+    damping0: torch.Tensor  # M + K_b
+    pi: torch.Tensor
+    two_pi: torch.Tensor
+    k_theta_pi: torch.Tensor  # K_theta * pi
+
+
 class DipolarNFLaw:
     """Eq. (7)-(11) with the reconstructed goal-seeking term ``-sgn(p) K_u K_z`` (model.md)."""
 
@@ -84,6 +93,16 @@ class DipolarNFLaw:
     def goal_term(self, k_z: torch.Tensor) -> torch.Tensor:
         return self.gains.k_u * k_z
 
+    def scalars(self, dtype: torch.dtype, device=None) -> LawScalars:
+        """The constants of :meth:`components` as 0-d tensors (a Python float operand costs a dtype
+        conversion per operation in float32); prepare them once per rollout."""
+        g = self.gains
+
+        def t(v: float) -> torch.Tensor:
+            return torch.tensor(v, dtype=dtype, device=device)
+
+        return LawScalars(t(1e-30), t(g.m + g.k_b), t(math.pi), t(2.0 * math.pi), t(g.k_theta * math.pi))
+
     def components(
         self,
         theta: torch.Tensor,
@@ -94,13 +113,16 @@ class DipolarNFLaw:
         dx: torch.Tensor,
         dy: torch.Tensor,
         gamma: torch.Tensor,
+        scalars: LawScalars | None = None,
     ) -> ControlOutput:
         """The law on components of one shape (any, e.g. ``(A, B)`` in the rollout's hot path).
 
         ``theta`` the heading and its cosine and sine (the unit heading ``J``), ``grad`` the field
-        gradient ``grad Phi_i``, ``d = q_i - q_id`` and ``gamma = |d|^2``. Same as ``__call__``.
+        gradient ``grad Phi_i``, ``d = q_i - q_id`` and ``gamma = |d|^2``; ``scalars`` from
+        :meth:`scalars` (made here if not given). Same as ``__call__``.
         """
         g = self.gains
+        c = scalars if scalars is not None else self.scalars(theta.dtype, theta.device)
         g2 = torch.addcmul(grad_x * grad_x, grad_y, grad_y)
         if g.forward_only:  # sgn(p) = -1
             sign = None
@@ -111,13 +133,15 @@ class DipolarNFLaw:
             sx, sy = sign * grad_x, sign * grad_y
         # atan2 of a zero gradient (exactly at the goal) has no direction and a NaN derivative: keep the
         # current heading there (double-where so the unused branch never sees (0, 0)).
-        degenerate = g2 < 1e-30
+        degenerate = g2 < c.degenerate
         theta_nh = torch.atan2(torch.where(degenerate, sin_theta, sy), torch.where(degenerate, cos_theta, sx))
         k_z = g2 + gamma
-        damping = torch.addcmul(grad_x * cos_theta, grad_y, sin_theta).abs() + (g.m + g.k_b)
+        damping = torch.addcmul(grad_x * cos_theta, grad_y, sin_theta).abs() + c.damping0
         term = self.goal_term(k_z)
         forcing = term if sign is None else -sign * term
-        omega = -g.k_theta * wrap_angle(theta - theta_nh)
+        # omega = -K_theta wrap(theta - theta_nh), wrap(a) = ((a + pi) mod 2 pi) - pi
+        turn = torch.remainder(torch.sub(theta, theta_nh).add_(c.pi), c.two_pi)
+        omega = torch.add(c.k_theta_pi, turn, alpha=-g.k_theta)
         return ControlOutput(forcing, damping, omega)
 
     def __call__(self, state: torch.Tensor, field: FieldEval, goal: torch.Tensor) -> ControlOutput:

@@ -94,19 +94,24 @@ class FieldConstants(NamedTuple):
             an aircraft is never its own obstacle (``scale = d_s^2`` for "sensing", 1 for "product").
         inv_scale: ``1 / scale``.
         boundary: ``(A, 1)`` ``(1 - r_i)^2``, the workspace term ``beta0 = boundary - |q|^2``.
-        far: an inactive aircraft is moved to ``(far, far)`` by the "sensing" coupling, where every
-            factor ``tanh`` involving it is exactly 1 (so it contributes exactly nothing).
         offdiag: ``(A, A, 1)`` float, 0 on the diagonal ("product" coupling only, else None).
-        eps_nh: 0-d tensor ``epsilon_nh`` (for ``addcmul``).
+        far: 0-d; an inactive aircraft is moved to ``(far, far)`` by the "sensing" coupling, where
+            every factor ``tanh`` involving it is exactly 1 (so it contributes exactly nothing).
+        eps_nh, k, log2: 0-d tensors ``epsilon_nh``, ``k``, ``log 2``.
+
+    Scalars that enter tensor arithmetic are 0-d tensors of the loop's dtype: a Python float
+    operand costs a conversion per operation in float32 (about +1 us on ~2 us ops).
     """
 
     params: FieldParams
     pair_offset: torch.Tensor
     inv_scale: float
     boundary: torch.Tensor
-    far: float
     offdiag: torch.Tensor | None
+    far: torch.Tensor
     eps_nh: torch.Tensor
+    k: torch.Tensor
+    log2: torch.Tensor
 
 
 class FieldComponents(NamedTuple):
@@ -126,7 +131,6 @@ class FieldComponents(NamedTuple):
 
 #: diagonal / far-away offset of the scaled pair term: tanh of it is exactly 1 in float32 and float64
 _BIG = 1e6
-_LN2 = math.log(2.0)
 
 
 def field_constants(radii: torch.Tensor, params: FieldParams) -> FieldConstants:
@@ -138,8 +142,12 @@ def field_constants(radii: torch.Tensor, params: FieldParams) -> FieldConstants:
     pair_offset = torch.where(eye, torch.full_like(reach, _BIG), -reach / scale).unsqueeze(-1)
     offdiag = (~eye).to(radii.dtype).unsqueeze(-1) if params.coupling == "product" else None
     far = math.sqrt(_BIG * scale + 4.0)  # |q_i - (far, far)| >= far for |q_i| <= 1: beta / d_s^2 >= BIG
-    return FieldConstants(params, pair_offset, 1.0 / scale, ((1.0 - radii) ** 2).unsqueeze(-1), far, offdiag,
-                          torch.tensor(params.eps_nh, dtype=radii.dtype, device=radii.device))
+
+    def scalar(v: float) -> torch.Tensor:
+        return torch.tensor(v, dtype=radii.dtype, device=radii.device)
+
+    return FieldConstants(params, pair_offset, 1.0 / scale, ((1.0 - radii) ** 2).unsqueeze(-1), offdiag,
+                          scalar(far), scalar(params.eps_nh), scalar(params.k), scalar(math.log(2.0)))
 
 
 def field_components(
@@ -225,10 +233,10 @@ def field_components(
         hs_y = torch.addcmul(dy, df_g, gly)
 
     log_s = torch.log(s.clamp_min(_TINY**2))
-    log_d = torch.logaddexp(k * log_s, log_w)
+    log_d = torch.logaddexp(log_s * consts.k, log_w)
     phi = torch.exp(log_s - log_d / k) if need_phi else None
     # grad Phi = (W / D) D^(-1/k) (grad s - (s / k) grad log W)
-    factor2 = torch.exp(torch.add(log_w, log_d, alpha=-(1.0 + 1.0 / k)).add_(_LN2))  # twice (W / D) D^(-1/k)
+    factor2 = torch.exp(torch.add(log_w, log_d, alpha=-(1.0 + 1.0 / k)).add_(consts.log2))  # 2 (W / D) D^(-1/k)
     grad_x = torch.addcmul(hs_x, s, hw_x, value=-1.0 / k) * factor2
     grad_y = torch.addcmul(hs_y, s, hw_y, value=-1.0 / k) * factor2
     return FieldComponents(phi, grad_x, grad_y, dx, dy, gamma)
