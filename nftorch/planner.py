@@ -42,6 +42,7 @@ from .sampler import AnnealingSchedule, annealing_sampler
 from .scenario import Scenario
 from .simulation import ModelConfig, build_closed_loop, concat_trajectories, initial_state
 from .units import bank_limited_turn_rate, state_to_internal
+from .wind import WindConfig, WindField
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -71,6 +72,11 @@ class MPCConfig:
         device: torch device of the candidate rollouts.
         model: the on-board closed loop (field, law, gains, dt, Delta).
         refine: gradient refinement of the best sampled plans (off with ``steps = 0``).
+        wind_model: the wind statistics the planner assumes (None: calm air, today's planner).
+        wind_samples: ``K`` wind realisations every candidate is evaluated under, in one batch
+            (the sampler's expected-value mode); fixed per planner (seeded from ``seed``).
+        wind_quantile: None to minimise the expected cost over the ``K`` realisations, or a
+            quantile in (0, 1] of it (1 = worst case).
     """
 
     sampling_time_min: float = 3.0
@@ -89,6 +95,9 @@ class MPCConfig:
     device: str = "cpu"
     model: ModelConfig = field(default_factory=ModelConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
+    wind_model: WindConfig | None = None
+    wind_samples: int = 1
+    wind_quantile: float | None = None
 
     def __post_init__(self) -> None:
         def positive(name, kind=(int, float)):
@@ -116,6 +125,10 @@ class MPCConfig:
             raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if isinstance(self.wind_samples, bool) or not isinstance(self.wind_samples, int) or not 1 <= self.wind_samples <= 256:
+            raise ConfigError(f"wind_samples must be an integer in [1, 256], got {self.wind_samples!r}")
+        if self.wind_quantile is not None and not (0 < self.wind_quantile <= 1):
+            raise ConfigError(f"wind_quantile must be in (0, 1] or None, got {self.wind_quantile!r}")
         if self.turn_rate_limit_bank_deg is not None and not (0 < self.turn_rate_limit_bank_deg < 80):
             raise ConfigError(f"turn_rate_limit_bank_deg must be in (0, 80), got {self.turn_rate_limit_bank_deg!r}")
 
@@ -182,6 +195,7 @@ class RunResult:
     applied_z: torch.Tensor | None = None  # (steps, A, N, 2) the chosen plan's z at every MPC step
     faults: dict | None = None  # fault specs and per-step uplink events (nftorch.faults)
     error: str | None = None  # why the run stopped early (a NumericalError), if it did
+    wind: dict | None = None  # the plant's wind (config and seed), if any
 
     def step_states(self) -> torch.Tensor:
         """``(steps, A, 4)`` internal states the MPC planned from at each step."""
@@ -214,6 +228,7 @@ class RunResult:
             "metrics": self.metrics.to_dict(),
             "steps": [info.to_dict() for info in self.plan_infos],
             **({"faults": self.faults} if self.faults is not None else {}),
+            **({"wind": self.wind} if self.wind is not None else {}),
         }
 
 
@@ -242,8 +257,37 @@ class MPCPlanner:
         if key not in self._loops:
             if len(self._loops) >= 8:
                 self._loops.pop(next(iter(self._loops)))
-            self._loops[key] = build_closed_loop(scenario, self.config.model, dtype, self.config.device)
+            loop = build_closed_loop(scenario, self.config.model, dtype, self.config.device)
+            self._loops[key] = loop
         return self._loops[key]
+
+    def _prediction_loop(self, scenario: Scenario) -> ClosedLoop:
+        """The loop candidates are rolled out in: the planner's wind model, if any."""
+        loop = self._loop(scenario, self.dtype)
+        cfg = self.config
+        if cfg.wind_model is None or cfg.wind_model.calm:
+            return loop
+        key = ("wind", scenario)
+        if key not in self._loops:
+            wind = WindField(cfg.wind_model, scenario.workspace_radius_nm, cfg.wind_samples, seed=cfg.seed + 7919,
+                             dtype=self.dtype, device=cfg.device)
+            self._loops[key] = replace(loop, wind=wind)
+        return self._loops[key]
+
+    @property
+    def _k_wind(self) -> int:
+        cfg = self.config
+        return 1 if cfg.wind_model is None or cfg.wind_model.calm else cfg.wind_samples
+
+    def _aggregate(self, values: torch.Tensor) -> torch.Tensor:
+        """``(B * K,)`` per-realisation values -> ``(B,)`` expected value (or quantile) over ``K``."""
+        k = self._k_wind
+        if k == 1:
+            return values
+        v = values.view(-1, k)
+        if self.config.wind_quantile is None:
+            return v.mean(1)
+        return torch.quantile(v, self.config.wind_quantile, dim=1, interpolation="higher")  # no inf - inf
 
     def _cost_context(self, scenario: Scenario) -> CostContext:
         limit = None
@@ -255,16 +299,23 @@ class MPCPlanner:
 
     def predict(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor, active: torch.Tensor | None = None) -> Trajectory:
         """Roll out candidates ``z`` ``(B, A, N, 2)`` from internal ``state`` ``(A, 4)`` over the horizon."""
-        loop = self._loop(scenario, self.dtype)
+        loop = self._prediction_loop(scenario)
         cfg = self.config
+        k = self._k_wind
+        z = z.to(self.dtype) if k == 1 else z.to(self.dtype).repeat_interleave(k, 0)  # candidate-major
         x0 = state.to(self.dtype).unsqueeze(0).expand(z.shape[0], -1, -1)
         act = None if active is None else active.unsqueeze(0).expand(z.shape[0], -1)
-        return rollout(loop, x0, ParamGoals(z.to(self.dtype), loop, cfg.domain), cfg.horizon, cfg.steps_per_segment, act)
+        return rollout(loop, x0, ParamGoals(z, loop, cfg.domain), cfg.horizon, cfg.steps_per_segment, act)
 
     def evaluate(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor, active: torch.Tensor | None = None):
-        """Candidates' trajectories and hard costs: ``(Trajectory, CostEval)``."""
+        """Candidates' trajectories (``B * K`` with ``K`` wind realisations, candidate-major) and
+        hard costs aggregated over the realisations: ``(Trajectory, CostEval (B,))``."""
         traj = self.predict(scenario, state, z, active)
-        return traj, self.cost(traj, self._cost_context(scenario))
+        ev = self.cost(traj, self._cost_context(scenario))
+        if self._k_wind > 1:
+            k = self._k_wind
+            ev = type(ev)(self._aggregate(ev.value), ev.feasible.view(-1, k).all(1), ev.violation.view(-1, k).mean(1))
+        return traj, ev
 
     def _refine(self, scenario, state, active, z, traj, ev, best):
         """Safeguarded refinement of the ``top_k`` best candidates; returns (z, traj, value, refined)."""
@@ -273,7 +324,9 @@ class MPCPlanner:
         order = _ranking(ev.value, ev.violation)
         top = order[: min(cfg.top_k, len(order))]
         refined_z, _ = refine(
-            z[top], lambda zz: soft_cost(self.config.cost, self.predict(scenario, state, zz, active), ctx, cfg.temps), cfg
+            z[top],
+            lambda zz: self._aggregate(soft_cost(self.config.cost, self.predict(scenario, state, zz, active), ctx, cfg.temps)),
+            cfg,
         )
         with torch.no_grad():
             r_traj, r_ev = self.evaluate(scenario, state, refined_z, active)
@@ -282,8 +335,8 @@ class MPCPlanner:
         if keep:
             k = min(keep, key=lambda i: (float(r_ev.value[i]), float(r_ev.violation[i])))
             if _not_worse(r_ev, k, ev, best):
-                return refined_z[k], _select(r_traj, k), float(r_ev.value[k]), True
-        return z[best], _select(traj, best), float(ev.value[best]), False
+                return refined_z[k], _select(r_traj, k * self._k_wind), float(r_ev.value[k]), True
+        return z[best], _select(traj, best * self._k_wind), float(ev.value[best]), False
 
     # -- one MPC step --------------------------------------------------------------------------
     def plan(
@@ -327,7 +380,7 @@ class MPCPlanner:
                 z = torch.cat((shifted.unsqueeze(0), z[1:]), 0)
                 log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0)).to(log_g), log_g[1:]))
             traj, ev = self.evaluate(scenario, state, z, active)
-            finite = torch.isfinite(traj.states).flatten(1).all(-1)
+            finite = torch.isfinite(traj.states).flatten(1).all(-1).view(-1, self._k_wind).all(1)
             if not bool(finite.all()):  # a non-finite candidate is an infeasible candidate
                 inf = torch.full_like(ev.value, math.inf)
                 ev = type(ev)(torch.where(finite, ev.value, inf), ev.feasible & finite,
@@ -344,7 +397,8 @@ class MPCPlanner:
         if cfg.refine.steps > 0:
             chosen_z, chosen, best_cost, refined = self._refine(scenario, state, active, z, traj, ev, best)
         else:
-            chosen_z, chosen, best_cost, refined = z[best], _select(traj, best), float(values[best]), False
+            # realisation 0 of the chosen candidate gives the uplinked (absolute) goals
+            chosen_z, chosen, best_cost, refined = z[best], _select(traj, best * self._k_wind), float(values[best]), False
         t_refine = time.perf_counter()
         info = PlanInfo(
             best_cost=best_cost,
@@ -375,6 +429,8 @@ class MPCPlanner:
         progress: bool = True,
         faults: Sequence[Fault | str] = (),
         fault_seed: int = 0,
+        wind: WindConfig | None = None,
+        wind_seed: int = 0,
     ) -> RunResult:
         """Run the MPC closed loop on ``scenario`` (see the module docstring).
 
@@ -382,6 +438,8 @@ class MPCPlanner:
             faults: ground-link / surveillance faults (:mod:`nftorch.faults`), as ``Fault`` objects
                 or spec strings such as ``"link-loss:6-15"``.
             fault_seed: seed of the surveillance-noise generator (separate from the planner's).
+            wind: the true wind the aircraft fly in (one realisation, seeded by ``wind_seed``);
+                the planner only knows ``config.wind_model``.
         """
         cfg = self.config
         started = time.perf_counter()
@@ -389,6 +447,8 @@ class MPCPlanner:
         link = GroundLink(faults, scenario.ids, cfg.horizon)
         noise_gen = torch.Generator().manual_seed(fault_seed)
         plant = self._loop(scenario, torch.float64)
+        if wind is not None and not wind.calm:
+            plant = replace(plant, wind=WindField(wind, scenario.workspace_radius_nm, 1, seed=wind_seed))
         state = initial_state(scenario, torch.float64)[0]
         active = torch.ones(scenario.n_aircraft, dtype=torch.bool)
         max_steps = math.ceil(cfg.max_minutes / cfg.sampling_time_min)
@@ -445,6 +505,7 @@ class MPCPlanner:
         result = RunResult(scenario, cfg, traj, metrics, goals, infos, sum(i.plan_time_s for i in infos),
                            complete and numerical is None, applied_z=torch.stack(zs),
                            faults=link.record() if faults else None,
+                           wind=None if wind is None else {"config": asdict(wind), "seed": wind_seed},
                            error=None if numerical is None else str(numerical))
         if numerical is not None:
             numerical.partial = result  # the run up to the last finite step, for the caller to save

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, replace
-from typing import Callable, NamedTuple, Union
+from typing import Any, Callable, NamedTuple, Union
 
 import torch
 import torch.utils.checkpoint
@@ -51,6 +51,8 @@ class ClosedLoop:
         field: navigation-function parameters.
         law: the control law.
         dt: integration step (minutes).
+        wind: optional :class:`~nftorch.wind.WindField`; candidate ``b`` flies realisation ``b % K``
+            and the wind adds to the ground velocity (``q' = u J + w(q)``, explicit in ``w``).
     """
 
     radii: torch.Tensor
@@ -60,6 +62,7 @@ class ClosedLoop:
     field: FieldParams
     law: ControlLaw
     dt: float = 0.1
+    wind: Any = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0):
@@ -157,6 +160,7 @@ class _Loop(NamedTuple):
     zero: torch.Tensor  # 0-d
     radii: torch.Tensor
     field_params: FieldParams
+    wind: tuple | None = None  # (kx, ky, phi, ax, ay, mean_x, mean_y), each (B, M) or 0-d; None: calm
 
 
 def _fused_law(law) -> bool:
@@ -201,8 +205,14 @@ def _substep(lp: _Loop, carry: tuple, seg: tuple) -> tuple[tuple, torch.Tensor, 
         control = ControlOutput(*(c.t() for c in lp.law(state, field, goal[..., :2])))
         new = step_components(x, y, theta, u, control, lp.dt)
         omega = control.omega
-    x = torch.where(active, new.x, x)
-    y = torch.where(active, new.y, y)
+    new_x, new_y = new.x, new.y
+    if lp.wind is not None:  # ground velocity = air velocity + wind at the substep's start
+        kx, ky, phi, ax, ay, mx, my = lp.wind
+        cos_phase = torch.cos(x.unsqueeze(-1) * kx + y.unsqueeze(-1) * ky + phi)  # (A, B, M)
+        new_x = new_x + lp.dt * ((cos_phase * ax).sum(-1) + mx)
+        new_y = new_y + lp.dt * ((cos_phase * ay).sum(-1) + my)
+    x = torch.where(active, new_x, x)
+    y = torch.where(active, new_y, y)
     theta = torch.where(active, new.theta, theta)
     u = torch.where(active, new.u, u)
     accel = torch.where(active, new.accel, lp.zero)
@@ -298,6 +308,8 @@ def rollout(
             warnings.warn("torch.compile is unavailable here: rollout runs eagerly", RuntimeWarning, stacklevel=2)
             substep = _substep
 
+    if loop.wind is not None:
+        lp = lp._replace(wind=loop.wind.components(x0.shape[0], x0.dtype, x0.device))
     x, y, theta, u = x0.permute(2, 1, 0).contiguous().unbind(0)  # (A, B) each
     active = torch.ones_like(x, dtype=torch.bool) if active0 is None else active0.t().contiguous()
     ex, ey = x - lp.dest_x, y - lp.dest_y

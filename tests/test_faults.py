@@ -97,3 +97,55 @@ def test_link_loss_sweep_keeps_separation(seed):
         sc, progress=False, faults=["link-loss:3-30"]
     )
     assert result.metrics.los_count == 0
+
+
+# ----------------------------------------------------------------------------------- wind
+from nftorch.wind import WindConfig, WindField  # noqa: E402
+
+WIND = WindConfig(uniform_kt=(30.0, 0.0), random_kt=20.0, correlation_nm=150.0)
+
+
+def test_wind_field_statistics():
+    field = WindField(WindConfig(uniform_kt=(10.0, -5.0), random_kt=20.0, correlation_nm=100.0), 300.0,
+                      realisations=400, seed=0)
+    q = torch.zeros(400, 1, 2, dtype=torch.float64)
+    v = field.velocity(q)[:, 0] * 60 * 300  # kt
+    torch.testing.assert_close(v.mean(0), torch.tensor([10.0, -5.0], dtype=torch.float64), atol=3.0, rtol=0)
+    assert 16.0 < float(v[:, 0].std()) < 24.0
+    far = field.velocity(q + 1.0)[:, 0] * 60 * 300  # 300 nm away: nearly uncorrelated
+    near = field.velocity(q + 10.0 / 300)[:, 0] * 60 * 300  # 10 nm away: nearly the same
+    assert torch.corrcoef(torch.stack((v[:, 0], near[:, 0])))[0, 1] > 0.9
+    assert abs(float(torch.corrcoef(torch.stack((v[:, 0], far[:, 0])))[0, 1])) < 0.3
+
+
+def test_calm_wind_is_todays_planner_and_wind_runs_are_reproducible():
+    sc = paper3()
+    calm = MPCPlanner(**SMALL).run(sc, progress=False, wind=WindConfig())
+    none = MPCPlanner(**SMALL).run(sc, progress=False)
+    assert torch.equal(calm.trajectory.states, none.trajectory.states)
+    a = MPCPlanner(**SMALL).run(sc, progress=False, wind=WIND, wind_seed=4)
+    b = MPCPlanner(**SMALL).run(sc, progress=False, wind=WIND, wind_seed=4)
+    c = MPCPlanner(**SMALL).run(sc, progress=False, wind=WIND, wind_seed=5)
+    assert torch.equal(a.trajectory.states, b.trajectory.states)
+    assert not torch.equal(a.trajectory.states, c.trajectory.states)
+    assert not torch.equal(a.trajectory.states, none.trajectory.states)
+    assert a.to_dict()["wind"]["seed"] == 4 and a.metrics.los_count == 0
+
+
+def test_expected_value_mode_evaluates_k_realisations_in_one_batch():
+    sc = paper3()
+    planner = MPCPlanner(samples=8, horizon=2, wind_model=WIND, wind_samples=3)
+    from nftorch.simulation import initial_state
+
+    z = torch.rand(8, 3, 2, 2, generator=torch.Generator().manual_seed(0))
+    traj, ev = planner.evaluate(sc, initial_state(sc)[0], z)
+    assert traj.states.shape[0] == 24 and ev.value.shape == (8,)
+    # candidate-major: rows 3j..3j+2 are candidate j under realisations 0, 1, 2 (different winds)
+    assert not torch.equal(traj.states[0], traj.states[1])
+    per = planner.cost(traj, planner._cost_context(sc)).value.view(8, 3)
+    torch.testing.assert_close(ev.value, per.mean(1))
+    worst = MPCPlanner(samples=8, horizon=2, wind_model=WIND, wind_samples=3, wind_quantile=1.0)
+    _, ev_w = worst.evaluate(sc, initial_state(sc)[0], z)
+    torch.testing.assert_close(ev_w.value, per.max(1).values)
+    with pytest.raises(ConfigError, match="wind_samples"):
+        MPCPlanner(wind_samples=0)

@@ -1,0 +1,194 @@
+"""Degraded operation: ground-link faults, noisy surveillance and wind, with safety measured under each.
+
+    python experiments/faults.py                       # defaults: ~15 min on 2 cores
+    python experiments/faults.py --quick --out /tmp/f  # tiny budget (smoke test)
+
+Encounters: paper3, paper6, ring-8 and ``n_random`` seeded random encounters (3-6 aircraft).
+Conditions (one closed-loop MPC run each, cost ``distance``):
+
+    nominal                      no fault, calm air
+    link-loss                    ground link lost for every aircraft during [link_start, link_end) min
+    stale                        every plan applied one sampling period late
+    no-plan                      AC1 never receives a plan (the others do)
+    noise                        surveillance errors of 2 nm, 3 deg, 10 kt (1 sigma)
+    wind-<level>-nominal         wind in the plant, the planner assumes calm air
+    wind-<level>-expected        wind in the plant, the planner minimises the expected cost over
+                                 ``wind_samples`` realisations of the same wind statistics
+
+Per condition: losses of separation (total), minimum separation, envelope violations (fraction of
+flying aircraft-samples), arrival delay of the last aircraft against the nominal run, and for the
+link loss the violation fraction before, during and after the window (does it recover?).
+Writes ``table.md``, ``results.json`` and plots into ``--out``.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+from tqdm.auto import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import fmt, markdown_table, parse_args  # noqa: E402
+
+from nftorch import MPCConfig, MPCPlanner, paper3, paper6, random_encounter, ring  # noqa: E402
+from nftorch.io import atomic_write_text, savefig_atomic, write_result_json  # noqa: E402
+from nftorch.wind import WindConfig  # noqa: E402
+
+
+@dataclass
+class Args:
+    """Safety and efficiency of the MPC + navigation-function loop under ground faults and wind."""
+
+    samples: int = 100
+    """proposals per MPC step"""
+    n_random: int = 20
+    """seeded random encounters besides paper3, paper6 and ring-8"""
+    first_seed: int = 700
+    """seed of the first random encounter"""
+    link_start: float = 9.0
+    """link-loss window start (min)"""
+    link_end: float = 30.0
+    """link-loss window end (min)"""
+    wind_kt: str = "20,40"
+    """wind levels: uniform and random components of this many kt each (comma-separated)"""
+    wind_samples: int = 4
+    """realisations the expected-value planner averages over"""
+    max_minutes: float = 150.0
+    """closed-loop time cap"""
+    seed: int = 0
+    """planner seed (fault and wind seeds derive from it)"""
+    out: str = "experiments/results/faults"
+    """output directory"""
+    quick: bool = False
+    """tiny budget for the smoke test"""
+
+
+def encounters(args: Args):
+    found = [paper3(), paper6(), ring(8)] if not args.quick else [paper3()]
+    for k in range(args.n_random if not args.quick else 1):
+        found.append(random_encounter(3 + k % 4, seed=args.first_seed + k))
+    return found
+
+
+def conditions(args: Args) -> dict[str, dict]:
+    """name -> keyword arguments of one run: config overrides, faults, plant wind."""
+    out = {
+        "nominal": {},
+        "link-loss": {"faults": [f"link-loss:{args.link_start:g}-{args.link_end:g}"]},
+        "stale": {"faults": ["stale:1"]},
+        "no-plan": {"faults": ["no-plan:AC1"]},
+        "noise": {"faults": ["noise:2,3,10"]},
+    }
+    for level in (float(v) for v in args.wind_kt.split(",") if v.strip()):
+        wind = WindConfig(uniform_kt=(level, 0.0), random_kt=level, correlation_nm=150.0)
+        out[f"wind-{level:g}-nominal"] = {"wind": wind}
+        out[f"wind-{level:g}-expected"] = {"wind": wind, "config": {"wind_model": wind, "wind_samples": args.wind_samples}}
+    return out
+
+
+def window_violation(result, start_min: float, end_min: float) -> float:
+    """Fraction of flying aircraft-samples outside the envelope within ``[start, end)`` minutes."""
+    traj = result.trajectory
+    t = traj.times_min
+    sel = (t >= start_min) & (t < end_min)
+    speed = traj.speeds_kt[0][:, sel]
+    flying = traj.active[0][:, sel]
+    lo, hi = result.scenario.speed_limits_kt
+    if not flying.any():
+        return math.nan
+    s = speed[flying]
+    return float(((s < lo) | (s > hi)).double().mean())
+
+
+def last_arrival(result) -> float:
+    values = [v for v in result.metrics.arrival_time_min.values()]
+    return max(values) if all(v is not None for v in values) else math.nan
+
+
+def main(argv=None) -> int:
+    args = parse_args(Args, argv)
+    if args.quick:
+        args = replace(args, samples=12, max_minutes=30.0, link_start=3.0, link_end=12.0, wind_kt="30", wind_samples=2)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    horizon = 3 if args.quick else MPCConfig().horizon
+    base = MPCConfig(cost="distance", samples=args.samples, seed=args.seed, max_minutes=args.max_minutes,
+                     horizon=horizon)
+    scs = encounters(args)
+    conds = conditions(args)
+    print("encounters:", ", ".join(s.name for s in scs))
+    rows: dict[str, list] = {name: [] for name in conds}
+    bar = tqdm(total=len(scs) * len(conds), desc="fault runs", unit="run")
+    for k, sc in enumerate(scs):
+        for name, spec in conds.items():
+            cfg = replace(base, **spec.get("config", {}))
+            result = MPCPlanner(cfg).run(sc, progress=False, faults=spec.get("faults", ()),
+                                         fault_seed=args.seed + k, wind=spec.get("wind"), wind_seed=args.seed + k)
+            rows[name].append(result)
+            bar.update(1)
+    bar.close()
+
+    nominal_last = [last_arrival(r) for r in rows["nominal"]]
+    summary = {}
+    for name, runs in rows.items():
+        delays = [last_arrival(r) - n for r, n in zip(runs, nominal_last) if not math.isnan(last_arrival(r) - n)]
+        entry = {
+            "los": sum(r.metrics.los_count for r in runs),
+            "min_separation_nm": min(r.metrics.min_separation_nm for r in runs),
+            "speed_violation_mean": statistics.fmean(r.metrics.speed_violation_fraction for r in runs),
+            "all_arrived": sum(r.metrics.all_arrived for r in runs),
+            "arrival_delay_mean_min": statistics.fmean(delays) if delays else math.nan,
+            "fallback_steps": sum(len(r.fallback_steps) for r in runs),
+        }
+        if name == "link-loss":
+            for phase, (a, b) in {"before": (0.0, args.link_start), "during": (args.link_start, args.link_end),
+                                  "after": (args.link_end, args.max_minutes)}.items():
+                vals = [window_violation(r, a, b) for r in runs]
+                vals = [v for v in vals if not math.isnan(v)]
+                entry[f"violation_{phase}"] = statistics.fmean(vals) if vals else math.nan
+        summary[name] = entry
+
+    headers = ["condition", "LoS", "min sep (nm)", "speed viol.", "all arrived", "arrival delay (min)", "fallback steps"]
+    table = [[name, s["los"], fmt(s["min_separation_nm"], ".1f"), fmt(100 * s["speed_violation_mean"], ".2f") + "%",
+              f"{s['all_arrived']}/{len(scs)}", fmt(s["arrival_delay_mean_min"], "+.1f"), s["fallback_steps"]]
+             for name, s in summary.items()]
+    ll = summary["link-loss"]
+    md = [
+        "# Degraded operation: ground faults, noisy surveillance and wind", "",
+        f"Command: `python experiments/faults.py{' --quick' if args.quick else ''}`; cost `distance`, "
+        f"{args.samples} samples, horizon {horizon}; link loss {args.link_start:g}-{args.link_end:g} min for every "
+        f"aircraft; wind levels {args.wind_kt} kt (uniform east component and random component of that size, "
+        f"correlation 150 nm); expected-value planning over {args.wind_samples} realisations.", "",
+        "Encounters: " + ", ".join(s.name for s in scs), "",
+        markdown_table(headers, table), "",
+        f"Link loss, envelope violations before / during / after the window: {fmt(100 * ll['violation_before'], '.2f')}% / "
+        f"{fmt(100 * ll['violation_during'], '.2f')}% / {fmt(100 * ll['violation_after'], '.2f')}%.", "",
+    ]
+    atomic_write_text(out / "table.md", "\n".join(md) + "\n")
+    write_result_json(out / "results.json", {"args": vars(args), "summary": summary,
+                                             "encounters": [s.name for s in scs]})
+
+    fig = Figure(figsize=(10, 4), layout="constrained")
+    ax1, ax2 = fig.subplots(1, 2)
+    names = list(summary)
+    ax1.bar(range(len(names)), [100 * summary[n]["speed_violation_mean"] for n in names])
+    ax1.set_xticks(range(len(names)), names, rotation=45, ha="right")
+    ax1.set_ylabel("envelope violations (% of flying samples)")
+    ax2.bar(range(len(names)), [summary[n]["min_separation_nm"] for n in names], color="tab:green")
+    ax2.axhline(5.0, color="red", ls="--", label="5 nm (loss of separation)")
+    ax2.set_xticks(range(len(names)), names, rotation=45, ha="right")
+    ax2.set_ylabel("minimum separation over all encounters (nm)")
+    ax2.legend()
+    savefig_atomic(fig, out / "faults.png")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
