@@ -55,9 +55,9 @@ class Args:
     """link-loss window start (min)"""
     link_end: float = 30.0
     """link-loss window end (min)"""
-    wind_kt: str = "20,40"
+    wind_kt: str = "30"
     """wind levels: uniform and random components of this many kt each (comma-separated)"""
-    wind_samples: int = 4
+    wind_samples: int = 3
     """realisations the expected-value planner averages over"""
     max_minutes: float = 150.0
     """closed-loop time cap"""

@@ -40,6 +40,9 @@ CASES = [
          ("table.md", "results.json", "same_state_costs.png", "trajectories_*.png"),
          contains=tuple(("table.md", f"| {m}") for m in ("(a) sampler", "(b) sampler+refine", "(c) sampler, same time",
                                                         "(d) refine only"))),
+    Case("experiments/faults.py", ("--quick", "--out", "{out}"), ("table.md", "results.json", "faults.png"),
+         contains=tuple(("table.md", f"| {c} |") for c in ("nominal", "link-loss", "stale", "no-plan", "noise",
+                                                          "wind-30-nominal", "wind-30-expected"))),
 ]
 
 
