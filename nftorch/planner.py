@@ -23,6 +23,7 @@ naming the MPC step, the aircraft and the quantity, with the run so far (``compl
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Sequence
@@ -77,6 +78,9 @@ class MPCConfig:
             (the sampler's expected-value mode); fixed per planner (seeded from ``seed``).
         wind_quantile: None to minimise the expected cost over the ``K`` realisations, or a
             quantile in (0, 1] of it (1 = worst case).
+        select: ``"chain"`` applies the lowest-cost state of the chain (Table 2); ``"candidate"``
+            the lowest-cost proposal of the step. Identical for a uniform ``g``; with a learned
+            ``g`` the chain may reject the best proposal.
     """
 
     sampling_time_min: float = 3.0
@@ -98,6 +102,7 @@ class MPCConfig:
     wind_model: WindConfig | None = None
     wind_samples: int = 1
     wind_quantile: float | None = None
+    select: str = "chain"
 
     def __post_init__(self) -> None:
         def positive(name, kind=(int, float)):
@@ -119,6 +124,8 @@ class MPCConfig:
                 f"sampling_time_min={self.sampling_time_min} must be a multiple of dt_min={self.model.dt_min}"
             )
         make_cost(self.cost)
+        if self.select not in ("chain", "candidate"):
+            raise ConfigError(f"select must be 'chain' or 'candidate', got {self.select!r}")
         if self.acceptance not in ("correct", "printed"):
             raise ConfigError(f"acceptance must be 'correct' or 'printed', got {self.acceptance!r}")
         if self.dtype not in _DTYPES:
@@ -138,7 +145,10 @@ class MPCConfig:
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(replace(self, proposal="uniform"))
-        d["proposal"] = self.proposal if isinstance(self.proposal, str) else getattr(self.proposal, "name", "custom")
+        if isinstance(self.proposal, (str, os.PathLike)):
+            d["proposal"] = os.fspath(self.proposal)
+        else:
+            d["proposal"] = getattr(self.proposal, "name", "custom")
         return d
 
 
@@ -388,7 +398,7 @@ class MPCPlanner:
             t_roll = time.perf_counter()
             chain = annealing_sampler(ev.value, log_g, self.generator, cfg.annealing, cfg.acceptance)
             feasible_count = int(ev.feasible.sum())
-            best = chain.best
+            best = chain.best if cfg.select == "chain" else _ranking(ev.value, ev.violation)[0]
             fallback = feasible_count == 0
             if fallback:
                 best = int(torch.argmin(ev.violation))
