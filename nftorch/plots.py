@@ -44,6 +44,17 @@ class RunData(NamedTuple):
     arrived: np.ndarray
 
 
+
+def _workspace_axes(ax: Any, radius_nm: float) -> None:
+    """Square, equal-aspect axes in nm framing the workspace disc."""
+    lim = 1.05 * radius_nm
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (nm)")
+    ax.set_ylabel("y (nm)")
+    ax.grid(True, lw=0.3, alpha=0.5)
+
 def run_data(traj: Any, start_time_min: float = 0.0) -> RunData:
     """Extract candidate 0 of ``traj`` as :class:`RunData`."""
     with torch.no_grad():
@@ -167,13 +178,7 @@ def _draw_trajectories(ax, data: RunData, scenario: Any, goals: np.ndarray | Non
             ax.annotate(f"closest approach {dist[i, k]:.1f} nm\n{pair} at t = {data.times[k]:.1f} min",
                         xy=seg.mean(0), xytext=(8, 8), textcoords="offset points", fontsize=7, color="0.15",
                         bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="0.7", alpha=0.85), zorder=6)
-    lim = 1.05 * R
-    ax.set_xlim(-lim, lim)
-    ax.set_ylim(-lim, lim)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (nm)")
-    ax.set_ylabel("y (nm)")
-    ax.grid(True, lw=0.3, alpha=0.5)
+    _workspace_axes(ax, R)
     if legend:
         handles, labels = ax.get_legend_handles_labels()
         handles += [Line2D([], [], ls="", marker="o", color="0.6", mec="k", mew=0.6, label="start"),
@@ -485,13 +490,7 @@ def animate_run(tracks: Any, scenario: Any, path: PathLike, *, fps: float = 10.0
         zone = Circle((0, 0), radii[a], fc=(*c[:3], 0.35), ec=c, lw=1.0, zorder=6, visible=False)
         ax.add_patch(zone)
         zones.append(zone)
-    lim = 1.05 * R
-    ax.set_xlim(-lim, lim)
-    ax.set_ylim(-lim, lim)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (nm)")
-    ax.set_ylabel("y (nm)")
-    ax.grid(True, lw=0.3, alpha=0.5)
+    _workspace_axes(ax, R)
     handles, _ = ax.get_legend_handles_labels()
     handles += [Line2D([], [], ls="", marker="o", color="0.6", mec="k", mew=0.5, label="start"),
                 Line2D([], [], ls="", marker="x", color="0.3", mew=2.0, label="destination"),
