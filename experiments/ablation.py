@@ -59,7 +59,7 @@ class Args:
 
     samples: int = 300
     """proposals per MPC step for the sampler rows"""
-    refine_steps: int = 5
+    refine_steps: int = 3
     """Adam steps of the refinement rows"""
     refine_top_k: int = 4
     """best sampled plans refined per step"""
@@ -71,9 +71,9 @@ class Args:
     """seed of the first random encounter"""
     cost: str = "distance"
     """MPC cost of every row"""
-    max_minutes: float = 120.0
+    max_minutes: float = 90.0
     """closed-loop time cap"""
-    state_stride: int = 4
+    state_stride: int = 6
     """same-state comparison: every k-th step of method (a)'s runs"""
     proposal: str = "checkpoints/proposal.pt"
     """learned proposal checkpoint (rows skipped when missing)"""
