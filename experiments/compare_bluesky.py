@@ -198,7 +198,7 @@ def settings_text(args: Args, report: dict, mpc_cfg: MPCConfig, mapping: nbs.Blu
     return "\n".join([
         f"- BlueSky: {nbs.BLUESKY_DIST} {report['bluesky_version']}, headless (`bluesky.init(mode='sim', "
         "detached=True)`), in a child process, stepped with `bluesky.sim.step()`.",
-        f"- BlueSky settings file (written by the run): " + ", ".join(f"`{k} = {v!r}`" for k, v in s.items()) + ".",
+        "- BlueSky settings file (written by the run): " + ", ".join(f"`{k} = {v!r}`" for k, v in s.items()) + ".",
         f"- Geo functions in use: `{report['geo_functions']}` (checked before flying: the bearing of (j, i) "
         f"is that of (i, j) + 180 deg: {report['bearing_check_ok']}); conflict detection `{report['cd_method']}` "
         f"(`ASAS STATEBASED`), resolution `RESO MVP` or `RESO OFF`, `RFACH {report['resofach']:g}`, "

@@ -29,7 +29,6 @@ import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import numpy as np
 from matplotlib.figure import Figure
 from tqdm.auto import tqdm
 

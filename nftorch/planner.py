@@ -28,13 +28,12 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Sequence
 
-import numpy as np
 import torch
 
 from .costs import CostContext, make_cost
 from .errors import ConfigError, NumericalError
 from .faults import Fault, GroundLink, parse_fault
-from .goals import GoalDomain, ParamGoals, goals_from_params
+from .goals import GoalDomain, ParamGoals
 from .metrics import Metrics, compute_metrics
 from .proposals import PlanContext, make_proposal
 from .refine import RefineConfig, refine, soft_cost

@@ -1,6 +1,5 @@
 """Degraded operation: each ground fault changes the run the way it says; safety stays on board."""
 
-import math
 
 import pytest
 import torch

@@ -20,7 +20,7 @@ from nftorch import io as nio
 from nftorch import plots
 from nftorch.cli import main
 from nftorch.rollout import Trajectory
-from nftorch.scenario import Aircraft, Scenario, paper3
+from nftorch.scenario import Aircraft, Scenario
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 R_NM = 300.0

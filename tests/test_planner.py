@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from nftorch import GoalDomain, MPCConfig, MPCPlanner, ModelConfig, paper3, paper6, random_encounter
+from nftorch import GoalDomain, MPCConfig, MPCPlanner, paper3, paper6, random_encounter
 from nftorch.errors import ConfigError
 from nftorch.goals import goals_from_params
 from nftorch.scenario import Scenario

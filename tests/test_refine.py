@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from nftorch import MPCPlanner, paper3
-from nftorch.costs import make_cost
+
 from nftorch.errors import ConfigError
 from nftorch.refine import RefineConfig, SoftCostTemps, hinge, huber_abs, refine, soft_cost
 from nftorch.simulation import initial_state

@@ -26,7 +26,7 @@ its goal turns back instead of flying backwards. ``forward_only=False`` is the p
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
 import torch
