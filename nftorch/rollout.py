@@ -30,7 +30,7 @@ import torch
 import torch.utils.checkpoint
 
 from .errors import ConfigError, NumericalError
-from .physics.control import ControlLaw, ControlOutput, DipolarNFLaw, LawScalars, SaturatedDipolarNFLaw
+from .physics.control import ControlLaw, ControlOutput, DipolarNFLaw, LawScalars
 from .physics.dynamics import step_components
 from .physics.field import FieldConstants, FieldParams, field_components, field_constants, navigation_field
 from .units import nm_per_min_to_kt, rad_to_deg, wrap_angle
@@ -368,7 +368,3 @@ def check_finite(
                 f"{where}: non-finite {comp} for aircraft {label!r} at t={start_time_min + k * traj.dt:.2f} min"
                 + (f" (candidate {b})" if tensor.shape[0] > 1 else "")
             )
-
-
-def default_law() -> ControlLaw:
-    return SaturatedDipolarNFLaw()
