@@ -33,12 +33,10 @@ from __future__ import annotations
 import math
 import statistics
 import sys
-import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-import torch
 from matplotlib.figure import Figure
 from tqdm.auto import tqdm
 
@@ -153,7 +151,7 @@ def main(argv=None) -> int:
     print("scenarios:", ", ".join(s.name for s in scs))
 
     # calibrate (c): wall time of (b) against (a) on the first scenario
-    t0 = time.perf_counter()
+
     calib_a = MPCPlanner(base).run(scs[0], progress=False)
     t_a = calib_a.plan_time_s / calib_a.mpc_steps
     calib_b = MPCPlanner(methods(args, base, None)["(b) sampler+refine"]).run(scs[0], progress=False)
