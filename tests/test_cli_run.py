@@ -13,6 +13,7 @@ import pytest
 
 from nftorch import io as nio
 from nftorch.cli import main
+from cli_helpers import one_error_line as _one_error_line
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 HEADER = "t_min,id,x_nm,y_nm,heading_deg,speed_kt"
@@ -37,15 +38,6 @@ def _strip_timing(obj):
     if isinstance(obj, list):
         return [_strip_timing(v) for v in obj]
     return obj
-
-
-def _one_error_line(stderr: str, *words: str) -> None:
-    lines = stderr.strip().splitlines()
-    assert len(lines) == 1, stderr
-    assert lines[0].startswith("nftorch: error:"), stderr
-    assert "Traceback" not in stderr
-    for w in words:
-        assert w in lines[0], (w, lines[0])
 
 
 @pytest.fixture(scope="module")

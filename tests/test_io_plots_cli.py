@@ -21,6 +21,7 @@ from nftorch import plots
 from nftorch.cli import main
 from nftorch.rollout import Trajectory
 from nftorch.scenario import Aircraft, Scenario
+from cli_helpers import one_error_line as _one_error_line
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 R_NM = 300.0
@@ -258,15 +259,6 @@ def test_cli_simulate_scenario_file_single_aircraft(tmp_path, capsys):
     assert rows[-1, 0] == pytest.approx(arrival)
     _assert_png(out / "separation.png")
     assert "single aircraft" in capsys.readouterr().out
-
-
-def _one_error_line(stderr: str, *words: str) -> None:
-    lines = stderr.strip().splitlines()
-    assert len(lines) == 1, stderr
-    assert lines[0].startswith("nftorch: error:"), stderr
-    assert "Traceback" not in stderr
-    for w in words:
-        assert w in lines[0], (w, lines[0])
 
 
 @pytest.mark.parametrize("scenario, words", [
