@@ -177,12 +177,16 @@ def bench_throughput(quick: bool) -> dict[str, Any]:
             t_f = timeit(fwd, reps=5, budget_s=1.0)["best_s"]
             t_g = timeit(fwd_grad, reps=3, budget_s=1.0)["best_s"]
             t_b = timeit(fwd_bwd, reps=3, budget_s=1.0)["best_s"]
+            _, _, fwd_bwd_ag = _rollout_fns(rollout, loop, x0, z, n_segments, steps, backward="autograd")
+            t_ba = timeit(fwd_bwd_ag, reps=3, budget_s=1.0)["best_s"]
             work = b * a * k
             rows.append({"scenario": SCENARIOS[a], "B": b, "A": a, "substeps": k,
                          "forward_s": t_f, "forward_grad_s": t_g, "forward_backward_s": t_b,
+                         "forward_backward_autograd_s": t_ba,
                          "us_per_substep": t_f / k * 1e6,
                          "rate_forward": work / t_f, "rate_forward_backward": work / t_b,
-                         "fb_over_forward": t_b / t_f, "fb_over_forward_grad": t_b / t_g})
+                         "fb_over_forward": t_b / t_f, "fb_over_forward_grad": t_b / t_g,
+                         "fb_autograd_over_forward": t_ba / t_f})
             if b == (32 if quick else 300):
                 f0, g0, b0 = _rollout_fns(rollout_v0, loop, x0, z, n_segments, steps)
                 t_f0 = timeit(f0, reps=3, budget_s=1.0)["best_s"]
@@ -279,7 +283,7 @@ from nftorch.bench import _problem, _loss
 from nftorch.costs import CostContext, make_cost
 from nftorch.goals import GoalDomain, ParamGoals
 from nftorch.rollout import rollout
-mode, ck, batch, name = {mode!r}, {ck!r}, {batch}, {name!r}
+mode, ck, batch, name, backward = {mode!r}, {ck!r}, {batch}, {name!r}, {backward!r}
 sc, loop, x0, z = _problem(name, batch, 6)
 ctx = CostContext(sc.destinations()[:, :2].float(), sc.radii().float(), sc.speed_limits_kt)
 base = hwm()
@@ -297,14 +301,14 @@ elif mode in ("cost", "cost_before"):
             constraint_violation_v0(traj, ctx)
 else:
     zz = z.requires_grad_(True)
-    traj = rollout(loop, x0, ParamGoals(zz, loop, GoalDomain()), 6, 30, checkpoint=ck)
+    traj = rollout(loop, x0, ParamGoals(zz, loop, GoalDomain()), 6, 30, checkpoint=ck, backward=backward)
     _loss(traj, loop).backward()
 print(json.dumps({{"peak_mb": hwm(), "baseline_mb": base, "seconds": time.perf_counter() - t}}))
 """
 
 
-def _memory_run(mode: str, ck, batch: int, name: str, threads: int) -> dict[str, Any]:
-    code = _MEMORY_SCRIPT.format(mode=mode, ck=ck, batch=batch, name=name, threads=threads)
+def _memory_run(mode: str, ck, batch: int, name: str, threads: int, backward: str = "auto") -> dict[str, Any]:
+    code = _MEMORY_SCRIPT.format(mode=mode, ck=ck, batch=batch, name=name, threads=threads, backward=backward)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1800)
     if proc.returncode != 0:
         return {"error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"}
@@ -314,15 +318,18 @@ def _memory_run(mode: str, ck, batch: int, name: str, threads: int) -> dict[str,
 def bench_memory(quick: bool, threads: int, full: bool) -> list[dict[str, Any]]:
     """Peak RSS per measurement, each in a fresh subprocess."""
     batch, name = (64, "paper6") if quick else (1024, "ring-24")
-    cases = [("forward", False), ("cost", False), ("forward+backward", True), ("forward+backward", 30)]
+    cases = [("forward", False, "auto"), ("cost", False, "auto"), ("forward+backward", False, "manual"),
+             ("forward+backward", True, "manual"), ("forward+backward", True, "autograd")]
     if quick:
-        cases = [("forward", False), ("forward+backward", True)]
+        cases = [("forward", False, "auto"), ("forward+backward", False, "manual"), ("forward+backward", True, "manual")]
     elif full:
-        cases += [("cost_before", False), ("forward+backward", False)]
+        cases += [("cost_before", False, "auto"), ("forward+backward", False, "autograd"),
+                  ("forward+backward", 30, "autograd")]
     rows = []
-    for mode, ck in cases:
-        r = _memory_run(mode, ck, batch, name, threads)
-        label = {"cost": "rollout + cost (after)", "cost_before": "rollout + cost (before: frozen v0 cost)"}.get(mode, mode)
+    for mode, ck, backward in cases:
+        r = _memory_run(mode, ck, batch, name, threads, backward)
+        label = {"cost": "rollout + cost (after)", "cost_before": "rollout + cost (before: frozen v0 cost)",
+                 "forward+backward": f"forward+backward ({backward})"}.get(mode, mode)
         ck_label = {True: "True (10 substeps)", False: "off", 30: "30 (per segment)"}.get(ck, str(ck))
         rows.append({"measurement": label, "checkpoint": ck_label if mode == "forward+backward" else "-",
                      "B": batch, "A": int(name.split("-")[-1]) if name.startswith("ring") else 6, "substeps": 180, **r})
@@ -449,7 +456,8 @@ def render(report: dict[str, Any]) -> str:
                 md_table(rows, [("scenario", "scenario", ""), ("B", "B", "d"), ("A", "A", "d"),
                                 ("us_per_substep", "us/substep fwd", ".0f"), ("rf", "rate fwd", ""),
                                 ("rb", "rate fwd+bwd", ""), ("fb_over_forward", "fwd+bwd / fwd", ".2f"),
-                                ("fb_over_forward_grad", "fwd+bwd / fwd(grad)", ".2f")]), ""]
+                                ("fb_over_forward_grad", "fwd+bwd / fwd(grad)", ".2f"),
+                                ("fb_autograd_over_forward", "autograd fwd+bwd / fwd", ".2f")]), ""]
         if th["before_after"]:
             out += ["### Before / after (frozen pre-optimisation rollout, same process)\n",
                     md_table(th["before_after"], [

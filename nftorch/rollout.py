@@ -30,6 +30,7 @@ import torch
 import torch.utils.checkpoint
 
 from .errors import ConfigError, NumericalError
+from .physics import adjoint
 from .physics.control import ControlLaw, ControlOutput, DipolarNFLaw, LawScalars
 from .physics.dynamics import step_components
 from .physics.field import FieldConstants, FieldParams, field_components, field_constants, navigation_field
@@ -262,6 +263,7 @@ def rollout(
     *,
     checkpoint: bool | int = False,
     compile: bool = False,
+    backward: str = "auto",
 ) -> Trajectory:
     """Roll the closed loop out from ``x0`` ``(B, A, 4)`` over ``n_segments`` goal segments.
 
@@ -281,6 +283,11 @@ def rollout(
             Values and gradients are unchanged.
         compile: evaluate the substep through ``torch.compile`` (falls back to eager, with a
             warning, where compilation is unavailable). Off by default: see docs/performance.md.
+        backward: how gradients are computed when autograd is recording: ``"manual"`` runs each
+            segment (or checkpoint chunk) as one :class:`~nftorch.physics.adjoint.ManualChunk` with
+            the hand-written backward (the default model only: ``physics.adjoint.supported``);
+            ``"autograd"`` records every operation; ``"auto"`` (default) takes ``"manual"``
+            wherever it is supported and ``compile`` is off. Values are the same either way.
 
     Returns:
         the :class:`Trajectory` (``K = n_segments * steps_per_segment`` substeps).
@@ -299,6 +306,13 @@ def rollout(
         chunk = checkpoint
     else:
         raise ConfigError(f"checkpoint must be a bool or a number of substeps >= 0, got {checkpoint!r}")
+    if backward not in ("auto", "manual", "autograd"):
+        raise ConfigError(f"backward must be 'auto', 'manual' or 'autograd', got {backward!r}")
+    why_not = adjoint.supported(loop)
+    if backward == "manual" and (why_not or compile):
+        raise ConfigError(f"backward='manual' is not available for {why_not or 'compile=True'}")
+    grad_mode = torch.is_grad_enabled() and not torch.is_inference_mode_enabled()
+    manual = grad_mode and backward != "autograd" and why_not is None and not compile
     fused = _fused_law(loop.law)
     lp = _prepare(loop, x0.dtype, x0.device)
     substep = _substep
@@ -314,16 +328,13 @@ def rollout(
     active = torch.ones_like(x, dtype=torch.bool) if active0 is None else active0.t().contiguous()
     ex, ey = x - lp.dest_x, y - lp.dest_y
     active = active & (torch.addcmul(ex * ex, ey, ey) >= lp.delta2)
+    if manual:
+        return _manual_rollout(loop, lp, (x, y, theta, u, active), goals, n_segments, steps_per_segment, chunk)
     carry = (x, y, theta, u, torch.cos(theta), torch.sin(theta), active)
     steps = [(x, y, theta, u, None, None, active)]  # per sample: (x, y, theta, u, accel, omega, active)
     applied = []
-    grad_mode = torch.is_grad_enabled() and not torch.is_inference_mode_enabled()
     for segment in range(n_segments):
-        if isinstance(goals, torch.Tensor):
-            goal = goals[:, :, segment]
-        else:
-            state = torch.stack(tuple(v.t() for v in carry[:4]), -1)
-            goal = goals(segment, state, carry[6].t())
+        goal = _segment_goal(goals, segment, carry[:4], carry[6])
         applied.append(goal)
         if fused:
             gx, gy, heading = goal.permute(2, 1, 0).contiguous().unbind(0)
@@ -346,6 +357,47 @@ def rollout(
         states=states.permute(3, 2, 0, 1),
         inputs=inputs.permute(3, 2, 0, 1),
         active=torch.stack([st[6] for st in steps]).permute(2, 1, 0),
+        goals=torch.stack(applied, 2),
+        dt=loop.dt,
+        steps_per_segment=steps_per_segment,
+        length_scale_nm=loop.length_scale_nm,
+    )
+
+
+def _segment_goal(goals: Goals, segment: int, xyzu: tuple, active: torch.Tensor) -> torch.Tensor:
+    """``(B, A, 3)`` goal of ``segment`` from the tensor or the callable (given the ``(A, B)`` carry)."""
+    if isinstance(goals, torch.Tensor):
+        return goals[:, :, segment]
+    return goals(segment, torch.stack(tuple(v.t() for v in xyzu), -1), active.t())
+
+
+def _manual_rollout(loop: ClosedLoop, lp: _Loop, carry: tuple, goals: Goals, n_segments: int,
+                    steps_per_segment: int, chunk: int) -> Trajectory:
+    """:func:`rollout` with each segment (``chunk == 0``) or chunk of substeps one
+    :class:`~nftorch.physics.adjoint.ManualChunk` (hand-written backward; recomputed if ``chunk``)."""
+    consts = adjoint.make_consts(lp.field, loop.law, lp.law_scalars, lp.dt, lp.dest_x, lp.dest_y, lp.delta2,
+                                 lp.zero)
+    x, y, theta, u, active = carry
+    outs, acts, applied = [], [active.unsqueeze(0)], []
+    for segment in range(n_segments):
+        goal = _segment_goal(goals, segment, carry[:4], carry[4])
+        applied.append(goal)
+        gx, gy, heading = goal.permute(2, 1, 0).contiguous().unbind(0)
+        seg = (gx, gy, torch.cos(heading), torch.sin(heading))
+        done = 0
+        while done < steps_per_segment:
+            n = steps_per_segment - done if chunk == 0 else min(chunk, steps_per_segment - done)
+            out, act = adjoint.ManualChunk.apply(consts, n, bool(chunk), *carry, *seg)
+            outs.append(out)
+            acts.append(act)
+            carry = (*out[-1, :4].unbind(0), act[-1])
+            done += n
+    states = torch.cat([torch.stack((x, y, theta, u)).unsqueeze(0)] + [o[:, :4] for o in outs])  # (K+1, 4, A, B)
+    inputs = torch.cat([o[:, 4:] for o in outs])  # (K, 2, A, B)
+    return Trajectory(
+        states=states.permute(3, 2, 0, 1),
+        inputs=inputs.permute(3, 2, 0, 1),
+        active=torch.cat(acts).permute(2, 1, 0),
         goals=torch.stack(applied, 2),
         dt=loop.dt,
         steps_per_segment=steps_per_segment,

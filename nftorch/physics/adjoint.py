@@ -1,0 +1,415 @@
+"""Hand-written backward (adjoint) of the closed-loop substep, for the default model.
+
+Autograd through the rollout records one graph node per tensor operation (~95 per substep) and
+replays them backwards; at the sizes of the MPC both are dominated by per-operation overhead, so
+forward + backward cost 4.5-6x an inference forward (docs/performance.md). This module instead runs
+the substep (navigation field eq. (3), control law eq. (7)-(11), semi-implicit Euler step, arrival
+freeze) without recording, keeps what its derivative needs on a :class:`Tape`, and propagates the
+adjoints by hand in :func:`substep_vjp`; :class:`ManualChunk` wraps a run of substeps as one
+``torch.autograd.Function``. Values are those of :func:`nftorch.rollout._substep` (same operations
+in the same order); gradients match autograd to rounding (``tests/test_adjoint.py``).
+
+It covers the model the planner uses: the "sensing" coupling with ``d_s < 1``, no f-term, the
+built-in laws ``"dnf"`` and ``"dnf-saturated"`` (either ``forward_only``), no wind. Anything else
+goes through autograd (:func:`supported` says why not).
+
+The one derivative that is not spelled out in the code's comments is that of the pair block:
+with ``t = tanh(x)``, ``x = beta / d_s^2`` and ``l = d log t / dx = 1/t - t``, the adjoint of ``x`` from
+``log G = sum log t`` and ``grad log G = sum l (q_i - q_j)`` is ``l (adj_logG - adj_l (1/t + t))``,
+because ``dl/dx = -(1/t^2 + 1)(1 - t^2) = -l (1/t + t)``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+
+from .control import DipolarNFLaw, LawScalars, SaturatedDipolarNFLaw
+from .field import _TINY, FieldConstants
+
+
+class Consts(NamedTuple):
+    """Per-rollout constants of the taped substep (see :func:`make_consts`)."""
+
+    field: FieldConstants
+    law: LawScalars
+    k_u: float
+    l2: float | None  # l^2 of the saturated law; None: the linear "dnf" law
+    k_theta: float
+    forward_only: bool
+    dt: float
+    dest_x: torch.Tensor  # (A, 1)
+    dest_y: torch.Tensor
+    delta2: torch.Tensor  # 0-d
+    zero: torch.Tensor  # 0-d
+    s: "Scalars"  # the backward's constants as 0-d tensors
+
+
+class Scalars(NamedTuple):
+    """0-d tensors of the loop's dtype (a Python float operand costs a conversion per operation)."""
+
+    inv_dt: torch.Tensor
+    dt: torch.Tensor
+    neg_dt: torch.Tensor
+    k_theta: torch.Tensor
+    k_u: torch.Tensor  # K_u, or K_u / l^2 for the saturated law
+    neg_ld: torch.Tensor  # -(1 + 1/k)
+    k: torch.Tensor
+    neg_inv_k: torch.Tensor
+    half: torch.Tensor
+    two_c: torch.Tensor  # 2 / scale
+    log_lim: float  # log G_i at or below which a pair factor may have been clamped at contact
+
+
+class Tape(NamedTuple):
+    """What :func:`substep_vjp` needs of one substep (each ``(A, B)`` unless noted)."""
+
+    active: torch.Tensor
+    x: torch.Tensor
+    y: torch.Tensor
+    px: torch.Tensor  # positions seen by the pair block (inactive aircraft parked far away)
+    py: torch.Tensor
+    dlog_b: torch.Tensor  # (A, A, B) 1/t - t
+    q: torch.Tensor  # (A, A, B) 1/t + t
+    nx: torch.Tensor
+    ny: torch.Tensor
+    dx: torch.Tensor
+    dy: torch.Tensor
+    proj: torch.Tensor
+    h: torch.Tensor
+    beta0: torch.Tensor
+    ch: torch.Tensor
+    rb0: torch.Tensor
+    hw_x: torch.Tensor
+    hw_y: torch.Tensor
+    s: torch.Tensor
+    sig1: torch.Tensor  # s^k / D, the weight of log s in log D
+    factor2: torch.Tensor
+    e_x: torch.Tensor  # grad Phi / factor2
+    e_y: torch.Tensor
+    grad_x: torch.Tensor
+    grad_y: torch.Tensor
+    cos_t: torch.Tensor
+    sin_t: torch.Tensor
+    sign: torch.Tensor | None  # sgn(p) of the reversing law; None: forward only
+    degenerate: torch.Tensor
+    at_y: torch.Tensor  # the arguments of atan2
+    at_x: torch.Tensor
+    pdot: torch.Tensor  # grad Phi . J
+    tz: torch.Tensor | None  # tanh(K_z / l^2) of the saturated law
+    den: torch.Tensor  # 1 + dt * damping
+    u_new: torch.Tensor
+    cos_new: torch.Tensor
+    sin_new: torch.Tensor
+    log_g: torch.Tensor
+    g2: torch.Tensor  # |grad Phi|^2
+
+
+def supported(loop) -> str | None:
+    """None if :class:`ManualChunk` covers ``loop`` (a :class:`~nftorch.rollout.ClosedLoop`), else why not."""
+    p = loop.field
+    if type(loop.law) not in (DipolarNFLaw, SaturatedDipolarNFLaw):
+        return f"control law {type(loop.law).__name__} (only the built-in laws have a hand-written backward)"
+    if p.coupling != "sensing" or p.sensing_range >= 1.0:
+        return "field coupling other than 'sensing' with sensing_range < 1"
+    if p.f_level > 0:
+        return "field f-term (f_level > 0)"
+    if loop.wind is not None:
+        return "wind"
+    return None
+
+
+def make_consts(field: FieldConstants, law: DipolarNFLaw, scalars: LawScalars, dt: float,
+                dest_x: torch.Tensor, dest_y: torch.Tensor, delta2: torch.Tensor, zero: torch.Tensor) -> Consts:
+    g = law.gains
+    l2 = g.length_scale**2 if isinstance(law, SaturatedDipolarNFLaw) else None
+    k, c2 = field.params.k, 2.0 * field.inv_scale
+
+    def t(v: float) -> torch.Tensor:
+        return torch.tensor(v, dtype=zero.dtype, device=zero.device)
+
+    sc = Scalars(t(1.0 / dt), t(dt), t(-dt), t(g.k_theta), t(g.k_u if l2 is None else g.k_u / l2),
+                 t(-(1.0 + 1.0 / k)), t(k), t(-1.0 / k), t(0.5), t(c2),
+                 math.log(math.tanh(4.0 * _TINY * field.inv_scale)))
+    return Consts(field, scalars, g.k_u, l2, g.k_theta, g.forward_only, dt, dest_x, dest_y, delta2, zero, sc)
+
+
+def substep_taped(c: Consts, x, y, theta, u, cos_t, sin_t, active, gx, gy, nx, ny):
+    """One substep (the operations of ``rollout._substep`` on the fused path) and its :class:`Tape`.
+
+    Arguments ``(A, B)``; returns ``(x, y, theta, u, cos, sin, active)`` after the step, the applied
+    ``accel`` and ``omega``, and the tape.
+    """
+    f = c.field
+    inv_scale = f.inv_scale
+    k = f.params.k
+    # ---- field, eq. (3): pair block (inactive aircraft parked at (far, far): factors exactly 1)
+    px, py = torch.where(active, x, f.far), torch.where(active, y, f.far)
+    pdx = px.unsqueeze(1) - px.unsqueeze(0)  # (A, A, B) q_i - q_j
+    pdy = py.unsqueeze(1) - py.unsqueeze(0)
+    dist2 = torch.addcmul(pdx * pdx, pdy, pdy)
+    xs = torch.add(f.pair_offset, dist2, alpha=inv_scale).clamp_min_(_TINY * inv_scale)
+    t = torch.tanh(xs)
+    log_b = torch.log(t)
+    inv_t = torch.reciprocal(t)
+    dlog_b = inv_t - t
+    q = inv_t.add_(t)
+    log_g = log_b.sum(1)
+    glx = (dlog_b * pdx).sum(1)
+    gly = (dlog_b * pdy).sum(1)
+    # ---- own terms
+    dx, dy = x - gx, y - gy
+    gamma = torch.addcmul(dx * dx, dy, dy)
+    proj = torch.addcmul(dx * nx, dy, ny)
+    h = torch.addcmul(f.eps_nh, proj, proj)
+    beta0 = (f.boundary - torch.addcmul(x * x, y, y)).clamp_min_(_TINY)
+    ch = proj / h
+    rb0 = torch.reciprocal(beta0)
+    hw_x = torch.addcmul(ch * nx, x, rb0, value=-1.0).add_(glx, alpha=inv_scale)
+    hw_y = torch.addcmul(ch * ny, y, rb0, value=-1.0).add_(gly, alpha=inv_scale)
+    log_w = torch.log(h * beta0).add_(log_g)
+    s = gamma
+    log_s = torch.log(s.clamp_min(_TINY**2))
+    ks = log_s * f.k
+    log_d = torch.logaddexp(ks, log_w)
+    factor2 = torch.exp(torch.add(log_w, log_d, alpha=-(1.0 + 1.0 / k)).add_(f.log2))
+    e_x = torch.addcmul(dx, s, hw_x, value=-1.0 / k)
+    e_y = torch.addcmul(dy, s, hw_y, value=-1.0 / k)
+    grad_x = e_x * factor2
+    grad_y = e_y * factor2
+    sig1 = torch.exp(ks - log_d)
+    # ---- control law, eq. (7)-(11)
+    ls = c.law
+    g2 = torch.addcmul(grad_x * grad_x, grad_y, grad_y)
+    if c.forward_only:
+        sign = None
+        sx, sy = -grad_x, -grad_y
+    else:
+        p = torch.addcmul(cos_t * dx, sin_t, dy)
+        sign = torch.where(p >= 0, 1.0, -1.0).to(x.dtype)
+        sx, sy = sign * grad_x, sign * grad_y
+    degenerate = g2 < ls.degenerate
+    at_y, at_x = torch.where(degenerate, sin_t, sy), torch.where(degenerate, cos_t, sx)
+    theta_nh = torch.atan2(at_y, at_x)
+    k_z = g2 + gamma
+    pdot = torch.addcmul(grad_x * cos_t, grad_y, sin_t)
+    damping = pdot.abs() + ls.damping0
+    if c.l2 is None:
+        tz = None
+        term = c.k_u * k_z
+    else:
+        tz = torch.tanh(k_z / c.l2)
+        term = c.k_u * tz
+    forcing = term if sign is None else -sign * term
+    turn = torch.remainder(torch.sub(theta, theta_nh).add_(ls.pi), ls.two_pi)
+    omega = torch.add(ls.k_theta_pi, turn, alpha=-c.k_theta)
+    # ---- semi-implicit Euler step
+    dt = c.dt
+    den = 1.0 + dt * damping
+    u_new = torch.add(u, forcing, alpha=dt) / den
+    theta_new = torch.add(theta, omega, alpha=dt)
+    cos_new, sin_new = torch.cos(theta_new), torch.sin(theta_new)
+    x_new = torch.addcmul(x, u_new, cos_new, value=dt)
+    y_new = torch.addcmul(y, u_new, sin_new, value=dt)
+    accel = (u_new - u) / dt
+    # ---- arrival freeze
+    x1 = torch.where(active, x_new, x)
+    y1 = torch.where(active, y_new, y)
+    theta1 = torch.where(active, theta_new, theta)
+    u1 = torch.where(active, u_new, u)
+    accel = torch.where(active, accel, c.zero)
+    omega = torch.where(active, omega, c.zero)
+    ex, ey = x1 - c.dest_x, y1 - c.dest_y
+    active1 = active & (torch.addcmul(ex * ex, ey, ey) >= c.delta2)
+    tape = Tape(active, x, y, px, py, dlog_b, q, nx, ny, dx, dy, proj, h, beta0, ch, rb0, hw_x, hw_y, s, sig1,
+                factor2, e_x, e_y, grad_x, grad_y, cos_t, sin_t, sign, degenerate, at_y, at_x, pdot, tz, den, u_new,
+                cos_new, sin_new, log_g, g2)
+    return (x1, y1, theta1, u1, cos_new, sin_new, active1), accel, omega, tape
+
+
+def substep_vjp(c: Consts, tp: Tape, b_x, b_y, b_theta, b_u, b_cos, b_sin, b_accel, b_omega):
+    """Adjoints of one substep's inputs from those of its outputs.
+
+    ``b_x .. b_u``: adjoints of the new ``x, y, theta, u``; ``b_cos, b_sin`` of the new heading's
+    cosine and sine (used by the next substep's law), ``b_accel, b_omega`` of the applied inputs.
+    Returns the adjoints of ``(x, y, theta, u, cos_t, sin_t)`` and of the goal ``(gx, gy, nx, ny)``.
+    """
+    sc = c.s
+    a = tp.active
+    zero = c.zero
+    full = bool(a.all())  # every aircraft flying (the common case): no freeze to undo
+    # ---- arrival freeze: frozen aircraft pass their adjoints straight through (b_x .. b_u are the
+    # caller's fresh tensors and may be updated in place; b_accel, b_omega may not)
+    if full:
+        bxn, byn, bthn, bun = b_x, b_y, b_theta, b_u
+        bacc = b_accel * sc.inv_dt
+        bom = b_omega
+    else:
+        bxn, byn = torch.where(a, b_x, zero), torch.where(a, b_y, zero)
+        bthn, bun = torch.where(a, b_theta, zero), torch.where(a, b_u, zero)
+        bx, by = b_x.sub_(bxn), b_y.sub_(byn)
+        bth, bu = b_theta.sub_(bthn), b_u.sub_(bun)
+        bacc = torch.where(a, b_accel, zero).mul_(sc.inv_dt)
+        bom = torch.where(a, b_omega, zero)
+    # ---- integrator: q+ = q + dt u+ J(theta+), theta+ = theta + dt omega, u+ = (u + dt F) / den
+    dt = c.dt
+    rot = torch.addcmul(byn * tp.cos_new, bxn, tp.sin_new, value=-1.0)  # J_perp . b_q
+    bun = bun.add_(bacc).addcmul_(bxn, tp.cos_new, value=dt).addcmul_(byn, tp.sin_new, value=dt)
+    bthn = bthn.addcmul_(rot, tp.u_new, value=dt).addcmul_(tp.cos_new, b_sin).addcmul_(tp.sin_new, b_cos, value=-1.0)
+    bom = torch.add(bom, bthn, alpha=dt)
+    r = bun / tp.den
+    if full:
+        bx, by, bth = bxn, byn, bthn
+        bu = r - bacc
+    else:
+        bx, by, bth = bx.add_(bxn), by.add_(byn), bth.add_(bthn)
+        bu = bu.sub_(bacc).add_(r)
+    b_forcing = r * sc.dt
+    b_damping = torch.mul(r, tp.u_new).mul_(sc.neg_dt)
+    # ---- law: omega = K_theta pi - K_theta ((theta - theta_nh + pi) mod 2 pi)
+    bth = bth.add_(bom, alpha=-c.k_theta)
+    # theta_nh = atan2(at_y, at_x), d atan2(y, x) = (x dy - y dx) / (x^2 + y^2), with at = sgn(p) grad Phi
+    # (x^2 + y^2 = |grad Phi|^2), or [cos, sin] theta (x^2 + y^2 = 1) where grad Phi is degenerate
+    deg = tp.degenerate
+    if not bool(deg.any()):
+        w = (bom * sc.k_theta).div_(tp.g2)
+        bgx, bgy = w * tp.at_y, torch.mul(w, tp.at_x).neg_()  # minus the adjoint of sgn(p) grad Phi
+        if tp.sign is not None:  # the adjoint of grad Phi (forward only: sgn(p) = -1)
+            bgx, bgy = bgx.mul_(tp.sign).neg_(), bgy.mul_(tp.sign).neg_()
+        b_cos_t = b_sin_t = None
+    else:
+        rr = torch.addcmul(tp.at_x * tp.at_x, tp.at_y, tp.at_y)
+        w = (bom * sc.k_theta).div_(rr)
+        bay, bax = w * tp.at_x, -(w * tp.at_y)
+        b_sin_t = torch.where(deg, bay, zero)
+        b_cos_t = torch.where(deg, bax, zero)
+        bsy, bsx = bay.sub_(b_sin_t), bax.sub_(b_cos_t)
+        if tp.sign is None:
+            bgx, bgy = bsx.neg_(), bsy.neg_()
+        else:
+            bgx, bgy = bsx.mul_(tp.sign), bsy.mul_(tp.sign)
+    b_term = b_forcing if tp.sign is None else b_forcing.mul_(tp.sign).neg_()
+    bp = b_damping.mul_(torch.sign(tp.pdot))  # damping = |grad Phi . J| + M + K_b
+    bgx = bgx.addcmul_(bp, tp.cos_t)
+    bgy = bgy.addcmul_(bp, tp.sin_t)
+    if b_cos_t is None:
+        b_cos_t, b_sin_t = bp * tp.grad_x, bp * tp.grad_y
+    else:
+        b_cos_t, b_sin_t = b_cos_t.addcmul_(bp, tp.grad_x), b_sin_t.addcmul_(bp, tp.grad_y)
+    bkz = b_term * sc.k_u  # d goal_term / d K_z: K_u, or K_u (1 - tz^2) / l^2
+    if tp.tz is not None:
+        bkz = bkz.addcmul_(bkz * tp.tz, tp.tz, value=-1.0)
+    bgx = bgx.addcmul_(tp.grad_x, bkz, value=2.0)  # K_z = |grad Phi|^2 + gamma
+    bgy = bgy.addcmul_(tp.grad_y, bkz, value=2.0)
+    # ---- field: grad Phi = e * factor2, e = d - (s / k) hw, factor2 = 2 exp(log W - (1 + 1/k) log D)
+    bex, bey = bgx * tp.factor2, bgy * tp.factor2
+    blw = torch.addcmul(bgx.mul_(tp.e_x), bgy, tp.e_y).mul_(tp.factor2)
+    bld = blw * sc.neg_ld
+    # log D = logaddexp(k log s, log W): weights sig1 and 1 - sig1
+    bls = torch.mul(bld, tp.sig1).mul_(sc.k)
+    blw = blw.add_(bld).addcmul_(bld, tp.sig1, value=-1.0)
+    bs = bls.div_(tp.s)
+    if float(tp.s.amin()) <= _TINY**2:  # log s = log max(s, tiny^2): no gradient below
+        bs = torch.where(tp.s > _TINY**2, bs, zero)
+    bs = bs.addcmul_(torch.addcmul(tp.hw_x * bex, tp.hw_y, bey), sc.neg_inv_k)
+    nsk = tp.s * sc.neg_inv_k
+    bhwx, bhwy = nsk * bex, nsk * bey
+    # log W = log h + log beta0 + log G
+    bh = blw / tp.h
+    bb0 = blw / tp.beta0
+    # hw = ch n - q / beta0 + grad log G / scale
+    bch = torch.addcmul(bhwx * tp.nx, bhwy, tp.ny)
+    bnx, bny = bhwx * tp.ch, bhwy * tp.ch
+    bx = bx.addcmul_(bhwx, tp.rb0, value=-1.0)
+    by = by.addcmul_(bhwy, tp.rb0, value=-1.0)
+    brb0 = torch.addcmul(bhwx * tp.x, bhwy, tp.y)  # minus the adjoint of rb0
+    bb0 = bb0.addcmul_(brb0, tp.rb0 * tp.rb0)
+    bproj = bch / tp.h
+    bh = bh.addcmul_(bch, tp.ch / tp.h, value=-1.0)
+    if float(tp.beta0.amin()) <= _TINY:  # beta0 = max(boundary - |q|^2, tiny): no gradient at the clamp
+        bb0 = torch.where(tp.beta0 > _TINY, bb0, zero)
+    bx = bx.addcmul_(tp.x, bb0, value=-2.0)
+    by = by.addcmul_(tp.y, bb0, value=-2.0)
+    bproj = bproj.addcmul_(tp.proj, bh, value=2.0)  # h = eps + proj^2
+    bdx = bex.addcmul_(bproj, tp.nx)
+    bdy = bey.addcmul_(bproj, tp.ny)
+    bnx = bnx.addcmul_(bproj, tp.dx)
+    bny = bny.addcmul_(bproj, tp.dy)
+    bgam = bs.add_(bkz)  # s = gamma, and K_z = |grad Phi|^2 + gamma
+    bdx = bdx.addcmul_(tp.dx, bgam, value=2.0)
+    bdy = bdy.addcmul_(tp.dy, bgam, value=2.0)
+    bx = bx.add_(bdx)
+    by = by.add_(bdy)
+    # ---- pair block (module docstring), in units of 2 / scale: log G_i = sum_j log t_ij with
+    # adjoint blw, hw gets grad log G_i / scale = sum_j l_ij (q_i - q_j) / scale with adjoint bhw
+    pdx = tp.px.unsqueeze(1) - tp.px.unsqueeze(0)  # (A, A, B)
+    pdy = tp.py.unsqueeze(1) - tp.py.unsqueeze(0)
+    hx, hy = bhwx.mul_(sc.half).unsqueeze(1), bhwy.mul_(sc.half).unsqueeze(1)  # adjoint of grad log G / (2 / scale)
+    bl = torch.addcmul(hx * pdx, hy, pdy)  # adjoint of l_ij, / (2 / scale)
+    bxs = torch.addcmul(blw.unsqueeze(1), bl, tp.q, value=-2.0 * c.field.inv_scale).mul_(tp.dlog_b)
+    if float(tp.log_g.amin()) <= sc.log_lim:  # a pair may be clamped at contact: no gradient there
+        bxs = torch.where(tp.dlog_b < 1.0 / (2.0 * _TINY * c.field.inv_scale), bxs, zero)
+    bpdx = torch.addcmul(hx * tp.dlog_b, pdx, bxs)  # adjoint of q_i - q_j, / (2 / scale)
+    bpdy = torch.addcmul(hy * tp.dlog_b, pdy, bxs)
+    bpx = (bpdx.sum(1) - bpdx.sum(0)).mul_(sc.two_c)
+    bpy = (bpdy.sum(1) - bpdy.sum(0)).mul_(sc.two_c)
+    bx = bx.add_(bpx if full else torch.where(a, bpx, zero))
+    by = by.add_(bpy if full else torch.where(a, bpy, zero))
+    return (bx, by, bth, bu, b_cos_t, b_sin_t), (bdx.neg(), bdy.neg(), bnx, bny)
+
+
+def _run(c: Consts, n: int, carry: tuple, seg: tuple, keep: bool):
+    """``n`` taped substeps from ``carry = (x, y, theta, u, active)``; the stacked outputs and the tapes."""
+    x, y, theta, u, active = carry
+    state = (x, y, theta, u, torch.cos(theta), torch.sin(theta), active)
+    rows, acts, tapes = [], [], []
+    for _ in range(n):
+        state, accel, omega, tape = substep_taped(c, *state, *seg)
+        rows.extend((*state[:4], accel, omega))
+        acts.append(state[6])
+        if keep:
+            tapes.append(tape)
+    out = torch.stack(rows).view(n, 6, *x.shape)
+    return out, torch.stack(acts), tapes
+
+
+class ManualChunk(torch.autograd.Function):
+    """``n`` closed-loop substeps as one autograd node with the hand-written backward.
+
+    ``forward(consts, n, recompute, x, y, theta, u, active, gx, gy, nx, ny)`` (each ``(A, B)``)
+    returns ``out (n, 6, A, B)`` = ``[x, y, theta, u, accel, omega]`` after each substep and
+    ``active (n, A, B)``. With ``recompute`` only the inputs are kept and the substeps are run
+    again during backward (the ``checkpoint`` option of the rollout).
+    """
+
+    @staticmethod
+    def forward(ctx, consts, n, recompute, x, y, theta, u, active, gx, gy, nx, ny):
+        out, acts, tapes = _run(consts, n, (x, y, theta, u, active), (gx, gy, nx, ny), keep=not recompute)
+        ctx.consts, ctx.n, ctx.tapes = consts, n, tapes
+        ctx.save_for_backward(x, y, theta, u, active, gx, gy, nx, ny)
+        ctx.mark_non_differentiable(acts)
+        return out, acts
+
+    @staticmethod
+    def backward(ctx, b_out, _b_acts):
+        x, y, theta, u, active, gx, gy, nx, ny = ctx.saved_tensors
+        c, tapes = ctx.consts, ctx.tapes
+        if not tapes:
+            with torch.no_grad():
+                _, _, tapes = _run(c, ctx.n, (x, y, theta, u, active), (gx, gy, nx, ny), keep=True)
+        if b_out is None:
+            b_out = torch.zeros((ctx.n, 6, *x.shape), dtype=x.dtype, device=x.device)
+        zero = torch.zeros_like(x)
+        bx = by = bth = bu = bc = bs = zero
+        bg = None
+        for i in range(ctx.n - 1, -1, -1):
+            o = b_out[i]
+            (bx, by, bth, bu, bc, bs), g = substep_vjp(c, tapes[i], bx + o[0], by + o[1], bth + o[2], bu + o[3],
+                                                       bc, bs, o[4], o[5])
+            bg = list(g) if bg is None else [acc.add_(v) for acc, v in zip(bg, g)]
+        ctx.tapes = None
+        t0 = tapes[0]
+        bth = bth.addcmul(t0.cos_t, bs).addcmul_(t0.sin_t, bc, value=-1.0)  # cos/sin of the first heading
+        return (None, None, None, bx, by, bth, bu, None, *bg)

@@ -1,0 +1,190 @@
+"""The hand-written backward of the rollout (nftorch.physics.adjoint) against autograd.
+
+The manual path must give the same trajectory (bit for bit: same operations in the same order) and
+the same gradients (to rounding) as recording every operation, on every case it covers, and must
+hand everything else to autograd.
+"""
+
+import dataclasses
+
+import pytest
+import torch
+
+from nftorch.errors import ConfigError
+from nftorch.goals import GoalDomain, ParamGoals
+from nftorch.physics import adjoint
+from nftorch.physics.control import ControlGains
+from nftorch.physics.field import FieldParams
+from nftorch.rollout import rollout
+from nftorch.scenario import paper3, random_encounter
+from nftorch.simulation import ModelConfig, build_closed_loop, initial_state
+from nftorch.wind import WindConfig, WindField
+
+F64 = torch.float64
+
+
+def _problem(scenario, batch, n_segments, seed, dtype=F64, model=None):
+    loop = build_closed_loop(scenario, model, dtype)
+    gen = torch.Generator().manual_seed(seed)
+    x0 = initial_state(scenario, dtype).expand(batch, -1, -1).clone()
+    x0[..., :2] += 0.05 * (torch.rand(batch, scenario.n_aircraft, 2, generator=gen, dtype=dtype) - 0.5)
+    x0[..., 3] *= 1 + 0.2 * torch.rand(batch, scenario.n_aircraft, generator=gen, dtype=dtype)
+    z = torch.rand(batch, scenario.n_aircraft, n_segments, 2, generator=gen, dtype=dtype)
+    return loop, x0, z
+
+
+def _loss(traj):
+    """A scalar touching every output: positions, headings (through sin), speeds, both inputs."""
+    return (traj.states[..., :2].square().sum() + traj.states[..., 2].sin().sum() + traj.states[..., 3].sum()
+            + 1e-3 * traj.inputs.square().sum())
+
+
+def _both(loop, x0, goals_of, n_segments, steps, active0=None, **kw):
+    """Trajectory and gradients (goal parameters, initial state) with the manual and autograd backward."""
+    out = {}
+    for mode in ("manual", "autograd"):
+        xx = x0.clone().requires_grad_(True)
+        goals, leaf = goals_of()
+        traj = rollout(loop, xx, goals, n_segments, steps, active0, backward=mode, **kw)
+        grads = torch.autograd.grad(_loss(traj), (leaf, xx))
+        out[mode] = (traj, grads)
+    return out["manual"], out["autograd"]
+
+
+def _param_goals(loop, z):
+    def make():
+        zz = z.clone().requires_grad_(True)
+        return ParamGoals(zz, loop, GoalDomain()), zz
+    return make
+
+
+def _assert_same(manual, auto, rtol=1e-9, atol=1e-11):
+    (tm, gm), (ta, ga) = manual, auto
+    assert torch.equal(tm.states, ta.states) and torch.equal(tm.inputs, ta.inputs)
+    assert torch.equal(tm.active, ta.active) and torch.equal(tm.goals, ta.goals)
+    for a, b in zip(gm, ga):
+        assert torch.isfinite(a).all()
+        torch.testing.assert_close(a, b, rtol=rtol, atol=atol)
+
+
+MODELS = {
+    "default": ModelConfig(),
+    "dnf-linear": ModelConfig(law="dnf"),
+    "dnf-reversing": ModelConfig(law="dnf", gains=ControlGains(forward_only=False)),
+    "saturated-reversing": ModelConfig(gains=ControlGains(forward_only=False)),
+}
+
+
+@pytest.mark.parametrize("model", sorted(MODELS))
+@pytest.mark.parametrize("seed", [0, 1])
+def test_manual_backward_matches_autograd(model, seed):
+    sc = random_encounter(5, seed=seed)
+    loop, x0, z = _problem(sc, 4, 3, seed, model=MODELS[model])
+    _assert_same(*_both(loop, x0, _param_goals(loop, z), 3, 20))
+
+
+def test_manual_backward_with_arrivals_and_inactive_aircraft():
+    """Aircraft inactive from the start, and aircraft arriving (frozen) during the rollout."""
+    sc = paper3()
+    loop, x0, _ = _problem(sc, 3, 1, 0)
+    active0 = torch.ones(3, 3, dtype=torch.bool)
+    active0[1, 2] = False
+    dest = loop.destinations[None, :, None, :].expand(3, -1, 2, -1)
+
+    def fixed():
+        g = dest.clone().requires_grad_(True)
+        return g, g
+
+    manual, auto = _both(loop, x0, fixed, 2, 300, active0)
+    assert not manual[0].active[..., -1].all() and manual[0].active[..., 0].sum() == 8, "some arrive"
+    _assert_same(manual, auto)
+
+
+@pytest.mark.parametrize("checkpoint", [True, 7])
+def test_manual_backward_with_recomputation(checkpoint):
+    sc = random_encounter(4, seed=3)
+    loop, x0, z = _problem(sc, 3, 2, 3)
+    manual, auto = _both(loop, x0, _param_goals(loop, z), 2, 25, checkpoint=checkpoint)
+    _assert_same(manual, auto)
+
+
+def test_manual_backward_in_float32_is_close_to_float64():
+    sc = random_encounter(4, seed=2)
+    loop, x0, z = _problem(sc, 3, 2, 2)
+    (_, g64), _ = _both(loop, x0, _param_goals(loop, z), 2, 20)
+    loop32, x32, z32 = build_closed_loop(sc, None, torch.float32), x0.float(), z.float()
+    (_, g32), _ = _both(loop32, x32, _param_goals(loop32, z32), 2, 20)
+    torch.testing.assert_close(g32[0].double(), g64[0], rtol=1e-3, atol=1e-3 * float(g64[0].abs().max()))
+
+
+def test_manual_backward_in_contact_and_at_the_goal():
+    """The clamped cases: two aircraft overlapping (pair factor at its floor), an aircraft on the
+    workspace boundary and one exactly at its goal (zero field gradient: the law keeps the heading).
+    Gradients stay finite and agree."""
+    sc = random_encounter(3, seed=4)
+    loop, x0, _ = _problem(sc, 2, 1, 4)
+    x0[:, 1, :2] = x0[:, 0, :2] + 1e-3  # deep inside each other's protected zone
+    x0[0, 2, :2] = torch.tensor([0.0, 0.999], dtype=F64)  # on the workspace boundary (beta0 clamped)
+    goals = x0[:, :, None, :3].detach().clone().expand(-1, -1, 1, -1).contiguous()
+    goals[1, 2, 0, :2] = x0[1, 2, :2]  # aircraft 2 of candidate 1 sits on its goal
+    goals[0, :, 0, :2] = loop.destinations[:, :2]
+
+    def fixed():
+        g = goals.clone().requires_grad_(True)
+        return g, g
+
+    _assert_same(*_both(loop, x0, fixed, 1, 3))
+
+
+def test_gradcheck_through_the_manual_backward():
+    sc = random_encounter(3, seed=6)
+    loop, x0, z = _problem(sc, 2, 2, 6)
+    zz = z.clone().requires_grad_(True)
+
+    def f(zv):
+        return _loss(rollout(loop, x0, ParamGoals(zv, loop, GoalDomain()), 2, 6, backward="manual"))
+
+    assert torch.autograd.gradcheck(f, (zz,), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_unsupported_models_fall_back_to_autograd():
+    sc = random_encounter(3, seed=1)
+    cases = {
+        "product": ModelConfig(field=FieldParams(coupling="product")),
+        "f-term": ModelConfig(field=FieldParams(f_level=0.05)),
+        "wide sensing": ModelConfig(field=FieldParams(sensing_range=1.5)),
+    }
+    for name, model in cases.items():
+        loop, x0, z = _problem(sc, 2, 1, 1, model=model)
+        assert adjoint.supported(loop) is not None, name
+        zz = z.clone().requires_grad_(True)
+        traj = rollout(loop, x0, ParamGoals(zz, loop, GoalDomain()), 1, 5)  # "auto": autograd
+        assert torch.isfinite(torch.autograd.grad(_loss(traj), zz)[0]).all()
+        with pytest.raises(ConfigError, match="backward='manual' is not available"):
+            rollout(loop, x0, ParamGoals(zz, loop, GoalDomain()), 1, 5, backward="manual")
+    loop, x0, z = _problem(sc, 2, 1, 1)
+    windy = dataclasses.replace(loop, wind=WindField(WindConfig(), loop.length_scale_nm, 2, seed=0))
+    assert "wind" in adjoint.supported(windy)
+    with pytest.raises(ConfigError, match="backward must be"):
+        rollout(loop, x0, ParamGoals(z, loop, GoalDomain()), 1, 5, backward="fast")
+
+
+def test_inference_rollouts_do_not_use_the_manual_path():
+    sc = random_encounter(3, seed=1)
+    loop, x0, z = _problem(sc, 2, 1, 1)
+    with torch.inference_mode():
+        traj = rollout(loop, x0, ParamGoals(z, loop, GoalDomain()), 1, 5, backward="manual")
+    assert traj.states.grad_fn is None
+    zz = z.clone().requires_grad_(True)
+    traj = rollout(loop, x0, ParamGoals(zz, loop, GoalDomain()), 1, 5)
+    assert any("ManualChunk" in type(n).__name__ for n in _graph_nodes(traj.states.grad_fn))
+
+
+def _graph_nodes(fn, seen=None):
+    seen = set() if seen is None else seen
+    if fn is None or fn in seen:
+        return seen
+    seen.add(fn)
+    for nxt, _ in fn.next_functions:
+        _graph_nodes(nxt, seen)
+    return seen
