@@ -22,7 +22,8 @@ Sections (``--only`` selects some), each printed as a markdown table and gathere
 * ``compile`` (only with ``--compile``): ``rollout(..., compile=True)`` against eager.
 
 Timings are wall-clock (``time.perf_counter``), best of a few repetitions (the machine may be
-shared: the load average is recorded with the results).
+shared: the load average is recorded with the results); the throughput section calls its four
+variants in turn, round after round, so that their ratios see the same load.
 """
 
 from __future__ import annotations
@@ -84,6 +85,23 @@ def timeit(fn: Callable[[], Any], reps: int = 3, budget_s: float = 2.0, warmup: 
         fn()
         times.append(time.perf_counter() - t)
     return {"best_s": min(times), "median_s": statistics.median(times), "reps": len(times)}
+
+
+def timeit_interleaved(fns: dict[str, Callable[[], Any]], rounds: int = 5, budget_s: float = 3.0) -> dict[str, float]:
+    """Best wall time of each of ``fns``, called in turn for up to ``rounds`` rounds (at least 2; fewer
+    past ``budget_s``): ratios between them then see the same machine load."""
+    for fn in fns.values():
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    start = time.perf_counter()
+    n = 0
+    while n < rounds and (n < 2 or time.perf_counter() - start < budget_s):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t)
+        n += 1
+    return {k: min(v) for k, v in times.items()}
 
 
 def _problem(name: str, batch: int, n_segments: int, dtype=torch.float32, seed: int = 0):
@@ -174,11 +192,10 @@ def bench_throughput(quick: bool) -> dict[str, Any]:
         for b in batches:
             _, loop, x0, z = _problem(SCENARIOS[a], b, n_segments)
             fwd, fwd_grad, fwd_bwd = _rollout_fns(rollout, loop, x0, z, n_segments, steps)
-            t_f = timeit(fwd, reps=5, budget_s=1.0)["best_s"]
-            t_g = timeit(fwd_grad, reps=3, budget_s=1.0)["best_s"]
-            t_b = timeit(fwd_bwd, reps=3, budget_s=1.0)["best_s"]
             _, _, fwd_bwd_ag = _rollout_fns(rollout, loop, x0, z, n_segments, steps, backward="autograd")
-            t_ba = timeit(fwd_bwd_ag, reps=3, budget_s=1.0)["best_s"]
+            best = timeit_interleaved({"f": fwd, "g": fwd_grad, "b": fwd_bwd, "ba": fwd_bwd_ag},
+                                      rounds=7, budget_s=1.5 if quick else 4.0)
+            t_f, t_g, t_b, t_ba = best["f"], best["g"], best["b"], best["ba"]
             work = b * a * k
             rows.append({"scenario": SCENARIOS[a], "B": b, "A": a, "substeps": k,
                          "forward_s": t_f, "forward_grad_s": t_g, "forward_backward_s": t_b,

@@ -146,6 +146,18 @@ class Trajectory:
 
 #: substeps per checkpointed chunk with ``rollout(..., checkpoint=True)``
 _CHECKPOINT_CHUNK = 10
+#: ``rollout(..., checkpoint=None)`` recomputes when the backward would keep more than this
+_AUTO_CHECKPOINT_BYTES = 1 << 30
+
+
+def backward_memory_bytes(batch: int, n_aircraft: int, n_steps: int, dtype: torch.dtype, manual: bool = True) -> int:
+    """Estimate of what a rollout's backward keeps without checkpointing: per substep two pair tensors
+    ``(A, A, B)`` and ~40 ``(A, B)`` tensors on the hand-written backward's tape
+    (:class:`~nftorch.physics.adjoint.Tape`), ~2.5x that for autograd (measured: 2.26 and 3.9 GB peak at
+    B=1024, A=24, 180 substeps, float32)."""
+    item = torch.empty((), dtype=dtype).element_size()
+    per_step = (2 * n_aircraft * n_aircraft + 40 * n_aircraft) * batch * item
+    return int(per_step * n_steps * (1.0 if manual else 2.5))
 
 
 class _Loop(NamedTuple):
@@ -261,7 +273,7 @@ def rollout(
     steps_per_segment: int,
     active0: torch.Tensor | None = None,
     *,
-    checkpoint: bool | int = False,
+    checkpoint: bool | int | None = None,
     compile: bool = False,
     backward: str = "auto",
 ) -> Trajectory:
@@ -279,8 +291,10 @@ def rollout(
             straddle segments; ``torch.utils.checkpoint``), ``True`` chunks of
             ``min(steps_per_segment, 10)`` substeps (the best peak-memory / time trade-off
             measured at B=1024, A=24, docs/performance.md), ``False`` or 0 off. Memory then grows
-            with the trajectory only, at the cost of a second forward pass during backward.
-            Values and gradients are unchanged.
+            with the trajectory only, at the cost of a second forward pass during backward
+            (1.25-1.5x the time of forward + backward, measured). Values and gradients are
+            unchanged. ``None`` (default): ``True`` when what the backward would keep is estimated
+            above 1 GiB (:func:`backward_memory_bytes`; e.g. B=1024, A=24, 180 substeps), else off.
         compile: evaluate the substep through ``torch.compile`` (falls back to eager, with a
             warning, where compilation is unavailable). Off by default: see docs/performance.md.
         backward: how gradients are computed when autograd is recording: ``"manual"`` runs each
@@ -300,12 +314,6 @@ def rollout(
         raise ConfigError(f"initial states must be (B, {loop.n_aircraft}, 4), got {tuple(x0.shape)}")
     if isinstance(goals, torch.Tensor) and (goals.dim() != 4 or goals.shape[2] < n_segments or goals.shape[-1] != 3):
         raise ConfigError(f"goals must be (B, A, N>={n_segments}, 3), got {tuple(goals.shape)}")
-    if isinstance(checkpoint, bool) or checkpoint is None:
-        chunk = min(steps_per_segment, _CHECKPOINT_CHUNK) if checkpoint else 0
-    elif isinstance(checkpoint, int) and checkpoint >= 0:
-        chunk = checkpoint
-    else:
-        raise ConfigError(f"checkpoint must be a bool or a number of substeps >= 0, got {checkpoint!r}")
     if backward not in ("auto", "manual", "autograd"):
         raise ConfigError(f"backward must be 'auto', 'manual' or 'autograd', got {backward!r}")
     why_not = adjoint.supported(loop)
@@ -313,6 +321,15 @@ def rollout(
         raise ConfigError(f"backward='manual' is not available for {why_not or 'compile=True'}")
     grad_mode = torch.is_grad_enabled() and not torch.is_inference_mode_enabled()
     manual = grad_mode and backward != "autograd" and why_not is None and not compile
+    if checkpoint is None:
+        need = backward_memory_bytes(x0.shape[0], loop.n_aircraft, n_segments * steps_per_segment, x0.dtype, manual)
+        checkpoint = grad_mode and need > _AUTO_CHECKPOINT_BYTES
+    if isinstance(checkpoint, bool):
+        chunk = min(steps_per_segment, _CHECKPOINT_CHUNK) if checkpoint else 0
+    elif isinstance(checkpoint, int) and checkpoint >= 0:
+        chunk = checkpoint
+    else:
+        raise ConfigError(f"checkpoint must be a bool, a number of substeps >= 0 or None, got {checkpoint!r}")
     fused = _fused_law(loop.law)
     lp = _prepare(loop, x0.dtype, x0.device)
     substep = _substep

@@ -188,3 +188,29 @@ def _graph_nodes(fn, seen=None):
     for nxt, _ in fn.next_functions:
         _graph_nodes(nxt, seen)
     return seen
+
+
+def test_checkpoint_none_recomputes_only_large_backwards(monkeypatch):
+    """``checkpoint=None`` (default) recomputes (chunks of 10 substeps) once the estimated tape passes
+    the threshold, with the same values and gradients."""
+    import nftorch.rollout as ro
+
+    sc = random_encounter(3, seed=2)
+    loop, x0, z = _problem(sc, 2, 2, 2)
+
+    def run():
+        zz = z.clone().requires_grad_(True)
+        traj = rollout(loop, x0, ParamGoals(zz, loop, GoalDomain()), 2, 25)
+        nodes = [n for n in _graph_nodes(traj.states.grad_fn) if "ManualChunk" in type(n).__name__]
+        return traj.states.detach(), torch.autograd.grad(_loss(traj), zz)[0], len(nodes)
+
+    threshold = ro._AUTO_CHECKPOINT_BYTES  # B=1024, A=24 (the bench's memory case) recomputes, the MPC's sizes not
+    assert ro.backward_memory_bytes(1024, 24, 180, torch.float32) > threshold > ro.backward_memory_bytes(300, 12, 180,
+                                                                                                        torch.float32)
+    small = run()
+    assert small[2] == 2  # one node per segment: stored tape
+    monkeypatch.setattr(ro, "_AUTO_CHECKPOINT_BYTES", 0)
+    large = run()
+    assert large[2] == 6  # chunks of 10, 10, 5 substeps per segment: recomputed
+    assert torch.equal(small[0], large[0])
+    torch.testing.assert_close(small[1], large[1], rtol=1e-12, atol=1e-14)
