@@ -1,6 +1,6 @@
 """Ablation: sampled against gradient-refined waypoints (and the learned proposal, when present).
 
-    python experiments/ablation.py                       # defaults: ~15 min on 2 cores
+    python experiments/ablation.py                       # defaults: ~8 min on 2 cores (2 workers)
     python experiments/ablation.py --quick --out /tmp/a  # tiny budget (smoke test)
 
 Methods (rows):
@@ -25,18 +25,26 @@ Two measurements:
   visited, every ``state_stride``-th step of every scenario); the per-step hard costs are then
   directly comparable (ratio to (a), win rate).
 
-Writes ``table.md``, ``results.json`` and plots into ``--out`` and prints the table.
+Writes ``table.md``, ``results.json`` and plots into ``--out`` and prints the table. The runs and
+probes are independent and go to ``workers`` processes (one torch thread each); every run is seeded
+by its configuration, so the numbers do not depend on the number of workers (only the plan times
+do: with 2 workers both cores are busy).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import statistics
 import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+import torch
 from matplotlib.figure import Figure
 from tqdm.auto import tqdm
 
@@ -77,6 +85,8 @@ class Args:
     """learned proposal checkpoint (rows skipped when missing)"""
     seed: int = 0
     """planner seed"""
+    workers: int = 2
+    """worker processes for the runs and probes (1: all in this process)"""
     out: str = "experiments/results/ablation"
     """output directory"""
     quick: bool = False
@@ -128,6 +138,34 @@ def summarise(runs) -> dict:
     }
 
 
+def _init_worker() -> None:
+    torch.set_num_threads(1)
+
+
+def _run(config: MPCConfig, scenario):
+    return MPCPlanner(config).run(scenario, progress=False)
+
+
+def run_jobs(fn, jobs: list[tuple], workers: int, desc: str, unit: str) -> list:
+    """``[fn(*job) for job in jobs]``, on ``workers`` processes (spawned: no state shared with this one)."""
+    bar = tqdm(total=len(jobs), desc=desc, unit=unit)
+    if workers <= 1:
+        out = []
+        for job in jobs:
+            out.append(fn(*job))
+            bar.update(1)
+        bar.close()
+        return out
+    out = [None] * len(jobs)
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker) as pool:
+        futures = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
+        for fut in as_completed(futures):
+            out[futures[fut]] = fut.result()
+            bar.update(1)
+    bar.close()
+    return out
+
+
 def same_state_costs(config: MPCConfig, probes) -> list[float]:
     """Best hard cost of one planning step from each probe (scenario, state, active, previous)."""
     planner = MPCPlanner(config)
@@ -140,6 +178,8 @@ def same_state_costs(config: MPCConfig, probes) -> list[float]:
 
 def main(argv=None) -> int:
     args = parse_args(Args, argv)
+    t_start = time.perf_counter()
+    _init_worker()  # one torch thread per process (two were 40-250x slower under load, docs/performance.md)
     if args.quick:
         args = replace(args, samples=16, refine_steps=2, refine_top_k=2, max_minutes=15.0, state_stride=2)
     out = Path(args.out)
@@ -160,14 +200,12 @@ def main(argv=None) -> int:
     print(f"calibration: (a) {t_a:.3f} s/step, (b) {t_b:.3f} s/step -> (c) uses {same_time} samples")
 
     rows = methods(args, base, same_time)
-    results: dict[str, list] = {}
-    bar = tqdm(total=len(rows) * len(scs), desc="ablation runs", unit="run")
-    for name, cfg in rows.items():
-        results[name] = []
-        for sc in scs:
-            results[name].append(MPCPlanner(cfg).run(sc, progress=False))
-            bar.update(1)
-    bar.close()
+    jobs = [(name, i) for name in rows for i in range(len(scs))]
+    jobs.sort(key=lambda j: rows[j[0]].samples == args.samples and rows[j[0]].refine.steps == 0)  # slow first
+    runs = run_jobs(_run, [(rows[n], scs[i]) for n, i in jobs], args.workers, "ablation runs", "run")
+    results: dict[str, list] = {name: [None] * len(scs) for name in rows}
+    for (name, i), run in zip(jobs, runs):
+        results[name][i] = run
 
     # same-state probes from method (a)'s runs
     probes = []
@@ -176,9 +214,9 @@ def main(argv=None) -> int:
         for k in range(0, run.mpc_steps, args.state_stride):
             previous = run.applied_z[k - 1] if k > 0 else None
             probes.append((run.scenario, states[k], active[k], previous))
-    same = {}
-    for name, cfg in tqdm(rows.items(), desc="same-state probes", unit="method"):
-        same[name] = same_state_costs(cfg, probes)
+    costs = run_jobs(same_state_costs, [(cfg, probes) for cfg in rows.values()], args.workers, "same-state probes",
+                     "method")
+    same = dict(zip(rows, costs))
     ref = np.array(same["(a) sampler"])
 
     summary = {name: summarise(runs) for name, runs in results.items()}
@@ -207,6 +245,8 @@ def main(argv=None) -> int:
         f"horizon {horizon}, {args.samples} samples, refinement {args.refine_steps} Adam steps on the top "
         f"{args.refine_top_k}, lr {args.refine_lr}. (c) uses {same_time} samples (calibrated: (a) {t_a:.3f} s/step, "
         f"(b) {t_b:.3f} s/step). Same-state probes: {len(probes)} planning steps from the states (a) visited.",
+        f"Wall time {(time.perf_counter() - t_start) / 60:.1f} min on {os.cpu_count()} cores, {args.workers} "
+        f"worker process(es) of 1 torch thread (plan times are measured with all workers busy).",
         "", "Scenarios: " + ", ".join(s.name for s in scs), "",
         markdown_table(headers, table), "",
         "*same-state cost*: mean best hard cost of one planning step from identical states; *ratio to (a)*: "
@@ -215,7 +255,8 @@ def main(argv=None) -> int:
     ]
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
     write_result_json(out / "results.json", {"args": vars(args), "summary": summary, "same_state": same,
-                                             "scenarios": [s.name for s in scs], "calibration": [t_a, t_b, same_time]})
+                                             "scenarios": [s.name for s in scs], "calibration": [t_a, t_b, same_time],
+                                             "wall_s": time.perf_counter() - t_start})
 
     fig = Figure(figsize=(9, 4.5), layout="constrained")
     ax = fig.add_subplot()
