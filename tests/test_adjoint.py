@@ -214,3 +214,29 @@ def test_checkpoint_none_recomputes_only_large_backwards(monkeypatch):
     assert large[2] == 6  # chunks of 10, 10, 5 substeps per segment: recomputed
     assert torch.equal(small[0], large[0])
     torch.testing.assert_close(small[1], large[1], rtol=1e-12, atol=1e-14)
+
+
+def test_second_derivatives_need_autograd():
+    """The hand-written backward is first order only: asking it for a graph of the gradient fails
+    loudly instead of silently dropping terms; backward="autograd" gives second derivatives."""
+    sc = random_encounter(3, seed=1)
+    loop, x0, z = _problem(sc, 2, 1, 1)
+    for mode in ("manual", "autograd"):
+        zz = z.clone().requires_grad_(True)
+        traj = rollout(loop, x0, ParamGoals(zz, loop, GoalDomain()), 1, 4, backward=mode)
+        if mode == "manual":
+            with pytest.raises(ConfigError, match="first derivatives only.*backward='autograd'"):
+                torch.autograd.grad(_loss(traj), zz, create_graph=True)
+        else:
+            (g,) = torch.autograd.grad(_loss(traj), zz, create_graph=True)
+            assert torch.isfinite(torch.autograd.grad(g.sum(), zz)[0]).all()
+
+
+def test_backward_twice_with_retain_graph():
+    sc = random_encounter(3, seed=1)
+    loop, x0, z = _problem(sc, 2, 1, 1)
+    zz = z.clone().requires_grad_(True)
+    loss = _loss(rollout(loop, x0, ParamGoals(zz, loop, GoalDomain()), 1, 6))
+    (g1,) = torch.autograd.grad(loss, zz, retain_graph=True)
+    (g2,) = torch.autograd.grad(loss, zz)  # the tape was released: recomputed
+    assert torch.equal(g1, g2)

@@ -26,6 +26,7 @@ from typing import NamedTuple
 
 import torch
 
+from ..errors import ConfigError
 from .control import DipolarNFLaw, LawScalars, SaturatedDipolarNFLaw
 from .field import _TINY, FieldConstants
 
@@ -381,7 +382,8 @@ class ManualChunk(torch.autograd.Function):
     ``forward(consts, n, recompute, x, y, theta, u, active, gx, gy, nx, ny)`` (each ``(A, B)``)
     returns ``out (n, 6, A, B)`` = ``[x, y, theta, u, accel, omega]`` after each substep and
     ``active (n, A, B)``. With ``recompute`` only the inputs are kept and the substeps are run
-    again during backward (the ``checkpoint`` option of the rollout).
+    again during backward (the ``checkpoint`` option of the rollout). First derivatives only
+    (``create_graph=True`` raises): use ``rollout(..., backward="autograd")`` for higher ones.
     """
 
     @staticmethod
@@ -394,6 +396,9 @@ class ManualChunk(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, b_out, _b_acts):
+        if torch.is_grad_enabled():  # create_graph=True: the tape holds no graph of its own
+            raise ConfigError("the hand-written backward of the rollout gives first derivatives only "
+                              "(create_graph=True); roll out with backward='autograd' for higher ones")
         x, y, theta, u, active, gx, gy, nx, ny = ctx.saved_tensors
         c, tapes = ctx.consts, ctx.tapes
         if not tapes:
