@@ -8,7 +8,7 @@ Methods (rows):
     (a) sampler            the paper's sampler, ``samples`` proposals per step
     (b) sampler+refine     (a) plus ``refine_steps`` Adam steps on the softened cost (top-k plans)
     (c) sampler, same time the sampler alone with as many proposals as (b) costs in wall time
-                           (calibrated in this run on the first scenario)
+                           (calibrated in this run on the first scenario, two timed guesses)
     (d) refine only        one candidate (the warm start: previous plan shifted, nominal plan at
                            the first step) refined, no sampling
     (e) learned-30 / -300  the learned proposal of checkpoints/proposal.pt, 30 and ``samples``
@@ -138,6 +138,35 @@ def summarise(runs) -> dict:
     }
 
 
+def _time_per_step(config: MPCConfig, scenario) -> float:
+    run = MPCPlanner(config).run(scenario, progress=False)
+    return run.plan_time_s / run.mpc_steps
+
+
+def calibrate_same_time(base: MPCConfig, scenario, samples: int, t_a: float, t_b: float,
+                        rounds: int = 3) -> tuple[int, float]:
+    """Samples per step at which the sampler alone costs (b)'s plan time ``t_b`` on ``scenario``.
+
+    The plan time is far from proportional to the samples (per-operation overhead dominates small
+    batches), so guesses are timed: the first is ``samples * t_b / t_a``, each next one a secant step
+    in log-log space through the last two timings (at most x4 / 4 per step), until within 10 % of
+    ``t_b`` or after ``rounds`` timings. Returns the samples and their measured time per step.
+    """
+    points = [(samples, t_a)]
+    n = max(samples + 1, round(samples * t_b / t_a))
+    for _ in range(rounds):
+        t = _time_per_step(replace(base, samples=n), scenario)
+        points.append((n, t))
+        if abs(t - t_b) <= 0.1 * t_b:
+            break
+        (n0, t0), (n1, t1) = points[-2], points[-1]
+        power = math.log(t1 / t0) / math.log(n1 / n0) if n1 != n0 and t1 > 0 and t0 > 0 else 1.0
+        factor = (t_b / t1) ** (1.0 / max(power, 0.25))
+        n = max(samples, round(n1 * min(max(factor, 0.25), 4.0)))
+    n_best, t_best = min(points[1:], key=lambda p: abs(p[1] - t_b))
+    return n_best, t_best
+
+
 def _init_worker() -> None:
     torch.set_num_threads(1)
 
@@ -196,8 +225,9 @@ def main(argv=None) -> int:
     t_a = calib_a.plan_time_s / calib_a.mpc_steps
     calib_b = MPCPlanner(methods(args, base, None)["(b) sampler+refine"]).run(scs[0], progress=False)
     t_b = calib_b.plan_time_s / calib_b.mpc_steps
-    same_time = max(args.samples, round(args.samples * t_b / t_a))
-    print(f"calibration: (a) {t_a:.3f} s/step, (b) {t_b:.3f} s/step -> (c) uses {same_time} samples")
+    same_time, t_c = calibrate_same_time(base, scs[0], args.samples, t_a, t_b)
+    print(f"calibration: (a) {t_a:.3f} s/step, (b) {t_b:.3f} s/step -> (c) uses {same_time} samples "
+          f"({t_c:.3f} s/step)")
 
     rows = methods(args, base, same_time)
     jobs = [(name, i) for name in rows for i in range(len(scs))]
@@ -243,8 +273,8 @@ def main(argv=None) -> int:
         "# Ablation: sampled against gradient-refined waypoints", "",
         f"Command: `python experiments/ablation.py{' --quick' if args.quick else ''}`; cost `{args.cost}`, "
         f"horizon {horizon}, {args.samples} samples, refinement {args.refine_steps} Adam steps on the top "
-        f"{args.refine_top_k}, lr {args.refine_lr}. (c) uses {same_time} samples (calibrated: (a) {t_a:.3f} s/step, "
-        f"(b) {t_b:.3f} s/step). Same-state probes: {len(probes)} planning steps from the states (a) visited.",
+        f"{args.refine_top_k}, lr {args.refine_lr}. (c) uses {same_time} samples (calibrated on {scs[0].name}: "
+        f"(a) {t_a:.3f} s/step, (b) {t_b:.3f} s/step, (c) {t_c:.3f} s/step). Same-state probes: {len(probes)} planning steps from the states (a) visited.",
         f"Wall time {(time.perf_counter() - t_start) / 60:.1f} min on {os.cpu_count()} cores, {args.workers} "
         f"worker process(es) of 1 torch thread (plan times are measured with all workers busy).",
         "", "Scenarios: " + ", ".join(s.name for s in scs), "",
@@ -255,7 +285,9 @@ def main(argv=None) -> int:
     ]
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
     write_result_json(out / "results.json", {"args": vars(args), "summary": summary, "same_state": same,
-                                             "scenarios": [s.name for s in scs], "calibration": [t_a, t_b, same_time],
+                                             "scenarios": [s.name for s in scs],
+                                             "calibration": {"a_s_per_step": t_a, "b_s_per_step": t_b,
+                                                             "c_samples": same_time, "c_s_per_step": t_c},
                                              "wall_s": time.perf_counter() - t_start})
 
     fig = Figure(figsize=(9, 4.5), layout="constrained")

@@ -45,7 +45,7 @@ class Consts(NamedTuple):
     dest_y: torch.Tensor
     delta2: torch.Tensor  # 0-d
     zero: torch.Tensor  # 0-d
-    s: "Scalars"  # the backward's constants as 0-d tensors
+    bwd: "Scalars"  # the backward's constants as 0-d tensors
 
 
 class Scalars(NamedTuple):
@@ -237,7 +237,7 @@ def substep_vjp(c: Consts, tp: Tape, b_x, b_y, b_theta, b_u, b_cos, b_sin, b_acc
     cosine and sine (used by the next substep's law), ``b_accel, b_omega`` of the applied inputs.
     Returns the adjoints of ``(x, y, theta, u, cos_t, sin_t)`` and of the goal ``(gx, gy, nx, ny)``.
     """
-    sc = c.s
+    sc = c.bwd
     a = tp.active
     zero = c.zero
     full = bool(a.all())  # every aircraft flying (the common case): no freeze to undo
