@@ -320,11 +320,15 @@ class MPCPlanner:
         """Candidates' trajectories (``B * K`` with ``K`` wind realisations, candidate-major) and
         hard costs aggregated over the realisations: ``(Trajectory, CostEval (B,))``."""
         traj = self.predict(scenario, state, z, active)
-        ev = self.cost(traj, self._cost_context(scenario))
+        return traj, self._hard_cost(traj, self._cost_context(scenario))
+
+    def _hard_cost(self, traj: Trajectory, ctx: CostContext):
+        """The hard cost of predicted trajectories, aggregated over the wind realisations."""
+        ev = self.cost(traj, ctx)
         if self._k_wind > 1:
             k = self._k_wind
             ev = type(ev)(self._aggregate(ev.value), ev.feasible.view(-1, k).all(1), ev.violation.view(-1, k).mean(1))
-        return traj, ev
+        return ev
 
     def _refine(self, scenario, state, active, z, traj, ev, best):
         """Safeguarded refinement of the ``top_k`` best candidates; returns (z, traj, value, refined)."""
@@ -332,19 +336,34 @@ class MPCPlanner:
         ctx = self._cost_context(scenario)
         order = _ranking(ev.value, ev.violation)
         top = order[: min(cfg.top_k, len(order))]
-        refined_z, _ = refine(
-            z[top],
-            lambda zz: self._aggregate(soft_cost(self.config.cost, self.predict(scenario, state, zz, active), ctx, cfg.temps)),
-            cfg,
-        )
+        n = len(top)
+        # the best iterate of each candidate under the hard cost (strictly better than its start)
+        best_z = z[top].detach().clone()
+        best_value, best_violation = ev.value[top].clone(), ev.violation[top].clone()
+        improved = torch.zeros(n, dtype=torch.bool)
+
+        def objective(zz):
+            traj_ = self.predict(scenario, state, zz, active)
+            with torch.no_grad():
+                hard = self._hard_cost(traj_, ctx)
+                better = (hard.value < best_value) | ((hard.value == best_value) & (hard.violation < best_violation))
+                best_z[better] = zz.detach()[better]
+                best_value[better], best_violation[better] = hard.value[better], hard.violation[better]
+                improved.logical_or_(better)
+            return self._aggregate(soft_cost(self.config.cost, traj_, ctx, cfg.temps))
+
+        refined_z, _ = refine(z[top], objective, cfg)
+        # candidates: the last iterates, then the best earlier iterates that improved on their start
+        cand = torch.cat([refined_z, best_z[improved]])
+        origin = list(range(n)) + improved.nonzero().flatten().tolist()
         with torch.no_grad():
-            r_traj, r_ev = self.evaluate(scenario, state, refined_z, active)
+            r_traj, r_ev = self.evaluate(scenario, state, cand, active)
         # each refined plan replaces its sampled origin only if it is not worse under the hard cost
-        keep = [k for k in range(len(top)) if _not_worse(r_ev, k, ev, int(top[k]))]
+        keep = [k for k in range(len(origin)) if _not_worse(r_ev, k, ev, int(top[origin[k]]))]
         if keep:
             k = min(keep, key=lambda i: (float(r_ev.value[i]), float(r_ev.violation[i])))
             if _not_worse(r_ev, k, ev, best):
-                return refined_z[k], _select(r_traj, k * self._k_wind), float(r_ev.value[k]), True
+                return cand[k], _select(r_traj, k * self._k_wind), float(r_ev.value[k]), True
         return z[best], _select(traj, best * self._k_wind), float(ev.value[best]), False
 
     # -- one MPC step --------------------------------------------------------------------------

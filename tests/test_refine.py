@@ -92,6 +92,29 @@ def test_safeguard_refinement_never_worsens_a_step():
         assert float(ev.value[0]) == pytest.approx(info1.best_cost, rel=1e-6)
 
 
+def test_more_refinement_steps_never_give_a_worse_step():
+    """Adam is deterministic, so a longer run passes through every iterate of a shorter one; the planner
+    keeps the best iterate under the hard cost, so more steps can only help. On this state (paper6,
+    seventh MPC step) keeping only the last iterate made 10 steps worse than 3 (1123 against 1050)."""
+    from dataclasses import replace
+
+    from nftorch import MPCConfig, paper6
+
+    sc = paper6()
+    base = MPCConfig(cost="distance", samples=300, seed=0, max_minutes=21.0)
+    run = MPCPlanner(base).run(sc, progress=False)
+    k = 6
+    state, active, previous = run.step_states()[k], run.step_active()[k], run.applied_z[k - 1]
+    costs = []
+    for steps in (3, 10):
+        planner = MPCPlanner(replace(base, refine=RefineConfig(steps=steps, top_k=1, lr=0.3)))
+        plan, info = planner.plan(sc, state, active, previous, internal=True)
+        _, ev = planner.evaluate(sc, state, plan.z.unsqueeze(0), active)
+        assert float(ev.value[0]) == pytest.approx(info.best_cost, rel=1e-6)  # the plan is the one scored
+        costs.append(info.best_cost)
+    assert costs[1] <= costs[0], costs
+
+
 def test_refine_config_validation():
     with pytest.raises(ConfigError, match="steps"):
         RefineConfig(steps=-1)
