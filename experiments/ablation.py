@@ -284,7 +284,15 @@ def main(argv=None) -> int:
         "Closed-loop columns average over all MPC steps of all scenarios (different states per method).", "",
     ]
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
+    per_scenario = {name: [{"scenario": r.scenario.name, "all_arrived": r.metrics.all_arrived,
+                            "last_arrival_min": max(r.metrics.arrival_time_min.values(), default=None)
+                            if r.metrics.all_arrived else None,
+                            "not_arrived": [a for a, t in r.metrics.arrival_time_min.items() if t is None],
+                            "min_separation_nm": r.metrics.min_separation_nm, "mpc_steps": r.mpc_steps,
+                            "fallback_steps": len(r.fallback_steps)} for r in runs]
+                    for name, runs in results.items()}
     write_result_json(out / "results.json", {"args": vars(args), "summary": summary, "same_state": same,
+                                             "per_scenario": per_scenario,
                                              "scenarios": [s.name for s in scs],
                                              "calibration": {"a_s_per_step": t_a, "b_s_per_step": t_b,
                                                              "c_samples": same_time, "c_s_per_step": t_c},
