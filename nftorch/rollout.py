@@ -354,8 +354,7 @@ def rollout(
         goal = _segment_goal(goals, segment, carry[:4], carry[6])
         applied.append(goal)
         if fused:
-            gx, gy, heading = goal.permute(2, 1, 0).contiguous().unbind(0)
-            seg = (gx, gy, torch.cos(heading), torch.sin(heading))
+            seg = _goal_components(goal)
         else:
             seg = (goal,)
         done = 0
@@ -370,10 +369,22 @@ def rollout(
     n_air, batch = x.shape
     states = torch.stack([v for st in steps for v in st[:4]]).view(len(steps), 4, n_air, batch)
     inputs = torch.stack([v for st in steps[1:] for v in st[4:6]]).view(len(steps) - 1, 2, n_air, batch)
+    return _trajectory(loop, states, inputs, torch.stack([st[6] for st in steps]), applied, steps_per_segment)
+
+
+def _goal_components(goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """A segment's ``(B, A, 3)`` goal as the fused path's ``(goal_x, goal_y, cos, sin)``, each ``(A, B)``."""
+    gx, gy, heading = goal.permute(2, 1, 0).contiguous().unbind(0)
+    return gx, gy, torch.cos(heading), torch.sin(heading)
+
+
+def _trajectory(loop: ClosedLoop, states: torch.Tensor, inputs: torch.Tensor, active: torch.Tensor,
+                applied: list[torch.Tensor], steps_per_segment: int) -> Trajectory:
+    """The :class:`Trajectory` as ``(B, A, ...)`` views of ``(time, component, A, B)`` storage."""
     return Trajectory(
         states=states.permute(3, 2, 0, 1),
         inputs=inputs.permute(3, 2, 0, 1),
-        active=torch.stack([st[6] for st in steps]).permute(2, 1, 0),
+        active=active.permute(2, 1, 0),
         goals=torch.stack(applied, 2),
         dt=loop.dt,
         steps_per_segment=steps_per_segment,
@@ -399,8 +410,7 @@ def _manual_rollout(loop: ClosedLoop, lp: _Loop, carry: tuple, goals: Goals, n_s
     for segment in range(n_segments):
         goal = _segment_goal(goals, segment, carry[:4], carry[4])
         applied.append(goal)
-        gx, gy, heading = goal.permute(2, 1, 0).contiguous().unbind(0)
-        seg = (gx, gy, torch.cos(heading), torch.sin(heading))
+        seg = _goal_components(goal)
         done = 0
         while done < steps_per_segment:
             n = steps_per_segment - done if chunk == 0 else min(chunk, steps_per_segment - done)
@@ -411,15 +421,7 @@ def _manual_rollout(loop: ClosedLoop, lp: _Loop, carry: tuple, goals: Goals, n_s
             done += n
     states = torch.cat([torch.stack((x, y, theta, u)).unsqueeze(0)] + [o[:, :4] for o in outs])  # (K+1, 4, A, B)
     inputs = torch.cat([o[:, 4:] for o in outs])  # (K, 2, A, B)
-    return Trajectory(
-        states=states.permute(3, 2, 0, 1),
-        inputs=inputs.permute(3, 2, 0, 1),
-        active=torch.cat(acts).permute(2, 1, 0),
-        goals=torch.stack(applied, 2),
-        dt=loop.dt,
-        steps_per_segment=steps_per_segment,
-        length_scale_nm=loop.length_scale_nm,
-    )
+    return _trajectory(loop, states, inputs, torch.cat(acts), applied, steps_per_segment)
 
 
 def check_finite(
