@@ -195,14 +195,28 @@ def run_jobs(fn, jobs: list[tuple], workers: int, desc: str, unit: str) -> list:
     return out
 
 
-def same_state_costs(config: MPCConfig, probes) -> list[float]:
-    """Best hard cost of one planning step from each probe (scenario, state, active, previous)."""
+def probes_from_runs(runs, stride: int) -> list[tuple]:
+    """Every ``stride``-th MPC step of ``runs`` as a probe ``(scenario, state, active, previous plan)``."""
+    probes = []
+    for run in runs:
+        states, active = run.step_states(), run.step_active()
+        for k in range(0, run.mpc_steps, stride):
+            probes.append((run.scenario, states[k], active[k], run.applied_z[k - 1] if k > 0 else None))
+    return probes
+
+
+def same_state_costs(config: MPCConfig, probes, warmup: bool = False) -> tuple[list[float], float]:
+    """Best hard cost of one planning step from each probe (scenario, state, active, previous) and the
+    mean plan time per step (after one untimed plan of the first probe if ``warmup``)."""
     planner = MPCPlanner(config)
-    out = []
+    if warmup:
+        planner.plan(*probes[0], internal=True)
+    costs, times = [], []
     for sc, state, active, previous in probes:
         _, info = planner.plan(sc, state, active, previous, internal=True)
-        out.append(info.best_cost)
-    return out
+        costs.append(info.best_cost)
+        times.append(info.plan_time_s)
+    return costs, float(np.mean(times))
 
 
 def main(argv=None) -> int:
@@ -238,15 +252,10 @@ def main(argv=None) -> int:
         results[name][i] = run
 
     # same-state probes from method (a)'s runs
-    probes = []
-    for run in results["(a) sampler"]:
-        states, active = run.step_states(), run.step_active()
-        for k in range(0, run.mpc_steps, args.state_stride):
-            previous = run.applied_z[k - 1] if k > 0 else None
-            probes.append((run.scenario, states[k], active[k], previous))
+    probes = probes_from_runs(results["(a) sampler"], args.state_stride)
     costs = run_jobs(same_state_costs, [(cfg, probes) for cfg in rows.values()], args.workers, "same-state probes",
                      "method")
-    same = dict(zip(rows, costs))
+    same = {name: c for name, (c, _) in zip(rows, costs)}
     ref = np.array(same["(a) sampler"])
 
     summary = {name: summarise(runs) for name, runs in results.items()}

@@ -32,7 +32,7 @@ import torch
 from matplotlib.figure import Figure
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ablation import _init_worker, _run, run_jobs, scenarios  # noqa: E402
+from ablation import _init_worker, _run, probes_from_runs, run_jobs, same_state_costs, scenarios  # noqa: E402
 from common import fmt, markdown_table, parse_args  # noqa: E402
 
 from nftorch import MPCConfig, MPCPlanner  # noqa: E402
@@ -76,18 +76,6 @@ def _ints(text: str) -> list[int]:
     return [int(v) for v in text.split(",") if v.strip()]
 
 
-def probe(config: MPCConfig, probes) -> tuple[list[float], float]:
-    """Best hard cost from each probe and the mean plan time per step."""
-    planner = MPCPlanner(config)
-    planner.plan(*probes[0][:3], probes[0][3], internal=True)  # warm-up: one-time costs stay out of the times
-    costs, times = [], []
-    for sc, state, active, previous in probes:
-        _, info = planner.plan(sc, state, active, previous, internal=True)
-        costs.append(info.best_cost)
-        times.append(info.plan_time_s)
-    return costs, float(np.mean(times))
-
-
 def main(argv=None) -> int:
     args = parse_args(Args, argv)
     t_start = time.perf_counter()
@@ -102,11 +90,7 @@ def main(argv=None) -> int:
     scs = scenarios(args)
     print("scenarios:", ", ".join(s.name for s in scs))
     runs = run_jobs(_run, [(base, sc) for sc in scs], args.workers, "baseline runs", "run")
-    probes = []
-    for run in runs:
-        states, active = run.step_states(), run.step_active()
-        for k in range(0, run.mpc_steps, args.state_stride):
-            probes.append((run.scenario, states[k], active[k], run.applied_z[k - 1] if k > 0 else None))
+    probes = probes_from_runs(runs, args.state_stride)
 
     configs: dict[str, tuple[str, MPCConfig]] = {}
     for n in samples:
@@ -116,7 +100,7 @@ def main(argv=None) -> int:
             refine = RefineConfig(steps=s, top_k=k, lr=args.refine_lr)
             configs[f"refine {s}x top-{k}"] = ("refine", replace(base, refine=refine))
     order = sorted(configs, key=lambda name: -configs[name][1].samples)  # the biggest batches first
-    done = dict(zip(order, run_jobs(probe, [(configs[n][1], probes) for n in order], args.workers,
+    done = dict(zip(order, run_jobs(same_state_costs, [(configs[n][1], probes, True) for n in order], args.workers,
                                     "configurations", "config")))
     ref = np.array(done[f"sampler {samples[0]}"][0])
     rows = []
