@@ -321,9 +321,9 @@ def rollout(
         raise ConfigError(f"backward='manual' is not available for {why_not or 'compile=True'}")
     grad_mode = torch.is_grad_enabled() and not torch.is_inference_mode_enabled()
     manual = grad_mode and backward != "autograd" and why_not is None and not compile
-    if checkpoint is None:
-        need = backward_memory_bytes(x0.shape[0], loop.n_aircraft, n_segments * steps_per_segment, x0.dtype, manual)
-        checkpoint = grad_mode and need > _AUTO_CHECKPOINT_BYTES
+    if checkpoint is None:  # (no estimate needed without autograd: sampling rollouts skip it)
+        checkpoint = grad_mode and backward_memory_bytes(
+            x0.shape[0], loop.n_aircraft, n_segments * steps_per_segment, x0.dtype, manual) > _AUTO_CHECKPOINT_BYTES
     if isinstance(checkpoint, bool):
         chunk = min(steps_per_segment, _CHECKPOINT_CHUNK) if checkpoint else 0
     elif isinstance(checkpoint, int) and checkpoint >= 0:
