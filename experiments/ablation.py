@@ -207,10 +207,13 @@ def probes_from_runs(runs, stride: int) -> list[tuple]:
 
 def same_state_costs(config: MPCConfig, probes, warmup: bool = False) -> tuple[list[float], float]:
     """Best hard cost of one planning step from each probe (scenario, state, active, previous) and the
-    mean plan time per step (after one untimed plan of the first probe if ``warmup``)."""
+    mean plan time per step (after one untimed plan of the first probe if ``warmup``; the planner's
+    generator is rewound after it, so the costs are those without warm-up)."""
     planner = MPCPlanner(config)
     if warmup:
+        rng = planner.generator.get_state()
         planner.plan(*probes[0], internal=True)
+        planner.generator.set_state(rng)
     costs, times = [], []
     for sc, state, active, previous in probes:
         _, info = planner.plan(sc, state, active, previous, internal=True)
