@@ -1,0 +1,87 @@
+"""One encounter's row of ``results.jsonl``, computed from its :class:`~nftorch.RunResult`.
+
+Row fields (interface units; None where undefined):
+
+* ``id``, ``scenario`` (the scenario's name), ``source`` (what it was built from), ``seed`` (the
+  planner seed; fault noise uses it too), ``n_aircraft``;
+* ``los_pairs`` (aircraft pairs that lost separation at least once) and ``los_pair_ids``;
+  ``closest_approach_nm`` (smallest centre distance of two flying aircraft; None for one aircraft);
+* ``all_arrived``, ``arrived`` (how many);
+* ``mean_delay_min`` / ``max_delay_min`` over the arrived aircraft: arrival time minus the direct
+  distance over the initial speed. Arrival counts within ``arrival_radius_nm`` (2 nm) of the
+  destination, so an aircraft flying straight at constant speed has a delay slightly below 0;
+* ``mean_extra_path`` / ``max_extra_path`` over the arrived aircraft: flown path over direct
+  distance minus 1 (``Metrics.extra_path_fraction``);
+* ``envelope_violation_fraction``: aircraft-samples outside the speed envelope;
+* ``mpc_steps``, ``fallback_steps`` (how many steps fell back to the previous plan);
+* ``plan_time_per_step_s``, ``wall_time_s`` (the encounter in its worker: build, plan, fly, metrics);
+* ``error``: None, or ``"ErrorType: message"`` if the encounter failed (then most fields are None);
+* ``trajectory``: the run directory written for it, relative to the campaign directory, or None.
+
+The per-aircraft delay and the per-encounter means and maxima are computed here (not in
+:mod:`nftorch.metrics`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from .spec import Encounter
+
+#: fields that differ between two runs of the same encounter (timings and bookkeeping)
+VOLATILE_FIELDS = ("plan_time_per_step_s", "wall_time_s", "session", "finished_utc")
+
+ROW_FIELDS = ("id", "scenario", "source", "seed", "n_aircraft", "los_pairs", "los_pair_ids",
+              "closest_approach_nm", "all_arrived", "arrived", "mean_delay_min", "max_delay_min",
+              "mean_extra_path", "max_extra_path", "envelope_violation_fraction", "mpc_steps",
+              "fallback_steps", "plan_time_per_step_s", "wall_time_s", "error", "trajectory")
+
+
+def delays_min(scenario, arrival_time_min: dict[str, float | None]) -> dict[str, float | None]:
+    """Per aircraft: arrival time minus direct distance / initial speed (minutes); None if not arrived."""
+    out = {}
+    for ac, direct in zip(scenario.aircraft, scenario.direct_distance_nm()):
+        t = arrival_time_min.get(ac.id)
+        out[ac.id] = None if t is None else t - direct / ac.speed_kt * 60.0
+    return out
+
+
+def _mean_max(values) -> tuple[float | None, float | None]:
+    vals = [v for v in values if v is not None and math.isfinite(v)]
+    if not vals:
+        return None, None
+    return sum(vals) / len(vals), max(vals)
+
+
+def empty_row(encounter: Encounter) -> dict[str, Any]:
+    """A row with every field None except the encounter's own."""
+    row: dict[str, Any] = {k: None for k in ROW_FIELDS}
+    row.update(id=encounter.id, source=encounter.source, seed=encounter.seed)
+    return row
+
+
+def result_row(encounter: Encounter, result, wall_time_s: float) -> dict[str, Any]:
+    """The row of a finished run (``result`` a :class:`~nftorch.RunResult`)."""
+    m, sc = result.metrics, result.scenario
+    delay = delays_min(sc, m.arrival_time_min)
+    mean_delay, max_delay = _mean_max(delay.values())
+    mean_extra, max_extra = _mean_max(m.extra_path_fraction.values())
+    steps = result.mpc_steps
+    row = empty_row(encounter)
+    row.update(
+        scenario=sc.name, n_aircraft=sc.n_aircraft, los_pairs=m.los_count,
+        los_pair_ids=[list(e["pair"]) for e in m.los_events],
+        closest_approach_nm=m.min_separation_nm if math.isfinite(m.min_separation_nm) else None,
+        all_arrived=bool(m.all_arrived), arrived=sum(t is not None for t in m.arrival_time_min.values()),
+        mean_delay_min=mean_delay, max_delay_min=max_delay, mean_extra_path=mean_extra, max_extra_path=max_extra,
+        envelope_violation_fraction=m.speed_violation_fraction, mpc_steps=steps,
+        fallback_steps=len(result.fallback_steps),
+        plan_time_per_step_s=result.plan_time_s / steps if steps else None,
+        wall_time_s=wall_time_s, error=result.error)
+    return row
+
+
+def needs_trajectory(row: dict[str, Any]) -> bool:
+    """Is this an encounter whose trajectory is kept by default (a loss of separation or a non-arrival)?"""
+    return bool(row.get("los_pairs")) or row.get("all_arrived") is False

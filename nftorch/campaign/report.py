@@ -1,0 +1,277 @@
+"""The report of a campaign directory: ``report.json``, ``report.md`` and two figures.
+
+Rates are per encounter over the encounters that completed (rows without ``error``): the LoS rate
+(some pair lost separation) and the non-arrival rate (some aircraft did not arrive within
+``max_minutes``), each with its one-sided 95 % Clopper-Pearson upper bound ("below U at 95 %")
+and the two-sided 95 % interval. Delay and extra path are summarised by percentiles of the
+per-encounter mean and maximum, overall and by aircraft count. The worst encounters are listed
+by id with the command that reruns one. The wall time is the sum over sessions of the time from
+the session's start to its last row; encounters per hour = rows / wall time.
+
+Figures (object-oriented matplotlib, no pyplot): ``report_histograms.png`` (mean delay, mean
+extra path, closest approach) and ``report_by_aircraft.png`` (max delay and max extra path
+against aircraft count, with per-count medians).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from ..errors import ConfigError
+from .stats import clopper_pearson, upper_bound
+from .store import CONFIG, RESULTS, read_config, read_rows, read_sessions
+
+REPORT_JSON, REPORT_MD = "report.json", "report.md"
+FIGURES = {"histograms": "report_histograms.png", "by_aircraft": "report_by_aircraft.png"}
+PERCENTILES = (50, 90, 95, 99, 100)
+WORST = 10
+CONFIDENCE = 0.95
+
+
+def _rate(k: int, n: int) -> dict[str, Any]:
+    if n == 0:
+        return {"count": k, "n": 0, "rate": None, "upper95": None, "ci95": None}
+    return {"count": k, "n": n, "rate": k / n, "upper95": upper_bound(k, n, CONFIDENCE),
+            "ci95": list(clopper_pearson(k, n, CONFIDENCE))}
+
+
+def _percentiles(values: Sequence[float | None]) -> dict[str, float] | None:
+    vals = np.array([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
+    if not vals.size:
+        return None
+    out = {f"p{p}" if p < 100 else "max": float(np.percentile(vals, p)) for p in PERCENTILES}
+    out["mean"] = float(vals.mean())
+    out["n"] = int(vals.size)
+    return out
+
+
+def _wall_time_s(rows: Sequence[Mapping], sessions: Sequence[Mapping]) -> float:
+    last: dict[int, float] = {}
+    for r in rows:
+        s, t = r.get("session"), r.get("finished_utc")
+        if isinstance(s, int) and isinstance(t, (int, float)):
+            last[s] = max(last.get(s, t), t)
+    starts = {s.get("session"): s.get("started_utc") for s in sessions}
+    return sum(t - starts[s] for s, t in last.items() if isinstance(starts.get(s), (int, float)))
+
+
+def _brief(r: Mapping[str, Any]) -> dict[str, Any]:
+    keys = ("id", "n_aircraft", "los_pairs", "closest_approach_nm", "all_arrived", "max_delay_min",
+            "max_extra_path", "fallback_steps", "trajectory", "error")
+    return {k: r.get(k) for k in keys}
+
+
+def summarize(rows: Sequence[Mapping[str, Any]], sessions: Sequence[Mapping[str, Any]] = (),
+              config: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The report's numbers (the content of ``report.json``) from a campaign's rows."""
+    ok = [r for r in rows if r.get("error") is None]
+    failed = [r for r in rows if r.get("error") is not None]
+    los = [r for r in ok if r.get("los_pairs")]
+    not_arrived = [r for r in ok if r.get("all_arrived") is False]
+    by_n: dict[int, list] = defaultdict(list)
+    for r in ok:
+        by_n[int(r["n_aircraft"])].append(r)
+    by_aircraft = {}
+    for n in sorted(by_n):
+        group = by_n[n]
+        by_aircraft[str(n)] = {
+            "encounters": len(group),
+            "los": sum(bool(r.get("los_pairs")) for r in group),
+            "not_arrived": sum(r.get("all_arrived") is False for r in group),
+            "mean_delay_min": _percentiles([r.get("mean_delay_min") for r in group]),
+            "max_delay_min": _percentiles([r.get("max_delay_min") for r in group]),
+            "mean_extra_path": _percentiles([r.get("mean_extra_path") for r in group]),
+            "max_extra_path": _percentiles([r.get("max_extra_path") for r in group]),
+        }
+    wall = _wall_time_s(rows, sessions)
+
+    def worst(items, key, reverse=True):
+        items = [r for r in items if key(r) is not None]
+        return [_brief(r) for r in sorted(items, key=lambda r: (key(r), r["id"]), reverse=reverse)[:WORST]]
+
+    return {
+        "campaign": dict(config) if config else None,
+        "encounters": (config or {}).get("encounter_count", len(rows)),
+        "rows": len(rows),
+        "completed": len(ok),
+        "failed": len(failed),
+        "los": _rate(len(los), len(ok)),
+        "not_arrived": _rate(len(not_arrived), len(ok)),
+        "mean_delay_min": _percentiles([r.get("mean_delay_min") for r in ok]),
+        "max_delay_min": _percentiles([r.get("max_delay_min") for r in ok]),
+        "mean_extra_path": _percentiles([r.get("mean_extra_path") for r in ok]),
+        "max_extra_path": _percentiles([r.get("max_extra_path") for r in ok]),
+        "closest_approach_nm": _percentiles([r.get("closest_approach_nm") for r in ok]),
+        "fallback_steps": sum(r.get("fallback_steps") or 0 for r in ok),
+        "by_aircraft": by_aircraft,
+        "worst": {
+            "los": worst(los, lambda r: (r["los_pairs"], -(r.get("closest_approach_nm") or 0.0))),
+            "not_arrived": worst(not_arrived, lambda r: r["n_aircraft"] - (r.get("arrived") or 0)),
+            "closest_approach": worst(ok, lambda r: r.get("closest_approach_nm"), reverse=False),
+            "max_delay": worst(ok, lambda r: r.get("max_delay_min")),
+            "max_extra_path": worst(ok, lambda r: r.get("max_extra_path")),
+            "failed": [_brief(r) for r in failed[:WORST]],
+        },
+        "wall_time_s": wall,
+        "encounter_time_s": sum(r.get("wall_time_s") or 0.0 for r in rows),
+        "encounters_per_hour": len(rows) / wall * 3600.0 if wall > 0 else None,
+        "sessions": len(sessions),
+    }
+
+
+def format_bound(x: float | None) -> str:
+    """``9.98e-4`` as ``1.0e-3`` (below 0.01: two significant digits, no exponent padding; else 3 digits)."""
+    if x is None:
+        return "n/a"
+    if x == 0:
+        return "0"
+    if x >= 0.01:
+        return f"{x:.3g}"
+    mantissa, exponent = f"{x:.1e}".split("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
+def _f(x: Any, spec: str = ".2f") -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
+
+
+def _rate_line(what: str, r: Mapping[str, Any]) -> str:
+    if not r["n"]:
+        return f"- {what}: no completed encounter"
+    lo, hi = r["ci95"]
+    return (f"- {what}: {r['count']} in {r['n']} ({_f(100 * r['rate'], '.2f')} %); "
+            f"below {format_bound(r['upper95'])} at 95 % (one-sided Clopper-Pearson; "
+            f"two-sided 95 %: {format_bound(lo)} to {format_bound(hi)})")
+
+
+def _pct_row(name: str, p: Mapping[str, Any] | None, scale: float = 1.0, spec: str = ".2f") -> str:
+    if p is None:
+        return f"| {name} | n/a | | | | | |"
+    cells = [_f(p[k] * scale, spec) for k in ("mean", "p50", "p90", "p95", "p99", "max")]
+    return f"| {name} | " + " | ".join(cells) + " |"
+
+
+def format_markdown(doc: Mapping[str, Any], directory: str | os.PathLike = "DIR") -> str:
+    """``report.md`` from :func:`summarize`'s dict."""
+    camp = doc.get("campaign") or {}
+    planner = camp.get("planner") or {}
+    lines = ["# Campaign report", "",
+             f"Encounters `{camp.get('spec', '?')}` (campaign seed {camp.get('seed', '?')}); planner: cost "
+             f"{planner.get('cost')}, {planner.get('samples')} samples, horizon {planner.get('horizon')} x "
+             f"{planner.get('sampling_time_min')} min, max {planner.get('max_minutes')} min"
+             + (f"; faults {', '.join(camp['faults'])}" if camp.get("faults") else "") + ".", "",
+             f"- encounters: {doc['rows']} of {doc['encounters']} run; {doc['completed']} completed, "
+             f"{doc['failed']} failed (error recorded)",
+             _rate_line("loss of separation (some pair closer than r_i + r_j)", doc["los"]),
+             _rate_line("non-arrival (some aircraft not at its destination by max_minutes)", doc["not_arrived"]),
+             f"- fallback steps (no feasible plan, previous one kept): {doc['fallback_steps']}",
+             f"- wall time: {_f(doc['wall_time_s'] / 60.0, '.1f')} min over {doc['sessions']} session(s); "
+             f"{_f(doc['encounters_per_hour'], '.0f')} encounters/hour "
+             f"(encounter time summed over workers: {_f(doc['encounter_time_s'] / 60.0, '.1f')} min)", "",
+             "## Delay and extra path", "",
+             "Delay: arrival time minus direct distance over initial speed (arrival counts within the "
+             "arrival radius, so straight flight reads slightly below 0). Extra path: flown over direct "
+             "distance minus 1. Per encounter, the mean and the maximum over its arrived aircraft.", "",
+             "| quantity | mean | p50 | p90 | p95 | p99 | max |", "|---|---|---|---|---|---|---|",
+             _pct_row("mean delay (min)", doc["mean_delay_min"]),
+             _pct_row("max delay (min)", doc["max_delay_min"]),
+             _pct_row("mean extra path (%)", doc["mean_extra_path"], 100.0),
+             _pct_row("max extra path (%)", doc["max_extra_path"], 100.0),
+             _pct_row("closest approach (nm)", doc["closest_approach_nm"]), "",
+             "## By aircraft count", "",
+             "| aircraft | encounters | LoS | not arrived | mean delay p50 (min) | max delay p95 (min) "
+             "| mean extra p50 (%) | max extra p95 (%) |", "|---|---|---|---|---|---|---|---|"]
+    for n, g in doc["by_aircraft"].items():
+        def get(key, p, scale=1.0):
+            return _f(g[key][p] * scale) if g[key] else "n/a"
+        lines.append(f"| {n} | {g['encounters']} | {g['los']} | {g['not_arrived']} | {get('mean_delay_min', 'p50')} "
+                     f"| {get('max_delay_min', 'p95')} | {get('mean_extra_path', 'p50', 100.0)} "
+                     f"| {get('max_extra_path', 'p95', 100.0)} |")
+    lines += ["", "## Worst encounters", "",
+              f"Rerun one alone (same seed, same row): `nftorch campaign --rerun ID --out {directory}`.", ""]
+    titles = {"los": "Loss of separation", "not_arrived": "Not arrived", "closest_approach": "Closest approach",
+              "max_delay": "Largest delay", "max_extra_path": "Largest extra path", "failed": "Failed"}
+    for key, title in titles.items():
+        items = doc["worst"][key]
+        if not items:
+            continue
+        lines += [f"**{title}**", "", "| id | aircraft | LoS pairs | closest (nm) | all arrived | max delay (min) "
+                  "| max extra (%) | trajectory / error |", "|---|---|---|---|---|---|---|---|"]
+        for r in items:
+            extra = None if r["max_extra_path"] is None else 100.0 * r["max_extra_path"]
+            tail = r["error"] if r["error"] else (r["trajectory"] or "")
+            lines.append(f"| {r['id']} | {r['n_aircraft'] if r['n_aircraft'] is not None else 'n/a'} "
+                         f"| {_f(r['los_pairs'], 'd')} | {_f(r['closest_approach_nm'])} | {r['all_arrived']} "
+                         f"| {_f(r['max_delay_min'])} | {_f(extra)} | {tail[:160].replace('|', '/')} |")
+        lines.append("")
+    lines += ["## Figures", "", f"![histograms]({FIGURES['histograms']})", "",
+              f"![by aircraft count]({FIGURES['by_aircraft']})", ""]
+    return "\n".join(lines)
+
+
+def plot_report(rows: Sequence[Mapping[str, Any]], directory: str | os.PathLike) -> dict[str, Path]:
+    """The two report figures of ``rows`` in ``directory``; ``{key: path}``."""
+    from matplotlib.figure import Figure
+
+    from ..io import savefig_atomic
+
+    ok = [r for r in rows if r.get("error") is None]
+    directory = Path(directory)
+
+    def values(key, scale=1.0):
+        return np.array([r[key] * scale for r in ok if r.get(key) is not None], dtype=np.float64)
+
+    fig = Figure(figsize=(13.0, 3.8))
+    axes = fig.subplots(1, 3)
+    for ax, (key, scale, label) in zip(axes, (("mean_delay_min", 1.0, "mean delay per encounter (min)"),
+                                              ("mean_extra_path", 100.0, "mean extra path per encounter (%)"),
+                                              ("closest_approach_nm", 1.0, "closest approach (nm)"))):
+        v = values(key, scale)
+        if v.size:
+            ax.hist(v, bins=min(40, max(5, int(math.sqrt(v.size)))), color="tab:blue", alpha=0.8)
+        ax.set_xlabel(label)
+        ax.set_ylabel("encounters")
+    fig.suptitle(f"{len(ok)} completed encounters")
+    paths = {"histograms": savefig_atomic(fig, directory / FIGURES["histograms"])}
+
+    fig = Figure(figsize=(10.0, 3.8))
+    axes = fig.subplots(1, 2)
+    for ax, (key, scale, label) in zip(axes, (("max_delay_min", 1.0, "max delay per encounter (min)"),
+                                              ("max_extra_path", 100.0, "max extra path per encounter (%)"))):
+        pts = [(r["n_aircraft"], r[key] * scale) for r in ok if r.get(key) is not None]
+        if pts:
+            n, v = np.array(pts, dtype=np.float64).T
+            ax.scatter(n, v, s=8, alpha=0.5, color="tab:blue", label="encounter")
+            counts = np.unique(n)
+            ax.plot(counts, [np.median(v[n == c]) for c in counts], color="tab:red", marker="o", ms=3,
+                    label="median")
+            ax.legend(loc="upper left")
+        ax.set_xlabel("aircraft")
+        ax.set_ylabel(label)
+    paths["by_aircraft"] = savefig_atomic(fig, directory / FIGURES["by_aircraft"])
+    return paths
+
+
+def write_report(directory: str | os.PathLike, figures: bool = True) -> dict[str, Any]:
+    """Write ``report.json``, ``report.md`` (and the figures) of a campaign directory; returns the dict."""
+    from ..io import atomic_write_text, write_result_json
+
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ConfigError(f"{directory}: no such campaign directory")
+    config = read_config(directory)
+    if config is None and not (directory / RESULTS).exists():
+        raise ConfigError(f"{directory}: neither {CONFIG} nor {RESULTS}; not a campaign directory")
+    rows = list(read_rows(directory).values())
+    doc = summarize(rows, read_sessions(directory), config.to_dict() if config else None)
+    if figures:
+        plot_report(rows, directory)
+    write_result_json(directory / REPORT_JSON, doc)
+    atomic_write_text(directory / REPORT_MD, format_markdown(doc, directory))
+    return doc
