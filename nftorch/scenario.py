@@ -19,7 +19,8 @@ at a start or destination is not strictly inside the workspace, or protected dis
 start. Destinations may coincide; start may equal destination.
 
 Built-ins (usable by name in :func:`resolve_scenario`): ``paper3``, ``paper6``, ``ring-N``
-(:func:`ring`) and ``random-N-sSEED`` (:func:`random_encounter`).
+(:func:`ring`), ``random-N-sSEED`` (:func:`random_encounter`) and ``traffic-N-sSEED``
+(:func:`traffic_encounter`).
 """
 
 from __future__ import annotations
@@ -364,16 +365,79 @@ def random_encounter(n_aircraft: int, seed: int, *, workspace_radius_nm: float =
     return Scenario(f"random-{n_aircraft}-s{seed}", R, tuple(acs))
 
 
+def traffic_encounter(n_aircraft: int, seed: int, *, workspace_radius_nm: float = 300.0,
+                      speed_range_kt: tuple[float, float] = (400.0, 500.0),
+                      min_separation_nm: float = 20.0, radius_nm: float = DEFAULT_RADIUS_NM,
+                      max_attempts: int = 100000) -> Scenario:
+    """Seeded en-route crossing traffic, name ``traffic-{n}-s{seed}`` (2 <= n <= 40 in the benchmark).
+
+    With ``R`` the workspace radius (300 nm): a common crossing area is centred at a point uniform
+    in the disc of radius ``R/5`` (60 nm). Every aircraft enters at a uniform bearing, at a distance
+    uniform in the edge region ``[0.65 R, 0.95 R]`` (195-285 nm) from the centre, on a route through
+    a point uniform in the disc of radius ``R/8`` (37.5 nm) around the crossing area's centre, and
+    leaves at the far side of the workspace where that route is ``[0.7 R, 0.9 R]`` from the centre
+    (uniform). Heading = bearing to the destination = destination heading; speed uniform in
+    ``speed_range_kt`` (inside the default envelope [366, 540] kt). Starts are pairwise
+    ``>= min_separation_nm`` apart, destinations too, and no start lies within it of another
+    aircraft's destination (rejection sampling, deterministic in ``seed``).
+    """
+    for v, nm in ((n_aircraft, "n_aircraft"), (seed, "seed")):
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0:
+            raise ScenarioError(f"traffic_encounter: {nm} must be a non-negative integer, got {v!r:.60}")
+    if not 1 <= n_aircraft <= MAX_AIRCRAFT:
+        raise ScenarioError(f"traffic_encounter: n_aircraft must be in [1, {MAX_AIRCRAFT}], got {n_aircraft}")
+    R = _real(workspace_radius_nm, "traffic_encounter", "workspace_radius_nm")
+    if not 0.0 < R <= MAX_WORKSPACE_NM:
+        raise ScenarioError(f"traffic_encounter: workspace_radius_nm must be in (0, {MAX_WORKSPACE_NM:g}], got {R}")
+    rng = np.random.default_rng([int(seed), 7])
+    centre = _uniform_in_disc(rng, R / 5.0)
+    routes: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def apart(a: np.ndarray, pts) -> bool:
+        return all(np.hypot(*(a - b)) >= min_separation_nm for b in pts)
+
+    for attempt in itertools.count():
+        if len(routes) == n_aircraft:
+            break
+        if attempt == max_attempts:
+            raise ScenarioError(f"traffic_encounter: could not place {n_aircraft} aircraft "
+                                f"{min_separation_nm} nm apart in {max_attempts} attempts")
+        phi = rng.uniform(0.0, 2.0 * math.pi)
+        start = rng.uniform(0.65 * R, 0.95 * R) * np.array([math.cos(phi), math.sin(phi)])
+        through = centre + _uniform_in_disc(rng, R / 8.0)
+        e = (through - start) / np.hypot(*(through - start))
+        r_exit = rng.uniform(0.7 * R, 0.9 * R)
+        se = float(start @ e)  # |start + t e| = r_exit, the far root
+        dest = start + (-se + math.sqrt(se * se - float(start @ start) + r_exit * r_exit)) * e
+        starts = [s for s, _ in routes]
+        dests = [d for _, d in routes]
+        if apart(start, starts) and apart(dest, dests) and apart(start, dests) and apart(dest, starts):
+            routes.append((start, dest))
+    speeds = rng.uniform(*speed_range_kt, size=n_aircraft)
+    acs = []
+    for k, ((sx, sy), (dx, dy)) in enumerate(routes):
+        h = _bearing_deg(float(dx - sx), float(dy - sy))
+        acs.append(Aircraft(f"AC{k + 1}", float(sx), float(sy), h, float(speeds[k]),
+                            float(dx), float(dy), h, radius_nm))
+    return Scenario(f"traffic-{n_aircraft}-s{seed}", R, tuple(acs))
+
+
+def _uniform_in_disc(rng: np.random.Generator, radius: float) -> np.ndarray:
+    r, a = radius * math.sqrt(rng.uniform()), rng.uniform(0.0, 2.0 * math.pi)
+    return np.array([r * math.cos(a), r * math.sin(a)])
+
+
 #: fixed built-in names -> factories; ``ring-N`` and ``random-N-sSEED`` are parsed by pattern
 BUILTIN_SCENARIOS: dict[str, Callable[[], Scenario]] = {"paper3": paper3, "paper6": paper6}
 _RING_RE = re.compile(r"ring-(\d{1,6})")
 _RANDOM_RE = re.compile(r"random-(\d{1,6})-s(\d{1,18})")
-BUILTIN_NAMES = tuple(BUILTIN_SCENARIOS) + ("ring-N", "random-N-sSEED")
+_TRAFFIC_RE = re.compile(r"traffic-(\d{1,6})-s(\d{1,18})")
+BUILTIN_NAMES = tuple(BUILTIN_SCENARIOS) + ("ring-N", "random-N-sSEED", "traffic-N-sSEED")
 
 
 def resolve_scenario(spec: str | os.PathLike | Scenario) -> Scenario:
     """A Scenario passes through; a built-in name (``paper3``, ``paper6``, ``ring-N``,
-    ``random-N-sSEED``) is built; anything else is read as a JSON file path. Built-in names take
+    ``random-N-sSEED``, ``traffic-N-sSEED``) is built; anything else is read as a JSON file path. Built-in names take
     precedence over files of the same name."""
     if isinstance(spec, Scenario):
         return spec
@@ -387,6 +451,8 @@ def resolve_scenario(spec: str | os.PathLike | Scenario) -> Scenario:
         return ring(int(m.group(1)))
     if m := _RANDOM_RE.fullmatch(spec):
         return random_encounter(int(m.group(1)), int(m.group(2)))
+    if m := _TRAFFIC_RE.fullmatch(spec):
+        return traffic_encounter(int(m.group(1)), int(m.group(2)))
     if spec and os.path.exists(spec):
         return load_scenario(spec)
     raise ScenarioError(f"unknown scenario {spec!r:.200}: not a built-in ({', '.join(BUILTIN_NAMES)}) "

@@ -5,6 +5,8 @@ from __future__ import annotations
 import copy
 import json
 import math
+
+import numpy as np
 import random
 
 import pytest
@@ -411,3 +413,34 @@ def test_fuzz_only_scenario_errors(tmp_path):
             accepted += 1
             assert isinstance(s, Scenario) and Scenario.from_dict(s.to_dict()) == s
     assert accepted < 100
+
+
+# ---- traffic-N-sSEED: the benchmark's encounter family
+def test_traffic_encounter_distribution():
+    from nftorch.scenario import traffic_encounter
+
+    for n, seed in ((2, 0), (12, 3), (40, 7)):
+        sc = traffic_encounter(n, seed)
+        assert sc.name == f"traffic-{n}-s{seed}" and sc.n_aircraft == n
+        assert resolve_scenario(sc.name) == sc  # by name, deterministic
+        starts = np.array([[a.x_nm, a.y_nm] for a in sc.aircraft])
+        dests = np.array([[a.dest_x_nm, a.dest_y_nm] for a in sc.aircraft])
+        r_start, r_dest = np.hypot(*starts.T), np.hypot(*dests.T)
+        assert ((r_start >= 195 - 1e-9) & (r_start <= 285 + 1e-9)).all()
+        assert ((r_dest >= 210 - 1e-9) & (r_dest <= 270 + 1e-9)).all()
+        assert all(400 <= a.speed_kt <= 500 for a in sc.aircraft)
+        pts = np.concatenate([starts, dests])
+        d = np.hypot(*(pts[:, None] - pts[None]).transpose(2, 0, 1))
+        same = np.arange(2 * n)
+        d[same, same] = np.inf
+        d[same[:n], same[n:]] = d[same[n:], same[:n]] = np.inf  # an aircraft's own start and destination
+        assert d.min() >= 20.0
+        # every route passes within R/5 + R/8 = 97.5 nm of the centre (the common crossing area)
+        for s, e in zip(starts, dests):
+            u = (e - s) / np.hypot(*(e - s))
+            closest = s - (s @ u) * u
+            assert np.hypot(*closest) <= 97.5 + 1e-9
+        for a in sc.aircraft:  # heading = bearing to the destination = destination heading
+            bearing = math.degrees(math.atan2(a.dest_y_nm - a.y_nm, a.dest_x_nm - a.x_nm)) % 360
+            assert a.heading_deg == pytest.approx(bearing) and a.dest_heading_deg == pytest.approx(bearing)
+    assert traffic_encounter(8, 1) != traffic_encounter(8, 2)
