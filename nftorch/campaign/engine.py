@@ -18,6 +18,7 @@ encounters submitted, so a killed campaign loses at most those. :meth:`run` yiel
 from __future__ import annotations
 
 import multiprocessing
+import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Iterable, Iterator, Protocol
@@ -123,12 +124,19 @@ class RayEngine:
         self.ray, self.workers, self.address = ray, workers, address
         self._started = False
         if not ray.is_initialized():
-            env = {"env_vars": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}}
-            kwargs = dict(include_dashboard=False, log_to_driver=False, runtime_env=env)
+            kwargs = dict(include_dashboard=False, log_to_driver=False)
             if address:
                 ray.init(address=address, **kwargs)
-            else:
-                ray.init(num_cpus=workers, **kwargs)
+            else:  # the local raylet and its workers inherit this environment (a runtime_env costs ~10 s)
+                saved = os.environ.get("OMP_NUM_THREADS")
+                os.environ["OMP_NUM_THREADS"] = "1"
+                try:
+                    ray.init(num_cpus=workers, **kwargs)
+                finally:
+                    if saved is None:
+                        os.environ.pop("OMP_NUM_THREADS", None)
+                    else:
+                        os.environ["OMP_NUM_THREADS"] = saved
             self._started = True
         self._remote = ray.remote(num_cpus=1, max_retries=MAX_ATTEMPTS - 1)(_ray_task)
 

@@ -1,0 +1,275 @@
+"""Campaigns (issue 17): SPEC parsing, seeds, determinism across engines, resume after SIGKILL,
+failing encounters, the store, Clopper-Pearson bounds, the report and the CLI.
+
+Encounters run on a tiny budget (8 samples, horizon 2, 6 simulated minutes: two MPC steps), so
+no aircraft arrives; the rows are compared, not judged.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cli_helpers import one_error_line
+from nftorch import MPCConfig, ring
+from nftorch.campaign import clopper_pearson, parse_spec, rerun_encounter, run_campaign, upper_bound
+from nftorch.campaign.config import CampaignConfig, planner_from_dict, planner_to_dict
+from nftorch.campaign.engine import make_engine
+from nftorch.campaign.outcome import VOLATILE_FIELDS
+from nftorch.campaign.report import format_bound, format_markdown, summarize
+from nftorch.campaign.runner import row_differences
+from nftorch.campaign.stats import beta_quantile, regularized_incomplete_beta
+from nftorch.campaign.store import RESULTS, ResultStore, read_rows
+from nftorch.cli import main
+from nftorch.errors import ConfigError
+
+TINY = MPCConfig(samples=8, horizon=2, max_minutes=6.0)
+TINY_JSON = {"samples": 8, "horizon": 2, "max_minutes": 6.0}
+
+
+def _comparable(rows: dict) -> dict:
+    return {k: {f: v for f, v in r.items() if f not in VOLATILE_FIELDS} for k, r in rows.items()}
+
+
+# ----------------------------------------------------------------------------------- SPEC
+def test_family_spec_one_encounter_per_seed_cycling_aircraft_counts():
+    encs = parse_spec("random-2..4:0-5", campaign_seed=0)
+    assert [e.id for e in encs] == ["random-2-s0", "random-3-s1", "random-4-s2",
+                                    "random-2-s3", "random-3-s4", "random-4-s5"]
+    assert all(e.source == e.id for e in encs)
+    assert len({e.seed for e in encs}) == 6
+    # a seed names the same encounter, with the same planner seed, in any range that holds it
+    sub = {e.id: e.seed for e in parse_spec("random-2..4:3-4")}
+    assert sub == {e.id: e.seed for e in encs[3:5]}
+    assert parse_spec("random-2..4:3-4", campaign_seed=1)[0].seed != encs[3].seed
+    assert [e.id for e in parse_spec("traffic-2..30:0-2")] == ["traffic-2-s0", "traffic-3-s1", "traffic-4-s2"]
+    assert len(parse_spec("traffic-2..30:0-9999")) == 10000
+    assert [e.id for e in parse_spec("ring-8..10")] == ["ring-8", "ring-9", "ring-10"]
+    assert [e.id for e in parse_spec("ring-8")] == ["ring-8"]
+    assert [e.id for e in parse_spec("random-5:7")] == ["random-5-s7"]
+    assert [e.id for e in parse_spec("paper3")] == ["paper3"]
+
+
+def test_directory_and_list_file_specs(tmp_path):
+    scen = tmp_path / "scen"
+    scen.mkdir()
+    ring(2).save(scen / "b.json")
+    ring(3).save(scen / "a.json")
+    (scen / "notes.txt").write_text("not a scenario\n")
+    encs = parse_spec(str(scen))
+    assert [e.id for e in encs] == ["a.json", "b.json"]
+    assert encs[0].source == os.path.abspath(scen / "a.json")
+    listing = tmp_path / "list.txt"
+    listing.write_text("# a campaign\nrandom-4-s7\n\nscen/a.json   # relative to the list file\npaper3\n")
+    encs = parse_spec(str(listing))
+    assert [e.id for e in encs] == ["random-4-s7", "scen/a.json", "paper3"]
+    assert encs[1].source == os.path.abspath(scen / "a.json")
+    assert [e.id for e in parse_spec(str(scen / "b.json"))] == ["b.json"]
+
+
+@pytest.mark.parametrize("spec, words", [
+    ("bogus-2..3:0-1", ["unknown family", "bogus"]),
+    ("ring-8..10:0-3", ["no seed"]),
+    ("random-2..12", ["seed range"]),
+    ("random-2..12:9-3", ["empty"]),
+    ("random-5..2:0-3", ["aircraft range"]),
+    ("no/such/place", ["not a family range"]),
+])
+def test_bad_specs_are_config_errors(spec, words):
+    with pytest.raises(ConfigError) as err:
+        parse_spec(spec)
+    for w in words:
+        assert w in str(err.value)
+
+
+def test_duplicate_list_entries_are_refused(tmp_path):
+    listing = tmp_path / "list.txt"
+    listing.write_text("ring-4\nring-4\n")
+    with pytest.raises(ConfigError, match="appears twice"):
+        parse_spec(str(listing))
+
+
+def test_planner_json_round_trip():
+    cfg = MPCConfig(samples=8, horizon=2, max_minutes=6.0, seed=5)
+    back = planner_from_dict(planner_to_dict(cfg), seed=5)
+    assert back == cfg
+    assert planner_from_dict({"refine": {"steps": 2}}).refine.steps == 2
+    with pytest.raises(ConfigError, match="unknown field"):
+        planner_from_dict({"sample": 3})
+
+
+# ---------------------------------------------------------------------- Clopper-Pearson
+def test_clopper_pearson_known_values():
+    # one-sided, k = 0: closed form 1 - 0.05^(1/n); the bisection agrees with it
+    assert upper_bound(0, 3000) == pytest.approx(9.98e-4, abs=5e-7)
+    assert beta_quantile(0.95, 1, 3000) == pytest.approx(1 - 0.05 ** (1 / 3000), rel=1e-9)
+    # two-sided 95 % intervals (values of scipy.stats.beta.ppf)
+    lo, hi = clopper_pearson(1, 10)
+    assert (lo, hi) == (pytest.approx(0.0025286, abs=1e-6), pytest.approx(0.4450161, abs=1e-6))
+    lo, hi = clopper_pearson(5, 20)
+    assert (lo, hi) == (pytest.approx(0.0865715, abs=1e-6), pytest.approx(0.4910459, abs=1e-6))
+    assert clopper_pearson(0, 3000) == (0.0, pytest.approx(1.2288708e-3, abs=1e-9))
+    assert clopper_pearson(20, 20) == (pytest.approx(0.8315665, abs=1e-6), 1.0)
+    assert upper_bound(1, 10) == pytest.approx(0.3941633, abs=1e-6)
+    assert regularized_incomplete_beta(0.3, 2.0, 5.0) == pytest.approx(0.579825, abs=1e-6)
+    assert format_bound(upper_bound(0, 3000)) == "1.0e-3"
+    with pytest.raises(ConfigError):
+        clopper_pearson(4, 3)
+
+
+def test_report_states_the_bound_and_the_worst_encounters():
+    rows = [{"id": f"traffic-{2 + i % 29}-s{i}", "n_aircraft": 2 + i % 29, "los_pairs": 0, "all_arrived": True,
+             "arrived": 2 + i % 29, "closest_approach_nm": 6.0 + i % 7, "mean_delay_min": 0.1 * (i % 5),
+             "max_delay_min": 0.2 * (i % 5), "mean_extra_path": 0.01, "max_extra_path": 0.02 + 1e-5 * i,
+             "fallback_steps": 0, "error": None, "wall_time_s": 1.0, "session": 0, "finished_utc": 3600.0}
+            for i in range(3000)]
+    rows[17]["error"] = "ScenarioError: bad file"
+    doc = summarize(rows, [{"session": 0, "started_utc": 0.0}], None)
+    assert doc["los"]["count"] == 0 and doc["los"]["n"] == 2999 and doc["failed"] == 1
+    assert doc["encounters_per_hour"] == pytest.approx(3000.0)
+    assert set(doc["by_aircraft"]) == {str(n) for n in range(2, 31)}
+    assert doc["worst"]["max_extra_path"][0]["id"] == "traffic-14-s2999"
+    md = format_markdown(doc, "runs/c")
+    assert "0 in 2999 (0.00 %); below 1.0e-3 at 95 %" in md
+    assert "nftorch campaign --rerun ID --out runs/c" in md and "traffic-14-s2999" in md
+
+
+# -------------------------------------------------------------------------------- store
+def _config(**kw) -> CampaignConfig:
+    base = dict(spec="ring-2..3", seed=0, planner=planner_to_dict(TINY), encounter_count=2, digest="d")
+    return CampaignConfig(**{**base, **kw})
+
+
+def test_store_truncates_a_partial_line_and_never_duplicates(tmp_path):
+    with ResultStore(tmp_path, _config()) as store:
+        assert store.append({"id": "ring-2", "x": 1})
+        assert not store.append({"id": "ring-2", "x": 2})
+    with open(tmp_path / RESULTS, "ab") as f:
+        f.write(b'{"id":"ring-3","x":')  # a row cut short by a kill
+    assert list(read_rows(tmp_path)) == ["ring-2"]
+    with ResultStore(tmp_path, _config()) as store:
+        assert store.truncated_bytes > 0 and "ring-2" in store and "ring-3" not in store
+        assert store.append({"id": "ring-3", "x": 3})
+    lines = (tmp_path / RESULTS).read_bytes().splitlines()
+    assert [json.loads(line)["id"] for line in lines] == ["ring-2", "ring-3"]
+    assert json.loads(lines[0])["x"] == 1
+
+
+def test_store_refuses_another_config_and_a_second_writer(tmp_path):
+    with ResultStore(tmp_path, _config()):
+        with pytest.raises(ConfigError, match="another campaign"):
+            ResultStore(tmp_path, _config())
+    with pytest.raises(ConfigError, match="planner.samples"):
+        ResultStore(tmp_path, _config(planner=planner_to_dict(MPCConfig(samples=9, horizon=2, max_minutes=6.0))))
+    with pytest.raises(ConfigError, match="encounters"):
+        ResultStore(tmp_path, _config(digest="other"))
+
+
+# ------------------------------------------------------------- running: local, Ray, rerun
+@pytest.fixture(scope="module")
+def listed(tmp_path_factory):
+    """A list file of five encounters, two of them failing (a malformed and a missing file)."""
+    root = tmp_path_factory.mktemp("listed")
+    (root / "bad.json").write_text('{"name": "bad", "aircraft": 3}\n')
+    listing = root / "encounters.txt"
+    listing.write_text("random-2-s0\nbad.json\nrandom-3-s1\nmissing.json\nring-2\n")
+    return listing
+
+
+@pytest.fixture(scope="module")
+def local_runs(listed, tmp_path_factory):
+    """The campaign of ``listed`` on 1 and on 2 local workers: ``{workers: (dir, summary)}``."""
+    out = {}
+    for w in (1, 2):
+        d = tmp_path_factory.mktemp(f"w{w}")
+        out[w] = d, run_campaign(str(listed), d, planner=TINY, seed=3, workers=w, progress=False)
+    return out
+
+
+def test_failing_encounters_record_their_error_and_the_rest_completes(local_runs):
+    d, summary = local_runs[1]
+    rows = read_rows(d)
+    assert set(rows) == {"random-2-s0", "bad.json", "random-3-s1", "missing.json", "ring-2"}
+    assert summary.ran == 5 and summary.failed == 2
+    assert rows["bad.json"]["error"].startswith("ScenarioError:") and "bad.json" in rows["bad.json"]["error"]
+    assert "no such file" in rows["missing.json"]["error"]
+    for key in ("random-2-s0", "random-3-s1", "ring-2"):
+        r = rows[key]
+        assert r["error"] is None and r["mpc_steps"] == 2 and r["n_aircraft"] in (2, 3)
+        assert r["closest_approach_nm"] > 0 and r["all_arrived"] is False
+        assert (d / r["trajectory"] / "trajectory.csv").is_file()  # a non-arrival keeps its trajectory
+    report = (d / "report.md").read_text()
+    assert "2 failed" in report and "bad.json" in report
+    assert json.loads((d / "report.json").read_text())["failed"] == 2
+
+
+def test_rows_identical_on_1_and_2_workers_and_when_rerun_alone(local_runs):
+    rows1, rows2 = read_rows(local_runs[1][0]), read_rows(local_runs[2][0])
+    assert _comparable(rows1) == _comparable(rows2)
+    assert rows1["random-3-s1"]["closest_approach_nm"] > 0  # a finite value compared, not None == None
+    row, stored, _ = rerun_encounter(local_runs[1][0], "random-3-s1")
+    assert stored == rows1["random-3-s1"]
+    assert row_differences(row, stored) == []
+
+
+def test_ray_engine_gives_the_same_rows(listed, local_runs, tmp_path):
+    pytest.importorskip("ray")
+    summary = run_campaign(str(listed), tmp_path, planner=TINY, seed=3, workers=2, engine="ray", progress=False)
+    assert summary.engine == "ray" and summary.ran == 5
+    assert _comparable(read_rows(tmp_path)) == _comparable(read_rows(local_runs[1][0]))
+
+
+def test_ray_engine_without_ray_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(ConfigError, match=r'\.\[ray\]'):
+        make_engine("ray", 2)
+
+
+def test_resume_after_sigkill_loses_nothing_and_duplicates_nothing(tmp_path):
+    out = tmp_path / "camp"
+    planner_file = tmp_path / "planner.json"
+    planner_file.write_text(json.dumps(TINY_JSON))
+    cmd = [sys.executable, "-m", "nftorch", "campaign", "--encounters", "random-2..3:0-5", "--out", str(out),
+           "--planner-config", str(planner_file), "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    results = out / RESULTS
+    try:
+        deadline = time.monotonic() + 600  # a safety net for a hung child, not a timing assertion
+        while not (results.exists() and results.read_bytes().count(b"\n") >= 1):
+            if proc.poll() is not None:
+                pytest.fail(f"campaign exited early ({proc.returncode}): {proc.stderr.read().decode()[-2000:]}")
+            if time.monotonic() > deadline:
+                pytest.fail("no row after 600 s")
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the campaign and its worker processes
+        proc.wait()
+        proc.stderr.close()
+    before = results.read_bytes().count(b"\n")
+    assert 1 <= before < 6, "the kill should land mid-campaign"
+    with open(results, "ab") as f:
+        f.write(b'{"id":"random-3-s5","los_pairs":')  # and as if the kill had cut a write short
+    summary = run_campaign("random-2..3:0-5", out, planner=TINY, progress=False, report=False)
+    assert summary.skipped == before and summary.ran == 6 - before
+    lines = results.read_bytes().splitlines()
+    ids = [json.loads(line)["id"] for line in lines]  # every line parses
+    assert sorted(ids) == sorted(f"random-{2 + s % 2}-s{s}" for s in range(6))  # each exactly once
+    assert len({json.loads(line)["session"] for line in lines}) == 2
+
+
+def test_cli_campaign_errors_and_report(local_runs, capsys):
+    assert main(["campaign", "--out", str(local_runs[1][0])]) == 2
+    one_error_line(capsys.readouterr().err, "--encounters")
+    assert main(["campaign", "--encounters", "random-2..3:0-1", "--out", str(local_runs[1][0]),
+                 "--samples", "8"]) == 2
+    one_error_line(capsys.readouterr().err, "different campaign", "encounters")
+    assert main(["campaign-report", str(local_runs[2][0]), "--no-figures"]) == 0
+    assert "LoS 0/3" in capsys.readouterr().out
