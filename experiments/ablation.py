@@ -227,10 +227,10 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     _init_worker()  # one torch thread per process (two were 40-250x slower under load, docs/performance.md)
     if args.quick:
-        args = replace(args, samples=16, refine_steps=2, refine_top_k=2, max_minutes=15.0, state_stride=2)
+        args = replace(args, samples=16, refine_steps=1, refine_top_k=2, max_minutes=9.0, state_stride=2)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    horizon = 3 if args.quick else MPCConfig().horizon
+    horizon = MPCConfig().horizon  # also in quick mode: the committed checkpoint is trained for it
     base = MPCConfig(cost=args.cost, samples=args.samples, seed=args.seed, max_minutes=args.max_minutes,
                      horizon=horizon)
     scs = scenarios(args)

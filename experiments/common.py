@@ -14,7 +14,8 @@
       args = parse_args(Args)          # Args instance
 
   A ``bool`` field defaulting to False is a flag (``--quick``); one defaulting to True gets
-  ``--no-name``. Supported types: bool, int, float, str.
+  ``--no-name``. Supported types: bool, int, float, str. A ``%`` in a docstring is shown as
+  written (escaped for argparse's %-formatting of help strings).
 * :func:`markdown_table` and :func:`fmt`: formatting for result tables.
 """
 
@@ -57,7 +58,7 @@ def build_parser(cls: type, description: str | None = None) -> argparse.Argument
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         dashed, under = "--" + f.name.replace("_", "-"), "--" + f.name
         names = [dashed] + ([under] if under != dashed else [])
-        help_text = docs.get(f.name, "")
+        help_text = docs.get(f.name, "").replace("%", "%%")  # argparse %-formats help strings
         if kind is bool:
             if default:
                 parser.add_argument(*[n.replace("--", "--no-", 1) for n in names], dest=f.name,

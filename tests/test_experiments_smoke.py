@@ -1,12 +1,17 @@
-"""Smoke tests of the experiment scripts: each runs end to end on a tiny budget in a subprocess.
+"""Smoke tests of the experiment scripts: each runs its ``--quick`` budget end to end in a subprocess,
+from the repository as committed (its checkpoints and data).
 
 To add a script, append one ``Case`` to ``CASES``: the script path (from the repository root),
 its arguments (``{out}`` is replaced by a fresh temporary directory), the files it must write
-there (glob patterns, each must match at least once) and, optionally, text some of them must contain.
+there (glob patterns, each must match at least once) and, optionally, text some of them must contain,
+whether it is a long one (``slow``: run with ``-m slow``, as ``.ci/run`` does) and a module it
+needs (skipped without it). tests/test_entry_points.py fails for a script offering ``--quick``
+without a case here.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -24,7 +29,9 @@ class Case:
     args: tuple[str, ...]
     expect: tuple[str, ...]
     contains: tuple[tuple[str, str], ...] = ()  # (file, text it must contain)
-    timeout_s: float = 120.0
+    timeout_s: float = 300.0
+    slow: bool = False
+    needs: str | None = None  # a module the script needs (the case is skipped without it)
 
 
 REPRODUCE_FIGS = tuple(f"fig{n:02d}_*.png" for n in range(1, 13))
@@ -36,20 +43,34 @@ CASES = [
          ("table.md", "results.json", "runs/*/result.json") + REPRODUCE_FIGS
          + tuple(f"sep_{r}.png" for r in REPRODUCE_RUNS),
          contains=(("table.md", "## Reading"),) + tuple(("table.md", f"| {r} |") for r in REPRODUCE_RUNS)),
-    Case("experiments/ablation.py", ("--quick", "--out", "{out}", "--proposal", "none.pt"),
+    Case("experiments/ablation.py", ("--quick", "--out", "{out}"),
          ("table.md", "results.json", "same_state_costs.png", "trajectories_*.png"),
          contains=tuple(("table.md", f"| {m}") for m in ("(a) sampler", "(b) sampler+refine", "(c) sampler, same time",
-                                                        "(d) refine only"))),
+                                                        "(d) refine only", "(e) learned-30"))),
     Case("experiments/refine_sweep.py", ("--quick", "--out", "{out}"), ("table.md", "results.json", "pareto.png"),
          contains=tuple(("table.md", f"| {c} |") for c in ("sampler 16", "sampler 64", "refine 1x top-1",
                                                           "refine 2x top-2"))),
     Case("experiments/faults.py", ("--quick", "--out", "{out}"), ("table.md", "results.json", "faults.png"),
          contains=tuple(("table.md", f"| {c} |") for c in ("nominal", "link-loss", "stale", "no-plan", "noise",
                                                           "wind-30-nominal", "wind-30-expected"))),
+    Case("experiments/train_proposal.py", ("--quick", "--out", "{out}"), ("proposal.pt", "proposal.json")),
+    Case("experiments/eval_proposal.py", ("--quick", "--checkpoint", "checkpoints/proposal.pt", "--out", "{out}"),
+         ("table.md", "results.json", "samples_to_quality.png"), contains=(("table.md", "| learned |"),), slow=True),
+    Case("experiments/bench.py", ("--quick", "--out", "{out}"), ("bench.md", "bench.json", "performance_scaling.png"),
+         contains=(("bench.md", "## "),), slow=True),
+    Case("experiments/compare_bluesky.py", ("--scenario", "paper3", "--quick", "--out", "{out}"),
+         ("table.md",), slow=True, needs="bluesky"),
 ]
 
 
-@pytest.mark.parametrize("case", CASES, ids=[Path(c.script).stem for c in CASES])
+def _param(case: Case):
+    marks = [pytest.mark.slow] if case.slow else []
+    if case.needs and importlib.util.find_spec(case.needs) is None:
+        marks.append(pytest.mark.skip(reason=f"{case.needs} is not installed"))
+    return pytest.param(case, marks=marks, id=Path(case.script).stem)
+
+
+@pytest.mark.parametrize("case", [_param(c) for c in CASES])
 def test_experiment_script_runs(case: Case, tmp_path: Path) -> None:
     out = tmp_path / "out"
     args = [a.replace("{out}", str(out)) for a in case.args]

@@ -1,0 +1,98 @@
+"""Every entry point a user types answers ``--help``, and every experiment's ``--quick`` budget is run.
+
+The scripts are those of ``experiments/`` with a ``__main__`` block and the subcommands those of
+:func:`nftorch.cli.build_parser`, both discovered, so a new one is covered without touching this
+file. The ``--quick`` runs themselves are the cases of ``tests/test_experiments_smoke.py``; here a
+script offering ``--quick`` without a case there fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from nftorch import cli
+from test_experiments_smoke import CASES
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPTS = sorted(p for p in (REPO / "experiments").glob("*.py")
+                 if re.search(r"^if __name__ == ['\"]__main__['\"]", p.read_text(encoding="utf-8"), re.M))
+
+
+def subcommands() -> list[str]:
+    actions = [a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    assert len(actions) == 1
+    return sorted(actions[0].choices)
+
+
+def test_discovery_finds_the_entry_points():
+    assert {"train_proposal.py", "ablation.py", "bench.py"} <= {p.name for p in SCRIPTS}
+    assert {"run", "simulate", "bench", "export-scn"} <= set(subcommands())
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=[p.stem for p in SCRIPTS])
+def test_experiment_help(script: Path) -> None:
+    proc = subprocess.run([sys.executable, str(script.relative_to(REPO)), "--help"], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, f"{script.name} --help exited {proc.returncode}:\n{proc.stderr[-3000:]}"
+    assert proc.stdout.strip().startswith("usage:"), proc.stdout[:500]
+    if re.search(r"^\s+--quick\b", proc.stdout, re.M):
+        smoke = {c.script for c in CASES}
+        assert f"experiments/{script.name}" in smoke, \
+            f"{script.name} has --quick but no case in tests/test_experiments_smoke.py"
+
+
+def test_nftorch_help_as_installed():
+    proc = subprocess.run([sys.executable, "-m", "nftorch", "--help"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    for name in subcommands():
+        assert name in proc.stdout
+
+
+@pytest.mark.parametrize("command", subcommands())
+def test_subcommand_help(command: str, capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main([command, "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: nftorch {command}"), out[:500]
+    assert "--" in out.split("\n", 1)[1], f"nftorch {command} --help lists no options:\n{out}"
+
+
+def test_a_percent_in_an_option_docstring_is_shown_as_written():
+    import importlib.util
+    from dataclasses import dataclass
+
+    spec = importlib.util.spec_from_file_location("experiments_common", REPO / "experiments" / "common.py")
+    common = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(common)
+
+    @dataclass
+    class Args:
+        lr: float = 0.1
+        """decays to 5% (of %(default)s, %d)"""
+
+    assert "decays to 5% (of %(default)s, %d)" in " ".join(common.build_parser(Args).format_help().split())
+
+
+def quickstart_commands() -> list[str]:
+    """The commands between README.md's quickstart markers (what .ci/run runs)."""
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    block = re.search(r"^<!-- quickstart.*?-->\n(.*?)^<!-- /quickstart -->", text, re.S | re.M)
+    assert block, "README.md lacks the <!-- quickstart --> ... <!-- /quickstart --> block"
+    return [line for line in block.group(1).splitlines() if line.strip() and not line.startswith("```")]
+
+
+def test_readme_quickstart_is_install_and_run_then_the_tests():
+    install_and_run, tests = quickstart_commands()
+    steps = [s.strip() for s in install_and_run.split("&&")]
+    assert steps[:2] == ["pip install torch==2.13.0", 'pip install -e ".[test]"']
+    assert steps[2].startswith("nftorch run ") and len(steps) == 3
+    args = cli.build_parser().parse_args(steps[2].split()[1:])
+    assert args.command == "run"
+    assert tests == "python -m pytest"
