@@ -1,0 +1,61 @@
+"""``nftorch import-adsb``: the subcommand's arguments and run (see :mod:`nftorch.adsb.importer`).
+
+Importing this module needs none of the optional dependencies; running the command without them
+is one error line naming ``pip install -e ".[traffic]"`` (exit status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("source", metavar="SOURCE",
+                   help="CSV or Parquet of state vectors (timestamp, icao24, callsign, latitude, longitude, "
+                        "altitude, groundspeed, track[, vertical_rate]), a file traffic reads, "
+                        "or a traffic sample name (e.g. switzerland)")
+    p.add_argument("--at", required=True, metavar="TIME",
+                   help="snapshot time (ISO 8601, UTC unless an offset is given, e.g. 2018-08-01T10:00), "
+                        "a range START/END/STEP (e.g. 2018-08-01T06:00/2018-08-01T21:00/1h), "
+                        "'all' (every whole hour of the recording) or 'all/STEP'")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    p.add_argument("--layer", nargs=2, type=int, default=[340, 380], metavar=("FL_LO", "FL_HI"),
+                   help="altitude layer in flight levels, both included (default 340 380)")
+    p.add_argument("--radius", type=float, default=300.0, metavar="NM",
+                   help="workspace radius around the centre, nm (default 300, the built-in scenarios' workspace: "
+                        "the on-board model is scaled by it, see docs/model.md)")
+    p.add_argument("--center", nargs=2, type=float, default=None, metavar=("LAT", "LON"),
+                   help="workspace centre, degrees (default: the middle of the recording's extent)")
+    p.add_argument("--horizon", type=float, default=30.0, metavar="MIN",
+                   help="destination: where each flight was this many minutes later, or where it left the "
+                        "layer, the workspace or the recording (default 30)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ._deps import require
+
+    require("pandas", "pyproj")
+    from .importer import import_adsb
+    from .snapshot import ADSBWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ADSBWarning)
+        snaps = import_adsb(args.source, args.at, args.out, layer=tuple(args.layer), radius_nm=args.radius,
+                            center=args.center, horizon_min=args.horizon)
+    for w in caught:
+        if issubclass(w.category, ADSBWarning):
+            print(f"nftorch: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    for s in snaps:
+        sc = s.scenario
+        lo, hi = sc.speed_limits_kt
+        print(f"{s.paths['scenario']}: {sc.n_aircraft} aircraft at {s.time:%Y-%m-%dT%H:%M:%SZ}"
+              + (f", {len(s.dropped)} dropped" if s.dropped else "")
+              + (f", envelope widened to [{lo:g}, {hi:g}] kt" if s.envelope_widened else "")
+              + f"; recorded: {s.paths['recorded'].name}")
+    first = snaps[0].paths["scenario"]
+    print(f"{len(snaps)} scenario(s); run one with: nftorch run --scenario {first} --out runs/{first.stem}")
+    return 0

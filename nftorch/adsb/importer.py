@@ -1,0 +1,122 @@
+"""``import_adsb``: recorded state vectors in, nftorch scenarios (and what was really flown) out.
+
+For each snapshot time, into ``out``:
+
+    NAME.json            the scenario (:func:`nftorch.load_scenario`, ``nftorch run --scenario``)
+    NAME.recorded.csv    the recorded trajectories (columns of trajectory.csv; see ``recorded``)
+    NAME.adsb.json       where it came from: source, time, centre, layer, horizon, envelope,
+                         each aircraft's icao24, callsign, altitude and why its destination is
+                         where it is, and the aircraft dropped with the reason
+
+with ``NAME = <source name>-<YYYYmmddTHHMM>Z`` (seconds added when not zero).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+from typing import Sequence
+
+from ..errors import ConfigError, ScenarioError
+from ..io import dumps_strict
+from .project import SectorPlane
+from .read import StateVectors, load_state_vectors
+from .recorded import write_recorded_csv
+from .snapshot import ADSBWarning, Recording, Sector, Snapshot, take_snapshot
+from .times import snapshot_times
+
+DEFAULT_LAYER_FL = (340, 380)
+DEFAULT_RADIUS_NM = 300.0
+DEFAULT_HORIZON_MIN = 30.0
+
+
+def default_center(vectors: StateVectors) -> tuple[float, float]:
+    """The middle of the recording's latitude and longitude ranges."""
+    d = vectors.data
+    return (float(d["latitude"].min() + d["latitude"].max()) / 2.0,
+            float(d["longitude"].min() + d["longitude"].max()) / 2.0)
+
+
+def write_snapshot(snapshot: Snapshot, out: str | os.PathLike) -> dict[str, Path]:
+    """Write the three files of ``snapshot`` into ``out`` (see the module docstring)."""
+    from ..io import atomic_write_text
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    name = snapshot.scenario.name
+    paths = {"scenario": snapshot.scenario.save(out / f"{name}.json"),
+             "recorded": write_recorded_csv(out / f"{name}.recorded.csv", snapshot.recorded),
+             "metadata": atomic_write_text(out / f"{name}.adsb.json", dumps_strict(snapshot.metadata()))}
+    snapshot.paths.update(paths)
+    return paths
+
+
+def snapshots(source: str | os.PathLike | StateVectors, at, *, layer: Sequence[int] = DEFAULT_LAYER_FL,
+              radius_nm: float = DEFAULT_RADIUS_NM, center: Sequence[float] | None = None,
+              horizon_min: float = DEFAULT_HORIZON_MIN, protected_radius_nm: float = 2.5) -> list[Snapshot]:
+    """The snapshots of ``source`` at ``at`` (see :func:`import_adsb`), not written."""
+    vectors = source if isinstance(source, StateVectors) else load_state_vectors(source)
+    if center is None:
+        center = default_center(vectors)
+    if len(center) != 2 or len(layer) != 2:
+        raise ConfigError(f"center must be (lat, lon) and layer (FL_LO, FL_HI), got {center!r}, {layer!r}")
+    sector = Sector(SectorPlane(float(center[0]), float(center[1])), float(radius_nm),
+                    (int(layer[0]), int(layer[1])), float(horizon_min), float(protected_radius_nm))
+    times = _times(at, vectors)
+    recording = Recording(vectors, sector.plane)
+    found, empty = [], []
+    for t in times:
+        try:
+            found.append(take_snapshot(recording, t, sector))
+        except ScenarioError as e:
+            if len(times) == 1 or "outside the recording" in str(e):
+                raise
+            empty.append(f"{t:%Y-%m-%dT%H:%M:%SZ}")
+    if not found:
+        raise ScenarioError(f"{vectors.source}: no aircraft at any of the {len(times)} times in {sector.describe()}")
+    if empty:
+        warnings.warn(f"{vectors.source}: no aircraft in {sector.describe()} at {len(empty)} of {len(times)} "
+                      f"times, no scenario written for them: {', '.join(empty)}", ADSBWarning, stacklevel=2)
+    return found
+
+
+def _times(at, vectors: StateVectors) -> list:
+    import pandas as pd
+
+    if isinstance(at, str):
+        return snapshot_times(at, vectors.span)
+    items = list(at) if isinstance(at, (list, tuple)) else [at]
+    out = []
+    for item in items:
+        if isinstance(item, str):
+            out.extend(snapshot_times(item, vectors.span))
+            continue
+        try:
+            ts = pd.Timestamp(item)
+        except (ValueError, TypeError):
+            raise ConfigError(f"at: {item!r:.60} is not a time") from None
+        out.append(ts.tz_localize("UTC") if ts.tzinfo is None else ts.tz_convert("UTC"))
+    return out
+
+
+def import_adsb(source: str | os.PathLike, at, out: str | os.PathLike, *,
+                layer: Sequence[int] = DEFAULT_LAYER_FL, radius_nm: float = DEFAULT_RADIUS_NM,
+                center: Sequence[float] | None = None, horizon_min: float = DEFAULT_HORIZON_MIN,
+                protected_radius_nm: float = 2.5) -> list[Snapshot]:
+    """Turn the recorded state vectors of ``source`` into scenarios written into ``out``.
+
+    ``source``: a CSV/Parquet file, a file ``traffic`` reads or a ``traffic`` sample name
+    (:mod:`nftorch.adsb.read`); ``at``: a time, ``START/END/STEP``, ``all`` (:mod:`nftorch.adsb.times`),
+    or a list of times; ``layer``: flight levels ``(FL_LO, FL_HI)``; ``radius_nm``: workspace radius
+    around ``center`` ``(lat, lon)`` (default the middle of the recording); ``horizon_min``: how far
+    ahead the destination is taken (:mod:`nftorch.adsb.snapshot`). Returns the written snapshots
+    (``.scenario``, ``.recorded``, ``.paths``). Bad input is a ScenarioError or ConfigError naming the
+    file, row or flight; aircraft left out are listed in an :class:`ADSBWarning`; times of a range
+    with no aircraft are skipped with one.
+    """
+    found = snapshots(source, at, layer=layer, radius_nm=radius_nm, center=center, horizon_min=horizon_min,
+                      protected_radius_nm=protected_radius_nm)
+    for snap in found:
+        write_snapshot(snap, out)
+    return found
