@@ -55,15 +55,22 @@ def test_an_explicit_generator_is_used():
 
 
 def test_warm_start_puts_the_shifted_previous_plan_first():
+    """From the state after one MPC step, candidate 0 is the first step's plan shifted by one segment.
+
+    That plan is feasible there (finite cost), so the comparison tells a warm start from none.
+    """
     sc = paper3()
-    planner = MPCPlanner(**SMALL)
-    previous = torch.rand(3, 3, 2, generator=torch.Generator().manual_seed(0))
-    gen_state = planner.generator.get_state()
-    plan, info = planner.plan(sc, previous=previous)
-    planner.generator.set_state(gen_state)
+    first = MPCPlanner(**{**SMALL, "max_minutes": 6.0}).run(sc, progress=False)
+    state, active, previous = first.step_states()[1], first.step_active()[1], first.applied_z[0]
     shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1)
-    traj, ev = planner.evaluate(sc, initial_state(sc)[0], shifted.unsqueeze(0))
-    assert info.cost_history[0] == pytest.approx(float(ev.value[0]))
+    planner = MPCPlanner(**SMALL)
+    _, ev = planner.evaluate(sc, state, shifted.unsqueeze(0), active)
+    expected = float(ev.value[0])
+    assert math.isfinite(expected)
+    _, info = planner.plan(sc, state, active, previous, internal=True)
+    assert info.cost_history[0] == pytest.approx(expected, rel=1e-9)
+    _, cold = MPCPlanner(**{**SMALL, "warm_start": False}).plan(sc, state, active, previous, internal=True)
+    assert cold.cost_history[0] != pytest.approx(expected, rel=1e-6)
 
 
 def test_no_feasible_candidate_falls_back_and_is_flagged():

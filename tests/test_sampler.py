@@ -67,8 +67,12 @@ def test_infinite_costs_are_never_entered_and_are_left():
     cost[0] = np.inf  # the chain starts infeasible
     chain = annealing_sampler(cost, log_g, torch.Generator().manual_seed(1))
     first_finite = int(np.argmax(np.isfinite(cost)))
-    assert (chain.states[first_finite:] == chain.states[first_finite:]).all()
+    assert not np.isfinite(cost[chain.states[:first_finite]]).any()
+    # left: the first finite proposal is always accepted ...
+    assert chain.states[first_finite] == first_finite and chain.accepted[first_finite]
+    # ... and never entered again: no infinite proposal is accepted from a finite state
     assert np.isfinite(cost[chain.states[first_finite:]]).all()
+    assert not chain.accepted[first_finite:][~np.isfinite(cost[first_finite:])].any()
     tv = 0.5 * np.abs(_chain_hist(z, chain) - _target_hist(1.0, support_max=0.7)).sum()
     assert tv < 0.03, tv
 
