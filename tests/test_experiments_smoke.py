@@ -60,6 +60,10 @@ CASES = [
          contains=(("bench.md", "## "),), slow=True),
     Case("experiments/compare_bluesky.py", ("--scenario", "paper3", "--quick", "--out", "{out}"),
          ("table.md",), slow=True, needs="bluesky"),
+    Case("experiments/real_traffic.py", ("--quick", "--out", "{out}"),
+         ("table.md", "results.json", "map.png", "snapshots.png"),
+         contains=tuple(("table.md", f"| {w} |") for w in ("recorded", "straight", "nftorch")), slow=True,
+         needs="traffic"),
 ]
 
 
