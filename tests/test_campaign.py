@@ -273,3 +273,16 @@ def test_cli_campaign_errors_and_report(local_runs, capsys):
     one_error_line(capsys.readouterr().err, "different campaign", "encounters")
     assert main(["campaign-report", str(local_runs[2][0]), "--no-figures"]) == 0
     assert "LoS 0/3" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_campaign_bench_runs_on_a_tiny_budget(tmp_path):
+    repo = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "experiments/campaign_bench.py", "--throughput-spec", "random-2:0-1",
+                           "--samples", "2", "--max-minutes", "3", "--overhead-spec", "random-2:0-2", "--no-ray",
+                           "--out", str(tmp_path)], cwd=repo, capture_output=True, text=True, timeout=900,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads((tmp_path / "bench.json").read_text())
+    assert [r["workers"] for r in doc["throughput"]] == [1, 2]
+    assert "encounters/hour" in (tmp_path / "bench.md").read_text()
