@@ -147,11 +147,24 @@ def test_paper6_straightness_cost_reproduces_section_vc():
 
 
 def test_float64_planning_agrees_with_float32_on_the_outcome():
+    """Same decisions, costs and flown tracks up to float32 rounding; the same candidates score alike."""
     sc = paper3()
     r32 = MPCPlanner(dtype="float32", **SMALL).run(sc, progress=False)
     r64 = MPCPlanner(dtype="float64", **SMALL).run(sc, progress=False)
-    assert r32.mpc_steps == r64.mpc_steps
+    assert r32.mpc_steps == r64.mpc_steps == 5
     assert r64.metrics.los_count == 0 and r32.metrics.los_count == 0
+    assert [i.best_index for i in r32.plan_infos] == [i.best_index for i in r64.plan_infos]
+    for a, b in zip(r32.plan_infos, r64.plan_infos):
+        assert math.isfinite(b.best_cost) and a.best_cost == pytest.approx(b.best_cost, rel=1e-6)
+    torch.testing.assert_close(r32.trajectory.positions_nm, r64.trajectory.positions_nm, rtol=0, atol=1e-3)
+    # identical candidates (uniform draws, float64, cast by each planner) from one state
+    z = torch.rand(64, 3, SMALL["horizon"], 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    state = initial_state(sc)[0]
+    _, e32 = MPCPlanner(dtype="float32", **SMALL).evaluate(sc, state, z.float())
+    _, e64 = MPCPlanner(dtype="float64", **SMALL).evaluate(sc, state, z)
+    both = e32.feasible & e64.feasible
+    assert both.sum() >= 10 and (e32.feasible == e64.feasible).float().mean() >= 0.9
+    torch.testing.assert_close(e32.value[both].double(), e64.value[both], rtol=1e-6, atol=0)
 
 
 def test_a_planner_reused_across_scenarios_rolls_out_the_right_one():

@@ -126,7 +126,27 @@ def test_refine_config_validation():
         soft_cost("nope", None, None)
 
 
-def test_lbfgs_runs():
-    planner = MPCPlanner(samples=8, horizon=2, refine=RefineConfig(steps=3, optimizer="lbfgs", lr=0.5, top_k=2))
-    _, info = planner.plan(paper3())
-    assert math.isfinite(info.best_cost)
+def test_lbfgs_lowers_the_softened_cost_and_improves_planned_steps():
+    planner = MPCPlanner(samples=32, cost="distance", dtype="float64")
+    sc = paper3()
+    state = initial_state(sc)[0]
+    ctx = planner._cost_context(sc)
+    z = torch.rand(32, 3, 6, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    _, ev = planner.evaluate(sc, state, z)
+    best = int(torch.argmin(ev.value))
+
+    def objective(zz):
+        return soft_cost("distance", planner.predict(sc, state, zz), ctx)
+
+    start = float(objective(z[best : best + 1]))
+    refined, history = refine(z[best : best + 1], objective, RefineConfig(steps=3, optimizer="lbfgs", lr=0.5))
+    assert history[0] == pytest.approx(start) and len(history) >= 3
+    assert float(objective(refined)) < start - 1.0
+    assert ((refined > 0) & (refined < 1)).all()
+    for seed in range(2):
+        cfg = dict(samples=8, horizon=2, seed=seed)
+        lbfgs = MPCPlanner(**cfg, refine=RefineConfig(steps=3, optimizer="lbfgs", lr=0.5, top_k=2))
+        plan, info = lbfgs.plan(sc)
+        assert info.refined and info.best_cost < info.sampled_cost == MPCPlanner(**cfg).plan(sc)[1].best_cost
+        _, ev = lbfgs.evaluate(sc, state, plan.z.unsqueeze(0))
+        assert float(ev.value[0]) == pytest.approx(info.best_cost, rel=1e-6)  # the plan is the one scored
