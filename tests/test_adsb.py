@@ -163,6 +163,16 @@ def test_recorded_trajectory_is_written_beside_the_scenario(tmp_path) -> None:
     np.testing.assert_allclose(track[:, 1], -40.0 + 8.0 * track[:, 0], atol=1e-3)
 
 
+def test_unix_seconds_and_no_optional_columns(tmp_path) -> None:
+    path = recording(tmp_path, flight("aaa001", -40.0, 0.0), flight("bbb002", 0.0, 40.0))
+    frame = pd.read_csv(path).drop(columns=["callsign", "vertical_rate"])
+    frame["timestamp"] = pd.to_datetime(frame["timestamp"]).astype("int64") / 1e9
+    frame.to_csv(path, index=False)
+    sc = one(tmp_path, path).scenario
+    assert sc.ids == ("aaa001", "bbb002")  # no callsign: the icao24
+    assert (sc.aircraft[0].dest_x_nm, sc.aircraft[0].dest_y_nm) == pytest.approx((40.0, 0.0), abs=1e-3)
+
+
 def test_parquet_gives_the_same_scenario(tmp_path) -> None:
     pytest.importorskip("pyarrow")
     fl = (flight("aaa001", -40.0, 0.0, 90.0), flight("aaa002", 10.0, 30.0, 200.0, 400.0))

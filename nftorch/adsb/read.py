@@ -62,10 +62,6 @@ class StateVectors:
         return f"{self.source}:{row + 2}" if self.csv_lines else f"{self.source} row {row}"
 
     @property
-    def start(self):
-        return self.data["timestamp"].iloc[0] if len(self.data) else None
-
-    @property
     def span(self) -> tuple:
         """``(first, last)`` timestamps of the recording (pandas Timestamps, UTC)."""
         ts = self.data["timestamp"]
@@ -138,7 +134,7 @@ def _stem(path: Path) -> str:
     return path.stem
 
 
-def _parse_times(col, label: str, where, flights):
+def _parse_times(col, where, flights):
     """``col`` as ``datetime64[ns, UTC]``, or ScenarioError naming the first bad row."""
     import numpy as np
     import pandas as pd
@@ -190,8 +186,7 @@ def load_state_vectors(source: str | os.PathLike) -> StateVectors:
     out = pd.DataFrame({"row": np.arange(len(frame)), "icao24": flights})
     out["callsign"] = (frame["callsign"].astype("string").str.strip().fillna("").to_numpy(dtype=object)
                        if "callsign" in frame.columns else "")
-    out["timestamp"] = _parse_times(frame["timestamp"], label, probe.where, flights).to_numpy()
-    out["timestamp"] = out["timestamp"].dt.tz_localize("UTC") if out["timestamp"].dt.tz is None else out["timestamp"]
+    out["timestamp"] = _parse_times(frame["timestamp"], probe.where, flights).to_numpy()
     for c in _NUMERIC + ("vertical_rate",):
         if c not in frame.columns:
             out[c] = math.nan
