@@ -148,7 +148,6 @@ class _Flight:
     speed: np.ndarray
     alt: np.ndarray
     vrate: np.ndarray
-    rows: np.ndarray = field(repr=False)
 
 
 class Recording:
@@ -167,7 +166,7 @@ class Recording:
         keep[1:] = ~((icao[1:] == icao[:-1]) & (np.diff(t) == 0))  # duplicate times: the first row counts
         starts = np.flatnonzero(new)
         ends = np.append(starts[1:], len(d))
-        cols = {k: d[k].to_numpy() for k in ("callsign", "altitude", "groundspeed", "vertical_rate", "row")}
+        cols = {k: d[k].to_numpy() for k in ("callsign", "altitude", "groundspeed", "vertical_rate")}
         self.flights: list[_Flight] = []
         for a, b in zip(starts, ends):
             s = slice(a, b)
@@ -175,15 +174,14 @@ class Recording:
             self.flights.append(_Flight(
                 icao24=str(icao[a]), callsign=_callsign(cols["callsign"][s]), t=t[s][m], x=x[s][m], y=y[s][m],
                 heading=heading[s][m], speed=cols["groundspeed"][s][m].astype(float),
-                alt=cols["altitude"][s][m].astype(float), vrate=cols["vertical_rate"][s][m].astype(float),
-                rows=cols["row"][s][m]))
+                alt=cols["altitude"][s][m].astype(float), vrate=cols["vertical_rate"][s][m].astype(float)))
         self.first = np.array([f.t[0] for f in self.flights])
         self.last = np.array([f.t[-1] for f in self.flights])
 
 
 def _callsign(values: np.ndarray) -> str:
     names = [v for v in values if isinstance(v, str) and v]
-    return max(set(names), key=names.count) if names else ""
+    return max(sorted(set(names)), key=names.count) if names else ""  # the most frequent, ties by name
 
 
 def _lerp_state(f: _Flight, k: int, w: float) -> tuple[float, float, float, float, float]:
