@@ -10,8 +10,10 @@ Two encounter sets, each run in one invocation on every engine (in-process, loca
   encounters per hour = encounters / campaign wall time (start-up included).
 * overhead: ``overhead_spec`` on a trivial budget (1 proposal, horizon 1, one MPC step), where
   an encounter's own work is a fraction of a second. Start-up = time from the campaign's start to
-  its first row (starting the workers, plus one encounter); overhead per encounter = ``(wall - start-up) x workers / encounters`` minus the
-  mean time an encounter takes in-process: what the engine adds to each encounter in steady state.
+  its ``workers``-th row (every worker started and done one encounter). Overhead per encounter =
+  worker-seconds per row over the second half of the rows (steady state) minus the mean time those
+  rows' encounters took inside their workers (same rows, same moment, same machine load): what
+  the engine adds to each encounter (pickling, queueing, the parent writing rows and trajectories).
 
 Writes ``bench.json`` and ``bench.md`` into ``--out`` (default a temporary directory).
 """
@@ -48,7 +50,7 @@ class Args:
     """proposals per MPC step in the throughput measurement"""
     max_minutes: float = 60.0
     """simulated time limit per encounter in the throughput measurement"""
-    overhead_spec: str = "random-2..3:0-23"
+    overhead_spec: str = "random-2..3:0-47"
     """encounters of the overhead measurement (trivial budget)"""
     ray: bool = True
     """also measure the Ray engine (needs pip install -e '.[ray]')"""
@@ -76,10 +78,17 @@ def _campaign(spec: str, planner: MPCConfig, out: Path, engine: str, workers: in
     wall = time.perf_counter() - started
     rows = list(read_rows(out).values())
     session_start = read_sessions(out)[0]["started_utc"]
-    first = min(r["finished_utc"] for r in rows) - session_start
+    rows.sort(key=lambda r: r["finished_utc"])
+    done = [r["finished_utc"] - session_start for r in rows]  # (n,) seconds since the start
+    half = len(done) // 2
+    steady = late = None
+    if len(done) - 1 > half:
+        steady = (done[-1] - done[half]) * workers / (len(done) - 1 - half)
+        late = sum(r["wall_time_s"] or 0.0 for r in rows[half + 1:]) / (len(done) - 1 - half)
     return {"engine": engine, "workers": workers, "encounters": summary.ran, "failed": summary.failed,
-            "wall_s": wall, "startup_s": first, "per_hour": summary.ran / wall * 3600.0,
-            "encounter_s": sum(r["wall_time_s"] or 0.0 for r in rows) / len(rows)}
+            "wall_s": wall, "startup_s": done[min(workers, len(done)) - 1], "per_hour": summary.ran / wall * 3600.0,
+            "steady_worker_s": steady, "steady_in_worker_s": late,
+            "encounter_s": sum(r["wall_time_s"] or 0.0 for r in rows) / len(rows), "load_avg_1min": os.getloadavg()[0]}
 
 
 def main(args: Args) -> dict:
@@ -94,9 +103,9 @@ def main(args: Args) -> dict:
     overhead = []
     for engine, workers in engines:
         r = _campaign(args.overhead_spec, TRIVIAL, out / f"overhead_{engine}{workers}", engine, workers)
-        r["overhead_s"] = (r["wall_s"] - r["startup_s"]) * workers / max(r["encounters"] - 1, 1) - inproc
+        r["overhead_s"] = None if r["steady_worker_s"] is None else r["steady_worker_s"] - r["steady_in_worker_s"]
         overhead.append(r)
-        print(f"overhead {engine} x{workers}: start-up {r['startup_s']:.1f} s, {r['overhead_s']:.3f} s/encounter",
+        print(f"overhead {engine} x{workers}: start-up {r['startup_s']:.1f} s, {fmt(r['overhead_s'], '.3f')} s/encounter",
               flush=True)
     throughput = []
     for engine, workers in engines:
@@ -111,9 +120,10 @@ def main(args: Args) -> dict:
             for r, o in zip(throughput, overhead)]
     table = markdown_table(["engine", "encounters/hour", "vs local x1", "s/encounter in worker",
                             "start-up s", "overhead s/encounter"], rows)
+    loads = ", ".join(f"{r['load_avg_1min']:.1f}" for r in overhead + throughput)
     md = (f"Throughput: `{args.throughput_spec}`, {args.samples} samples, max {args.max_minutes:g} min. "
-          f"Overhead: `{args.overhead_spec}` on a trivial budget (in-process {inproc:.3f} s/encounter).\n\n"
-          + table + "\n")
+          f"Overhead: `{args.overhead_spec}` on a trivial budget (in-process {inproc:.3f} s/encounter). "
+          f"1-min load average after each campaign: {loads} ({os.cpu_count()} CPUs).\n\n" + table + "\n")
     write_result_json(out / "bench.json", results)
     atomic_write_text(out / "bench.md", md)
     print(md)
