@@ -12,7 +12,8 @@ destinations ``--horizon`` minutes ahead. Per snapshot, four ways to fly it:
     straight   the unresolved baseline: each aircraft straight at its destination at its initial
                speed (it turns onto the bearing at once; no resolution)
     nftorch    ``MPCPlanner(MPCConfig(seed=...))``: today's default planner
-    mvp        BlueSky's MVP (``nftorch.bluesky.run_bluesky``), when bluesky-simulator is installed
+    mvp        BlueSky's MVP (``run_bluesky`` of ``nftorch.bsky``, or of ``nftorch.bluesky`` before
+               it became a package), when bluesky-simulator is installed
 
 Every run becomes a planar trajectory sampled every ``dt`` (0.1 min) and is measured by
 :func:`nftorch.metrics.compute_metrics`, the function nftorch's own runs use; an aircraft has
@@ -160,14 +161,18 @@ def heading_rates_deg_min(traj: Trajectory, every_min: float = 0.1) -> tuple[flo
 
 # ----------------------------------------------------------------------------------- the runs
 def _bluesky_module():
-    """``nftorch.bluesky`` (a module or, once split, a package) if it offers a usable MVP run, else None."""
-    try:
-        from nftorch import bluesky as nbs
-    except Exception:
-        return None
-    if not (hasattr(nbs, "run_bluesky") and hasattr(nbs, "bluesky_available")):
-        return None
-    return nbs if nbs.bluesky_available()[0] else None
+    """nftorch's BlueSky interop (the package :mod:`nftorch.bsky`, formerly the module
+    ``nftorch.bluesky``) if it offers a usable MVP run, else None."""
+    import importlib
+
+    for name in ("nftorch.bsky", "nftorch.bluesky"):
+        try:
+            nbs = importlib.import_module(name)
+        except Exception:
+            continue
+        if hasattr(nbs, "run_bluesky") and hasattr(nbs, "bluesky_available"):
+            return nbs if nbs.bluesky_available()[0] else None
+    return None
 
 
 def fly(snapshot, way: str, args: Args, cfg: MPCConfig, nbs) -> tuple[Trajectory, float]:
