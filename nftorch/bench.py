@@ -1,6 +1,12 @@
-"""``nftorch bench``: the performance benchmark of issue 6 (see docs/performance.md).
+"""``nftorch bench``: the performance benchmark (see docs/performance.md).
 
-    python experiments/bench.py [--quick] [--out DIR] [--threads N] [--compile]
+    python experiments/bench.py [--quick] [--out DIR] [--threads N] [--compile]   # everything
+    nftorch bench [--quick] ...                    # without the comparisons against the references
+
+The comparisons against the frozen pre-optimisation rollout and the NumPy loop need
+``tests/reference.py``, which is not installed: :func:`main` takes that module as ``reference``
+(``experiments/bench.py`` passes it); without it those rows and the ``reference`` section are
+skipped, with a note in the report.
 
 Sections (``--only`` selects some), each printed as a markdown table and gathered in
 ``DIR/bench.json`` (and ``DIR/bench.md``):
@@ -8,9 +14,9 @@ Sections (``--only`` selects some), each printed as a markdown table and gathere
 * ``throughput``: aircraft-substeps per second of :func:`nftorch.rollout.rollout` for
   ``B`` in {1, 32, 300, 1024} candidates and ``A`` in {3, 6, 12, 24} aircraft (paper3, paper6,
   ring-12, ring-24 with MPC goals), forward alone (inference), forward with autograd and forward
-  plus backward; the same for the frozen pre-optimisation rollout (``nftorch.reference``) at
+  plus backward; the same for the frozen pre-optimisation rollout (``reference.rollout_v0``) at
   ``B = 300``. Plot ``performance_scaling.png`` (time per substep against B and A).
-* ``reference``: the per-candidate NumPy loop of :mod:`nftorch.reference` against the batched
+* ``reference``: the per-candidate NumPy loop (``reference.numpy_rollout``) against the batched
   rollout at ``B = 300``, ``A = 6``, 180 substeps: the loop is timed on a few candidates and
   extrapolated linearly to 300; the trajectories of those candidates are compared (float64).
 * ``e2e``: closed-loop MPC runs (300 samples per step): wall time, real-time factor, plan time.
@@ -34,7 +40,6 @@ import math
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -178,9 +183,9 @@ def _fmt_rate(v: float) -> str:
 
 
 # ------------------------------------------------------------------------------------ sections
-def bench_throughput(quick: bool) -> dict[str, Any]:
-    """Aircraft-substeps per second over B x A, forward / forward+grad / forward+backward."""
-    from .reference import rollout_v0
+def bench_throughput(quick: bool, reference=None) -> dict[str, Any]:
+    """Aircraft-substeps per second over B x A, forward / forward+grad / forward+backward (and the
+    frozen ``reference.rollout_v0`` at one B, when ``reference`` is given)."""
     from .rollout import rollout
 
     batches = (1, 32) if quick else (1, 32, 300, 1024)
@@ -204,8 +209,8 @@ def bench_throughput(quick: bool) -> dict[str, Any]:
                          "rate_forward": work / t_f, "rate_forward_backward": work / t_b,
                          "fb_over_forward": t_b / t_f, "fb_over_forward_grad": t_b / t_g,
                          "fb_autograd_over_forward": t_ba / t_f})
-            if b == (32 if quick else 300):
-                f0, g0, b0 = _rollout_fns(rollout_v0, loop, x0, z, n_segments, steps)
+            if reference is not None and b == (32 if quick else 300):
+                f0, g0, b0 = _rollout_fns(reference.rollout_v0, loop, x0, z, n_segments, steps)
                 t_f0 = timeit(f0, reps=3, budget_s=1.0)["best_s"]
                 t_b0 = timeit(b0, reps=2, budget_s=1.0)["best_s"]
                 before.append({"scenario": SCENARIOS[a], "B": b, "A": a, "substeps": k,
@@ -225,11 +230,12 @@ def bench_throughput(quick: bool) -> dict[str, Any]:
     return {"rows": rows, "before_after": before, "threads": threads, "substeps": k}
 
 
-def bench_reference(quick: bool, n_loop: int) -> dict[str, Any]:
+def bench_reference(quick: bool, n_loop: int, reference) -> dict[str, Any]:
     """Batched rollout against the per-candidate NumPy loop, B = 300, A = 6, 180 substeps."""
     from .goals import GoalDomain, ParamGoals
-    from .reference import numpy_rollout
     from .rollout import rollout
+
+    numpy_rollout = reference.numpy_rollout
 
     batch, n_segments, steps = (8, 1, 30) if quick else (300, 6, 30)
     n_loop = min(n_loop, batch)
@@ -287,64 +293,83 @@ def bench_e2e(quick: bool) -> list[dict[str, Any]]:
     return rows
 
 
-_MEMORY_SCRIPT = r"""
-import json, sys, time, torch
-torch.set_num_threads({threads})
-
-def hwm():  # peak RSS of this process image (VmHWM; ru_maxrss would include the parent's, see bench.py)
-    for line in open("/proc/self/status"):
+def _peak_rss_mb() -> float:
+    """Peak resident memory of this process (VmHWM; ``ru_maxrss`` would include a forking parent's)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024.0
-
-from nftorch.bench import _problem, _loss
-from nftorch.costs import CostContext, make_cost
-from nftorch.goals import GoalDomain, ParamGoals
-from nftorch.rollout import rollout
-mode, ck, batch, name, backward = {mode!r}, {ck!r}, {batch}, {name!r}, {backward!r}
-sc, loop, x0, z = _problem(name, batch, 6)
-ctx = CostContext(sc.destinations()[:, :2].float(), sc.radii().float(), sc.speed_limits_kt)
-base = hwm()
-t = time.perf_counter()
-if mode == "forward":
-    with torch.inference_mode():
-        traj = rollout(loop, x0, ParamGoals(z, loop, GoalDomain()), 6, 30)
-elif mode in ("cost", "cost_before"):
-    with torch.inference_mode():
-        traj = rollout(loop, x0, ParamGoals(z, loop, GoalDomain()), 6, 30)
-        if mode == "cost":
-            make_cost("distance")(traj, ctx)
-        else:
-            from nftorch.reference import constraint_violation_v0
-            constraint_violation_v0(traj, ctx)
-else:
-    zz = z.requires_grad_(True)
-    traj = rollout(loop, x0, ParamGoals(zz, loop, GoalDomain()), 6, 30, checkpoint=ck, backward=backward)
-    _loss(traj, loop).backward()
-print(json.dumps({{"peak_mb": hwm(), "baseline_mb": base, "seconds": time.perf_counter() - t}}))
-"""
+    return math.nan
 
 
-def _memory_run(mode: str, ck, batch: int, name: str, threads: int, backward: str = "auto") -> dict[str, Any]:
-    code = _MEMORY_SCRIPT.format(mode=mode, ck=ck, batch=batch, name=name, threads=threads, backward=backward)
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1800)
-    if proc.returncode != 0:
-        return {"error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+def memory_probe(mode: str, ck, batch: int, name: str, threads: int, backward: str = "auto",
+                 reference_path: str | None = None) -> dict[str, Any]:
+    """One memory measurement; meant for a fresh process (:func:`_memory_run`).
+
+    mode: ``"forward"``, ``"cost"``, ``"cost_before"`` (the frozen v0 cost of the module at
+    ``reference_path``) or ``"forward+backward"`` (with ``checkpoint=ck`` and ``backward``).
+    """
+    from .costs import CostContext, make_cost
+    from .goals import GoalDomain, ParamGoals
+    from .rollout import rollout
+
+    torch.set_num_threads(threads)
+    v0_cost = load_reference(reference_path).constraint_violation_v0 if mode == "cost_before" else None
+    sc, loop, x0, z = _problem(name, batch, 6)
+    ctx = CostContext(sc.destinations()[:, :2].float(), sc.radii().float(), sc.speed_limits_kt)
+    base = _peak_rss_mb()
+    t = time.perf_counter()
+    if mode in ("forward", "cost", "cost_before"):
+        with torch.inference_mode():
+            traj = rollout(loop, x0, ParamGoals(z, loop, GoalDomain()), 6, 30)
+            if mode == "cost":
+                make_cost("distance")(traj, ctx)
+            elif mode == "cost_before":
+                v0_cost(traj, ctx)
+    else:
+        zz = z.requires_grad_(True)
+        traj = rollout(loop, x0, ParamGoals(zz, loop, GoalDomain()), 6, 30, checkpoint=ck, backward=backward)
+        _loss(traj, loop).backward()
+    return {"peak_mb": _peak_rss_mb(), "baseline_mb": base, "seconds": time.perf_counter() - t}
 
 
-def bench_memory(quick: bool, threads: int, full: bool) -> list[dict[str, Any]]:
-    """Peak RSS per measurement, each in a fresh subprocess."""
+def load_reference(path: str | None):
+    """The reference module at ``path`` (a file outside the package, loaded by path)."""
+    import importlib.util
+
+    if path is None:
+        raise ValueError("this measurement needs the reference module (tests/reference.py)")
+    spec = importlib.util.spec_from_file_location("reference", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _memory_run(mode: str, ck, batch: int, name: str, threads: int, backward: str = "auto",
+                reference_path: str | None = None) -> dict[str, Any]:
+    """:func:`memory_probe` in a fresh (spawned) process, so that its peak is its own."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    try:
+        with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+            return pool.submit(memory_probe, mode, ck, batch, name, threads, backward, reference_path).result()
+    except Exception as exc:  # noqa: BLE001 - e.g. out of memory: report the row, keep the bench going
+        return {"error": f"{type(exc).__name__}: {exc}"[:300]}
+
+
+def bench_memory(quick: bool, threads: int, full: bool, reference_path: str | None = None) -> list[dict[str, Any]]:
+    """Peak RSS per measurement, each in a fresh process (the frozen v0 cost only with ``reference_path``)."""
     batch, name = (64, "paper6") if quick else (1024, "ring-24")
     cases = [("forward", False, "auto"), ("cost", False, "auto"), ("forward+backward", False, "manual"),
              ("forward+backward", True, "manual"), ("forward+backward", True, "autograd")]
     if quick:
         cases = [("forward", False, "auto"), ("forward+backward", False, "manual"), ("forward+backward", True, "manual")]
     elif full:
-        cases += [("cost_before", False, "auto"), ("forward+backward", False, "autograd"),
-                  ("forward+backward", 30, "autograd")]
+        cases += ([("cost_before", False, "auto")] if reference_path else []) + [
+            ("forward+backward", False, "autograd"), ("forward+backward", 30, "autograd")]
     rows = []
     for mode, ck, backward in cases:
-        r = _memory_run(mode, ck, batch, name, threads, backward)
+        r = _memory_run(mode, ck, batch, name, threads, backward, reference_path)
         label = {"cost": "rollout + cost (after)", "cost_before": "rollout + cost (before: frozen v0 cost)",
                  "forward+backward": f"forward+backward ({backward})"}.get(mode, mode)
         ck_label = {True: "True (10 substeps)", False: "off", 30: "30 (per segment)"}.get(ck, str(ck))
@@ -466,6 +491,8 @@ def render(report: dict[str, Any]) -> str:
     out = [f"# nftorch bench\n\n`{report['command']}`\n",
            f"Machine: {m['cpu']}, {m['cores']} cores; torch {m['torch']}, {m['threads']} intra-op thread(s); "
            f"Python {m['python']}; load average {m['load_average']} (start) -> {report.get('load_average_end')} (end)\n"]
+    if report.get("note"):
+        out.append(f"Note: {report['note']}.\n")
     if "throughput" in report:
         th = report["throughput"]
         rows = [dict(r, rf=_fmt_rate(r["rate_forward"]), rb=_fmt_rate(r["rate_forward_backward"])) for r in th["rows"]]
@@ -529,8 +556,11 @@ def render(report: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the benchmark; print the markdown report and write ``bench.json`` / ``bench.md``."""
+def main(argv: Sequence[str] | None = None, reference=None) -> int:
+    """Run the benchmark; print the markdown report and write ``bench.json`` / ``bench.md``.
+
+    ``reference``: the module of ``tests/reference.py`` (frozen implementations); None skips the
+    comparisons against it."""
     parser = argparse.ArgumentParser(prog="nftorch bench", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of every section (seconds)")
     parser.add_argument("--out", default="experiments/results/bench", help="output directory")
@@ -554,11 +584,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     report: dict[str, Any] = {
         "command": " ".join([invoked, *(argv if argv is not None else sys.argv[1:])]),
         "machine": machine_info(), "quick": args.quick}
+    reference_path = getattr(reference, "__file__", None)
+    if reference is None:
+        report["note"] = ("run without tests/reference.py (python experiments/bench.py includes it): "
+                          "no comparison against the frozen rollout or the NumPy loop")
+        sections.discard("reference")
     started = time.perf_counter()
-    steps = [("throughput", lambda: bench_throughput(args.quick)),
-             ("reference", lambda: bench_reference(args.quick, args.loop_candidates)),
+    steps = [("throughput", lambda: bench_throughput(args.quick, reference)),
+             ("reference", lambda: bench_reference(args.quick, args.loop_candidates, reference)),
              ("e2e", lambda: bench_e2e(args.quick)),
-             ("memory", lambda: bench_memory(args.quick, torch.get_num_threads(), args.full_memory)),
+             ("memory", lambda: bench_memory(args.quick, torch.get_num_threads(), args.full_memory, reference_path)),
              ("accuracy", lambda: bench_accuracy(args.quick)),
              ("compile", lambda: bench_compile(args.quick))]
     for name, fn in steps:

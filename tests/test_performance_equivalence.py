@@ -1,7 +1,7 @@
 """Faster must not mean different (issue 6): the optimised rollout, field, law and costs against
-the frozen pre-optimisation torch code and the per-candidate NumPy loop of nftorch.reference.
+the frozen pre-optimisation torch code and the per-candidate NumPy loop of tests/reference.py.
 
-No timings here; those are in ``nftorch bench``.
+No timings here; those are in ``python experiments/bench.py``.
 """
 
 import dataclasses
@@ -17,7 +17,7 @@ from nftorch.errors import ConfigError
 from nftorch.goals import GoalDomain, ParamGoals
 from nftorch.physics.control import ControlGains, DipolarNFLaw, make_control_law
 from nftorch.physics.field import FieldParams, navigation_field
-from nftorch.reference import (
+from reference import (
     _navigation_field_v0,
     constraint_violation_v0,
     numpy_constraint_violation,
@@ -33,7 +33,7 @@ TOL = dict(rtol=1e-10, atol=1e-10)
 
 
 def _problem(scenario, batch, n_segments, seed, dtype=F64, model=None, jitter=True):
-    loop = build_closed_loop(scenario, model, dtype)
+    loop = build_closed_loop(scenario, model or MODELS["default"], dtype)
     gen = torch.Generator().manual_seed(seed)
     x0 = initial_state(scenario, dtype).expand(batch, -1, -1).clone()
     if jitter:  # different starts per candidate, some aircraft close to each other
@@ -43,11 +43,13 @@ def _problem(scenario, batch, n_segments, seed, dtype=F64, model=None, jitter=Tr
     return loop, x0, z
 
 
+# the frozen code predates the bank limit, and its field overflows at sensing ranges far below
+# the paper's: compare on the paper's loop (ModelConfig.paper) and its variants
 MODELS = {
-    "default": ModelConfig(),
-    "product": ModelConfig(field=FieldParams(coupling="product")),
-    "f-term": ModelConfig(field=FieldParams(f_level=0.05, f_threshold=1.0)),
-    "dnf-reversing": ModelConfig(law="dnf", gains=ControlGains(forward_only=False)),
+    "default": ModelConfig.paper(),
+    "product": ModelConfig.paper(field=FieldParams(coupling="product")),
+    "f-term": ModelConfig.paper(field=FieldParams(f_level=0.05, f_threshold=1.0, sensing_range=1.0 / 3.0)),
+    "dnf-reversing": ModelConfig.paper(law="dnf", gains=ControlGains(k_theta=1.0, forward_only=False)),
 }
 
 
@@ -58,7 +60,7 @@ def test_rollout_matches_frozen_pre_optimisation_code(model, seed):
     loop, x0, z = _problem(sc, 6, 3, seed, model=MODELS[model])
     active0 = torch.ones(6, 5, dtype=torch.bool)
     active0[1, 2] = active0[4, 0] = False
-    domain = GoalDomain()
+    domain = GoalDomain(extend=False)  # the frozen code's goal rule
     new = rollout(loop, x0, ParamGoals(z, loop, domain), 3, 20, active0)
     old = rollout_v0(loop, x0, ParamGoals(z, loop, domain), 3, 20, active0)
     torch.testing.assert_close(new.states, old.states, **TOL)
@@ -84,7 +86,7 @@ def test_rollout_matches_the_numpy_loop_with_arrivals():
 def test_rollout_matches_the_numpy_loop_with_mpc_goals(model):
     sc = paper6()
     loop, x0, z = _problem(sc, 3, 3, 2, model=MODELS[model])
-    domain = GoalDomain()
+    domain = GoalDomain(extend=False)  # the frozen code's goal rule
     new = rollout(loop, x0, ParamGoals(z, loop, domain), 3, 30)
     ref = numpy_rollout(loop, x0, 3, 30, z=z, domain=domain, candidates=[2, 0])
     np.testing.assert_allclose(new.states[[2, 0]].numpy(), ref.states, rtol=1e-9, atol=1e-9)
@@ -95,7 +97,7 @@ def test_rollout_matches_the_numpy_loop_with_mpc_goals(model):
 def test_checkpointing_changes_neither_values_nor_gradients(checkpoint):
     sc = paper3()
     loop, x0, z = _problem(sc, 4, 3, 3)
-    domain = GoalDomain()
+    domain = GoalDomain(extend=False)  # the frozen code's goal rule
     results = []
     for ck in (False, checkpoint):
         zz = z.clone().requires_grad_(True)
@@ -110,7 +112,7 @@ def test_checkpointing_changes_neither_values_nor_gradients(checkpoint):
 def test_gradients_match_the_frozen_code():
     sc = random_encounter(4, seed=5)
     loop, x0, z = _problem(sc, 3, 2, 4)
-    domain = GoalDomain()
+    domain = GoalDomain(extend=False)  # the frozen code's goal rule
     grads = []
     for fn in (rollout, rollout_v0):
         zz = z.clone().requires_grad_(True)
@@ -124,8 +126,8 @@ def test_custom_law_takes_the_generic_path_with_the_same_result():
     class Wrapped:  # a plain callable law: not a DipolarNFLaw
         name = "dnf-saturated"
 
-        def __init__(self):
-            self.inner = make_control_law("dnf-saturated")
+        def __init__(self, gains):
+            self.inner = make_control_law("dnf-saturated", gains)
             self.gains = self.inner.gains
 
         def __call__(self, state, field, goal):
@@ -133,8 +135,8 @@ def test_custom_law_takes_the_generic_path_with_the_same_result():
 
     sc = random_encounter(4, seed=1)
     loop, x0, z = _problem(sc, 3, 2, 5)
-    custom = dataclasses.replace(loop, law=Wrapped())
-    domain = GoalDomain()
+    custom = dataclasses.replace(loop, law=Wrapped(loop.law.gains))
+    domain = GoalDomain(extend=False)  # the frozen code's goal rule
     a = rollout(loop, x0, ParamGoals(z, loop, domain), 2, 20)
     b = rollout(custom, x0, ParamGoals(z, custom, domain), 2, 20)
     torch.testing.assert_close(a.states, b.states, **TOL)
@@ -151,7 +153,7 @@ def test_law_subclass_changing_only_the_goal_term_is_honoured():
     sc = paper3()
     loop, x0, z = _problem(sc, 2, 2, 6)
     doubled = dataclasses.replace(loop, law=Doubled())
-    domain = GoalDomain()
+    domain = GoalDomain(extend=False)  # the frozen code's goal rule
     fast = rollout(doubled, x0, ParamGoals(z, doubled, domain), 2, 15)
 
     class AsCallable:  # the same law through the generic path
@@ -186,14 +188,14 @@ def test_navigation_field_matches_frozen_code(coupling, f_level):
 def test_constraint_violation_matches_frozen_code_and_numpy():
     sc = random_encounter(6, seed=2)
     loop, x0, z = _problem(sc, 8, 2, 8)
-    traj = rollout(loop, x0, ParamGoals(z, loop, GoalDomain()), 2, 30)
+    traj = rollout(loop, x0, ParamGoals(z, loop, GoalDomain(extend=False)), 2, 30)
     for radius_factor, speeds, limit in ((8.0, (380.0, 470.0), None), (8.0, (380.0, 470.0), 0.3), (1.0, (0.0, 1e4), None)):
         ctx = CostContext(sc.destinations(F64)[:, :2], sc.radii(F64) * radius_factor, speeds, turn_rate_limit=limit)
         new, old = constraint_violation(traj, ctx), constraint_violation_v0(traj, ctx)
         assert (old > 0).any() if radius_factor > 1 else (old == 0).any()
         torch.testing.assert_close(new, old, rtol=1e-10, atol=1e-10)
         assert torch.equal(new == 0, old == 0)
-        ref = numpy_constraint_violation(numpy_rollout(loop, x0, 2, 30, z=z, domain=GoalDomain()),
+        ref = numpy_constraint_violation(numpy_rollout(loop, x0, 2, 30, z=z, domain=GoalDomain(extend=False)),
                                          loop.length_scale_nm, loop.dt, ctx)
         np.testing.assert_allclose(new.numpy(), ref, rtol=1e-9, atol=1e-9)
 
@@ -203,7 +205,7 @@ def test_separation_check_is_chunked_without_changing_values(monkeypatch):
 
     sc = random_encounter(5, seed=4)
     loop, x0, z = _problem(sc, 4, 2, 9)
-    traj = rollout(loop, x0, ParamGoals(z, loop, GoalDomain()), 2, 30)
+    traj = rollout(loop, x0, ParamGoals(z, loop, GoalDomain(extend=False)), 2, 30)
     ctx = CostContext(sc.destinations(F64)[:, :2], sc.radii(F64) * 10.0, (300.0, 600.0))
     whole = constraint_violation(traj, ctx)
     monkeypatch.setattr(costs, "_PAIR_CHUNK", 7)  # a few samples per chunk
@@ -217,13 +219,15 @@ def test_bad_checkpoint_values_are_refused():
     loop, x0, z = _problem(sc, 1, 1, 0)
     for bad in (-1, 1.5, "yes"):
         with pytest.raises(ConfigError, match="checkpoint"):
-            rollout(loop, x0, ParamGoals(z, loop, GoalDomain()), 1, 5, checkpoint=bad)
+            rollout(loop, x0, ParamGoals(z, loop, GoalDomain(extend=False)), 1, 5, checkpoint=bad)
 
 
 def test_bench_quick_smoke(tmp_path):
+    import reference
+
     from nftorch.bench import main
 
-    assert main(["--quick", "--out", str(tmp_path)]) == 0
+    assert main(["--quick", "--out", str(tmp_path)], reference=reference) == 0
     report = json.loads((tmp_path / "bench.json").read_text())
     assert report["reference"]["max_state_difference"] < 1e-8
     assert {"throughput", "e2e", "memory", "accuracy", "machine"} <= set(report)

@@ -1,12 +1,15 @@
 """Reference implementations of the closed loop, for equivalence tests and the benchmark.
 
+Not part of the installed package: the tests import it as ``reference`` and
+``experiments/bench.py`` loads this file by path.
+
 Two references, both independent of the optimised hot paths in :mod:`nftorch.physics` and
 :mod:`nftorch.rollout`:
 
 * :func:`numpy_rollout` (and :func:`numpy_constraint_violation`): the closed loop written as a
   direct port of the paper would run it: one candidate, one substep, one aircraft and one aircraft
   pair at a time, with NumPy 2-vectors and Python floats. It is the yardstick of the batched
-  rollout's speed (``nftorch bench``) and an independent check of its numbers.
+  rollout's speed (``python experiments/bench.py``) and an independent check of its numbers.
 * :func:`rollout_v0` (and :func:`constraint_violation_v0`): a frozen copy of the batched torch
   code as it was before the performance work (issue 6), field, control law, integrator and the
   separation check included. The optimised code must reproduce it to ~1e-10 in float64.
@@ -25,8 +28,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .errors import ConfigError
-from .rollout import ClosedLoop, Trajectory
+from nftorch.errors import ConfigError
+from nftorch.rollout import ClosedLoop, Trajectory
 
 _TINY = 1e-12  # same clamp as nftorch.physics.field
 
