@@ -15,7 +15,7 @@ Needs the optional extra (``pip install -e ".[bluesky]"``, bluesky-simulator 1.1
                      aircraft model keep nftorch's plan conflict-free?
     traps_*          with --traps: MVP under the shipped compiled geo functions, and under OpenAP
 
-BlueSky runs in a child process with the settings of ``nftorch.bluesky.FAIR_SETTINGS`` (printed
+BlueSky runs in a child process with the settings of ``nftorch.bsky.FAIR_SETTINGS`` (printed
 into the table). Every metric comes from :func:`nftorch.metrics.compute_metrics` on the planar
 trajectory (BlueSky's lat/lon mapped back), so the rows are computed the same way. Writes into
 ``--out`` (default ``experiments/results/bluesky/<scenario>``): ``table.md``, ``results.json``,
@@ -42,7 +42,7 @@ from common import explicit_options, fmt, markdown_table, parse_args  # noqa: E4
 
 import nftorch  # noqa: E402
 from nftorch import MPCConfig, MPCPlanner, resolve_scenario  # noqa: E402
-from nftorch import bluesky as nbs  # noqa: E402
+from nftorch import bsky as nbs  # noqa: E402
 from nftorch.io import atomic_write_text, write_result_json, write_trajectory_csv  # noqa: E402
 from nftorch.plots import plot_comparison_trajectories  # noqa: E402
 

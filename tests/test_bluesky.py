@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from nftorch import Aircraft, Scenario, resolve_scenario
-from nftorch import bluesky as nbs
+from nftorch import bsky as nbs
 from nftorch.errors import ConfigError
 from nftorch.io import CSV_HEADER, read_trajectory_csv
 
@@ -245,13 +245,13 @@ def test_export_scn_main(tmp_path, capsys):
 
 
 def test_import_needs_no_bluesky():
-    code = "import sys, nftorch.bluesky; print('bluesky' in sys.modules)"
+    code = "import sys, nftorch.bsky; print('bluesky' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "False"
 
 
 def test_worker_file_is_not_a_cli():
-    out = subprocess.run([sys.executable, str(REPO / "nftorch" / "bluesky.py")], capture_output=True,
+    out = subprocess.run([sys.executable, str(REPO / "nftorch" / "bsky" / "worker.py")], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 2 and "export-scn" in out.stderr
 

@@ -1,0 +1,105 @@
+"""BlueSky (bluesky-simulator 1.1.1) interop: the planar -> BlueSky mapping, ``.scn`` export, and
+a headless BlueSky run of a scenario in a subprocess.
+
+One job per module: :mod:`~nftorch.bsky.mapping` (mapping and ISA formulas), :mod:`~nftorch.bsky.scn`
+(stack commands, ``.scn`` text and the ``export-scn`` command), :mod:`~nftorch.bsky.runner` (the run in a
+child process, read back as a trajectory) and :mod:`~nftorch.bsky.worker` (the child process itself).
+The names below are re-exported here.
+
+Importing this module needs neither BlueSky nor its dependencies; only :func:`run_bluesky` does,
+and it runs BlueSky in a child process (BlueSky keeps global state, and may live in another
+virtual environment: ``python=...``). Install it with ``pip install -e ".[bluesky]"``.
+
+The mapping (:class:`BlueSkyMapping`), used both by the run and by the export:
+
+* position: ``lat = y_nm * deg_per_nm``, ``lon = x_nm * deg_per_nm`` around (0, 0) with
+  ``deg_per_nm = 1/60`` (1 nm = one arc-minute). BlueSky flies on a sphere of radius 6371 km, on
+  which one arc-minute is 1.000674 nm, and a degree of longitude shrinks with ``cos(lat)``. So a
+  BlueSky distance is the planar one times a factor in ``[0.99686, 1.000674]`` for
+  ``|y| <= 300 nm`` (``[0.99898, 1.000674]`` within 200 nm, where the built-ins fly): an error of
+  at most 0.31 % (0.10 %), i.e. 0.016 nm (0.005 nm) on a 5 nm separation, and BlueSky's 454 kt
+  covers 0.07 % fewer planar nm per hour. :func:`mapping_error_bounds` gives the numbers for any
+  workspace. Positions read back from BlueSky are mapped with the exact inverse, and every metric
+  is computed in the planar frame by :func:`nftorch.metrics.compute_metrics`, as for nftorch's
+  own runs.
+* heading: compass (clockwise from north) ``= (90 - mathematical) mod 360``.
+* altitude and speed: every aircraft at one flight level (FL330), with the scenario's speed as
+  true airspeed: ``CRE`` takes a calibrated airspeed, computed with BlueSky's own ISA formulas
+  (:func:`tas_to_cas_kt`); the run reads BlueSky's TAS back and refuses to go on if it differs.
+* route: each aircraft to its destination by one waypoint at the same flight level
+  (``ADDWPT acid lat lon FL330``; ``DEST`` is not used: it adds a waypoint at altitude 0, which
+  makes VNAV descend).
+* protected zone: BlueSky compares a pair's distance with ``max(rpz_i, rpz_j)``; with
+  ``rpz_i = 2 r_i`` that is exactly ``r_i + r_j`` when radii are equal (all built-ins) and a
+  conservative (larger) zone otherwise.
+* arrival: as in nftorch, an aircraft within ``Delta = 2 nm`` (planar) of its destination has
+  arrived and leaves: the run deletes it from BlueSky at that step.
+
+Traps of bluesky-simulator 1.1.1 and what :func:`run_bluesky` does about them
+(:data:`FAIR_SETTINGS`):
+
+* the compiled geo functions (``prefer_compiled = True`` in the shipped settings): given the same
+  arrays for both position sets, as ``StateBased.detect`` passes them (ownship = intruder =
+  traffic), the compiled ``kwikqdrdist_matrix`` mirrors the bearing like the distance, so pair
+  (j, i) gets the bearing of (i, j) and conflict detection is one-sided (ring-8 under MVP: 5
+  losses of separation, down to 0.07 nm). The run writes its own settings file with
+  ``prefer_compiled = False`` (the Python geo functions are right), selects ``ASAS STATEBASED``,
+  and checks the bearings of the functions in use before flying. (The compiled detector
+  ``CSTATEBASED`` is right even with the compiled geo functions: the ``.scn`` export uses it.)
+* the OpenAP performance model: MVP caps the ground speed it commands with the model's
+  ``vmin``/``vmax``, which OpenAP holds as CAS (A321 in cruise: 136-323 kt), so every MVP speed
+  command at FL330 is at most 323 kt TAS, below the [366, 540] kt envelope (ring-8: 13 % of the
+  samples outside). ``PERF OFF`` breaks: before any aircraft exists it selects the bare
+  ``PerfBase``, and the next ``CRE`` recurses without end (RecursionError); with aircraft it
+  fails on an AttributeError. The run selects a performance model of its own, ``ENVELOPE``: a
+  ``PerfBase`` whose ``vmin``/``vmax`` are the scenario's TAS envelope, enforced by MVP's cap and
+  by the commanded-speed limiter (nothing else is limited; BlueSky's default acceleration 2 m/s^2
+  and bank 25 deg).
+* ``ZONER``, ``DTLOOK`` and ``RFACH`` set values of the *selected* detection/resolution
+  implementation: selecting one afterwards (``ASAS STATEBASED``) silently brings back the
+  settings-file defaults. The commands select the methods first, and the run checks the zone and
+  look-ahead in force.
+
+The ``.scn`` export (:func:`export_scn`) writes the same commands with timestamps (``ASAS
+CSTATEBASED``), plus, optionally, nftorch's executed trajectory as waypoints with speeds; its
+comments explain the performance-model trap, which a ``.scn`` cannot avoid.
+"""
+
+
+from .mapping import (FT_M, KTS_MS, NM_M, R_EARTH_M, BlueSkyMapping, cas_to_tas_kt, compass_to_math_deg,
+                      mapping_error_bounds, math_to_compass_deg, tas_to_cas_kt, tas_to_mach)
+from .runner import BLUESKY_VERSION, FAIR_SETTINGS, BlueSkyRun, bluesky_available, default_workdir, run_bluesky
+from .scn import (add_export_arguments, aircraft_commands, bluesky_callsign, build_export_parser, conflict_commands,
+                  export_scn, export_scn_main, run_export_scn, scn_text, trajectory_waypoints)
+from .worker import BLUESKY_DIST
+
+__all__ = [
+    "BLUESKY_DIST",
+    "BLUESKY_VERSION",
+    "BlueSkyMapping",
+    "BlueSkyRun",
+    "FAIR_SETTINGS",
+    "FT_M",
+    "KTS_MS",
+    "NM_M",
+    "R_EARTH_M",
+    "add_export_arguments",
+    "aircraft_commands",
+    "bluesky_available",
+    "bluesky_callsign",
+    "build_export_parser",
+    "cas_to_tas_kt",
+    "compass_to_math_deg",
+    "conflict_commands",
+    "default_workdir",
+    "export_scn",
+    "export_scn_main",
+    "mapping_error_bounds",
+    "math_to_compass_deg",
+    "run_bluesky",
+    "run_export_scn",
+    "scn_text",
+    "tas_to_cas_kt",
+    "tas_to_mach",
+    "trajectory_waypoints",
+]

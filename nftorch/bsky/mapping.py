@@ -1,0 +1,117 @@
+"""The planar -> BlueSky mapping (:class:`BlueSkyMapping`, headings, the mapping's error bounds)
+and BlueSky's ISA speed conversions, repeated so that neither needs BlueSky (see :mod:`nftorch.bsky`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+#: BlueSky's constants (bluesky.tools.aero), repeated so the mapping needs no BlueSky
+KTS_MS = 0.514444  # BlueSky's m/s per knot
+FT_M = 0.3048
+NM_M = 1852.0
+R_EARTH_M = 6371000.0
+_P0, _RHO0, _R_AIR = 101325.0, 1.225, 287.05287
+_T0, _TSTRAT = 288.15, 216.65
+
+
+# --------------------------------------------------------------------------------- mapping
+@dataclass(frozen=True)
+class BlueSkyMapping:
+    """How a planar scenario becomes BlueSky traffic.
+
+    Attributes:
+        deg_per_nm: degrees of latitude/longitude per planar nm (1/60: 1 nm = one arc-minute).
+        flight_level: the one flight level of every aircraft (hundreds of ft).
+        actype: the ICAO aircraft type given to ``CRE`` (the paper's A321).
+        arrival_radius_nm: ``Delta``, as nftorch's ``ModelConfig.arrival_radius_nm``.
+    """
+
+    deg_per_nm: float = 1.0 / 60.0
+    flight_level: int = 330
+    actype: str = "A321"
+    arrival_radius_nm: float = 2.0
+
+    def __post_init__(self) -> None:
+        from ..errors import ConfigError
+
+        if not (isinstance(self.deg_per_nm, (int, float)) and 0 < self.deg_per_nm <= 1.0):
+            raise ConfigError(f"deg_per_nm must be in (0, 1], got {self.deg_per_nm!r}")
+        if isinstance(self.flight_level, bool) or not isinstance(self.flight_level, int) \
+                or not 10 <= self.flight_level <= 600:
+            raise ConfigError(f"flight_level must be an integer in [10, 600], got {self.flight_level!r}")
+        if not (isinstance(self.actype, str) and self.actype.isalnum() and len(self.actype) <= 8):
+            raise ConfigError(f"actype must be a short alphanumeric ICAO type, got {self.actype!r}")
+        if not (isinstance(self.arrival_radius_nm, (int, float)) and 0 < self.arrival_radius_nm < 100):
+            raise ConfigError(f"arrival_radius_nm must be in (0, 100), got {self.arrival_radius_nm!r}")
+
+    @property
+    def altitude_ft(self) -> float:
+        return 100.0 * self.flight_level
+
+    @property
+    def altitude_m(self) -> float:
+        return self.altitude_ft * FT_M
+
+    def to_latlon(self, x_nm: Any, y_nm: Any) -> tuple[Any, Any]:
+        """Planar ``(x, y)`` nm -> ``(lat, lon)`` degrees (scalars or numpy arrays)."""
+        return y_nm * self.deg_per_nm, x_nm * self.deg_per_nm
+
+    def to_planar(self, lat: Any, lon: Any) -> tuple[Any, Any]:
+        """``(lat, lon)`` degrees -> planar ``(x, y)`` nm: the exact inverse of :meth:`to_latlon`."""
+        return lon / self.deg_per_nm, lat / self.deg_per_nm
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def math_to_compass_deg(heading_deg: float) -> float:
+    """Mathematical heading (counter-clockwise from east) -> compass heading (clockwise from
+    north), in [0, 360)."""
+    h = (90.0 - float(heading_deg)) % 360.0
+    return 0.0 if h >= 360.0 or h == 0.0 else h
+
+
+def compass_to_math_deg(heading_deg: Any) -> Any:
+    """Compass heading -> mathematical heading in [0, 360) (scalar or numpy array)."""
+    return (90.0 - heading_deg) % 360.0
+
+
+def mapping_error_bounds(extent_nm: float, deg_per_nm: float = 1.0 / 60.0) -> tuple[float, float]:
+    """``(lo, hi)``: the ratio of BlueSky's distance to the planar distance for displacements
+    within ``|y| <= extent_nm`` (BlueSky's sphere of radius 6371 km; short-range limit)."""
+    nm_per_deg = R_EARTH_M * math.pi / 180.0 / NM_M  # 60.0405 nm per degree on BlueSky's sphere
+    k = nm_per_deg * deg_per_nm
+    return k * math.cos(math.radians(extent_nm * deg_per_nm)), k
+
+
+# ----------------------------------------------------------------- ISA (as bluesky.tools.aero)
+def _atmos(h_m: float) -> tuple[float, float, float]:
+    """``(p, rho, T)`` at altitude ``h_m``, BlueSky's ``vatmos`` formulas."""
+    T = max(_T0 - 0.0065 * h_m, _TSTRAT)
+    rhotrop = 1.225 * (T / 288.15) ** 4.256848030018761
+    rho = rhotrop * math.exp(-max(0.0, h_m - 11000.0) / 6341.552161)
+    return rho * _R_AIR * T, rho, T
+
+
+def tas_to_cas_kt(tas_kt: float, altitude_ft: float) -> float:
+    """True -> calibrated airspeed (kt) in ISA, as BlueSky's ``vtas2cas`` (with its knot)."""
+    p, rho, _ = _atmos(altitude_ft * FT_M)
+    tas = tas_kt * KTS_MS
+    qdyn = p * ((1.0 + rho * tas * tas / (7.0 * p)) ** 3.5 - 1.0)
+    return math.sqrt(7.0 * _P0 / _RHO0 * ((qdyn / _P0 + 1.0) ** (2.0 / 7.0) - 1.0)) / KTS_MS
+
+
+def cas_to_tas_kt(cas_kt: float, altitude_ft: float) -> float:
+    """Calibrated -> true airspeed (kt) in ISA, as BlueSky's ``vcas2tas``."""
+    p, rho, _ = _atmos(altitude_ft * FT_M)
+    cas = cas_kt * KTS_MS
+    qdyn = _P0 * ((1.0 + _RHO0 * cas * cas / (7.0 * _P0)) ** 3.5 - 1.0)
+    return math.sqrt(7.0 * p / rho * ((1.0 + qdyn / p) ** (2.0 / 7.0) - 1.0)) / KTS_MS
+
+
+def tas_to_mach(tas_kt: float, altitude_ft: float) -> float:
+    _, _, T = _atmos(altitude_ft * FT_M)
+    return tas_kt * KTS_MS / math.sqrt(1.4 * _R_AIR * T)

@@ -1,0 +1,193 @@
+"""A headless BlueSky run of a scenario (:func:`run_bluesky`): the job for the child process
+(:mod:`nftorch.bsky.worker`, run as a file by this interpreter or ``python=``) and its log read back as an
+nftorch :class:`~nftorch.rollout.Trajectory` with metrics (see :mod:`nftorch.bsky` for the traps handled)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from . import worker
+from .mapping import BlueSkyMapping, compass_to_math_deg
+from .scn import aircraft_commands, bluesky_callsign, conflict_commands
+from .worker import BLUESKY_DIST, BLUESKY_VERSION
+
+
+#: BlueSky settings of a fair run (written to the run's own settings.cfg) and why
+FAIR_SETTINGS: dict[str, Any] = {
+    "prefer_compiled": False,  # the compiled kwikqdrdist_matrix has the bearing bug
+    "performance_model": "openap",  # loaded, then replaced by ENVELOPE before any aircraft exists
+    "simdt": 0.5,  # s (shipped 0.05: 10x slower; tracks within 0.6 nm, min separation within 0.4 nm)
+    "asas_dt": 1.0,  # s, conflict detection/resolution interval (shipped default)
+    "asas_dtlookahead": 300.0,  # s, look-ahead (shipped default; DTLOOK)
+    "asas_pzh": 1000.0,  # ft, vertical half-height (all aircraft at one level)
+    "asas_marh": 1.05,  # MVP resolves to 1.05 x the protected zone (shipped default; RFACH)
+    "asas_marv": 1.05,
+    "performance_dt": 1.0,
+    "fms_dt": 1.0,
+    "enabled_plugins": [],  # no AREA/DATAFEED: a bare simulator
+}
+
+
+
+def bluesky_available(python: str | None = None) -> tuple[bool, str]:
+    """``(True, version)`` if ``bluesky-simulator`` is importable by ``python`` (default: this
+    interpreter), else ``(False, reason)``."""
+    if python is None or Path(python).resolve() == Path(sys.executable).resolve():
+        from importlib import metadata, util
+
+        try:
+            version = metadata.version(BLUESKY_DIST)
+        except metadata.PackageNotFoundError:
+            return False, f"{BLUESKY_DIST} is not installed (pip install -e \".[bluesky]\")"
+        if util.find_spec("bluesky") is None:
+            return False, f"{BLUESKY_DIST} {version} is installed but 'bluesky' is not importable"
+        return True, version
+    import subprocess
+
+    code = f"from importlib import metadata; print(metadata.version({BLUESKY_DIST!r}))"
+    try:
+        out = subprocess.run([python, "-c", code], capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return False, f"cannot run {python}: {e}"
+    if out.returncode != 0:
+        return False, f"{BLUESKY_DIST} is not installed for {python}"
+    return True, out.stdout.strip()
+
+
+def default_workdir() -> Path:
+    """BlueSky's work directory (navigation-data cache, output): ``$NFTORCH_BLUESKY_WORKDIR`` or
+    ``~/.cache/nftorch/bluesky-<version>``. The first run builds the cache (~20 s)."""
+    env = os.environ.get("NFTORCH_BLUESKY_WORKDIR")
+    if env:
+        return Path(env)
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "nftorch" / f"bluesky-{BLUESKY_VERSION}"
+
+
+@dataclass
+class BlueSkyRun:
+    """A headless BlueSky run of a scenario, in nftorch's terms.
+
+    trajectory: the executed trajectory (:class:`~nftorch.rollout.Trajectory`, one candidate,
+    samples every ``simdt``); metrics: :func:`~nftorch.metrics.compute_metrics` of it, with
+    ``wall_time_s`` the time BlueSky took to fly it (init excluded); report: the settings in force
+    as BlueSky reported them (geo functions, CD/CR/performance implementations, zone, look-ahead,
+    TAS read back, ...), and BlueSky's own conflict and LoS counts.
+    """
+
+    scenario: Any
+    resolution: str
+    trajectory: Any
+    metrics: Any
+    report: dict
+    init_time_s: float
+    wall_time_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"scenario": self.scenario.to_dict(), "mode": f"bluesky-{self.resolution.lower()}",
+                "metrics": self.metrics.to_dict(), "bluesky": self.report,
+                "init_time_s": self.init_time_s, "wall_time_s": self.wall_time_s}
+
+
+def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMapping | None = None,
+                settings: dict[str, Any] | None = None, max_minutes: float = 240.0,
+                dtlook_s: float | None = None, python: str | None = None,
+                workdir: str | os.PathLike | None = None, timeout_s: float = 1800.0,
+                detection: str = "STATEBASED", perf: str = "ENVELOPE",
+                allow_traps: bool = False, scn: str | os.PathLike | None = None) -> BlueSkyRun:
+    """Fly ``scenario`` in BlueSky headless (a child process) with ``resolution`` ``MVP`` or
+    ``OFF`` (the unresolved baseline) under :data:`FAIR_SETTINGS` (``settings`` overrides them),
+    until every aircraft has arrived or ``max_minutes`` have passed.
+
+    ``detection`` (``STATEBASED`` or the compiled ``CSTATEBASED``) and ``perf`` (``ENVELOPE``, or
+    BlueSky's ``OPENAP``/``LEGACY``) choose BlueSky's implementations; the run refuses geo
+    functions with the bearing bug unless ``allow_traps`` (used to show what the traps do).
+    With ``scn`` (a file from :func:`export_scn` of this scenario), BlueSky flies that file's
+    commands instead of the mapping's (its settings lines then come from the file)."""
+    import subprocess
+    import tempfile
+
+    import numpy as np
+    import torch
+
+    from ..errors import ConfigError
+    from ..metrics import compute_metrics
+    from ..rollout import Trajectory
+    from ..scenario import resolve_scenario
+
+    scenario = resolve_scenario(scenario)
+    mapping = mapping or BlueSkyMapping()
+    cfg = dict(FAIR_SETTINGS, **(settings or {}))
+    dtlook_s = cfg["asas_dtlookahead"] if dtlook_s is None else dtlook_s
+    ok, why = bluesky_available(python)
+    if not ok:
+        raise ConfigError(f"BlueSky is not available: {why}")
+    if perf.upper() not in ("ENVELOPE", "OPENAP", "LEGACY"):
+        raise ConfigError(f"perf must be ENVELOPE, OPENAP or LEGACY, got {perf!r}")
+    if detection.upper() not in ("STATEBASED", "CSTATEBASED"):
+        raise ConfigError(f"detection must be STATEBASED or CSTATEBASED, got {detection!r}")
+    commands = (conflict_commands(scenario, resolution, dtlook_s, cfg["asas_marh"], detection.upper())
+                + aircraft_commands(scenario, mapping))
+    job = {
+        "settings": cfg,
+        "workdir": str(Path(workdir) if workdir else default_workdir()),
+        "commands": commands,
+        "perf": perf.upper(),
+        "allow_traps": bool(allow_traps),
+        "envelope_kt": list(scenario.speed_limits_kt),
+        "callsigns": [bluesky_callsign(a.id) for a in scenario.aircraft],
+        "speeds_kt": [a.speed_kt for a in scenario.aircraft],
+        "dest": [[a.dest_x_nm, a.dest_y_nm] for a in scenario.aircraft],
+        "deg_per_nm": mapping.deg_per_nm,
+        "arrival_radius_nm": mapping.arrival_radius_nm,
+        "max_minutes": float(max_minutes),
+        "altitude_ft": mapping.altitude_ft,
+        "scn": str(Path(scn).resolve()) if scn is not None else None,
+        "expect_rpz_nm": [2.0 * a.radius_nm for a in scenario.aircraft] if len({a.radius_nm for a in scenario.aircraft}) > 1
+        else [2.0 * scenario.aircraft[0].radius_nm] * scenario.n_aircraft,
+        "expect_dtlook_s": float(dtlook_s),
+    }
+    with tempfile.TemporaryDirectory(prefix="nftorch-bluesky-") as tmp:
+        jpath, opath = Path(tmp) / "job.json", Path(tmp) / "out.npz"
+        jpath.write_text(json.dumps(job))
+        env = dict(os.environ, MPLBACKEND="Agg")
+        cmd = [python or sys.executable, str(Path(worker.__file__).resolve()), "--worker", str(jpath), str(opath)]
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
+        except subprocess.TimeoutExpired:
+            raise ConfigError(f"BlueSky run of {scenario.name!r} did not finish in {timeout_s:g} s") from None
+        if proc.returncode != 0 or not opath.exists():
+            tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-25:])
+            raise ConfigError(f"BlueSky run failed (exit {proc.returncode}):\n{tail}")
+        with np.load(opath, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    report = json.loads(str(data.pop("report")))
+
+    # logged lat/lon/TAS/heading -> planar Trajectory (internal units), frozen after arrival
+    R = scenario.workspace_radius_nm
+    lat, lon, tas, hdg, alive = data["lat"], data["lon"], data["tas_kt"], data["hdg_deg"], data["alive"]
+    x, y = mapping.to_planar(lat, lon)  # (K+1, A)
+    theta = np.unwrap(np.radians(compass_to_math_deg(hdg)), axis=0)
+    states = np.stack((x / R, y / R, theta, tas / (60.0 * R)), -1).transpose(1, 0, 2)  # (A, K+1, 4)
+    active = alive.T.copy()  # (A, K+1): True while flying; False from the arrival sample on
+    arrived_at = data["arrival_index"]
+    for i, k in enumerate(arrived_at):
+        if k >= 0:
+            states[i, k + 1:] = states[i, k]
+            active[i, k:] = False
+    st = torch.from_numpy(states).unsqueeze(0)
+    dt_min = float(cfg["simdt"]) / 60.0
+    traj = Trajectory(states=st, inputs=torch.zeros(1, st.shape[1], st.shape[2] - 1, 2, dtype=st.dtype),
+                      active=torch.from_numpy(active).unsqueeze(0),
+                      goals=torch.zeros(1, st.shape[1], 1, 3, dtype=st.dtype), dt=dt_min,
+                      steps_per_segment=st.shape[2] - 1, length_scale_nm=R)
+    metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64),
+                              scenario.speed_limits_kt, scenario.direct_distance_nm())
+    metrics.wall_time_s = float(report["run_s"])
+    return BlueSkyRun(scenario, resolution.upper(), traj, metrics, report, float(report["init_s"]),
+                      float(report["run_s"]))
