@@ -1,0 +1,23 @@
+"""The installed package holds library code: frozen references and oracles live with the tests, and
+no module is named like a third-party package (which would need sys.path surgery to import it)."""
+
+import pkgutil
+import re
+from pathlib import Path
+
+import nftorch
+
+PACKAGE = Path(nftorch.__file__).resolve().parent
+SOURCES = sorted(PACKAGE.rglob("*.py"))
+
+
+def modules() -> list[str]:
+    return [m.name for m in pkgutil.walk_packages([str(PACKAGE)], "nftorch.")]
+
+
+def test_no_frozen_references_in_the_package():
+    assert "nftorch.bench" in modules()  # the walk sees the package
+    assert not [m for m in modules() if m.rsplit(".", 1)[-1] == "reference"]
+    importing = [p.name for p in SOURCES
+                 if re.search(r"from \.+reference import|nftorch\.reference", p.read_text(encoding="utf-8"))]
+    assert not importing, importing
