@@ -251,7 +251,7 @@ def plot_report(rows: Sequence[Mapping[str, Any]], directory: str | os.PathLike)
             counts = np.unique(n)
             ax.plot(counts, [np.median(v[n == c]) for c in counts], color="tab:red", marker="o", ms=3,
                     label="median")
-            ax.legend(loc="upper left")
+            ax.legend(loc="best", framealpha=0.6)
         ax.set_xlabel("aircraft")
         ax.set_ylabel(label)
     paths["by_aircraft"] = savefig_atomic(fig, directory / FIGURES["by_aircraft"])
