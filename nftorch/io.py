@@ -1,8 +1,8 @@
 """Writing and reading run outputs: strict JSON results, trajectory CSV, run directories.
 
-Every file is written atomically (a temporary file in the same directory, flushed and fsynced, then
-``os.replace``), so a reader never sees a half-written file and an interrupted run leaves the
-previous version intact. Interface units only (see :mod:`nftorch.units`).
+Every file is written atomically (:mod:`nftorch.atomic`, whose writers are re-exported here), so a
+reader never sees a half-written file and an interrupted run leaves the previous version intact.
+Interface units only (see :mod:`nftorch.units`).
 
 A run directory (:func:`write_run`) holds::
 
@@ -18,17 +18,16 @@ from __future__ import annotations
 import csv
 import dataclasses
 import enum
-import io
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
 
+from .atomic import PathLike, atomic_write_bytes, atomic_write_text, savefig_atomic  # noqa: F401 - re-exported
 from .errors import ConfigError
 
 #: the trajectory CSV header, exactly
@@ -37,60 +36,6 @@ CSV_HEADER = ("t_min", "id", "x_nm", "y_nm", "heading_deg", "speed_kt")
 MAX_CSV_SPACING_MIN = 0.1
 #: decimals of every number in the CSV
 CSV_DECIMALS = 4
-
-PathLike = str | os.PathLike
-
-
-# ------------------------------------------------------------------------------ atomic writes
-def _new_file_mode(path: Path) -> int:
-    """Permission bits for ``path``: those of the file it replaces, else ``0o666`` less the umask
-    (read from ``/proc`` without changing it; ``0o022`` assumed where that is unavailable)."""
-    try:
-        return path.stat().st_mode & 0o7777
-    except OSError:
-        pass
-    umask = 0o022
-    try:
-        with open("/proc/self/status", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("Umask:"):
-                    umask = int(line.split()[1], 8)
-                    break
-    except (OSError, ValueError):
-        pass
-    return 0o666 & ~umask
-
-
-def atomic_write_bytes(path: PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically, creating parent directories; returns the path.
-
-    The bytes go to a temporary file in the destination directory, which is flushed, fsynced and
-    renamed over ``path`` with ``os.replace``; the file gets the permissions of the one it replaces,
-    or the usual ones for a new file (``0o666`` less the umask). On failure the temporary file is removed and the
-    ``OSError`` propagates (``path`` is then unchanged).
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mode = _new_file_mode(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, mode)  # mkstemp creates 0o600
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def atomic_write_text(path: PathLike, text: str) -> Path:
-    """Write ``text`` (UTF-8, newlines as given) to ``path`` atomically; see :func:`atomic_write_bytes`."""
-    return atomic_write_bytes(path, text.encode("utf-8"))
-
 
 # ------------------------------------------------------------------------------------- JSON
 def _json_key(key: Any, where: str) -> str:
@@ -311,15 +256,3 @@ def write_run(
             start_time_min=start_time_min)
     paths["result"] = atomic_write_text(out / RUN_FILES["result"], text)
     return paths
-
-
-def savefig_atomic(fig: Any, path: PathLike, dpi: int = 120) -> Path:
-    """Render a matplotlib figure to ``path`` (format from its suffix, default PNG) atomically."""
-    path = Path(path)
-    fmt = path.suffix[1:].lower() or "png"
-    supported = fig.canvas.get_supported_filetypes()
-    if fmt not in supported:
-        raise ConfigError(f"{path}: unsupported image format {fmt!r} (supported: {', '.join(sorted(supported))})")
-    buf = io.BytesIO()
-    fig.savefig(buf, format=fmt, dpi=dpi, bbox_inches="tight")
-    return atomic_write_bytes(path, buf.getvalue())

@@ -23,7 +23,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
 from .errors import ConfigError
-from .io import PathLike, savefig_atomic
+from .atomic import PathLike, savefig_atomic
 from .physics.field import FieldParams, navigation_field
 
 
@@ -446,7 +446,7 @@ def animate_run(tracks: Any, scenario: Any, path: PathLike, *, fps: float = 10.0
     import matplotlib.colors
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-    from .io import atomic_write_bytes
+    from .atomic import atomic_write_bytes
 
     path = Path(path)
     if path.suffix.lower() != ".gif":

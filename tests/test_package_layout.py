@@ -21,3 +21,19 @@ def test_no_frozen_references_in_the_package():
     importing = [p.name for p in SOURCES
                  if re.search(r"from \.+reference import|nftorch\.reference", p.read_text(encoding="utf-8"))]
     assert not importing, importing
+
+
+def test_io_and_plots_do_not_import_each_other():
+    import ast
+
+    def imports(name: str, anywhere: bool) -> set[str]:
+        tree = ast.parse((PACKAGE / f"{name}.py").read_text(encoding="utf-8"))
+        found = set()
+        for node in (ast.walk(tree) if anywhere else tree.body):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                found.add(node.module or "")
+                found.update(a.name for a in node.names if not node.module)
+        return found
+
+    assert "plots" not in imports("io", anywhere=False)  # matplotlib only when a run directory gets plots
+    assert "io" not in imports("plots", anywhere=True)
