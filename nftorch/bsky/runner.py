@@ -37,7 +37,7 @@ FAIR_SETTINGS: dict[str, Any] = {
 def bluesky_available(python: str | None = None) -> tuple[bool, str]:
     """``(True, version)`` if ``bluesky-simulator`` is importable by ``python`` (default: this
     interpreter), else ``(False, reason)``."""
-    if python is None or Path(python).resolve() == Path(sys.executable).resolve():
+    if python is None or os.path.abspath(python) == os.path.abspath(sys.executable):  # a venv's python links to its base
         from importlib import metadata, util
 
         try:
