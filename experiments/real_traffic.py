@@ -154,7 +154,8 @@ def heading_rates_deg_min(traj: Trajectory, every_min: float = 0.1) -> tuple[flo
     act = traj.active[0, :, ::step].numpy()
     if theta.shape[1] < 2:
         return math.nan, math.nan
-    rate = np.abs(np.degrees(np.diff(theta, axis=1))) / (step * traj.dt)
+    turn = (np.diff(theta, axis=1) + math.pi) % (2.0 * math.pi) - math.pi  # wrapped or not, the turn between samples
+    rate = np.abs(np.degrees(turn)) / (step * traj.dt)
     both = act[:, 1:] & act[:, :-1]
     return (float(rate[both].max()), float(rate[both].mean())) if both.any() else (math.nan, math.nan)
 
