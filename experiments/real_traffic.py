@@ -1,6 +1,6 @@
 """Real traffic (issue 16): snapshots of recorded ADS-B, flown as recorded, straight, by nftorch and by MVP.
 
-    python experiments/real_traffic.py                        # every hour of the switzerland sample (~25 min)
+    python experiments/real_traffic.py                        # every hour of the switzerland sample (~60 min)
     python experiments/real_traffic.py --quick --out /tmp/rt  # two snapshots, tiny planner budget (smoke test)
 
 Needs the extra ``pip install -e ".[traffic]"``. Snapshots (:func:`nftorch.adsb.importer.snapshots`)
