@@ -2,7 +2,9 @@
 
 Subcommands live in :data:`COMMANDS`: each is a :class:`Command` with a function adding its
 arguments and a function running it (returning the exit status). Adding one (``run``, ``animate``,
-``bench``, ...) is a pair of functions and one entry.
+``bench``, ...) is a pair of functions and one entry. A command with its own parser (``bench``)
+sets ``forward=True``: everything after its name reaches ``run`` unparsed as ``args.forwarded``,
+after the global options (``nftorch --threads 2 bench --quick``) have been parsed.
 
 Exit status: 0 success; 2 bad input (argparse usage errors, and any
 :class:`~nftorch.errors.NFTorchError`, reported as one line ``nftorch: error: <message>`` on stderr,
@@ -27,11 +29,16 @@ EXIT_OK, EXIT_OS_ERROR, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 @dataclass(frozen=True)
 class Command:
-    """A subcommand: ``configure(parser)`` adds its arguments, ``run(args)`` returns the exit status."""
+    """A subcommand: ``configure(parser)`` adds its arguments, ``run(args)`` returns the exit status.
+
+    ``forward``: the command parses its own arguments; ``args.forwarded`` holds the words after its
+    name (``--help`` included) and ``configure`` adds nothing.
+    """
 
     help: str
     configure: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
+    forward: bool = False
 
 
 # ---------------------------------------------------------------------------------- helpers
@@ -326,6 +333,14 @@ def _run_animate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ---------------------------------------------------------------------------------- bench
+def _run_bench(args: argparse.Namespace) -> int:
+    from .bench import main as bench_main
+
+    # the global --threads first, so that a --threads after ``bench`` overrides it
+    return bench_main(["--threads", str(args.threads), *args.forwarded])
+
+
 #: subcommand name -> Command; add entries here
 COMMANDS: dict[str, Command] = {
     "simulate": Command("fly a scenario with the navigation-function law alone (no ground planner)",
@@ -337,16 +352,16 @@ COMMANDS: dict[str, Command] = {
     "animate": Command("write an animated GIF of a run directory",
                        _configure_animate, _run_animate),
     "bench": Command("benchmark rollouts and end-to-end runs (docs/performance.md); "
-                     "`nftorch bench --help` lists its options", lambda p: None, lambda a: 0),
+                     "`nftorch bench --help` lists its options", lambda p: None, _run_bench, forward=True),
     "export-scn": Command("write a scenario (optionally a flown trajectory as waypoints) as a BlueSky .scn file",
                           lambda p: _bluesky().add_export_arguments(p), lambda a: _bluesky().run_export_scn(a)),
 }
 
 
 def _bluesky():
-    from . import bluesky  # imports without BlueSky installed
+    from .bsky import scn  # imports without BlueSky installed
 
-    return bluesky
+    return scn
 
 
 # ------------------------------------------------------------------------------------ main
@@ -359,7 +374,7 @@ def build_parser(commands: Mapping[str, Command] = COMMANDS) -> argparse.Argumen
                              "machines more threads were measured 40-250x slower under load; docs/performance.md)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, cmd in commands.items():
-        p = sub.add_parser(name, help=cmd.help, description=cmd.help)
+        p = sub.add_parser(name, help=cmd.help, description=cmd.help, add_help=not cmd.forward)
         cmd.configure(p)
         p.set_defaults(_run=cmd.run)
     return parser
@@ -373,11 +388,14 @@ def _error(message: str) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["bench"]:
-        from .bench import main as bench_main  # the benchmark has its own options
-
-        return bench_main(argv[1:])
-    args = build_parser().parse_args(argv)  # usage errors: SystemExit(2) from argparse
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)  # usage errors: SystemExit(2) from argparse
+    if COMMANDS[args.command].forward:
+        at = argv.index(args.command)
+        args = parser.parse_args(argv[:at + 1])  # the global options alone, strictly
+        args.forwarded = argv[at + 1:]
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     import torch
 
     torch.set_num_threads(args.threads)

@@ -24,6 +24,7 @@ feasible trajectories that keep a margin (the finite barrier replaces the infini
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -149,40 +150,61 @@ def soft_cost(name: str, traj: Trajectory, ctx: CostContext, temps: SoftCostTemp
     return perf(traj, ctx, temps) + soft_barrier(traj, ctx, temps)
 
 
+@dataclass(frozen=True)
+class RefineInfo:
+    """What :func:`refine` returns; unpacks as ``z, history = refine(...)``.
+
+    z: ``(B, A, N, 2)`` the refined goal parameters (detached). history: the mean objective at
+    each objective evaluation. nonfinite_grads: gradient entries that were NaN or infinite and
+    were zeroed before the optimiser step, summed over all evaluations (0 in a healthy run).
+    """
+
+    z: torch.Tensor
+    history: list[float]
+    nonfinite_grads: int = 0
+
+    def __iter__(self):
+        return iter((self.z, self.history))
+
+
 def refine(
     z0: torch.Tensor,
     objective: Callable[[torch.Tensor], torch.Tensor],
     config: RefineConfig,
-) -> tuple[torch.Tensor, list[float]]:
+) -> RefineInfo:
     """Minimise ``objective(z) (B,)`` from ``z0`` ``(B, A, N, 2)`` over the open unit cube.
 
-    Returns the refined ``z`` (detached) and the history of the mean objective per step.
+    Returns a :class:`RefineInfo` (refined ``z``, history of the mean objective per evaluation,
+    count of zeroed non-finite gradient entries). NaN or infinite gradient entries are zeroed so
+    that one bad candidate cannot stop the others; a call that zeroed any warns once
+    (``RuntimeWarning``).
     """
     eps = 1e-4
     w = torch.logit(z0.detach().clamp(eps, 1 - eps)).clone().requires_grad_(True)
     history: list[float] = []
+    zeroed = 0
+
+    def evaluate() -> torch.Tensor:
+        nonlocal zeroed
+        opt.zero_grad(set_to_none=True)
+        loss = objective(torch.sigmoid(w))
+        total = loss.sum()
+        history.append(float(total.detach()) / loss.numel())
+        total.backward()
+        if w.grad is not None:
+            zeroed += int((~torch.isfinite(w.grad)).sum())
+            w.grad.nan_to_num_(0.0, 0.0, 0.0)
+        return total
+
     if config.optimizer == "adam":
         opt = torch.optim.Adam([w], lr=config.lr)
         for _ in range(config.steps):
-            opt.zero_grad(set_to_none=True)
-            loss = objective(torch.sigmoid(w))
-            total = loss.sum()
-            history.append(float(total.detach()) / loss.numel())
-            total.backward()
-            if w.grad is not None:
-                w.grad.nan_to_num_(0.0, 0.0, 0.0)
+            evaluate()
             opt.step()
     else:
         opt = torch.optim.LBFGS([w], lr=config.lr, max_iter=config.steps, line_search_fn="strong_wolfe")
-
-        def closure():
-            opt.zero_grad(set_to_none=True)
-            loss = objective(torch.sigmoid(w))
-            total = loss.sum()
-            history.append(float(total.detach()) / loss.numel())
-            total.backward()
-            w.grad.nan_to_num_(0.0, 0.0, 0.0)
-            return total
-
-        opt.step(closure)
-    return torch.sigmoid(w).detach(), history
+        opt.step(evaluate)
+    if zeroed:
+        warnings.warn(f"refine: zeroed {zeroed} non-finite gradient entries over {len(history)} objective "
+                      f"evaluations of {w.shape[0]} candidate(s)", RuntimeWarning, stacklevel=2)
+    return RefineInfo(torch.sigmoid(w).detach(), history, zeroed)

@@ -257,12 +257,39 @@ def _checkpointed_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tup
     return tuple(flat[:7]), list(zip(*(t.unbind(0) for t in flat[7:])))
 
 
-def _compiled(substep):
-    """``torch.compile`` of the substep, or None where compilation is unavailable."""
-    try:
-        return torch.compile(substep, dynamic=False)
-    except Exception:  # noqa: BLE001 - e.g. no compiler, unsupported Python
-        return None
+class _CompiledSubstep:
+    """``torch.compile`` of ``substep`` with an eager fallback.
+
+    ``torch.compile`` only wraps; compilation happens at the first call. So the first call runs
+    inside the handler too: if wrapping or that call raises (no C compiler, unsupported Python or
+    operation), one ``RuntimeWarning`` names the error and the eager ``substep`` serves that call
+    and every later one.
+    """
+
+    def __init__(self, substep):
+        self.eager = substep
+        self.fn = None
+        self.checked = False
+        try:
+            self.fn = torch.compile(substep, dynamic=False)
+        except Exception as exc:  # noqa: BLE001 - any failure means: run eagerly
+            self._fall_back(exc)
+
+    def _fall_back(self, exc: Exception) -> None:
+        warnings.warn(f"torch.compile is unavailable here ({type(exc).__name__}: {str(exc)[:200]}): "
+                      "rollout runs eagerly", RuntimeWarning, stacklevel=3)
+        self.fn, self.checked = self.eager, True
+
+    def __call__(self, *args):
+        if self.checked:
+            return self.fn(*args)
+        try:
+            out = self.fn(*args)
+        except Exception as exc:  # noqa: BLE001 - compilation errors surface here, at the first call
+            self._fall_back(exc)
+            out = self.fn(*args)
+        self.checked = True
+        return out
 
 
 def rollout(
@@ -312,6 +339,7 @@ def rollout(
     """
     if x0.dim() != 3 or x0.shape[-1] != 4 or x0.shape[1] != loop.n_aircraft:
         raise ConfigError(f"initial states must be (B, {loop.n_aircraft}, 4), got {tuple(x0.shape)}")
+    _check_dtypes(loop, x0, goals)
     if isinstance(goals, torch.Tensor) and (goals.dim() != 4 or goals.shape[2] < n_segments or goals.shape[-1] != 3):
         raise ConfigError(f"goals must be (B, A, N>={n_segments}, 3), got {tuple(goals.shape)}")
     if backward not in ("auto", "manual", "autograd"):
@@ -332,12 +360,7 @@ def rollout(
         raise ConfigError(f"checkpoint must be a bool, a number of substeps >= 0 or None, got {checkpoint!r}")
     fused = _fused_law(loop.law)
     lp = _prepare(loop, x0.dtype, x0.device)
-    substep = _substep
-    if compile:
-        substep = _compiled(_substep)
-        if substep is None:
-            warnings.warn("torch.compile is unavailable here: rollout runs eagerly", RuntimeWarning, stacklevel=2)
-            substep = _substep
+    substep = _CompiledSubstep(_substep) if compile else _substep
 
     if loop.wind is not None:
         lp = lp._replace(wind=loop.wind.components(x0.shape[0], x0.dtype, x0.device))
@@ -392,11 +415,28 @@ def _trajectory(loop: ClosedLoop, states: torch.Tensor, inputs: torch.Tensor, ac
     )
 
 
+def _check_dtypes(loop: ClosedLoop, x0: torch.Tensor, goals: Goals) -> None:
+    """ConfigError unless ``x0``, a goal tensor and a goal function's ``z`` share the loop's dtype
+    (one mismatched input would silently promote the whole rollout)."""
+    dtype = loop.destinations.dtype
+    z = getattr(goals, "z", None)  # ParamGoals
+    for name, t in (("loop radii", loop.radii), ("initial states x0", x0),
+                    ("goals", goals if isinstance(goals, torch.Tensor) else None),
+                    ("goal parameters z", z if isinstance(z, torch.Tensor) else None)):
+        if t is not None and t.dtype != dtype:
+            raise ConfigError(f"rollout: {name} are {t.dtype}, but the closed loop is {dtype} "
+                              f"(cast them, or build the loop with dtype={t.dtype})")
+
+
 def _segment_goal(goals: Goals, segment: int, xyzu: tuple, active: torch.Tensor) -> torch.Tensor:
     """``(B, A, 3)`` goal of ``segment`` from the tensor or the callable (given the ``(A, B)`` carry)."""
     if isinstance(goals, torch.Tensor):
         return goals[:, :, segment]
-    return goals(segment, torch.stack(tuple(v.t() for v in xyzu), -1), active.t())
+    goal = goals(segment, torch.stack(tuple(v.t() for v in xyzu), -1), active.t())
+    if goal.dtype != xyzu[0].dtype:
+        raise ConfigError(f"rollout: the goal function returned {goal.dtype} goals for segment {segment}, "
+                          f"but the closed loop is {xyzu[0].dtype}")
+    return goal
 
 
 def _manual_rollout(loop: ClosedLoop, lp: _Loop, carry: tuple, goals: Goals, n_segments: int,

@@ -23,6 +23,13 @@ def test_no_frozen_references_in_the_package():
     assert not importing, importing
 
 
+def test_no_module_named_like_a_package_it_imports_and_no_sys_path_surgery():
+    assert not [m for m in modules() if m.rsplit(".", 1)[-1] in ("bluesky", "torch", "numpy", "matplotlib")]
+    surgery = [p.name for p in SOURCES if re.search(r"sys\.path\s*(\[.*\])?\s*(=|\.insert|\.append|\.remove)",
+                                                      p.read_text(encoding="utf-8"))]
+    assert not surgery, surgery
+
+
 def test_io_and_plots_do_not_import_each_other():
     import ast
 

@@ -150,3 +150,28 @@ def test_lbfgs_lowers_the_softened_cost_and_improves_planned_steps():
         assert info.refined and info.best_cost < info.sampled_cost == MPCPlanner(**cfg).plan(sc)[1].best_cost
         _, ev = lbfgs.evaluate(sc, state, plan.z.unsqueeze(0))
         assert float(ev.value[0]) == pytest.approx(info.best_cost, rel=1e-6)  # the plan is the one scored
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_non_finite_gradients_are_counted_zeroed_and_warned_once(optimizer, recwarn):
+    z0 = torch.full((2, 3, 2, 2), 0.3, dtype=torch.float64)
+
+    def objective(zz):  # finite value; the sqrt at 0 gives an infinite gradient for entry [b, 0, 0, 0]
+        first = zz[:, 0, 0, 0]
+        return (zz - 0.5).square().sum((1, 2, 3)) + (first - first.detach()).sqrt()
+
+    info = refine(z0, objective, RefineConfig(steps=3, lr=0.2, optimizer=optimizer))
+    assert info.nonfinite_grads == 2 * len(info.history) and len(info.history) >= 3
+    [warning] = [w for w in recwarn.list if issubclass(w.category, RuntimeWarning)]
+    assert f"zeroed {info.nonfinite_grads} non-finite gradient entries" in str(warning.message)
+    assert torch.isfinite(info.z).all()
+    torch.testing.assert_close(info.z[:, 0, 0, 0], z0[:, 0, 0, 0])  # its gradient zeroed: not moved
+    assert ((info.z - 0.5).abs()[:, 1:] < 0.2 - 1e-3).all()  # the others moved towards 0.5
+    z, history = info  # unpacks as before
+    assert z is info.z and history is info.history
+
+
+def test_finite_gradients_count_zero_and_do_not_warn(recwarn):
+    info = refine(torch.full((1, 3, 2, 2), 0.3, dtype=torch.float64), lambda zz: (zz - 0.5).square().sum((1, 2, 3)),
+                  RefineConfig(steps=3, lr=0.2))
+    assert info.nonfinite_grads == 0 and not [w for w in recwarn.list if issubclass(w.category, RuntimeWarning)]
