@@ -231,8 +231,9 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     horizon = MPCConfig().horizon  # also in quick mode: the committed checkpoint is trained for it
-    base = MPCConfig(cost=args.cost, samples=args.samples, seed=args.seed, max_minutes=args.max_minutes,
-                     horizon=horizon)
+    # the paper's planner: the committed results predate the default resolver (docs/model.md)
+    base = MPCConfig.paper(cost=args.cost, samples=args.samples, seed=args.seed, max_minutes=args.max_minutes,
+                           horizon=horizon)
     scs = scenarios(args)
     print("scenarios:", ", ".join(s.name for s in scs))
 

@@ -120,7 +120,7 @@ def one_step(config: MPCConfig, scenario, state, active, proposal, seed: int) ->
     planner = MPCPlanner(dataclasses.replace(config, proposal=proposal, seed=seed))
     _, info = planner.plan(scenario, state, active, internal=True)
     chain_cost = math.inf if info.fallback else info.best_cost
-    loop = build_closed_loop(scenario, config.model, planner.dtype, config.device)
+    loop = build_closed_loop(scenario, config.model, planner.dtype)
     ctx = PlanContext(state.to(planner.dtype), active, loop.destinations, loop.radii, config.horizon,
                       scenario.workspace_radius_nm)
     with torch.inference_mode():
@@ -237,7 +237,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     weight = None if args.uniform_weight < 0 else args.uniform_weight
     learned = load_proposal(ckpt, uniform_weight=weight, horizon=horizon)
     proposals = {"uniform": "uniform", "learned": learned}
-    base = MPCConfig(horizon=horizon, cost=cost, max_minutes=args.max_minutes)
+    base = MPCConfig.paper(horizon=horizon, cost=cost, max_minutes=args.max_minutes)  # the checkpoint's planner
     scenarios = [resolve_scenario(n) for n in names]
     started = time.perf_counter()
 

@@ -4,7 +4,7 @@
     python experiments/faults.py --quick --out /tmp/f  # tiny budget (smoke test)
 
 Encounters: paper3, paper6, ring-8 and ``n_random`` seeded random encounters (3-6 aircraft).
-Conditions (one closed-loop MPC run each, cost ``distance``):
+Conditions (one closed-loop run each of the default planner, ``MPCConfig(samples=...)``):
 
     nominal                      no fault, calm air
     link-loss                    ground link lost for every aircraft during [link_start, link_end) min
@@ -117,8 +117,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     horizon = 3 if args.quick else MPCConfig().horizon
-    base = MPCConfig(cost="distance", samples=args.samples, seed=args.seed, max_minutes=args.max_minutes,
-                     horizon=horizon)
+    base = MPCConfig(samples=args.samples, seed=args.seed, max_minutes=args.max_minutes, horizon=horizon)
     scs = encounters(args)
     conds = conditions(args)
     print("encounters:", ", ".join(s.name for s in scs))
@@ -160,7 +159,8 @@ def main(argv=None) -> int:
     ll = summary["link-loss"]
     md = [
         "# Degraded operation: ground faults, noisy surveillance and wind", "",
-        f"Command: `python experiments/faults.py{' --quick' if args.quick else ''}`; cost `distance`, "
+        f"Command: `python experiments/faults.py{' --quick' if args.quick else ''}`; the default planner "
+        f"(cost `{base.cost}`, proposal `{base.proposal}`), "
         f"{args.samples} samples, horizon {horizon}; link loss {args.link_start:g}-{args.link_end:g} min for every "
         f"aircraft; wind levels {args.wind_kt} kt (uniform east component and random component of that size, "
         f"correlation 150 nm); expected-value planning over {args.wind_samples} realisations.", "",

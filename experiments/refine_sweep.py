@@ -85,8 +85,9 @@ def main(argv=None) -> int:
     samples, steps, top_ks = _ints(args.samples), _ints(args.refine_steps), _ints(args.refine_top_k)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    base = MPCConfig(cost=args.cost, samples=samples[0], seed=args.seed, max_minutes=args.max_minutes,
-                     horizon=3 if args.quick else MPCConfig().horizon)
+    # the paper's planner, as the ablation whose states it replans from
+    base = MPCConfig.paper(cost=args.cost, samples=samples[0], seed=args.seed, max_minutes=args.max_minutes,
+                           horizon=3 if args.quick else MPCConfig().horizon)
     scs = scenarios(args)
     print("scenarios:", ", ".join(s.name for s in scs))
     runs = run_jobs(_run, [(base, sc) for sc in scs], args.workers, "baseline runs", "run")

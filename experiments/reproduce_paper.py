@@ -306,14 +306,14 @@ def summarise(spec: RunSpec, scenario, result, traj, wall_s: float) -> dict:
 def run_one(spec: RunSpec, args: Args):
     """Run ``spec``: (scenario, result, applied goals (A, steps, 2) or None, config dict, wall time s)."""
     scenario = resolve_scenario(spec.scenario)
-    model = ModelConfig() if spec.law is None else ModelConfig(law=spec.law)
+    model = ModelConfig.paper() if spec.law is None else ModelConfig.paper(law=spec.law)
     started = time.perf_counter()
     if spec.cost is None:
         result = simulate(scenario, minutes=args.nf_minutes, model=model)
         goals, config = None, {"model": model.to_dict(), "minutes": args.nf_minutes}
     else:
-        cfg = MPCConfig(cost=spec.cost, samples=args.samples, horizon=args.horizon, seed=args.seed,
-                        dtype=args.dtype, max_minutes=args.max_minutes, model=model)
+        cfg = MPCConfig.paper(cost=spec.cost, samples=args.samples, horizon=args.horizon, seed=args.seed,
+                              dtype=args.dtype, max_minutes=args.max_minutes, model=model)
         result = MPCPlanner(cfg).run(scenario, progress=False)
         goals, config = result.applied_goals_nm[..., :2], {"planner": cfg.to_dict()}
     wall = time.perf_counter() - started
@@ -551,8 +551,8 @@ def main(argv: list[str] | None = None) -> int:
         given = explicit_options(Args, argv)
         args = dataclasses.replace(args, **{k: v for k, v in QUICK.items() if k not in given})
     try:  # validate the planner options before any long computation
-        MPCConfig(samples=args.samples, horizon=args.horizon, seed=args.seed, dtype=args.dtype,
-                  max_minutes=args.max_minutes)
+        MPCConfig.paper(samples=args.samples, horizon=args.horizon, seed=args.seed, dtype=args.dtype,
+                        max_minutes=args.max_minutes)
         if not (math.isfinite(args.nf_minutes) and args.nf_minutes > 0):
             raise nftorch.ConfigError(f"nf_minutes must be a positive number, got {args.nf_minutes!r}")
     except nftorch.ConfigError as e:
@@ -592,7 +592,7 @@ def main(argv: list[str] | None = None) -> int:
         records.append({
             "run": spec.key, "paper_figs": spec.paper_figs, "scenario": spec.scenario,
             "mode": "navigation-function" if spec.cost is None else "mpc", "cost": spec.cost,
-            "law": spec.law or ModelConfig().law,
+            "law": spec.law or ModelConfig.paper().law,
             "figures": [name for _, name, _ in spec.figures] + [f"sep_{spec.key}.png"],
             "config": config, "ours": row, "paper": spec.paper, "claims": verdicts, "differs": differs, "note": note,
             "timing_note": timing_note,

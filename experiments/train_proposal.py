@@ -181,8 +181,8 @@ def run_scenario(seed: int, args: Args) -> dict[str, Any]:
     # no warm start: every chosen z is then the best of `samples` fresh uniform proposals (with it,
     # about half the steps keep the shifted previous plan, whose repeated last segment, and the
     # nominal z = 0.5 plan of the first step, are point masses a density would chase)
-    planner = MPCPlanner(MPCConfig(samples=args.samples, horizon=args.horizon, cost=args.cost,
-                                   max_minutes=args.max_minutes, seed=seed, warm_start=False))
+    planner = MPCPlanner(MPCConfig.paper(samples=args.samples, horizon=args.horizon, cost=args.cost,
+                                         max_minutes=args.max_minutes, seed=seed, warm_start=False))
     started = time.perf_counter()
     result = planner.run(scenario, progress=False)
     if not result.complete:  # run() returns a partial result on Ctrl-C: never store it as finished

@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
@@ -121,6 +121,9 @@ def _configure_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--minutes", type=float, default=300.0, metavar="M",
                    help="simulated time limit in minutes (default 300; stops early once all have arrived)")
+    p.add_argument("--preset", choices=("default", "paper"), default="default",
+                   help="on-board loop: 'default' (d_s = 7.5 nm, K_theta = 3/min, 30 deg bank limit) or 'paper' "
+                        "(d_s = 100 nm, K_theta = 1/min, no bank limit)")
     p.add_argument("--law", default=None, metavar="NAME",
                    help="control law (default: the model's default, dnf-saturated)")
     p.add_argument("--no-plots", action="store_true", help="write result.json and trajectory.csv only")
@@ -136,7 +139,9 @@ def _run_simulate(args: argparse.Namespace) -> int:
     from .simulation import ModelConfig, simulate
 
     scenario = resolve_scenario(args.scenario)
-    model = ModelConfig() if args.law is None else ModelConfig(law=args.law)
+    model = ModelConfig.paper() if args.preset == "paper" else ModelConfig()
+    if args.law is not None:
+        model = replace(model, law=args.law)
     out = _out_dir(args.out)
     result = simulate(scenario, minutes=args.minutes, model=model,
                       dtype=getattr(torch, args.dtype), progress=True)
@@ -172,11 +177,15 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", required=True, metavar="S",
                    help="built-in name (paper3, paper6, ring-N, random-N-sSEED) or JSON scenario file")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
-    p.add_argument("--cost", choices=sorted(COSTS), default="distance",
+    p.add_argument("--preset", choices=("default", "paper"), default="default",
+                   help="planner and on-board loop: 'default' (the traffic resolver, docs/model.md) or 'paper' "
+                        "(the paper's settings: cost distance, uniform proposal, Table 2's chain, d_s = 100 nm, "
+                        "K_theta = 1/min, no bank limit)")
+    p.add_argument("--cost", choices=sorted(COSTS), default=None,
                    help="MPC cost, any registered in nftorch.costs.COSTS: feasibility (eq. 12), distance (13), "
-                        "straightness (14), straightness-reg, ... (default distance)")
-    p.add_argument("--samples", type=_positive_int, default=300, metavar="K",
-                   help="proposals per MPC step (default 300)")
+                        "straightness (14), straightness-reg, detour, ... (default: the preset's, detour / distance)")
+    p.add_argument("--samples", type=_positive_int, default=d.samples, metavar="K",
+                   help=f"proposals per MPC step (default {d.samples})")
     p.add_argument("--seed", type=_nonnegative_int, default=0, help="planner random seed (default 0)")
     p.add_argument("--horizon", type=_positive_int, default=d.horizon, metavar="N",
                    help=f"horizon segments per plan (default {d.horizon})")
@@ -199,8 +208,9 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                    help="how many of the best sampled plans are refined (default 4)")
     p.add_argument("--refine-lr", type=_positive_float, default=0.3, metavar="LR",
                    help="refinement learning rate in logit space (default 0.3)")
-    p.add_argument("--proposal", default="uniform", metavar="P",
-                   help="proposal g: 'uniform' (paper) or a learned-proposal checkpoint .pt (loaded weights-only)")
+    p.add_argument("--proposal", default=None, metavar="P",
+                   help="proposal g: 'local' (default preset), 'uniform' (paper) or a learned-proposal checkpoint "
+                        ".pt (loaded weights-only; applies the chain's best state)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="ground-link/surveillance fault, repeatable: link-loss:START-END[:AC1,AC2], "
                         "stale:DELAY[:START-END][:IDS], no-plan:AC1[,AC2], noise:POS_NM,HDG_DEG,SPD_KT")
@@ -233,12 +243,18 @@ def _run_run(args: argparse.Namespace) -> int:
     from .faults import check_faults, parse_fault
     from .refine import RefineConfig
 
-    config = MPCConfig(
-        sampling_time_min=args.sampling_time, horizon=args.horizon, samples=args.samples, cost=args.cost,
+    options = dict(
+        sampling_time_min=args.sampling_time, horizon=args.horizon, samples=args.samples,
         acceptance=args.acceptance, warm_start=not args.no_warm_start,
         turn_rate_limit_bank_deg=args.turn_rate_bank_deg, max_minutes=args.max_minutes, seed=args.seed,
-        dtype=args.dtype, proposal=args.proposal,
-        refine=RefineConfig(steps=args.refine_steps, top_k=args.refine_top_k, lr=args.refine_lr))
+        dtype=args.dtype, refine=RefineConfig(steps=args.refine_steps, top_k=args.refine_top_k, lr=args.refine_lr))
+    if args.cost is not None:
+        options["cost"] = args.cost
+    if args.proposal is not None:
+        options["proposal"] = args.proposal
+        if args.proposal != "local":  # a proposal with a density: Table 2's chain
+            options["select"] = "chain"
+    config = MPCConfig.paper(**options) if args.preset == "paper" else replace(MPCConfig(), **options)
     faults = tuple(parse_fault(spec) for spec in args.fault)
     planner = MPCPlanner(config)  # loads (and validates) a proposal checkpoint before any work
     scenario = resolve_scenario(args.scenario)
@@ -355,13 +371,31 @@ COMMANDS: dict[str, Command] = {
                      "`nftorch bench --help` lists its options", lambda p: None, _run_bench, forward=True),
     "export-scn": Command("write a scenario (optionally a flown trajectory as waypoints) as a BlueSky .scn file",
                           lambda p: _bluesky().add_export_arguments(p), lambda a: _bluesky().run_export_scn(a)),
+    "campaign": Command("run or resume a safety campaign over many encounters (results.jsonl, report.md)",
+                        lambda p: _campaign().configure(p), lambda a: _campaign().run(a)),
+    "campaign-report": Command("write the report (report.md, report.json, figures) of a campaign directory",
+                               lambda p: _campaign().configure_report(p), lambda a: _campaign().run_report(a)),
+    "import-adsb": Command("turn recorded ADS-B state vectors into scenarios (needs pip install -e \".[traffic]\")",
+                           lambda p: _adsb_cli().configure(p), lambda a: _adsb_cli().run(a)),
 }
+
+
+def _adsb_cli():
+    from .adsb import cli  # nftorch import-adsb; imports without the traffic extra installed
+
+    return cli
 
 
 def _bluesky():
     from .bsky import scn  # imports without BlueSky installed
 
     return scn
+
+
+def _campaign():
+    from .campaign import cli  # nftorch campaign and campaign-report
+
+    return cli
 
 
 # ------------------------------------------------------------------------------------ main

@@ -10,10 +10,16 @@ the end of the horizon, 0 once it has arrived (it has left the sector).
     "distance"           (13)  sum_i D(i) if feasible else inf
     "straightness"       (14)  sum_i D(i) (prod_j |dtheta_ij|)^(1/N) if feasible else inf
     "straightness-reg"         sum_i D(i) (prod_j (|dtheta_ij| + eps_theta))^(1/N) if feasible else inf
+    "detour"                   sum_i D(i) + w (L(i) - (D0(i) - D(i))) if feasible else inf
 
 ``dtheta_ij`` is the heading change of aircraft ``i`` over segment ``j`` in radians (net turn of the
 continuous heading). In the literal (14) a single straight segment zeroes an aircraft's term
 whatever its distance; the regularised form adds ``eps_theta`` (default 1 degree) to every factor.
+``"detour"`` (not in the paper) adds to (13) ``w`` (default 4) times each aircraft's detour over the
+horizon: the path ``L(i)`` it flies minus the progress ``D0(i) - D(i)`` it makes towards its
+destination (0 on the direct route). Under (13) alone a turn of 10 degrees held for the whole
+horizon costs about 2 nm of progress, less than a 25 kt speed difference gains, so the cheapest
+resolution is often a detour; the weight makes a nm of detour cost more than a nm of progress.
 A new cost is a class with ``__call__(traj, ctx) -> CostEval`` registered with :func:`register_cost`.
 """
 
@@ -104,6 +110,19 @@ def final_distances_nm(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
     return torch.where(traj.active[:, :, -1], d, torch.zeros_like(d))
 
 
+def detours_nm(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
+    """``(B, A)`` path flown over the horizon minus the progress made towards the destination."""
+    start = traj.states[:, :, 0, :2] * traj.length_scale_nm
+    d0 = torch.linalg.vector_norm(start - ctx.destinations_nm.to(start), dim=-1)
+    flying = traj.active[:, :, :-1].to(start.dtype)
+    q = traj.states[..., :2]
+    steps = torch.linalg.vector_norm(q[:, :, 1:] - q[:, :, :-1], dim=-1)  # (B, A, K)
+    path = (steps * flying).sum(-1) * traj.length_scale_nm
+    final = traj.states[:, :, -1, :2] * traj.length_scale_nm
+    d = torch.linalg.vector_norm(final - ctx.destinations_nm.to(final), dim=-1)
+    return (path - (d0 - d)).clamp_min(0.0)  # >= 0 by the triangle inequality, up to round-off
+
+
 def heading_changes(traj: Trajectory) -> torch.Tensor:
     """``(B, A, N)`` ``|theta(t + jT) - theta(t + (j-1)T)|`` in radians (continuous heading)."""
     theta = traj.segment_boundaries()[..., 2]
@@ -157,6 +176,16 @@ class RegularisedStraightnessCost(StraightnessCost):
     eps_theta = math.radians(1.0)
 
 
+class DetourCost(DistanceCost):
+    """Eq. (13) plus ``detour_weight`` times the aircraft's detours (see the module docstring)."""
+
+    name = "detour"
+    detour_weight = 4.0
+
+    def performance(self, traj: Trajectory, ctx: CostContext) -> torch.Tensor:
+        return final_distances_nm(traj, ctx).sum(-1) + self.detour_weight * detours_nm(traj, ctx).sum(-1)
+
+
 COSTS: dict[str, type] = {}
 
 
@@ -166,7 +195,7 @@ def register_cost(cls):
     return cls
 
 
-for _cls in (FeasibilityCost, DistanceCost, StraightnessCost, RegularisedStraightnessCost):
+for _cls in (FeasibilityCost, DistanceCost, StraightnessCost, RegularisedStraightnessCost, DetourCost):
     register_cost(_cls)
 
 

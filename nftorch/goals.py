@@ -11,7 +11,8 @@ with the aircraft at ``q`` and its final destination at bearing ``psi_dest``::
     theta_d = psi                                          desired heading at the intermediate goal
 
 and, with ``capture`` on, ``psi = psi_dest`` whenever ``range`` reaches past the destination (the
-final approach: the aircraft is aimed through its destination and leaves the sector there).
+final approach: the aircraft is aimed through its destination and leaves the sector there); with
+``extend`` also on, only if a turn can reach the destination, else ``psi = heading`` (fly on).
 
 so every goal is reachable ("relative to the aircraft's predicted position"): it is placed from
 where the rollout says the aircraft will be when the segment starts.
@@ -42,6 +43,10 @@ class GoalDomain:
             centred on it), aim exactly at the destination: the goal then lies on the ray through
             the destination, beyond it, so the aircraft passes through ``Delta`` at cruise speed
             and leaves the sector (the final approach).
+        extend: with ``capture``, do not aim at a destination that a turn from the current heading
+            cannot reach (it lies inside a turning circle of :func:`turn_radius`): the goal is then
+            placed straight ahead, so the aircraft flies on until the destination is reachable and
+            captures it on the next try, instead of circling it.
     """
 
     range_nm: tuple[float, float] = (20.0, 150.0)
@@ -49,6 +54,7 @@ class GoalDomain:
     reference: str = "destination"
     margin_nm: float = 5.0
     capture: bool = True
+    extend: bool = True
 
     def __post_init__(self) -> None:
         lo, hi = self.range_nm
@@ -60,6 +66,16 @@ class GoalDomain:
             raise ConfigError(f"goal reference must be 'destination' or 'heading', got {self.reference!r}")
         if not (self.margin_nm >= 0):
             raise ConfigError(f"goal margin_nm must be >= 0, got {self.margin_nm!r}")
+
+
+def turn_radius(speed: torch.Tensor, loop: ClosedLoop) -> torch.Tensor:
+    """Radius (internal units) of the tightest turn the closed loop flies at ``speed``: the larger of
+    the heading law's ``u / K_theta`` and the bank limit's ``u^2 / (g tan phi)``."""
+    k_theta = getattr(getattr(loop.law, "gains", None), "k_theta", None)
+    radius = speed / k_theta if k_theta else torch.zeros_like(speed)
+    if loop.lateral_accel_max is not None:
+        radius = torch.maximum(radius, speed * speed / loop.lateral_accel_max)
+    return radius
 
 
 def goals_from_params(
@@ -82,7 +98,17 @@ def goals_from_params(
     psi = psi_ref + (2.0 * z[..., 1] - 1.0) * math.radians(domain.bearing_deg)
     rng = r_min + z[..., 0] * (r_max - r_min)
     if domain.capture and domain.reference == "destination":
-        psi = torch.where(rng >= torch.linalg.vector_norm(to_dest, dim=-1), psi_ref, psi)
+        dist = torch.linalg.vector_norm(to_dest, dim=-1)
+        capture = rng >= dist
+        if domain.extend:
+            # the destination is out of reach of a turn from the current heading when it lies
+            # inside a turning circle: dist < 2 R sin|err|; then fly straight on (extend) and come back
+            err = torch.remainder(psi_ref - state[..., 2] + math.pi, 2.0 * math.pi) - math.pi
+            reach = 2.0 * turn_radius(state[..., 3], loop) * torch.sin(err.abs().clamp_max(0.5 * math.pi))
+            extend = capture & (dist < reach)
+            psi = torch.where(extend, state[..., 2], psi)
+            capture = capture & ~extend
+        psi = torch.where(capture, psi_ref, psi)
     e = torch.stack((torch.cos(psi), torch.sin(psi)), -1)
     # keep the goal inside the disc of radius rho: largest t <= range with |q + t e| <= rho
     rho = 1.0 - loop.radii - domain.margin_nm / scale  # (A,)

@@ -7,7 +7,9 @@
 * ``max_speed_kt`` / ``min_speed_kt`` / ``speed_violation_fraction``: over the samples at which an
   aircraft is flying (before it arrives); the fraction counts aircraft-samples outside the envelope.
 * ``arrival_time_min``: first time an aircraft is within ``Delta`` of its destination, else None.
-* ``path_length_nm`` and ``extra_path_fraction``: flown distance against the direct route.
+* ``path_length_nm`` and ``extra_path_fraction``: flown distance against the direct route (with
+  ``destinations_nm``, an arrived aircraft's remaining distance to its destination, at most
+  ``Delta``, counts as flown).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from .rollout import Trajectory
+from .units import G_NM_PER_MIN2
 
 
 @dataclass
@@ -51,6 +54,7 @@ def compute_metrics(
     speed_limits_kt: tuple[float, float],
     direct_distance_nm: tuple[float, ...],
     start_time_min: float = 0.0,
+    destinations_nm: torch.Tensor | None = None,
 ) -> Metrics:
     """Metrics of candidate 0 of ``traj`` (the executed trajectory)."""
     pos = traj.positions_nm[0].double()  # (A, K+1, 2)
@@ -96,8 +100,13 @@ def compute_metrics(
     path = step_len.sum(-1)
     path_length = {ids[i]: float(path[i]) for i in range(n)}
     direct = {ids[i]: float(direct_distance_nm[i]) for i in range(n)}
+    # an arrived aircraft's path ends within Delta of its destination: the rest is counted as flown
+    # straight, so a direct flight has extra path 0 whatever Delta is
+    left = [0.0 if destinations_nm is None else float(torch.linalg.vector_norm(
+        pos[i, min(int(arrival[i]), k_total - 1)] - destinations_nm[i].double())) for i in range(n)]
     extra = {
-        ids[i]: (path_length[ids[i]] / direct[ids[i]] - 1.0 if arrival_time[ids[i]] is not None and direct[ids[i]] > 0 else None)
+        ids[i]: ((path_length[ids[i]] + left[i]) / direct[ids[i]] - 1.0
+                 if arrival_time[ids[i]] is not None and direct[ids[i]] > 0 else None)
         for i in range(n)
     }
     return Metrics(
@@ -112,4 +121,67 @@ def compute_metrics(
         direct_distance_nm=direct,
         extra_path_fraction=extra,
         los_events=events,
+    )
+
+
+@dataclass
+class EncounterSummary:
+    """One encounter flown by one resolver, as the traffic benchmark and campaigns report it.
+
+    ``delay``: arrival time minus the direct time ``(direct - Delta) / initial speed`` (0 for the
+    unresolved straight-line flight), in minutes, over arrived aircraft; ``extra_path``: fraction
+    of the direct route, over arrived aircraft; ``envelope_violation``: fraction of flying
+    aircraft-samples outside the speed envelope; ``max_turn_rate_deg_min``: the largest executed
+    turn rate, and ``max_bank_deg`` the bank angle a coordinated turn at that rate and the flown
+    speed needs, ``atan(omega V / g)``, over all flying samples.
+    """
+
+    n_aircraft: int
+    los_pairs: int
+    closest_approach_nm: float
+    all_arrived: bool
+    n_arrived: int
+    mean_delay_min: float | None
+    max_delay_min: float | None
+    mean_extra_path: float | None
+    max_extra_path: float | None
+    envelope_violation: float
+    max_turn_rate_deg_min: float
+    max_bank_deg: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tuple[float, ...],
+                      arrival_radius_nm: float) -> EncounterSummary:
+    """The :class:`EncounterSummary` of an executed trajectory (candidate 0) and its metrics."""
+    ids = list(metrics.arrival_time_min)
+    delays, extras = [], []
+    for i, name in enumerate(ids):
+        t = metrics.arrival_time_min[name]
+        if t is None:
+            continue
+        direct = metrics.direct_distance_nm[name]
+        delays.append(t - max(0.0, direct - arrival_radius_nm) / (initial_speeds_kt[i] / 60.0))
+        if metrics.extra_path_fraction[name] is not None:
+            extras.append(metrics.extra_path_fraction[name])
+    flying = traj.active[0, :, :-1]
+    omega = traj.inputs[0, :, :, 1].abs().double()  # rad/min
+    speed = traj.speeds_kt[0, :, 1:].double() / 60.0  # nm/min after each substep
+    omega = torch.where(flying, omega, torch.zeros_like(omega))
+    bank = torch.rad2deg(torch.atan(omega * speed / G_NM_PER_MIN2))
+    return EncounterSummary(
+        n_aircraft=len(ids),
+        los_pairs=metrics.los_count,
+        closest_approach_nm=metrics.min_separation_nm,
+        all_arrived=metrics.all_arrived,
+        n_arrived=len(delays),
+        mean_delay_min=sum(delays) / len(delays) if delays else None,
+        max_delay_min=max(delays) if delays else None,
+        mean_extra_path=sum(extras) / len(extras) if extras else None,
+        max_extra_path=max(extras) if extras else None,
+        envelope_violation=metrics.speed_violation_fraction,
+        max_turn_rate_deg_min=float(torch.rad2deg(omega.max())) if omega.numel() else 0.0,
+        max_bank_deg=float(bank.max()) if bank.numel() else 0.0,
     )

@@ -69,7 +69,6 @@ class MPCConfig:
         max_minutes: time cap of :meth:`MPCPlanner.run`.
         seed: seed of the planner's own ``torch.Generator``.
         dtype: ``float32`` or ``float64`` for the candidate rollouts (execution is float64).
-        device: torch device of the candidate rollouts.
         model: the on-board closed loop (field, law, gains, dt, Delta).
         refine: gradient refinement of the best sampled plans (off with ``steps = 0``).
         wind_model: the wind statistics the planner assumes (None: calm air, today's planner).
@@ -80,13 +79,19 @@ class MPCConfig:
         select: ``"chain"`` applies the lowest-cost state of the chain (Table 2); ``"candidate"``
             the lowest-cost proposal of the step. Identical for a uniform ``g``; with a learned
             ``g`` the chain may reject the best proposal.
+        encounter_distance_nm: for proposals that perturb only the aircraft in an encounter
+            (``"local"``): an aircraft is involved when, under the warm start or the direct plan,
+            it comes this close to another flying aircraft (or leaves the speed envelope).
+        direct_ranges: the direct plans such a proposal starts from besides the warm start: straight
+            at the destination with every goal at these points ``z_range`` of the range domain
+            (different speeds on the direct route).
     """
 
     sampling_time_min: float = 3.0
     horizon: int = 6
     samples: int = 300
-    cost: str = "distance"
-    proposal: Any = "uniform"
+    cost: str = "detour"
+    proposal: Any = "local"
     acceptance: str = "correct"
     annealing: AnnealingSchedule = field(default_factory=AnnealingSchedule)
     warm_start: bool = True
@@ -95,13 +100,14 @@ class MPCConfig:
     max_minutes: float = 240.0
     seed: int = 0
     dtype: str = "float32"
-    device: str = "cpu"
     model: ModelConfig = field(default_factory=ModelConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     wind_model: WindConfig | None = None
     wind_samples: int = 1
     wind_quantile: float | None = None
-    select: str = "chain"
+    select: str = "candidate"
+    encounter_distance_nm: float = 40.0
+    direct_ranges: tuple[float, ...] = (1.0, 0.85, 0.7)
 
     def __post_init__(self) -> None:
         def positive(name, kind=(int, float)):
@@ -113,6 +119,9 @@ class MPCConfig:
         positive("horizon", int)
         positive("samples", int)
         positive("max_minutes")
+        positive("encounter_distance_nm")
+        if not self.direct_ranges or not all(isinstance(r, (int, float)) and 0 <= r <= 1 for r in self.direct_ranges):
+            raise ConfigError(f"direct_ranges must be a non-empty tuple of numbers in [0, 1], got {self.direct_ranges!r}")
         if self.horizon > 50:
             raise ConfigError(f"horizon must be at most 50 segments, got {self.horizon}")
         if self.samples > 1_000_000:
@@ -137,6 +146,17 @@ class MPCConfig:
             raise ConfigError(f"wind_quantile must be in (0, 1] or None, got {self.wind_quantile!r}")
         if self.turn_rate_limit_bank_deg is not None and not (0 < self.turn_rate_limit_bank_deg < 80):
             raise ConfigError(f"turn_rate_limit_bank_deg must be in (0, 80), got {self.turn_rate_limit_bank_deg!r}")
+
+    @classmethod
+    def paper(cls, **overrides) -> "MPCConfig":
+        """The paper's planner (``--preset paper``): cost (13), the uniform proposal ``g`` and
+        Table 2's chain, the goal domain without the extend rule, and :meth:`ModelConfig.paper`."""
+        base = cls(cost="distance", proposal="uniform", select="chain", domain=GoalDomain(extend=False),
+                   model=ModelConfig.paper())
+        try:
+            return replace(base, **overrides)
+        except TypeError as exc:
+            raise ConfigError(f"unknown planner option: {exc}") from None
 
     @property
     def steps_per_segment(self) -> int:
@@ -167,7 +187,11 @@ class Plan:
 
 @dataclass
 class PlanInfo:
-    """Diagnostics of one MPC step."""
+    """Diagnostics of one MPC step.
+
+    ``best_index``: the candidate the applied plan is (or, when ``refined``, was refined from);
+    ``sampled_cost``: the cost of the best sampled candidate before refinement; ``nonfinite_grads``:
+    gradient entries refinement found NaN or infinite and zeroed (it warns when there are any)."""
 
     best_cost: float
     best_index: int
@@ -181,6 +205,7 @@ class PlanInfo:
     sampled_cost: float = math.nan
     refined: bool = False
     refine_time_s: float = 0.0
+    nonfinite_grads: int = 0
 
     def to_dict(self, history: bool = False) -> dict[str, Any]:
         d = asdict(self)
@@ -253,6 +278,9 @@ class MPCPlanner:
                 raise ConfigError(f"unknown planner option: {exc}") from None
         self.config = config
         self.proposal = make_proposal(config.proposal)
+        if getattr(self.proposal, "needs_anchors", False) and config.select == "chain":
+            raise ConfigError(f"proposal {getattr(self.proposal, 'name', 'custom')!r} has no density for Table 2's "
+                              "chain: use select='candidate'")
         self.cost = make_cost(config.cost)
         self.generator = generator or torch.Generator(device="cpu").manual_seed(config.seed)
         self.dtype = _DTYPES[config.dtype]
@@ -266,7 +294,7 @@ class MPCPlanner:
         if key not in self._loops:
             if len(self._loops) >= 8:
                 self._loops.pop(next(iter(self._loops)))
-            loop = build_closed_loop(scenario, self.config.model, dtype, self.config.device)
+            loop = build_closed_loop(scenario, self.config.model, dtype)
             self._loops[key] = loop
         return self._loops[key]
 
@@ -279,7 +307,7 @@ class MPCPlanner:
         key = ("wind", scenario)
         if key not in self._loops:
             wind = WindField(cfg.wind_model, scenario.workspace_radius_nm, cfg.wind_samples, seed=cfg.seed + 7919,
-                             dtype=self.dtype, device=cfg.device)
+                             dtype=self.dtype)
             self._loops[key] = replace(loop, wind=wind)
         return self._loops[key]
 
@@ -302,8 +330,8 @@ class MPCPlanner:
         limit = None
         if self.config.turn_rate_limit_bank_deg is not None:
             limit = bank_limited_turn_rate(self.config.turn_rate_limit_bank_deg, 454.0)
-        dest = scenario.destinations(dtype=self.dtype, device=self.config.device)[:, :2]
-        return CostContext(dest, scenario.radii(dtype=self.dtype, device=self.config.device),
+        dest = scenario.destinations(dtype=self.dtype)[:, :2]
+        return CostContext(dest, scenario.radii(dtype=self.dtype),
                            scenario.speed_limits_kt, turn_rate_limit=limit)
 
     def predict(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor, active: torch.Tensor | None = None) -> Trajectory:
@@ -331,7 +359,8 @@ class MPCPlanner:
         return ev
 
     def _refine(self, scenario, state, active, z, traj, ev, best):
-        """Safeguarded refinement of the ``top_k`` best candidates; returns (z, traj, value, refined)."""
+        """Safeguarded refinement of the ``top_k`` best candidates; returns (z, traj, value, refined,
+        index of the sampled candidate the returned plan starts from, zeroed non-finite gradients)."""
         cfg = self.config.refine
         ctx = self._cost_context(scenario)
         order = _ranking(ev.value, ev.violation)
@@ -352,7 +381,8 @@ class MPCPlanner:
                 improved.logical_or_(better)
             return self._aggregate(soft_cost(self.config.cost, traj_, ctx, cfg.temps))
 
-        refined_z, _ = refine(z[top], objective, cfg)
+        result = refine(z[top], objective, cfg)
+        refined_z, bad = result.z, result.nonfinite_grads
         # candidates: the last iterates, then the best earlier iterates that improved on their start
         cand = torch.cat([refined_z, best_z[improved]])
         origin = list(range(n)) + improved.nonzero().flatten().tolist()
@@ -363,8 +393,25 @@ class MPCPlanner:
         if keep:
             k = min(keep, key=lambda i: (float(r_ev.value[i]), float(r_ev.violation[i])))
             if _not_worse(r_ev, k, ev, best):
-                return cand[k], _select(r_traj, k * self._k_wind), float(r_ev.value[k]), True
-        return z[best], _select(traj, best * self._k_wind), float(ev.value[best]), False
+                return cand[k], _select(r_traj, k * self._k_wind), float(r_ev.value[k]), True, int(top[origin[k]]), bad
+        return z[best], _select(traj, best * self._k_wind), float(ev.value[best]), False, best, bad
+
+    def _involved(self, scenario: Scenario, state: torch.Tensor, active: torch.Tensor,
+                  anchors: torch.Tensor) -> torch.Tensor:
+        """``(A,)`` bool: aircraft that, under any of the ``anchors`` ``(M, A, N, 2)``, come within
+        ``encounter_distance_nm`` of another flying aircraft or leave the speed envelope."""
+        traj = self.predict(scenario, state, anchors, active)
+        pos = traj.positions_nm  # (M*K, A, T, 2)
+        flying = traj.active
+        d = torch.linalg.vector_norm(pos.unsqueeze(2) - pos.unsqueeze(1), dim=-1)  # (M, A, A, T)
+        both = flying.unsqueeze(2) & flying.unsqueeze(1)
+        eye = torch.eye(scenario.n_aircraft, dtype=torch.bool).unsqueeze(-1)
+        d = torch.where(both & ~eye, d, torch.full_like(d, math.inf))
+        close = (d.amin(-1) < self.config.encounter_distance_nm).any(-1)  # (M, A)
+        lo, hi = scenario.speed_limits_kt
+        speed = traj.speeds_kt
+        outside = (((speed < lo) | (speed > hi)) & flying).any(-1)
+        return (close | outside).any(0) & active
 
     # -- one MPC step --------------------------------------------------------------------------
     def plan(
@@ -399,14 +446,23 @@ class MPCPlanner:
         context = PlanContext(state.to(self.dtype), active, loop.destinations, loop.radii, cfg.horizon,
                               scenario.workspace_radius_nm)
         with torch.inference_mode():
+            shape = (scenario.n_aircraft, cfg.horizon, 2)
+            if previous is None:  # first step: the nominal plan, straight at the destination at mid range
+                shifted = torch.full(shape, 0.5, dtype=self.dtype)
+            else:
+                shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1).to(self.dtype)
+            if getattr(self.proposal, "needs_anchors", False):  # warm start (if on), then the direct plans
+                context.anchors = torch.stack(([shifted] if cfg.warm_start else [])
+                                              + [_direct_plan(shape, r, self.dtype) for r in cfg.direct_ranges])
+                context.involved = self._involved(scenario, state, active, context.anchors)
             z, log_g = self.proposal.sample(context, cfg.samples, self.generator)
-            if cfg.warm_start:
-                if previous is None:  # first step: the nominal plan, straight at the destination at mid range
-                    shifted = torch.full_like(z[0], 0.5)
-                else:
-                    shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1).to(z)
-                z = torch.cat((shifted.unsqueeze(0), z[1:]), 0)
-                log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0)).to(log_g), log_g[1:]))
+            if context.anchors is not None:  # the anchors themselves are the first candidates
+                m = min(context.anchors.shape[0], cfg.samples)
+                z = torch.cat((context.anchors[:m].to(z), z[m:]), 0)
+                log_g = torch.cat((self.proposal.log_prob(context, z[:m]).to(log_g), log_g[m:]))
+            elif cfg.warm_start:
+                z = torch.cat((shifted.unsqueeze(0).to(z), z[1:]), 0)
+                log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0).to(z)).to(log_g), log_g[1:]))
             traj, ev = self.evaluate(scenario, state, z, active)
             finite = torch.isfinite(traj.states).flatten(1).all(-1).view(-1, self._k_wind).all(1)
             if not bool(finite.all()):  # a non-finite candidate is an infeasible candidate
@@ -422,8 +478,11 @@ class MPCPlanner:
                 best = int(torch.argmin(ev.violation))
             t_chain = time.perf_counter()
         values = ev.value.double().cpu().numpy()
+        sampled = best
+        nonfinite = 0
         if cfg.refine.steps > 0:
-            chosen_z, chosen, best_cost, refined = self._refine(scenario, state, active, z, traj, ev, best)
+            chosen_z, chosen, best_cost, refined, best, nonfinite = self._refine(scenario, state, active, z, traj, ev,
+                                                                                best)
         else:
             # realisation 0 of the chosen candidate gives the uplinked (absolute) goals
             chosen_z, chosen, best_cost, refined = z[best], _select(traj, best * self._k_wind), float(values[best]), False
@@ -438,9 +497,10 @@ class MPCPlanner:
             rollout_time_s=t_roll - started,
             chain_time_s=t_chain - t_roll,
             plan_time_s=t_refine - started,
-            sampled_cost=float(values[best]),
+            sampled_cost=float(values[sampled]),
             refined=refined,
             refine_time_s=t_refine - t_chain,
+            nonfinite_grads=nonfinite,
         )
         plan = Plan(
             z=chosen_z.detach().clone(),
@@ -454,7 +514,7 @@ class MPCPlanner:
     def run(
         self,
         scenario: Scenario,
-        progress: bool = True,
+        progress: bool = False,
         faults: Sequence[Fault | str] = (),
         fault_seed: int = 0,
         wind: WindConfig | None = None,
@@ -526,7 +586,8 @@ class MPCPlanner:
             raise numerical
         traj = concat_trajectories(parts)
         metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64),
-                                  scenario.speed_limits_kt, scenario.direct_distance_nm())
+                                  scenario.speed_limits_kt, scenario.direct_distance_nm(),
+                                  destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2])
         metrics.wall_time_s = time.perf_counter() - started
         goals = traj.goals[0]  # (A, steps, 3) the goals actually flown
         goals = torch.cat((goals[..., :2] * scenario.workspace_radius_nm, goals[..., 2:]), -1)
@@ -539,6 +600,14 @@ class MPCPlanner:
             numerical.partial = result  # the run up to the last finite step, for the caller to save
             raise numerical
         return result
+
+
+def _direct_plan(shape: tuple[int, int, int], z_range: float, dtype: torch.dtype) -> torch.Tensor:
+    """``(A, N, 2)`` a direct plan: every goal at ``z_range`` of the range domain, on the bearing to
+    the destination (with capture, straight through it)."""
+    z = torch.full(shape, 0.5, dtype=dtype)
+    z[..., 0] = z_range
+    return z
 
 
 def _select(traj: Trajectory, index: int) -> Trajectory:

@@ -28,6 +28,9 @@ class PlanContext:
     Attributes:
         state: ``(A, 4)`` current states; active: ``(A,)`` bool; destinations: ``(A, 3)``;
         radii: ``(A,)``; horizon: ``N``; length_scale_nm: ``R``.
+        anchors: ``(M, A, N, 2)`` reference plans (the warm start, the direct plan), or None;
+        involved: ``(A,)`` bool, aircraft in a predicted encounter under the anchors, or None
+        (both filled by the planner for proposals with ``needs_anchors = True``).
     """
 
     state: torch.Tensor
@@ -36,6 +39,8 @@ class PlanContext:
     radii: torch.Tensor
     horizon: int
     length_scale_nm: float
+    anchors: torch.Tensor | None = None
+    involved: torch.Tensor | None = None
 
 
 class Proposal(Protocol):
@@ -108,7 +113,58 @@ class DefensiveMixture:
         return torch.where(inside, lp, torch.full_like(lp, -math.inf)).to(z.dtype)
 
 
-PROPOSALS: dict[str, type] = {"uniform": UniformProposal}
+class LocalProposal:
+    """Perturb only the aircraft in an encounter: a random local search around reference plans.
+
+    Each candidate starts from one of the context's ``anchors`` (chosen uniformly per aircraft:
+    the warm start or a direct plan) and redraws the whole plan of each *involved* aircraft with
+    probability ``p_involved`` (at least one per candidate) and of each other flying aircraft with
+    probability ``p_other``; a redrawn plan is, with equal probability, the anchor moved by a
+    Gaussian step of standard deviation 0.05 or 0.15 (clipped to the cube), or uniform on the cube. An aircraft in no predicted encounter thus
+    keeps a reference plan in most candidates, so the no-conflict plan is among them exactly.
+
+    It has no density (point masses at the anchors): use it with ``MPCConfig(select="candidate")``
+    (the lowest-cost candidate), not with Table 2's chain; ``log g`` is returned as 0.
+    """
+
+    name = "local"
+    needs_anchors = True
+
+    def __init__(self, p_involved: float = 0.2, p_other: float = 0.02):
+        for v, nm in ((p_involved, "p_involved"), (p_other, "p_other")):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+                raise ConfigError(f"local proposal {nm} must be in [0, 1], got {v!r}")
+        self.p_involved, self.p_other = float(p_involved), float(p_other)
+
+    def sample(self, context: PlanContext, n: int, generator: torch.Generator):
+        if context.anchors is None or context.involved is None:
+            raise ConfigError("the local proposal needs the planner's anchors (PlanContext.anchors/involved)")
+        anchors = context.anchors  # (M, A, N, 2)
+        m, a = anchors.shape[:2]
+        dtype, device = context.state.dtype, context.state.device
+        pick = torch.randint(m, (n, a), generator=generator, device=device)
+        z = anchors.to(dtype)[pick, torch.arange(a, device=device)]  # (n, A, N, 2)
+        involved = context.involved.to(device) & context.active.to(device)
+        p = torch.where(involved, self.p_involved, self.p_other).to(dtype)
+        redraw = torch.rand(n, a, generator=generator, dtype=dtype, device=device) < p
+        if bool(involved.any()):  # at least one involved aircraft redrawn in every candidate
+            idx = involved.nonzero().flatten()
+            forced = idx[torch.randint(len(idx), (n,), generator=generator, device=device)]
+            redraw[torch.arange(n, device=device), forced] = True
+        # a redrawn plan: uniform on the cube, or the anchor moved by a Gaussian step of a random scale
+        scale = torch.tensor((0.05, 0.15, math.inf), dtype=dtype, device=device)
+        scale = scale[torch.randint(3, (n, a, 1, 1), generator=generator, device=device)]
+        step = torch.randn(z.shape, generator=generator, dtype=dtype, device=device) * scale
+        uniform = torch.rand(z.shape, generator=generator, dtype=dtype, device=device)
+        fresh = torch.where(torch.isinf(scale), uniform, (z + step.nan_to_num(0.0)).clamp(0.0, 1.0))
+        z = torch.where(redraw[..., None, None], fresh, z)
+        return z, torch.zeros(n, dtype=dtype, device=device)
+
+    def log_prob(self, context: PlanContext, z: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(z.shape[0], dtype=z.dtype, device=z.device)
+
+
+PROPOSALS: dict[str, type] = {"uniform": UniformProposal, "local": LocalProposal}
 
 
 def make_proposal(spec) -> Proposal:

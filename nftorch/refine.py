@@ -30,7 +30,7 @@ from typing import Callable
 
 import torch
 
-from .costs import CostContext, final_distances_nm, heading_changes
+from .costs import CostContext, DetourCost, detours_nm, final_distances_nm, heading_changes
 from .errors import ConfigError
 from .rollout import Trajectory
 
@@ -138,6 +138,8 @@ SOFT_PERFORMANCE: dict[str, Callable[[Trajectory, CostContext, SoftCostTemps], t
     "distance": _soft_distance,
     "straightness": _soft_straightness(0.0),
     "straightness-reg": _soft_straightness(math.radians(1.0)),
+    "detour": lambda traj, ctx, temps: (final_distances_nm(traj, ctx).sum(-1)
+                                        + DetourCost.detour_weight * detours_nm(traj, ctx).sum(-1)),
 }
 
 

@@ -54,6 +54,9 @@ class ClosedLoop:
         dt: integration step (minutes).
         wind: optional :class:`~nftorch.wind.WindField`; candidate ``b`` flies realisation ``b % K``
             and the wind adds to the ground velocity (``q' = u J + w(q)``, explicit in ``w``).
+        lateral_accel_max: the vehicle's bank limit ``g tan(phi)`` (internal units): turn rates are
+            saturated at ``lateral_accel_max / u`` (:func:`~nftorch.physics.dynamics.step_components`);
+            None: no limit.
     """
 
     radii: torch.Tensor
@@ -64,6 +67,7 @@ class ClosedLoop:
     law: ControlLaw
     dt: float = 0.1
     wind: Any = None
+    lateral_accel_max: float | None = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0):
@@ -174,6 +178,7 @@ class _Loop(NamedTuple):
     radii: torch.Tensor
     field_params: FieldParams
     wind: tuple | None = None  # (kx, ky, phi, ax, ay, mean_x, mean_y), each (B, M) or 0-d; None: calm
+    lateral_accel_max: float | None = None
 
 
 def _fused_law(law) -> bool:
@@ -192,7 +197,8 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
 
     return _Loop(field_constants(loop.radii.to(dtype), loop.field) if fused else None, loop.law,
                  loop.law.scalars(dtype, device) if fused else None, loop.dt, dest[:, :1], dest[:, 1:],
-                 scalar(loop.arrival_radius**2), scalar(0.0), loop.radii, loop.field)
+                 scalar(loop.arrival_radius**2), scalar(0.0), loop.radii, loop.field,
+                 lateral_accel_max=loop.lateral_accel_max)
 
 
 def _substep(lp: _Loop, carry: tuple, seg: tuple) -> tuple[tuple, torch.Tensor, torch.Tensor]:
@@ -209,15 +215,14 @@ def _substep(lp: _Loop, carry: tuple, seg: tuple) -> tuple[tuple, torch.Tensor, 
         goal_x, goal_y, normal_x, normal_y = seg
         f = field_components(x, y, goal_x, goal_y, normal_x, normal_y, lp.field, active, inactive_own=False)
         control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma, lp.law_scalars)
-        new = step_components(x, y, theta, u, control, lp.dt)
-        omega = control.omega
+        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max)
     else:  # any control law: (B, A, ...) states through the public interfaces
         (goal,) = seg
         state = torch.stack((x, y, theta, u), -1).transpose(0, 1)
         field = navigation_field(state[..., :2], goal[..., :2], goal[..., 2], lp.radii, lp.field_params, active.t())
         control = ControlOutput(*(c.t() for c in lp.law(state, field, goal[..., :2])))
-        new = step_components(x, y, theta, u, control, lp.dt)
-        omega = control.omega
+        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max)
+    omega = new.omega
     new_x, new_y = new.x, new.y
     if lp.wind is not None:  # ground velocity = air velocity + wind at the substep's start
         kx, ky, phi, ax, ay, mx, my = lp.wind

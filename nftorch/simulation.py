@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import torch
@@ -22,7 +22,7 @@ from .physics.control import ControlGains, make_control_law
 from .physics.field import FieldParams
 from .rollout import ClosedLoop, Trajectory, check_finite, rollout
 from .scenario import Scenario
-from .units import state_to_internal
+from .units import lateral_accel_internal, state_to_internal
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,8 @@ class ModelConfig:
         dt_min: integration step in minutes.
         arrival_radius_nm: ``Delta``: an aircraft within it of its destination has arrived and
             leaves the sector.
+        bank_limit_deg: the vehicle's bank limit ``phi``: turn rates are saturated at
+            ``g tan(phi) / V`` (a coordinated turn); None: no limit.
     """
 
     law: str = "dnf-saturated"
@@ -43,13 +45,24 @@ class ModelConfig:
     field: FieldParams = field(default_factory=FieldParams)
     dt_min: float = 0.1
     arrival_radius_nm: float = 2.0
+    bank_limit_deg: float | None = 30.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.dt_min, (int, float)) and math.isfinite(self.dt_min) and 0 < self.dt_min <= 1.0):
             raise ConfigError(f"dt_min must be in (0, 1] minutes, got {self.dt_min!r}")
         if not (isinstance(self.arrival_radius_nm, (int, float)) and 0 < self.arrival_radius_nm < 100):
             raise ConfigError(f"arrival_radius_nm must be in (0, 100) nm, got {self.arrival_radius_nm!r}")
+        if self.bank_limit_deg is not None and not (
+                isinstance(self.bank_limit_deg, (int, float)) and 0 < self.bank_limit_deg < 80):
+            raise ConfigError(f"bank_limit_deg must be in (0, 80) degrees or None, got {self.bank_limit_deg!r}")
         make_control_law(self.law, self.gains)  # validates the name
+
+    @classmethod
+    def paper(cls, **overrides) -> "ModelConfig":
+        """The on-board loop as the paper reproduction uses it (``--preset paper``): heading gain
+        ``K_theta = 1/min``, sensing range ``d_s = R/3`` (100 nm), no bank limit."""
+        base = cls(gains=ControlGains(k_theta=1.0), field=FieldParams(sensing_range=1.0 / 3.0), bank_limit_deg=None)
+        return replace(base, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -70,6 +83,7 @@ def build_closed_loop(
         arrival_radius=model.arrival_radius_nm / r,
         field=model.field,
         law=make_control_law(model.law, model.gains),
+        lateral_accel_max=None if model.bank_limit_deg is None else lateral_accel_internal(model.bank_limit_deg, r),
         dt=model.dt_min,
     )
 
@@ -152,7 +166,8 @@ def simulate(
                 break
     traj = concat_trajectories(parts)
     metrics = compute_metrics(
-        traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt, scenario.direct_distance_nm()
+        traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt, scenario.direct_distance_nm(),
+        destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2],
     )
     metrics.wall_time_s = time.perf_counter() - started
     return SimulationResult(scenario, model, traj, metrics, minutes=traj.n_steps * model.dt_min)

@@ -47,6 +47,11 @@ def bank_limited_turn_rate(bank_deg: float, speed_kt: float) -> float:
     return G_NM_PER_MIN2 * math.tan(deg_to_rad(bank_deg)) / kt_to_nm_per_min(speed_kt)
 
 
+def lateral_accel_internal(bank_deg: float, radius_nm: float) -> float:
+    """``g tan(phi)`` of a coordinated turn at bank ``phi``, in internal units (``R`` per minute squared)."""
+    return G_NM_PER_MIN2 * math.tan(deg_to_rad(bank_deg)) / radius_nm
+
+
 def state_to_internal(state_phys: torch.Tensor, radius_nm: float) -> torch.Tensor:
     """``(..., 4)`` ``[x_nm, y_nm, heading_rad, speed_kt]`` -> normalised ``[x, y, theta, u]``."""
     scale = state_phys.new_tensor([1.0 / radius_nm, 1.0 / radius_nm, 1.0, 1.0 / (MIN_PER_HOUR * radius_nm)])

@@ -23,7 +23,11 @@ from nftorch.wind import WindConfig, WindField
 F64 = torch.float64
 
 
-def _problem(scenario, batch, n_segments, seed, dtype=F64, model=None):
+#: the model the hand-written backward covers: the default without the vehicle's bank limit
+MANUAL = ModelConfig(bank_limit_deg=None)
+
+
+def _problem(scenario, batch, n_segments, seed, dtype=F64, model=MANUAL):
     loop = build_closed_loop(scenario, model, dtype)
     gen = torch.Generator().manual_seed(seed)
     x0 = initial_state(scenario, dtype).expand(batch, -1, -1).clone()
@@ -68,10 +72,12 @@ def _assert_same(manual, auto, rtol=1e-9, atol=1e-11):
 
 
 MODELS = {
-    "default": ModelConfig(),
-    "dnf-linear": ModelConfig(law="dnf"),
-    "dnf-reversing": ModelConfig(law="dnf", gains=ControlGains(forward_only=False)),
-    "saturated-reversing": ModelConfig(gains=ControlGains(forward_only=False)),
+    # the hand-written backward covers the vehicle without a bank limit (the default model's limit
+    # falls back to autograd: see test_unsupported_models_fall_back)
+    "default": ModelConfig(bank_limit_deg=None),
+    "dnf-linear": ModelConfig(law="dnf", bank_limit_deg=None),
+    "dnf-reversing": ModelConfig(law="dnf", gains=ControlGains(forward_only=False), bank_limit_deg=None),
+    "saturated-reversing": ModelConfig(gains=ControlGains(forward_only=False), bank_limit_deg=None),
 }
 
 
@@ -112,7 +118,7 @@ def test_manual_backward_in_float32_is_close_to_float64():
     sc = random_encounter(4, seed=2)
     loop, x0, z = _problem(sc, 3, 2, 2)
     (_, g64), _ = _both(loop, x0, _param_goals(loop, z), 2, 20)
-    loop32, x32, z32 = build_closed_loop(sc, None, torch.float32), x0.float(), z.float()
+    loop32, x32, z32 = build_closed_loop(sc, MANUAL, torch.float32), x0.float(), z.float()
     (_, g32), _ = _both(loop32, x32, _param_goals(loop32, z32), 2, 20)
     torch.testing.assert_close(g32[0].double(), g64[0], rtol=1e-3, atol=1e-3 * float(g64[0].abs().max()))
 
@@ -152,7 +158,8 @@ def test_unsupported_models_fall_back_to_autograd():
     cases = {
         "product": ModelConfig(field=FieldParams(coupling="product")),
         "f-term": ModelConfig(field=FieldParams(f_level=0.05)),
-        "wide sensing": ModelConfig(field=FieldParams(sensing_range=1.5)),
+        "wide sensing": ModelConfig(field=FieldParams(sensing_range=1.5), bank_limit_deg=None),
+        "bank limit": ModelConfig(),
     }
     for name, model in cases.items():
         loop, x0, z = _problem(sc, 2, 1, 1, model=model)

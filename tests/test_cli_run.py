@@ -61,7 +61,7 @@ def test_run_writes_every_file_with_the_required_keys(run_dir, capsys):
     assert result["scenario"]["name"] == "paper3"
     planner = result["planner"]
     assert (planner["samples"], planner["horizon"], planner["max_minutes"], planner["seed"]) == (16, 2, 9.0, 3)
-    assert (planner["cost"], planner["sampling_time_min"], planner["warm_start"]) == ("distance", 3.0, True)
+    assert (planner["cost"], planner["sampling_time_min"], planner["warm_start"]) == ("detour", 3.0, True)
     assert result["mpc_steps"] == 3 == len(result["steps"])  # 9 min / T = 3 min, nobody arrives
     assert isinstance(result["plan_time_s"], float) and result["plan_time_s"] > 0
     assert isinstance(result["fallback_steps"], list)
@@ -82,7 +82,7 @@ def test_run_prints_a_summary(tmp_path, capsys):
     out = tmp_path / "o"
     assert _run(out, "--no-plots") == 0
     stdout = capsys.readouterr().out
-    for words in ("min separation", "MPC steps: 3", "plan time", "fallback steps", "cost distance", str(out)):
+    for words in ("min separation", "MPC steps: 3", "plan time", "fallback steps", "cost detour", str(out)):
         assert words in stdout, words
     assert sorted(p.name for p in out.iterdir()) == ["result.json", "trajectory.csv"]  # --no-plots
 
@@ -103,9 +103,9 @@ def test_same_seed_is_reproducible_and_another_seed_differs(tmp_path):
     dirs = {}
     for name, seed in (("a", "0"), ("b", "0"), ("c", "1")):
         dirs[name] = tmp_path / name
-        # without the warm start, so that every candidate is a seeded draw (with it, the nominal
-        # first-step plan can beat all 16 draws for any seed)
-        assert _run(dirs[name], "--seed", seed, "--no-plots", "--no-warm-start") == 0
+        # the paper's planner without the warm start, so that every candidate is a seeded draw (the
+        # default resolver flies paper3's first minutes on its direct plans whatever the seed)
+        assert _run(dirs[name], "--seed", seed, "--no-plots", "--no-warm-start", "--preset", "paper") == 0
     results = {k: _strip_timing(_strict_json(d / "result.json")) for k, d in dirs.items()}
     csvs = {k: (d / "trajectory.csv").read_bytes() for k, d in dirs.items()}
     assert results["a"] == results["b"]

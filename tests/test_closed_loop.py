@@ -87,8 +87,8 @@ def test_integration_step_converges_at_first_order(seed):
     side; convergence is a property of the regular cases checked here.)
     """
     sc = random_encounter(4, seed)
-    ref = simulate(sc, 30.0, ModelConfig(dt_min=0.0125)).trajectory.positions_nm[0, :, -1]
-    err = {dt: float((simulate(sc, 30.0, ModelConfig(dt_min=dt)).trajectory.positions_nm[0, :, -1] - ref).norm(dim=-1).max())
+    ref = simulate(sc, 30.0, ModelConfig.paper(dt_min=0.0125)).trajectory.positions_nm[0, :, -1]
+    err = {dt: float((simulate(sc, 30.0, ModelConfig.paper(dt_min=dt)).trajectory.positions_nm[0, :, -1] - ref).norm(dim=-1).max())
            for dt in (0.1, 0.05)}
     assert err[0.1] < 1.0
     assert 1.6 < err[0.1] / err[0.05] < 2.8, err
@@ -108,11 +108,11 @@ def test_arrived_aircraft_leave_the_sector():
 
 
 def test_paper3_pure_navigation_function_reproduces_fig3_4():
-    """Fig. 3-4 with the default (saturated) law: conflict-free, speeds decaying far below 366 kt at
+    """Fig. 3-4 with the paper preset's (saturated) law: conflict-free, speeds decaying far below 366 kt at
     the goal. The figure's aircraft need over 300 min and never exceed 454 kt; this model arrives
     after about an hour, cruising at up to the law's bound K_u / (K_b + M) = 531 kt
     (docs/model.md, departure 2), and brakes only in the last ~3 minutes."""
-    res = simulate(paper3(), 300.0)
+    res = simulate(paper3(), 300.0, model=ModelConfig.paper())
     m = res.metrics
     assert m.los_count == 0 and 70.0 < m.min_separation_nm < 80.0
     assert m.all_arrived

@@ -36,10 +36,12 @@ def test_plan_accepts_a_physical_state():
 
 
 def test_same_seed_same_run_and_different_seed_differs():
+    # the paper's planner, whose every candidate is a seeded draw (the default resolver flies an
+    # encounter without conflict on its direct plans whatever the seed)
     sc = random_encounter(3, seed=11)
-    a = MPCPlanner(seed=5, **SMALL).run(sc, progress=False)
-    b = MPCPlanner(seed=5, **SMALL).run(sc, progress=False)
-    c = MPCPlanner(seed=6, **SMALL).run(sc, progress=False)
+    a = MPCPlanner(MPCConfig.paper(seed=5, **SMALL)).run(sc, progress=False)
+    b = MPCPlanner(MPCConfig.paper(seed=5, **SMALL)).run(sc, progress=False)
+    c = MPCPlanner(MPCConfig.paper(seed=6, **SMALL)).run(sc, progress=False)
     assert torch.equal(a.trajectory.states, b.trajectory.states)
     assert [i.best_cost for i in a.plan_infos] == [i.best_cost for i in b.plan_infos]
     assert not torch.equal(a.trajectory.states, c.trajectory.states)

@@ -119,6 +119,8 @@ def supported(loop) -> str | None:
         return "field f-term (f_level > 0)"
     if loop.wind is not None:
         return "wind"
+    if loop.lateral_accel_max is not None:
+        return "bank-limited turn rate (lateral_accel_max)"
     return None
 
 

@@ -58,7 +58,7 @@ class ControlGains:
 
     k_u: float = 0.18
     k_b: float = 6.0
-    k_theta: float = 1.0
+    k_theta: float = 3.0
     m: float = 0.1
     length_scale: float = 1.0 / 3.0
     forward_only: bool = True

@@ -8,12 +8,18 @@ Integrator: fixed-step semi-implicit Euler with step ``dt`` (minutes). With ``a 
 control law, the speed is updated implicitly in the damping ``c`` and explicitly in ``F``::
 
     u+     = (u + dt F) / (1 + dt c)
+    omega  = clamp(omega_cmd, -a_max / u+, a_max / u+)        (bank limit, if a_max is set)
     theta+ = theta + dt omega
     q+     = q + dt u+ [cos theta+, sin theta+]
 
 The damping ``|grad Phi . J|`` grows without bound as an aircraft nears another protected zone;
 explicit Euler would then flip the sign of ``u`` (``dt c > 2``), while this update brakes smoothly
 for any ``dt``. The heading is explicit and needs ``K_theta dt < 1`` (checked by the rollout config).
+
+The optional bank limit is the vehicle's: a coordinated turn at bank ``phi`` has lateral acceleration
+``a_max = g tan(phi)`` and turn rate ``a_max / V``, so a commanded turn rate beyond it is saturated
+(``a_max`` in internal units, normalised length per minute squared; see
+:func:`nftorch.units.lateral_accel_internal`).
 """
 
 from __future__ import annotations
@@ -27,8 +33,8 @@ from .control import ControlOutput
 
 class StepComponents(NamedTuple):
     """One integrator step on components (each of one shape, e.g. ``(A, B)``): the new
-    ``x, y, theta, u``, ``cos`` and ``sin`` of the new heading (reused by the next step's law) and the
-    applied acceleration ``(u+ - u) / dt``."""
+    ``x, y, theta, u``, ``cos`` and ``sin`` of the new heading (reused by the next step's law), the
+    applied acceleration ``(u+ - u) / dt`` and the applied turn rate."""
 
     x: torch.Tensor
     y: torch.Tensor
@@ -37,28 +43,35 @@ class StepComponents(NamedTuple):
     cos_theta: torch.Tensor
     sin_theta: torch.Tensor
     accel: torch.Tensor
+    omega: torch.Tensor
 
 
 def step_components(
-    x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, u: torch.Tensor, control: ControlOutput, dt: float
+    x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, u: torch.Tensor, control: ControlOutput, dt: float,
+    lateral_accel_max: float | None = None,
 ) -> StepComponents:
     """The semi-implicit Euler step of the module docstring on components (the rollout's hot path)."""
     u_new = torch.add(u, control.forcing, alpha=dt) / (1.0 + dt * control.damping)
-    theta_new = torch.add(theta, control.omega, alpha=dt)
+    omega = control.omega
+    if lateral_accel_max is not None:
+        limit = lateral_accel_max / u_new.clamp_min(1e-9)
+        omega = torch.minimum(torch.maximum(omega, -limit), limit)
+    theta_new = torch.add(theta, omega, alpha=dt)
     cos_new, sin_new = torch.cos(theta_new), torch.sin(theta_new)
     x_new = torch.addcmul(x, u_new, cos_new, value=dt)
     y_new = torch.addcmul(y, u_new, sin_new, value=dt)
-    return StepComponents(x_new, y_new, theta_new, u_new, cos_new, sin_new, (u_new - u) / dt)
+    return StepComponents(x_new, y_new, theta_new, u_new, cos_new, sin_new, (u_new - u) / dt, omega)
 
 
-def step(state: torch.Tensor, control: ControlOutput, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+def step(state: torch.Tensor, control: ControlOutput, dt: float,
+         lateral_accel_max: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Advance ``(B, A, 4)`` states by one step.
 
     Returns the new state and the applied input ``(B, A, 2)`` ``[a, omega]`` (``a`` the effective
     acceleration ``(u+ - u) / dt``).
     """
     x, y, theta, u = state.unbind(-1)
-    out = step_components(x, y, theta, u, control, dt)
+    out = step_components(x, y, theta, u, control, dt, lateral_accel_max)
     new_state = torch.stack((out.x, out.y, out.theta, out.u), -1)
-    inputs = torch.stack((out.accel, control.omega), -1)
+    inputs = torch.stack((out.accel, out.omega), -1)
     return new_state, inputs

@@ -1,0 +1,393 @@
+"""The traffic benchmark (issue 13): seeded crossing traffic of 2-40 aircraft and rings, resolvers side by side.
+
+    python experiments/traffic.py                        # the default run (see docs: hours on 2 cores)
+    python experiments/traffic.py --quick --out /tmp/t   # tiny budget (smoke test)
+    python experiments/traffic.py --sizes 2,8 --seeds-per-size 5 --planners straight,nftorch
+
+Encounters: ``traffic-N-sSEED`` (:func:`nftorch.scenario.traffic_encounter`) for every ``N`` of
+``--sizes`` and ``--seeds-per-size`` seeds from ``--first-seed`` on (seeds never used to tune the
+planner: tuning used seeds 1-3), plus ``ring-N`` for ``--rings``. Resolvers (``--planners``):
+
+    straight   the unresolved baseline: every aircraft straight to its destination at its initial speed
+    nftorch    ``MPCPlanner(MPCConfig(...))``: the default planner
+    paper      ``MPCPlanner(MPCConfig.paper(...))``: the paper's settings (issue 12's preset)
+    mvp        BlueSky's MVP (needs ``pip install -e ".[bluesky]"``; skipped with a note otherwise)
+
+Per encounter and resolver (:class:`nftorch.metrics.EncounterSummary`): LoS pairs, closest approach,
+arrivals, mean and max delay and extra path, envelope violations, largest turn rate and the bank it
+needs, plan time per MPC step, wall time. Rows are appended to ``results.jsonl`` as they finish, so
+an interrupted run resumes where it stopped (same command). At the end: ``table.md`` (per resolver
+and per size), ``summary.json`` and figures (``extra_path_delay.png``: extra path and delay
+against N; ``frontier.png``: closest approach against extra path; ``tracks_<planner>.png``: a
+typical and the worst encounter per N). Tracks (1-min samples) are kept in ``tracks/`` for the
+figures (not committed).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+from tqdm.auto import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import fmt, markdown_table, parse_args  # noqa: E402
+
+PLANNERS = ("straight", "nftorch", "paper", "mvp")
+
+
+@dataclass
+class Args:
+    """Seeded crossing traffic and rings flown by the unresolved baseline, nftorch (default and paper
+    settings) and BlueSky MVP."""
+
+    sizes: str = "2,3,4,6,8,10,12,16,20,25,30,40"
+    """aircraft counts N of the traffic-N-sSEED encounters (comma-separated)"""
+    seeds_per_size: int = 16
+    """encounters per N"""
+    first_seed: int = 1000
+    """seed of the first encounter of every N (the planner was tuned on seeds 1-3)"""
+    rings: str = "8,12,16,24,32"
+    """ring-N encounters (comma-separated, empty for none)"""
+    planners: str = "straight,nftorch,paper,mvp"
+    """resolvers to run: straight, nftorch, paper, mvp"""
+    samples: int = 300
+    """proposals per MPC step (nftorch and paper)"""
+    max_minutes: float = 240.0
+    """closed-loop time cap"""
+    workers: int = 2
+    """worker processes (one torch thread each)"""
+    out: str = "experiments/results/traffic"
+    """output directory"""
+    quick: bool = False
+    """tiny budget for the smoke test"""
+    report_only: bool = False
+    """write the table and figures from the rows in results.jsonl without running anything"""
+
+
+def encounter_names(args: Args) -> list[str]:
+    sizes = [int(v) for v in args.sizes.split(",") if v.strip()]
+    names = [f"traffic-{n}-s{args.first_seed + k}" for n in sizes for k in range(args.seeds_per_size)]
+    return names + [f"ring-{int(v)}" for v in args.rings.split(",") if v.strip()]
+
+
+def planner_config(planner: str, args: Args, seed: int):
+    from nftorch import MPCConfig
+
+    if planner == "nftorch":
+        return MPCConfig(samples=args.samples, max_minutes=args.max_minutes, seed=seed)
+    if planner == "paper":
+        return MPCConfig.paper(samples=args.samples, max_minutes=args.max_minutes, seed=seed)
+    raise ValueError(planner)
+
+
+def _mvp_runner():
+    """BlueSky's runner, or None with the reason."""
+    try:
+        from nftorch import bluesky as nbs
+    except ImportError:
+        try:
+            from nftorch.bsky import runner as nbs  # the split package
+        except ImportError as exc:
+            return None, str(exc)
+    ok, why = nbs.bluesky_available(None)
+    return (nbs, "") if ok else (None, why)
+
+
+def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
+    """Fly encounter ``name`` with ``planner``; the row of ``results.jsonl`` (tracks saved beside)."""
+    import torch
+
+    torch.set_num_threads(1)
+    from nftorch import MPCPlanner, resolve_scenario
+    from nftorch.baseline import fly_straight
+    from nftorch.metrics import compute_metrics, encounter_summary
+
+    scenario = resolve_scenario(name)
+    seed = int(name.rsplit("-s", 1)[1]) if "-s" in name else 0
+    started = time.perf_counter()
+    extra: dict = {}
+    delta = 2.0
+    if planner == "straight":
+        traj = fly_straight(scenario, max_minutes=args.max_minutes)
+    elif planner in ("nftorch", "paper"):
+        config = planner_config(planner, args, seed)
+        delta = config.model.arrival_radius_nm
+        result = MPCPlanner(config).run(scenario)
+        traj = result.trajectory
+        extra = {"mpc_steps": result.mpc_steps, "fallback_steps": len(result.fallback_steps),
+                 "plan_time_per_step_s": result.plan_time_s / max(1, result.mpc_steps)}
+    elif planner == "mvp":
+        nbs, why = _mvp_runner()
+        if nbs is None:
+            return {"encounter": name, "planner": planner, "skipped": why}
+        traj = nbs.run_bluesky(scenario, "MVP", max_minutes=args.max_minutes).trajectory
+    else:
+        raise ValueError(f"unknown planner {planner!r}; known: {', '.join(PLANNERS)}")
+    metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt,
+                              scenario.direct_distance_nm(),
+                              destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2])
+    summary = encounter_summary(traj, metrics, tuple(a.speed_kt for a in scenario.aircraft), delta)
+    every = max(1, round(1.0 / traj.dt))
+    pos = traj.positions_nm[0, :, ::every].double().numpy().astype(np.float32)
+    act = traj.active[0, :, ::every].numpy()
+    path = Path(tracks_dir) / planner / f"{name}.npz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, positions_nm=pos, active=act)
+    return {"encounter": name, "planner": planner, **summary.to_dict(), **extra,
+            "wall_time_s": time.perf_counter() - started}
+
+
+def load_rows(path: Path) -> list[dict]:
+    """Rows of ``results.jsonl``; a trailing partial line (an interrupted write) is dropped."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return rows
+
+
+def append_row(path: Path, row: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def size_of(row: dict) -> int:
+    return int(row["n_aircraft"])
+
+
+def pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else math.nan
+
+
+def aggregate(rows: list[dict]) -> dict:
+    """Per-resolver statistics over encounters (means over aircraft first, then over encounters)."""
+    extra = [r["mean_extra_path"] for r in rows if r["mean_extra_path"] is not None]
+    delay = [r["mean_delay_min"] for r in rows if r["mean_delay_min"] is not None]
+    plan = [r["plan_time_per_step_s"] for r in rows if "plan_time_per_step_s" in r]
+    return {
+        "encounters": len(rows),
+        "los_encounters": sum(r["los_pairs"] > 0 for r in rows),
+        "los_pairs": sum(r["los_pairs"] for r in rows),
+        "closest_nm": min((r["closest_approach_nm"] for r in rows), default=math.nan),
+        "all_arrived": sum(r["all_arrived"] for r in rows),
+        "aircraft_not_arrived": sum(r["n_aircraft"] - r["n_arrived"] for r in rows),
+        "extra_median": pct(extra, 50), "extra_p95": pct(extra, 95),
+        "delay_median": pct(delay, 50), "delay_p95": pct(delay, 95),
+        "max_delay": max((r["max_delay_min"] for r in rows if r["max_delay_min"] is not None), default=math.nan),
+        "envelope_encounters": sum(r["envelope_violation"] > 0 for r in rows),
+        "max_bank_deg": max((r["max_bank_deg"] for r in rows), default=math.nan),
+        "fallback_steps": sum(r.get("fallback_steps", 0) for r in rows),
+        "plan_time_per_step_s": statistics.fmean(plan) if plan else math.nan,
+        "wall_time_s": sum(r["wall_time_s"] for r in rows),
+    }
+
+
+def table(rows_by: dict[str, list[dict]]) -> str:
+    headers = ["resolver", "encounters", "LoS (enc.)", "closest (nm)", "all home", "aircraft not home",
+               "extra path median / p95", "delay median / p95 (min)", "max delay (min)", "envelope (enc.)",
+               "max bank (deg)", "fallback steps", "plan s/step", "wall (s)"]
+    body = []
+    for planner, rows in rows_by.items():
+        a = aggregate(rows)
+        body.append([planner, a["encounters"], a["los_encounters"], fmt(a["closest_nm"]),
+                     f"{a['all_arrived']}/{a['encounters']}", a["aircraft_not_arrived"],
+                     f"{fmt(100 * a['extra_median'], '.2f')}% / {fmt(100 * a['extra_p95'], '.2f')}%",
+                     f"{fmt(a['delay_median'], '.2f')} / {fmt(a['delay_p95'], '.2f')}", fmt(a["max_delay"]),
+                     a["envelope_encounters"], fmt(a["max_bank_deg"]), a["fallback_steps"],
+                     fmt(a["plan_time_per_step_s"], ".2f"), fmt(a["wall_time_s"], ".0f")])
+    return markdown_table(headers, body)
+
+
+def by_size_table(rows_by: dict[str, list[dict]]) -> str:
+    sizes = sorted({size_of(r) for rows in rows_by.values() for r in rows})
+    headers = ["N"] + [f"{p}: home / extra med / delay med / closest" for p in rows_by]
+    body = []
+    for n in sizes:
+        cells = [n]
+        for rows in rows_by.values():
+            sel = [r for r in rows if size_of(r) == n]
+            if not sel:
+                cells.append("")
+                continue
+            a = aggregate(sel)
+            cells.append(f"{a['all_arrived']}/{a['encounters']} / {fmt(100 * a['extra_median'], '.1f')}% / "
+                         f"{fmt(a['delay_median'], '.1f')} / {fmt(a['closest_nm'])}")
+        body.append(cells)
+    return markdown_table(headers, body)
+
+
+def plot_against_n(rows_by: dict[str, list[dict]], path: Path) -> None:
+    from nftorch.io import savefig_atomic
+
+    fig = Figure(figsize=(11, 4), layout="constrained")
+    ax1, ax2 = fig.subplots(1, 2)
+    for planner, rows in rows_by.items():
+        sizes = sorted({size_of(r) for r in rows})
+        for ax, key, scale in ((ax1, "mean_extra_path", 100.0), (ax2, "mean_delay_min", 1.0)):
+            med, lo, hi = [], [], []
+            for n in sizes:
+                v = [scale * r[key] for r in rows if size_of(r) == n and r[key] is not None]
+                med.append(pct(v, 50))
+                lo.append(pct(v, 10))
+                hi.append(pct(v, 90))
+            line, = ax.plot(sizes, med, marker="o", label=planner)
+            ax.fill_between(sizes, lo, hi, color=line.get_color(), alpha=0.15)
+    ax1.set_ylabel("mean extra path per encounter (%)")
+    ax2.set_ylabel("mean delay per encounter (min)")
+    for ax in (ax1, ax2):
+        ax.set_xlabel("aircraft N")
+        ax.grid(alpha=0.3)
+    ax1.legend(title="median, 10-90 % band")
+    savefig_atomic(fig, path)
+
+
+def plot_frontier(rows_by: dict[str, list[dict]], path: Path) -> None:
+    from nftorch.io import savefig_atomic
+
+    fig = Figure(figsize=(6.5, 5), layout="constrained")
+    ax = fig.subplots()
+    for planner, rows in rows_by.items():
+        if planner == "straight":
+            continue
+        x = [100 * r["mean_extra_path"] for r in rows if r["mean_extra_path"] is not None]
+        y = [r["closest_approach_nm"] for r in rows if r["mean_extra_path"] is not None]
+        ax.scatter(x, y, s=12, alpha=0.5, label=f"{planner} (encounters)")
+        if x:
+            ax.scatter([np.median(x)], [np.median(y)], s=120, marker="*", edgecolor="k",
+                       label=f"{planner} median")
+    ax.axhline(5.0, color="red", ls="--", lw=1, label="5 nm: loss of separation")
+    ax.set_xscale("symlog", linthresh=0.1)
+    ax.set_xlabel("mean extra path per encounter (%)")
+    ax.set_ylabel("closest approach in the encounter (nm)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    savefig_atomic(fig, path)
+
+
+def plot_tracks(rows: list[dict], planner: str, tracks_dir: Path, path: Path) -> None:
+    """One column per N: the encounter of median extra path (typical) and the worst one."""
+    from nftorch import resolve_scenario
+    from nftorch.io import savefig_atomic
+
+    sizes = sorted({size_of(r) for r in rows if r["encounter"].startswith("traffic-")})
+    if not sizes:
+        return
+    fig = Figure(figsize=(2.6 * len(sizes), 5.4), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(2, len(sizes))).reshape(2, len(sizes))
+    for col, n in enumerate(sizes):
+        sel = sorted((r for r in rows if size_of(r) == n and r["encounter"].startswith("traffic-")),
+                     key=lambda r: (r["all_arrived"], -(r["mean_extra_path"] or 0.0)))
+        worst = sel[0]
+        ranked = sorted(sel, key=lambda r: r["mean_extra_path"] if r["mean_extra_path"] is not None else math.inf)
+        typical = ranked[len(ranked) // 2]
+        for row, (label, r) in enumerate((("typical", typical), ("worst", worst))):
+            ax = axes[row, col]
+            sc = resolve_scenario(r["encounter"])
+            f = tracks_dir / planner / f"{r['encounter']}.npz"
+            if f.exists():
+                data = np.load(f)
+                for pos, act in zip(data["positions_nm"], data["active"]):
+                    k = int(act.sum()) + 1
+                    ax.plot(pos[:k, 0], pos[:k, 1], lw=0.8)
+            for a in sc.aircraft:
+                ax.plot([a.x_nm], [a.y_nm], "o", ms=2, color="k")
+                ax.plot([a.dest_x_nm], [a.dest_y_nm], "x", ms=3, color="k")
+            t = np.linspace(0, 2 * np.pi, 200)
+            ax.plot(sc.workspace_radius_nm * np.cos(t), sc.workspace_radius_nm * np.sin(t), color="0.6", lw=0.6)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            home = "all home" if r["all_arrived"] else f"{r['n_aircraft'] - r['n_arrived']} not home"
+            ax.set_title(f"{label}: {r['encounter']}\n{fmt(100 * (r['mean_extra_path'] or 0), '.1f')}% extra, "
+                         f"{fmt(r['closest_approach_nm'])} nm, {home}", fontsize=7)
+    savefig_atomic(fig, path)
+
+
+def main(argv=None) -> int:
+    args = parse_args(Args, argv)
+    if args.quick:
+        args = replace(args, sizes="2,3", seeds_per_size=1, rings="", samples=16, max_minutes=90.0,
+                       planners=",".join(p for p in args.planners.split(",") if p != "mvp"))
+    planners = [p.strip() for p in args.planners.split(",") if p.strip()]
+    unknown = [p for p in planners if p not in PLANNERS]
+    if unknown:
+        print(f"traffic: unknown planner(s) {unknown}; known: {', '.join(PLANNERS)}", file=sys.stderr)
+        return 2
+    if "mvp" in planners:
+        nbs, why = _mvp_runner()
+        if nbs is None:
+            print(f"traffic: BlueSky MVP skipped ({why}); install it with pip install -e \".[bluesky]\"")
+            planners.remove("mvp")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tracks_dir = out / "tracks"
+    results = out / "results.jsonl"
+    names = encounter_names(args)
+    done = {(r["encounter"], r["planner"]) for r in load_rows(results)}
+    todo = [] if args.report_only else [(n, p) for n in names for p in planners if (n, p) not in done]
+    print(f"traffic: {len(names)} encounters x {len(planners)} resolvers, {len(todo)} runs to do -> {out}", flush=True)
+    started = time.perf_counter()
+    if todo:
+        bar = tqdm(total=len(todo), desc="traffic runs", unit="run")
+        los = 0
+        with ProcessPoolExecutor(max(1, args.workers), mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(run_one, n, p, args, str(tracks_dir)) for n, p in todo]
+            for fut in as_completed(futures):
+                row = fut.result()
+                append_row(results, row)
+                los += row.get("los_pairs", 0)
+                bar.update(1)
+                bar.set_postfix(los=los)
+        bar.close()
+    wanted = set(names)
+    rows = [r for r in load_rows(results) if r["encounter"] in wanted and "skipped" not in r]
+    if args.report_only:  # only the encounters every resolver has flown, so the rows compare
+        flown = {p: {r["encounter"] for r in rows if r["planner"] == p} for p in planners}
+        common = set.intersection(*flown.values()) if flown else set()
+        rows = [r for r in rows if r["encounter"] in common]
+    rows_by = {p: sorted((r for r in rows if r["planner"] == p), key=lambda r: names.index(r["encounter"]))
+               for p in planners}
+    summary = {p: aggregate(rs) for p, rs in rows_by.items()}
+    cmd = "python experiments/traffic.py" + (" --quick" if args.quick else "")
+    n_enc = len({r["encounter"] for r in rows})
+    md = ["# Traffic benchmark", "",
+          f"Command: `{cmd}` (sizes {args.sizes}, {args.seeds_per_size} seeds per size from seed {args.first_seed}; "
+          f"rings {args.rings or 'none'}; {args.samples} samples; cap {args.max_minutes:g} min). "
+          f"Wall time of this invocation: {time.perf_counter() - started:.0f} s on {os.cpu_count()} cores "
+          f"with {args.workers} workers. Encounters reported: {n_enc} of {len(names)}"
+          + (" (report-only: those every resolver has finished)" if args.report_only else "") + ".", "",
+          "Means over aircraft within an encounter, then median / 95th percentile over encounters. Delay: "
+          "arrival minus (direct distance - Delta) / initial speed; extra path: fraction of the direct route.", "",
+          table(rows_by), "", "## By aircraft count", "", by_size_table(rows_by), ""]
+    from nftorch.io import atomic_write_text, write_result_json
+
+    atomic_write_text(out / "table.md", "\n".join(md) + "\n")
+    write_result_json(out / "summary.json", {"args": vars(args), "summary": summary})
+    plot_against_n(rows_by, out / "extra_path_delay.png")
+    plot_frontier(rows_by, out / "frontier.png")
+    for p in planners:
+        if p != "straight":
+            plot_tracks(rows_by[p], p, tracks_dir, out / f"tracks_{p}.png")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

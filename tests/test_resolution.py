@@ -1,0 +1,180 @@
+"""Resolution behaviour of the default planner (issue 13): no manoeuvre without a conflict, terminal
+capture from bad angles, a flyable turn rate, and the pieces that give them (local proposal, detour
+cost, bank limit, extend rule, the straight-line baseline and the extra-path metric)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from nftorch import MPCConfig, MPCPlanner, resolve_scenario
+from nftorch.baseline import fly_straight
+from nftorch.costs import CostContext, detours_nm, make_cost
+from nftorch.errors import ConfigError
+from nftorch.goals import GoalDomain, goals_from_params
+from nftorch.metrics import compute_metrics, encounter_summary
+from nftorch.proposals import LocalProposal, PlanContext
+from nftorch.scenario import Aircraft, Scenario
+from nftorch.simulation import ModelConfig, build_closed_loop, initial_state
+from nftorch.units import G_NM_PER_MIN2
+
+
+def _metrics(scenario, traj):
+    return compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt,
+                           scenario.direct_distance_nm(),
+                           destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2])
+
+
+def _parallel_pair(gap_nm: float = 60.0) -> Scenario:
+    """Two aircraft on parallel routes ``gap_nm`` apart, in opposite directions: nothing to resolve."""
+    h = gap_nm / 2
+    return Scenario("parallel", 300.0, (
+        Aircraft("AC1", -200.0, h, 0.0, 450.0, 200.0, h, 0.0),
+        Aircraft("AC2", 200.0, -h, 180.0, 470.0, -200.0, -h, 180.0),
+    ))
+
+
+def test_no_manoeuvre_without_conflict():
+    sc = _parallel_pair()
+    base = _metrics(sc, fly_straight(sc))
+    assert base.min_separation_nm > 20.0  # the unresolved baseline keeps them apart
+    result = MPCPlanner(samples=40, seed=3).run(sc)
+    m = result.metrics
+    assert m.all_arrived and m.los_count == 0
+    for name, extra in m.extra_path_fraction.items():
+        assert extra is not None and abs(extra) < 0.005, (name, extra)
+    assert not result.fallback_steps
+
+
+def test_direct_flight_has_zero_extra_path():
+    sc = _parallel_pair()
+    m = _metrics(sc, fly_straight(sc))
+    assert all(abs(v) < 1e-9 for v in m.extra_path_fraction.values())  # not -Delta/direct
+    s = encounter_summary(fly_straight(sc), m, (450.0, 470.0), 2.0)
+    assert s.all_arrived and abs(s.mean_delay_min) <= 0.1 and s.max_turn_rate_deg_min == 0.0
+
+
+def test_straight_baseline_finds_the_conflict():
+    sc = resolve_scenario("paper3")  # three aircraft through the centre at once
+    traj = fly_straight(sc)
+    m = _metrics(sc, traj)
+    assert m.los_count == 3 and m.min_separation_nm < 1.0 and m.all_arrived
+    assert m.arrival_time_min["AC1"] == pytest.approx((400.0 - 2.0) / 454.0 * 60.0, abs=0.1)
+
+
+def _one_aircraft_near_destination(bearing_off_deg: float) -> Scenario:
+    """An aircraft 6 nm from its destination, heading ``bearing_off_deg`` away from it."""
+    return Scenario("terminal", 300.0, (
+        Aircraft("AC1", 0.0, 0.0, bearing_off_deg, 450.0, 6.0, 0.0, 0.0),
+    ))
+
+
+@pytest.mark.parametrize("off", [60.0, 100.0, 150.0])
+def test_terminal_capture_from_bad_angles(off):
+    sc = _one_aircraft_near_destination(off)
+    result = MPCPlanner(samples=20, seed=0, max_minutes=30.0).run(sc)
+    t = result.metrics.arrival_time_min["AC1"]
+    assert t is not None and t < 10.0  # on the next try, not after circling
+
+
+def test_without_extend_the_bad_angle_circles():
+    """The failure the extend rule removes (so the test above can fail)."""
+    sc = _one_aircraft_near_destination(100.0)
+    cfg = MPCConfig(samples=20, seed=0, max_minutes=30.0, domain=GoalDomain(extend=False))
+    assert MPCPlanner(cfg).run(sc).metrics.arrival_time_min["AC1"] is None
+
+
+def test_extend_rule_places_goal_ahead_when_destination_unreachable():
+    sc = _one_aircraft_near_destination(100.0)
+    loop = build_closed_loop(sc, ModelConfig(), torch.float64)
+    state = initial_state(sc)  # (1, 1, 4)
+    z = torch.tensor([[[1.0, 0.5]]], dtype=torch.float64)
+    goal = goals_from_params(z, state, loop, GoalDomain())
+    assert float(goal[0, 0, 2]) == pytest.approx(math.radians(100.0))  # straight on
+    goal = goals_from_params(z, state, loop, GoalDomain(extend=False))
+    assert float(goal[0, 0, 2]) == pytest.approx(0.0)  # aimed at the destination
+
+
+def test_executed_turn_rate_respects_the_bank_limit():
+    sc = _one_aircraft_near_destination(150.0)
+    traj = MPCPlanner(samples=20, seed=0, max_minutes=15.0).run(sc).trajectory
+    flying = traj.active[0, 0, :-1]
+    omega = traj.inputs[0, 0, :, 1].abs()[flying]
+    v = traj.speeds_kt[0, 0, 1:][flying] / 60.0
+    limit = G_NM_PER_MIN2 * math.tan(math.radians(30.0)) / v
+    assert float(omega.max()) > 0.5 * float(limit.min())  # it does turn hard
+    assert bool((omega <= limit * (1 + 1e-9)).all())
+
+
+def test_no_bank_limit_turns_faster():
+    sc = _one_aircraft_near_destination(150.0)
+    cfg = MPCConfig(samples=20, seed=0, max_minutes=15.0, model=ModelConfig(bank_limit_deg=None))
+    traj = MPCPlanner(cfg).run(sc).trajectory
+    rate = torch.rad2deg(traj.inputs[0, 0, :, 1].abs().max())
+    assert float(rate) > 100.0  # deg/min: more than a 30 degree bank allows at cruise
+
+
+def _context(involved):
+    sc = resolve_scenario("traffic-4-s9")
+    loop = build_closed_loop(sc, ModelConfig(), torch.float64)
+    n = sc.n_aircraft
+    anchors = torch.stack([torch.full((n, 6, 2), 0.25, dtype=torch.float64),
+                           torch.full((n, 6, 2), 0.75, dtype=torch.float64)])
+    return PlanContext(initial_state(sc)[0], torch.ones(n, dtype=torch.bool), loop.destinations, loop.radii, 6,
+                       300.0, anchors=anchors, involved=torch.tensor(involved))
+
+
+def test_local_proposal_redraws_only_involved_aircraft():
+    ctx = _context([True, False, True, False])
+    z, log_g = LocalProposal(p_involved=0.5, p_other=0.0).sample(ctx, 400, torch.Generator().manual_seed(0))
+    assert z.shape == (400, 4, 6, 2) and torch.all(log_g == 0)
+    is_anchor = ((z == 0.25) | (z == 0.75)).flatten(2).all(-1)  # (400, 4)
+    assert bool(is_anchor[:, [1, 3]].all())  # uninvolved aircraft keep an anchor plan
+    assert bool((~is_anchor[:, [0, 2]]).any(-1).all())  # at least one involved aircraft redrawn
+    assert 0.3 < float(is_anchor[:, 1].double().eq(1).double().mean()) <= 1.0
+    both = ((z[:, 1] == 0.25).all() and (z[:, 1] == 0.75).all())
+    assert not both and bool((z[:, 1] == 0.25).flatten(1).all(-1).any()) and bool((z[:, 1] == 0.75).flatten(1).all(-1).any())
+
+
+def test_local_proposal_needs_candidate_selection():
+    with pytest.raises(ConfigError, match="select='candidate'"):
+        MPCPlanner(MPCConfig(proposal="local", select="chain"))
+
+
+def test_detour_cost_charges_a_detour_not_the_direct_route():
+    sc = _parallel_pair()
+    traj = fly_straight(sc)
+    ctx = CostContext(sc.destinations(dtype=torch.float64)[:, :2], sc.radii(dtype=torch.float64), sc.speed_limits_kt)
+    assert float(detours_nm(traj, ctx).abs().max()) < 1e-6
+    # the same samples bent: every position displaced sideways by a growing offset
+    bent = fly_straight(sc)
+    k = bent.states.shape[2]
+    offset = torch.linspace(0.0, 0.1, k, dtype=torch.float64)
+    bent.states[0, 0, :, 1] += offset
+    d = detours_nm(bent, ctx)
+    assert float(d[0, 0]) > 1.0 and abs(float(d[0, 1])) < 1e-6
+    ev = make_cost("detour")(bent, ctx)
+    ev0 = make_cost("detour")(traj, ctx)
+    assert float(ev.value[0]) > float(ev0.value[0])
+
+
+def test_paper_preset_keeps_the_paper_settings():
+    cfg = MPCConfig.paper(samples=50)
+    assert (cfg.cost, cfg.proposal, cfg.select, cfg.samples) == ("distance", "uniform", "chain", 50)
+    assert cfg.model.field.sensing_range == pytest.approx(1.0 / 3.0)
+    assert cfg.model.gains.k_theta == 1.0 and cfg.model.bank_limit_deg is None and not cfg.domain.extend
+    default = MPCConfig()
+    assert (default.cost, default.proposal, default.select) == ("detour", "local", "candidate")
+    assert default.model.bank_limit_deg == 30.0 and default.domain.extend
+    with pytest.raises(ConfigError, match="unknown planner option"):
+        MPCConfig.paper(no_such_option=1)
+
+
+def test_dense_crossing_everybody_home():
+    sc = resolve_scenario("traffic-8-s4")
+    base = _metrics(sc, fly_straight(sc))
+    assert base.los_count > 0  # there is something to resolve
+    m = MPCPlanner(samples=60, seed=0).run(sc).metrics
+    assert m.los_count == 0 and m.all_arrived
