@@ -62,7 +62,7 @@ CASES = [
          ("table.md",), slow=True, needs="bluesky"),
     Case("experiments/traffic.py", ("--quick", "--out", "{out}"),
          ("table.md", "summary.json", "results.jsonl", "extra_path_delay.png", "frontier.png", "tracks_nftorch.png"),
-         contains=tuple(("table.md", f"| {p} |") for p in ("straight", "nftorch", "paper"))),
+         contains=tuple(("table.md", f"| {p} |") for p in ("straight", "nftorch", "paper")), slow=True),
     Case("experiments/real_traffic.py", ("--quick", "--out", "{out}"),
          ("table.md", "results.json", "map.png", "snapshots.png"),
          contains=tuple(("table.md", f"| {w} |") for w in ("recorded", "straight", "nftorch")), slow=True,
