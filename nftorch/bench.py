@@ -112,10 +112,11 @@ def timeit_interleaved(fns: dict[str, Callable[[], Any]], rounds: int = 5, budge
 def _problem(name: str, batch: int, n_segments: int, dtype=torch.float32, seed: int = 0):
     """The closed loop of scenario ``name``, ``batch`` copies of its start and random goal parameters."""
     from .scenario import resolve_scenario
-    from .simulation import build_closed_loop, initial_state
+    from .simulation import ModelConfig, build_closed_loop, initial_state
 
     sc = resolve_scenario(name)
-    loop = build_closed_loop(sc, None, dtype)
+    # the paper preset's loop: the one the hand-written backward covers and the committed figures used
+    loop = build_closed_loop(sc, ModelConfig.paper(), dtype)
     x0 = initial_state(sc, dtype).expand(batch, -1, -1)
     z = torch.rand(batch, sc.n_aircraft, n_segments, 2, generator=torch.Generator().manual_seed(seed), dtype=dtype)
     return sc, loop, x0, z
@@ -280,7 +281,8 @@ def bench_e2e(quick: bool) -> list[dict[str, Any]]:
         ("paper3", "distance"), ("paper6", "straightness"), ("ring-12", "distance"), ("ring-24", "distance")]
     rows = []
     for name, cost in cases:
-        cfg = MPCConfig(cost=cost, samples=30, max_minutes=9.0) if quick else MPCConfig(cost=cost, samples=300)
+        cfg = (MPCConfig.paper(cost=cost, samples=30, max_minutes=9.0) if quick
+               else MPCConfig.paper(cost=cost, samples=300))
         sc = resolve_scenario(name)
         t = time.perf_counter()
         res = MPCPlanner(cfg).run(sc, progress=False)
@@ -387,7 +389,7 @@ def bench_accuracy(quick: bool) -> dict[str, Any]:
     name, cost = "paper6", "straightness"
     samples = 30 if quick else 300
     sc = resolve_scenario(name)
-    cfg64 = MPCConfig(cost=cost, samples=samples, dtype="float64", max_minutes=9.0 if quick else 240.0)
+    cfg64 = MPCConfig.paper(cost=cost, samples=samples, dtype="float64", max_minutes=9.0 if quick else 240.0)
     run = MPCPlanner(cfg64).run(sc, progress=False)
     p64, p32 = MPCPlanner(cfg64), MPCPlanner(replace_dtype(cfg64, "float32"))
     states, actives = run.step_states(), run.step_active()
