@@ -283,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     bluesky("bluesky_off", "OFF")
     bluesky("bluesky_mvp", "MVP")
 
-    # the paper's planner, as in the committed comparison; experiments/traffic.py compares the default
+    # the paper's planner, as in the committed comparison; experiments/traffic_benchmark.py compares the default
     cfg = MPCConfig.paper(cost=args.cost, samples=args.samples, horizon=args.horizon, seed=args.seed,
                           max_minutes=args.max_minutes,
                           turn_rate_limit_bank_deg=args.bank_limit if args.bank_limit > 0 else None)

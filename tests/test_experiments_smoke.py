@@ -60,7 +60,7 @@ CASES = [
          contains=(("bench.md", "## "),), slow=True),
     Case("experiments/compare_bluesky.py", ("--scenario", "paper3", "--quick", "--out", "{out}"),
          ("table.md",), slow=True, needs="bluesky"),
-    Case("experiments/traffic.py", ("--quick", "--out", "{out}"),
+    Case("experiments/traffic_benchmark.py", ("--quick", "--out", "{out}"),
          ("table.md", "summary.json", "results.jsonl", "extra_path_delay.png", "frontier.png", "tracks_nftorch.png"),
          contains=tuple(("table.md", f"| {p} |") for p in ("straight", "nftorch", "paper")), slow=True),
     Case("experiments/real_traffic.py", ("--quick", "--out", "{out}"),

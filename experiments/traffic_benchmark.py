@@ -1,8 +1,8 @@
 """The traffic benchmark (issue 13): seeded crossing traffic of 2-40 aircraft and rings, resolvers side by side.
 
-    python experiments/traffic.py                        # the default run (see docs: hours on 2 cores)
-    python experiments/traffic.py --quick --out /tmp/t   # tiny budget (smoke test)
-    python experiments/traffic.py --sizes 2,8 --seeds-per-size 5 --planners straight,nftorch
+    python experiments/traffic_benchmark.py                        # the default run (see docs: hours on 2 cores)
+    python experiments/traffic_benchmark.py --quick --out /tmp/t   # tiny budget (smoke test)
+    python experiments/traffic_benchmark.py --sizes 2,8 --seeds-per-size 5 --planners straight,nftorch
 
 Encounters: ``traffic-N-sSEED`` (:func:`nftorch.scenario.traffic_encounter`) for every ``N`` of
 ``--sizes`` and ``--seeds-per-size`` seeds from ``--first-seed`` on (seeds never used to tune the
@@ -21,6 +21,9 @@ and per size), ``summary.json`` and figures (``extra_path_delay.png``: extra pat
 against N; ``frontier.png``: closest approach against extra path; ``tracks_<planner>.png``: a
 typical and the worst encounter per N). Tracks (1-min samples) are kept in ``tracks/`` for the
 figures (not committed).
+
+The file is not called ``traffic.py``: Python puts a script's folder first on ``sys.path``, so that
+name would shadow the ``traffic`` package for every script in ``experiments/`` (real_traffic.py).
 """
 
 from __future__ import annotations
@@ -365,7 +368,7 @@ def main(argv=None) -> int:
     rows_by = {p: sorted((r for r in rows if r["planner"] == p), key=lambda r: names.index(r["encounter"]))
                for p in planners}
     summary = {p: aggregate(rs) for p, rs in rows_by.items()}
-    cmd = "python experiments/traffic.py" + (" --quick" if args.quick else "")
+    cmd = "python experiments/traffic_benchmark.py" + (" --quick" if args.quick else "")
     n_enc = len({r["encounter"] for r in rows})
     md = ["# Traffic benchmark", "",
           f"Command: `{cmd}` (sizes {args.sizes}, {args.seeds_per_size} seeds per size from seed {args.first_seed}; "
