@@ -319,6 +319,20 @@ def paper6() -> Scenario:
     return Scenario("paper6", 300.0, fwd + tuple(rev))
 
 
+def _generator_args(where: str, n_aircraft: Any, seed: Any, workspace_radius_nm: Any) -> float:
+    """Check a generator's aircraft count, seed and workspace radius (ScenarioError naming ``where``);
+    returns the radius as a float."""
+    for v, nm in ((n_aircraft, "n_aircraft"), (seed, "seed")):
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0:
+            raise ScenarioError(f"{where}: {nm} must be a non-negative integer, got {v!r:.60}")
+    if not 1 <= n_aircraft <= MAX_AIRCRAFT:
+        raise ScenarioError(f"{where}: n_aircraft must be in [1, {MAX_AIRCRAFT}], got {n_aircraft}")
+    R = _real(workspace_radius_nm, where, "workspace_radius_nm")
+    if not 0.0 < R <= MAX_WORKSPACE_NM:
+        raise ScenarioError(f"{where}: workspace_radius_nm must be in (0, {MAX_WORKSPACE_NM:g}], got {R}")
+    return R
+
+
 def random_encounter(n_aircraft: int, seed: int, *, workspace_radius_nm: float = 300.0,
                      speed_range_kt: tuple[float, float] = (420.0, 480.0),
                      min_separation_nm: float = 20.0, radius_nm: float = DEFAULT_RADIUS_NM,
@@ -331,14 +345,7 @@ def random_encounter(n_aircraft: int, seed: int, *, workspace_radius_nm: float =
     destination = destination heading; speed uniform in ``speed_range_kt``. Starts are pairwise
     ``>= min_separation_nm`` apart, and so are destinations (rejection sampling, deterministic).
     """
-    for v, nm in ((n_aircraft, "n_aircraft"), (seed, "seed")):
-        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0:
-            raise ScenarioError(f"random_encounter: {nm} must be a non-negative integer, got {v!r:.60}")
-    if not 1 <= n_aircraft <= MAX_AIRCRAFT:
-        raise ScenarioError(f"random_encounter: n_aircraft must be in [1, {MAX_AIRCRAFT}], got {n_aircraft}")
-    R = _real(workspace_radius_nm, "random_encounter", "workspace_radius_nm")
-    if not 0.0 < R <= MAX_WORKSPACE_NM:
-        raise ScenarioError(f"random_encounter: workspace_radius_nm must be in (0, {MAX_WORKSPACE_NM:g}], got {R}")
+    R = _generator_args("random_encounter", n_aircraft, seed, workspace_radius_nm)
     rng = np.random.default_rng(int(seed))
     reach = R - max(R / 30.0, 2.0 * radius_nm)
     routes: list[tuple[np.ndarray, np.ndarray]] = []
@@ -381,14 +388,7 @@ def traffic_encounter(n_aircraft: int, seed: int, *, workspace_radius_nm: float 
     ``>= min_separation_nm`` apart, destinations too, and no start lies within it of another
     aircraft's destination (rejection sampling, deterministic in ``seed``).
     """
-    for v, nm in ((n_aircraft, "n_aircraft"), (seed, "seed")):
-        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0:
-            raise ScenarioError(f"traffic_encounter: {nm} must be a non-negative integer, got {v!r:.60}")
-    if not 1 <= n_aircraft <= MAX_AIRCRAFT:
-        raise ScenarioError(f"traffic_encounter: n_aircraft must be in [1, {MAX_AIRCRAFT}], got {n_aircraft}")
-    R = _real(workspace_radius_nm, "traffic_encounter", "workspace_radius_nm")
-    if not 0.0 < R <= MAX_WORKSPACE_NM:
-        raise ScenarioError(f"traffic_encounter: workspace_radius_nm must be in (0, {MAX_WORKSPACE_NM:g}], got {R}")
+    R = _generator_args("traffic_encounter", n_aircraft, seed, workspace_radius_nm)
     rng = np.random.default_rng([int(seed), 7])
     centre = _uniform_in_disc(rng, R / 5.0)
     routes: list[tuple[np.ndarray, np.ndarray]] = []
