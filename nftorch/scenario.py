@@ -333,6 +333,19 @@ def _generator_args(where: str, n_aircraft: Any, seed: Any, workspace_radius_nm:
     return R
 
 
+def _scenario_from_routes(name: str, R: float, routes: list, rng: np.random.Generator,
+                          speed_range_kt: tuple[float, float], radius_nm: float) -> Scenario:
+    """A generator's scenario: each ``(start, dest)`` route flown at a speed drawn uniformly in
+    ``speed_range_kt``, heading = bearing to the destination = destination heading."""
+    speeds = rng.uniform(*speed_range_kt, size=len(routes))
+    acs = []
+    for k, ((sx, sy), (dx, dy)) in enumerate(routes):
+        h = _bearing_deg(float(dx - sx), float(dy - sy))
+        acs.append(Aircraft(f"AC{k + 1}", float(sx), float(sy), h, float(speeds[k]),
+                            float(dx), float(dy), h, radius_nm))
+    return Scenario(name, R, tuple(acs))
+
+
 def random_encounter(n_aircraft: int, seed: int, *, workspace_radius_nm: float = 300.0,
                      speed_range_kt: tuple[float, float] = (420.0, 480.0),
                      min_separation_nm: float = 20.0, radius_nm: float = DEFAULT_RADIUS_NM,
@@ -363,13 +376,7 @@ def random_encounter(n_aircraft: int, seed: int, *, workspace_radius_nm: float =
         if all(np.hypot(*(start - s)) >= min_separation_nm and np.hypot(*(dest - d)) >= min_separation_nm
                for s, d in routes):
             routes.append((start, dest))
-    speeds = rng.uniform(*speed_range_kt, size=n_aircraft)
-    acs = []
-    for k, ((sx, sy), (dx, dy)) in enumerate(routes):
-        h = _bearing_deg(float(dx - sx), float(dy - sy))
-        acs.append(Aircraft(f"AC{k + 1}", float(sx), float(sy), h, float(speeds[k]),
-                            float(dx), float(dy), h, radius_nm))
-    return Scenario(f"random-{n_aircraft}-s{seed}", R, tuple(acs))
+    return _scenario_from_routes(f"random-{n_aircraft}-s{seed}", R, routes, rng, speed_range_kt, radius_nm)
 
 
 def traffic_encounter(n_aircraft: int, seed: int, *, workspace_radius_nm: float = 300.0,
@@ -413,13 +420,7 @@ def traffic_encounter(n_aircraft: int, seed: int, *, workspace_radius_nm: float 
         dests = [d for _, d in routes]
         if apart(start, starts) and apart(dest, dests) and apart(start, dests) and apart(dest, starts):
             routes.append((start, dest))
-    speeds = rng.uniform(*speed_range_kt, size=n_aircraft)
-    acs = []
-    for k, ((sx, sy), (dx, dy)) in enumerate(routes):
-        h = _bearing_deg(float(dx - sx), float(dy - sy))
-        acs.append(Aircraft(f"AC{k + 1}", float(sx), float(sy), h, float(speeds[k]),
-                            float(dx), float(dy), h, radius_nm))
-    return Scenario(f"traffic-{n_aircraft}-s{seed}", R, tuple(acs))
+    return _scenario_from_routes(f"traffic-{n_aircraft}-s{seed}", R, routes, rng, speed_range_kt, radius_nm)
 
 
 def _uniform_in_disc(rng: np.random.Generator, radius: float) -> np.ndarray:
