@@ -30,7 +30,7 @@ from typing import Callable
 
 import torch
 
-from .costs import CostContext, DetourCost, detours_nm, final_distances_nm, heading_changes
+from .costs import CostContext, CostEval, DetourCost, detours_nm, final_distances_nm, heading_changes
 from .errors import ConfigError
 from .rollout import Trajectory
 
@@ -152,6 +152,42 @@ def soft_cost(name: str, traj: Trajectory, ctx: CostContext, temps: SoftCostTemp
     return perf(traj, ctx, temps) + soft_barrier(traj, ctx, temps)
 
 
+@dataclass
+class BestIterates:
+    """Per candidate, the best iterate under the hard cost, among those strictly better than the start.
+
+    "Better" is lower cost, ties broken by lower violation. z: ``(B, A, N, 2)``; value, violation:
+    ``(B,)`` its hard cost; evaluation: ``(B,)`` the objective evaluation it came from, -1 where no
+    iterate beat the start (``z`` is then the start). values: the hard cost of every candidate at
+    every evaluation, ``(E, B)``.
+    """
+
+    z: torch.Tensor
+    value: torch.Tensor
+    violation: torch.Tensor
+    evaluation: torch.Tensor
+    values: torch.Tensor
+
+    @classmethod
+    def start(cls, z0: torch.Tensor, value: torch.Tensor, violation: torch.Tensor) -> "BestIterates":
+        n = z0.shape[0]
+        return cls(z0.detach().clone(), value.clone(), violation.clone(), torch.full((n,), -1, dtype=torch.long),
+                   torch.empty(0, n, dtype=value.dtype))
+
+    @property
+    def improved(self) -> torch.Tensor:
+        """``(B,)`` bool: some iterate of the candidate beat its start."""
+        return self.evaluation >= 0
+
+    def update(self, z: torch.Tensor, value: torch.Tensor, violation: torch.Tensor) -> None:
+        """Record the iterates ``z`` of the next evaluation and their hard cost."""
+        better = (value < self.value) | ((value == self.value) & (violation < self.violation))
+        self.z[better] = z[better]
+        self.value[better], self.violation[better] = value[better], violation[better]
+        self.evaluation[better] = self.values.shape[0]
+        self.values = torch.cat((self.values, value.detach().unsqueeze(0).to(self.values)))
+
+
 @dataclass(frozen=True)
 class RefineInfo:
     """What :func:`refine` returns; unpacks as ``z, history = refine(...)``.
@@ -159,11 +195,13 @@ class RefineInfo:
     z: ``(B, A, N, 2)`` the refined goal parameters (detached). history: the mean objective at
     each objective evaluation. nonfinite_grads: gradient entries that were NaN or infinite and
     were zeroed before the optimiser step, summed over all evaluations (0 in a healthy run).
+    best: with a hard cost (``start`` given), the best iterate of each candidate under it.
     """
 
     z: torch.Tensor
     history: list[float]
     nonfinite_grads: int = 0
+    best: BestIterates | None = None
 
     def __iter__(self):
         return iter((self.z, self.history))
@@ -171,8 +209,9 @@ class RefineInfo:
 
 def refine(
     z0: torch.Tensor,
-    objective: Callable[[torch.Tensor], torch.Tensor],
+    objective: Callable[[torch.Tensor], torch.Tensor | tuple[torch.Tensor, CostEval]],
     config: RefineConfig,
+    start: CostEval | None = None,
 ) -> RefineInfo:
     """Minimise ``objective(z) (B,)`` from ``z0`` ``(B, A, N, 2)`` over the open unit cube.
 
@@ -180,16 +219,27 @@ def refine(
     count of zeroed non-finite gradient entries). NaN or infinite gradient entries are zeroed so
     that one bad candidate cannot stop the others; a call that zeroed any warns once
     (``RuntimeWarning``).
+
+    With ``start``, the hard cost of ``z0`` (only ``value`` and ``violation`` are read), the objective
+    returns ``(surrogate (B,), hard cost of the same iterates)`` and ``RefineInfo.best`` holds, per
+    candidate, the best iterate under the hard cost that beat the start.
     """
     eps = 1e-4
     w = torch.logit(z0.detach().clamp(eps, 1 - eps)).clone().requires_grad_(True)
     history: list[float] = []
     zeroed = 0
+    best = None if start is None else BestIterates.start(z0, start.value, start.violation)
 
     def evaluate() -> torch.Tensor:
         nonlocal zeroed
         opt.zero_grad(set_to_none=True)
-        loss = objective(torch.sigmoid(w))
+        z = torch.sigmoid(w)
+        if best is None:
+            loss = objective(z)
+        else:
+            loss, hard = objective(z)
+            with torch.no_grad():
+                best.update(z.detach(), hard.value, hard.violation)
         total = loss.sum()
         history.append(float(total.detach()) / loss.numel())
         total.backward()
@@ -209,4 +259,4 @@ def refine(
     if zeroed:
         warnings.warn(f"refine: zeroed {zeroed} non-finite gradient entries over {len(history)} objective "
                       f"evaluations of {w.shape[0]} candidate(s)", RuntimeWarning, stacklevel=2)
-    return RefineInfo(torch.sigmoid(w).detach(), history, zeroed)
+    return RefineInfo(torch.sigmoid(w).detach(), history, zeroed, best)
