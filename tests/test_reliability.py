@@ -58,7 +58,7 @@ def test_thirty_aircraft():
 
 
 def test_a_non_finite_state_stops_the_run_naming_step_aircraft_and_quantity(monkeypatch, tmp_path, capsys):
-    import nftorch.planner as planner_mod
+    import nftorch.planner.runner as planner_mod  # the executed segments
 
     real = planner_mod.rollout
     calls = {"n": 0}
@@ -88,7 +88,7 @@ def test_a_non_finite_state_stops_the_run_naming_step_aircraft_and_quantity(monk
 
 
 def test_non_finite_candidates_are_infeasible_not_fatal(monkeypatch):
-    import nftorch.planner as planner_mod
+    import nftorch.planner.prediction as planner_mod  # the candidate rollouts
 
     real = planner_mod.rollout
 

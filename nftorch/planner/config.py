@@ -1,0 +1,145 @@
+"""The planner's settings: :class:`MPCConfig` and its presets."""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import torch
+
+from ..costs import make_cost
+from ..errors import ConfigError
+from ..goals import GoalDomain
+from ..refine import RefineConfig
+from ..sampler import AnnealingSchedule
+from ..simulation import ModelConfig
+from ..wind import WindConfig
+
+#: ``MPCConfig.dtype`` -> the dtype candidates are rolled out in
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Planner settings.
+
+    Attributes:
+        sampling_time_min: ``T``, minutes between plans (each horizon segment lasts T).
+        horizon: ``N``, segments per plan.
+        samples: proposals per MPC step (``maxsteps`` of Table 2).
+        cost: registered cost name (``feasibility`` (12), ``distance`` (13), ``straightness`` (14),
+            ``straightness-reg``).
+        proposal: registered proposal name (``uniform``) or a proposal object.
+        acceptance: ``correct`` or ``printed`` Metropolis-Hastings ratio (see sampler).
+        annealing: the schedule of the exponent ``J``.
+        warm_start: candidate 0 of each step is the previous best plan shifted by one segment (at
+            the first step, the nominal plan: every goal at mid range on the bearing to the
+            destination).
+        domain: the compact goal domain.
+        turn_rate_limit_bank_deg: if set, a bank-limited turn-rate constraint (omega <= g tan(phi)/V
+            at the nominal 454 kt) makes candidates that exceed it infeasible.
+        max_minutes: time cap of :meth:`MPCPlanner.run`.
+        seed: seed of the planner's own ``torch.Generator``.
+        dtype: ``float32`` or ``float64`` for the candidate rollouts (execution is float64).
+        model: the on-board closed loop (field, law, gains, dt, Delta).
+        refine: gradient refinement of the best sampled plans (off with ``steps = 0``).
+        wind_model: the wind statistics the planner assumes (None: calm air, today's planner).
+        wind_samples: ``K`` wind realisations every candidate is evaluated under, in one batch
+            (the sampler's expected-value mode); fixed per planner (seeded from ``seed``).
+        wind_quantile: None to minimise the expected cost over the ``K`` realisations, or a
+            quantile in (0, 1] of it (1 = worst case).
+        select: ``"chain"`` applies the lowest-cost state of the chain (Table 2); ``"candidate"``
+            the lowest-cost proposal of the step. Identical for a uniform ``g``; with a learned
+            ``g`` the chain may reject the best proposal.
+        encounter_distance_nm: for proposals that perturb only the aircraft in an encounter
+            (``"local"``): an aircraft is involved when, under the warm start or the direct plan,
+            it comes this close to another flying aircraft (or leaves the speed envelope).
+        direct_ranges: the direct plans such a proposal starts from besides the warm start: straight
+            at the destination with every goal at these points ``z_range`` of the range domain
+            (different speeds on the direct route).
+    """
+
+    sampling_time_min: float = 3.0
+    horizon: int = 6
+    samples: int = 300
+    cost: str = "detour"
+    proposal: Any = "local"
+    acceptance: str = "correct"
+    annealing: AnnealingSchedule = field(default_factory=AnnealingSchedule)
+    warm_start: bool = True
+    domain: GoalDomain = field(default_factory=GoalDomain)
+    turn_rate_limit_bank_deg: float | None = None
+    max_minutes: float = 240.0
+    seed: int = 0
+    dtype: str = "float32"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    wind_model: WindConfig | None = None
+    wind_samples: int = 1
+    wind_quantile: float | None = None
+    select: str = "candidate"
+    encounter_distance_nm: float = 40.0
+    direct_ranges: tuple[float, ...] = (1.0, 0.85, 0.7)
+
+    def __post_init__(self) -> None:
+        def positive(name, kind=(int, float)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, kind) or not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a positive {'integer' if kind is int else 'number'}, got {v!r}")
+
+        positive("sampling_time_min")
+        positive("horizon", int)
+        positive("samples", int)
+        positive("max_minutes")
+        positive("encounter_distance_nm")
+        if not self.direct_ranges or not all(isinstance(r, (int, float)) and 0 <= r <= 1 for r in self.direct_ranges):
+            raise ConfigError(f"direct_ranges must be a non-empty tuple of numbers in [0, 1], got {self.direct_ranges!r}")
+        if self.horizon > 50:
+            raise ConfigError(f"horizon must be at most 50 segments, got {self.horizon}")
+        if self.samples > 1_000_000:
+            raise ConfigError(f"samples must be at most 1e6, got {self.samples}")
+        steps = self.sampling_time_min / self.model.dt_min
+        if abs(steps - round(steps)) > 1e-9:
+            raise ConfigError(
+                f"sampling_time_min={self.sampling_time_min} must be a multiple of dt_min={self.model.dt_min}"
+            )
+        make_cost(self.cost)
+        if self.select not in ("chain", "candidate"):
+            raise ConfigError(f"select must be 'chain' or 'candidate', got {self.select!r}")
+        if self.acceptance not in ("correct", "printed"):
+            raise ConfigError(f"acceptance must be 'correct' or 'printed', got {self.acceptance!r}")
+        if self.dtype not in DTYPES:
+            raise ConfigError(f"dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if isinstance(self.wind_samples, bool) or not isinstance(self.wind_samples, int) or not 1 <= self.wind_samples <= 256:
+            raise ConfigError(f"wind_samples must be an integer in [1, 256], got {self.wind_samples!r}")
+        if self.wind_quantile is not None and not (0 < self.wind_quantile <= 1):
+            raise ConfigError(f"wind_quantile must be in (0, 1] or None, got {self.wind_quantile!r}")
+        if self.turn_rate_limit_bank_deg is not None and not (0 < self.turn_rate_limit_bank_deg < 80):
+            raise ConfigError(f"turn_rate_limit_bank_deg must be in (0, 80), got {self.turn_rate_limit_bank_deg!r}")
+
+    @classmethod
+    def paper(cls, **overrides) -> "MPCConfig":
+        """The paper's planner (``--preset paper``): cost (13), the uniform proposal ``g`` and
+        Table 2's chain, the goal domain without the extend rule, and :meth:`ModelConfig.paper`."""
+        base = cls(cost="distance", proposal="uniform", select="chain", domain=GoalDomain(extend=False),
+                   model=ModelConfig.paper())
+        try:
+            return replace(base, **overrides)
+        except TypeError as exc:
+            raise ConfigError(f"unknown planner option: {exc}") from None
+
+    @property
+    def steps_per_segment(self) -> int:
+        return round(self.sampling_time_min / self.model.dt_min)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(replace(self, proposal="uniform"))
+        if isinstance(self.proposal, (str, os.PathLike)):
+            d["proposal"] = os.fspath(self.proposal)
+        else:
+            d["proposal"] = getattr(self.proposal, "name", "custom")
+        return d

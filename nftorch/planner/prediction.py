@@ -1,0 +1,149 @@
+"""The planner's model of the future: candidate rollouts over the horizon and their hard cost.
+
+:class:`LoopCache` holds the closed loops (calm air, or the planner's wind model with its ``K``
+realisations) of the most recent scenarios; :class:`Predictor` rolls candidates out in them and
+scores them, aggregating over the wind realisations (expected value or a quantile).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+
+from ..costs import CostContext, CostEval
+from ..goals import ParamGoals
+from ..rollout import ClosedLoop, Trajectory, rollout
+from ..scenario import Scenario
+from ..simulation import build_closed_loop
+from ..units import bank_limited_turn_rate
+from ..wind import WindField
+from .config import DTYPES, MPCConfig
+
+
+@dataclass(frozen=True)
+class LoopKey:
+    """A cached closed loop: the scenario (frozen, hashable: an ``id()`` could be reused after the
+    object is freed), the dtype, and whether the loop flies the planner's wind model."""
+
+    scenario: Scenario
+    dtype: torch.dtype
+    wind_model: bool = False
+
+
+class LoopCache:
+    """The closed loops of the most recent scenarios (at most ``max_entries``, oldest dropped first)."""
+
+    max_entries = 8
+
+    def __init__(self, config: MPCConfig):
+        self.config = config
+        self._loops: dict[LoopKey, ClosedLoop] = {}
+
+    def __len__(self) -> int:
+        return len(self._loops)
+
+    def calm(self, scenario: Scenario, dtype: torch.dtype) -> ClosedLoop:
+        """The on-board closed loop of ``scenario`` in calm air."""
+        key = LoopKey(scenario, dtype)
+        if key not in self._loops:
+            self._insert(key, build_closed_loop(scenario, self.config.model, dtype))
+        return self._loops[key]
+
+    def with_wind_model(self, scenario: Scenario, dtype: torch.dtype) -> ClosedLoop:
+        """That loop in the ``wind_samples`` realisations of the planner's ``wind_model`` (seeded from
+        ``seed``, fixed per planner)."""
+        cfg = self.config
+        key = LoopKey(scenario, dtype, wind_model=True)
+        if key not in self._loops:
+            wind = WindField(cfg.wind_model, scenario.workspace_radius_nm, cfg.wind_samples, seed=cfg.seed + 7919,
+                             dtype=dtype)
+            self._insert(key, replace(self.calm(scenario, dtype), wind=wind))
+        return self._loops[key]
+
+    def _insert(self, key: LoopKey, loop: ClosedLoop) -> None:
+        if len(self._loops) >= self.max_entries:
+            self._loops.pop(next(iter(self._loops)))
+        self._loops[key] = loop
+
+
+class Predictor:
+    """Rolls candidates ``z`` out over the horizon in the planner's dtype and model, and scores them.
+
+    With a wind model, every candidate is rolled out under ``K = wind_samples`` realisations
+    (candidate-major: rows ``b K .. b K + K - 1`` of a trajectory are candidate ``b``) and its
+    costs are aggregated over them.
+    """
+
+    def __init__(self, config: MPCConfig, cost, loops: LoopCache):
+        self.config = config
+        self.cost = cost
+        self.loops = loops
+        self.dtype = DTYPES[config.dtype]
+        #: candidates fly the planner's wind model (else calm air)
+        self.windy = not (config.wind_model is None or config.wind_model.calm)
+        #: wind realisations every candidate is rolled out under
+        self.k_wind = config.wind_samples if self.windy else 1
+
+    def loop(self, scenario: Scenario) -> ClosedLoop:
+        """The loop candidates are rolled out in: the planner's wind model, if any."""
+        if self.windy:
+            return self.loops.with_wind_model(scenario, self.dtype)
+        return self.loops.calm(scenario, self.dtype)
+
+    def cost_context(self, scenario: Scenario) -> CostContext:
+        limit = None
+        if self.config.turn_rate_limit_bank_deg is not None:
+            limit = bank_limited_turn_rate(self.config.turn_rate_limit_bank_deg, 454.0)
+        dest = scenario.destinations(dtype=self.dtype)[:, :2]
+        return CostContext(dest, scenario.radii(dtype=self.dtype), scenario.speed_limits_kt, turn_rate_limit=limit)
+
+    def predict(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
+                active: torch.Tensor | None = None) -> Trajectory:
+        """Roll out candidates ``z`` ``(B, A, N, 2)`` from internal ``state`` ``(A, 4)`` over the horizon."""
+        loop = self.loop(scenario)
+        cfg = self.config
+        k = self.k_wind
+        z = z.to(self.dtype) if k == 1 else z.to(self.dtype).repeat_interleave(k, 0)  # candidate-major
+        x0 = state.to(self.dtype).unsqueeze(0).expand(z.shape[0], -1, -1)
+        act = None if active is None else active.unsqueeze(0).expand(z.shape[0], -1)
+        return rollout(loop, x0, ParamGoals(z, loop, cfg.domain), cfg.horizon, cfg.steps_per_segment, act)
+
+    def evaluate(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
+                 active: torch.Tensor | None = None) -> tuple[Trajectory, CostEval]:
+        """Candidates' trajectories (``B * K``, candidate-major) and hard costs aggregated over the
+        realisations (``B``)."""
+        traj = self.predict(scenario, state, z, active)
+        return traj, self.hard_cost(traj, self.cost_context(scenario))
+
+    def hard_cost(self, traj: Trajectory, ctx: CostContext) -> CostEval:
+        """The hard cost of predicted trajectories, aggregated over the wind realisations."""
+        ev = self.cost(traj, ctx)
+        if self.k_wind > 1:
+            k = self.k_wind
+            ev = type(ev)(self.aggregate(ev.value), ev.feasible.view(-1, k).all(1), ev.violation.view(-1, k).mean(1))
+        return ev
+
+    def aggregate(self, values: torch.Tensor) -> torch.Tensor:
+        """``(B * K,)`` per-realisation values -> ``(B,)`` expected value (or quantile) over ``K``."""
+        k = self.k_wind
+        if k == 1:
+            return values
+        v = values.view(-1, k)
+        if self.config.wind_quantile is None:
+            return v.mean(1)
+        return torch.quantile(v, self.config.wind_quantile, dim=1, interpolation="higher")  # no inf - inf
+
+
+def select_candidate(traj: Trajectory, index: int) -> Trajectory:
+    """Row ``index`` of ``traj`` as a detached one-candidate trajectory."""
+    sl = slice(index, index + 1)
+    return Trajectory(
+        states=traj.states[sl].detach().clone(),
+        inputs=traj.inputs[sl].detach().clone(),
+        active=traj.active[sl].clone(),
+        goals=traj.goals[sl].detach().clone(),
+        dt=traj.dt,
+        steps_per_segment=traj.steps_per_segment,
+        length_scale_nm=traj.length_scale_nm,
+    )

@@ -1,0 +1,183 @@
+"""The closed loop of Table 2: plan every T minutes, fly the first segment, repeat.
+
+:func:`run_closed_loop` applies the first segment of each plan to the aircraft (re-simulated in
+float64 from the true state, in the plant's wind if one is given), until every aircraft is within
+``Delta`` of its destination or ``max_minutes`` have passed. The planner sees the state through
+the ground link's surveillance (faults, noise) and its goals reach the aircraft through the uplink.
+A KeyboardInterrupt after the first step returns the run so far (``complete=False``); a non-finite
+value in the executed loop raises :class:`~nftorch.errors.NumericalError` with the run up to the
+last finite step as its ``partial`` attribute.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+from typing import Any, Callable, Sequence
+
+import torch
+
+from ..errors import NumericalError
+from ..faults import Fault, GroundLink, parse_fault
+from ..metrics import Metrics, compute_metrics
+from ..rollout import ClosedLoop, Trajectory, check_finite, rollout
+from ..scenario import Scenario
+from ..simulation import concat_trajectories, initial_state
+from ..wind import WindConfig, WindField
+from .config import MPCConfig
+from .step import Plan, PlanInfo
+
+
+@dataclass
+class RunResult:
+    """A closed-loop MPC run."""
+
+    scenario: Scenario
+    config: MPCConfig
+    trajectory: Trajectory
+    metrics: Metrics
+    applied_goals_nm: torch.Tensor  # (A, steps, 3) [x_nm, y_nm, theta_d rad] applied each MPC step
+    plan_infos: list[PlanInfo]
+    plan_time_s: float
+    complete: bool = True
+    applied_z: torch.Tensor | None = None  # (steps, A, N, 2) the chosen plan's z at every MPC step
+    faults: dict | None = None  # fault specs and per-step uplink events (nftorch.faults)
+    error: str | None = None  # why the run stopped early (a NumericalError), if it did
+    wind: dict | None = None  # the plant's wind (config and seed), if any
+
+    def step_states(self) -> torch.Tensor:
+        """``(steps, A, 4)`` internal states the MPC planned from at each step."""
+        idx = torch.arange(self.mpc_steps) * self.config.steps_per_segment
+        return self.trajectory.states[0, :, idx].transpose(0, 1)
+
+    def step_active(self) -> torch.Tensor:
+        """``(steps, A)`` which aircraft were flying at each MPC step."""
+        idx = torch.arange(self.mpc_steps) * self.config.steps_per_segment
+        return self.trajectory.active[0, :, idx].transpose(0, 1)
+
+    @property
+    def mpc_steps(self) -> int:
+        return len(self.plan_infos)
+
+    @property
+    def fallback_steps(self) -> list[int]:
+        return [k for k, info in enumerate(self.plan_infos) if info.fallback]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scenario": self.scenario.to_dict(),
+            "mode": "mpc",
+            "complete": self.complete,
+            **({"error": self.error} if self.error else {}),
+            "planner": self.config.to_dict(),
+            "mpc_steps": self.mpc_steps,
+            "plan_time_s": self.plan_time_s,
+            "fallback_steps": self.fallback_steps,
+            "metrics": self.metrics.to_dict(),
+            "steps": [info.to_dict() for info in self.plan_infos],
+            **({"faults": self.faults} if self.faults is not None else {}),
+            **({"wind": self.wind} if self.wind is not None else {}),
+        }
+
+
+#: ``plan(scenario, state, active, previous, internal=True)`` -> one MPC step
+PlanFn = Callable[..., "tuple[Plan, PlanInfo]"]
+
+
+def run_closed_loop(
+    scenario: Scenario,
+    config: MPCConfig,
+    plan: PlanFn,
+    plant: ClosedLoop,
+    *,
+    progress: bool = False,
+    faults: Sequence[Fault | str] = (),
+    fault_seed: int = 0,
+    wind: WindConfig | None = None,
+    wind_seed: int = 0,
+) -> RunResult:
+    """Run the MPC closed loop on ``scenario`` (see the module docstring).
+
+    Args:
+        plan: the MPC step (:meth:`MPCPlanner.plan`).
+        plant: the float64 calm-air closed loop of ``scenario`` the aircraft fly.
+        faults, fault_seed, wind, wind_seed: as :meth:`MPCPlanner.run`.
+    """
+    cfg = config
+    started = time.perf_counter()
+    faults = tuple(parse_fault(f) if isinstance(f, str) else f for f in faults)
+    link = GroundLink(faults, scenario.ids, cfg.horizon)
+    noise_gen = torch.Generator().manual_seed(fault_seed)
+    if wind is not None and not wind.calm:
+        plant = replace(plant, wind=WindField(wind, scenario.workspace_radius_nm, 1, seed=wind_seed))
+    state = initial_state(scenario, torch.float64)[0]
+    active = torch.ones(scenario.n_aircraft, dtype=torch.bool)
+    max_steps = math.ceil(cfg.max_minutes / cfg.sampling_time_min)
+    parts: list[Trajectory] = []
+    infos: list[PlanInfo] = []
+    zs: list[torch.Tensor] = []
+    previous = None
+    complete = True
+    numerical: NumericalError | None = None
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=max_steps, desc=f"MPC {scenario.name}", unit="step", leave=False)
+    try:
+        for step in range(max_steps):
+            if not active.any():
+                break
+            t_min = step * cfg.sampling_time_min
+            surveyed = link.perceive(state, t_min, scenario.workspace_radius_nm, noise_gen) if faults else state
+            planned, info = plan(scenario, surveyed, active, previous, internal=True)
+            previous = planned.z
+            goals_now = link.deliver(step, t_min, planned.predicted.goals[0].to(torch.float64), plant.destinations)
+            with torch.inference_mode():
+                part = rollout(plant, state.unsqueeze(0), goals_now[None, :, None, :], 1,
+                               cfg.steps_per_segment, active.unsqueeze(0))
+            try:
+                check_finite(part, scenario.ids, where=f"MPC step {step}", start_time_min=t_min)
+            except NumericalError as exc:
+                numerical = exc
+                break
+            infos.append(info)
+            zs.append(planned.z)
+            parts.append(part)
+            state, active = part.states[0, :, -1], part.active[0, :, -1]
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(cost=f"{info.best_cost:.1f}", flying=int(active.sum()))
+    except KeyboardInterrupt:
+        complete = False
+        if not parts:
+            raise
+    finally:
+        if bar is not None:
+            bar.close()
+    if numerical is not None and not parts:
+        raise numerical
+    result = _result(scenario, cfg, parts, infos, zs, started, complete and numerical is None,
+                     link.record() if faults else None,
+                     None if wind is None else {"config": asdict(wind), "seed": wind_seed},
+                     None if numerical is None else str(numerical))
+    if numerical is not None:
+        numerical.partial = result  # the run up to the last finite step, for the caller to save
+        raise numerical
+    return result
+
+
+def _result(scenario: Scenario, cfg: MPCConfig, parts: list[Trajectory], infos: list[PlanInfo],
+            zs: list[torch.Tensor], started: float, complete: bool, faults: dict | None, wind: dict | None,
+            error: str | None) -> RunResult:
+    """The :class:`RunResult` of the executed segments ``parts``, with their metrics."""
+    traj = concat_trajectories(parts)
+    metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64),
+                              scenario.speed_limits_kt, scenario.direct_distance_nm(),
+                              destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2])
+    metrics.wall_time_s = time.perf_counter() - started
+    goals = traj.goals[0]  # (A, steps, 3) the goals actually flown
+    goals = torch.cat((goals[..., :2] * scenario.workspace_radius_nm, goals[..., 2:]), -1)
+    return RunResult(scenario, cfg, traj, metrics, goals, infos, sum(i.plan_time_s for i in infos), complete,
+                     applied_z=torch.stack(zs), faults=faults, wind=wind, error=error)

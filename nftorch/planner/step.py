@@ -1,0 +1,239 @@
+"""One MPC step without refinement: sample candidates, evaluate them, run the chain, fall back.
+
+:meth:`PlanStep.sample` draws ``samples`` goal sequences ``Theta`` from the proposal ``g``
+(candidate 0 is the previous plan shifted by one segment when ``warm_start`` is on; for proposals
+that need anchors, the anchors are the first candidates), rolls them out in one batch, scores them,
+runs the annealing chain over the scores and picks the best (the chain's or the lowest-cost
+candidate). If no candidate is feasible, the step *falls back* to the candidate with the smallest
+constraint violation. The result, a :class:`SampledStep`, goes to the refiner (if refinement is on)
+and then to :func:`assemble_plan`, which builds the :class:`Plan` and its :class:`PlanInfo`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+
+from ..costs import CostEval
+from ..errors import ConfigError
+from ..proposals import PlanContext
+from ..rollout import Trajectory
+from ..sampler import ChainResult, annealing_sampler
+from ..scenario import Scenario
+from ..simulation import initial_state
+from ..units import state_to_internal
+from .config import MPCConfig
+from .prediction import Predictor, select_candidate
+
+
+@dataclass
+class Plan:
+    """One MPC step's chosen goal sequence (interface units).
+
+    z: ``(A, N, 2)`` goal parameters; goals_nm: ``(A, N, 2)`` and goal_headings_deg: ``(A, N)``
+    as predicted by the rollout of the chosen candidate; predicted: that candidate's trajectory.
+    """
+
+    z: torch.Tensor
+    goals_nm: torch.Tensor
+    goal_headings_deg: torch.Tensor
+    predicted: Trajectory
+
+
+@dataclass
+class PlanInfo:
+    """Diagnostics of one MPC step.
+
+    ``best_index``: the candidate the applied plan is (or, when ``refined``, was refined from);
+    ``sampled_cost``: the cost of the best sampled candidate before refinement; ``nonfinite_grads``:
+    gradient entries refinement found NaN or infinite and zeroed (it warns when there are any)."""
+
+    best_cost: float
+    best_index: int
+    cost_history: list[float]
+    acceptance_rate: float
+    feasible_count: int
+    fallback: bool
+    rollout_time_s: float
+    chain_time_s: float
+    plan_time_s: float
+    sampled_cost: float = math.nan
+    refined: bool = False
+    refine_time_s: float = 0.0
+    nonfinite_grads: int = 0
+
+    def to_dict(self, history: bool = False) -> dict[str, Any]:
+        d = asdict(self)
+        if not history:
+            d.pop("cost_history")
+        return d
+
+
+@dataclass
+class SampledStep:
+    """The sampled half of one MPC step.
+
+    state, active: the internal ``(A, 4)`` state planned from and the ``(A,)`` flying aircraft;
+    z: ``(B, A, N, 2)`` the candidates; trajectory: their rollouts (``B * k_wind`` rows,
+    candidate-major); evaluation: their hard costs ``(B,)`` (non-finite rollouts infeasible);
+    chain: the annealing chain over the costs; best: the chosen candidate; fallback: no candidate
+    was feasible, ``best`` has the smallest violation. ``*_at``: ``time.perf_counter()`` marks.
+    """
+
+    state: torch.Tensor
+    active: torch.Tensor
+    z: torch.Tensor
+    trajectory: Trajectory
+    evaluation: CostEval
+    k_wind: int
+    chain: ChainResult
+    best: int
+    feasible_count: int
+    fallback: bool
+    started_at: float
+    rolled_out_at: float
+    chained_at: float
+
+    def candidate(self, index: int) -> Trajectory:
+        """Candidate ``index``'s rollout under wind realisation 0 (the one whose goals are uplinked)."""
+        return select_candidate(self.trajectory, index * self.k_wind)
+
+
+class PlanStep:
+    """Sampling, evaluation, chain and fallback of one MPC step (see the module docstring)."""
+
+    def __init__(self, config: MPCConfig, proposal, predictor: Predictor):
+        self.config = config
+        self.proposal = proposal
+        self.predictor = predictor
+        self.dtype = predictor.dtype
+
+    def sample(
+        self,
+        scenario: Scenario,
+        state: torch.Tensor | None,
+        active: torch.Tensor | None,
+        previous: torch.Tensor | None,
+        generator: torch.Generator,
+        *,
+        internal: bool = False,
+    ) -> SampledStep:
+        """Arguments as :meth:`MPCPlanner.plan`; draws from ``generator``."""
+        cfg = self.config
+        started = time.perf_counter()
+        if state is None:
+            state = initial_state(scenario, torch.float64)[0]
+        elif not internal:
+            state = state_to_internal(torch.as_tensor(state, dtype=torch.float64), scenario.workspace_radius_nm)
+        if state.shape != (scenario.n_aircraft, 4):
+            raise ConfigError(f"state must be ({scenario.n_aircraft}, 4), got {tuple(state.shape)}")
+        if active is None:
+            active = torch.ones(scenario.n_aircraft, dtype=torch.bool)
+        loop = self.predictor.loops.calm(scenario, self.dtype)
+        context = PlanContext(state.to(self.dtype), active, loop.destinations, loop.radii, cfg.horizon,
+                              scenario.workspace_radius_nm)
+        with torch.inference_mode():
+            shape = (scenario.n_aircraft, cfg.horizon, 2)
+            if previous is None:  # first step: the nominal plan, straight at the destination at mid range
+                shifted = torch.full(shape, 0.5, dtype=self.dtype)
+            else:
+                shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1).to(self.dtype)
+            if getattr(self.proposal, "needs_anchors", False):  # warm start (if on), then the direct plans
+                context.anchors = torch.stack(([shifted] if cfg.warm_start else [])
+                                              + [_direct_plan(shape, r, self.dtype) for r in cfg.direct_ranges])
+                context.involved = self.involved(scenario, state, active, context.anchors)
+            z, log_g = self.proposal.sample(context, cfg.samples, generator)
+            if context.anchors is not None:  # the anchors themselves are the first candidates
+                m = min(context.anchors.shape[0], cfg.samples)
+                z = torch.cat((context.anchors[:m].to(z), z[m:]), 0)
+                log_g = torch.cat((self.proposal.log_prob(context, z[:m]).to(log_g), log_g[m:]))
+            elif cfg.warm_start:
+                z = torch.cat((shifted.unsqueeze(0).to(z), z[1:]), 0)
+                log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0).to(z)).to(log_g), log_g[1:]))
+            traj, ev = self.predictor.evaluate(scenario, state, z, active)
+            k = self.predictor.k_wind
+            finite = torch.isfinite(traj.states).flatten(1).all(-1).view(-1, k).all(1)
+            if not bool(finite.all()):  # a non-finite candidate is an infeasible candidate
+                inf = torch.full_like(ev.value, math.inf)
+                ev = type(ev)(torch.where(finite, ev.value, inf), ev.feasible & finite,
+                              torch.where(finite, ev.violation, inf))
+            rolled_out = time.perf_counter()
+            chain = annealing_sampler(ev.value, log_g, generator, cfg.annealing, cfg.acceptance)
+            feasible_count = int(ev.feasible.sum())
+            best = chain.best if cfg.select == "chain" else _ranking(ev.value, ev.violation)[0]
+            fallback = feasible_count == 0
+            if fallback:
+                best = int(torch.argmin(ev.violation))
+            chained = time.perf_counter()
+        return SampledStep(state, active, z, traj, ev, k, chain, best, feasible_count, fallback,
+                           started, rolled_out, chained)
+
+    def involved(self, scenario: Scenario, state: torch.Tensor, active: torch.Tensor,
+                 anchors: torch.Tensor) -> torch.Tensor:
+        """``(A,)`` bool: aircraft that, under any of the ``anchors`` ``(M, A, N, 2)``, come within
+        ``encounter_distance_nm`` of another flying aircraft or leave the speed envelope."""
+        traj = self.predictor.predict(scenario, state, anchors, active)
+        pos = traj.positions_nm  # (M*K, A, T, 2)
+        flying = traj.active
+        d = torch.linalg.vector_norm(pos.unsqueeze(2) - pos.unsqueeze(1), dim=-1)  # (M, A, A, T)
+        both = flying.unsqueeze(2) & flying.unsqueeze(1)
+        eye = torch.eye(scenario.n_aircraft, dtype=torch.bool).unsqueeze(-1)
+        d = torch.where(both & ~eye, d, torch.full_like(d, math.inf))
+        close = (d.amin(-1) < self.config.encounter_distance_nm).any(-1)  # (M, A)
+        lo, hi = scenario.speed_limits_kt
+        speed = traj.speeds_kt
+        outside = (((speed < lo) | (speed > hi)) & flying).any(-1)
+        return (close | outside).any(0) & active
+
+
+def assemble_plan(sampled: SampledStep, refinement=None) -> tuple[Plan, PlanInfo]:
+    """The step's :class:`Plan` and :class:`PlanInfo`: the sampled best, or the refiner's
+    :class:`~nftorch.planner.refiner.RefinementResult` when refinement ran."""
+    values = sampled.evaluation.value.double().cpu().numpy()
+    if refinement is None:
+        z, chosen, cost = sampled.z[sampled.best], sampled.candidate(sampled.best), float(values[sampled.best])
+        index, refined, nonfinite = sampled.best, False, 0
+    else:
+        z, chosen, cost = refinement.z, refinement.trajectory, refinement.cost
+        index, refined, nonfinite = refinement.origin, refinement.refined, refinement.nonfinite_grads
+    finished = time.perf_counter()
+    info = PlanInfo(
+        best_cost=cost,
+        best_index=index,
+        cost_history=[float(v) for v in values[sampled.chain.states]],
+        acceptance_rate=sampled.chain.acceptance_rate,
+        feasible_count=sampled.feasible_count,
+        fallback=sampled.fallback and not (refined and math.isfinite(cost)),
+        rollout_time_s=sampled.rolled_out_at - sampled.started_at,
+        chain_time_s=sampled.chained_at - sampled.rolled_out_at,
+        plan_time_s=finished - sampled.started_at,
+        sampled_cost=float(values[sampled.best]),
+        refined=refined,
+        refine_time_s=finished - sampled.chained_at,
+        nonfinite_grads=nonfinite,
+    )
+    plan = Plan(
+        z=z.detach().clone(),
+        goals_nm=chosen.goals_nm[0],
+        goal_headings_deg=torch.rad2deg(chosen.goals[0, :, :, 2]),
+        predicted=chosen,
+    )
+    return plan, info
+
+
+def _direct_plan(shape: tuple[int, int, int], z_range: float, dtype: torch.dtype) -> torch.Tensor:
+    """``(A, N, 2)`` a direct plan: every goal at ``z_range`` of the range domain, on the bearing to
+    the destination (with capture, straight through it)."""
+    z = torch.full(shape, 0.5, dtype=dtype)
+    z[..., 0] = z_range
+    return z
+
+
+def _ranking(value: torch.Tensor, violation: torch.Tensor) -> list[int]:
+    """Candidate indices, best first: by cost, ties (and infinities) broken by violation."""
+    keys = list(zip(value.double().tolist(), violation.double().tolist()))
+    return sorted(range(len(keys)), key=keys.__getitem__)
