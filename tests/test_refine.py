@@ -175,3 +175,47 @@ def test_finite_gradients_count_zero_and_do_not_warn(recwarn):
     info = refine(torch.full((1, 3, 2, 2), 0.3, dtype=torch.float64), lambda zz: (zz - 0.5).square().sum((1, 2, 3)),
                   RefineConfig(steps=3, lr=0.2))
     assert info.nonfinite_grads == 0 and not [w for w in recwarn.list if issubclass(w.category, RuntimeWarning)]
+
+
+@pytest.mark.parametrize("optimizer, lr", [("adam", 1.0), ("adam", 3.0), ("lbfgs", 1.0)])
+def test_the_refiner_returns_its_best_iterate_and_never_a_plan_worse_than_its_start(optimizer, lr):
+    """The refiner's typed result: its history covers every objective evaluation, its best iteration
+    points at the iterate it returns, and that iterate is the best under the hard cost of all it
+    saw, never worse than the sampled plan. With lr 1 Adam's best iterate is an early one; with lr 3
+    refinement only makes things worse and the sampled plan is kept."""
+    from nftorch import MPCConfig
+    from nftorch.costs import make_cost
+    from nftorch.planner import LoopCache, PlanStep, Predictor, RefinementResult, Refiner, _ranking
+    from nftorch.proposals import make_proposal
+
+    sc = paper3()
+    cfg = MPCConfig(samples=16, horizon=3, cost="distance", dtype="float64",
+                    refine=RefineConfig(steps=6, top_k=3, lr=lr, optimizer=optimizer))
+    predictor = Predictor(cfg, make_cost(cfg.cost), LoopCache(cfg))
+    sampled = PlanStep(cfg, make_proposal(cfg.proposal), predictor).sample(sc, None, None, None,
+                                                                           torch.Generator().manual_seed(0))
+    result = Refiner(cfg.cost, cfg.refine, predictor).refine(sc, sampled)
+    assert isinstance(result, RefinementResult)
+    ev = sampled.evaluation
+    assert result.candidates == _ranking(ev.value, ev.violation)[:3]
+    evaluations = len(result.cost_history)
+    assert evaluations == 6 if optimizer == "adam" else evaluations >= 6
+    assert result.hard_history.shape == (evaluations + 1, 3)
+    assert result.start_cost == float(ev.value[sampled.best])
+    # never worse than the start, and the best of every iterate the refiner saw
+    assert result.cost <= result.start_cost
+    seen = float(result.hard_history.min())
+    assert result.cost <= seen + 1e-9 * abs(seen) or seen >= result.start_cost
+    assert result.refined == (result.best_iteration >= 0) == (seen < result.start_cost)
+    if result.refined:
+        assert 0 <= result.best_iteration <= evaluations and result.origin in result.candidates
+        at = float(result.hard_history[result.best_iteration, result.candidates.index(result.origin)])
+        assert result.cost == pytest.approx(at, rel=1e-12)
+    else:
+        assert result.origin == sampled.best and torch.equal(result.z, sampled.z[sampled.best])
+    _, check = predictor.evaluate(sc, sampled.state, result.z.unsqueeze(0), sampled.active)
+    assert float(check.value[0]) == pytest.approx(result.cost, rel=1e-12)  # the plan is the one scored
+    if (optimizer, lr) == ("adam", 1.0):
+        assert 0 <= result.best_iteration < evaluations  # an earlier iterate beats the last ones
+    if (optimizer, lr) == ("adam", 3.0):
+        assert not result.refined
