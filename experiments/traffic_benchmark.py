@@ -56,7 +56,7 @@ class Args:
 
     sizes: str = "2,3,4,6,8,10,12,16,20,25,30,40"
     """aircraft counts N of the traffic-N-sSEED encounters (comma-separated)"""
-    seeds_per_size: int = 16
+    seeds_per_size: int = 17
     """encounters per N"""
     first_seed: int = 1000
     """seed of the first encounter of every N (the planner was tuned on seeds 1-3)"""
