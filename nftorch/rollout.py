@@ -24,16 +24,18 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, replace
-from typing import Any, Callable, NamedTuple, Union
+from typing import Any, Callable, Union
 
 import torch
 import torch.utils.checkpoint
 
 from .errors import ConfigError, NumericalError
 from .physics import adjoint
-from .physics.control import ControlLaw, ControlOutput, DipolarNFLaw, LawScalars
-from .physics.dynamics import step_components
-from .physics.field import FieldConstants, FieldParams, field_components, field_constants, navigation_field
+from .physics.control import ControlLaw
+from .physics.field import FieldParams, field_constants
+from .physics.substep import Loop as _Loop
+from .physics.substep import fused_law as _fused_law
+from .physics.substep import substep as _substep
 from .units import nm_per_min_to_kt, rad_to_deg, wrap_angle
 
 GoalFn = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -164,29 +166,6 @@ def backward_memory_bytes(batch: int, n_aircraft: int, n_steps: int, dtype: torc
     return int(per_step * n_steps * (1.0 if manual else 2.5))
 
 
-class _Loop(NamedTuple):
-    """Per-rollout constants of the hot loop (aircraft-first layout, see :func:`rollout`)."""
-
-    field: FieldConstants | None  # None: generic path (a custom control law)
-    law: ControlLaw
-    law_scalars: LawScalars | None
-    dt: float
-    dest_x: torch.Tensor  # (A, 1)
-    dest_y: torch.Tensor
-    delta2: torch.Tensor  # 0-d
-    zero: torch.Tensor  # 0-d
-    radii: torch.Tensor
-    field_params: FieldParams
-    wind: tuple | None = None  # (kx, ky, phi, ax, ay, mean_x, mean_y), each (B, M) or 0-d; None: calm
-    lateral_accel_max: float | None = None
-
-
-def _fused_law(law) -> bool:
-    """True if ``law`` is a built-in law (or a subclass changing only ``goal_term``): the rollout
-    then evaluates it on components (:meth:`DipolarNFLaw.components`) without building states."""
-    return isinstance(law, DipolarNFLaw) and type(law).__call__ is DipolarNFLaw.__call__
-
-
 def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
     """The constants of the hot loop, once per rollout."""
     fused = _fused_law(loop.law)
@@ -199,46 +178,6 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
                  loop.law.scalars(dtype, device) if fused else None, loop.dt, dest[:, :1], dest[:, 1:],
                  scalar(loop.arrival_radius**2), scalar(0.0), loop.radii, loop.field,
                  lateral_accel_max=loop.lateral_accel_max)
-
-
-def _substep(lp: _Loop, carry: tuple, seg: tuple) -> tuple[tuple, torch.Tensor, torch.Tensor]:
-    """One closed-loop substep on components, aircraft first.
-
-    ``carry = (x, y, theta, u, cos theta, sin theta, active)``, each ``(A, B)``; ``seg`` the
-    segment's goal: ``(goal_x, goal_y, cos theta_d, sin theta_d)`` (each ``(A, B)``) on the fused
-    path, ``(goal (B, A, 3),)`` on the generic one. Returns the new carry and the applied
-    ``[a, omega]`` (0 for aircraft not flying). Arrived aircraft are frozen (``where``, so nothing
-    computed for them can leak into the trajectory) and leave the field from the next substep on.
-    """
-    x, y, theta, u, cos_t, sin_t, active = carry
-    if lp.field is not None:
-        goal_x, goal_y, normal_x, normal_y = seg
-        f = field_components(x, y, goal_x, goal_y, normal_x, normal_y, lp.field, active, inactive_own=False)
-        control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma, lp.law_scalars)
-        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max)
-    else:  # any control law: (B, A, ...) states through the public interfaces
-        (goal,) = seg
-        state = torch.stack((x, y, theta, u), -1).transpose(0, 1)
-        field = navigation_field(state[..., :2], goal[..., :2], goal[..., 2], lp.radii, lp.field_params, active.t())
-        control = ControlOutput(*(c.t() for c in lp.law(state, field, goal[..., :2])))
-        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max)
-    omega = new.omega
-    new_x, new_y = new.x, new.y
-    if lp.wind is not None:  # ground velocity = air velocity + wind at the substep's start
-        kx, ky, phi, ax, ay, mx, my = lp.wind
-        cos_phase = torch.cos(x.unsqueeze(-1) * kx + y.unsqueeze(-1) * ky + phi)  # (A, B, M)
-        new_x = new_x + lp.dt * ((cos_phase * ax).sum(-1) + mx)
-        new_y = new_y + lp.dt * ((cos_phase * ay).sum(-1) + my)
-    x = torch.where(active, new_x, x)
-    y = torch.where(active, new_y, y)
-    theta = torch.where(active, new.theta, theta)
-    u = torch.where(active, new.u, u)
-    accel = torch.where(active, new.accel, lp.zero)
-    omega = torch.where(active, omega, lp.zero)
-    ex, ey = x - lp.dest_x, y - lp.dest_y
-    active = active & (torch.addcmul(ex * ex, ey, ey) >= lp.delta2)
-    # cos/sin of the new heading serve the next substep; for frozen aircraft they are never used
-    return (x, y, theta, u, new.cos_theta, new.sin_theta, active), accel, omega
 
 
 def _run_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tuple[tuple, list[tuple]]:
@@ -373,31 +312,49 @@ def rollout(
     active = torch.ones_like(x, dtype=torch.bool) if active0 is None else active0.t().contiguous()
     ex, ey = x - lp.dest_x, y - lp.dest_y
     active = active & (torch.addcmul(ex * ex, ey, ey) >= lp.delta2)
-    if manual:
-        return _manual_rollout(loop, lp, (x, y, theta, u, active), goals, n_segments, steps_per_segment, chunk)
-    carry = (x, y, theta, u, torch.cos(theta), torch.sin(theta), active)
-    steps = [(x, y, theta, u, None, None, active)]  # per sample: (x, y, theta, u, accel, omega, active)
+    n_air, batch = x.shape
+    if manual:  # each chunk one ManualChunk; it takes (x, y, theta, u, active) and makes its own cos/sin
+        consts = adjoint.make_consts(lp)
+        outs, acts = [], [active.unsqueeze(0)]  # per chunk: (n, 6, A, B) [x, y, theta, u, accel, omega], (n, A, B)
+
+        def run(carry: tuple, seg: tuple, n: int) -> tuple:
+            out, act = adjoint.ManualChunk.apply(consts, n, bool(chunk), *carry[:4], carry[6], *seg)
+            outs.append(out)
+            acts.append(act)
+            return (*out[-1, :4].unbind(0), None, None, act[-1])
+
+        carry = (x, y, theta, u, None, None, active)
+    else:
+        steps = [(x, y, theta, u, None, None, active)]  # per sample: (x, y, theta, u, accel, omega, active)
+        run_chunk = _checkpointed_chunk if chunk and grad_mode else _run_chunk
+
+        def run(carry: tuple, seg: tuple, n: int) -> tuple:
+            carry, out = run_chunk(lp, substep, n, carry, seg)
+            steps.extend(out)
+            return carry
+
+        carry = (x, y, theta, u, torch.cos(theta), torch.sin(theta), active)
     applied = []
     for segment in range(n_segments):
         goal = _segment_goal(goals, segment, carry[:4], carry[6])
         applied.append(goal)
-        if fused:
-            seg = _goal_components(goal)
-        else:
-            seg = (goal,)
+        seg = _goal_components(goal) if fused else (goal,)
         done = 0
-        while done < steps_per_segment:
+        while done < steps_per_segment:  # chunks never straddle segments
             n = steps_per_segment - done if chunk == 0 else min(chunk, steps_per_segment - done)
-            run = _checkpointed_chunk if chunk and grad_mode else _run_chunk
-            carry, out = run(lp, substep, n, carry, seg)
-            steps.extend(out)
+            carry = run(carry, seg, n)
             done += n
 
     # one copy each into (K + 1, 4, A, B) / (K, 2, A, B) / (K + 1, A, B), returned as (B, A, ...) views
-    n_air, batch = x.shape
-    states = torch.stack([v for st in steps for v in st[:4]]).view(len(steps), 4, n_air, batch)
-    inputs = torch.stack([v for st in steps[1:] for v in st[4:6]]).view(len(steps) - 1, 2, n_air, batch)
-    return _trajectory(loop, states, inputs, torch.stack([st[6] for st in steps]), applied, steps_per_segment)
+    if manual:
+        states = torch.cat([torch.stack((x, y, theta, u)).unsqueeze(0)] + [o[:, :4] for o in outs])
+        inputs = torch.cat([o[:, 4:] for o in outs])
+        active = torch.cat(acts)
+    else:
+        states = torch.stack([v for st in steps for v in st[:4]]).view(len(steps), 4, n_air, batch)
+        inputs = torch.stack([v for st in steps[1:] for v in st[4:6]]).view(len(steps) - 1, 2, n_air, batch)
+        active = torch.stack([st[6] for st in steps])
+    return _trajectory(loop, states, inputs, active, applied, steps_per_segment)
 
 
 def _goal_components(goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -442,31 +399,6 @@ def _segment_goal(goals: Goals, segment: int, xyzu: tuple, active: torch.Tensor)
         raise ConfigError(f"rollout: the goal function returned {goal.dtype} goals for segment {segment}, "
                           f"but the closed loop is {xyzu[0].dtype}")
     return goal
-
-
-def _manual_rollout(loop: ClosedLoop, lp: _Loop, carry: tuple, goals: Goals, n_segments: int,
-                    steps_per_segment: int, chunk: int) -> Trajectory:
-    """:func:`rollout` with each segment (``chunk == 0``) or chunk of substeps one
-    :class:`~nftorch.physics.adjoint.ManualChunk` (hand-written backward; recomputed if ``chunk``)."""
-    consts = adjoint.make_consts(lp.field, loop.law, lp.law_scalars, lp.dt, lp.dest_x, lp.dest_y, lp.delta2,
-                                 lp.zero)
-    x, y, theta, u, active = carry
-    outs, acts, applied = [], [active.unsqueeze(0)], []
-    for segment in range(n_segments):
-        goal = _segment_goal(goals, segment, carry[:4], carry[4])
-        applied.append(goal)
-        seg = _goal_components(goal)
-        done = 0
-        while done < steps_per_segment:
-            n = steps_per_segment - done if chunk == 0 else min(chunk, steps_per_segment - done)
-            out, act = adjoint.ManualChunk.apply(consts, n, bool(chunk), *carry, *seg)
-            outs.append(out)
-            acts.append(act)
-            carry = (*out[-1, :4].unbind(0), act[-1])
-            done += n
-    states = torch.cat([torch.stack((x, y, theta, u)).unsqueeze(0)] + [o[:, :4] for o in outs])  # (K+1, 4, A, B)
-    inputs = torch.cat([o[:, 4:] for o in outs])  # (K, 2, A, B)
-    return _trajectory(loop, states, inputs, torch.cat(acts), applied, steps_per_segment)
 
 
 def check_finite(

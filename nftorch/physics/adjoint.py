@@ -1,13 +1,14 @@
 """Hand-written backward (adjoint) of the closed-loop substep, for the default model.
 
 Autograd through the rollout records one graph node per tensor operation (~95 per substep) and
-replays them backwards; at the sizes of the MPC both are dominated by per-operation overhead, so
-forward + backward cost 4.5-6x an inference forward (docs/performance.md). This module instead runs
-the substep (navigation field eq. (3), control law eq. (7)-(11), semi-implicit Euler step, arrival
-freeze) without recording, keeps what its derivative needs on a :class:`Tape`, and propagates the
-adjoints by hand in :func:`substep_vjp`; :class:`ManualChunk` wraps a run of substeps as one
-``torch.autograd.Function``. Values are those of :func:`nftorch.rollout._substep` (same operations
-in the same order); gradients match autograd to rounding (``tests/test_adjoint.py``).
+replays them backwards; at the sizes of the MPC both are dominated by per-operation overhead
+(docs/performance.md). This module instead runs the substep (:func:`nftorch.physics.substep.substep`:
+navigation field eq. (3), control law eq. (7)-(11), semi-implicit Euler step, arrival freeze)
+without recording, with a tape: the same function call as the plain rollout, which fills a dict
+with what the derivative needs (a :class:`Tape`). :func:`substep_vjp` propagates the adjoints by
+hand and :class:`ManualChunk` wraps a run of substeps as one ``torch.autograd.Function``. Values
+are therefore those of the plain rollout by construction; gradients match autograd to rounding
+(``tests/test_adjoint.py``).
 
 It covers the model the planner uses: the "sensing" coupling with ``d_s < 1``, no f-term, the
 built-in laws ``"dnf"`` and ``"dnf-saturated"`` (either ``forward_only``), no wind. Anything else
@@ -27,23 +28,18 @@ from typing import NamedTuple
 import torch
 
 from ..errors import ConfigError
-from .control import DipolarNFLaw, LawScalars, SaturatedDipolarNFLaw
+from .control import DipolarNFLaw, SaturatedDipolarNFLaw
 from .field import _TINY, FieldConstants
+from .substep import Loop, substep
 
 
 class Consts(NamedTuple):
-    """Per-rollout constants of the taped substep (see :func:`make_consts`)."""
+    """Per-rollout constants of the taped substep and its adjoint (see :func:`make_consts`)."""
 
+    loop: Loop  # the substep's constants
     field: FieldConstants
-    law: LawScalars
-    k_u: float
-    l2: float | None  # l^2 of the saturated law; None: the linear "dnf" law
     k_theta: float
-    forward_only: bool
     dt: float
-    dest_x: torch.Tensor  # (A, 1)
-    dest_y: torch.Tensor
-    delta2: torch.Tensor  # 0-d
     zero: torch.Tensor  # 0-d
     bwd: "Scalars"  # the backward's constants as 0-d tensors
 
@@ -124,112 +120,27 @@ def supported(loop) -> str | None:
     return None
 
 
-def make_consts(field: FieldConstants, law: DipolarNFLaw, scalars: LawScalars, dt: float,
-                dest_x: torch.Tensor, dest_y: torch.Tensor, delta2: torch.Tensor, zero: torch.Tensor) -> Consts:
-    g = law.gains
-    l2 = g.length_scale**2 if isinstance(law, SaturatedDipolarNFLaw) else None
+def make_consts(lp: Loop) -> Consts:
+    """The constants of :class:`ManualChunk` from the substep's (a built-in law on the fused path)."""
+    g = lp.law.gains
+    l2 = g.length_scale**2 if isinstance(lp.law, SaturatedDipolarNFLaw) else None
+    field = lp.field
     k, c2 = field.params.k, 2.0 * field.inv_scale
 
     def t(v: float) -> torch.Tensor:
-        return torch.tensor(v, dtype=zero.dtype, device=zero.device)
+        return torch.tensor(v, dtype=lp.zero.dtype, device=lp.zero.device)
 
-    sc = Scalars(t(1.0 / dt), t(dt), t(-dt), t(g.k_theta), t(g.k_u if l2 is None else g.k_u / l2),
+    sc = Scalars(t(1.0 / lp.dt), t(lp.dt), t(-lp.dt), t(g.k_theta), t(g.k_u if l2 is None else g.k_u / l2),
                  t(-(1.0 + 1.0 / k)), t(k), t(-1.0 / k), t(0.5), t(c2),
                  math.log(math.tanh(4.0 * _TINY * field.inv_scale)))
-    return Consts(field, scalars, g.k_u, l2, g.k_theta, g.forward_only, dt, dest_x, dest_y, delta2, zero, sc)
+    return Consts(lp, field, g.k_theta, lp.dt, lp.zero, sc)
 
 
-def substep_taped(c: Consts, x, y, theta, u, cos_t, sin_t, active, gx, gy, nx, ny):
-    """One substep (the operations of ``rollout._substep`` on the fused path) and its :class:`Tape`.
-
-    Arguments ``(A, B)``; returns ``(x, y, theta, u, cos, sin, active)`` after the step, the applied
-    ``accel`` and ``omega``, and the tape.
-    """
-    f = c.field
-    inv_scale = f.inv_scale
-    k = f.params.k
-    # ---- field, eq. (3): pair block (inactive aircraft parked at (far, far): factors exactly 1)
-    px, py = torch.where(active, x, f.far), torch.where(active, y, f.far)
-    pdx = px.unsqueeze(1) - px.unsqueeze(0)  # (A, A, B) q_i - q_j
-    pdy = py.unsqueeze(1) - py.unsqueeze(0)
-    dist2 = torch.addcmul(pdx * pdx, pdy, pdy)
-    xs = torch.add(f.pair_offset, dist2, alpha=inv_scale).clamp_min_(_TINY * inv_scale)
-    t = torch.tanh(xs)
-    log_b = torch.log(t)
-    inv_t = torch.reciprocal(t)
-    dlog_b = inv_t - t
-    q = inv_t.add_(t)
-    log_g = log_b.sum(1)
-    glx = (dlog_b * pdx).sum(1)
-    gly = (dlog_b * pdy).sum(1)
-    # ---- own terms
-    dx, dy = x - gx, y - gy
-    gamma = torch.addcmul(dx * dx, dy, dy)
-    proj = torch.addcmul(dx * nx, dy, ny)
-    h = torch.addcmul(f.eps_nh, proj, proj)
-    beta0 = (f.boundary - torch.addcmul(x * x, y, y)).clamp_min_(_TINY)
-    ch = proj / h
-    rb0 = torch.reciprocal(beta0)
-    hw_x = torch.addcmul(ch * nx, x, rb0, value=-1.0).add_(glx, alpha=inv_scale)
-    hw_y = torch.addcmul(ch * ny, y, rb0, value=-1.0).add_(gly, alpha=inv_scale)
-    log_w = torch.log(h * beta0).add_(log_g)
-    s = gamma
-    log_s = torch.log(s.clamp_min(_TINY**2))
-    ks = log_s * f.k
-    log_d = torch.logaddexp(ks, log_w)
-    factor2 = torch.exp(torch.add(log_w, log_d, alpha=-(1.0 + 1.0 / k)).add_(f.log2))
-    e_x = torch.addcmul(dx, s, hw_x, value=-1.0 / k)
-    e_y = torch.addcmul(dy, s, hw_y, value=-1.0 / k)
-    grad_x = e_x * factor2
-    grad_y = e_y * factor2
-    sig1 = torch.exp(ks - log_d)
-    # ---- control law, eq. (7)-(11)
-    ls = c.law
-    g2 = torch.addcmul(grad_x * grad_x, grad_y, grad_y)
-    if c.forward_only:
-        sign = None
-        sx, sy = -grad_x, -grad_y
-    else:
-        p = torch.addcmul(cos_t * dx, sin_t, dy)
-        sign = torch.where(p >= 0, 1.0, -1.0).to(x.dtype)
-        sx, sy = sign * grad_x, sign * grad_y
-    degenerate = g2 < ls.degenerate
-    at_y, at_x = torch.where(degenerate, sin_t, sy), torch.where(degenerate, cos_t, sx)
-    theta_nh = torch.atan2(at_y, at_x)
-    k_z = g2 + gamma
-    pdot = torch.addcmul(grad_x * cos_t, grad_y, sin_t)
-    damping = pdot.abs() + ls.damping0
-    if c.l2 is None:
-        tz = None
-        term = c.k_u * k_z
-    else:
-        tz = torch.tanh(k_z / c.l2)
-        term = c.k_u * tz
-    forcing = term if sign is None else -sign * term
-    turn = torch.remainder(torch.sub(theta, theta_nh).add_(ls.pi), ls.two_pi)
-    omega = torch.add(ls.k_theta_pi, turn, alpha=-c.k_theta)
-    # ---- semi-implicit Euler step
-    dt = c.dt
-    den = 1.0 + dt * damping
-    u_new = torch.add(u, forcing, alpha=dt) / den
-    theta_new = torch.add(theta, omega, alpha=dt)
-    cos_new, sin_new = torch.cos(theta_new), torch.sin(theta_new)
-    x_new = torch.addcmul(x, u_new, cos_new, value=dt)
-    y_new = torch.addcmul(y, u_new, sin_new, value=dt)
-    accel = (u_new - u) / dt
-    # ---- arrival freeze
-    x1 = torch.where(active, x_new, x)
-    y1 = torch.where(active, y_new, y)
-    theta1 = torch.where(active, theta_new, theta)
-    u1 = torch.where(active, u_new, u)
-    accel = torch.where(active, accel, c.zero)
-    omega = torch.where(active, omega, c.zero)
-    ex, ey = x1 - c.dest_x, y1 - c.dest_y
-    active1 = active & (torch.addcmul(ex * ex, ey, ey) >= c.delta2)
-    tape = Tape(active, x, y, px, py, dlog_b, q, nx, ny, dx, dy, proj, h, beta0, ch, rb0, hw_x, hw_y, s, sig1,
-                factor2, e_x, e_y, grad_x, grad_y, cos_t, sin_t, sign, degenerate, at_y, at_x, pdot, tz, den, u_new,
-                cos_new, sin_new, log_g, g2)
-    return (x1, y1, theta1, u1, cos_new, sin_new, active1), accel, omega, tape
+def substep_taped(c: Consts, carry: tuple, seg: tuple) -> tuple[tuple, torch.Tensor, torch.Tensor, Tape]:
+    """:func:`nftorch.physics.substep.substep` (the same call) with its :class:`Tape`."""
+    tape: dict = {}
+    carry, accel, omega = substep(c.loop, carry, seg, tape)
+    return carry, accel, omega, Tape(**tape)
 
 
 def substep_vjp(c: Consts, tp: Tape, b_x, b_y, b_theta, b_u, b_cos, b_sin, b_accel, b_omega):
@@ -369,11 +280,13 @@ def _run(c: Consts, n: int, carry: tuple, seg: tuple, keep: bool):
     state = (x, y, theta, u, torch.cos(theta), torch.sin(theta), active)
     rows, acts, tapes = [], [], []
     for _ in range(n):
-        state, accel, omega, tape = substep_taped(c, *state, *seg)
+        if keep:
+            state, accel, omega, tape = substep_taped(c, state, seg)
+            tapes.append(tape)
+        else:
+            state, accel, omega = substep(c.loop, state, seg)
         rows.extend((*state[:4], accel, omega))
         acts.append(state[6])
-        if keep:
-            tapes.append(tape)
     out = torch.stack(rows).view(n, 6, *x.shape)
     return out, torch.stack(acts), tapes
 

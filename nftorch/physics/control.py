@@ -90,7 +90,10 @@ class DipolarNFLaw:
     def __init__(self, gains: ControlGains | None = None):
         self.gains = gains or ControlGains()
 
-    def goal_term(self, k_z: torch.Tensor) -> torch.Tensor:
+    def goal_term(self, k_z: torch.Tensor, tape: dict | None = None) -> torch.Tensor:
+        """``K_u K_z``; ``tape`` (see :meth:`components`) gets what the backward needs of it (nothing)."""
+        if tape is not None:
+            tape["tz"] = None
         return self.gains.k_u * k_z
 
     def scalars(self, dtype: torch.dtype, device=None) -> LawScalars:
@@ -114,12 +117,15 @@ class DipolarNFLaw:
         dy: torch.Tensor,
         gamma: torch.Tensor,
         scalars: LawScalars | None = None,
+        tape: dict | None = None,
     ) -> ControlOutput:
         """The law on components of one shape (any, e.g. ``(A, B)`` in the rollout's hot path).
 
         ``theta`` the heading and its cosine and sine (the unit heading ``J``), ``grad`` the field
         gradient ``grad Phi_i``, ``d = q_i - q_id`` and ``gamma = |d|^2``; ``scalars`` from
-        :meth:`scalars` (made here if not given). Same as ``__call__``.
+        :meth:`scalars` (made here if not given). Same as ``__call__``. ``tape``: a dict to fill with
+        the intermediates the hand-written backward needs (:class:`nftorch.physics.adjoint.Tape`; the
+        built-in laws only); None computes nothing extra.
         """
         g = self.gains
         c = scalars if scalars is not None else self.scalars(theta.dtype, theta.device)
@@ -134,10 +140,16 @@ class DipolarNFLaw:
         # atan2 of a zero gradient (exactly at the goal) has no direction and a NaN derivative: keep the
         # current heading there (double-where so the unused branch never sees (0, 0)).
         degenerate = g2 < c.degenerate
-        theta_nh = torch.atan2(torch.where(degenerate, sin_theta, sy), torch.where(degenerate, cos_theta, sx))
+        at_y, at_x = torch.where(degenerate, sin_theta, sy), torch.where(degenerate, cos_theta, sx)
+        theta_nh = torch.atan2(at_y, at_x)
         k_z = g2 + gamma
-        damping = torch.addcmul(grad_x * cos_theta, grad_y, sin_theta).abs() + c.damping0
-        term = self.goal_term(k_z)
+        pdot = torch.addcmul(grad_x * cos_theta, grad_y, sin_theta)  # grad Phi . J
+        damping = pdot.abs() + c.damping0
+        if tape is None:
+            term = self.goal_term(k_z)
+        else:
+            tape.update(g2=g2, sign=sign, degenerate=degenerate, at_y=at_y, at_x=at_x, pdot=pdot)
+            term = self.goal_term(k_z, tape)
         forcing = term if sign is None else -sign * term
         # omega = -K_theta wrap(theta - theta_nh), wrap(a) = ((a + pi) mod 2 pi) - pi
         turn = torch.remainder(torch.sub(theta, theta_nh).add_(c.pi), c.two_pi)
@@ -163,8 +175,12 @@ class SaturatedDipolarNFLaw(DipolarNFLaw):
 
     name = "dnf-saturated"
 
-    def goal_term(self, k_z: torch.Tensor) -> torch.Tensor:
-        return self.gains.k_u * torch.tanh(k_z / self.gains.length_scale**2)
+    def goal_term(self, k_z: torch.Tensor, tape: dict | None = None) -> torch.Tensor:
+        """``K_u tanh(K_z / l^2)``; ``tape`` (see :meth:`components`) gets the ``tanh``."""
+        tz = torch.tanh(k_z / self.gains.length_scale**2)
+        if tape is not None:
+            tape["tz"] = tz
+        return self.gains.k_u * tz
 
     def cruise_speed(self) -> float:
         return self.gains.k_u / (self.gains.k_b + self.gains.m)

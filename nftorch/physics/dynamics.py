@@ -48,10 +48,14 @@ class StepComponents(NamedTuple):
 
 def step_components(
     x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, u: torch.Tensor, control: ControlOutput, dt: float,
-    lateral_accel_max: float | None = None,
+    lateral_accel_max: float | None = None, tape: dict | None = None,
 ) -> StepComponents:
-    """The semi-implicit Euler step of the module docstring on components (the rollout's hot path)."""
-    u_new = torch.add(u, control.forcing, alpha=dt) / (1.0 + dt * control.damping)
+    """The semi-implicit Euler step of the module docstring on components (the rollout's hot path).
+
+    ``tape``: a dict to fill with what the hand-written backward needs (no bank limit); None
+    computes nothing extra."""
+    den = 1.0 + dt * control.damping
+    u_new = torch.add(u, control.forcing, alpha=dt) / den
     omega = control.omega
     if lateral_accel_max is not None:
         limit = lateral_accel_max / u_new.clamp_min(1e-9)
@@ -60,6 +64,8 @@ def step_components(
     cos_new, sin_new = torch.cos(theta_new), torch.sin(theta_new)
     x_new = torch.addcmul(x, u_new, cos_new, value=dt)
     y_new = torch.addcmul(y, u_new, sin_new, value=dt)
+    if tape is not None:
+        tape.update(den=den, u_new=u_new, cos_new=cos_new, sin_new=sin_new)
     return StepComponents(x_new, y_new, theta_new, u_new, cos_new, sin_new, (u_new - u) / dt, omega)
 
 

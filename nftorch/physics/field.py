@@ -161,6 +161,7 @@ def field_components(
     active: torch.Tensor | None = None,
     need_phi: bool = False,
     inactive_own: bool = True,
+    tape: dict | None = None,
 ) -> FieldComponents:
     """Eq. (3) and its closed-form own-position gradient on components, aircraft first.
 
@@ -173,6 +174,10 @@ def field_components(
     active aircraft is exactly 1 (no mask; their own values are then meaningless, but finite).
     Otherwise the values
     are those of :func:`navigation_field`.
+
+    ``tape``: a dict to fill with the intermediates the hand-written backward needs
+    (:class:`nftorch.physics.adjoint.Tape`; "sensing" coupling without f-term only); None (the
+    plain evaluation) computes nothing extra.
     """
     params = consts.params
     k = params.k
@@ -194,7 +199,10 @@ def field_components(
         if inv_scale <= 1.0:  # (d_s >= 1 only) tanh(x) can fall below the clamp
             t = t.clamp_min(_TINY)
         log_b = torch.log(t)
-        dlog_b = torch.reciprocal(t) - t  # d log tanh(x) / dx = 1 / (sinh x cosh x) = 1/t - t
+        inv_t = torch.reciprocal(t)
+        dlog_b = inv_t - t  # d log tanh(x) / dx = 1 / (sinh x cosh x) = 1/t - t
+        if tape is not None:
+            tape["q"] = inv_t + t
     else:  # product: b = beta
         log_b = torch.log(xs).mul_(consts.offdiag)
         dlog_b = torch.reciprocal(xs)
@@ -233,45 +241,20 @@ def field_components(
         hs_y = torch.addcmul(dy, df_g, gly)
 
     log_s = torch.log(s.clamp_min(_TINY**2))
-    log_d = torch.logaddexp(log_s * consts.k, log_w)
+    ks = log_s * consts.k
+    log_d = torch.logaddexp(ks, log_w)
     phi = torch.exp(log_s - log_d / k) if need_phi else None
     # grad Phi = (W / D) D^(-1/k) (grad s - (s / k) grad log W)
     factor2 = torch.exp(torch.add(log_w, log_d, alpha=-(1.0 + 1.0 / k)).add_(consts.log2))  # 2 (W / D) D^(-1/k)
-    grad_x = torch.addcmul(hs_x, s, hw_x, value=-1.0 / k) * factor2
-    grad_y = torch.addcmul(hs_y, s, hw_y, value=-1.0 / k) * factor2
+    e_x = torch.addcmul(hs_x, s, hw_x, value=-1.0 / k)
+    e_y = torch.addcmul(hs_y, s, hw_y, value=-1.0 / k)
+    grad_x = e_x * factor2
+    grad_y = e_y * factor2
+    if tape is not None:
+        tape.update(px=px, py=py, dlog_b=dlog_b, log_g=log_g, nx=normal_x, ny=normal_y, dx=dx, dy=dy, proj=proj,
+                    h=h, beta0=beta0, ch=ch, rb0=rb0, hw_x=hw_x, hw_y=hw_y, s=s, sig1=torch.exp(ks - log_d),
+                    factor2=factor2, e_x=e_x, e_y=e_y, grad_x=grad_x, grad_y=grad_y)
     return FieldComponents(phi, grad_x, grad_y, dx, dy, gamma)
-
-
-def pairwise_log_proximity(
-    q: torch.Tensor, radii: torch.Tensor, active: torch.Tensor | None, params: FieldParams
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``log G_i`` ``(B, A)`` and ``grad_i log G_i`` ``(B, A, 2)`` from positions ``q`` ``(B, A, 2)``.
-
-    Pairs with an inactive partner (arrived aircraft) and the diagonal contribute nothing.
-    """
-    n_aircraft = q.shape[-2]
-    diff = q.unsqueeze(-2) - q.unsqueeze(-3)  # (B, A, A, 2): q_i - q_j
-    dist2 = (diff * diff).sum(-1)  # (B, A, A)
-    reach = (radii.unsqueeze(-1) + radii.unsqueeze(-2)) ** 2  # (A, A)
-    beta = (dist2 - reach).clamp_min(_TINY)
-    if params.coupling == "product":
-        log_b = torch.log(beta)
-        dlog_b = 1.0 / beta  # d log b / d beta
-    else:
-        scale = params.sensing_range**2
-        t = torch.tanh(beta / scale).clamp_min(_TINY)
-        log_b = torch.log(t)
-        # d log tanh(x) / d beta = 2 / (scale * sinh(2x)) = (1/t - t) / scale (no slow sinh)
-        dlog_b = (1.0 / t - t) / scale
-    mask = ~torch.eye(n_aircraft, dtype=torch.bool, device=q.device)
-    if active is not None:
-        mask = mask & active.unsqueeze(-2)  # partner j must be active
-    zero = torch.zeros((), dtype=q.dtype, device=q.device)
-    log_b = torch.where(mask, log_b, zero)
-    dlog_b = torch.where(mask, dlog_b, zero)
-    log_g = log_b.sum(-1)
-    grad_log_g = 2.0 * (dlog_b.unsqueeze(-1) * diff).sum(-2)
-    return log_g, grad_log_g
 
 
 def navigation_field(

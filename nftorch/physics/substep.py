@@ -1,0 +1,92 @@
+"""The closed-loop substep: navigation field, control law, vehicle step and arrival freeze.
+
+This is the one definition of a substep. The rollout (:func:`nftorch.rollout.rollout`) runs it
+plainly (under autograd or inference) and the hand-written backward
+(:mod:`nftorch.physics.adjoint`) runs the same function with a ``tape``, a dict the field, the law
+and the integrator fill with the intermediates its adjoint needs: the two paths cannot compute
+different trajectories, and the plain path computes nothing for the tape.
+
+Everything is on components in an aircraft-first layout: ``(A, B)`` per quantity, ``(A, A, B)`` per
+pair (reductions over partners then run over a leading dimension).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from .control import ControlLaw, ControlOutput, DipolarNFLaw, LawScalars
+from .dynamics import step_components
+from .field import FieldConstants, FieldParams, field_components, navigation_field
+
+
+class Loop(NamedTuple):
+    """Per-rollout constants of the substep (aircraft-first layout)."""
+
+    field: FieldConstants | None  # None: generic path (a custom control law)
+    law: ControlLaw
+    law_scalars: LawScalars | None
+    dt: float
+    dest_x: torch.Tensor  # (A, 1)
+    dest_y: torch.Tensor
+    delta2: torch.Tensor  # 0-d
+    zero: torch.Tensor  # 0-d
+    radii: torch.Tensor
+    field_params: FieldParams
+    wind: tuple | None = None  # (kx, ky, phi, ax, ay, mean_x, mean_y), each (B, M) or 0-d; None: calm
+    lateral_accel_max: float | None = None
+
+
+def fused_law(law) -> bool:
+    """True if ``law`` is a built-in law (or a subclass changing only ``goal_term``): the substep
+    then evaluates it on components (:meth:`DipolarNFLaw.components`) without building states."""
+    return isinstance(law, DipolarNFLaw) and type(law).__call__ is DipolarNFLaw.__call__
+
+
+def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None) -> tuple[tuple, torch.Tensor, torch.Tensor]:
+    """One closed-loop substep on components, aircraft first.
+
+    ``carry = (x, y, theta, u, cos theta, sin theta, active)``, each ``(A, B)``; ``seg`` the
+    segment's goal: ``(goal_x, goal_y, cos theta_d, sin theta_d)`` (each ``(A, B)``) on the fused
+    path, ``(goal (B, A, 3),)`` on the generic one. Returns the new carry and the applied
+    ``[a, omega]`` (0 for aircraft not flying). Arrived aircraft are frozen (``where``, so nothing
+    computed for them can leak into the trajectory) and leave the field from the next substep on.
+
+    ``tape``: None (plain), or a dict that receives the fields of
+    :class:`~nftorch.physics.adjoint.Tape` (fused path of the model
+    :func:`~nftorch.physics.adjoint.supported` accepts).
+    """
+    x, y, theta, u, cos_t, sin_t, active = carry
+    if lp.field is not None:
+        goal_x, goal_y, normal_x, normal_y = seg
+        f = field_components(x, y, goal_x, goal_y, normal_x, normal_y, lp.field, active, inactive_own=False,
+                             tape=tape)
+        control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma, lp.law_scalars,
+                                    tape=tape)
+        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, tape=tape)
+    else:  # any control law: (B, A, ...) states through the public interfaces
+        (goal,) = seg
+        state = torch.stack((x, y, theta, u), -1).transpose(0, 1)
+        field = navigation_field(state[..., :2], goal[..., :2], goal[..., 2], lp.radii, lp.field_params, active.t())
+        control = ControlOutput(*(c.t() for c in lp.law(state, field, goal[..., :2])))
+        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max)
+    omega = new.omega
+    new_x, new_y = new.x, new.y
+    if lp.wind is not None:  # ground velocity = air velocity + wind at the substep's start
+        kx, ky, phi, ax, ay, mx, my = lp.wind
+        cos_phase = torch.cos(x.unsqueeze(-1) * kx + y.unsqueeze(-1) * ky + phi)  # (A, B, M)
+        new_x = new_x + lp.dt * ((cos_phase * ax).sum(-1) + mx)
+        new_y = new_y + lp.dt * ((cos_phase * ay).sum(-1) + my)
+    if tape is not None:
+        tape.update(active=active, x=x, y=y, cos_t=cos_t, sin_t=sin_t)
+    x = torch.where(active, new_x, x)
+    y = torch.where(active, new_y, y)
+    theta = torch.where(active, new.theta, theta)
+    u = torch.where(active, new.u, u)
+    accel = torch.where(active, new.accel, lp.zero)
+    omega = torch.where(active, omega, lp.zero)
+    ex, ey = x - lp.dest_x, y - lp.dest_y
+    active = active & (torch.addcmul(ex * ex, ey, ey) >= lp.delta2)
+    # cos/sin of the new heading serve the next substep; for frozen aircraft they are never used
+    return (x, y, theta, u, new.cos_theta, new.sin_theta, active), accel, omega
