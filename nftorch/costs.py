@@ -21,13 +21,31 @@ destination (0 on the direct route). Under (13) alone a turn of 10 degrees held 
 horizon costs about 2 nm of progress, less than a 25 kt speed difference gains, so the cheapest
 resolution is often a detour; the weight makes a nm of detour cost more than a nm of progress.
 A new cost is a class with ``__call__(traj, ctx) -> CostEval`` registered with :func:`register_cost`.
+
+Gradient refinement (:mod:`nftorch.refine`) minimises a cost's smooth surrogate, :func:`soft_cost`:
+the class's ``soft_performance(traj, ctx, temps)`` plus :func:`soft_barrier`, the smooth version of
+the constraint check (temperatures in :class:`SoftCostTemps`)::
+
+    envelope     sum over flying substeps of  w_u * hinge_tau_u(lo - u) + w_u * hinge_tau_u(u - hi)   (kt min)
+    separation   sum over flying pairs/substeps  w_sep * hinge_tau_d(r_i + r_j + margin - d_ij)       (nm min)
+    turn rate    w_omega * hinge(|omega| - limit)                                   (if a limit is set)
+    (12)         1 + barrier
+    (13)         sum_i D(i) + barrier
+    (14)         sum_i D(i) (prod_j absh_tau(dtheta_ij) (+ eps))^(1/N) + barrier
+    "detour"     its performance + barrier
+
+``hinge_tau`` is the Huber hinge: 0 for ``x <= 0``, ``x^2 / (2 tau)`` up to ``tau``, ``x - tau/2``
+beyond: C1 and *exactly zero inside the constraint set*, so the surrogate equals the hard cost on
+feasible trajectories that keep a margin (the finite barrier replaces the infinity elsewhere).
+``absh_tau`` is the Huber absolute value, equal to ``|x|`` for ``|x| >= tau``. A cost without
+``soft_performance`` cannot be refined (:func:`check_refinable`).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 
@@ -61,8 +79,50 @@ class CostEval(NamedTuple):
     violation: torch.Tensor
 
 
+@dataclass(frozen=True)
+class SoftCostTemps:
+    """Temperatures and weights of the softened costs.
+
+    tau_speed_kt: hinge width of the envelope penalty; w_speed: weight per kt-minute.
+    tau_sep_nm / margin_nm / w_sep: separation hinge width, extra margin beyond r_i + r_j, weight
+    per nm-minute. tau_theta_rad: Huber width of |dtheta|. w_turn: weight per rad-minute over the
+    turn-rate limit.
+    """
+
+    tau_speed_kt: float = 5.0
+    w_speed: float = 10.0
+    tau_sep_nm: float = 1.0
+    margin_nm: float = 1.0
+    w_sep: float = 1000.0
+    tau_theta_rad: float = math.radians(0.5)
+    w_turn: float = 1000.0
+
+
 #: elements of one time chunk of the pairwise separation check (bounds its memory, ~16 MB a tensor)
 _PAIR_CHUNK = 1 << 22
+
+Penalty = Callable[[torch.Tensor], torch.Tensor]
+
+
+def _counted(traj: Trajectory) -> torch.Tensor:
+    """``(B, A, K)`` bool: the samples the constraints apply to, 1..K of aircraft flying at the start
+    of the substep that leads to them."""
+    return traj.active[:, :, :-1]
+
+
+def _envelope_excess(speed_kt: torch.Tensor, ctx: CostContext, penalty: Penalty) -> torch.Tensor:
+    """``penalty`` of the speed below and above the envelope, summed."""
+    lo, hi = ctx.speed_limits_kt
+    return penalty(lo - speed_kt) + penalty(speed_kt - hi)
+
+
+def _turn_excess(traj: Trajectory, ctx: CostContext, penalty: Penalty) -> torch.Tensor:
+    """``penalty`` of the turn rate beyond the limit (``ctx.turn_rate_limit`` not None)."""
+    return penalty(traj.inputs[..., 1].abs() - ctx.turn_rate_limit)
+
+
+def _excess(x: torch.Tensor) -> torch.Tensor:
+    return x.clamp_min_(0)
 
 
 def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
@@ -72,16 +132,15 @@ def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
     equals) in time chunks of at most ``_PAIR_CHUNK`` pair-samples, so that its memory stays
     bounded at any ``B``, ``A`` and horizon; distances are taken in internal units, then scaled.
     """
-    flying = traj.active[:, :, :-1]  # flying at the start of each substep -> sample k+1 counts
+    flying = _counted(traj)
     states = traj.states[:, :, 1:]
     dtype = states.dtype
     fly = flying.to(dtype)
     speed = states[..., 3] * nm_per_min_to_kt(traj.length_scale_nm)
-    lo, hi = ctx.speed_limits_kt
-    excess = (lo - speed).clamp_min_(0) + (speed - hi).clamp_min_(0)
+    excess = _envelope_excess(speed, ctx, _excess)
     total = (excess * fly).sum((1, 2)) * traj.dt
     if ctx.turn_rate_limit is not None:
-        over = (traj.inputs[..., 1].abs() - ctx.turn_rate_limit).clamp_min_(0)
+        over = _turn_excess(traj, ctx, _excess)
         total = total + 1e3 * (over * fly).sum((1, 2)) * traj.dt
     n = states.shape[1]
     if ctx.check_separation and n > 1:
@@ -100,6 +159,41 @@ def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
             dist = torch.hypot(xs[:, i] - xs[:, j], ys[:, i] - ys[:, j])  # (B, P, chunk)
             intrusion = intrusion + (limit - dist).clamp_min_(0).sum((1, 2))
         total = total + (2e3 * traj.length_scale_nm * traj.dt) * intrusion
+    return total
+
+
+def hinge(x: torch.Tensor, tau: float) -> torch.Tensor:
+    """Huber hinge: 0 for x <= 0, x^2/(2 tau) on (0, tau), x - tau/2 beyond (C1)."""
+    pos = x.clamp_min(0.0)
+    return torch.where(pos < tau, pos * pos / (2.0 * tau), pos - 0.5 * tau)
+
+
+def huber_abs(x: torch.Tensor, tau: float) -> torch.Tensor:
+    """Huber absolute value: |x| for |x| >= tau, x^2/(2 tau) + tau/2 inside (C1, >= tau/2)."""
+    a = x.abs()
+    return torch.where(a >= tau, a, x * x / (2.0 * tau) + 0.5 * tau)
+
+
+def soft_barrier(traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> torch.Tensor:
+    """``(B,)`` the smooth version of :func:`constraint_violation` (same samples, same excesses through
+    the Huber hinge, separation with a margin), exactly 0 on trajectories feasible with margin."""
+    flying = _counted(traj)
+    speed = traj.speeds_kt[:, :, 1:]
+    pen = _envelope_excess(speed, ctx, lambda v: hinge(v, temps.tau_speed_kt))
+    total = temps.w_speed * torch.where(flying, pen, torch.zeros_like(pen)).sum((1, 2)) * traj.dt
+    if ctx.turn_rate_limit is not None:
+        over = _turn_excess(traj, ctx, lambda v: hinge(v, 1e-3))
+        total = total + temps.w_turn * torch.where(flying, over, torch.zeros_like(over)).sum((1, 2)) * traj.dt
+    n = traj.states.shape[1]
+    if ctx.check_separation and n > 1:
+        pos = traj.positions_nm[:, :, 1:]
+        dist2 = (pos.unsqueeze(2) - pos.unsqueeze(1)).square().sum(-1)  # (B, A, A, K)
+        eye = torch.eye(n, dtype=torch.bool, device=pos.device).unsqueeze(-1)
+        dist = torch.sqrt(torch.where(eye, torch.ones_like(dist2), dist2).clamp_min(1e-12))
+        limit = (ctx.radii_nm.unsqueeze(0) + ctx.radii_nm.unsqueeze(1)).to(dist).unsqueeze(-1) + temps.margin_nm
+        both = flying.unsqueeze(2) & flying.unsqueeze(1) & ~eye
+        pen = hinge(limit - dist, temps.tau_sep_nm)
+        total = total + temps.w_sep * torch.where(both, pen, torch.zeros_like(pen)).sum((1, 2, 3)) * traj.dt / 2
     return total
 
 
@@ -140,6 +234,9 @@ class FeasibilityCost:
         value = torch.where(feasible, torch.ones_like(violation), torch.full_like(violation, 100.0))
         return CostEval(value, feasible, violation)
 
+    def soft_performance(self, traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> torch.Tensor:
+        return torch.ones(traj.states.shape[0], dtype=traj.states.dtype, device=traj.states.device)
+
 
 class DistanceCost:
     """Eq. (13): sum of distances to destination at the end of the horizon, inf if infeasible."""
@@ -155,6 +252,10 @@ class DistanceCost:
         perf = self.performance(traj, ctx)
         return CostEval(torch.where(feasible, perf, torch.full_like(perf, math.inf)), feasible, violation)
 
+    def soft_performance(self, traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> torch.Tensor:
+        """The performance term of the surrogate (:meth:`performance`, already smooth)."""
+        return self.performance(traj, ctx)
+
 
 class StraightnessCost(DistanceCost):
     """Eq. (14) literal: distance times the geometric mean of per-segment heading changes."""
@@ -165,6 +266,12 @@ class StraightnessCost(DistanceCost):
     def performance(self, traj: Trajectory, ctx: CostContext) -> torch.Tensor:
         dtheta = heading_changes(traj) + self.eps_theta
         # geometric mean in log space; log(0) = -inf -> mean 0, exactly as the literal product
+        geo = torch.exp(torch.log(dtheta).mean(-1))
+        return (final_distances_nm(traj, ctx) * geo).sum(-1)
+
+    def soft_performance(self, traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> torch.Tensor:
+        """:meth:`performance` with ``|dtheta|`` through the Huber absolute value."""
+        dtheta = huber_abs(heading_changes(traj), temps.tau_theta_rad) + self.eps_theta
         geo = torch.exp(torch.log(dtheta).mean(-1))
         return (final_distances_nm(traj, ctx) * geo).sum(-1)
 
@@ -185,6 +292,10 @@ class DetourCost(DistanceCost):
     def performance(self, traj: Trajectory, ctx: CostContext) -> torch.Tensor:
         return final_distances_nm(traj, ctx).sum(-1) + self.detour_weight * detours_nm(traj, ctx).sum(-1)
 
+    def soft_performance(self, traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> torch.Tensor:
+        """:meth:`performance` (already smooth)."""
+        return self.performance(traj, ctx)
+
 
 COSTS: dict[str, type] = {}
 
@@ -204,3 +315,30 @@ def make_cost(name: str):
         return COSTS[name]()
     except KeyError:
         raise ConfigError(f"unknown cost {name!r}; known: {sorted(COSTS)}") from None
+
+
+def _owner(cls: type, attr: str) -> type | None:
+    """The class of ``cls``'s MRO that defines ``attr``, None if none does."""
+    return next((c for c in cls.__mro__ if attr in vars(c)), None)
+
+
+def _refinable(cls: type) -> bool:
+    """``cls`` defines ``soft_performance`` no higher up than its ``performance`` (a subclass that
+    changes the performance must soften it too: it does not inherit its parent's surrogate)."""
+    soft, perf = _owner(cls, "soft_performance"), _owner(cls, "performance")
+    return soft is not None and (perf is None or issubclass(soft, perf))
+
+
+def check_refinable(name: str):
+    """An instance of the cost ``name`` if it has a softened surrogate, else ConfigError."""
+    cls = COSTS.get(name)
+    if cls is None or not _refinable(cls):
+        known = sorted(k for k, c in COSTS.items() if _refinable(c))
+        raise ConfigError(f"cost {name!r} has no softened surrogate (a soft_performance(traj, ctx, temps) method "
+                          f"beside its performance), so it cannot be refined; refinable: {known}")
+    return cls()
+
+
+def soft_cost(name: str, traj: Trajectory, ctx: CostContext, temps: SoftCostTemps = SoftCostTemps()) -> torch.Tensor:
+    """``(B,)`` the softened version of cost ``name``: smooth performance plus finite barrier."""
+    return check_refinable(name).soft_performance(traj, ctx, temps) + soft_barrier(traj, ctx, temps)

@@ -6,19 +6,8 @@ in the compact domain by reparameterisation, ``z = sigmoid(w)``. The step is *sa
 refined plan is scored with the hard cost and replaces its sampled origin only if it is not worse,
 so refinement can never make an MPC step's plan worse under the true cost.
 
-Softened costs (``soft_cost``), with temperatures in :class:`SoftCostTemps`::
-
-    envelope     sum over flying substeps of  w_u * hinge_tau_u(lo - u) + w_u * hinge_tau_u(u - hi)   (kt min)
-    separation   sum over flying pairs/substeps  w_sep * hinge_tau_d(r_i + r_j + margin - d_ij)       (nm min)
-    turn rate    w_omega * hinge(|omega| - limit)                                   (if a limit is set)
-    (12)         1 + barrier
-    (13)         sum_i D(i) + barrier
-    (14)         sum_i D(i) (prod_j absh_tau(dtheta_ij) (+ eps))^(1/N) + barrier
-
-``hinge_tau`` is the Huber hinge: 0 for ``x <= 0``, ``x^2 / (2 tau)`` up to ``tau``, ``x - tau/2``
-beyond: C1 and *exactly zero inside the constraint set*, so the surrogate equals the hard cost on
-feasible trajectories that keep a margin (the finite barrier replaces the infinity elsewhere).
-``absh_tau`` is the Huber absolute value, equal to ``|x|`` for ``|x| >= tau``.
+The softened costs (``soft_cost``, ``soft_barrier``, ``SoftCostTemps``) live beside the costs
+they soften, in :mod:`nftorch.costs` (each cost's ``soft_performance``); they are re-exported here.
 """
 
 from __future__ import annotations
@@ -30,28 +19,8 @@ from typing import Callable
 
 import torch
 
-from .costs import CostContext, CostEval, DetourCost, detours_nm, final_distances_nm, heading_changes
+from .costs import CostEval, SoftCostTemps, hinge, huber_abs, soft_barrier, soft_cost  # noqa: F401 - re-exported
 from .errors import ConfigError
-from .rollout import Trajectory
-
-
-@dataclass(frozen=True)
-class SoftCostTemps:
-    """Temperatures and weights of the softened costs.
-
-    tau_speed_kt: hinge width of the envelope penalty; w_speed: weight per kt-minute.
-    tau_sep_nm / margin_nm / w_sep: separation hinge width, extra margin beyond r_i + r_j, weight
-    per nm-minute. tau_theta_rad: Huber width of |dtheta|. w_turn: weight per rad-minute over the
-    turn-rate limit.
-    """
-
-    tau_speed_kt: float = 5.0
-    w_speed: float = 10.0
-    tau_sep_nm: float = 1.0
-    margin_nm: float = 1.0
-    w_sep: float = 1000.0
-    tau_theta_rad: float = math.radians(0.5)
-    w_turn: float = 1000.0
 
 
 @dataclass(frozen=True)
@@ -78,78 +47,6 @@ class RefineConfig:
             raise ConfigError(f"refine lr must be in (0, 100], got {self.lr!r}")
         if self.optimizer not in ("adam", "lbfgs"):
             raise ConfigError(f"refine optimizer must be 'adam' or 'lbfgs', got {self.optimizer!r}")
-
-
-def hinge(x: torch.Tensor, tau: float) -> torch.Tensor:
-    """Huber hinge: 0 for x <= 0, x^2/(2 tau) on (0, tau), x - tau/2 beyond (C1)."""
-    pos = x.clamp_min(0.0)
-    return torch.where(pos < tau, pos * pos / (2.0 * tau), pos - 0.5 * tau)
-
-
-def huber_abs(x: torch.Tensor, tau: float) -> torch.Tensor:
-    """Huber absolute value: |x| for |x| >= tau, x^2/(2 tau) + tau/2 inside (C1, >= tau/2)."""
-    a = x.abs()
-    return torch.where(a >= tau, a, x * x / (2.0 * tau) + 0.5 * tau)
-
-
-def soft_barrier(traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> torch.Tensor:
-    """``(B,)`` smooth constraint penalty, exactly 0 on trajectories feasible with margin."""
-    flying = traj.active[:, :, :-1]
-    speed = traj.speeds_kt[:, :, 1:]
-    lo, hi = ctx.speed_limits_kt
-    pen = hinge(lo - speed, temps.tau_speed_kt) + hinge(speed - hi, temps.tau_speed_kt)
-    total = temps.w_speed * torch.where(flying, pen, torch.zeros_like(pen)).sum((1, 2)) * traj.dt
-    if ctx.turn_rate_limit is not None:
-        over = hinge(traj.inputs[..., 1].abs() - ctx.turn_rate_limit, 1e-3)
-        total = total + temps.w_turn * torch.where(flying, over, torch.zeros_like(over)).sum((1, 2)) * traj.dt
-    n = traj.states.shape[1]
-    if ctx.check_separation and n > 1:
-        pos = traj.positions_nm[:, :, 1:]
-        dist2 = (pos.unsqueeze(2) - pos.unsqueeze(1)).square().sum(-1)  # (B, A, A, K)
-        eye = torch.eye(n, dtype=torch.bool, device=pos.device).unsqueeze(-1)
-        dist = torch.sqrt(torch.where(eye, torch.ones_like(dist2), dist2).clamp_min(1e-12))
-        limit = (ctx.radii_nm.unsqueeze(0) + ctx.radii_nm.unsqueeze(1)).to(dist).unsqueeze(-1) + temps.margin_nm
-        both = flying.unsqueeze(2) & flying.unsqueeze(1) & ~eye
-        pen = hinge(limit - dist, temps.tau_sep_nm)
-        total = total + temps.w_sep * torch.where(both, pen, torch.zeros_like(pen)).sum((1, 2, 3)) * traj.dt / 2
-    return total
-
-
-def _soft_feasibility(traj, ctx, temps):
-    return torch.ones(traj.states.shape[0], dtype=traj.states.dtype, device=traj.states.device)
-
-
-def _soft_distance(traj, ctx, temps):
-    return final_distances_nm(traj, ctx).sum(-1)
-
-
-def _soft_straightness(eps_theta: float):
-    def perf(traj, ctx, temps):
-        dtheta = huber_abs(heading_changes(traj), temps.tau_theta_rad) + eps_theta
-        geo = torch.exp(torch.log(dtheta).mean(-1))
-        return (final_distances_nm(traj, ctx) * geo).sum(-1)
-
-    return perf
-
-
-#: cost name -> smooth performance term of its surrogate (the barrier is added to all)
-SOFT_PERFORMANCE: dict[str, Callable[[Trajectory, CostContext, SoftCostTemps], torch.Tensor]] = {
-    "feasibility": _soft_feasibility,
-    "distance": _soft_distance,
-    "straightness": _soft_straightness(0.0),
-    "straightness-reg": _soft_straightness(math.radians(1.0)),
-    "detour": lambda traj, ctx, temps: (final_distances_nm(traj, ctx).sum(-1)
-                                        + DetourCost.detour_weight * detours_nm(traj, ctx).sum(-1)),
-}
-
-
-def soft_cost(name: str, traj: Trajectory, ctx: CostContext, temps: SoftCostTemps = SoftCostTemps()) -> torch.Tensor:
-    """``(B,)`` the softened version of cost ``name``: smooth performance plus finite barrier."""
-    try:
-        perf = SOFT_PERFORMANCE[name]
-    except KeyError:
-        raise ConfigError(f"cost {name!r} has no softened surrogate; add one to SOFT_PERFORMANCE") from None
-    return perf(traj, ctx, temps) + soft_barrier(traj, ctx, temps)
 
 
 @dataclass
