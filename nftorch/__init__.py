@@ -16,6 +16,8 @@ from .physics.control import CONTROL_LAWS, ControlGains, register_control_law
 from .physics.field import FieldParams
 from .planner import MPCConfig, MPCPlanner, Plan, PlanInfo, RunResult
 from .costs import COSTS, register_cost
+from . import learned_proposal as _learned_proposal  # noqa: F401 - registers the ".pt" proposal loader
+from .proposals import PROPOSALS, register_proposal
 from .sampler import AnnealingSchedule, annealing_sampler
 from .scenario import Aircraft, Scenario, load_scenario, paper3, paper6, random_encounter, resolve_scenario, ring
 from .simulation import ModelConfig, SimulationResult, simulate
@@ -27,5 +29,6 @@ __all__ = [
     "Scenario", "Aircraft", "load_scenario", "resolve_scenario", "paper3", "paper6", "ring", "random_encounter",
     "simulate", "SimulationResult", "ModelConfig", "FieldParams", "ControlGains", "GoalDomain",
     "AnnealingSchedule", "annealing_sampler", "COSTS", "register_cost", "CONTROL_LAWS", "register_control_law",
+    "PROPOSALS", "register_proposal",
     "NFTorchError", "ScenarioError", "ConfigError", "NumericalError", "CheckpointError",
 ]

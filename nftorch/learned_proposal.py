@@ -42,8 +42,9 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 
+from .atomic import atomic_write_bytes
 from .errors import CheckpointError, ConfigError
-from .proposals import DefensiveMixture, PlanContext
+from .proposals import DefensiveMixture, PlanContext, register_proposal_loader
 
 #: sampled z are clipped to [EPS, 1 - EPS] (representable in float32 away from 0 and 1)
 EPS = 1e-6
@@ -347,8 +348,6 @@ def checkpoint_dict(net: ProposalNet, meta: dict[str, Any] | None = None) -> dic
 
 def save_checkpoint(path: str | os.PathLike, net: ProposalNet, meta: dict[str, Any] | None = None) -> Path:
     """Write ``net`` (state dict + config + ``meta``) atomically; loadable with ``weights_only=True``."""
-    from .io import atomic_write_bytes
-
     buf = io.BytesIO()
     torch.save(checkpoint_dict(net, meta), buf)
     return atomic_write_bytes(path, buf.getvalue())
@@ -422,3 +421,6 @@ def load_proposal(
                 or not 0.0 <= uniform_weight <= 1.0:
             raise CheckpointError(f"{path}: meta uniform_weight must be in [0, 1], got {uniform_weight!r:.40}")
     return DefensiveMixture(LearnedProposal(net, source=str(path)), float(uniform_weight))
+
+
+register_proposal_loader(".pt", load_proposal)

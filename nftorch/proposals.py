@@ -2,11 +2,12 @@
 
 A proposal draws ``n`` independent candidates for the current planning context and returns the
 log-density of each under itself; the annealing sampler needs ``log g`` for the acceptance ratio.
-The registry ``PROPOSALS`` maps a name to a class; a new proposal is a class plus a line.
-:class:`DefensiveMixture` mixes any proposal with the uniform one, ``g = (1 - w) g_base + w``, so
-``g >= w`` everywhere on the cube (the chain can still reach every point, and importance ratios
-stay bounded). A checkpoint path (``str``/``Path`` ending in ``.pt``) is a learned proposal
-(:mod:`nftorch.learned_proposal`) mixed that way.
+The registry ``PROPOSALS`` maps a name to a class; a new proposal is a class plus a line
+(:func:`register_proposal`). :class:`DefensiveMixture` mixes any proposal with the uniform one,
+``g = (1 - w) g_base + w``, so ``g >= w`` everywhere on the cube (the chain can still reach every
+point, and importance ratios stay bounded). A file path is loaded by the loader registered for its
+suffix (:func:`register_proposal_loader`): :mod:`nftorch.learned_proposal` registers ``.pt``, a
+learned proposal mixed that way.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Callable, Protocol
 
 import torch
 
@@ -164,13 +165,30 @@ class LocalProposal:
         return torch.zeros(z.shape[0], dtype=z.dtype, device=z.device)
 
 
-PROPOSALS: dict[str, type] = {"uniform": UniformProposal, "local": LocalProposal}
+PROPOSALS: dict[str, type] = {}
+#: file suffix -> ``loader(path) -> Proposal`` (``.pt``: registered by :mod:`nftorch.learned_proposal`)
+PROPOSAL_LOADERS: dict[str, Callable[[str | os.PathLike], Proposal]] = {}
+
+
+def register_proposal(cls):
+    """Add a proposal class to :data:`PROPOSALS` under ``cls.name`` (usable as a decorator)."""
+    PROPOSALS[cls.name] = cls
+    return cls
+
+
+def register_proposal_loader(suffix: str, loader: Callable[[str | os.PathLike], Proposal]) -> None:
+    """Make :func:`make_proposal` load paths ending in ``suffix`` (e.g. ``".pt"``) with ``loader``."""
+    PROPOSAL_LOADERS[suffix] = loader
+
+
+register_proposal(UniformProposal)
+register_proposal(LocalProposal)
 
 
 def make_proposal(spec) -> Proposal:
-    """A proposal from a registered name, an object with ``sample``/``log_prob``, or a checkpoint path.
+    """A proposal from a registered name, an object with ``sample``/``log_prob``, or a file path.
 
-    A ``str`` or ``os.PathLike`` ending in ``.pt`` is loaded with
+    A ``str`` or ``os.PathLike`` ending in a registered suffix is loaded by its loader: ``.pt`` by
     :func:`nftorch.learned_proposal.load_proposal` (the learned proposal in a
     :class:`DefensiveMixture` with the uniform weight stored in the checkpoint, 0.2 if it has none;
     for another weight pass ``load_proposal(path, uniform_weight=w)`` as the spec); a missing, corrupt
@@ -180,8 +198,10 @@ def make_proposal(spec) -> Proposal:
         return spec
     if isinstance(spec, str) and spec in PROPOSALS:
         return PROPOSALS[spec]()
-    if isinstance(spec, (str, os.PathLike)) and os.fspath(spec).endswith(".pt"):
-        from .learned_proposal import load_proposal
-
-        return load_proposal(spec)
-    raise ConfigError(f"unknown proposal {spec!r}; known: {sorted(PROPOSALS)} or a checkpoint path ending in .pt")
+    if isinstance(spec, (str, os.PathLike)):
+        path = os.fspath(spec)
+        for suffix, loader in PROPOSAL_LOADERS.items():
+            if path.endswith(suffix):
+                return loader(spec)
+    files = " or a path ending in " + "/".join(sorted(PROPOSAL_LOADERS)) if PROPOSAL_LOADERS else ""
+    raise ConfigError(f"unknown proposal {spec!r}; known: {sorted(PROPOSALS)}{files}")
