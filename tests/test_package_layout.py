@@ -44,3 +44,52 @@ def test_io_and_plots_do_not_import_each_other():
 
     assert "plots" not in imports("io", anywhere=False)  # matplotlib only when a run directory gets plots
     assert "io" not in imports("plots", anywhere=True)
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """Module -> the package modules it imports, at module level or inside functions (relative or
+    absolute; an import of a package's ``__init__`` by its own submodules is not counted)."""
+    import ast
+
+    mods = {}
+    for p in SOURCES:
+        parts = p.relative_to(PACKAGE.parent).with_suffix("").parts
+        mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p
+    graph = {}
+    for name, p in mods.items():
+        pkg = name if p.name == "__init__.py" else name.rsplit(".", 1)[0]
+        deps = set()
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom):
+                base = pkg.split(".")[: len(pkg.split(".")) - node.level + 1] if node.level else []
+                mod = ".".join(base + ([node.module] if node.module else []))
+                names = [mod] + [f"{mod}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            else:
+                continue
+            deps.update(n for n in names if n in mods and n != name
+                        and not (mods[n].name == "__init__.py" and name.startswith(n + ".")))
+        graph[name] = deps
+    return graph
+
+
+def test_no_import_cycles_not_even_through_imports_inside_functions():
+    graph = _import_graph()
+    assert "nftorch.proposals" in graph["nftorch.learned_proposal"]  # the walk sees relative imports
+    state: dict[str, int] = {}
+    cycles = []
+
+    def visit(v, path):
+        state[v] = 1
+        for w in sorted(graph[v]):
+            if state.get(w) == 1:
+                cycles.append(path[path.index(w):] + [w])
+            elif w not in state:
+                visit(w, path + [w])
+        state[v] = 2
+
+    for v in sorted(graph):
+        if v not in state:
+            visit(v, [v])
+    assert not cycles, cycles

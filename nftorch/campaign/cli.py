@@ -13,7 +13,9 @@ import json
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    from ..cli import _nonnegative_int, _positive_float, _positive_int  # the CLI's argument types
+    from ..argtypes import nonnegative_int as _nonnegative_int
+    from ..argtypes import positive_float as _positive_float
+    from ..argtypes import positive_int as _positive_int
     from ..costs import COSTS
     from .engine import ENGINES
 
