@@ -247,3 +247,48 @@ def test_backward_twice_with_retain_graph():
     (g1,) = torch.autograd.grad(loss, zz, retain_graph=True)
     (g2,) = torch.autograd.grad(loss, zz)  # the tape was released: recomputed
     assert torch.equal(g1, g2)
+
+
+@pytest.mark.parametrize("model", sorted(MODELS))
+def test_the_taped_substep_is_the_plain_substep_with_a_tape(model):
+    """The hand-written backward tapes the rollout's own substep: asking for the tape changes no
+    output and fills exactly the fields of Tape (the adjoint's correctness on that tape is what the
+    autograd comparisons and gradchecks test)."""
+    from nftorch.physics.substep import substep
+    from nftorch.rollout import _goal_components, _prepare
+
+    sc = random_encounter(4, seed=5)
+    loop, x0, _ = _problem(sc, 3, 1, 5, model=MODELS[model])
+    lp = _prepare(loop, F64, None)
+    x, y, theta, u = x0.permute(2, 1, 0).contiguous().unbind(0)
+    active = torch.ones_like(x, dtype=torch.bool)
+    active[1, 0] = False  # one aircraft not flying: its frozen branch is taped too
+    carry = (x, y, theta, u, torch.cos(theta), torch.sin(theta), active)
+    seg = _goal_components(loop.destinations.expand(3, -1, -1))
+    plain = substep(lp, carry, seg)
+    filled: dict = {}
+    taped = substep(lp, carry, seg, filled)
+    for a, b in zip((*plain[0], *plain[1:]), (*taped[0], *taped[1:])):
+        assert torch.equal(a, b)
+    assert set(filled) == set(adjoint.Tape._fields)
+    tape = adjoint.Tape(**filled)
+    assert torch.equal(tape.grad_x, tape.e_x * tape.factor2)  # the taped gradient is the one the law used
+
+
+def test_gradcheck_of_one_manual_chunk_against_autograd():
+    """ManualChunk's backward (every input: state, goal) against finite differences, arrival freeze included."""
+    sc = random_encounter(3, seed=7)
+    loop, x0, _ = _problem(sc, 2, 1, 7)
+    from nftorch.rollout import _goal_components, _prepare
+
+    consts = adjoint.make_consts(_prepare(loop, F64, None))
+    x, y, theta, u = (v.clone().requires_grad_(True) for v in x0.permute(2, 1, 0).contiguous().unbind(0))
+    active = torch.ones_like(x, dtype=torch.bool)
+    active[2, 1] = False
+    gx, gy, nx, ny = (v.clone().requires_grad_(True) for v in _goal_components(loop.destinations.expand(2, -1, -1)))
+
+    def f(*args):
+        out, _ = adjoint.ManualChunk.apply(consts, 4, False, *args[:4], active, *args[4:])
+        return out
+
+    assert torch.autograd.gradcheck(f, (x, y, theta, u, gx, gy, nx, ny), eps=1e-6, atol=1e-5, rtol=1e-4)

@@ -123,3 +123,36 @@ def test_registry():
         assert isinstance(make_cost("zero-test"), Zero)
     finally:
         COSTS.pop("zero-test")
+
+
+def test_a_cost_is_refinable_only_with_a_softened_surrogate_of_its_own():
+    import pytest
+
+    from nftorch.costs import COSTS, DistanceCost, check_refinable, register_cost
+    from nftorch.errors import ConfigError
+
+    for name in ("feasibility", "distance", "straightness", "straightness-reg", "detour"):
+        assert type(check_refinable(name)) is COSTS[name]
+
+    class Hard:
+        name = "test-hard-only"
+
+        def __call__(self, traj, ctx):
+            raise AssertionError
+
+    class Changed(DistanceCost):  # changes the performance but would inherit distance's surrogate
+        name = "test-changed-performance"
+
+        def performance(self, traj, ctx):
+            return super().performance(traj, ctx) * 2
+
+    try:
+        for cls in (Hard, Changed):
+            register_cost(cls)
+            with pytest.raises(ConfigError, match="no softened surrogate"):
+                check_refinable(cls.name)
+        with pytest.raises(ConfigError, match="no softened surrogate"):
+            check_refinable("no-such-cost")
+    finally:
+        COSTS.pop(Hard.name, None)
+        COSTS.pop(Changed.name, None)

@@ -387,3 +387,22 @@ def test_committed_checkpoint_loads_and_plans():
     assert 0.0 <= meta["uniform_weight"] <= 1.0
     plan, info = MPCPlanner(MPCConfig(samples=16, proposal=str(path), seed=0)).plan(random_encounter(4, seed=3))
     assert plan.z.shape == (4, 6, 2) and math.isfinite(info.best_cost)
+
+
+def test_proposals_register_like_costs_and_paths_load_by_suffix(tmp_path):
+    import nftorch
+    from nftorch.proposals import PROPOSAL_LOADERS, PROPOSALS, UniformProposal, make_proposal, register_proposal
+
+    assert nftorch.register_proposal is register_proposal and PROPOSALS["uniform"] is UniformProposal
+    assert PROPOSAL_LOADERS[".pt"] is load_proposal  # registered by nftorch.learned_proposal
+
+    @register_proposal
+    class Mine(UniformProposal):
+        name = "test-mine"
+
+    try:
+        assert isinstance(make_proposal("test-mine"), Mine)
+    finally:
+        PROPOSALS.pop("test-mine")
+    with pytest.raises(ConfigError, match="path ending in .pt"):
+        make_proposal(str(tmp_path / "p.json"))
