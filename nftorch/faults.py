@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass
 import torch
 
 from .errors import ConfigError
+from .units import nm_per_min_to_kt
 
 KINDS = ("link-loss", "stale", "no-plan", "noise")
 
@@ -156,7 +157,7 @@ class GroundLink:
                 pos, hdg, spd = f.sigma
                 n = torch.randn(state.shape, generator=generator, dtype=torch.float64)
                 scale = torch.tensor([pos / length_scale_nm, pos / length_scale_nm, math.radians(hdg),
-                                      spd / (60.0 * length_scale_nm)], dtype=torch.float64)
+                                      spd / nm_per_min_to_kt(length_scale_nm)], dtype=torch.float64)
                 mask = torch.tensor([f.affects(a) for a in self.ids], dtype=torch.float64).unsqueeze(-1)
                 noisy = noisy + (n * scale * mask).to(state)
         return noisy

@@ -27,6 +27,7 @@ import torch
 
 from .errors import ConfigError
 from .rollout import ClosedLoop
+from .units import wrap_angle
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,7 @@ def goals_from_params(
         if domain.extend:
             # the destination is out of reach of a turn from the current heading when it lies
             # inside a turning circle: dist < 2 R sin|err|; then fly straight on (extend) and come back
-            err = torch.remainder(psi_ref - state[..., 2] + math.pi, 2.0 * math.pi) - math.pi
+            err = wrap_angle(psi_ref - state[..., 2])
             reach = 2.0 * turn_radius(state[..., 3], loop) * torch.sin(err.abs().clamp_max(0.5 * math.pi))
             extend = capture & (dist < reach)
             psi = torch.where(extend, state[..., 2], psi)

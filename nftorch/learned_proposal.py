@@ -45,6 +45,7 @@ from torch import nn
 from .atomic import atomic_write_bytes
 from .errors import CheckpointError, ConfigError
 from .proposals import DefensiveMixture, PlanContext, register_proposal_loader
+from .units import kt_to_nm_per_min, nm_per_min_to_kt
 
 #: sampled z are clipped to [EPS, 1 - EPS] (representable in float32 away from 0 and 1)
 EPS = 1e-6
@@ -136,7 +137,7 @@ def features(
     R = torch.as_tensor(length_scale_nm, dtype=state.dtype, device=state.device).reshape(-1, 1)
     pos = state[..., :2] * R.unsqueeze(-1)  # nm
     theta = state[..., 2]
-    speed = state[..., 3] * R * 60.0  # kt
+    speed = nm_per_min_to_kt(state[..., 3] * R)  # kt
     cos, sin = torch.cos(theta), torch.sin(theta)
     dest = destinations[..., :2] * R.unsqueeze(-1)
     r_nm = radii * R
@@ -157,7 +158,7 @@ def features(
     ci, si = cos.unsqueeze(-1), sin.unsqueeze(-1)  # (B, A, 1): frame of i, broadcast over j
     vel = torch.stack((speed * cos, speed * sin), -1)  # kt
     rel_p = _rotate(pos.unsqueeze(1) - pos.unsqueeze(2), ci, si)  # [b, i, j] = j - i in i's frame
-    rel_v = _rotate(vel.unsqueeze(1) - vel.unsqueeze(2), ci, si) / 60.0  # nm / min
+    rel_v = kt_to_nm_per_min(_rotate(vel.unsqueeze(1) - vel.unsqueeze(2), ci, si))  # nm / min
     dist = torch.linalg.vector_norm(rel_p, dim=-1)
     vv = (rel_v * rel_v).sum(-1)
     t_cpa = (-(rel_p * rel_v).sum(-1) / vv.clamp_min(1e-9)).clamp(0.0, T_SCALE)
@@ -170,7 +171,7 @@ def features(
     shape = dist.shape
     pair = torch.stack((
         rel_p[..., 0] / NM_SCALE, rel_p[..., 1] / NM_SCALE, dist / NM_SCALE, torch.log1p(dist / 10.0),
-        torch.cos(dtheta), torch.sin(dtheta), rel_v[..., 0] * 60.0 / KT_REF, rel_v[..., 1] * 60.0 / KT_REF,
+        torch.cos(dtheta), torch.sin(dtheta), nm_per_min_to_kt(rel_v[..., 0]) / KT_REF, nm_per_min_to_kt(rel_v[..., 1]) / KT_REF,
         (speed.unsqueeze(1).expand(shape) - KT_REF) / KT_SCALE, t_cpa / T_SCALE, d_cpa / NM_SCALE,
         torch.log1p(d_cpa / 10.0), torch.cos(b_jdest), torch.sin(b_jdest), j_dest_d / NM_SCALE,
         torch.log1p(j_dest_d / 20.0), sep / 10.0,

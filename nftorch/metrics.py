@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from .rollout import Trajectory
-from .units import G_NM_PER_MIN2
+from .units import G_NM_PER_MIN2, kt_to_nm_per_min
 
 
 @dataclass
@@ -163,12 +163,12 @@ def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tup
         if t is None:
             continue
         direct = metrics.direct_distance_nm[name]
-        delays.append(t - max(0.0, direct - arrival_radius_nm) / (initial_speeds_kt[i] / 60.0))
+        delays.append(t - max(0.0, direct - arrival_radius_nm) / kt_to_nm_per_min(initial_speeds_kt[i]))
         if metrics.extra_path_fraction[name] is not None:
             extras.append(metrics.extra_path_fraction[name])
     flying = traj.active[0, :, :-1]
     omega = traj.inputs[0, :, :, 1].abs().double()  # rad/min
-    speed = traj.speeds_kt[0, :, 1:].double() / 60.0  # nm/min after each substep
+    speed = kt_to_nm_per_min(traj.speeds_kt[0, :, 1:].double())  # nm/min after each substep
     omega = torch.where(flying, omega, torch.zeros_like(omega))
     bank = torch.rad2deg(torch.atan(omega * speed / G_NM_PER_MIN2))
     return EncounterSummary(

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from .errors import ScenarioError
-from .units import deg_to_rad
+from .units import NOMINAL_SPEED_KT, deg_to_rad
 
 MAX_WORKSPACE_NM = 1e5
 MAX_SPEED_KT = 5000.0
@@ -292,7 +292,7 @@ def _ring_aircraft(n: int, radius_nm: float, speed_kt: float) -> list[Aircraft]:
     return out
 
 
-def ring(n: int, radius_nm: float = 200.0, speed_kt: float = 454.0,
+def ring(n: int, radius_nm: float = 200.0, speed_kt: float = NOMINAL_SPEED_KT,
          workspace_radius_nm: float = 300.0) -> Scenario:
     """``n`` aircraft evenly spaced on a circle (first at bearing 90 deg), each flying through the
     centre to the antipodal point; name ``ring-{n}``."""

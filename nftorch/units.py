@@ -17,8 +17,13 @@ import torch
 
 #: minutes per hour: 1 kt = 1 nm/h = 1/60 nm/min
 MIN_PER_HOUR = 60.0
+#: metres per international nautical mile
+M_PER_NM = 1852.0
 #: standard gravity in nm/min^2 (9.80665 m/s^2 * 3600 s^2/min^2 / 1852 m/nm)
-G_NM_PER_MIN2 = 9.80665 * 3600.0 / 1852.0
+G_NM_PER_MIN2 = 9.80665 * 3600.0 / M_PER_NM
+#: the paper's nominal cruise speed (its A321s), kt: built-in scenarios, and the speed at which a
+#: bank-angle turn-rate limit is evaluated
+NOMINAL_SPEED_KT = 454.0
 
 
 def kt_to_nm_per_min(speed_kt):
@@ -38,7 +43,7 @@ def rad_to_deg(angle_rad):
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
-    """Wrap radians to (-pi, pi]."""
+    """Wrap radians to [-pi, pi)."""
     return torch.remainder(angle + math.pi, 2.0 * math.pi) - math.pi
 
 

@@ -21,9 +21,10 @@ from functools import cached_property
 import numpy as np
 
 from ..errors import ConfigError
+from ..units import M_PER_NM
 from ._deps import require
 
-NM_M = 1852.0
+NM_M = M_PER_NM
 #: length of the step along the track whose projection gives the heading
 _HEADING_STEP_M = 100.0
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..units import nm_per_min_to_kt
 from . import worker
 from .mapping import BlueSkyMapping, compass_to_math_deg
 from .scn import aircraft_commands, bluesky_callsign, conflict_commands
@@ -173,7 +174,7 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
     lat, lon, tas, hdg, alive = data["lat"], data["lon"], data["tas_kt"], data["hdg_deg"], data["alive"]
     x, y = mapping.to_planar(lat, lon)  # (K+1, A)
     theta = np.unwrap(np.radians(compass_to_math_deg(hdg)), axis=0)
-    states = np.stack((x / R, y / R, theta, tas / (60.0 * R)), -1).transpose(1, 0, 2)  # (A, K+1, 4)
+    states = np.stack((x / R, y / R, theta, tas / nm_per_min_to_kt(R)), -1).transpose(1, 0, 2)  # (A, K+1, 4)
     active = alive.T.copy()  # (A, K+1): True while flying; False from the arrival sample on
     arrived_at = data["arrival_index"]
     for i, k in enumerate(arrived_at):

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from ..units import MIN_PER_HOUR
 from .spec import Encounter
 
 #: fields that differ between two runs of the same encounter (timings and bookkeeping)
@@ -43,7 +44,7 @@ def delays_min(scenario, arrival_time_min: dict[str, float | None]) -> dict[str,
     out = {}
     for ac, direct in zip(scenario.aircraft, scenario.direct_distance_nm()):
         t = arrival_time_min.get(ac.id)
-        out[ac.id] = None if t is None else t - direct / ac.speed_kt * 60.0
+        out[ac.id] = None if t is None else t - direct / ac.speed_kt * MIN_PER_HOUR
     return out
 
 
