@@ -377,8 +377,8 @@ def build_parser(commands: Mapping[str, Command] = COMMANDS) -> argparse.Argumen
     parser = argparse.ArgumentParser(
         prog=PROG, description="Ground-assisted conflict resolution with dipolar navigation functions.")
     parser.add_argument("--threads", type=_positive_int, default=1, metavar="N",
-                        help="torch intra-op threads (default 1: the rollouts' tensors are small, and on 2-core "
-                             "machines more threads were measured 40-250x slower under load; docs/performance.md)")
+                        help="torch intra-op threads (default 1: the rollouts' tensors are small, and more threads "
+                             "are much slower on a loaded machine; docs/performance.md)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, cmd in commands.items():
         p = sub.add_parser(name, help=cmd.help, description=cmd.help, add_help=not cmd.forward)

@@ -12,10 +12,10 @@ frozen in place and removed from every other aircraft's field from that substep 
 Everything is a differentiable torch computation (in-place updates only of fresh intermediates
 that autograd does not save).
 
-Performance (issue 6, docs/performance.md): the loop runs on components in an aircraft-first
+The loop runs the substep of :mod:`nftorch.physics.substep` on components in an aircraft-first
 layout, ``(A, B)`` per quantity and ``(A, A, B)`` per pair, with the built-in control laws
 evaluated through :meth:`~nftorch.physics.control.DipolarNFLaw.components` (any other law goes
-through the public ``law(state, field, goal)`` interface). The trajectory tensors it returns are
+through the public ``law(state, field, goal)`` interface; docs/performance.md). The trajectory tensors it returns are
 ``(B, A, ...)`` views of ``(time, component, A, B)`` storage (not contiguous). Options:
 ``checkpoint`` (recompute instead of store, for backward) and ``compile`` (``torch.compile``).
 """
@@ -132,7 +132,7 @@ class Trajectory:
 
     @property
     def headings_deg(self) -> torch.Tensor:
-        """Headings wrapped to (-180, 180]."""
+        """Headings wrapped to [-180, 180)."""
         return rad_to_deg(wrap_angle(self.states[..., 2]))
 
     @property
@@ -159,8 +159,8 @@ _AUTO_CHECKPOINT_BYTES = 1 << 30
 def backward_memory_bytes(batch: int, n_aircraft: int, n_steps: int, dtype: torch.dtype, manual: bool = True) -> int:
     """Estimate of what a rollout's backward keeps without checkpointing: per substep two pair tensors
     ``(A, A, B)`` and ~40 ``(A, B)`` tensors on the hand-written backward's tape
-    (:class:`~nftorch.physics.adjoint.Tape`), ~2.5x that for autograd (measured: 2.26 and 3.9 GB peak at
-    B=1024, A=24, 180 substeps, float32)."""
+    (:class:`~nftorch.physics.adjoint.Tape`), ~2.5x that for autograd (the measured peaks are in
+    docs/performance.md)."""
     item = torch.empty((), dtype=dtype).element_size()
     per_step = (2 * n_aircraft * n_aircraft + 40 * n_aircraft) * batch * item
     return int(per_step * n_steps * (1.0 if manual else 2.5))
@@ -260,10 +260,9 @@ def rollout(
         checkpoint: recompute instead of store (for the backward pass only; no effect without
             autograd): an integer ``n`` checkpoints each chunk of ``n`` substeps (chunks never
             straddle segments; ``torch.utils.checkpoint``), ``True`` chunks of
-            ``min(steps_per_segment, 10)`` substeps (the best peak-memory / time trade-off
-            measured at B=1024, A=24, docs/performance.md), ``False`` or 0 off. Memory then grows
-            with the trajectory only, at the cost of a second forward pass during backward
-            (1.25-1.5x the time of forward + backward, measured). Values and gradients are
+            ``min(steps_per_segment, 10)`` substeps (the peak-memory / time trade-off of
+            docs/performance.md), ``False`` or 0 off. Memory then grows with the trajectory only,
+            at the cost of a second forward pass during backward. Values and gradients are
             unchanged. ``None`` (default): ``True`` when what the backward would keep is estimated
             above 1 GiB (:func:`backward_memory_bytes`; e.g. B=1024, A=24, 180 substeps), else off.
         compile: evaluate the substep through ``torch.compile`` (falls back to eager, with a

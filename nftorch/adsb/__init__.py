@@ -1,4 +1,4 @@
-"""Scenarios from recorded ADS-B (issue 16): ``nftorch import-adsb`` and :func:`import_adsb`.
+"""Scenarios from recorded ADS-B: ``nftorch import-adsb`` and :func:`import_adsb`.
 
     from nftorch.adsb import import_adsb
     snaps = import_adsb("switzerland", "2018-08-01T10:00", "scenarios/")   # a traffic sample

@@ -100,7 +100,7 @@ class FieldConstants(NamedTuple):
         eps_nh, k, log2: 0-d tensors ``epsilon_nh``, ``k``, ``log 2``.
 
     Scalars that enter tensor arithmetic are 0-d tensors of the loop's dtype: a Python float
-    operand costs a conversion per operation in float32 (about +1 us on ~2 us ops).
+    operand costs a conversion per operation in float32.
     """
 
     params: FieldParams
