@@ -181,3 +181,22 @@ def test_a_planner_reused_across_scenarios_rolls_out_the_right_one():
         torch.testing.assert_close(loop.destinations[:, :2], expected)
         del sc
     assert len(planner._loops) <= 8
+
+
+def test_a_cost_without_a_softened_surrogate_is_refused_when_refinement_is_configured():
+    from nftorch.costs import COSTS, DistanceCost, register_cost
+    from nftorch.refine import RefineConfig
+
+    @register_cost
+    class Unsoftened(DistanceCost):
+        name = "unsoftened-test"
+
+        def performance(self, traj, ctx):
+            return super().performance(traj, ctx) * 2.0
+
+    try:
+        MPCConfig(cost="unsoftened-test")  # sampling alone needs no surrogate
+        with pytest.raises(ConfigError, match="softened surrogate"):
+            MPCConfig(cost="unsoftened-test", refine=RefineConfig(steps=2))
+    finally:
+        COSTS.pop("unsoftened-test")

@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-from ..costs import make_cost
+from ..costs import check_refinable, make_cost
 from ..errors import ConfigError
 from ..goals import GoalDomain
 from ..refine import RefineConfig
@@ -106,6 +106,8 @@ class MPCConfig:
                 f"sampling_time_min={self.sampling_time_min} must be a multiple of dt_min={self.model.dt_min}"
             )
         make_cost(self.cost)
+        if self.refine.steps > 0:
+            check_refinable(self.cost)
         if self.select not in ("chain", "candidate"):
             raise ConfigError(f"select must be 'chain' or 'candidate', got {self.select!r}")
         if self.acceptance not in ("correct", "printed"):

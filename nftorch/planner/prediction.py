@@ -16,7 +16,7 @@ from ..goals import ParamGoals
 from ..rollout import ClosedLoop, Trajectory, rollout
 from ..scenario import Scenario
 from ..simulation import build_closed_loop
-from ..units import bank_limited_turn_rate
+from ..units import NOMINAL_SPEED_KT, bank_limited_turn_rate
 from ..wind import WindField
 from .config import DTYPES, MPCConfig
 
@@ -94,7 +94,7 @@ class Predictor:
     def cost_context(self, scenario: Scenario) -> CostContext:
         limit = None
         if self.config.turn_rate_limit_bank_deg is not None:
-            limit = bank_limited_turn_rate(self.config.turn_rate_limit_bank_deg, 454.0)
+            limit = bank_limited_turn_rate(self.config.turn_rate_limit_bank_deg, NOMINAL_SPEED_KT)
         dest = scenario.destinations(dtype=self.dtype)[:, :2]
         return CostContext(dest, scenario.radii(dtype=self.dtype), scenario.speed_limits_kt, turn_rate_limit=limit)
 
