@@ -49,7 +49,7 @@ import numpy as np
 import torch
 
 SCENARIOS = {3: "paper3", 6: "paper6", 12: "ring-12", 24: "ring-24"}
-SECTIONS = ("throughput", "reference", "e2e", "memory", "accuracy", "compile")
+SECTIONS = ("throughput", "reference", "e2e", "memory", "accuracy", "compile", "io")
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -293,6 +293,26 @@ def bench_e2e(quick: bool) -> list[dict[str, Any]]:
                      "mpc_steps": res.mpc_steps, "plan_ms_per_step": res.plan_time_s / max(1, res.mpc_steps) * 1e3,
                      "all_arrived": res.metrics.all_arrived, "min_separation_nm": res.metrics.min_separation_nm})
     return rows
+
+
+def bench_io(quick: bool) -> dict[str, Any]:
+    """Writing ``trajectory.csv`` of a long run against flying that run (the unresolved baseline)."""
+    import tempfile
+
+    from .baseline import fly_straight
+    from .io import write_trajectory_csv
+    from .scenario import resolve_scenario
+
+    sc = resolve_scenario("paper6")
+    minutes = 30.0 if quick else 300.0
+    fly = timeit(lambda: fly_straight(sc, max_minutes=minutes), reps=1 if quick else 3)
+    traj = fly_straight(sc, max_minutes=minutes)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "trajectory.csv"
+        write = timeit(lambda: write_trajectory_csv(path, traj, sc.ids), reps=1 if quick else 3)
+        rows = len(path.read_text().splitlines()) - 1
+    return {"scenario": sc.name, "A": sc.n_aircraft, "substeps": traj.n_steps, "rows": rows,
+            "fly_s": fly["best_s"], "csv_s": write["best_s"], "csv_over_fly": write["best_s"] / fly["best_s"]}
 
 
 def _peak_rss_mb() -> float:
@@ -546,6 +566,11 @@ def render(report: dict[str, Any]) -> str:
                                ("p99_position_difference_nm", "p99 nm", ".2e"),
                                ("feasibility_flips_per_step", "feasibility flips/step", ".2f"),
                                ("decision_change_fraction", "decisions changed", ".2f")]), ""]
+    if "io" in report:
+        w = report["io"]
+        out += [f"## trajectory.csv ({w['scenario']}, {w['A']} aircraft, {w['substeps']} substeps, {w['rows']} rows)\n",
+                md_table([w], [("fly_s", "fly s", ".4f"), ("csv_s", "write csv s", ".4f"),
+                               ("csv_over_fly", "csv / fly", ".2f")]), ""]
     if report.get("compile"):
         c = report["compile"]
         if "error" in c:
@@ -597,7 +622,8 @@ def main(argv: Sequence[str] | None = None, reference=None) -> int:
              ("e2e", lambda: bench_e2e(args.quick)),
              ("memory", lambda: bench_memory(args.quick, torch.get_num_threads(), args.full_memory, reference_path)),
              ("accuracy", lambda: bench_accuracy(args.quick)),
-             ("compile", lambda: bench_compile(args.quick))]
+             ("compile", lambda: bench_compile(args.quick)),
+             ("io", lambda: bench_io(args.quick))]
     for name, fn in steps:
         if name in sections:
             t = time.perf_counter()

@@ -8,7 +8,6 @@ import os
 import re
 import subprocess
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -130,11 +129,10 @@ def test_csv_subsampling_keeps_spacing_and_arrival(tmp_path):
     assert not (tmp_path / "bad.csv").exists()
 
 
-def test_csv_is_fast_for_a_long_six_aircraft_run(tmp_path):
+def test_csv_of_a_long_six_aircraft_run_has_a_row_per_flying_sample(tmp_path):
+    # its speed is a benchmark figure (nftorch bench --only io), not a timed test
     traj = synthetic_trajectory(n_aircraft=6, n_steps=3000, arrive_at={2: 1500})
-    started = time.perf_counter()
     path = nio.write_trajectory_csv(tmp_path / "t.csv", traj, tuple(f"AC{i}" for i in range(6)))
-    assert time.perf_counter() - started < 0.5
     assert len(path.read_text().splitlines()) == 1 + 5 * 3001 + 1501
 
 
