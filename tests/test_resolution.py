@@ -178,3 +178,47 @@ def test_dense_crossing_everybody_home():
     assert base.los_count > 0  # there is something to resolve
     m = MPCPlanner(samples=60, seed=0).run(sc).metrics
     assert m.los_count == 0 and m.all_arrived
+
+
+class _RecordingLocal(LocalProposal):
+    """The local proposal, recording the anchors of every round it is asked to sample around."""
+
+    def __init__(self):
+        super().__init__()
+        self.anchors = []
+
+    def sample(self, context, n, generator):
+        self.anchors.append(context.anchors.clone())
+        return super().sample(context, n, generator)
+
+
+def test_later_search_rounds_search_around_the_best_candidates_so_far():
+    sc = Scenario("head-on", 300.0, (  # passing 20 nm apart within the horizon: both aircraft involved
+        Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 10.0, 0.0),
+        Aircraft("AC2", 60.0, -10.0, 180.0, 470.0, -200.0, -10.0, 180.0),
+    ))
+    proposal = _RecordingLocal()
+    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, round_anchors=2, proposal=proposal))
+    sampled = planner._step.sample(sc, None, None, None, planner.generator)
+    assert len(proposal.anchors) == 3 and sampled.z.shape[0] == 60
+    value, violation = sampled.evaluation.value, sampled.evaluation.violation
+    for r, size in ((1, 20), (2, 40)):  # round r's anchors: the two best of the candidates before it
+        keys = sorted(range(size), key=lambda i: (float(value[i]), float(violation[i])))[:2]
+        assert torch.equal(proposal.anchors[r], sampled.z[keys].to(proposal.anchors[r]))
+    # and the applied plan is the best of all rounds
+    assert sampled.best == min(range(60), key=lambda i: (float(value[i]), float(violation[i])))
+
+
+def test_no_encounter_no_later_rounds():
+    proposal = _RecordingLocal()
+    planner = MPCPlanner(MPCConfig(samples=30, search_rounds=3, proposal=proposal))
+    planner._step.sample(_parallel_pair(gap_nm=60.0), None, None, None, planner.generator)
+    assert len(proposal.anchors) == 1
+
+
+def test_search_rounds_are_checked():
+    with pytest.raises(ConfigError, match="search_rounds"):
+        MPCConfig(search_rounds=0)
+    with pytest.raises(ConfigError, match="round_anchors"):
+        MPCConfig(round_anchors=0)
+    assert MPCConfig.paper().search_rounds == 1

@@ -59,6 +59,12 @@ class MPCConfig:
         direct_ranges: the direct plans such a proposal starts from besides the warm start: straight
             at the destination with every goal at these points ``z_range`` of the range domain
             (different speeds on the direct route).
+        search_rounds: for such proposals, the ``samples`` are drawn in this many rounds (an
+            iterated local search): round 1 around the anchors, every later round around the
+            ``round_anchors`` best candidates so far (each aircraft's plan taken from one of them,
+            so the best plans are also recombined). Other proposals, and steps where no aircraft is
+            in a predicted encounter, draw in one round; never more rounds than ``samples``.
+        round_anchors: how many of the best candidates so far the later rounds search around.
     """
 
     sampling_time_min: float = 3.0
@@ -82,6 +88,8 @@ class MPCConfig:
     select: str = "candidate"
     encounter_distance_nm: float = 40.0
     direct_ranges: tuple[float, ...] = (1.0, 0.85, 0.7)
+    search_rounds: int = 6
+    round_anchors: int = 2
 
     def __post_init__(self) -> None:
         def positive(name, kind=(int, float)):
@@ -94,6 +102,8 @@ class MPCConfig:
         positive("samples", int)
         positive("max_minutes")
         positive("encounter_distance_nm")
+        positive("search_rounds", int)
+        positive("round_anchors", int)
         if not self.direct_ranges or not all(isinstance(r, (int, float)) and 0 <= r <= 1 for r in self.direct_ranges):
             raise ConfigError(f"direct_ranges must be a non-empty tuple of numbers in [0, 1], got {self.direct_ranges!r}")
         if self.horizon > 50:
@@ -125,10 +135,10 @@ class MPCConfig:
 
     @classmethod
     def paper(cls, **overrides) -> "MPCConfig":
-        """The paper's planner (``--preset paper``): cost (13), the uniform proposal ``g`` and
-        Table 2's chain, the goal domain without the extend rule, and :meth:`ModelConfig.paper`."""
+        """The paper's planner (``--preset paper``): cost (13), the uniform proposal ``g`` drawn in
+        one round and Table 2's chain, the goal domain without the extend rule, and :meth:`ModelConfig.paper`."""
         base = cls(cost="distance", proposal="uniform", select="chain", domain=GoalDomain(extend=False),
-                   model=ModelConfig.paper())
+                   model=ModelConfig.paper(), search_rounds=1)
         try:
             return replace(base, **overrides)
         except TypeError as exc:

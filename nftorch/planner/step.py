@@ -2,7 +2,9 @@
 
 :meth:`PlanStep.sample` draws ``samples`` goal sequences ``Theta`` from the proposal ``g``
 (candidate 0 is the previous plan shifted by one segment when ``warm_start`` is on; for proposals
-that need anchors, the anchors are the first candidates), rolls them out in one batch, scores them,
+that need anchors, the anchors are the first candidates, and the samples are drawn in
+``search_rounds`` rounds, each later round around the best candidates so far), rolls each round out
+in one batch, scores them,
 runs the annealing chain over the scores and picks the best (the chain's or the lowest-cost
 candidate). If no candidate is feasible, the step *falls back* to the candidate with the smallest
 constraint violation. The result, a :class:`SampledStep`, goes to the refiner (if refinement is on)
@@ -146,21 +148,35 @@ class PlanStep:
                 context.anchors = torch.stack(([shifted] if cfg.warm_start else [])
                                               + [_direct_plan(shape, r, self.dtype) for r in cfg.direct_ranges])
                 context.involved = self.involved(scenario, state, active, context.anchors)
-            z, log_g = self.proposal.sample(context, cfg.samples, generator)
-            if context.anchors is not None:  # the anchors themselves are the first candidates
-                m = min(context.anchors.shape[0], cfg.samples)
-                z = torch.cat((context.anchors[:m].to(z), z[m:]), 0)
-                log_g = torch.cat((self.proposal.log_prob(context, z[:m]).to(log_g), log_g[m:]))
-            elif cfg.warm_start:
-                z = torch.cat((shifted.unsqueeze(0).to(z), z[1:]), 0)
-                log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0).to(z)).to(log_g), log_g[1:]))
-            traj, ev = self.predictor.evaluate(scenario, state, z, active)
-            k = self.predictor.k_wind
-            finite = torch.isfinite(traj.states).flatten(1).all(-1).view(-1, k).all(1)
-            if not bool(finite.all()):  # a non-finite candidate is an infeasible candidate
-                inf = torch.full_like(ev.value, math.inf)
-                ev = type(ev)(torch.where(finite, ev.value, inf), ev.feasible & finite,
-                              torch.where(finite, ev.violation, inf))
+            # later rounds only where there is something to resolve: aircraft in a predicted encounter
+            rounds = min(cfg.search_rounds, cfg.samples) if context.involved is not None and bool(context.involved.any()) else 1
+            sizes = [cfg.samples // rounds + (1 if r < cfg.samples % rounds else 0) for r in range(rounds)]
+            zs, logs, trajs, evs = [], [], [], []  # per round: (n_r, A, N, 2), (n_r,), rollouts, costs
+            for r, n_r in enumerate(sizes):
+                if r > 0:  # later rounds search around the best candidates so far
+                    z_all, ev_all = torch.cat(zs), _cat_evals(evs)
+                    top = _ranking(ev_all.value, ev_all.violation)[: cfg.round_anchors]
+                    context.anchors = z_all[top]
+                z, log_g = self.proposal.sample(context, n_r, generator)
+                if r == 0 and context.anchors is not None:  # the anchors themselves are the first candidates
+                    m = min(context.anchors.shape[0], n_r)
+                    z = torch.cat((context.anchors[:m].to(z), z[m:]), 0)
+                    log_g = torch.cat((self.proposal.log_prob(context, z[:m]).to(log_g), log_g[m:]))
+                elif r == 0 and cfg.warm_start:
+                    z = torch.cat((shifted.unsqueeze(0).to(z), z[1:]), 0)
+                    log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0).to(z)).to(log_g), log_g[1:]))
+                traj, ev = self.predictor.evaluate(scenario, state, z, active)
+                k = self.predictor.k_wind
+                finite = torch.isfinite(traj.states).flatten(1).all(-1).view(-1, k).all(1)
+                if not bool(finite.all()):  # a non-finite candidate is an infeasible candidate
+                    inf = torch.full_like(ev.value, math.inf)
+                    ev = type(ev)(torch.where(finite, ev.value, inf), ev.feasible & finite,
+                                  torch.where(finite, ev.violation, inf))
+                zs.append(z), logs.append(log_g), trajs.append(traj), evs.append(ev)
+            if rounds == 1:
+                z, log_g, traj, ev = zs[0], logs[0], trajs[0], evs[0]
+            else:
+                z, log_g, traj, ev = torch.cat(zs), torch.cat(logs), _cat_trajectories(trajs), _cat_evals(evs)
             rolled_out = time.perf_counter()
             chain = annealing_sampler(ev.value, log_g, generator, cfg.annealing, cfg.acceptance)
             feasible_count = int(ev.feasible.sum())
@@ -237,3 +253,15 @@ def _ranking(value: torch.Tensor, violation: torch.Tensor) -> list[int]:
     """Candidate indices, best first: by cost, ties (and infinities) broken by violation."""
     keys = list(zip(value.double().tolist(), violation.double().tolist()))
     return sorted(range(len(keys)), key=keys.__getitem__)
+
+
+def _cat_evals(evs: list[CostEval]) -> CostEval:
+    return type(evs[0])(*(torch.cat(parts) for parts in zip(*evs)))
+
+
+def _cat_trajectories(trajs: list[Trajectory]) -> Trajectory:
+    """Candidate batches of one horizon joined along the batch dimension."""
+    t = trajs[0]
+    return Trajectory(torch.cat([x.states for x in trajs]), torch.cat([x.inputs for x in trajs]),
+                      torch.cat([x.active for x in trajs]), torch.cat([x.goals for x in trajs]),
+                      t.dt, t.steps_per_segment, t.length_scale_nm)
