@@ -60,6 +60,9 @@ class Args:
     """realisations the expected-value planner averages over"""
     max_minutes: float = 150.0
     """closed-loop time cap"""
+    conditions: str = ""
+    """conditions to run (comma-separated names, e.g. nominal,link-loss; empty: all). nominal is always run
+    (the arrival delays are against it)"""
     seed: int = 0
     """planner seed (fault and wind seeds derive from it)"""
     out: str = "experiments/results/faults"
@@ -120,6 +123,12 @@ def main(argv=None) -> int:
     base = MPCConfig(samples=args.samples, seed=args.seed, max_minutes=args.max_minutes, horizon=horizon)
     scs = encounters(args)
     conds = conditions(args)
+    if args.conditions.strip():
+        wanted = {"nominal", *(c.strip() for c in args.conditions.split(",") if c.strip())}
+        unknown = wanted - set(conds)
+        if unknown:
+            raise SystemExit(f"faults.py: error: unknown condition(s) {sorted(unknown)}; known: {sorted(conds)}")
+        conds = {name: spec for name, spec in conds.items() if name in wanted}
     print("encounters:", ", ".join(s.name for s in scs))
     rows: dict[str, list] = {name: [] for name in conds}
     bar = tqdm(total=len(scs) * len(conds), desc="fault runs", unit="run")
@@ -156,19 +165,23 @@ def main(argv=None) -> int:
     table = [[name, s["los"], fmt(s["min_separation_nm"], ".1f"), fmt(100 * s["speed_violation_mean"], ".2f") + "%",
               f"{s['all_arrived']}/{len(scs)}", fmt(s["arrival_delay_mean_min"], "+.1f"), s["fallback_steps"]]
              for name, s in summary.items()]
-    ll = summary["link-loss"]
+    ll = summary.get("link-loss")
     md = [
         "# Degraded operation: ground faults, noisy surveillance and wind", "",
-        f"Command: `python experiments/faults.py{' --quick' if args.quick else ''}`; the default planner "
+        f"Command: `python experiments/faults.py{' --quick' if args.quick else ''}"
+        f"{f' --n-random {args.n_random}' if args.n_random != Args.n_random else ''}"
+        f"{f' --conditions {args.conditions}' if args.conditions else ''}`; the default planner "
         f"(cost `{base.cost}`, proposal `{base.proposal}`), "
         f"{args.samples} samples, horizon {horizon}; link loss {args.link_start:g}-{args.link_end:g} min for every "
         f"aircraft; wind levels {args.wind_kt} kt (uniform east component and random component of that size, "
         f"correlation 150 nm); expected-value planning over {args.wind_samples} realisations.", "",
         "Encounters: " + ", ".join(s.name for s in scs), "",
         markdown_table(headers, table), "",
-        f"Link loss, envelope violations before / during / after the window: {fmt(100 * ll['violation_before'], '.2f')}% / "
-        f"{fmt(100 * ll['violation_during'], '.2f')}% / {fmt(100 * ll['violation_after'], '.2f')}%.", "",
     ]
+    if ll is not None:
+        md += [f"Link loss, envelope violations before / during / after the window: "
+               f"{fmt(100 * ll['violation_before'], '.2f')}% / {fmt(100 * ll['violation_during'], '.2f')}% / "
+               f"{fmt(100 * ll['violation_after'], '.2f')}%.", ""]
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
     write_result_json(out / "results.json", {"args": vars(args), "summary": summary,
                                              "encounters": [s.name for s in scs]})
