@@ -13,7 +13,19 @@ of 0 and infinity are handled explicitly: when both ``C_{k-1}`` and ``C~`` are i
 the cost ratio is taken as 1, so the chain still moves by the proposal ratio; an infinite ``C~``
 against a finite ``C_{k-1}`` is never accepted, a finite one against an infinite one always.
 ``J_k`` follows an annealing schedule; ``J = 1`` constant reproduces Table 2.
-The best *state of the chain* (lowest cost among ``Theta_0 .. Theta_K``) is returned.
+
+The best *state of the chain* is returned, by one of two rules (``best=``, :data:`BEST_RULES`):
+
+    "first":  the lowest cost among the states ``Theta_0 .. Theta_K``, the earliest on ties
+              (the rule before issue 15; ``Theta_0`` is the planner's warm start)
+    "paper":  Table 2's ``j : C_j = min{C_1, .., C_maxsteps}``: the lowest cost among the states
+              after step 0, the *latest* on ties
+
+They differ when costs tie. Under the feasibility cost (12) every feasible candidate costs 1: with
+"first" a feasible warm start (state 0) always wins, so the planner repeats its first plan for as
+long as it stays feasible; with "paper" the applied plan is the last feasible state the chain
+visited. Under (13) ties only come from the chain staying at one candidate, which "latest" and
+"earliest" resolve to the same candidate; there "paper" only drops state 0 from the range.
 """
 
 from __future__ import annotations
@@ -57,6 +69,10 @@ class AnnealingSchedule:
         return self.j_start * (self.j_end / self.j_start) ** frac
 
 
+#: the rules ``annealing_sampler(best=...)`` knows (module docstring)
+BEST_RULES = ("first", "paper")
+
+
 class ChainResult(NamedTuple):
     """states: ``(K,)`` index of the candidate the chain is at after each step (step 0 = ``Theta_0``);
     accepted: ``(K,)`` bool (step 0 counts as accepted); best: candidate index of the best chain
@@ -85,6 +101,7 @@ def annealing_sampler(
     generator: torch.Generator,
     schedule: AnnealingSchedule = AnnealingSchedule(),
     acceptance: str = "correct",
+    best: str = "first",
 ) -> ChainResult:
     """Run the chain over candidates ``0..K-1`` in order; candidate 0 is ``Theta_0``.
 
@@ -94,9 +111,12 @@ def annealing_sampler(
         generator: source of the acceptance uniforms.
         schedule: the annealing schedule of ``J``.
         acceptance: ``"correct"`` or ``"printed"``.
+        best: which state is returned as ``best``, ``"first"`` or ``"paper"`` (module docstring).
     """
     if acceptance not in ("correct", "printed"):
         raise ConfigError(f"acceptance must be 'correct' or 'printed', got {acceptance!r}")
+    if best not in BEST_RULES:
+        raise ConfigError(f"best must be one of {BEST_RULES}, got {best!r}")
     c = np.asarray(torch.as_tensor(costs).detach().cpu().double())
     lg = np.asarray(torch.as_tensor(log_g).detach().cpu().double())
     if c.ndim != 1 or c.shape != lg.shape or c.size == 0:
@@ -123,5 +143,9 @@ def annealing_sampler(
             accepted[k] = True
         states[k] = cur
     chain_costs = c[states]
-    best = int(states[int(np.argmin(chain_costs))])
-    return ChainResult(states, accepted, best, float(accepted[1:].mean()) if n > 1 else 0.0)
+    if best == "paper" and n > 1:  # states 1..K, the latest of the lowest
+        tail = chain_costs[1:]
+        pick = 1 + int(np.flatnonzero(tail == tail.min())[-1])
+    else:  # states 0..K, the earliest of the lowest
+        pick = int(np.argmin(chain_costs))
+    return ChainResult(states, accepted, int(states[pick]), float(accepted[1:].mean()) if n > 1 else 0.0)

@@ -200,3 +200,46 @@ def test_a_cost_without_a_softened_surrogate_is_refused_when_refinement_is_confi
             MPCConfig(cost="unsoftened-test", refine=RefineConfig(steps=2))
     finally:
         COSTS.pop("unsoftened-test")
+
+
+def test_paper_chain_rule_does_not_pin_the_warm_start_under_cost_12():
+    """Issue 15: under (12) every feasible candidate costs 1. The "first" rule (states 0..K, earliest on
+    ties) then always applies the warm start, candidate 0; Table 2's ``min{C_1..C_maxsteps}`` with the
+    latest on ties (``chain_best="paper"``, the paper preset) applies the last feasible chain state."""
+    sc = paper3()
+    cfg = MPCConfig.paper(cost="feasibility", samples=60, max_minutes=15.0)
+    assert cfg.chain_best == "paper" and MPCConfig().chain_best == "first"
+    paper = MPCPlanner(cfg).run(sc, progress=False)
+    first = MPCPlanner(MPCConfig.paper(cost="feasibility", samples=60, max_minutes=15.0, chain_best="first")).run(
+        sc, progress=False)
+    warm_feasible = [i for i in first.plan_infos if i.cost_history[0] == 1.0]
+    assert warm_feasible and all(i.best_index == 0 for i in warm_feasible)
+    assert all(i.best_index != 0 for i in paper.plan_infos)
+    for info in paper.plan_infos:  # the applied candidate is the last state of cost min over states 1..K
+        hist = info.cost_history[1:]
+        assert info.best_cost == min(hist) and hist[-1] == min(hist)
+    with pytest.raises(ConfigError, match="chain_best"):
+        MPCConfig(chain_best="last")
+
+
+def _cost12_arrivals(seed: int, max_minutes: float, **overrides) -> dict:
+    cfg = MPCConfig.paper(cost="feasibility", samples=300, max_minutes=max_minutes, seed=seed, **overrides)
+    return MPCPlanner(cfg).run(paper3(), progress=False).metrics.arrival_time_min
+
+
+@pytest.mark.parametrize("seed", [2, 4])
+def test_cost_12_arrives_under_the_paper_chain_rule(seed):
+    """Seeds 2 and 4 are two in which, with the warm start winning every tie, an aircraft orbits its
+    destination for the whole run (no arrival within 120 min); with the paper's rule all three arrive
+    in about an hour (58.2 and 60.8 min). All ten seeds 0-9: the slow test below."""
+    arrivals = _cost12_arrivals(seed, 70.0)
+    assert all(t is not None for t in arrivals.values()), arrivals
+
+
+@pytest.mark.slow
+def test_cost_12_arrives_under_the_paper_chain_rule_in_ten_seeds():
+    """Seeds 0-9, 300 samples: every aircraft arrives within 75 min (measured: the last arrivals are
+    55.5-69.3 min, median 59.4); under the "first" rule two of the ten do not arrive in 120 min."""
+    runs = {s: _cost12_arrivals(s, 75.0) for s in range(10)}
+    late = {s: a for s, a in runs.items() if any(t is None for t in a.values())}
+    assert not late, late

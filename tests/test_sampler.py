@@ -92,6 +92,30 @@ def test_best_state_is_the_lowest_cost_chain_state():
     assert chain.best == int(np.argmin(costs))
 
 
+def test_paper_rule_takes_the_latest_lowest_state_after_step_0():
+    """Table 2's ``min{C_1, .., C_maxsteps}``, latest on ties (issue 15): with the feasibility cost (12)
+    every feasible candidate ties, and the "first" rule always returns the warm start (state 0)."""
+    costs = np.array([1.0, 100.0, 1.0, 1.0, 100.0, 1.0, 100.0, 100.0])
+    first = annealing_sampler(costs, np.zeros(8), torch.Generator().manual_seed(0))
+    paper = annealing_sampler(costs, np.zeros(8), torch.Generator().manual_seed(0), best="paper")
+    assert np.array_equal(first.states, paper.states)  # the rule changes the pick, not the chain
+    assert first.best == 0
+    # from a feasible state an infeasible proposal is accepted with probability 1/100 only, a feasible
+    # one always: the latest feasible state is candidate 5 unless a 1/100 draw moved the chain off it
+    assert costs[paper.states[-1]] == 1.0 and paper.best == paper.states[-1] == 5
+    # state 0 is out of the range: a chain that never leaves it still returns it (states 1.. are 0)
+    stay = annealing_sampler(np.array([1.0, np.inf, np.inf]), np.zeros(3), torch.Generator().manual_seed(0),
+                             best="paper")
+    assert stay.best == 0
+    # a lower cost still wins over later ties, the latest of the lowest is taken (a better or equal
+    # proposal is always accepted, so the chain visits 1, 2, 3 and then 3 or 4)
+    costs = np.array([3.0, 2.0, 1.0, 1.0, 2.5])
+    assert annealing_sampler(costs, np.zeros(5), torch.Generator().manual_seed(2), best="paper").best == 3
+    assert annealing_sampler(costs, np.zeros(5), torch.Generator().manual_seed(2)).best == 2
+    with pytest.raises(ConfigError, match="best must be"):
+        annealing_sampler(costs, np.zeros(8), torch.Generator(), best="last")
+
+
 def test_log_cost_ratio_conventions():
     assert log_cost_ratio(math.inf, math.inf) == 0.0
     assert log_cost_ratio(0.0, 0.0) == 0.0

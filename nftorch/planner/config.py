@@ -13,7 +13,7 @@ from ..costs import check_refinable, make_cost
 from ..errors import ConfigError
 from ..goals import GoalDomain
 from ..refine import RefineConfig
-from ..sampler import AnnealingSchedule
+from ..sampler import BEST_RULES, AnnealingSchedule
 from ..simulation import ModelConfig
 from ..wind import WindConfig
 
@@ -53,6 +53,11 @@ class MPCConfig:
         select: ``"chain"`` applies the lowest-cost state of the chain (Table 2); ``"candidate"``
             the lowest-cost proposal of the step. Identical for a uniform ``g``; with a learned
             ``g`` the chain may reject the best proposal.
+        chain_best: with ``select="chain"``, which chain state is the best (``sampler.BEST_RULES``):
+            ``"first"`` the lowest cost among states ``0..K`` (state 0 the warm start), earliest on
+            ties; ``"paper"`` Table 2's ``min{C_1, .., C_maxsteps}``, latest on ties. They differ
+            when costs tie: under (12) every feasible candidate costs 1, and with ``"first"`` a
+            feasible warm start always wins (issue 15). ``paper()`` uses ``"paper"``.
         encounter_distance_nm: for proposals that perturb only the aircraft in an encounter
             (``"local"``): an aircraft is involved when, under the warm start or the direct plan,
             it comes this close to another flying aircraft (or leaves the speed envelope).
@@ -90,6 +95,7 @@ class MPCConfig:
     direct_ranges: tuple[float, ...] = (1.0, 0.85, 0.7)
     search_rounds: int = 6
     round_anchors: int = 2
+    chain_best: str = "first"
 
     def __post_init__(self) -> None:
         def positive(name, kind=(int, float)):
@@ -120,6 +126,8 @@ class MPCConfig:
             check_refinable(self.cost)
         if self.select not in ("chain", "candidate"):
             raise ConfigError(f"select must be 'chain' or 'candidate', got {self.select!r}")
+        if self.chain_best not in BEST_RULES:
+            raise ConfigError(f"chain_best must be one of {BEST_RULES}, got {self.chain_best!r}")
         if self.acceptance not in ("correct", "printed"):
             raise ConfigError(f"acceptance must be 'correct' or 'printed', got {self.acceptance!r}")
         if self.dtype not in DTYPES:
@@ -136,9 +144,10 @@ class MPCConfig:
     @classmethod
     def paper(cls, **overrides) -> "MPCConfig":
         """The paper's planner (``--preset paper``): cost (13), the uniform proposal ``g`` drawn in
-        one round and Table 2's chain, the goal domain without the extend rule, and :meth:`ModelConfig.paper`."""
-        base = cls(cost="distance", proposal="uniform", select="chain", domain=GoalDomain(extend=False),
-                   model=ModelConfig.paper(), search_rounds=1)
+        one round and Table 2's chain with its index range and the latest state on ties
+        (``chain_best="paper"``), the goal domain without the extend rule, and :meth:`ModelConfig.paper`."""
+        base = cls(cost="distance", proposal="uniform", select="chain", chain_best="paper",
+                   domain=GoalDomain(extend=False), model=ModelConfig.paper(), search_rounds=1)
         try:
             return replace(base, **overrides)
         except TypeError as exc:

@@ -178,7 +178,7 @@ class PlanStep:
             else:
                 z, log_g, traj, ev = torch.cat(zs), torch.cat(logs), _cat_trajectories(trajs), _cat_evals(evs)
             rolled_out = time.perf_counter()
-            chain = annealing_sampler(ev.value, log_g, generator, cfg.annealing, cfg.acceptance)
+            chain = annealing_sampler(ev.value, log_g, generator, cfg.annealing, cfg.acceptance, cfg.chain_best)
             feasible_count = int(ev.feasible.sum())
             best = chain.best if cfg.select == "chain" else _ranking(ev.value, ev.violation)[0]
             fallback = feasible_count == 0
