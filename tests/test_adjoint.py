@@ -78,6 +78,9 @@ MODELS = {
     "dnf-linear": ModelConfig(law="dnf", bank_limit_deg=None),
     "dnf-reversing": ModelConfig(law="dnf", gains=ControlGains(forward_only=False), bank_limit_deg=None),
     "saturated-reversing": ModelConfig(gains=ControlGains(forward_only=False), bank_limit_deg=None),
+    # eq. (11) with p_i on the desired orientation theta_id (issue 15)
+    "saturated-desired-axis": ModelConfig(gains=ControlGains(forward_only=False, p_axis="desired"),
+                                          bank_limit_deg=None),
 }
 
 
@@ -87,6 +90,21 @@ def test_manual_backward_matches_autograd(model, seed):
     sc = random_encounter(5, seed=seed)
     loop, x0, z = _problem(sc, 4, 3, seed, model=MODELS[model])
     _assert_same(*_both(loop, x0, _param_goals(loop, z), 3, 20))
+
+
+def test_manual_backward_with_p_on_the_desired_axis():
+    """``p_axis="desired"`` (eq. (11)'s p_i on theta_id) on aircraft turned away from their goals, so
+    that sgn(p) on theta_id and on theta_i differ: the manual path must take theta_id too."""
+    sc = random_encounter(4, seed=5)
+    models = {axis: ModelConfig(gains=ControlGains(forward_only=False, p_axis=axis), bank_limit_deg=None)
+              for axis in ("desired", "heading")}
+    runs = {}
+    for axis, model in models.items():
+        loop, x0, z = _problem(sc, 3, 2, 5, model=model)
+        x0[..., 2] += torch.linspace(-2.5, 2.5, 12, dtype=F64).view(3, 4)  # up to 143 deg off course
+        runs[axis] = _both(loop, x0, _param_goals(loop, z), 2, 15)
+    assert not torch.equal(runs["desired"][0][0].states, runs["heading"][0][0].states), "the axes must differ here"
+    _assert_same(*runs["desired"])
 
 
 def test_manual_backward_with_arrivals_and_inactive_aircraft():

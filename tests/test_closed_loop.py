@@ -9,7 +9,7 @@ from nftorch.errors import ConfigError
 from nftorch.physics.control import CONTROL_LAWS, ControlGains, make_control_law
 from nftorch.physics.field import navigation_field
 from nftorch.rollout import rollout
-from nftorch.scenario import paper3, random_encounter
+from nftorch.scenario import Scenario, paper3, random_encounter, resolve_scenario
 from nftorch.simulation import ModelConfig, build_closed_loop, initial_state, simulate
 
 F64 = torch.float64
@@ -142,3 +142,37 @@ def test_random_encounters_pure_closed_loop_keep_separation(n_aircraft):
         m = simulate(sc, 150.0).metrics
         assert m.los_count == 0, (sc.name, m.los_events)
         assert math.isfinite(m.min_separation_nm)
+
+
+_THETA_ID = ControlGains(k_theta=1.0, forward_only=False, p_axis="desired")
+
+
+@pytest.mark.parametrize("name", ["paper3", "paper6", "random-8-s1"])
+def test_p_on_the_desired_axis_equals_forward_only_on_the_paper_encounters(name):
+    """Eq. (11) with p_i on theta_id (issue 15): an aircraft that stays on the near side of its goal's
+    pseudo-obstacle line has p_i < 0, so the law is forward-only there, bit for bit; the printed
+    formula (p_i on theta_i) flies backwards on the same encounters (docs/model.md)."""
+    sc = resolve_scenario(name)
+    minutes = 300.0 if name == "paper6" else 120.0
+    fwd = simulate(sc, minutes, ModelConfig.paper()).trajectory
+    desired = simulate(sc, minutes, ModelConfig.paper(gains=_THETA_ID)).trajectory
+    assert torch.equal(fwd.states, desired.states)
+    printed = simulate(sc, minutes, ModelConfig.paper(gains=ControlGains(k_theta=1.0, forward_only=False)))
+    assert float(printed.trajectory.speeds_kt.min()) < 0.0
+
+
+def test_p_on_the_desired_axis_still_reverses_past_the_goal_line():
+    """Past the pseudo-obstacle line (20 nm beyond its goal, flying away) theta_id gives p_i > 0 and the
+    unicycle law flies backwards (below -400 kt); forward_only turns back: why the preset keeps it."""
+    d = paper3().to_dict()
+    d["aircraft"] = [dict(d["aircraft"][0], x_nm=0.0, y_nm=-20.0, heading_deg=270.0, dest_x_nm=0.0, dest_y_nm=0.0,
+                          dest_heading_deg=270.0)]
+    sc = Scenario.from_dict(d)
+    desired = simulate(sc, 30.0, ModelConfig.paper(gains=_THETA_ID))
+    fwd = simulate(sc, 30.0, ModelConfig.paper())
+    assert float(desired.trajectory.speeds_kt.min()) < -400.0
+    assert float(fwd.trajectory.speeds_kt.min()) > 0.0 and fwd.metrics.all_arrived
+    with pytest.raises(ConfigError, match="p_axis"):
+        ControlGains(p_axis="desired")  # forward_only fixes sgn(p): the axis would be ignored
+    with pytest.raises(ConfigError, match="p_axis"):
+        ControlGains(forward_only=False, p_axis="sideways")

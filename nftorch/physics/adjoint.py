@@ -11,7 +11,8 @@ are therefore those of the plain rollout by construction; gradients match autogr
 (``tests/test_adjoint.py``).
 
 It covers the model the planner uses: the "sensing" coupling with ``d_s < 1``, no f-term, the
-built-in laws ``"dnf"`` and ``"dnf-saturated"`` (either ``forward_only``), no wind. Anything else
+built-in laws ``"dnf"`` and ``"dnf-saturated"`` (either ``forward_only``, either ``p_axis``: ``sgn(p)``
+is piecewise constant, a constant of the backward), no wind. Anything else
 goes through autograd (:func:`supported` says why not).
 
 The one derivative that is not spelled out in the code's comments is that of the pair block:

@@ -20,7 +20,11 @@ saturates the goal-seeking term so that the speed the law settles at depends on 
 only within ~``l`` of the goal and is bounded by ``K_u / (K_b + M)`` far from it: that is what lets
 the MPC hold the speed envelope with reachable goals. With ``forward_only=True`` (default) ``sgn(p)``
 is taken as -1 (forward flight) in both the speed term and ``theta_nh``: an aircraft that has passed
-its goal turns back instead of flying backwards. ``forward_only=False`` is the printed unicycle law.
+its goal turns back instead of flying backwards. ``forward_only=False`` is the printed unicycle law,
+with ``p_i`` projected on the current heading (``p_axis="heading"``, the formula printed under (11))
+or on the axis of the desired orientation ``theta_id`` (``p_axis="desired"``, the prose under (11):
+``p_i = [cos theta_id, sin theta_id] . (q_i - q_id)``, negative while the aircraft is on the near
+side of the goal's pseudo-obstacle line, whatever its heading).
 """
 
 from __future__ import annotations
@@ -43,6 +47,10 @@ class ControlOutput(NamedTuple):
     omega: torch.Tensor
 
 
+#: the axes ``p_i`` can be projected on (:class:`ControlGains`)
+P_AXES = ("heading", "desired")
+
+
 @dataclass(frozen=True)
 class ControlGains:
     """Gains of eq. (7), internal units (lengths / workspace radius, time in minutes).
@@ -54,6 +62,10 @@ class ControlGains:
         m: cross-term bound ``M`` of eq. (8) (1/min).
         length_scale: ``l`` of the saturated law (normalised length).
         forward_only: take ``sgn(p) = -1`` always (no reversing).
+        p_axis: with ``forward_only=False``, the axis ``p_i`` of eq. (9)-(11) is projected on:
+            ``"heading"`` (``theta_i``, the printed formula) or ``"desired"`` (``theta_id``, the
+            printed prose). Needs the goal heading: the fused rollout path passes it, and
+            ``__call__`` takes it as ``goal[..., 2]``.
     """
 
     k_u: float = 0.18
@@ -62,8 +74,13 @@ class ControlGains:
     m: float = 0.1
     length_scale: float = 1.0 / 3.0
     forward_only: bool = True
+    p_axis: str = "heading"
 
     def __post_init__(self) -> None:
+        if self.p_axis not in P_AXES:
+            raise ConfigError(f"p_axis must be one of {P_AXES}, got {self.p_axis!r}")
+        if self.p_axis != "heading" and self.forward_only:
+            raise ConfigError(f"p_axis={self.p_axis!r} needs forward_only=False (forward_only fixes sgn(p) = -1)")
         for name in ("k_u", "k_b", "k_theta", "length_scale"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -117,13 +134,16 @@ class DipolarNFLaw:
         dy: torch.Tensor,
         gamma: torch.Tensor,
         scalars: LawScalars | None = None,
+        cos_d: torch.Tensor | None = None,
+        sin_d: torch.Tensor | None = None,
         tape: dict | None = None,
     ) -> ControlOutput:
         """The law on components of one shape (any, e.g. ``(A, B)`` in the rollout's hot path).
 
         ``theta`` the heading and its cosine and sine (the unit heading ``J``), ``grad`` the field
         gradient ``grad Phi_i``, ``d = q_i - q_id`` and ``gamma = |d|^2``; ``scalars`` from
-        :meth:`scalars` (made here if not given). Same as ``__call__``. ``tape``: a dict to fill with
+        :meth:`scalars` (made here if not given); ``cos_d, sin_d`` the desired heading ``theta_id``
+        (needed by ``p_axis="desired"`` only). Same as ``__call__``. ``tape``: a dict to fill with
         the intermediates the hand-written backward needs (:class:`nftorch.physics.adjoint.Tape`; the
         built-in laws only); None computes nothing extra.
         """
@@ -134,7 +154,12 @@ class DipolarNFLaw:
             sign = None
             sx, sy = -grad_x, -grad_y
         else:
-            p = torch.addcmul(cos_theta * dx, sin_theta, dy)
+            if g.p_axis == "desired":
+                if cos_d is None or sin_d is None:
+                    raise ConfigError("p_axis='desired' needs the goal heading theta_id (cos_d, sin_d)")
+                p = torch.addcmul(cos_d * dx, sin_d, dy)
+            else:
+                p = torch.addcmul(cos_theta * dx, sin_theta, dy)
             sign = torch.where(p >= 0, 1.0, -1.0).to(theta.dtype)  # sgn(p), eq. (9)
             sx, sy = sign * grad_x, sign * grad_y
         # atan2 of a zero gradient (exactly at the goal) has no direction and a NaN derivative: keep the
@@ -157,10 +182,14 @@ class DipolarNFLaw:
         return ControlOutput(forcing, damping, omega)
 
     def __call__(self, state: torch.Tensor, field: FieldEval, goal: torch.Tensor) -> ControlOutput:
-        d = state[..., :2] - goal
+        """``goal``: ``(..., 2)`` positions, or ``(..., 3)`` with the desired heading ``theta_id``."""
+        d = state[..., :2] - goal[..., :2]
         theta = state[..., 2]
+        heading = goal[..., 2] if goal.shape[-1] > 2 else None
         return self.components(theta, torch.cos(theta), torch.sin(theta), field.grad[..., 0], field.grad[..., 1],
-                               d[..., 0], d[..., 1], (d * d).sum(-1))
+                               d[..., 0], d[..., 1], (d * d).sum(-1), None,
+                               None if heading is None else torch.cos(heading),
+                               None if heading is None else torch.sin(heading))
 
     def cruise_speed(self) -> float:
         """Upper bound of the settled speed far from the goal (normalised / min), or inf."""
