@@ -185,3 +185,61 @@ def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tup
         max_turn_rate_deg_min=float(torch.rad2deg(omega.max())) if omega.numel() else 0.0,
         max_bank_deg=float(bank.max()) if bank.numel() else 0.0,
     )
+
+
+def eq8_cross_terms(traj: Trajectory, loop, candidate: int = 0) -> torch.Tensor:
+    """``(A, K + 1)`` the cross terms of eq. (8), ``|sum_{j != i} grad_i Phi_j . J_i|``, along ``traj``.
+
+    ``grad_i Phi_j`` is the derivative of aircraft ``j``'s navigation function (eq. (3), with the goal
+    ``j`` flew at that sample) with respect to aircraft ``i``'s position, ``J_i`` aircraft ``i``'s unit
+    heading; ``j`` runs over the aircraft flying at the sample. Internal units (1/min per unit speed,
+    like ``M``). NaN where aircraft ``i`` is not flying. ``loop`` is the
+    :class:`~nftorch.rollout.ClosedLoop` that flew ``traj`` (its radii and field parameters).
+    Eq. (8) asks ``M_i`` to exceed this bound for the convergence argument of the paper's law.
+    """
+    from .physics.field import navigation_field
+
+    states = traj.states[candidate].double()  # (A, K + 1, 4)
+    active = traj.active[candidate].t()  # (K + 1, A)
+    n_samples = states.shape[1]
+    seg = (torch.arange(n_samples) // traj.steps_per_segment).clamp_max(traj.goals.shape[2] - 1)
+    goal = traj.goals[candidate].double()[:, seg].transpose(0, 1)  # (K + 1, A, 3)
+    with torch.enable_grad():
+        q = states[..., :2].transpose(0, 1).detach().clone().requires_grad_(True)  # (K + 1, A, 2)
+        phi = navigation_field(q, goal[..., :2], goal[..., 2], loop.radii.double(), loop.field, active).phi
+        heading = states[..., 2].t()
+        unit = torch.stack((torch.cos(heading), torch.sin(heading)), -1)  # J_i, (K + 1, A, 2)
+        cross = torch.zeros_like(heading)
+        n = phi.shape[-1]
+        for j in range(n):
+            (g,) = torch.autograd.grad(torch.where(active[:, j], phi[:, j], 0.0).sum(), q, retain_graph=j < n - 1)
+            term = (g * unit).sum(-1)  # grad_i Phi_j . J_i for every i
+            term[:, j] = 0.0
+            cross = cross + term
+    cross = torch.where(active, cross.abs(), torch.full_like(cross, float("nan")))
+    return cross.t().detach()
+
+
+def eq8_margin(traj: Trajectory, loop, candidate: int = 0) -> dict:
+    """Eq. (8)'s premise along ``traj``: the largest cross term (:func:`eq8_cross_terms`) against the
+    law's ``M``, where and when it occurs, the aircraft's closest other aircraft then (nm) and the
+    fraction of flying aircraft-samples at which the cross terms exceed ``M``."""
+    cross = eq8_cross_terms(traj, loop, candidate)
+    m = float(loop.law.gains.m)
+    flying = ~torch.isnan(cross)
+    values = torch.where(flying, cross, torch.full_like(cross, -1.0))
+    flat = int(values.argmax())
+    i, k = divmod(flat, cross.shape[1])
+    pos = traj.positions_nm[candidate, :, k].double()
+    d = torch.linalg.vector_norm(pos - pos[i], dim=-1)
+    d[i] = float("inf")
+    d = torch.where(traj.active[candidate, :, k], d, torch.full_like(d, float("inf")))
+    return {
+        "m": m,
+        "max_cross_term": float(values[i, k]),
+        "aircraft": i,
+        "time_min": k * traj.dt,
+        "closest_other_nm": float(d.min()),
+        "fraction_above_m": float((cross[flying] > m).double().mean()) if bool(flying.any()) else 0.0,
+        "holds": bool(float(values[i, k]) < m),
+    }

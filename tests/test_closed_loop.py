@@ -176,3 +176,33 @@ def test_p_on_the_desired_axis_still_reverses_past_the_goal_line():
         ControlGains(p_axis="desired")  # forward_only fixes sgn(p): the axis would be ignored
     with pytest.raises(ConfigError, match="p_axis"):
         ControlGains(forward_only=False, p_axis="sideways")
+
+
+def test_eq8_cross_terms_exceed_m_along_the_paper3_run():
+    """Eq. (8) asks M > |sum_j grad_i Phi_j . J_i|; along paper3's pure-NF run under the paper preset
+    the cross terms reach 0.93 (at 20.8 min, 78 nm from the nearest aircraft) against M = 0.1, so the
+    convergence argument's premise does not hold (docs/model.md). The cross term is checked against
+    central differences of Phi_j in q_i along J_i."""
+    from nftorch.metrics import eq8_cross_terms, eq8_margin
+
+    sc, model = paper3(), ModelConfig.paper()
+    loop = build_closed_loop(sc, model, F64)
+    traj = simulate(sc, 30.0, model).trajectory
+    margin = eq8_margin(traj, loop)
+    assert margin["m"] == 0.1 and not margin["holds"]
+    assert margin["max_cross_term"] == pytest.approx(0.933, abs=0.01) and margin["closest_other_nm"] > 70.0
+    assert 0.2 < margin["fraction_above_m"] < 0.5
+    cross = eq8_cross_terms(traj, loop)
+    i, k = margin["aircraft"], round(margin["time_min"] / traj.dt)
+    q, goal = traj.states[0, :, k, :2].double(), traj.goals[0, :, k // traj.steps_per_segment].double()
+    heading = traj.states[0, i, k, 2]
+    step = 1e-6 * torch.stack((torch.cos(heading), torch.sin(heading)))
+    phi = []
+    for sign in (1.0, -1.0):
+        qq = q.clone()
+        qq[i] += sign * step
+        phi.append(navigation_field(qq[None], goal[None, :, :2], goal[None, :, 2], loop.radii, loop.field).phi[0])
+    fd = (phi[0] - phi[1]) / 2e-6
+    fd[i] = 0.0
+    assert float(cross[i, k]) == pytest.approx(abs(float(fd.sum())), rel=1e-5)
+    assert torch.isnan(cross[~traj.active[0]]).all()
