@@ -6,17 +6,20 @@
 Runs (tqdm bar over them):
 
     nf_paper3                      navigation functions only, paper3, 300 min   Fig. 3, 4
+                                   (pure-NF preset ModelConfig.paper_nf: law dnf, K_u = 0.015,
+                                   K_b = 1, product coupling; every MPC run uses ModelConfig.paper)
     mpc_paper3_feasibility         MPC, cost (12)                                Fig. 5, 6
     mpc_paper3_distance            MPC, cost (13)                                Fig. 7, 8
     mpc_paper3_straightness        MPC, cost (14), literal                       Fig. 9, 10
-    nf_paper6                      navigation functions only, paper6             Fig. 11
+    nf_paper6                      navigation functions only, paper6             Fig. 11 (paper_nf)
     mpc_paper6_straightness        MPC, cost (14), paper6                        Fig. 12
-    supp_nf_paper3_dnf             supplementary: NF with the unsaturated "dnf" law (model.md's
-                                   first reconstruction of eq. 7a), to compare with Fig. 3-4
+    supp_nf_paper3_saturated       supplementary: NF with the MPC's on-board loop (ModelConfig.paper,
+                                   the saturated law), to compare with Fig. 3-4
 
 plus Fig. 1 (the field of one aircraft) and Fig. 2 (the paper3 configuration), and a sensitivity
-study of the pure-NF runs (AC1's initial heading turned by 1e-12 to 1e-3 degrees: the encounters
-are exactly symmetric and which way the symmetry breaks is decided by round-off). Writes into
+study of the pure-NF runs under the pure-NF preset (AC1's initial heading turned by 1e-12 to 1e-3
+degrees: the encounters are exactly symmetric, and a perturbation can decide which way the symmetry
+breaks). Writes into
 ``--out``: ``figNN_*.png``, ``sep_<run>.png`` (separation against time), ``supp_*.png``,
 ``runs/<run>/`` (trajectory.csv + result.json of each run), ``results.json`` and ``table.md``
 (this implementation's numbers beside the paper's, with a rule-based "differs from the paper?"
@@ -99,7 +102,7 @@ class RunSpec:
     figures: tuple[tuple[str, str, str], ...]  # (kind, file name, title); kind trajectories|speeds
     paper: dict  # the paper's numbers as text: last_arrival, min_sep, speed, run_time; run_time_s
     claims: tuple[Claim, ...]
-    law: str | None = None  # control law (None: the library default)
+    model: str = "paper"  # on-board loop: "paper" (ModelConfig.paper) or "paper-nf" (ModelConfig.paper_nf)
     paper_figs: str = ""
 
 
@@ -152,7 +155,7 @@ RUNS: tuple[RunSpec, ...] = (
          ("speeds", "fig04_paper3_nf_speeds.png", "Fig. 4: paper3, navigation functions only - speeds")),
         {"last_arrival": "> 300 min", "min_sep": "not given (no conflict)",
          "speed": "decays to 0 (below envelope)", "run_time": "n/a", "run_time_s": None},
-        NF3_CLAIMS, paper_figs="3, 4"),
+        NF3_CLAIMS, model="paper-nf", paper_figs="3, 4"),
     RunSpec(
         "mpc_paper3_feasibility", "paper3", "feasibility",
         (("trajectories", "fig05_paper3_mpc_feasibility_trajectories.png",
@@ -203,7 +206,7 @@ RUNS: tuple[RunSpec, ...] = (
          Claim("aircraft travel on a circle of radius ~190 nm (closest approach to the centre 160-220 nm)",
                lambda r: all(160.0 <= v <= 220.0 for v in r["min_centre_distance_nm"].values())),
          Claim("speed constraints violated", lambda r: r["speed_violation_fraction"] > 0.0)),
-        paper_figs="11"),
+        model="paper-nf", paper_figs="11"),
     RunSpec(
         "mpc_paper6_straightness", "paper6", "straightness",
         (("trajectories", "fig12_paper6_mpc_straightness.png",
@@ -217,14 +220,14 @@ RUNS: tuple[RunSpec, ...] = (
          Claim("all aircraft arrive", _all_arrive)),
         paper_figs="12"),
     RunSpec(
-        "supp_nf_paper3_dnf", "paper3", None,
-        (("trajectories", "supp_paper3_nf_dnf_trajectories.png",
-          "Supplementary (cf. Fig. 3): paper3, NF only, unsaturated law 'dnf' - trajectories"),
-         ("speeds", "supp_paper3_nf_dnf_speeds.png",
-          "Supplementary (cf. Fig. 4): paper3, NF only, unsaturated law 'dnf' - speeds")),
+        "supp_nf_paper3_saturated", "paper3", None,
+        (("trajectories", "supp_paper3_nf_saturated_trajectories.png",
+          "Supplementary (cf. Fig. 3): paper3, NF only, the MPC's loop (saturated law) - trajectories"),
+         ("speeds", "supp_paper3_nf_saturated_speeds.png",
+          "Supplementary (cf. Fig. 4): paper3, NF only, the MPC's loop (saturated law) - speeds")),
         {"last_arrival": "> 300 min", "min_sep": "not given (no conflict)",
          "speed": "decays to 0 (below envelope)", "run_time": "n/a", "run_time_s": None},
-        NF3_CLAIMS, law="dnf", paper_figs="supplementary, cf. 3, 4"),
+        NF3_CLAIMS, paper_figs="supplementary, cf. 3, 4"),
 )
 
 
@@ -303,10 +306,14 @@ def summarise(spec: RunSpec, scenario, result, traj, wall_s: float) -> dict:
     }
 
 
+#: RunSpec.model -> the on-board loop
+MODELS = {"paper": ModelConfig.paper, "paper-nf": ModelConfig.paper_nf}
+
+
 def run_one(spec: RunSpec, args: Args):
     """Run ``spec``: (scenario, result, applied goals (A, steps, 2) or None, config dict, wall time s)."""
     scenario = resolve_scenario(spec.scenario)
-    model = ModelConfig.paper() if spec.law is None else ModelConfig.paper(law=spec.law)
+    model = MODELS[spec.model]()
     started = time.perf_counter()
     if spec.cost is None:
         result = simulate(scenario, minutes=args.nf_minutes, model=model)
@@ -385,8 +392,8 @@ def sensitivity(args: Args, out: Path, eps_list: tuple[float, ...] = SENSITIVITY
         panels = []
         for eps in eps_list:
             sc = perturbed(base, eps)
-            res = simulate(sc, minutes=args.nf_minutes)
-            spec = RunSpec(f"nf_{name}", name, None, (), {}, ())
+            res = simulate(sc, minutes=args.nf_minutes, model=ModelConfig.paper_nf())
+            spec = RunSpec(f"nf_{name}", name, None, (), {}, (), model="paper-nf")
             row = summarise(spec, sc, res, res.trajectory, 0.0)
             row.pop("run_time_s")
             rows.append({"scenario": name, "ac1_heading_perturbation_deg": eps, **row})
@@ -592,7 +599,7 @@ def main(argv: list[str] | None = None) -> int:
         records.append({
             "run": spec.key, "paper_figs": spec.paper_figs, "scenario": spec.scenario,
             "mode": "navigation-function" if spec.cost is None else "mpc", "cost": spec.cost,
-            "law": spec.law or ModelConfig.paper().law,
+            "law": MODELS[spec.model]().law, "model": spec.model,
             "figures": [name for _, name, _ in spec.figures] + [f"sep_{spec.key}.png"],
             "config": config, "ours": row, "paper": spec.paper, "claims": verdicts, "differs": differs, "note": note,
             "timing_note": timing_note,

@@ -94,9 +94,10 @@ def _configure_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--minutes", type=float, default=300.0, metavar="M",
                    help="simulated time limit in minutes (default 300; stops early once all have arrived)")
-    p.add_argument("--preset", choices=("default", "paper"), default="default",
-                   help="on-board loop: 'default' (d_s = 7.5 nm, K_theta = 3/min, 30 deg bank limit) or 'paper' "
-                        "(d_s = 100 nm, K_theta = 1/min, no bank limit)")
+    p.add_argument("--preset", choices=("default", "paper", "paper-nf"), default="default",
+                   help="on-board loop: 'default' (d_s = 7.5 nm, K_theta = 3/min, 30 deg bank limit), 'paper' "
+                        "(the paper MPC's loop: d_s = 100 nm, K_theta = 1/min, no bank limit) or 'paper-nf' "
+                        "(the pure-NF figures 3, 4, 11: law dnf, K_u = 0.015, K_b = 1, product coupling)")
     p.add_argument("--law", default=None, metavar="NAME",
                    help="control law (default: the model's default, dnf-saturated)")
     p.add_argument("--no-plots", action="store_true", help="write result.json and trajectory.csv only")
@@ -112,7 +113,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
     from .simulation import ModelConfig, simulate
 
     scenario = resolve_scenario(args.scenario)
-    model = ModelConfig.paper() if args.preset == "paper" else ModelConfig()
+    model = {"paper": ModelConfig.paper, "paper-nf": ModelConfig.paper_nf}.get(args.preset, ModelConfig)()
     if args.law is not None:
         model = replace(model, law=args.law)
     out = _out_dir(args.out)

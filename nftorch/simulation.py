@@ -64,6 +64,17 @@ class ModelConfig:
         base = cls(gains=ControlGains(k_theta=1.0), field=FieldParams(sensing_range=1.0 / 3.0), bank_limit_deg=None)
         return replace(base, **overrides)
 
+    @classmethod
+    def paper_nf(cls, **overrides) -> "ModelConfig":
+        """The pure navigation-function figures (Figs. 3, 4 and 11; ``simulate --preset paper-nf``):
+        the unsaturated law ``"dnf"`` (goal term ``-sgn(p) K_u K_z``) with model.md's low gains
+        ``K_u = 0.015, K_b = 1, K_theta = 1/min, M = 0.1`` and the paper's plain product coupling of
+        eq. (6), no bank limit. Its speeds decay from 454 kt towards zero, as Fig. 4's do, so it
+        cannot serve the MPC, whose goals must hold [366, 540] kt: that is :meth:`paper`."""
+        base = cls(law="dnf", gains=ControlGains(k_u=0.015, k_b=1.0, k_theta=1.0),
+                   field=FieldParams(coupling="product"), bank_limit_deg=None)
+        return replace(base, **overrides)
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 

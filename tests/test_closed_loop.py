@@ -1,5 +1,6 @@
 """The control law, the integrator and the batched rollout (eq. (2), (7)-(11))."""
 
+import dataclasses
 import math
 
 import pytest
@@ -9,7 +10,7 @@ from nftorch.errors import ConfigError
 from nftorch.physics.control import CONTROL_LAWS, ControlGains, make_control_law
 from nftorch.physics.field import navigation_field
 from nftorch.rollout import rollout
-from nftorch.scenario import Scenario, paper3, random_encounter, resolve_scenario
+from nftorch.scenario import Scenario, paper3, paper6, random_encounter, resolve_scenario
 from nftorch.simulation import ModelConfig, build_closed_loop, initial_state, simulate
 
 F64 = torch.float64
@@ -206,3 +207,41 @@ def test_eq8_cross_terms_exceed_m_along_the_paper3_run():
     fd[i] = 0.0
     assert float(cross[i, k]) == pytest.approx(abs(float(fd.sum())), rel=1e-5)
     assert torch.isnan(cross[~traj.active[0]]).all()
+
+
+def test_paper_nf_preset_reproduces_fig3_4_on_paper3():
+    """The pure-NF figures preset (ModelConfig.paper_nf: law dnf, K_u = 0.015, K_b = 1, product
+    coupling): Fig. 3-4's slow arrival (measured 264.3-271.2 min) with the speed never above the
+    initial 454 kt and decaying monotonically towards zero over the last 50 nm (down to 3 nm; inside
+    the last ~0.2 nm before Delta = 2 nm the dipolar term adds at most 0.24 kt)."""
+    sc = paper3()
+    res = simulate(sc, 300.0, model=ModelConfig.paper_nf())
+    m, traj = res.metrics, res.trajectory
+    assert m.all_arrived and min(m.arrival_time_min.values()) > 200.0
+    assert m.los_count == 0 and m.max_speed_kt <= 454.0 + 1e-6 and m.min_speed_kt < 5.0
+    pos, speed = traj.positions_nm[0], traj.speeds_kt[0]
+    for i, k in enumerate(traj.arrival_step()[0].tolist()):
+        dest = torch.tensor([sc.aircraft[i].dest_x_nm, sc.aircraft[i].dest_y_nm], dtype=pos.dtype)
+        d = (pos[i, :k] - dest).norm(dim=-1)
+        window = speed[i, :k][(d <= 50.0) & (d > 3.0)]
+        assert window.numel() > 1000 and bool((window[1:] <= window[:-1]).all()), i
+
+
+def test_paper_nf_preset_fig11_roundabout_is_insensitive_to_a_1e9_degree_perturbation():
+    """Fig. 11 under the pure-NF preset: the six aircraft circle at 166-169 nm from the centre and all
+    arrive (246-251 min); turning AC1's initial heading by +1e-9 degrees moves no position by more
+    than 1e-6 nm. (Under ModelConfig.paper(), the sensing coupling, the same perturbation changes
+    every arrival, 203-285 min -> 61 min. A *negative* perturbation, -1e-12 to -1e-6 degrees, breaks
+    the paper_nf roundabout too: no aircraft arrives within 600 min; docs/model.md.)"""
+    sc = paper6()
+    base = simulate(sc, 300.0, ModelConfig.paper_nf())
+    acs = list(sc.aircraft)
+    acs[0] = dataclasses.replace(acs[0], heading_deg=acs[0].heading_deg + 1e-9)
+    turned = simulate(dataclasses.replace(sc, aircraft=tuple(acs)), 300.0, ModelConfig.paper_nf())
+    assert base.metrics.all_arrived and base.metrics.los_count == 0
+    a, b = base.trajectory, turned.trajectory
+    assert a.states.shape == b.states.shape
+    assert float((a.positions_nm - b.positions_nm).norm(dim=-1).max()) < 1e-6
+    centre = a.positions_nm[0].norm(dim=-1)
+    closest = [float(centre[i][a.active[0, i]].min()) for i in range(6)]
+    assert all(160.0 < c < 175.0 for c in closest), closest

@@ -243,6 +243,14 @@ def test_cli_simulate_builtin_writes_a_complete_run(tmp_path, capsys):
     assert "min separation" in stdout and str(out) in stdout and "AC1 not arrived" in stdout
 
 
+def test_cli_simulate_paper_nf_preset(tmp_path, capsys):
+    out = tmp_path / "nf"
+    assert main(["simulate", "--scenario", "paper3", "--out", str(out), "--minutes", "5", "--preset", "paper-nf",
+                 "--no-plots"]) == 0
+    model = json.loads((out / "result.json").read_text())["model"]
+    assert (model["law"], model["field"]["coupling"], model["gains"]["k_u"]) == ("dnf", "product", 0.015)
+
+
 def test_cli_simulate_scenario_file_single_aircraft(tmp_path, capsys):
     path = _write_json(tmp_path / "solo.json", _scenario_doc())
     out = tmp_path / "run"

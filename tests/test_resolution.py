@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from nftorch import MPCConfig, MPCPlanner, resolve_scenario
+from nftorch import MPCConfig, MPCPlanner, ModelConfig, resolve_scenario
 from nftorch.baseline import fly_straight
 from nftorch.costs import CostContext, detours_nm, make_cost
 from nftorch.errors import ConfigError
@@ -165,6 +165,9 @@ def test_paper_preset_keeps_the_paper_settings():
     assert (cfg.cost, cfg.proposal, cfg.select, cfg.samples) == ("distance", "uniform", "chain", 50)
     assert cfg.model.field.sensing_range == pytest.approx(1.0 / 3.0)
     assert cfg.model.gains.k_theta == 1.0 and cfg.model.bank_limit_deg is None and not cfg.domain.extend
+    assert cfg.chain_best == "paper" and cfg.model.gains.forward_only  # issue 15
+    nf = ModelConfig.paper_nf()  # the pure-NF figures (issue 15)
+    assert (nf.law, nf.field.coupling, nf.gains.k_u, nf.gains.k_b, nf.gains.k_theta) == ("dnf", "product", 0.015, 1.0, 1.0)
     default = MPCConfig()
     assert (default.cost, default.proposal, default.select) == ("detour", "local", "candidate")
     assert default.model.bank_limit_deg == 30.0 and default.domain.extend
