@@ -17,7 +17,7 @@ against a finite ``C_{k-1}`` is never accepted, a finite one against an infinite
 The best *state of the chain* is returned, by one of two rules (``best=``, :data:`BEST_RULES`):
 
     "first":  the lowest cost among the states ``Theta_0 .. Theta_K``, the earliest on ties
-              (the rule before issue 15; ``Theta_0`` is the planner's warm start)
+              (``Theta_0`` is the planner's warm start)
     "paper":  Table 2's ``j : C_j = min{C_1, .., C_maxsteps}``: the lowest cost among the states
               after step 0, the *latest* on ties
 

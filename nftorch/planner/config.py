@@ -57,7 +57,7 @@ class MPCConfig:
             ``"first"`` the lowest cost among states ``0..K`` (state 0 the warm start), earliest on
             ties; ``"paper"`` Table 2's ``min{C_1, .., C_maxsteps}``, latest on ties. They differ
             when costs tie: under (12) every feasible candidate costs 1, and with ``"first"`` a
-            feasible warm start always wins (issue 15). ``paper()`` uses ``"paper"``.
+            feasible warm start always wins. ``paper()`` uses ``"paper"``.
         encounter_distance_nm: for proposals that perturb only the aircraft in an encounter
             (``"local"``): an aircraft is involved when, under the warm start or the direct plan,
             it comes this close to another flying aircraft (or leaves the speed envelope).
