@@ -154,7 +154,7 @@ class PlanStep:
             zs, logs, trajs, evs = [], [], [], []  # per round: (n_r, A, N, 2), (n_r,), rollouts, costs
             for r, n_r in enumerate(sizes):
                 if r > 0:  # later rounds search around the best candidates so far
-                    z_all, ev_all = torch.cat(zs), _cat_evals(evs)
+                    z_all, ev_all = _cat(zs), _cat_evals(evs)
                     top = _ranking(ev_all.value, ev_all.violation)[: cfg.round_anchors]
                     context.anchors = z_all[top]
                 z, log_g = self.proposal.sample(context, n_r, generator)
@@ -173,10 +173,7 @@ class PlanStep:
                     ev = type(ev)(torch.where(finite, ev.value, inf), ev.feasible & finite,
                                   torch.where(finite, ev.violation, inf))
                 zs.append(z), logs.append(log_g), trajs.append(traj), evs.append(ev)
-            if rounds == 1:
-                z, log_g, traj, ev = zs[0], logs[0], trajs[0], evs[0]
-            else:
-                z, log_g, traj, ev = torch.cat(zs), torch.cat(logs), _cat_trajectories(trajs), _cat_evals(evs)
+            z, log_g, traj, ev = _cat(zs), _cat(logs), _cat_trajectories(trajs), _cat_evals(evs)
             rolled_out = time.perf_counter()
             chain = annealing_sampler(ev.value, log_g, generator, cfg.annealing, cfg.acceptance, cfg.chain_best)
             feasible_count = int(ev.feasible.sum())
@@ -255,12 +252,19 @@ def _ranking(value: torch.Tensor, violation: torch.Tensor) -> list[int]:
     return sorted(range(len(keys)), key=keys.__getitem__)
 
 
+def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
+    """Per-round tensors joined along the candidate dimension (a single round as it is)."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
 def _cat_evals(evs: list[CostEval]) -> CostEval:
-    return type(evs[0])(*(torch.cat(parts) for parts in zip(*evs)))
+    return evs[0] if len(evs) == 1 else type(evs[0])(*(torch.cat(parts) for parts in zip(*evs)))
 
 
 def _cat_trajectories(trajs: list[Trajectory]) -> Trajectory:
-    """Candidate batches of one horizon joined along the batch dimension."""
+    """Candidate batches of one horizon joined along the batch dimension (a single batch as it is)."""
+    if len(trajs) == 1:
+        return trajs[0]
     t = trajs[0]
     return Trajectory(torch.cat([x.states for x in trajs]), torch.cat([x.inputs for x in trajs]),
                       torch.cat([x.active for x in trajs]), torch.cat([x.goals for x in trajs]),
