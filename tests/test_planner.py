@@ -16,12 +16,12 @@ SMALL = dict(samples=24, horizon=3, max_minutes=15.0)
 
 def test_plan_returns_goals_and_info():
     sc = paper3()
-    plan, info = MPCPlanner(**SMALL).plan(sc)
+    plan, info = MPCPlanner(MPCConfig.paper(**SMALL)).plan(sc)  # the paper's planner: every sample drawn
     assert plan.z.shape == (3, 3, 2) and plan.goals_nm.shape == (3, 3, 2) and plan.goal_headings_deg.shape == (3, 3)
     assert ((plan.z >= 0) & (plan.z <= 1)).all()
     assert 0 <= info.feasible_count <= 24 and 0 <= info.acceptance_rate <= 1
     assert len(info.cost_history) == 24
-    assert info.best_cost == min(info.cost_history)
+    assert info.best_cost == min(info.cost_history[1:])  # Table 2: the best of states 1..maxsteps
     assert info.plan_time_s >= info.rollout_time_s > 0
 
 

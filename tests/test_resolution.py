@@ -212,11 +212,15 @@ def test_later_search_rounds_search_around_the_best_candidates_so_far():
     assert sampled.best == min(range(60), key=lambda i: (float(value[i]), float(violation[i])))
 
 
-def test_no_encounter_no_later_rounds():
+def test_no_encounter_only_the_anchors_are_flown():
     proposal = _RecordingLocal()
     planner = MPCPlanner(MPCConfig(samples=30, search_rounds=3, proposal=proposal))
-    planner._step.sample(_parallel_pair(gap_nm=60.0), None, None, None, planner.generator)
-    assert len(proposal.anchors) == 1
+    sampled = planner._step.sample(_parallel_pair(gap_nm=60.0), None, None, None, planner.generator)
+    assert len(proposal.anchors) == 1  # no later rounds
+    # the candidates are the warm start and the direct plans, nothing drawn around them
+    assert torch.equal(sampled.z, proposal.anchors[0].to(sampled.z))
+    plan, _ = planner.plan(_parallel_pair(gap_nm=60.0))
+    assert torch.allclose(plan.z[..., 1], torch.full_like(plan.z[..., 1], 0.5))  # on the bearing to the destination
 
 
 def test_search_rounds_are_checked():

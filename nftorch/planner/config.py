@@ -67,8 +67,10 @@ class MPCConfig:
         search_rounds: for such proposals, the ``samples`` are drawn in this many rounds (an
             iterated local search): round 1 around the anchors, every later round around the
             ``round_anchors`` best candidates so far (each aircraft's plan taken from one of them,
-            so the best plans are also recombined). Other proposals, and steps where no aircraft is
-            in a predicted encounter, draw in one round; never more rounds than ``samples``.
+            so the best plans are also recombined). Other proposals draw in one round; never more
+            rounds than ``samples``. In a step where no aircraft is in a predicted encounter, such a
+            proposal draws nothing: the candidates are the anchors alone (the warm start and the
+            direct plans), so a conflict-free plan is exactly direct and costs a few rollouts.
         round_anchors: how many of the best candidates so far the later rounds search around.
     """
 

@@ -148,9 +148,13 @@ class PlanStep:
                 context.anchors = torch.stack(([shifted] if cfg.warm_start else [])
                                               + [_direct_plan(shape, r, self.dtype) for r in cfg.direct_ranges])
                 context.involved = self.involved(scenario, state, active, context.anchors)
-            # later rounds only where there is something to resolve: aircraft in a predicted encounter
-            rounds = min(cfg.search_rounds, cfg.samples) if context.involved is not None and bool(context.involved.any()) else 1
-            sizes = [cfg.samples // rounds + (1 if r < cfg.samples % rounds else 0) for r in range(rounds)]
+            if context.involved is not None and not bool(context.involved.any()):
+                # nothing to resolve: no aircraft in a predicted encounter under any anchor, so the
+                # candidates are the anchors alone (the warm start and the direct plans)
+                sizes = [context.anchors.shape[0]]
+            else:  # later rounds only where there is something to resolve
+                rounds = min(cfg.search_rounds, cfg.samples) if context.involved is not None else 1
+                sizes = [cfg.samples // rounds + (1 if r < cfg.samples % rounds else 0) for r in range(rounds)]
             zs, logs, trajs, evs = [], [], [], []  # per round: (n_r, A, N, 2), (n_r,), rollouts, costs
             for r, n_r in enumerate(sizes):
                 if r > 0:  # later rounds search around the best candidates so far
