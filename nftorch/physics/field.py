@@ -56,7 +56,7 @@ class FieldParams:
     k: float = 4.0
     eps_nh: float = 1e-3
     coupling: str = "sensing"
-    sensing_range: float = 0.025
+    sensing_range: float = 0.01
     f_level: float = 0.0
     f_threshold: float = 0.1
 
