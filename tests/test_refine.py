@@ -189,7 +189,9 @@ def test_the_refiner_returns_its_best_iterate_and_never_a_plan_worse_than_its_st
     from nftorch.proposals import make_proposal
 
     sc = paper3()
-    cfg = MPCConfig(samples=16, horizon=3, cost="distance", dtype="float64",
+    # the paper's uniform proposal: 16 drawn candidates (the default's local proposal flies only its
+    # anchors here, paper3 having no encounter within a 3-segment horizon)
+    cfg = MPCConfig(samples=16, horizon=3, cost="distance", dtype="float64", proposal="uniform",
                     refine=RefineConfig(steps=6, top_k=3, lr=lr, optimizer=optimizer))
     predictor = Predictor(cfg, make_cost(cfg.cost), LoopCache(cfg))
     sampled = PlanStep(cfg, make_proposal(cfg.proposal), predictor).sample(sc, None, None, None,

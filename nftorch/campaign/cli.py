@@ -29,7 +29,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="JSON object of MPCConfig fields (nested ones such as refine as objects); "
                         "its seed is ignored")
     p.add_argument("--cost", choices=sorted(COSTS), default=None,
-                   help="MPC cost (overrides --planner-config; default distance)")
+                   help="MPC cost (overrides --planner-config; default: the default planner's, detour)")
     p.add_argument("--samples", type=_positive_int, default=None, metavar="K",
                    help="proposals per MPC step (overrides --planner-config; default 300)")
     p.add_argument("--max-minutes", type=_positive_float, default=None, metavar="M",
