@@ -60,8 +60,10 @@ class ModelConfig:
     @classmethod
     def paper(cls, **overrides) -> "ModelConfig":
         """The on-board loop as the paper reproduction uses it (``--preset paper``): heading gain
-        ``K_theta = 1/min``, sensing range ``d_s = R/3`` (100 nm), no bank limit."""
-        base = cls(gains=ControlGains(k_theta=1.0), field=FieldParams(sensing_range=1.0 / 3.0), bank_limit_deg=None)
+        ``K_theta = 1/min``, sensing range ``d_s = R/3`` (100 nm), the paper's workspace term (felt
+        everywhere), no bank limit."""
+        base = cls(gains=ControlGains(k_theta=1.0), field=FieldParams(sensing_range=1.0 / 3.0, boundary_range=None),
+                   bank_limit_deg=None)
         return replace(base, **overrides)
 
     @classmethod
@@ -72,7 +74,7 @@ class ModelConfig:
         eq. (6), no bank limit. Its speeds decay from 454 kt towards zero, as Fig. 4's do, so it
         cannot serve the MPC, whose goals must hold [366, 540] kt: that is :meth:`paper`."""
         base = cls(law="dnf", gains=ControlGains(k_u=0.015, k_b=1.0, k_theta=1.0),
-                   field=FieldParams(coupling="product"), bank_limit_deg=None)
+                   field=FieldParams(coupling="product", boundary_range=None), bank_limit_deg=None)
         return replace(base, **overrides)
 
     def to_dict(self) -> dict[str, Any]:

@@ -80,6 +80,10 @@ def _np_own_field(i, q, goal, radii, active, params):
     grad_log_h = (2.0 * proj / h) * normal
     beta0 = max((1.0 - radii[i]) ** 2 - float(q[i] @ q[i]), _TINY)
     grad_log_beta0 = -2.0 * q[i] / beta0
+    if getattr(params, "boundary_range", None) is not None:  # sensed: tanh(beta0 / (2 d_b))
+        sb = 2.0 * params.boundary_range
+        t = max(math.tanh(beta0 / sb), _TINY)
+        beta0, grad_log_beta0 = t, -2.0 * q[i] * (1.0 / t - t) / sb
     log_g, grad_log_g = 0.0, np.zeros(2)
     for j in range(q.shape[0]):  # one aircraft pair at a time
         if j == i or not active[j]:
@@ -254,6 +258,10 @@ def _navigation_field_v0(q, goal, goal_heading, radii, params, active=None):
     grad_log_h = (2.0 * proj / h).unsqueeze(-1) * normal
     beta0 = ((1.0 - radii) ** 2 - (q * q).sum(-1)).clamp_min(_TINY)
     grad_log_beta0 = -2.0 * q / beta0.unsqueeze(-1)
+    if getattr(params, "boundary_range", None) is not None:  # sensed: tanh(beta0 / (2 d_b))
+        sb = 2.0 * params.boundary_range
+        t = torch.tanh(beta0 / sb).clamp_min(_TINY)
+        beta0, grad_log_beta0 = t, -2.0 * q * ((1.0 / t - t) / sb).unsqueeze(-1)
 
     n_aircraft = q.shape[-2]
     diff = q.unsqueeze(-2) - q.unsqueeze(-3)

@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from nftorch.errors import ConfigError
 from nftorch.physics.field import FieldParams, field_values, navigation_field
 
 F64 = torch.float64
@@ -66,23 +67,45 @@ def test_tends_to_one_at_protected_zone_contact(coupling):
     assert values[-1] > 0.99
 
 
-def test_tends_to_one_at_workspace_boundary():
+@pytest.mark.parametrize("boundary_range", [None, 10 / 300])
+def test_tends_to_one_at_workspace_boundary(boundary_range):
     r = 0.01
     values = []
     for gap in (1e-1, 1e-2, 1e-4, 1e-8):
         q = torch.tensor([[[1 - r - gap, 0.0]]], dtype=F64)
         values.append(float(field_values(q, torch.zeros(1, 1, 2, dtype=F64), torch.zeros(1, 1, dtype=F64),
-                                         torch.full((1,), r, dtype=F64), FieldParams())[0, 0]))
+                                         torch.full((1,), r, dtype=F64), FieldParams(boundary_range=boundary_range))[0, 0]))
     assert values == sorted(values)
     assert values[-1] > 0.99
 
 
+def test_sensed_boundary_is_not_felt_far_inside():
+    """110 nm inside the boundary, flying at a goal 40 nm away 60 deg off the outward radius, the
+    paper's workspace term turns the descent direction inwards; the sensed one (d_b = 10 nm) does not."""
+    q = torch.tensor([[[0.6, 0.2]]], dtype=F64)  # |q| = 0.63 R, 110 nm inside
+    psi = math.atan2(0.2, 0.6) + math.radians(60)
+    goal = q + (40 / 300) * torch.tensor([math.cos(psi), math.sin(psi)], dtype=F64)
+    heading = torch.full((1, 1), psi, dtype=F64)
+    radii = torch.full((1,), 2.5 / 300, dtype=F64)
+
+    def off_axis_deg(params):
+        g = navigation_field(q, goal, heading, radii, params).grad[0, 0]
+        d = -(g / g.norm())
+        axis = (goal - q)[0, 0] / (goal - q)[0, 0].norm()
+        return math.degrees(math.acos(float((d * axis).sum()).__round__(12)))
+
+    assert off_axis_deg(FieldParams(boundary_range=None)) > 1.0
+    assert off_axis_deg(FieldParams(boundary_range=10 / 300)) < 1e-3
+    with pytest.raises(ConfigError, match="boundary_range"):
+        FieldParams(boundary_range=0.0)
+
+
 @pytest.mark.parametrize("coupling", COUPLINGS)
-@pytest.mark.parametrize("f_level", [0.0, 0.05])
-def test_closed_form_gradient_matches_autograd(coupling, f_level):
+@pytest.mark.parametrize("f_level,boundary_range", [(0.0, None), (0.05, None), (0.0, 0.2)])
+def test_closed_form_gradient_matches_autograd(coupling, f_level, boundary_range):
     gen = torch.Generator().manual_seed(1)
     q, goal, heading, radii = random_configuration(gen, batch=8, n=5)
-    params = FieldParams(coupling=coupling, f_level=f_level, f_threshold=1.0)
+    params = FieldParams(coupling=coupling, f_level=f_level, f_threshold=1.0, boundary_range=boundary_range)
     q.requires_grad_(True)
     field = navigation_field(q, goal, heading, radii, params)
     own = torch.zeros_like(q)

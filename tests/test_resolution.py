@@ -5,6 +5,7 @@ cost, bank limit, extend rule, the straight-line baseline and the extra-path met
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -163,7 +164,7 @@ def test_detour_cost_charges_a_detour_not_the_direct_route():
 def test_paper_preset_keeps_the_paper_settings():
     cfg = MPCConfig.paper(samples=50)
     assert (cfg.cost, cfg.proposal, cfg.select, cfg.samples) == ("distance", "uniform", "chain", 50)
-    assert cfg.model.field.sensing_range == pytest.approx(1.0 / 3.0)
+    assert cfg.model.field.sensing_range == pytest.approx(1.0 / 3.0) and cfg.model.field.boundary_range is None
     assert cfg.model.gains.k_theta == 1.0 and cfg.model.bank_limit_deg is None and not cfg.domain.extend
     assert cfg.chain_best == "paper" and cfg.model.gains.forward_only  # issue 15
     nf = ModelConfig.paper_nf()  # the pure-NF figures (issue 15)
@@ -229,3 +230,20 @@ def test_search_rounds_are_checked():
     with pytest.raises(ConfigError, match="round_anchors"):
         MPCConfig(round_anchors=0)
     assert MPCConfig.paper().search_rounds == 1
+
+
+def _near_edge_approach() -> Scenario:
+    """22 nm from a destination 62 nm inside the workspace boundary, heading straight at it."""
+    b, rd = math.radians(32.0), 238.0
+    dx, dy = rd * math.cos(math.radians(-7.7)), rd * math.sin(math.radians(-7.7))
+    return Scenario("near-edge", 300.0, (
+        Aircraft("AC1", dx - 22.4 * math.cos(b), dy - 22.4 * math.sin(b), 32.0, 464.0, dx, dy, 357.6),))
+
+
+def test_destination_near_the_workspace_edge_is_captured_on_the_first_approach():
+    m = MPCPlanner(MPCConfig(max_minutes=10.0)).run(_near_edge_approach()).metrics
+    assert m.all_arrived and m.arrival_time_min["AC1"] < 4.0
+    # the paper's workspace term, felt everywhere, turns the final approach 2 nm aside: it misses
+    # the 2 nm arrival disc and circles (what traffic-25-s1001 did for 90 minutes)
+    paper_boundary = ModelConfig(field=replace(ModelConfig().field, boundary_range=None))
+    assert not MPCPlanner(MPCConfig(max_minutes=10.0, model=paper_boundary)).run(_near_edge_approach()).metrics.all_arrived

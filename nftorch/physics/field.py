@@ -51,14 +51,19 @@ class FieldParams:
         sensing_range: ``d_s`` of the sensing coupling, in units of the workspace radius.
         f_level: ``Y`` of the f-term (0 disables it; arrived aircraft leave the sector anyway).
         f_threshold: ``X`` of the f-term, in units of ``G``.
+        boundary_range: (default ``0.1``, 30 nm at R = 300 nm) None: the workspace term is the paper's ``beta0 = (1 - r_i)^2 - |q|^2``,
+            felt everywhere; a value ``d_b`` (units of the workspace radius): it is sensed like the
+            other aircraft, ``tanh(beta0 / (2 d_b))``, about ``tanh(delta / d_b)`` at a distance
+            ``delta`` from the boundary, so it acts only within a few ``d_b`` of the boundary.
     """
 
     k: float = 4.0
     eps_nh: float = 1e-3
     coupling: str = "sensing"
-    sensing_range: float = 0.01
+    sensing_range: float = 3.5 / 300.0
     f_level: float = 0.0
     f_threshold: float = 0.1
+    boundary_range: float | None = 0.1
 
     def __post_init__(self) -> None:
         if not (self.k > 0):
@@ -71,6 +76,9 @@ class FieldParams:
             raise ConfigError(f"field sensing_range must be positive, got {self.sensing_range!r}")
         if not (self.f_level >= 0) or not (self.f_threshold > 0):
             raise ConfigError("field f_level must be >= 0 and f_threshold > 0")
+        if self.boundary_range is not None and not (
+                isinstance(self.boundary_range, (int, float)) and 0 < self.boundary_range <= 1):
+            raise ConfigError(f"field boundary_range must be None or in (0, 1], got {self.boundary_range!r}")
 
 
 class FieldEval(NamedTuple):
@@ -94,6 +102,7 @@ class FieldConstants(NamedTuple):
             an aircraft is never its own obstacle (``scale = d_s^2`` for "sensing", 1 for "product").
         inv_scale: ``1 / scale``.
         boundary: ``(A, 1)`` ``(1 - r_i)^2``, the workspace term ``beta0 = boundary - |q|^2``.
+        boundary_scale: ``2 d_b`` of a sensed workspace term ``tanh(beta0 / (2 d_b))``, or None.
         offdiag: ``(A, A, 1)`` float, 0 on the diagonal ("product" coupling only, else None).
         far: 0-d; an inactive aircraft is moved to ``(far, far)`` by the "sensing" coupling, where
             every factor ``tanh`` involving it is exactly 1 (so it contributes exactly nothing).
@@ -112,6 +121,7 @@ class FieldConstants(NamedTuple):
     eps_nh: torch.Tensor
     k: torch.Tensor
     log2: torch.Tensor
+    boundary_scale: float | None = None
 
 
 class FieldComponents(NamedTuple):
@@ -147,7 +157,8 @@ def field_constants(radii: torch.Tensor, params: FieldParams) -> FieldConstants:
         return torch.tensor(v, dtype=radii.dtype, device=radii.device)
 
     return FieldConstants(params, pair_offset, 1.0 / scale, ((1.0 - radii) ** 2).unsqueeze(-1), offdiag,
-                          scalar(far), scalar(params.eps_nh), scalar(params.k), scalar(math.log(2.0)))
+                          scalar(far), scalar(params.eps_nh), scalar(params.k), scalar(math.log(2.0)),
+                          None if params.boundary_range is None else 2.0 * params.boundary_range)
 
 
 def field_components(
@@ -221,7 +232,12 @@ def field_components(
     h = torch.addcmul(consts.eps_nh, proj, proj)
     beta0 = (consts.boundary - torch.addcmul(x * x, y, y)).clamp_min_(_TINY)
     ch = proj / h  # grad log H = 2 ch n
-    rb0 = torch.reciprocal(beta0)  # grad log beta0 = -2 q / beta0
+    if consts.boundary_scale is None:
+        rb0 = torch.reciprocal(beta0)  # grad log beta0 = -2 q / beta0
+    else:  # sensed: beta0 -> tanh(beta0 / s), grad log = -2 q (1/t - t) / s
+        tb = torch.tanh(beta0 / consts.boundary_scale).clamp_min(_TINY)
+        rb0 = (torch.reciprocal(tb) - tb) / consts.boundary_scale
+        beta0 = tb
     # half of grad log W = grad log H + grad log G + grad log beta0
     hw_x = torch.addcmul(ch * normal_x, x, rb0, value=-1.0).add_(glx, alpha=inv_scale)
     hw_y = torch.addcmul(ch * normal_y, y, rb0, value=-1.0).add_(gly, alpha=inv_scale)
