@@ -114,8 +114,6 @@ def supported(loop) -> str | None:
         return "field coupling other than 'sensing' with sensing_range < 1"
     if p.f_level > 0:
         return "field f-term (f_level > 0)"
-    if p.boundary_range is not None:
-        return "sensed workspace boundary (boundary_range)"
     if loop.wind is not None:
         return "wind"
     if loop.lateral_accel_max is not None:
@@ -233,20 +231,27 @@ def substep_vjp(c: Consts, tp: Tape, b_x, b_y, b_theta, b_u, b_cos, b_sin, b_acc
     bs = bs.addcmul_(torch.addcmul(tp.hw_x * bex, tp.hw_y, bey), sc.neg_inv_k)
     nsk = tp.s * sc.neg_inv_k
     bhwx, bhwy = nsk * bex, nsk * bey
-    # log W = log h + log beta0 + log G
+    # log W = log h + log beta0 + log G (a sensed boundary: tp.beta0 = t = tanh(beta0 / s_b) and
+    # tp.rb0 = d log t / d beta0 = (1/t - t) / s_b)
     bh = blw / tp.h
-    bb0 = blw / tp.beta0
+    sb = c.field.boundary_scale
+    bb0 = blw / tp.beta0 if sb is None else blw * tp.rb0
     # hw = ch n - q / beta0 + grad log G / scale
     bch = torch.addcmul(bhwx * tp.nx, bhwy, tp.ny)
     bnx, bny = bhwx * tp.ch, bhwy * tp.ch
     bx = bx.addcmul_(bhwx, tp.rb0, value=-1.0)
     by = by.addcmul_(bhwy, tp.rb0, value=-1.0)
     brb0 = torch.addcmul(bhwx * tp.x, bhwy, tp.y)  # minus the adjoint of rb0
-    bb0 = bb0.addcmul_(brb0, tp.rb0 * tp.rb0)
+    if sb is None:  # d rb0 / d beta0 = -rb0^2
+        bb0 = bb0.addcmul_(brb0, tp.rb0 * tp.rb0)
+    else:  # d rb0 / d beta0 = -(1/t^2 + 1)(1 - t^2) / s_b^2
+        t2 = tp.beta0 * tp.beta0
+        bb0 = bb0.addcmul_(brb0, (torch.reciprocal(t2) + 1.0) * (1.0 - t2) / (sb * sb))
     bproj = bch / tp.h
     bh = bh.addcmul_(bch, tp.ch / tp.h, value=-1.0)
-    if float(tp.beta0.amin()) <= _TINY:  # beta0 = max(boundary - |q|^2, tiny): no gradient at the clamp
-        bb0 = torch.where(tp.beta0 > _TINY, bb0, zero)
+    floor = _TINY if sb is None else math.tanh(_TINY / sb)  # tp.beta0 at the clamp of the raw beta0
+    if float(tp.beta0.amin()) <= floor * (1 + 1e-6):  # beta0 = max(boundary - |q|^2, tiny): no gradient at the clamp
+        bb0 = torch.where(tp.beta0 > floor * (1 + 1e-6), bb0, zero)
     bx = bx.addcmul_(tp.x, bb0, value=-2.0)
     by = by.addcmul_(tp.y, bb0, value=-2.0)
     bproj = bproj.addcmul_(tp.proj, bh, value=2.0)  # h = eps + proj^2
