@@ -12,8 +12,8 @@ from nftorch.planner import MPCPlanner, MPCConfig
 from nftorch.scenario import resolve_scenario
 from nftorch.simulation import ModelConfig, build_closed_loop, simulate
 models = {"sensing (paper preset)": ModelConfig.paper(),
-          "product": ModelConfig.paper(field=FieldParams(coupling="product")),
-          "default (d_s = 7.5 nm)": ModelConfig()}
+          "product": ModelConfig.paper(field=FieldParams(coupling="product", boundary_range=None)),
+          f"default (d_s = {ModelConfig().field.sensing_range * 300:g} nm)": ModelConfig()}
 for name in ("paper3", "paper6"):
     sc = resolve_scenario(name)
     for label, model in models.items():

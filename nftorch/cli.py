@@ -95,7 +95,7 @@ def _configure_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--minutes", type=float, default=300.0, metavar="M",
                    help="simulated time limit in minutes (default 300; stops early once all have arrived)")
     p.add_argument("--preset", choices=("default", "paper", "paper-nf"), default="default",
-                   help="on-board loop: 'default' (d_s = 7.5 nm, K_theta = 3/min, 30 deg bank limit), 'paper' "
+                   help="on-board loop: 'default' (d_s = 3.5 nm, boundary sensed within ~30 nm, K_theta = 3/min, 30 deg bank limit), 'paper' "
                         "(the paper MPC's loop: d_s = 100 nm, K_theta = 1/min, no bank limit) or 'paper-nf' "
                         "(the pure-NF figures 3, 4, 11: law dnf, K_u = 0.015, K_b = 1, product coupling)")
     p.add_argument("--law", default=None, metavar="NAME",
