@@ -234,24 +234,25 @@ def substep_vjp(c: Consts, tp: Tape, b_x, b_y, b_theta, b_u, b_cos, b_sin, b_acc
     # log W = log h + log beta0 + log G (a sensed boundary: tp.beta0 = t = tanh(beta0 / s_b) and
     # tp.rb0 = d log t / d beta0 = (1/t - t) / s_b)
     bh = blw / tp.h
-    sb = c.field.boundary_scale
-    bb0 = blw / tp.beta0 if sb is None else blw * tp.rb0
+    isb = c.field.inv_boundary_scale  # 1 / s_b, or None
+    bb0 = blw / tp.beta0 if isb is None else blw * tp.rb0
     # hw = ch n - q / beta0 + grad log G / scale
     bch = torch.addcmul(bhwx * tp.nx, bhwy, tp.ny)
     bnx, bny = bhwx * tp.ch, bhwy * tp.ch
     bx = bx.addcmul_(bhwx, tp.rb0, value=-1.0)
     by = by.addcmul_(bhwy, tp.rb0, value=-1.0)
     brb0 = torch.addcmul(bhwx * tp.x, bhwy, tp.y)  # minus the adjoint of rb0
-    if sb is None:  # d rb0 / d beta0 = -rb0^2
+    if isb is None:  # d rb0 / d beta0 = -rb0^2
         bb0 = bb0.addcmul_(brb0, tp.rb0 * tp.rb0)
     else:  # d rb0 / d beta0 = -(1/t^2 + 1)(1 - t^2) / s_b^2
         t2 = tp.beta0 * tp.beta0
-        bb0 = bb0.addcmul_(brb0, (torch.reciprocal(t2) + 1.0) * (1.0 - t2) / (sb * sb))
+        bb0 = bb0.addcmul_(brb0, (torch.reciprocal(t2) + 1.0) * (1.0 - t2) * (isb * isb))
     bproj = bch / tp.h
     bh = bh.addcmul_(bch, tp.ch / tp.h, value=-1.0)
-    floor = _TINY if sb is None else math.tanh(_TINY / sb)  # tp.beta0 at the clamp of the raw beta0
-    if float(tp.beta0.amin()) <= floor * (1 + 1e-6):  # beta0 = max(boundary - |q|^2, tiny): no gradient at the clamp
-        bb0 = torch.where(tp.beta0 > floor * (1 + 1e-6), bb0, zero)
+    # beta0 = max(boundary - |q|^2, tiny): no gradient at the clamp (sensed: where t = tanh(tiny / s_b))
+    floor = _TINY if isb is None else math.tanh(_TINY * float(isb)) * (1 + 1e-6)
+    if float(tp.beta0.amin()) <= floor:
+        bb0 = torch.where(tp.beta0 > floor, bb0, zero)
     bx = bx.addcmul_(tp.x, bb0, value=-2.0)
     by = by.addcmul_(tp.y, bb0, value=-2.0)
     bproj = bproj.addcmul_(tp.proj, bh, value=2.0)  # h = eps + proj^2

@@ -102,7 +102,7 @@ class FieldConstants(NamedTuple):
             an aircraft is never its own obstacle (``scale = d_s^2`` for "sensing", 1 for "product").
         inv_scale: ``1 / scale``.
         boundary: ``(A, 1)`` ``(1 - r_i)^2``, the workspace term ``beta0 = boundary - |q|^2``.
-        boundary_scale: ``2 d_b`` of a sensed workspace term ``tanh(beta0 / (2 d_b))``, or None.
+        inv_boundary_scale: 0-d ``1 / (2 d_b)`` of a sensed workspace term ``tanh(beta0 / (2 d_b))``, or None.
         offdiag: ``(A, A, 1)`` float, 0 on the diagonal ("product" coupling only, else None).
         far: 0-d; an inactive aircraft is moved to ``(far, far)`` by the "sensing" coupling, where
             every factor ``tanh`` involving it is exactly 1 (so it contributes exactly nothing).
@@ -121,7 +121,7 @@ class FieldConstants(NamedTuple):
     eps_nh: torch.Tensor
     k: torch.Tensor
     log2: torch.Tensor
-    boundary_scale: float | None = None
+    inv_boundary_scale: torch.Tensor | None = None
 
 
 class FieldComponents(NamedTuple):
@@ -158,7 +158,7 @@ def field_constants(radii: torch.Tensor, params: FieldParams) -> FieldConstants:
 
     return FieldConstants(params, pair_offset, 1.0 / scale, ((1.0 - radii) ** 2).unsqueeze(-1), offdiag,
                           scalar(far), scalar(params.eps_nh), scalar(params.k), scalar(math.log(2.0)),
-                          None if params.boundary_range is None else 2.0 * params.boundary_range)
+                          None if params.boundary_range is None else scalar(0.5 / params.boundary_range))
 
 
 def field_components(
@@ -232,12 +232,11 @@ def field_components(
     h = torch.addcmul(consts.eps_nh, proj, proj)
     beta0 = (consts.boundary - torch.addcmul(x * x, y, y)).clamp_min_(_TINY)
     ch = proj / h  # grad log H = 2 ch n
-    if consts.boundary_scale is None:
+    if consts.inv_boundary_scale is None:
         rb0 = torch.reciprocal(beta0)  # grad log beta0 = -2 q / beta0
-    else:  # sensed: beta0 -> tanh(beta0 / s), grad log = -2 q (1/t - t) / s
-        tb = torch.tanh(beta0 / consts.boundary_scale).clamp_min(_TINY)
-        rb0 = (torch.reciprocal(tb) - tb) / consts.boundary_scale
-        beta0 = tb
+    else:  # sensed: beta0 -> t = tanh(beta0 / s) (>= tanh(tiny / s) > 0), grad log t = -2 q (1/t - t) / s
+        beta0 = torch.tanh(beta0 * consts.inv_boundary_scale)
+        rb0 = (torch.reciprocal(beta0) - beta0) * consts.inv_boundary_scale
     # half of grad log W = grad log H + grad log G + grad log beta0
     hw_x = torch.addcmul(ch * normal_x, x, rb0, value=-1.0).add_(glx, alpha=inv_scale)
     hw_y = torch.addcmul(ch * normal_y, y, rb0, value=-1.0).add_(gly, alpha=inv_scale)
