@@ -295,3 +295,14 @@ def test_campaign_bench_runs_on_a_tiny_budget(tmp_path):
     doc = json.loads((tmp_path / "bench.json").read_text())
     assert [r["workers"] for r in doc["throughput"]] == [1, 2]
     assert "encounters/hour" in (tmp_path / "bench.md").read_text()
+
+
+def test_report_writes_the_rows_as_parquet_with_pyarrow(local_runs):
+    pq = pytest.importorskip("pyarrow.parquet")
+    d, _ = local_runs[1]
+    rows = read_rows(d)
+    table = pq.read_table(d / "results.parquet").to_pylist()
+    assert sorted(r["id"] for r in table) == sorted(rows)
+    by_id = {r["id"]: r for r in table}
+    for key, row in rows.items():
+        assert by_id[key]["error"] == row["error"] and by_id[key]["n_aircraft"] == row.get("n_aircraft")

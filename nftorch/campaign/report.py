@@ -8,6 +8,12 @@ per-encounter mean and maximum, overall and by aircraft count. The worst encount
 by id with the command that reruns one. The wall time is the sum over sessions of the time from
 the session's start to its last row; encounters per hour = rows / wall time.
 
+With pyarrow installed (the ``[traffic]`` extra), the rows are also written as ``results.parquet``
+(one row per encounter, the columns of ``results.jsonl``; nested values such as the per-aircraft
+lists as JSON text), for pandas/polars/DuckDB. ``results.jsonl`` stays the journal the campaign
+appends to and resumes from: a Parquet file cannot be appended to line by line, so it is rewritten
+whole by every report.
+
 Figures (object-oriented matplotlib, no pyplot): ``report_histograms.png`` (mean delay, mean
 extra path, closest approach) and ``report_by_aircraft.png`` (max delay and max extra path
 against aircraft count, with per-count medians).
@@ -27,7 +33,7 @@ from ..errors import ConfigError
 from .stats import clopper_pearson, upper_bound
 from .store import CONFIG, RESULTS, read_config, read_rows, read_sessions
 
-REPORT_JSON, REPORT_MD = "report.json", "report.md"
+REPORT_JSON, REPORT_MD, PARQUET = "report.json", "report.md", "results.parquet"
 FIGURES = {"histograms": "report_histograms.png", "by_aircraft": "report_by_aircraft.png"}
 PERCENTILES = (50, 90, 95, 99, 100)
 WORST = 10
@@ -258,8 +264,35 @@ def plot_report(rows: Sequence[Mapping[str, Any]], directory: str | os.PathLike)
     return paths
 
 
+def write_parquet(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike) -> Path | None:
+    """The rows as a Parquet table at ``path`` (atomically: a temporary file, then a rename); None
+    (nothing written) without pyarrow. Columns whose values are lists or dicts hold JSON text."""
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return None
+    import json
+
+    keys: list[str] = []
+    for r in rows:
+        keys.extend(k for k in r if k not in keys)
+    columns = {}
+    for k in keys:
+        values = [r.get(k) for r in rows]
+        if any(isinstance(v, (list, dict)) for v in values):
+            values = [None if v is None else json.dumps(v) for v in values]
+        columns[k] = values
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    pq.write_table(pa.table(columns), tmp)
+    os.replace(tmp, path)
+    return path
+
+
 def write_report(directory: str | os.PathLike, figures: bool = True) -> dict[str, Any]:
-    """Write ``report.json``, ``report.md`` (and the figures) of a campaign directory; returns the dict."""
+    """Write ``report.json``, ``report.md`` (and the figures) of a campaign directory, and
+    ``results.parquet`` when pyarrow is installed; returns the dict."""
     from ..io import atomic_write_text, write_result_json
 
     directory = Path(directory)
@@ -272,6 +305,7 @@ def write_report(directory: str | os.PathLike, figures: bool = True) -> dict[str
     doc = summarize(rows, read_sessions(directory), config.to_dict() if config else None)
     if figures:
         plot_report(rows, directory)
+    write_parquet(rows, directory / PARQUET)
     write_result_json(directory / REPORT_JSON, doc)
     atomic_write_text(directory / REPORT_MD, format_markdown(doc, directory))
     return doc
