@@ -38,9 +38,7 @@ import os
 import statistics
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +47,7 @@ from matplotlib.figure import Figure
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import fmt, markdown_table, parse_args  # noqa: E402
+from common import fmt, init_worker, markdown_table, parse_args, run_jobs  # noqa: E402
 
 from nftorch import MPCConfig, MPCPlanner, paper3, paper6, random_encounter  # noqa: E402
 from nftorch import plots  # noqa: E402
@@ -167,32 +165,8 @@ def calibrate_same_time(base: MPCConfig, scenario, samples: int, t_a: float, t_b
     return n_best, t_best
 
 
-def _init_worker() -> None:
-    torch.set_num_threads(1)
-
-
 def _run(config: MPCConfig, scenario):
     return MPCPlanner(config).run(scenario, progress=False)
-
-
-def run_jobs(fn, jobs: list[tuple], workers: int, desc: str, unit: str) -> list:
-    """``[fn(*job) for job in jobs]``, on ``workers`` processes (spawned: no state shared with this one)."""
-    bar = tqdm(total=len(jobs), desc=desc, unit=unit)
-    if workers <= 1:
-        out = []
-        for job in jobs:
-            out.append(fn(*job))
-            bar.update(1)
-        bar.close()
-        return out
-    out = [None] * len(jobs)
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker) as pool:
-        futures = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
-        for fut in as_completed(futures):
-            out[futures[fut]] = fut.result()
-            bar.update(1)
-    bar.close()
-    return out
 
 
 def probes_from_runs(runs, stride: int) -> list[tuple]:
@@ -225,7 +199,7 @@ def same_state_costs(config: MPCConfig, probes, warmup: bool = False) -> tuple[l
 def main(argv=None) -> int:
     args = parse_args(Args, argv)
     t_start = time.perf_counter()
-    _init_worker()  # one torch thread per process (two were 40-250x slower under load, docs/performance.md)
+    init_worker()  # one torch thread per process (two were 40-250x slower under load, docs/performance.md)
     if args.quick:
         args = replace(args, samples=16, refine_steps=1, refine_top_k=2, max_minutes=9.0, state_stride=2)
     out = Path(args.out)

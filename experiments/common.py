@@ -17,6 +17,7 @@
   ``--no-name``. Supported types: bool, int, float, str. A ``%`` in a docstring is shown as
   written (escaped for argparse's %-formatting of help strings).
 * :func:`markdown_table` and :func:`fmt`: formatting for result tables.
+* :func:`run_jobs`: a list of jobs on spawned worker processes (one torch thread each), with a bar.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ import inspect
 import math
 import textwrap
 import typing
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
 from typing import Any, Sequence
 
 
@@ -101,3 +104,32 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str
     lines = ["| " + " | ".join(map(cell, headers)) + " |", "|" + "---|" * len(headers)]
     lines += ["| " + " | ".join(map(cell, r)) + " |" for r in rows]
     return "\n".join(lines)
+
+
+def init_worker() -> None:
+    """One torch thread per process (two on 2 shared cores were 40-250x slower, docs/performance.md)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def run_jobs(fn, jobs: list[tuple], workers: int, desc: str, unit: str) -> list:
+    """``[fn(*job) for job in jobs]``, on ``workers`` processes (spawned: no state shared with this one)."""
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(jobs), desc=desc, unit=unit)
+    if workers <= 1:
+        out = []
+        for job in jobs:
+            out.append(fn(*job))
+            bar.update(1)
+        bar.close()
+        return out
+    out = [None] * len(jobs)
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=init_worker) as pool:
+        futures = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
+        for fut in as_completed(futures):
+            out[futures[fut]] = fut.result()
+            bar.update(1)
+    bar.close()
+    return out

@@ -19,7 +19,10 @@ Runs (tqdm bar over them):
 plus Fig. 1 (the field of one aircraft) and Fig. 2 (the paper3 configuration), and a sensitivity
 study of the pure-NF runs under the pure-NF preset (AC1's initial heading turned by 1e-12 to 1e-3
 degrees: the encounters are exactly symmetric, and a perturbation can decide which way the symmetry
-breaks). Writes into
+breaks), and a seed study (``--seeds K``, default 10): every MPC run repeated with planner seeds
+0..K-1 under the paper preset and under the default resolver, each claim counted over the seeds
+with a verdict (reproduced / partly / not reproduced) and the numbers as median (range) beside the
+paper's. Writes into
 ``--out``: ``figNN_*.png``, ``sep_<run>.png`` (separation against time), ``supp_*.png``,
 ``runs/<run>/`` (trajectory.csv + result.json of each run), ``results.json`` and ``table.md``
 (this implementation's numbers beside the paper's, with a rule-based "differs from the paper?"
@@ -46,7 +49,7 @@ from matplotlib.patches import Circle
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import explicit_options, fmt, markdown_table, parse_args  # noqa: E402
+from common import explicit_options, fmt, markdown_table, parse_args, run_jobs  # noqa: E402
 
 import nftorch  # noqa: E402
 from nftorch import MPCConfig, MPCPlanner, ModelConfig, resolve_scenario, simulate  # noqa: E402
@@ -75,9 +78,14 @@ class Args:
     """MPC horizon N in segments of T = 3 min (the paper's N = 6)"""
     nf_minutes: float = 300.0
     """simulated minutes of the pure navigation-function runs (the paper's Fig. 3-4 span 300 min)"""
+    seeds: int = 10
+    """seed study: every MPC run repeated with planner seeds 0..K-1 under the paper preset and under
+    the default planner (with the run's cost), every claim counted over them; 0 skips it"""
+    workers: int = 2
+    """worker processes of the seed study (one torch thread each)"""
 
 
-QUICK = {"samples": 16, "horizon": 2, "max_minutes": 12.0, "nf_minutes": 30.0}
+QUICK = {"samples": 16, "horizon": 2, "max_minutes": 12.0, "nf_minutes": 30.0, "seeds": 2}
 
 PAPER_HW = "2008 dual-core Pentium 3.2 GHz"
 
@@ -368,6 +376,99 @@ def check(spec: RunSpec, row: dict) -> tuple[list[dict], str, str, str]:
     return verdicts, differs, "; ".join(notes), "; ".join(timing)
 
 
+# ------------------------------------------------------------------------------ seed study
+#: the planners of the seed study: the paper preset (``MPCConfig.paper`` with the run's on-board loop)
+#: and the default resolver (``MPCConfig()`` and ``ModelConfig()``), each with the run's cost
+STUDY_PLANNERS = ("paper", "default")
+
+
+def study_run(key: str, planner: str, seed: int, args: Args) -> dict:
+    """One run of the seed study: ``RUNS[key]`` under ``planner`` with planner seed ``seed`` (the pure-NF
+    runs have no seed: they are flown once, under the run's preset or the default on-board loop)."""
+    spec = next(s for s in RUNS if s.key == key)
+    scenario = resolve_scenario(spec.scenario)
+    model = MODELS[spec.model]() if planner == "paper" else ModelConfig()
+    started = time.perf_counter()
+    if spec.cost is None:
+        result = simulate(scenario, minutes=args.nf_minutes, model=model)
+    else:
+        common = dict(cost=spec.cost, samples=args.samples, horizon=args.horizon, seed=seed, dtype=args.dtype,
+                      max_minutes=args.max_minutes)
+        cfg = MPCConfig.paper(model=model, **common) if planner == "paper" else MPCConfig(**common)
+        result = MPCPlanner(cfg).run(scenario, progress=False)
+    row = summarise(spec, scenario, result, result.trajectory, time.perf_counter() - started)
+    return {"run": key, "planner": planner, "seed": seed if spec.cost is not None else None, "ours": row,
+            "claims": [c.rule(row) for c in spec.claims]}
+
+
+def seed_study(args: Args) -> list[dict]:
+    """:func:`study_run` for every run, planner and seed ``0..args.seeds - 1`` (pure NF: once)."""
+    jobs = [(spec.key, planner, seed, args) for spec in RUNS for planner in STUDY_PLANNERS
+            for seed in (range(args.seeds) if spec.cost is not None else (0,))]
+    return run_jobs(study_run, jobs, args.workers, "seed study", "run")
+
+
+def _count(rows: list[dict], i: int) -> tuple[int, int, list]:
+    """Claim ``i`` over ``rows``: (holds, checkable, seeds where it does not hold)."""
+    vals = [(r["seed"], r["claims"][i]) for r in rows]
+    held = sum(1 for _, v in vals if v is True)
+    checkable = sum(1 for _, v in vals if v is not None)
+    return held, checkable, [s for s, v in vals if v is False]
+
+
+def _verdict(held: int, checkable: int) -> str:
+    if checkable == 0:
+        return "not checkable"
+    return "reproduced" if held == checkable else ("partly" if held else "not reproduced")
+
+
+def _median_range(values: list, spec: str = ".1f") -> str:
+    known = [v for v in values if v is not None]
+    if not known:
+        return "-"
+    return f"{np.median(known):{spec}} ({min(known):{spec}}-{max(known):{spec}})"
+
+
+def study_tables(study: list[dict]) -> str:
+    """The seed study as two markdown tables: every claim counted over the seeds for both planners with
+    a verdict for the paper preset, and the runs' numbers as median (range) beside the paper's."""
+    claims, numbers = [], []
+    for spec in RUNS:
+        by = {p: [r for r in study if r["run"] == spec.key and r["planner"] == p] for p in STUDY_PLANNERS}
+        if not by["paper"]:
+            continue
+        for i, claim in enumerate(spec.claims):
+            cells = []
+            for p in STUDY_PLANNERS:
+                held, checkable, failing = _count(by[p], i)
+                cell = f"{held}/{checkable}" if checkable else "n/a"
+                if failing and spec.cost is not None:
+                    cell += " (not: seed" + ("s " if len(failing) > 1 else " ") + ", ".join(map(str, failing)) + ")"
+                cells.append(cell)
+            held, checkable, _ = _count(by["paper"], i)
+            claims.append([spec.key, claim.text, *cells, _verdict(held, checkable)])
+        for p in STUDY_PLANNERS:
+            rows = [r["ours"] for r in by[p]]
+            arrived = sum(1 for r in rows if r["last_arrival_min"] is not None)
+            numbers.append([
+                spec.key, p, str(len(rows)), f"{arrived}/{len(rows)}",
+                _median_range([r["last_arrival_min"] for r in rows]), spec.paper["last_arrival"],
+                _median_range([r["min_separation_nm"] for r in rows]), spec.paper["min_sep"],
+                f"{100 * max(r['speed_violation_fraction'] for r in rows):.1f}%",
+                _median_range([r["mean_extra_path_fraction"] and 100 * r["mean_extra_path_fraction"] for r in rows],
+                              ".2f"),
+                "-" if spec.cost is None else _median_range([len(r["fallback_steps"]) for r in rows], ".0f"),
+            ])
+    return "\n".join([
+        markdown_table(("run", "paper claim", "paper preset (seeds holding)", "default (seeds holding)",
+                        "verdict (paper preset)"), claims),
+        "",
+        markdown_table(("run", "planner", "runs", "all arrived", "last arrival, min: median (range)", "paper",
+                        "min separation, nm: median (range)", "paper", "envelope violation (worst run)",
+                        "mean extra path %: median (range)", "fallback steps: median (range)"), numbers),
+    ])
+
+
 # ----------------------------------------------------------------------------- sensitivity
 #: perturbations (degrees) of AC1's initial heading for the pure-NF sensitivity runs
 SENSITIVITY_EPS_DEG = (0.0, 1e-12, -1e-12, 1e-9, -1e-9, 1e-6, 1e-3)
@@ -492,7 +593,7 @@ def reading(records: list[dict], args: Args, total_s: float, load: list[float], 
 
 
 def write_table(out: Path, records: list[dict], args: Args, total_s: float, load: list[float],
-                sens: list[dict], version: dict) -> str:
+                sens: list[dict], version: dict, study: list[dict] = ()) -> str:
     table = markdown_table(HEADERS, table_rows(records))
     claims = []
     for r in records:
@@ -518,6 +619,17 @@ def write_table(out: Path, records: list[dict], args: Args, total_s: float, load
         "## Paper claims checked",
         "",
         markdown_table(("run", "paper claim", "here"), claims),
+        "",
+        "## Over seeds: the paper preset and the default resolver",
+        "",
+        (f"Every MPC run repeated with planner seeds 0-{args.seeds - 1}, under the paper preset "
+         "(`MPCConfig.paper`, the run's on-board loop) and under the default resolver (`MPCConfig()`, "
+         "`ModelConfig()`), both with the run's cost; the pure-NF runs have no seed and are flown once, under "
+         "the run's preset and under the default on-board loop. Verdict, for the paper preset: *reproduced* "
+         "if the claim holds for every seed, *partly* for some, *not reproduced* for none."
+         if study else "Skipped (`--seeds 0`)."),
+        "",
+        study_tables(list(study)) if study else "",
         "",
         "## Sensitivity of the pure navigation-function runs",
         "",
@@ -562,6 +674,8 @@ def main(argv: list[str] | None = None) -> int:
                         max_minutes=args.max_minutes)
         if not (math.isfinite(args.nf_minutes) and args.nf_minutes > 0):
             raise nftorch.ConfigError(f"nf_minutes must be a positive number, got {args.nf_minutes!r}")
+        if args.seeds < 0 or args.workers < 1:
+            raise nftorch.ConfigError(f"seeds must be >= 0 and workers >= 1, got {args.seeds} and {args.workers}")
     except nftorch.ConfigError as e:
         print(f"reproduce_paper.py: error: {e}", file=sys.stderr)
         return 2
@@ -608,6 +722,7 @@ def main(argv: list[str] | None = None) -> int:
                    f"{row['min_separation_nm']:.1f} nm, speed {row['min_speed_kt']:.0f}-{row['max_speed_kt']:.0f} kt, "
                    f"{wall:.2f} s; differs: {differs}")
     sens = sensitivity(args, out, SENSITIVITY_EPS_DEG[::3] if args.quick else SENSITIVITY_EPS_DEG)
+    study = seed_study(args) if args.seeds > 0 else []
     total = time.perf_counter() - started
     load = [load_start[0], os.getloadavg()[0]]
 
@@ -622,9 +737,10 @@ def main(argv: list[str] | None = None) -> int:
         "paper_hardware": PAPER_HW,
         "runs": records,
         "nf_sensitivity": sens,
+        "seed_study": study,
         "total_time_s": total,
     })
-    table = write_table(out, records, args, total, load, sens, version)
+    table = write_table(out, records, args, total, load, sens, version, study)
     print(table)
     print(f"\nwrote {out}/table.md, results.json and figures ({total:.0f} s)")
     return 0

@@ -42,7 +42,9 @@ CASES = [
     Case("experiments/reproduce_paper.py", ("--quick", "--out", "{out}"),
          ("table.md", "results.json", "runs/*/result.json") + REPRODUCE_FIGS
          + tuple(f"sep_{r}.png" for r in REPRODUCE_RUNS),
-         contains=(("table.md", "## Reading"),) + tuple(("table.md", f"| {r} |") for r in REPRODUCE_RUNS), slow=True),
+         contains=(("table.md", "## Reading"), ("table.md", "| paper preset (seeds holding) |"),
+                   ("table.md", "| reproduced |")) + tuple(("table.md", f"| {r} |") for r in REPRODUCE_RUNS),
+         slow=True),
     Case("experiments/ablation.py", ("--quick", "--out", "{out}"),
          ("table.md", "results.json", "same_state_costs.png", "trajectories_*.png"),
          contains=tuple(("table.md", f"| {m}") for m in ("(a) sampler", "(b) sampler+refine", "(c) sampler, same time",
