@@ -59,6 +59,10 @@ class ClosedLoop:
         lateral_accel_max: the vehicle's bank limit ``g tan(phi)`` (internal units): turn rates are
             saturated at ``lateral_accel_max / u`` (:func:`~nftorch.physics.dynamics.step_components`);
             None: no limit.
+        speed_range: the speed range ``(u_lo, u_hi)`` the vehicle holds (internal units; floats, or
+            ``(A, 1)`` tensors for per-aircraft bounds, ``-inf, inf`` for an aircraft not held): the
+            commanded speed is saturated there (:func:`~nftorch.physics.dynamics.step_components`);
+            None: no limit.
     """
 
     radii: torch.Tensor
@@ -70,6 +74,7 @@ class ClosedLoop:
     dt: float = 0.1
     wind: Any = None
     lateral_accel_max: float | None = None
+    speed_range: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0):
@@ -81,6 +86,9 @@ class ClosedLoop:
             )
         if not (self.arrival_radius > 0):
             raise ConfigError(f"arrival radius must be positive, got {self.arrival_radius!r}")
+        if (self.speed_range is not None and not isinstance(self.speed_range[0], torch.Tensor)
+                and not (0 <= self.speed_range[0] < self.speed_range[1])):
+            raise ConfigError(f"speed range must be (lo, hi) with 0 <= lo < hi, got {self.speed_range!r}")
 
     @property
     def n_aircraft(self) -> int:
@@ -177,7 +185,7 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
     return _Loop(field_constants(loop.radii.to(dtype), loop.field) if fused else None, loop.law,
                  loop.law.scalars(dtype, device) if fused else None, loop.dt, dest[:, :1], dest[:, 1:],
                  scalar(loop.arrival_radius**2), scalar(0.0), loop.radii, loop.field,
-                 lateral_accel_max=loop.lateral_accel_max)
+                 lateral_accel_max=loop.lateral_accel_max, speed_range=loop.speed_range)
 
 
 def _run_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tuple[tuple, list[tuple]]:

@@ -22,7 +22,12 @@ from .physics.control import ControlGains, make_control_law
 from .physics.field import FieldParams
 from .rollout import ClosedLoop, Trajectory, check_finite, rollout
 from .scenario import Scenario
-from .units import lateral_accel_internal, state_to_internal
+from .units import kt_to_nm_per_min, lateral_accel_internal, state_to_internal
+
+
+#: the speed hold keeps this far inside the envelope (kt): a speed held exactly at 366 kt reads
+#: 365.99997 kt after a float32 round trip, and the planner's envelope check would call it a violation
+HOLD_INSET_KT = 1e-3
 
 
 @dataclass(frozen=True)
@@ -38,6 +43,14 @@ class ModelConfig:
             leaves the sector.
         bank_limit_deg: the vehicle's bank limit ``phi``: turn rates are saturated at
             ``g tan(phi) / V`` (a coordinated turn); None: no limit.
+        speed_saturation: while an aircraft flies a ground plan the MPC cleared (a feasible
+            candidate: no predicted loss of separation over the horizon), it holds its speed inside
+            the scenario's envelope ``speed_limits_kt``: a commanded speed beyond it is saturated
+            (a speed already outside, at entry, is only kept from moving further out), in the
+            candidate rollouts and in execution. Without a cleared plan (pure navigation function,
+            a lost or late uplink, a fallback step) the law's speed is flown as commanded, down to
+            0, so the field's braking keeps its avoidance. False: never saturated (the paper's
+            vehicle).
     """
 
     law: str = "dnf-saturated"
@@ -46,6 +59,7 @@ class ModelConfig:
     dt_min: float = 0.1
     arrival_radius_nm: float = 2.0
     bank_limit_deg: float | None = 30.0
+    speed_saturation: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.dt_min, (int, float)) and math.isfinite(self.dt_min) and 0 < self.dt_min <= 1.0):
@@ -55,15 +69,17 @@ class ModelConfig:
         if self.bank_limit_deg is not None and not (
                 isinstance(self.bank_limit_deg, (int, float)) and 0 < self.bank_limit_deg < 80):
             raise ConfigError(f"bank_limit_deg must be in (0, 80) degrees or None, got {self.bank_limit_deg!r}")
+        if not isinstance(self.speed_saturation, bool):
+            raise ConfigError(f"speed_saturation must be True or False, got {self.speed_saturation!r}")
         make_control_law(self.law, self.gains)  # validates the name
 
     @classmethod
     def paper(cls, **overrides) -> "ModelConfig":
         """The on-board loop as the paper reproduction uses it (``--preset paper``): heading gain
         ``K_theta = 1/min``, sensing range ``d_s = R/3`` (100 nm), the paper's workspace term (felt
-        everywhere), no bank limit."""
+        everywhere), no bank limit, no speed saturation."""
         base = cls(gains=ControlGains(k_theta=1.0), field=FieldParams(sensing_range=1.0 / 3.0, boundary_range=None),
-                   bank_limit_deg=None)
+                   bank_limit_deg=None, speed_saturation=False)
         return replace(base, **overrides)
 
     @classmethod
@@ -71,10 +87,11 @@ class ModelConfig:
         """The pure navigation-function figures (Figs. 3, 4 and 11; ``simulate --preset paper-nf``):
         the unsaturated law ``"dnf"`` (goal term ``-sgn(p) K_u K_z``) with model.md's low gains
         ``K_u = 0.015, K_b = 1, K_theta = 1/min, M = 0.1`` and the paper's plain product coupling of
-        eq. (6), no bank limit. Its speeds decay from 454 kt towards zero, as Fig. 4's do, so it
+        eq. (6), no bank limit, no speed saturation. Its speeds decay from 454 kt towards zero, as Fig. 4's do, so it
         cannot serve the MPC, whose goals must hold [366, 540] kt: that is :meth:`paper`."""
         base = cls(law="dnf", gains=ControlGains(k_u=0.015, k_b=1.0, k_theta=1.0),
-                   field=FieldParams(coupling="product", boundary_range=None), bank_limit_deg=None)
+                   field=FieldParams(coupling="product", boundary_range=None), bank_limit_deg=None,
+                   speed_saturation=False)
         return replace(base, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
@@ -89,6 +106,10 @@ def build_closed_loop(
     r = scenario.workspace_radius_nm
     dest = scenario.destinations(dtype=dtype, device=device)
     dest = torch.cat((dest[:, :2] / r, dest[:, 2:]), -1)
+    speed_range = None
+    if model.speed_saturation:  # HOLD_INSET_KT inside: a held speed never rounds to outside in float32
+        lo, hi = scenario.speed_limits_kt
+        speed_range = (kt_to_nm_per_min(lo + HOLD_INSET_KT) / r, kt_to_nm_per_min(hi - HOLD_INSET_KT) / r)
     return ClosedLoop(
         radii=scenario.radii(dtype=dtype, device=device) / r,
         destinations=dest,
@@ -98,6 +119,7 @@ def build_closed_loop(
         law=make_control_law(model.law, model.gains),
         lateral_accel_max=None if model.bank_limit_deg is None else lateral_accel_internal(model.bank_limit_deg, r),
         dt=model.dt_min,
+        speed_range=speed_range,
     )
 
 
@@ -156,7 +178,7 @@ def simulate(
         raise ConfigError(f"minutes must be a positive number, got {minutes!r}")
     model = model or ModelConfig()
     started = time.perf_counter()
-    loop = build_closed_loop(scenario, model, dtype)
+    loop = replace(build_closed_loop(scenario, model, dtype), speed_range=None)  # no ground plan: no speed hold
     goals = loop.destinations[None, :, None, :]  # (1, A, 1, 3)
     steps_per_chunk = max(1, round(chunk_min / model.dt_min))
     total_steps = max(1, round(minutes / model.dt_min))

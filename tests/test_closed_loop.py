@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from nftorch.errors import ConfigError
-from nftorch.physics.control import CONTROL_LAWS, ControlGains, make_control_law
+from nftorch.physics.control import CONTROL_LAWS, ControlGains, ControlOutput, make_control_law
 from nftorch.physics.field import navigation_field
 from nftorch.rollout import rollout
 from nftorch.scenario import Scenario, paper3, paper6, random_encounter, resolve_scenario
@@ -245,3 +245,29 @@ def test_paper_nf_preset_fig11_roundabout_is_insensitive_to_a_1e9_degree_perturb
     centre = a.positions_nm[0].norm(dim=-1)
     closest = [float(centre[i][a.active[0, i]].min()) for i in range(6)]
     assert all(160.0 < c < 175.0 for c in closest), closest
+
+
+# ------------------------------------------------------------------ the vehicle's speed hold
+def test_speed_hold_saturates_the_commanded_speed_and_never_pushes_an_entry_speed():
+    from nftorch.physics.dynamics import step_components
+
+    lo, hi = 1.0, 2.0
+    u = torch.tensor([1.5, 1.5, 0.5, 2.5, 0.5])
+    # forcing per aircraft: hard braking, hard acceleration, braking below an already-low entry speed,
+    # accelerating above an already-high one, accelerating from the low one
+    forcing = torch.tensor([-10.0, 10.0, -1.0, 1.0, 4.0])
+    zero = torch.zeros(5)
+    control = ControlOutput(forcing=forcing, damping=zero, omega=zero)
+    free = step_components(zero, zero, zero, u, control, 0.1)
+    held = step_components(zero, zero, zero, u, control, 0.1, speed_range=(lo, hi))
+    torch.testing.assert_close(free.u, u + 0.1 * forcing)
+    torch.testing.assert_close(held.u, torch.tensor([1.0, 2.0, 0.5, 2.5, 0.9]))
+    torch.testing.assert_close(held.accel, (held.u - u) / 0.1)
+    torch.testing.assert_close(held.x, 0.1 * held.u)  # the position follows the held speed
+
+
+def test_pure_navigation_function_flies_the_laws_speed_below_the_envelope():
+    # no ground plan, no speed hold: near its destination the law slows the aircraft below 366 kt
+    result = simulate(paper3(), 80.0)
+    speed = result.trajectory.speeds_kt[0][result.trajectory.active[0]]
+    assert float(speed.min()) < 300.0

@@ -148,3 +148,21 @@ def test_expected_value_mode_evaluates_k_realisations_in_one_batch():
     torch.testing.assert_close(ev_w.value, per.max(1).values)
     with pytest.raises(ConfigError, match="wind_samples"):
         MPCPlanner(wind_samples=0)
+
+
+def test_only_aircraft_flying_a_cleared_plan_hold_the_envelope():
+    # AC1 never receives a plan: it flies the law's speed (which slows it below 366 kt towards its
+    # destination); the others fly cleared plans and hold [366, 540] kt in every non-fallback step
+    sc = random_encounter(3, seed=302)
+    result = MPCPlanner(samples=16, horizon=3, max_minutes=60.0, seed=0).run(sc, progress=False,
+                                                                            faults=["no-plan:AC1"])
+    traj, s = result.trajectory, result.config.steps_per_segment
+    speed, flying = traj.speeds_kt[0, :, 1:], traj.active[0, :, :-1]
+    assert float(speed[0][flying[0]].min()) < 366.0 - 1.0
+    for step in range(result.mpc_steps):
+        if step in result.fallback_steps:
+            continue
+        seg = slice(step * s, (step + 1) * s)
+        sp, fl = speed[1:, seg], flying[1:, seg]
+        assert bool(((sp[fl] >= 366.0 - 1e-6) & (sp[fl] <= 540.0 + 1e-6)).all()), step
+    assert result.metrics.los_count == 0

@@ -118,6 +118,8 @@ def supported(loop) -> str | None:
         return "wind"
     if loop.lateral_accel_max is not None:
         return "bank-limited turn rate (lateral_accel_max)"
+    if loop.speed_range is not None:
+        return "speed-saturated vehicle (speed_range)"
     return None
 
 

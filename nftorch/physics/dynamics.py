@@ -8,6 +8,7 @@ Integrator: fixed-step semi-implicit Euler with step ``dt`` (minutes). With ``a 
 control law, the speed is updated implicitly in the damping ``c`` and explicitly in ``F``::
 
     u+     = (u + dt F) / (1 + dt c)
+    u+     = clamp(u+, min(u, u_lo), max(u, u_hi))            (speed range, if set)
     omega  = clamp(omega_cmd, -a_max / u+, a_max / u+)        (bank limit, if a_max is set)
     theta+ = theta + dt omega
     q+     = q + dt u+ [cos theta+, sin theta+]
@@ -20,6 +21,11 @@ The optional bank limit is the vehicle's: a coordinated turn at bank ``phi`` has
 ``a_max = g tan(phi)`` and turn rate ``a_max / V``, so a commanded turn rate beyond it is saturated
 (``a_max`` in internal units, normalised length per minute squared; see
 :func:`nftorch.units.lateral_accel_internal`).
+
+The optional speed range ``[u_lo, u_hi]`` is the vehicle's too: the speed the law commands is
+saturated there, as an aircraft's autothrottle holds its speed between the minimum and maximum
+operating speeds of its flight level. A speed already outside the range (an aircraft entering the
+sector slower or faster) is never pushed towards it, only kept from moving further out.
 """
 
 from __future__ import annotations
@@ -49,13 +55,17 @@ class StepComponents(NamedTuple):
 def step_components(
     x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, u: torch.Tensor, control: ControlOutput, dt: float,
     lateral_accel_max: float | None = None, tape: dict | None = None,
+    speed_range: tuple[float, float] | None = None,
 ) -> StepComponents:
     """The semi-implicit Euler step of the module docstring on components (the rollout's hot path).
 
-    ``tape``: a dict to fill with what the hand-written backward needs (no bank limit); None
-    computes nothing extra."""
+    ``tape``: a dict to fill with what the hand-written backward needs (no bank limit, no speed
+    range); None computes nothing extra. ``speed_range``: ``(u_lo, u_hi)`` internal units, or None."""
     den = 1.0 + dt * control.damping
     u_new = torch.add(u, control.forcing, alpha=dt) / den
+    if speed_range is not None:
+        lo, hi = speed_range
+        u_new = torch.minimum(torch.maximum(u_new, u.clamp(max=lo)), u.clamp(min=hi))
     omega = control.omega
     if lateral_accel_max is not None:
         limit = lateral_accel_max / u_new.clamp_min(1e-9)
@@ -70,14 +80,15 @@ def step_components(
 
 
 def step(state: torch.Tensor, control: ControlOutput, dt: float,
-         lateral_accel_max: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+         lateral_accel_max: float | None = None,
+         speed_range: tuple[float, float] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Advance ``(B, A, 4)`` states by one step.
 
     Returns the new state and the applied input ``(B, A, 2)`` ``[a, omega]`` (``a`` the effective
     acceleration ``(u+ - u) / dt``).
     """
     x, y, theta, u = state.unbind(-1)
-    out = step_components(x, y, theta, u, control, dt, lateral_accel_max)
+    out = step_components(x, y, theta, u, control, dt, lateral_accel_max, speed_range=speed_range)
     new_state = torch.stack((out.x, out.y, out.theta, out.u), -1)
     inputs = torch.stack((out.accel, out.omega), -1)
     return new_state, inputs

@@ -36,6 +36,7 @@ class Loop(NamedTuple):
     field_params: FieldParams
     wind: tuple | None = None  # (kx, ky, phi, ax, ay, mean_x, mean_y), each (B, M) or 0-d; None: calm
     lateral_accel_max: float | None = None
+    speed_range: tuple[float, float] | None = None
 
 
 def fused_law(law) -> bool:
@@ -64,13 +65,14 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None) -> tup
                              tape=tape)
         control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma, lp.law_scalars,
                                     normal_x, normal_y, tape=tape)
-        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, tape=tape)
+        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, tape=tape,
+                              speed_range=lp.speed_range)
     else:  # any control law: (B, A, ...) states through the public interfaces
         (goal,) = seg
         state = torch.stack((x, y, theta, u), -1).transpose(0, 1)
         field = navigation_field(state[..., :2], goal[..., :2], goal[..., 2], lp.radii, lp.field_params, active.t())
         control = ControlOutput(*(c.t() for c in lp.law(state, field, goal[..., :2])))
-        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max)
+        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, speed_range=lp.speed_range)
     omega = new.omega
     new_x, new_y = new.x, new.y
     if lp.wind is not None:  # ground velocity = air velocity + wind at the substep's start

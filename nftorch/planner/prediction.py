@@ -85,11 +85,15 @@ class Predictor:
         #: wind realisations every candidate is rolled out under
         self.k_wind = config.wind_samples if self.windy else 1
 
-    def loop(self, scenario: Scenario) -> ClosedLoop:
-        """The loop candidates are rolled out in: the planner's wind model, if any."""
-        if self.windy:
-            return self.loops.with_wind_model(scenario, self.dtype)
-        return self.loops.calm(scenario, self.dtype)
+    def loop(self, scenario: Scenario, held: bool = True) -> ClosedLoop:
+        """The loop candidates are rolled out in: the planner's wind model, if any; with
+        ``held=False`` without the vehicle's speed hold (what the aircraft fly without a cleared plan)."""
+        loop = self.loops.with_wind_model(scenario, self.dtype) if self.windy else self.loops.calm(scenario, self.dtype)
+        return loop if held or loop.speed_range is None else replace(loop, speed_range=None)
+
+    def holds_speed(self, scenario: Scenario) -> bool:
+        """True if the aircraft hold the speed envelope while they fly a cleared plan."""
+        return self.loops.calm(scenario, self.dtype).speed_range is not None
 
     def cost_context(self, scenario: Scenario) -> CostContext:
         limit = None
@@ -99,9 +103,10 @@ class Predictor:
         return CostContext(dest, scenario.radii(dtype=self.dtype), scenario.speed_limits_kt, turn_rate_limit=limit)
 
     def predict(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
-                active: torch.Tensor | None = None) -> Trajectory:
-        """Roll out candidates ``z`` ``(B, A, N, 2)`` from internal ``state`` ``(A, 4)`` over the horizon."""
-        loop = self.loop(scenario)
+                active: torch.Tensor | None = None, held: bool = True) -> Trajectory:
+        """Roll out candidates ``z`` ``(B, A, N, 2)`` from internal ``state`` ``(A, 4)`` over the horizon
+        (``held``: as :meth:`loop`)."""
+        loop = self.loop(scenario, held)
         cfg = self.config
         k = self.k_wind
         z = z.to(self.dtype) if k == 1 else z.to(self.dtype).repeat_interleave(k, 0)  # candidate-major
@@ -110,10 +115,10 @@ class Predictor:
         return rollout(loop, x0, ParamGoals(z, loop, cfg.domain), cfg.horizon, cfg.steps_per_segment, act)
 
     def evaluate(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
-                 active: torch.Tensor | None = None) -> tuple[Trajectory, CostEval]:
+                 active: torch.Tensor | None = None, held: bool = True) -> tuple[Trajectory, CostEval]:
         """Candidates' trajectories (``B * K``, candidate-major) and hard costs aggregated over the
         realisations (``B``)."""
-        traj = self.predict(scenario, state, z, active)
+        traj = self.predict(scenario, state, z, active, held)
         return traj, self.hard_cost(traj, self.cost_context(scenario))
 
     def hard_cost(self, traj: Trajectory, ctx: CostContext) -> CostEval:

@@ -135,7 +135,8 @@ def run_closed_loop(
             previous = planned.z
             goals_now = link.deliver(step, t_min, planned.predicted.goals[0].to(torch.float64), plant.destinations)
             with torch.inference_mode():
-                part = rollout(plant, state.unsqueeze(0), goals_now[None, :, None, :], 1,
+                flown = plant if info.speed_hold else replace(plant, speed_range=None)
+                part = rollout(_held(flown, link.age == 0), state.unsqueeze(0), goals_now[None, :, None, :], 1,
                                cfg.steps_per_segment, active.unsqueeze(0))
             try:
                 check_finite(part, scenario.ids, where=f"MPC step {step}", start_time_min=t_min)
@@ -166,6 +167,18 @@ def run_closed_loop(
         numerical.partial = result  # the run up to the last finite step, for the caller to save
         raise numerical
     return result
+
+
+def _held(plant: ClosedLoop, fresh: torch.Tensor) -> ClosedLoop:
+    """The plant of one executed segment: with the vehicle's speed hold
+    (``ModelConfig.speed_saturation``), only the aircraft flying the plan computed this step
+    (``fresh``, ``(A,)``) hold the envelope; the others (lost or late uplink) fly the law's speed."""
+    if plant.speed_range is None or bool(fresh.all()):
+        return plant
+    held = fresh.unsqueeze(-1)
+    lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in plant.speed_range)
+    inf = torch.tensor(math.inf, dtype=torch.float64)
+    return replace(plant, speed_range=(torch.where(held, lo, -inf), torch.where(held, hi, inf)))
 
 
 def _result(scenario: Scenario, cfg: MPCConfig, parts: list[Trajectory], infos: list[PlanInfo],

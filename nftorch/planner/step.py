@@ -52,7 +52,10 @@ class PlanInfo:
 
     ``best_index``: the candidate the applied plan is (or, when ``refined``, was refined from);
     ``sampled_cost``: the cost of the best sampled candidate before refinement; ``nonfinite_grads``:
-    gradient entries refinement found NaN or infinite and zeroed (it warns when there are any)."""
+    gradient entries refinement found NaN or infinite and zeroed (it warns when there are any);
+    ``speed_hold``: the plan is flown with the vehicle's speed hold (False on a fallback step of a
+    model with ``speed_saturation``: the candidates were re-scored without it, see :class:`PlanStep`,
+    and the aircraft fly the law's speed)."""
 
     best_cost: float
     best_index: int
@@ -67,6 +70,7 @@ class PlanInfo:
     refined: bool = False
     refine_time_s: float = 0.0
     nonfinite_grads: int = 0
+    speed_hold: bool = True
 
     def to_dict(self, history: bool = False) -> dict[str, Any]:
         d = asdict(self)
@@ -83,7 +87,8 @@ class SampledStep:
     z: ``(B, A, N, 2)`` the candidates; trajectory: their rollouts (``B * k_wind`` rows,
     candidate-major); evaluation: their hard costs ``(B,)`` (non-finite rollouts infeasible);
     chain: the annealing chain over the costs; best: the chosen candidate; fallback: no candidate
-    was feasible, ``best`` has the smallest violation. ``*_at``: ``time.perf_counter()`` marks.
+    was feasible, ``best`` has the smallest violation; held: the trajectories are flown with the
+    vehicle's speed hold. ``*_at``: ``time.perf_counter()`` marks.
     """
 
     state: torch.Tensor
@@ -99,6 +104,7 @@ class SampledStep:
     started_at: float
     rolled_out_at: float
     chained_at: float
+    held: bool = True
 
     def candidate(self, index: int) -> Trajectory:
         """Candidate ``index``'s rollout under wind realisation 0 (the one whose goals are uplinked)."""
@@ -183,11 +189,20 @@ class PlanStep:
             feasible_count = int(ev.feasible.sum())
             best = chain.best if cfg.select == "chain" else _ranking(ev.value, ev.violation)[0]
             fallback = feasible_count == 0
+            held = True
+            if fallback and self.predictor.holds_speed(scenario):
+                # no cleared plan, so no speed hold: the candidates are re-scored as the aircraft would
+                # fly them, braking below the envelope where the field brakes (the paper's vehicle)
+                traj, ev = self.predictor.evaluate(scenario, state, z, active, held=False)
+                held = False
+                if bool(ev.feasible.any()):
+                    fallback, best = False, _ranking(ev.value, ev.violation)[0]
+                    feasible_count = int(ev.feasible.sum())
             if fallback:
                 best = int(torch.argmin(ev.violation))
             chained = time.perf_counter()
         return SampledStep(state, active, z, traj, ev, k, chain, best, feasible_count, fallback,
-                           started, rolled_out, chained)
+                           started, rolled_out, chained, held)
 
     def involved(self, scenario: Scenario, state: torch.Tensor, active: torch.Tensor,
                  anchors: torch.Tensor) -> torch.Tensor:
@@ -232,6 +247,7 @@ def assemble_plan(sampled: SampledStep, refinement=None) -> tuple[Plan, PlanInfo
         refined=refined,
         refine_time_s=finished - sampled.chained_at,
         nonfinite_grads=nonfinite,
+        speed_hold=sampled.held,
     )
     plan = Plan(
         z=z.detach().clone(),
