@@ -32,8 +32,8 @@ import torch
 from matplotlib.figure import Figure
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ablation import _init_worker, _run, probes_from_runs, run_jobs, same_state_costs, scenarios  # noqa: E402
-from common import fmt, markdown_table, parse_args  # noqa: E402
+from ablation import _run, probes_from_runs, same_state_costs, scenarios  # noqa: E402
+from common import fmt, init_worker, markdown_table, parse_args, run_jobs  # noqa: E402
 
 from nftorch import MPCConfig, MPCPlanner  # noqa: E402
 from nftorch.io import atomic_write_text, savefig_atomic, write_result_json  # noqa: E402
@@ -79,7 +79,7 @@ def _ints(text: str) -> list[int]:
 def main(argv=None) -> int:
     args = parse_args(Args, argv)
     t_start = time.perf_counter()
-    _init_worker()
+    init_worker()
     if args.quick:
         args = replace(args, samples="16,64", refine_steps="1,2", refine_top_k="1,2", max_minutes=15.0, state_stride=2)
     samples, steps, top_ks = _ints(args.samples), _ints(args.refine_steps), _ints(args.refine_top_k)
