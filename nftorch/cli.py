@@ -152,7 +152,8 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                    help="built-in name (paper3, paper6, ring-N, random-N-sSEED) or JSON scenario file")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--preset", choices=("default", "paper"), default="default",
-                   help="planner and on-board loop: 'default' (the traffic resolver, docs/model.md) or 'paper' "
+                   help="planner and on-board loop: 'default' (the traffic resolver, with the speed hold on "
+                        "cleared plans, docs/model.md) or 'paper' "
                         "(the paper's settings: cost distance, uniform proposal, Table 2's chain, d_s = 100 nm, "
                         "K_theta = 1/min, no bank limit)")
     p.add_argument("--cost", choices=sorted(COSTS), default=None,
@@ -174,6 +175,9 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                    help=f"Metropolis-Hastings acceptance ratio of the annealing chain (default {d.acceptance})")
     p.add_argument("--no-warm-start", action="store_true",
                    help="do not seed each step with the previous plan shifted by one segment")
+    p.add_argument("--no-speed-hold", action="store_true",
+                   help="aircraft fly the law's speed even on a cleared plan (ModelConfig.speed_saturation=False; "
+                        "the paper preset has no hold anyway)")
     p.add_argument("--turn-rate-bank-deg", type=_positive_float, default=None, metavar="DEG",
                    help="reject plans turning faster than a bank angle of DEG degrees allows (default off)")
     p.add_argument("--refine-steps", type=_nonnegative_int, default=0, metavar="S",
@@ -229,6 +233,8 @@ def _run_run(args: argparse.Namespace) -> int:
         if args.proposal != "local":  # a proposal with a density: Table 2's chain
             options["select"] = "chain"
     config = MPCConfig.paper(**options) if args.preset == "paper" else replace(MPCConfig(), **options)
+    if args.no_speed_hold:
+        config = replace(config, model=replace(config.model, speed_saturation=False))
     faults = tuple(parse_fault(spec) for spec in args.fault)
     planner = MPCPlanner(config)  # loads (and validates) a proposal checkpoint before any work
     scenario = resolve_scenario(args.scenario)
