@@ -318,17 +318,31 @@ def summarise(spec: RunSpec, scenario, result, traj, wall_s: float) -> dict:
 MODELS = {"paper": ModelConfig.paper, "paper-nf": ModelConfig.paper_nf}
 
 
+def run_model(spec: RunSpec, planner: str = "paper") -> ModelConfig:
+    """The on-board loop of ``spec`` under ``planner`` (``"paper"``: the run's preset; ``"default"``)."""
+    return MODELS[spec.model]() if planner == "paper" else ModelConfig()
+
+
+def run_config(spec: RunSpec, args: Args, planner: str = "paper", seed: int | None = None) -> MPCConfig:
+    """The MPC planner of ``spec`` (an MPC run) under ``planner``, with the run's cost and ``args``'s
+    budget; ``seed`` defaults to ``args.seed``."""
+    common = dict(cost=spec.cost, samples=args.samples, horizon=args.horizon,
+                  seed=args.seed if seed is None else seed, dtype=args.dtype, max_minutes=args.max_minutes)
+    if planner == "paper":
+        return MPCConfig.paper(model=run_model(spec), **common)
+    return MPCConfig(**common)
+
+
 def run_one(spec: RunSpec, args: Args):
     """Run ``spec``: (scenario, result, applied goals (A, steps, 2) or None, config dict, wall time s)."""
     scenario = resolve_scenario(spec.scenario)
-    model = MODELS[spec.model]()
+    model = run_model(spec)
     started = time.perf_counter()
     if spec.cost is None:
         result = simulate(scenario, minutes=args.nf_minutes, model=model)
         goals, config = None, {"model": model.to_dict(), "minutes": args.nf_minutes}
     else:
-        cfg = MPCConfig.paper(cost=spec.cost, samples=args.samples, horizon=args.horizon, seed=args.seed,
-                              dtype=args.dtype, max_minutes=args.max_minutes, model=model)
+        cfg = run_config(spec, args)
         result = MPCPlanner(cfg).run(scenario, progress=False)
         goals, config = result.applied_goals_nm[..., :2], {"planner": cfg.to_dict()}
     wall = time.perf_counter() - started
@@ -387,15 +401,11 @@ def study_run(key: str, planner: str, seed: int, args: Args) -> dict:
     runs have no seed: they are flown once, under the run's preset or the default on-board loop)."""
     spec = next(s for s in RUNS if s.key == key)
     scenario = resolve_scenario(spec.scenario)
-    model = MODELS[spec.model]() if planner == "paper" else ModelConfig()
     started = time.perf_counter()
     if spec.cost is None:
-        result = simulate(scenario, minutes=args.nf_minutes, model=model)
+        result = simulate(scenario, minutes=args.nf_minutes, model=run_model(spec, planner))
     else:
-        common = dict(cost=spec.cost, samples=args.samples, horizon=args.horizon, seed=seed, dtype=args.dtype,
-                      max_minutes=args.max_minutes)
-        cfg = MPCConfig.paper(model=model, **common) if planner == "paper" else MPCConfig(**common)
-        result = MPCPlanner(cfg).run(scenario, progress=False)
+        result = MPCPlanner(run_config(spec, args, planner, seed)).run(scenario, progress=False)
     row = summarise(spec, scenario, result, result.trajectory, time.perf_counter() - started)
     return {"run": key, "planner": planner, "seed": seed if spec.cost is not None else None, "ours": row,
             "claims": [c.rule(row) for c in spec.claims]}

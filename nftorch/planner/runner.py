@@ -135,8 +135,7 @@ def run_closed_loop(
             previous = planned.z
             goals_now = link.deliver(step, t_min, planned.predicted.goals[0].to(torch.float64), plant.destinations)
             with torch.inference_mode():
-                flown = plant if info.speed_hold else replace(plant, speed_range=None)
-                part = rollout(_held(flown, link.age == 0), state.unsqueeze(0), goals_now[None, :, None, :], 1,
+                part = rollout(_held(plant, (link.age == 0) & info.speed_hold), state.unsqueeze(0), goals_now[None, :, None, :], 1,
                                cfg.steps_per_segment, active.unsqueeze(0))
             try:
                 check_finite(part, scenario.ids, where=f"MPC step {step}", start_time_min=t_min)
@@ -169,13 +168,16 @@ def run_closed_loop(
     return result
 
 
-def _held(plant: ClosedLoop, fresh: torch.Tensor) -> ClosedLoop:
+def _held(plant: ClosedLoop, held: torch.Tensor) -> ClosedLoop:
     """The plant of one executed segment: with the vehicle's speed hold
-    (``ModelConfig.speed_saturation``), only the aircraft flying the plan computed this step
-    (``fresh``, ``(A,)``) hold the envelope; the others (lost or late uplink) fly the law's speed."""
-    if plant.speed_range is None or bool(fresh.all()):
+    (``ModelConfig.speed_saturation``), only the ``held`` ``(A,)`` aircraft hold the envelope, those
+    flying a cleared plan computed this step; the others (a fallback step, a lost or late uplink) fly
+    the law's speed."""
+    if plant.speed_range is None or bool(held.all()):
         return plant
-    held = fresh.unsqueeze(-1)
+    if not bool(held.any()):
+        return replace(plant, speed_range=None)
+    held = held.unsqueeze(-1)
     lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in plant.speed_range)
     inf = torch.tensor(math.inf, dtype=torch.float64)
     return replace(plant, speed_range=(torch.where(held, lo, -inf), torch.where(held, hi, inf)))
