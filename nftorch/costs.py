@@ -50,6 +50,7 @@ from typing import Callable, NamedTuple
 import torch
 
 from .errors import ConfigError
+from .physics.geometry import planar_norm, step_lengths
 from .rollout import Trajectory
 from .units import nm_per_min_to_kt
 
@@ -125,12 +126,26 @@ def _excess(x: torch.Tensor) -> torch.Tensor:
     return x.clamp_min_(0)
 
 
+def _boxes_within(x: torch.Tensor, y: torch.Tensor, flying: torch.Tensor, i: torch.Tensor, j: torch.Tensor,
+                  limit: torch.Tensor) -> torch.Tensor:
+    """``(P,)`` bool: pairs ``(i, j)`` whose bounding boxes over the flying samples ``(B, A, K)`` come
+    within ``limit`` ``(P,)`` of each other in some candidate. The other pairs are farther apart than
+    ``limit`` at every sample of every candidate, so they cannot intrude: skipping them is exact."""
+    inf = torch.tensor(math.inf, dtype=x.dtype, device=x.device)
+    lo_x, hi_x = torch.where(flying, x, inf).amin(-1), torch.where(flying, x, -inf).amax(-1)  # (B, A)
+    lo_y, hi_y = torch.where(flying, y, inf).amin(-1), torch.where(flying, y, -inf).amax(-1)
+    near = ((lo_x[:, i] - hi_x[:, j] <= limit) & (lo_x[:, j] - hi_x[:, i] <= limit)
+            & (lo_y[:, i] - hi_y[:, j] <= limit) & (lo_y[:, j] - hi_y[:, i] <= limit))  # (B, P)
+    return near.any(0)
+
+
 def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
     """``(B,)`` total constraint violation; 0 exactly when the candidate is feasible.
 
     The separation term runs over unordered pairs ``i < j`` (counted twice, as the ordered sum it
     equals) in time chunks of at most ``_PAIR_CHUNK`` pair-samples, so that its memory stays
     bounded at any ``B``, ``A`` and horizon; distances are taken in internal units, then scaled.
+    Pairs whose bounding boxes stay apart in every candidate are skipped (:func:`_boxes_within`).
     """
     flying = _counted(traj)
     states = traj.states[:, :, 1:]
@@ -152,6 +167,8 @@ def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
         park = 1e3 * torch.arange(1, n + 1, dtype=dtype, device=states.device).unsqueeze(-1)  # (A, 1)
         x = torch.where(flying, states[..., 0], park)  # (B, A, K)
         y = torch.where(flying, states[..., 1], 0.0)
+        near = _boxes_within(states[..., 0], states[..., 1], flying, i, j, limit.squeeze(-1))
+        i, j, limit = i[near], j[near], limit[near]
         chunk = max(1, _PAIR_CHUNK // max(1, x.shape[0] * i.numel()))
         intrusion = torch.zeros(x.shape[0], dtype=dtype, device=states.device)
         for k in range(0, x.shape[-1], chunk):
@@ -200,20 +217,19 @@ def soft_barrier(traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> to
 def final_distances_nm(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
     """``(B, A)`` distance to the final destination at the end of the horizon, 0 once arrived."""
     final = traj.states[:, :, -1, :2] * traj.length_scale_nm  # only the last sample, not all positions_nm
-    d = torch.linalg.vector_norm(final - ctx.destinations_nm.to(final), dim=-1)
+    d = planar_norm(final - ctx.destinations_nm.to(final))
     return torch.where(traj.active[:, :, -1], d, torch.zeros_like(d))
 
 
 def detours_nm(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
     """``(B, A)`` path flown over the horizon minus the progress made towards the destination."""
     start = traj.states[:, :, 0, :2] * traj.length_scale_nm
-    d0 = torch.linalg.vector_norm(start - ctx.destinations_nm.to(start), dim=-1)
+    d0 = planar_norm(start - ctx.destinations_nm.to(start))
     flying = traj.active[:, :, :-1].to(start.dtype)
-    q = traj.states[..., :2]
-    steps = torch.linalg.vector_norm(q[:, :, 1:] - q[:, :, :-1], dim=-1)  # (B, A, K)
+    steps = step_lengths(traj.states[..., 0], traj.states[..., 1])  # (B, A, K)
     path = (steps * flying).sum(-1) * traj.length_scale_nm
     final = traj.states[:, :, -1, :2] * traj.length_scale_nm
-    d = torch.linalg.vector_norm(final - ctx.destinations_nm.to(final), dim=-1)
+    d = planar_norm(final - ctx.destinations_nm.to(final))
     return (path - (d0 - d)).clamp_min(0.0)  # >= 0 by the triangle inequality, up to round-off
 
 

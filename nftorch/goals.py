@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import torch
 
 from .errors import ConfigError
+from .physics.geometry import planar_norm
 from .rollout import ClosedLoop
 from .units import wrap_angle
 
@@ -99,7 +100,7 @@ def goals_from_params(
     psi = psi_ref + (2.0 * z[..., 1] - 1.0) * math.radians(domain.bearing_deg)
     rng = r_min + z[..., 0] * (r_max - r_min)
     if domain.capture and domain.reference == "destination":
-        dist = torch.linalg.vector_norm(to_dest, dim=-1)
+        dist = planar_norm(to_dest)
         capture = rng >= dist
         if domain.extend:
             # the destination is out of reach of a turn from the current heading when it lies

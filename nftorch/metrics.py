@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
+from .physics.geometry import pairwise_distances, step_lengths
 from .rollout import Trajectory
 from .units import G_NM_PER_MIN2, kt_to_nm_per_min
 
@@ -43,8 +44,7 @@ class Metrics:
 
 def pairwise_distances_nm(positions_nm: torch.Tensor) -> torch.Tensor:
     """``(A, K, 2)`` -> ``(A, A, K)`` centre distances."""
-    diff = positions_nm.unsqueeze(1) - positions_nm.unsqueeze(0)
-    return torch.linalg.vector_norm(diff, dim=-1)
+    return pairwise_distances(positions_nm[..., 0], positions_nm[..., 1])
 
 
 def compute_metrics(
@@ -96,7 +96,7 @@ def compute_metrics(
     k_total = active.shape[-1]
     arrival_time = {ids[i]: (float(times[int(arrival[i])]) if int(arrival[i]) < k_total else None) for i in range(n)}
 
-    step_len = torch.linalg.vector_norm(pos[:, 1:] - pos[:, :-1], dim=-1)  # (A, K)
+    step_len = step_lengths(pos[..., 0], pos[..., 1])  # (A, K)
     path = step_len.sum(-1)
     path_length = {ids[i]: float(path[i]) for i in range(n)}
     direct = {ids[i]: float(direct_distance_nm[i]) for i in range(n)}

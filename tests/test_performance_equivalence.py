@@ -200,6 +200,40 @@ def test_constraint_violation_matches_frozen_code_and_numpy():
         np.testing.assert_allclose(new.numpy(), ref, rtol=1e-9, atol=1e-9)
 
 
+def test_separation_check_skips_only_pairs_that_cannot_intrude():
+    """The bounding-box cull drops most pairs of spread-out traffic and changes no violation."""
+    from nftorch.costs import _boxes_within
+    from nftorch.rollout import Trajectory
+
+    gen = torch.Generator().manual_seed(3)
+    b, a, k = 4, 12, 25
+    start = torch.rand(1, a, 1, 2, generator=gen, dtype=F64) * 600.0 - 300.0  # nm
+    heading = torch.rand(1, a, 1, generator=gen, dtype=F64) * 2 * math.pi
+    t = torch.arange(k + 1, dtype=F64).view(1, 1, -1)
+    wiggle = torch.randn(b, a, k + 1, generator=gen, dtype=F64).cumsum(-1) * 0.05
+    pos = start + 7.5 * t.unsqueeze(-1) * torch.stack((torch.cos(heading + wiggle), torch.sin(heading + wiggle)), -1)
+    pos[1, 1] = pos[1, 0] + torch.tensor([3.0, 1.0], dtype=F64)  # candidate 1: aircraft 1 flies 3.2 nm off aircraft 0
+    north = pos[3, 2, :1] + 7.5 * t[0, 0].unsqueeze(-1) * torch.tensor([0.0, 1.0], dtype=F64)
+    pos[3, 2], pos[3, 3] = north, north + torch.tensor([4.0, 0.0], dtype=F64)  # candidate 3: boxes 4 nm apart in x
+    pos[3, 7], pos[3, 6] = north + 100.0, north + torch.tensor([104.0, 100.0], dtype=F64)  # and the other way round
+    active = torch.ones(b, a, k + 1, dtype=torch.bool)
+    active[2, 0, 10:] = False  # candidate 2: aircraft 0 arrives half way (parked far away afterwards)
+    active[:, 5] = False  # aircraft 5 never flies
+    R = 300.0
+    states = torch.cat((pos / R, torch.zeros(b, a, k + 1, 1, dtype=F64), torch.full((b, a, k + 1, 1), 450.0 / 60 / R, dtype=F64)), -1)
+    traj = Trajectory(states, torch.zeros(b, a, k, 2, dtype=F64), active, torch.zeros(b, a, k, 3, dtype=F64), 1.0, 1, R)
+    radii = torch.full((a,), 2.5, dtype=F64)
+    ctx = CostContext(torch.zeros(a, 2, dtype=F64), radii, (0.0, 1e4))
+    i, j = torch.triu_indices(a, a, 1)
+    near = _boxes_within(states[:, :, 1:, 0], states[:, :, 1:, 1], active[:, :, :-1], i, j,
+                         torch.full((i.numel(),), 5.0 / R, dtype=F64))
+    assert 0 < int(near.sum()) < i.numel() // 2
+    new, old = constraint_violation(traj, ctx), constraint_violation_v0(traj, ctx)
+    assert float(old[1]) > 0 and float(old[3]) > 0
+    assert torch.equal(new == 0, old == 0)
+    torch.testing.assert_close(new, old, rtol=1e-12, atol=0)
+
+
 def test_separation_check_is_chunked_without_changing_values(monkeypatch):
     import nftorch.costs as costs
 

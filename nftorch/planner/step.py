@@ -21,6 +21,7 @@ from typing import Any
 import torch
 
 from ..costs import CostEval
+from ..physics.geometry import pairwise_distances
 from ..errors import ConfigError
 from ..proposals import PlanContext
 from ..rollout import Trajectory
@@ -211,7 +212,7 @@ class PlanStep:
         traj = self.predictor.predict(scenario, state, anchors, active)
         pos = traj.positions_nm  # (M*K, A, T, 2)
         flying = traj.active
-        d = torch.linalg.vector_norm(pos.unsqueeze(2) - pos.unsqueeze(1), dim=-1)  # (M, A, A, T)
+        d = pairwise_distances(pos[..., 0], pos[..., 1])  # (M, A, A, T)
         both = flying.unsqueeze(2) & flying.unsqueeze(1)
         eye = torch.eye(scenario.n_aircraft, dtype=torch.bool).unsqueeze(-1)
         d = torch.where(both & ~eye, d, torch.full_like(d, math.inf))
