@@ -171,6 +171,34 @@ def append_row(path: Path, row: dict) -> None:
         os.fsync(f.fileno())
 
 
+#: the issue's bound on an aircraft's arrival time, in direct times
+TIME_RATIO_LIMIT = 1.3
+
+
+def backfill_time_ratio(row: dict, tracks_dir: Path, arrival_radius_nm: float = 2.0) -> None:
+    """Give a row written before ``max_time_ratio`` existed that field, from its saved 1-min track:
+    arrival at the first sample the aircraft no longer flies, so the ratio errs high by less than
+    one minute over the direct time; ``time_ratio_from_track`` marks it."""
+    if "max_time_ratio" in row or not row.get("n_arrived"):
+        return
+    path = tracks_dir / row["planner"] / f"{row['encounter']}.npz"
+    if not path.exists():
+        return
+    from nftorch import resolve_scenario
+    from nftorch.units import kt_to_nm_per_min
+
+    active = np.load(path)["active"]  # (A, minutes + 1)
+    scenario = resolve_scenario(row["encounter"])
+    ratios = []
+    for i, (ac, direct) in enumerate(zip(scenario.aircraft, scenario.direct_distance_nm())):
+        stopped = np.flatnonzero(~active[i])
+        direct_time = max(0.0, direct - arrival_radius_nm) / kt_to_nm_per_min(ac.speed_kt)
+        if stopped.size and direct_time > 0:
+            ratios.append(float(stopped[0]) / direct_time)
+    row["max_time_ratio"] = max(ratios) if ratios else None
+    row["time_ratio_from_track"] = True
+
+
 def size_of(row: dict) -> int:
     return int(row["n_aircraft"])
 
@@ -184,6 +212,7 @@ def aggregate(rows: list[dict]) -> dict:
     extra = [r["mean_extra_path"] for r in rows if r["mean_extra_path"] is not None]
     delay = [r["mean_delay_min"] for r in rows if r["mean_delay_min"] is not None]
     plan = [r["plan_time_per_step_s"] for r in rows if "plan_time_per_step_s" in r]
+    ratios = [r["max_time_ratio"] for r in rows if r.get("max_time_ratio") is not None]
     return {
         "encounters": len(rows),
         "los_encounters": sum(r["los_pairs"] > 0 for r in rows),
@@ -194,6 +223,8 @@ def aggregate(rows: list[dict]) -> dict:
         "extra_median": pct(extra, 50), "extra_p95": pct(extra, 95),
         "delay_median": pct(delay, 50), "delay_p95": pct(delay, 95),
         "max_delay": max((r["max_delay_min"] for r in rows if r["max_delay_min"] is not None), default=math.nan),
+        "max_time_ratio": max(ratios, default=math.nan),
+        "late_encounters": sum(v > TIME_RATIO_LIMIT for v in ratios),
         "envelope_encounters": sum(r["envelope_violation"] > 0 for r in rows),
         "max_bank_deg": max((r["max_bank_deg"] for r in rows), default=math.nan),
         "fallback_steps": sum(r.get("fallback_steps", 0) for r in rows),
@@ -204,7 +235,8 @@ def aggregate(rows: list[dict]) -> dict:
 
 def table(rows_by: dict[str, list[dict]]) -> str:
     headers = ["resolver", "encounters", "LoS (enc.)", "closest (nm)", "all home", "aircraft not home",
-               "extra path median / p95", "delay median / p95 (min)", "max delay (min)", "envelope (enc.)",
+               "extra path median / p95", "delay median / p95 (min)", "max delay (min)",
+               f"time / direct: max (enc. > {TIME_RATIO_LIMIT:g})", "envelope (enc.)",
                "max bank (deg)", "fallback steps", "plan s/step", "wall (s)"]
     body = []
     for planner, rows in rows_by.items():
@@ -213,6 +245,7 @@ def table(rows_by: dict[str, list[dict]]) -> str:
                      f"{a['all_arrived']}/{a['encounters']}", a["aircraft_not_arrived"],
                      f"{fmt(100 * a['extra_median'], '.2f')}% / {fmt(100 * a['extra_p95'], '.2f')}%",
                      f"{fmt(a['delay_median'], '.2f')} / {fmt(a['delay_p95'], '.2f')}", fmt(a["max_delay"]),
+                     f"{fmt(a['max_time_ratio'], '.2f')} ({a['late_encounters']})",
                      a["envelope_encounters"], fmt(a["max_bank_deg"]), a["fallback_steps"],
                      fmt(a["plan_time_per_step_s"], ".2f"), fmt(a["wall_time_s"], ".0f")])
     return markdown_table(headers, body)
@@ -361,6 +394,8 @@ def main(argv=None) -> int:
         bar.close()
     wanted = set(names)
     rows = [r for r in load_rows(results) if r["encounter"] in wanted and "skipped" not in r]
+    for r in rows:
+        backfill_time_ratio(r, tracks_dir)
     if args.report_only:  # only the encounters every resolver has flown, so the rows compare
         flown = {p: {r["encounter"] for r in rows if r["planner"] == p} for p in planners}
         common = set.intersection(*flown.values()) if flown else set()
@@ -377,7 +412,9 @@ def main(argv=None) -> int:
           f"with {args.workers} workers. Encounters reported: {n_enc} of {len(names)}"
           + (" (report-only: those every resolver has finished)" if args.report_only else "") + ".", "",
           "Means over aircraft within an encounter, then median / 95th percentile over encounters. Delay: "
-          "arrival minus (direct distance - Delta) / initial speed; extra path: fraction of the direct route.", "",
+          "arrival minus (direct distance - Delta) / initial speed; extra path: fraction of the direct route; "
+          "time / direct: the largest arrival time over that direct time of any aircraft (rows written before "
+          "the field existed: from the 1-min tracks, high by < 1 min over the direct time).", "",
           table(rows_by), "", "## By aircraft count", "", by_size_table(rows_by), ""]
     from nftorch.io import atomic_write_text, write_result_json
 

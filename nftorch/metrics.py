@@ -133,7 +133,8 @@ class EncounterSummary:
     of the direct route, over arrived aircraft; ``envelope_violation``: fraction of flying
     aircraft-samples outside the speed envelope; ``max_turn_rate_deg_min``: the largest executed
     turn rate, and ``max_bank_deg`` the bank angle a coordinated turn at that rate and the flown
-    speed needs, ``atan(omega V / g)``, over all flying samples.
+    speed needs, ``atan(omega V / g)``, over all flying samples; ``max_time_ratio``: the largest
+    arrival time over direct time (same direct time as the delay), over arrived aircraft.
     """
 
     n_aircraft: int
@@ -148,6 +149,7 @@ class EncounterSummary:
     envelope_violation: float
     max_turn_rate_deg_min: float
     max_bank_deg: float
+    max_time_ratio: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -157,13 +159,15 @@ def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tup
                       arrival_radius_nm: float) -> EncounterSummary:
     """The :class:`EncounterSummary` of an executed trajectory (candidate 0) and its metrics."""
     ids = list(metrics.arrival_time_min)
-    delays, extras = [], []
+    delays, extras, ratios = [], [], []
     for i, name in enumerate(ids):
         t = metrics.arrival_time_min[name]
         if t is None:
             continue
-        direct = metrics.direct_distance_nm[name]
-        delays.append(t - max(0.0, direct - arrival_radius_nm) / kt_to_nm_per_min(initial_speeds_kt[i]))
+        direct_time = max(0.0, metrics.direct_distance_nm[name] - arrival_radius_nm) / kt_to_nm_per_min(initial_speeds_kt[i])
+        delays.append(t - direct_time)
+        if direct_time > 0:
+            ratios.append(t / direct_time)
         if metrics.extra_path_fraction[name] is not None:
             extras.append(metrics.extra_path_fraction[name])
     flying = traj.active[0, :, :-1]
@@ -184,6 +188,7 @@ def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tup
         envelope_violation=metrics.speed_violation_fraction,
         max_turn_rate_deg_min=float(torch.rad2deg(omega.max())) if omega.numel() else 0.0,
         max_bank_deg=float(bank.max()) if bank.numel() else 0.0,
+        max_time_ratio=max(ratios) if ratios else None,
     )
 
 

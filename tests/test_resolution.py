@@ -55,6 +55,7 @@ def test_direct_flight_has_zero_extra_path():
     assert all(abs(v) < 1e-9 for v in m.extra_path_fraction.values())  # not -Delta/direct
     s = encounter_summary(fly_straight(sc), m, (450.0, 470.0), 2.0)
     assert s.all_arrived and abs(s.mean_delay_min) <= 0.1 and s.max_turn_rate_deg_min == 0.0
+    assert s.max_time_ratio == pytest.approx(1.0, abs=0.003)  # arrival over (direct - Delta) / speed
 
 
 def test_straight_baseline_finds_the_conflict():
