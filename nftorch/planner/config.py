@@ -72,6 +72,10 @@ class MPCConfig:
             proposal draws nothing: the candidates are the anchors alone (the warm start and the
             direct plans), so a conflict-free plan is exactly direct and costs a few rollouts.
         round_anchors: how many of the best candidates so far the later rounds search around.
+        repair_rounds: when such a search (more than one round) ends without a feasible candidate,
+            up to this many more rounds of the last round's size, around the least-violating
+            candidates, before the step falls back; they stop at the first round with a feasible
+            candidate. A step that found a feasible candidate is unchanged.
     """
 
     sampling_time_min: float = 3.0
@@ -97,6 +101,7 @@ class MPCConfig:
     direct_ranges: tuple[float, ...] = (1.0, 0.85, 0.7)
     search_rounds: int = 6
     round_anchors: int = 2
+    repair_rounds: int = 0
     chain_best: str = "first"
 
     def __post_init__(self) -> None:
@@ -112,6 +117,8 @@ class MPCConfig:
         positive("encounter_distance_nm")
         positive("search_rounds", int)
         positive("round_anchors", int)
+        if isinstance(self.repair_rounds, bool) or not isinstance(self.repair_rounds, int) or self.repair_rounds < 0:
+            raise ConfigError(f"repair_rounds must be an integer >= 0, got {self.repair_rounds!r}")
         if not self.direct_ranges or not all(isinstance(r, (int, float)) and 0 <= r <= 1 for r in self.direct_ranges):
             raise ConfigError(f"direct_ranges must be a non-empty tuple of numbers in [0, 1], got {self.direct_ranges!r}")
         if self.horizon > 50:

@@ -163,7 +163,9 @@ class PlanStep:
                 rounds = min(cfg.search_rounds, cfg.samples) if context.involved is not None else 1
                 sizes = [cfg.samples // rounds + (1 if r < cfg.samples % rounds else 0) for r in range(rounds)]
             zs, logs, trajs, evs = [], [], [], []  # per round: (n_r, A, N, 2), (n_r,), rollouts, costs
-            for r, n_r in enumerate(sizes):
+            k = self.predictor.k_wind
+
+            def search_round(r: int, n_r: int) -> None:
                 if r > 0:  # later rounds search around the best candidates so far
                     z_all, ev_all = _cat(zs), _cat_evals(evs)
                     top = _ranking(ev_all.value, ev_all.violation)[: cfg.round_anchors]
@@ -177,13 +179,20 @@ class PlanStep:
                     z = torch.cat((shifted.unsqueeze(0).to(z), z[1:]), 0)
                     log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0).to(z)).to(log_g), log_g[1:]))
                 traj, ev = self.predictor.evaluate(scenario, state, z, active)
-                k = self.predictor.k_wind
                 finite = torch.isfinite(traj.states).flatten(1).all(-1).view(-1, k).all(1)
                 if not bool(finite.all()):  # a non-finite candidate is an infeasible candidate
                     inf = torch.full_like(ev.value, math.inf)
                     ev = type(ev)(torch.where(finite, ev.value, inf), ev.feasible & finite,
                                   torch.where(finite, ev.violation, inf))
                 zs.append(z), logs.append(log_g), trajs.append(traj), evs.append(ev)
+
+            for r, n_r in enumerate(sizes):
+                search_round(r, n_r)
+            if len(sizes) > 1:  # an iterated search that found nothing feasible searches on before it falls back
+                for r in range(len(sizes), len(sizes) + cfg.repair_rounds):
+                    if any(bool(e.feasible.any()) for e in evs):
+                        break
+                    search_round(r, sizes[-1])
             z, log_g, traj, ev = _cat(zs), _cat(logs), _cat_trajectories(trajs), _cat_evals(evs)
             rolled_out = time.perf_counter()
             chain = annealing_sampler(ev.value, log_g, generator, cfg.annealing, cfg.acceptance, cfg.chain_best)
