@@ -214,6 +214,39 @@ def test_later_search_rounds_search_around_the_best_candidates_so_far():
     assert sampled.best == min(range(60), key=lambda i: (float(value[i]), float(violation[i])))
 
 
+def _blinded(planner: MPCPlanner, calls: int) -> MPCPlanner:
+    """``planner`` whose first ``calls`` held evaluations find every candidate infeasible."""
+    predictor, seen = planner._step.predictor, [0]
+    evaluate = predictor.evaluate
+
+    def blind(scenario, state, z, active, held=True):
+        traj, ev = evaluate(scenario, state, z, active, held=held)
+        if held and seen[0] < calls:
+            seen[0] += 1
+            ev = type(ev)(torch.full_like(ev.value, math.inf), torch.zeros_like(ev.feasible), ev.violation + 1.0)
+        return traj, ev
+
+    predictor.evaluate = blind
+    return planner
+
+
+@pytest.mark.parametrize("repair, blind, candidates, held", [
+    (0, 3, 60, False),  # no repair: the step falls back (re-scored without the hold)
+    (2, 3, 80, True),  # one repair round finds a feasible candidate and the search stops
+    (2, 4, 100, True),  # two
+    (2, 0, 60, True),  # a search that found a feasible candidate is not extended
+])
+def test_repair_rounds_search_on_before_a_fallback(repair, blind, candidates, held):
+    sc = Scenario("head-on", 300.0, (
+        Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 10.0, 0.0),
+        Aircraft("AC2", 60.0, -10.0, 180.0, 470.0, -200.0, -10.0, 180.0),
+    ))
+    planner = _blinded(MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=repair)), blind)
+    sampled = planner._step.sample(sc, None, None, None, planner.generator)
+    assert sampled.z.shape[0] == candidates
+    assert sampled.held is held and not sampled.fallback and sampled.feasible_count > 0
+
+
 def test_no_encounter_only_the_anchors_are_flown():
     proposal = _RecordingLocal()
     planner = MPCPlanner(MPCConfig(samples=30, search_rounds=3, proposal=proposal))
@@ -230,6 +263,8 @@ def test_search_rounds_are_checked():
         MPCConfig(search_rounds=0)
     with pytest.raises(ConfigError, match="round_anchors"):
         MPCConfig(round_anchors=0)
+    with pytest.raises(ConfigError, match="repair_rounds"):
+        MPCConfig(repair_rounds=-1)
     assert MPCConfig.paper().search_rounds == 1
 
 
