@@ -151,6 +151,12 @@ class Trajectory:
         """``(B, A, N + 1, 4)`` states at the start of each segment and at the end of the horizon."""
         return self.states[:, :, :: self.steps_per_segment]
 
+    def head(self, n_steps: int) -> "Trajectory":
+        """The first ``n_steps`` substeps (views, no copy)."""
+        n_seg = -(-n_steps // self.steps_per_segment)
+        return Trajectory(self.states[:, :, : n_steps + 1], self.inputs[:, :, :n_steps], self.active[:, :, : n_steps + 1],
+                          self.goals[:, :, :n_seg], self.dt, self.steps_per_segment, self.length_scale_nm)
+
     def arrival_step(self) -> torch.Tensor:
         """``(B, A)`` index of the first inactive sample, ``K + 1`` for aircraft never arriving."""
         k1 = self.active.shape[-1]

@@ -247,6 +247,43 @@ def test_repair_rounds_search_on_before_a_fallback(repair, blind, candidates, he
     assert sampled.held is held and not sampled.fallback and sampled.feasible_count > 0
 
 
+@pytest.mark.parametrize("clear", [None, 2])
+def test_a_plan_clear_over_its_leading_segments_is_flown_held_before_a_fallback(clear):
+    sc = Scenario("head-on", 300.0, (  # nose to nose, 5 nm apart after 5 min unless they turn
+        Aircraft("AC1", -40.0, 0.0, 0.0, 450.0, 200.0, 0.0, 0.0),
+        Aircraft("AC2", 40.0, 0.0, 180.0, 450.0, -200.0, 0.0, 180.0),
+    ))
+    planner = _blinded(MPCPlanner(MPCConfig(samples=60, search_rounds=3, clear_segments=clear)), 10**6)
+    sampled = planner._step.sample(sc, None, None, None, planner.generator)
+    if clear is None:  # nothing feasible over the horizon: re-scored and flown without the hold
+        assert not sampled.held and sampled.cleared_segments is None
+        return
+    predictor = planner._step.predictor
+    lead = predictor.leading_violation(sampled.trajectory, predictor.cost_context(sc), clear)
+    assert bool((lead == 0).any()) and bool((lead > 0).any())  # some candidates clear the first 6 min, some not
+    assert sampled.held and not sampled.fallback and sampled.cleared_segments == clear
+    assert float(lead[sampled.best]) == 0.0
+    masked = torch.where(lead == 0, sampled.evaluation.violation, torch.full_like(lead, math.inf))
+    assert sampled.best == int(torch.argmin(masked))  # the least-violating of the cleared candidates
+    plan, info = planner.plan(sc)
+    assert info.cleared_segments == clear and info.speed_hold
+
+
+def test_leading_violation_counts_only_the_leading_segments():
+    sc = Scenario("head-on", 300.0, (  # nose to nose, 80 nm apart, closing at 15 nm/min: 5 nm after 5 min
+        Aircraft("AC1", -40.0, 0.0, 0.0, 450.0, 200.0, 0.0, 0.0),
+        Aircraft("AC2", 40.0, 0.0, 180.0, 450.0, -200.0, 0.0, 180.0),
+    ))
+    planner = MPCPlanner(MPCConfig(samples=4, model=ModelConfig(field=replace(ModelConfig().field, sensing_range=1e-6))))
+    predictor = planner._step.predictor
+    z = torch.full((1, 2, 6, 2), 0.5)
+    traj = predictor.predict(sc, initial_state(sc, torch.float64)[0], z)
+    ctx = predictor.cost_context(sc)
+    assert float(predictor.leading_violation(traj, ctx, 6)) > 0
+    assert float(predictor.leading_violation(traj, ctx, 1)) == 0.0  # the first 3 min are clear
+    assert float(predictor.leading_violation(traj, ctx, 2)) > 0
+
+
 def test_no_encounter_only_the_anchors_are_flown():
     proposal = _RecordingLocal()
     planner = MPCPlanner(MPCConfig(samples=30, search_rounds=3, proposal=proposal))

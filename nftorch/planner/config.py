@@ -76,6 +76,10 @@ class MPCConfig:
             up to this many more rounds of the last round's size, around the least-violating
             candidates, before the step falls back; they stop at the first round with a feasible
             candidate. A step that found a feasible candidate is unchanged.
+        clear_segments: None, or when no candidate is feasible over the whole horizon, the step
+            applies the least-violating of those feasible over its first ``clear_segments``
+            segments (flown with the speed hold; the rest of the horizon is replanned at the next
+            steps) before it falls back. Such steps are ``RunResult.partial_steps``.
     """
 
     sampling_time_min: float = 3.0
@@ -102,6 +106,7 @@ class MPCConfig:
     search_rounds: int = 6
     round_anchors: int = 2
     repair_rounds: int = 0
+    clear_segments: int | None = None
     chain_best: str = "first"
 
     def __post_init__(self) -> None:
@@ -119,6 +124,10 @@ class MPCConfig:
         positive("round_anchors", int)
         if isinstance(self.repair_rounds, bool) or not isinstance(self.repair_rounds, int) or self.repair_rounds < 0:
             raise ConfigError(f"repair_rounds must be an integer >= 0, got {self.repair_rounds!r}")
+        if self.clear_segments is not None and (isinstance(self.clear_segments, bool) or not isinstance(
+                self.clear_segments, int) or not 1 <= self.clear_segments <= self.horizon):
+            raise ConfigError(f"clear_segments must be None or an integer in [1, horizon={self.horizon}], "
+                              f"got {self.clear_segments!r}")
         if not self.direct_ranges or not all(isinstance(r, (int, float)) and 0 <= r <= 1 for r in self.direct_ranges):
             raise ConfigError(f"direct_ranges must be a non-empty tuple of numbers in [0, 1], got {self.direct_ranges!r}")
         if self.horizon > 50:

@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from ..costs import CostContext, CostEval
+from ..costs import CostContext, CostEval, constraint_violation
 from ..goals import ParamGoals
 from ..rollout import ClosedLoop, Trajectory, rollout
 from ..scenario import Scenario
@@ -128,6 +128,12 @@ class Predictor:
             k = self.k_wind
             ev = type(ev)(self.aggregate(ev.value), ev.feasible.view(-1, k).all(1), ev.violation.view(-1, k).mean(1))
         return ev
+
+    def leading_violation(self, traj: Trajectory, ctx: CostContext, segments: int) -> torch.Tensor:
+        """``(B,)`` the constraint violation over the first ``segments`` segments of the horizon only
+        (0 exactly when every wind realisation is feasible there)."""
+        v = constraint_violation(traj.head(segments * traj.steps_per_segment), ctx)
+        return v if self.k_wind == 1 else v.view(-1, self.k_wind).amax(1)
 
     def aggregate(self, values: torch.Tensor) -> torch.Tensor:
         """``(B * K,)`` per-realisation values -> ``(B,)`` expected value (or quantile) over ``K``."""

@@ -64,6 +64,11 @@ class RunResult:
     def fallback_steps(self) -> list[int]:
         return [k for k, info in enumerate(self.plan_infos) if info.fallback]
 
+    @property
+    def partial_steps(self) -> list[int]:
+        """Steps whose plan was cleared over its leading segments only (``MPCConfig.clear_segments``)."""
+        return [k for k, info in enumerate(self.plan_infos) if info.cleared_segments is not None]
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "scenario": self.scenario.to_dict(),
@@ -74,6 +79,7 @@ class RunResult:
             "mpc_steps": self.mpc_steps,
             "plan_time_s": self.plan_time_s,
             "fallback_steps": self.fallback_steps,
+            "partial_steps": self.partial_steps,
             "metrics": self.metrics.to_dict(),
             "steps": [info.to_dict() for info in self.plan_infos],
             **({"faults": self.faults} if self.faults is not None else {}),

@@ -56,7 +56,8 @@ class PlanInfo:
     gradient entries refinement found NaN or infinite and zeroed (it warns when there are any);
     ``speed_hold``: the plan is flown with the vehicle's speed hold (False on a fallback step of a
     model with ``speed_saturation``: the candidates were re-scored without it, see :class:`PlanStep`,
-    and the aircraft fly the law's speed)."""
+    and the aircraft fly the law's speed); ``cleared_segments``: None if the plan is feasible over the
+    whole horizon, else the leading segments it is feasible over (``MPCConfig.clear_segments``)."""
 
     best_cost: float
     best_index: int
@@ -72,6 +73,7 @@ class PlanInfo:
     refine_time_s: float = 0.0
     nonfinite_grads: int = 0
     speed_hold: bool = True
+    cleared_segments: int | None = None
 
     def to_dict(self, history: bool = False) -> dict[str, Any]:
         d = asdict(self)
@@ -89,7 +91,9 @@ class SampledStep:
     candidate-major); evaluation: their hard costs ``(B,)`` (non-finite rollouts infeasible);
     chain: the annealing chain over the costs; best: the chosen candidate; fallback: no candidate
     was feasible, ``best`` has the smallest violation; held: the trajectories are flown with the
-    vehicle's speed hold. ``*_at``: ``time.perf_counter()`` marks.
+    vehicle's speed hold; cleared_segments: None if ``best`` is feasible over the whole horizon (or
+    the step fell back), else the leading segments it is feasible over (``MPCConfig.clear_segments``).
+    ``*_at``: ``time.perf_counter()`` marks.
     """
 
     state: torch.Tensor
@@ -106,6 +110,7 @@ class SampledStep:
     rolled_out_at: float
     chained_at: float
     held: bool = True
+    cleared_segments: int | None = None
 
     def candidate(self, index: int) -> Trajectory:
         """Candidate ``index``'s rollout under wind realisation 0 (the one whose goals are uplinked)."""
@@ -199,7 +204,14 @@ class PlanStep:
             feasible_count = int(ev.feasible.sum())
             best = chain.best if cfg.select == "chain" else _ranking(ev.value, ev.violation)[0]
             fallback = feasible_count == 0
-            held = True
+            held, cleared = True, None
+            if fallback and cfg.clear_segments is not None and cfg.clear_segments < cfg.horizon:
+                # no candidate clears the whole horizon: take the least-violating one of those that
+                # clear its first segments (they are flown, with the hold; the rest is replanned)
+                lead = self.predictor.leading_violation(traj, self.predictor.cost_context(scenario), cfg.clear_segments)
+                if bool((lead == 0).any()):
+                    best = int(torch.argmin(torch.where(lead == 0, ev.violation, torch.full_like(ev.violation, math.inf))))
+                    fallback, cleared = False, cfg.clear_segments
             if fallback and self.predictor.holds_speed(scenario):
                 # no cleared plan, so no speed hold: the candidates are re-scored as the aircraft would
                 # fly them, braking below the envelope where the field brakes (the paper's vehicle)
@@ -212,7 +224,7 @@ class PlanStep:
                 best = int(torch.argmin(ev.violation))
             chained = time.perf_counter()
         return SampledStep(state, active, z, traj, ev, k, chain, best, feasible_count, fallback,
-                           started, rolled_out, chained, held)
+                           started, rolled_out, chained, held, cleared)
 
     def involved(self, scenario: Scenario, state: torch.Tensor, active: torch.Tensor,
                  anchors: torch.Tensor) -> torch.Tensor:
@@ -258,6 +270,7 @@ def assemble_plan(sampled: SampledStep, refinement=None) -> tuple[Plan, PlanInfo
         refine_time_s=finished - sampled.chained_at,
         nonfinite_grads=nonfinite,
         speed_hold=sampled.held,
+        cleared_segments=sampled.cleared_segments,
     )
     plan = Plan(
         z=z.detach().clone(),
