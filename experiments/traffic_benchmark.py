@@ -129,6 +129,8 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
         result = MPCPlanner(config).run(scenario)
         traj = result.trajectory
         extra = {"mpc_steps": result.mpc_steps, "fallback_steps": len(result.fallback_steps),
+                 "partial_steps": len(result.partial_steps),
+                 "unheld_steps": sum(not info.speed_hold for info in result.plan_infos),
                  "plan_time_per_step_s": result.plan_time_s / max(1, result.mpc_steps)}
     elif planner == "mvp":
         nbs, why = _mvp_runner()
