@@ -203,11 +203,13 @@ def format_run_summary(result: Mapping) -> str:
     plan_time = result.get("plan_time_s")
     per_step = plan_time / steps if steps and isinstance(plan_time, (int, float)) else None
     fallback = result.get("fallback_steps") or []
+    partial = result.get("partial_steps") or []
     lines = [f"planner: cost {cfg.get('cost')}, {cfg.get('samples')} samples, horizon {cfg.get('horizon')} "
              f"x {_fmt(cfg.get('sampling_time_min'), 'g')} min, seed {cfg.get('seed')}",
              f"MPC steps: {steps}; plan time {_fmt(plan_time, '.2f')} s ({_fmt(per_step, '.3f')} s/step); "
              f"fallback steps: " + (f"{len(fallback)} ({', '.join(map(str, fallback[:10]))}"
-                                     + (", ..." if len(fallback) > 10 else "") + ")" if fallback else "none")]
+                                     + (", ..." if len(fallback) > 10 else "") + ")" if fallback else "none")
+             + (f"; cleared over leading segments only: {len(partial)}" if partial else "")]
     if not result.get("complete", True):
         lines.append("run interrupted: partial result")
     return "\n".join(lines)

@@ -262,3 +262,13 @@ def test_refinement_faults_and_proposal_options(tmp_path, capsys):
     _one_error_line(capsys.readouterr().err, "AC9")
     assert _run(tmp_path / "bad2", "--proposal", str(tmp_path / "missing.pt")) == 2
     _one_error_line(capsys.readouterr().err, "missing.pt")
+
+
+def test_run_summary_names_fallback_and_partially_cleared_steps():
+    from nftorch.cli import format_run_summary
+
+    base = {"planner": {"cost": "detour", "samples": 300, "horizon": 6, "sampling_time_min": 3.0, "seed": 0},
+            "mpc_steps": 4, "plan_time_s": 2.0, "fallback_steps": []}
+    assert "fallback steps: none" in format_run_summary(base) and "leading" not in format_run_summary(base)
+    text = format_run_summary({**base, "fallback_steps": [3], "partial_steps": [1, 2]})
+    assert "fallback steps: 1 (3)" in text and "cleared over leading segments only: 2" in text
