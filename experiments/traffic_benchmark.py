@@ -277,22 +277,28 @@ def plot_against_n(rows_by: dict[str, list[dict]], path: Path) -> None:
     fig = Figure(figsize=(11, 4), layout="constrained")
     ax1, ax2 = fig.subplots(1, 2)
     for planner, rows in rows_by.items():
-        sizes = sorted({size_of(r) for r in rows})
+        crossing = [r for r in rows if not r["encounter"].startswith("ring-")]  # the seeded family: a band per N
+        rings = [r for r in rows if r["encounter"].startswith("ring-")]  # one encounter per N: markers
+        sizes = sorted({size_of(r) for r in crossing})
         for ax, key, scale in ((ax1, "mean_extra_path", 100.0), (ax2, "mean_delay_min", 1.0)):
             med, lo, hi = [], [], []
             for n in sizes:
-                v = [scale * r[key] for r in rows if size_of(r) == n and r[key] is not None]
+                v = [scale * r[key] for r in crossing if size_of(r) == n and r[key] is not None]
                 med.append(pct(v, 50))
                 lo.append(pct(v, 10))
                 hi.append(pct(v, 90))
-            line, = ax.plot(sizes, med, marker="o", label=planner)
+            line, = ax.plot(sizes, med, marker="o", label=f"{planner}: traffic-N")
             ax.fill_between(sizes, lo, hi, color=line.get_color(), alpha=0.15)
+            ring = [(size_of(r), scale * r[key]) for r in rings if r[key] is not None]
+            if ring:
+                ax.scatter(*zip(*ring), marker="D", s=36, color=line.get_color(), edgecolor="k", linewidth=0.5,
+                           label=f"{planner}: ring-N", zorder=3)
     ax1.set_ylabel("mean extra path per encounter (%)")
     ax2.set_ylabel("mean delay per encounter (min)")
     for ax in (ax1, ax2):
         ax.set_xlabel("aircraft N")
         ax.grid(alpha=0.3)
-    ax1.legend(title="median, 10-90 % band")
+    ax1.legend(title="traffic-N: median, 10-90 % band", fontsize=8)
     savefig_atomic(fig, path)
 
 
