@@ -187,14 +187,14 @@ def backfill_time_ratio(row: dict, tracks_dir: Path, arrival_radius_nm: float = 
     if not path.exists():
         return
     from nftorch import resolve_scenario
-    from nftorch.units import kt_to_nm_per_min
+    from nftorch.metrics import direct_time_min
 
     active = np.load(path)["active"]  # (A, minutes + 1)
     scenario = resolve_scenario(row["encounter"])
     ratios = []
     for i, (ac, direct) in enumerate(zip(scenario.aircraft, scenario.direct_distance_nm())):
         stopped = np.flatnonzero(~active[i])
-        direct_time = max(0.0, direct - arrival_radius_nm) / kt_to_nm_per_min(ac.speed_kt)
+        direct_time = direct_time_min(direct, arrival_radius_nm, ac.speed_kt)
         if stopped.size and direct_time > 0:
             ratios.append(float(stopped[0]) / direct_time)
     row["max_time_ratio"] = max(ratios) if ratios else None

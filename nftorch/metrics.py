@@ -155,6 +155,11 @@ class EncounterSummary:
         return asdict(self)
 
 
+def direct_time_min(direct_nm: float, arrival_radius_nm: float, speed_kt: float) -> float:
+    """The direct time delays and time ratios are measured against: ``(direct - Delta)`` at ``speed_kt``."""
+    return max(0.0, direct_nm - arrival_radius_nm) / kt_to_nm_per_min(speed_kt)
+
+
 def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tuple[float, ...],
                       arrival_radius_nm: float) -> EncounterSummary:
     """The :class:`EncounterSummary` of an executed trajectory (candidate 0) and its metrics."""
@@ -164,7 +169,7 @@ def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tup
         t = metrics.arrival_time_min[name]
         if t is None:
             continue
-        direct_time = max(0.0, metrics.direct_distance_nm[name] - arrival_radius_nm) / kt_to_nm_per_min(initial_speeds_kt[i])
+        direct_time = direct_time_min(metrics.direct_distance_nm[name], arrival_radius_nm, initial_speeds_kt[i])
         delays.append(t - direct_time)
         if direct_time > 0:
             ratios.append(t / direct_time)
