@@ -139,13 +139,16 @@ def _boxes_within(x: torch.Tensor, y: torch.Tensor, flying: torch.Tensor, i: tor
     return near.any(0)
 
 
-def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
-    """``(B,)`` total constraint violation; 0 exactly when the candidate is feasible.
+def aircraft_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
+    """``(B, A)`` each aircraft's share of :func:`constraint_violation`: its own envelope and turn-rate
+    excess plus half of the separation intrusion of every pair it belongs to (so the row sums are
+    the candidates' total violation). An aircraft's entry is 0 exactly when it keeps the envelope
+    (and the turn-rate limit) and loses separation with no one.
 
-    The separation term runs over unordered pairs ``i < j`` (counted twice, as the ordered sum it
-    equals) in time chunks of at most ``_PAIR_CHUNK`` pair-samples, so that its memory stays
-    bounded at any ``B``, ``A`` and horizon; distances are taken in internal units, then scaled.
-    Pairs whose bounding boxes stay apart in every candidate are skipped (:func:`_boxes_within`).
+    The separation term runs over unordered pairs ``i < j`` in time chunks of at most
+    ``_PAIR_CHUNK`` pair-samples, so that its memory stays bounded at any ``B``, ``A`` and horizon;
+    distances are taken in internal units, then scaled. Pairs whose bounding boxes stay apart in
+    every candidate are skipped (:func:`_boxes_within`).
     """
     flying = _counted(traj)
     states = traj.states[:, :, 1:]
@@ -153,10 +156,10 @@ def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
     fly = flying.to(dtype)
     speed = states[..., 3] * nm_per_min_to_kt(traj.length_scale_nm)
     excess = _envelope_excess(speed, ctx, _excess)
-    total = (excess * fly).sum((1, 2)) * traj.dt
+    total = (excess * fly).sum(2) * traj.dt  # (B, A)
     if ctx.turn_rate_limit is not None:
         over = _turn_excess(traj, ctx, _excess)
-        total = total + 1e3 * (over * fly).sum((1, 2)) * traj.dt
+        total = total + 1e3 * (over * fly).sum(2) * traj.dt
     n = states.shape[1]
     if ctx.check_separation and n > 1:
         i, j = torch.triu_indices(n, n, 1, device=states.device)  # (P,) pairs i < j
@@ -170,13 +173,21 @@ def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
         near = _boxes_within(states[..., 0], states[..., 1], flying, i, j, limit.squeeze(-1))
         i, j, limit = i[near], j[near], limit[near]
         chunk = max(1, _PAIR_CHUNK // max(1, x.shape[0] * i.numel()))
-        intrusion = torch.zeros(x.shape[0], dtype=dtype, device=states.device)
+        intrusion = torch.zeros(x.shape[0], i.numel(), dtype=dtype, device=states.device)  # (B, P)
         for k in range(0, x.shape[-1], chunk):
             xs, ys = x[..., k : k + chunk], y[..., k : k + chunk]
             dist = torch.hypot(xs[:, i] - xs[:, j], ys[:, i] - ys[:, j])  # (B, P, chunk)
-            intrusion = intrusion + (limit - dist).clamp_min_(0).sum((1, 2))
-        total = total + (2e3 * traj.length_scale_nm * traj.dt) * intrusion
+            intrusion = intrusion + (limit - dist).clamp_min_(0).sum(2)
+        # the ordered-pair sum: each unordered pair counted twice, once for each of its aircraft
+        share = (1e3 * traj.length_scale_nm * traj.dt) * intrusion
+        total = total.index_add(1, i, share).index_add(1, j, share)
     return total
+
+
+def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
+    """``(B,)`` total constraint violation; 0 exactly when the candidate is feasible: the sum over
+    aircraft of :func:`aircraft_violation`."""
+    return aircraft_violation(traj, ctx).sum(1)
 
 
 def hinge(x: torch.Tensor, tau: float) -> torch.Tensor:

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from nftorch.costs import COSTS, CostContext, constraint_violation, heading_changes, make_cost, register_cost
+from nftorch.costs import COSTS, CostContext, aircraft_violation, constraint_violation, heading_changes, make_cost, register_cost
 from nftorch.errors import ConfigError
 from nftorch.rollout import Trajectory
 from nftorch.units import MIN_PER_HOUR
@@ -90,6 +90,23 @@ def test_loss_of_separation_is_infeasible():
     assert math.isinf(float(make_cost("distance")(traj, CTX).value))
     no_sep = CostContext(CTX.destinations_nm, CTX.radii_nm, CTX.speed_limits_kt, check_separation=False)
     assert float(constraint_violation(traj, no_sep)) == 0
+
+
+def test_aircraft_violation_names_the_aircraft_in_conflict_and_sums_to_the_total():
+    # three aircraft: 0 and 1 lose separation at sample 1 (2.8 nm), 2 is far away but too slow
+    pos = [[[[0, 0], [30, 0], [60, 0]], [[0, -50], [28, 2], [0, 10]], [[200, 0], [200, 30], [200, 60]]],
+           [[[0, 0], [30, 0], [60, 0]], [[0, -50], [0, -20], [0, 10]], [[200, 0], [200, 30], [200, 60]]]]
+    speeds = [[[454, 400, 500], [454, 450, 460], [454, 450, 300]], [[454, 400, 500], [454, 450, 460]] + [[454] * 3]]
+    head = [[[0.0] * 3] * 3] * 2
+    ctx = CostContext(torch.tensor([[100.0, 0.0], [0.0, 100.0], [200.0, 100.0]], dtype=torch.float64),
+                      torch.tensor([2.5, 2.5, 2.5], dtype=torch.float64), (366.0, 540.0))
+    traj = make_traj(pos, speeds, head)
+    shares = aircraft_violation(traj, ctx)  # (2, 3)
+    assert (shares[0] > 0).tolist() == [True, True, True]
+    assert float(shares[0, 0]) == pytest.approx(float(shares[0, 1]))  # the pair's intrusion, split evenly
+    assert float(shares[0, 2]) == pytest.approx(66.0 * 1.0)  # (366 - 300) kt for one 1-min sample
+    assert (shares[1] > 0).tolist() == [False, False, False]
+    torch.testing.assert_close(shares.sum(1), constraint_violation(traj, ctx))
 
 
 def test_turn_rate_limit():

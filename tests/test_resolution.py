@@ -12,7 +12,7 @@ import torch
 
 from nftorch import MPCConfig, MPCPlanner, ModelConfig, resolve_scenario
 from nftorch.baseline import fly_straight
-from nftorch.costs import CostContext, detours_nm, make_cost
+from nftorch.costs import CostContext, aircraft_violation, detours_nm, make_cost
 from nftorch.errors import ConfigError
 from nftorch.goals import GoalDomain, goals_from_params
 from nftorch.metrics import compute_metrics, encounter_summary
@@ -247,6 +247,36 @@ def test_repair_rounds_search_on_before_a_fallback(repair, blind, candidates, he
     assert sampled.held is held and not sampled.fallback and sampled.feasible_count > 0
 
 
+def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_violating_candidate():
+    sc = Scenario("crossing", 300.0, (
+        Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 1.5, 0.0),
+        Aircraft("AC2", -60.0, -10.0, 0.0, 450.0, 200.0, -1.5, 0.0),
+        Aircraft("AC3", -60.0, 110.0, 0.0, 450.0, 200.0, 110.0, 0.0),  # head-on 20 nm apart, 100 nm
+        Aircraft("AC4", 60.0, 90.0, 180.0, 450.0, -200.0, 90.0, 180.0),  # north: involved, resolvable
+    ))
+    # planned from a state where AC1 and AC2 fly 3 nm apart side by side: no plan is feasible
+    state = torch.tensor([[-60.0, 1.5, 0.0, 450.0], [-60.0, -1.5, 0.0, 450.0],
+                          [-60.0, 110.0, 0.0, 450.0], [60.0, 90.0, math.pi, 450.0]], dtype=torch.float64)
+    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=2, repair="min-conflict"))
+    step = planner._step
+    sampled = step.sample(sc, state, None, None, planner.generator)
+    assert sampled.z.shape[0] == 100 and sampled.feasible_count == 0
+    # the search ranks the candidates as flown with the speed hold (the fallback re-scored them without)
+    traj, ev = step.predictor.evaluate(sc, sampled.state, sampled.z, sampled.active)
+    ctx = step.predictor.cost_context(sc)
+    single = 0
+    for start in (60, 80):  # the two repair rounds of 20 candidates
+        anchor = min(range(start), key=lambda i: (float(ev.value[i]), float(ev.violation[i])))
+        shares = aircraft_violation(traj, ctx)[anchor]
+        conflicting = set((shares > 0).nonzero().flatten().tolist())
+        assert conflicting and conflicting <= {0, 1}
+        for row in range(start, start + 20):
+            changed = set((sampled.z[row] != sampled.z[anchor]).flatten(1).any(1).nonzero().flatten().tolist())
+            assert changed <= conflicting and len(changed) <= 1
+            single += len(changed) == 1
+    assert single >= 36  # (a redraw clipped back onto the anchor's plan leaves a row unchanged)
+
+
 @pytest.mark.parametrize("clear", [None, 2])
 def test_a_plan_clear_over_its_leading_segments_is_flown_held_before_a_fallback(clear):
     sc = Scenario("head-on", 300.0, (  # nose to nose, 5 nm apart after 5 min unless they turn
@@ -302,6 +332,8 @@ def test_search_rounds_are_checked():
         MPCConfig(round_anchors=0)
     with pytest.raises(ConfigError, match="repair_rounds"):
         MPCConfig(repair_rounds=-1)
+    with pytest.raises(ConfigError, match="repair must be one of"):
+        MPCConfig(repair="greedy")
     assert MPCConfig.paper().search_rounds == 1
 
 

@@ -19,6 +19,8 @@ from ..wind import WindConfig
 
 #: ``MPCConfig.dtype`` -> the dtype candidates are rolled out in
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
+#: how repair rounds draw (``MPCConfig.repair``)
+REPAIRS = ("search", "min-conflict")
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,12 @@ class MPCConfig:
             up to this many more rounds of the last round's size, around the least-violating
             candidates, before the step falls back; they stop at the first round with a feasible
             candidate. A step that found a feasible candidate is unchanged.
+        repair: how the repair rounds draw. ``"search"``: as the later search rounds (every involved
+            aircraft may be redrawn, around the ``round_anchors`` best candidates). ``"min-conflict"``:
+            every candidate is the least-violating candidate so far with the plan of a *single*
+            aircraft redrawn, one of those that lose separation (or leave the envelope) in it, so
+            the search over all the conflicting aircraft's plans at once becomes many searches over
+            one aircraft's plan (a min-conflicts local search).
         clear_segments: None, or when no candidate is feasible over the whole horizon, the step
             applies the least-violating of those feasible over its first ``clear_segments``
             segments (flown with the speed hold; the rest of the horizon is replanned at the next
@@ -106,6 +114,7 @@ class MPCConfig:
     search_rounds: int = 6
     round_anchors: int = 2
     repair_rounds: int = 0
+    repair: str = "search"
     clear_segments: int | None = None
     chain_best: str = "first"
 
@@ -124,6 +133,8 @@ class MPCConfig:
         positive("round_anchors", int)
         if isinstance(self.repair_rounds, bool) or not isinstance(self.repair_rounds, int) or self.repair_rounds < 0:
             raise ConfigError(f"repair_rounds must be an integer >= 0, got {self.repair_rounds!r}")
+        if self.repair not in REPAIRS:
+            raise ConfigError(f"repair must be one of {REPAIRS}, got {self.repair!r}")
         if self.clear_segments is not None and (isinstance(self.clear_segments, bool) or not isinstance(
                 self.clear_segments, int) or not 1 <= self.clear_segments <= self.horizon):
             raise ConfigError(f"clear_segments must be None or an integer in [1, horizon={self.horizon}], "

@@ -6,7 +6,9 @@ that need anchors, the anchors are the first candidates, and the samples are dra
 ``search_rounds`` rounds, each later round around the best candidates so far), rolls each round out
 in one batch, scores them,
 runs the annealing chain over the scores and picks the best (the chain's or the lowest-cost
-candidate). If no candidate is feasible, the step *falls back* to the candidate with the smallest
+candidate). A search that found nothing feasible runs up to ``repair_rounds`` more rounds
+(``repair="min-conflict"``: each candidate the least-violating one with a single conflicting
+aircraft's plan redrawn). If no candidate is feasible, the step *falls back* to the candidate with the smallest
 constraint violation. The result, a :class:`SampledStep`, goes to the refiner (if refinement is on)
 and then to :func:`assemble_plan`, which builds the :class:`Plan` and its :class:`PlanInfo`.
 """
@@ -15,15 +17,15 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import torch
 
-from ..costs import CostEval
+from ..costs import CostEval, aircraft_violation
 from ..physics.geometry import pairwise_distances
 from ..errors import ConfigError
-from ..proposals import PlanContext
+from ..proposals import LocalProposal, PlanContext
 from ..rollout import Trajectory
 from ..sampler import ChainResult, annealing_sampler
 from ..scenario import Scenario
@@ -170,12 +172,18 @@ class PlanStep:
             zs, logs, trajs, evs = [], [], [], []  # per round: (n_r, A, N, 2), (n_r,), rollouts, costs
             k = self.predictor.k_wind
 
-            def search_round(r: int, n_r: int) -> None:
+            def search_round(r: int, n_r: int, repair: bool = False) -> None:
+                proposal, ctx = self.proposal, context
                 if r > 0:  # later rounds search around the best candidates so far
                     z_all, ev_all = _cat(zs), _cat_evals(evs)
                     top = _ranking(ev_all.value, ev_all.violation)[: cfg.round_anchors]
                     context.anchors = z_all[top]
-                z, log_g = self.proposal.sample(context, n_r, generator)
+                    if repair and cfg.repair == "min-conflict":
+                        conflicting = self.conflicting(scenario, trajs, top[0]) & active
+                        if bool(conflicting.any()):  # else (a non-finite rollout): a plain repair round
+                            proposal = _SINGLE_REDRAW
+                            ctx = replace(context, anchors=z_all[top[:1]], involved=conflicting)
+                z, log_g = proposal.sample(ctx, n_r, generator)
                 if r == 0 and context.anchors is not None:  # the anchors themselves are the first candidates
                     m = min(context.anchors.shape[0], n_r)
                     z = torch.cat((context.anchors[:m].to(z), z[m:]), 0)
@@ -197,7 +205,7 @@ class PlanStep:
                 for r in range(len(sizes), len(sizes) + cfg.repair_rounds):
                     if any(bool(e.feasible.any()) for e in evs):
                         break
-                    search_round(r, sizes[-1])
+                    search_round(r, sizes[-1], repair=True)
             z, log_g, traj, ev = _cat(zs), _cat(logs), _cat_trajectories(trajs), _cat_evals(evs)
             rolled_out = time.perf_counter()
             chain = annealing_sampler(ev.value, log_g, generator, cfg.annealing, cfg.acceptance, cfg.chain_best)
@@ -225,6 +233,19 @@ class PlanStep:
             chained = time.perf_counter()
         return SampledStep(state, active, z, traj, ev, k, chain, best, feasible_count, fallback,
                            started, rolled_out, chained, held, cleared)
+
+    def conflicting(self, scenario: Scenario, trajs: list[Trajectory], index: int) -> torch.Tensor:
+        """``(A,)`` bool: the aircraft that violate a constraint (lose separation, leave the envelope)
+        in candidate ``index`` of the rounds' rollouts ``trajs``, under any wind realisation."""
+        k = self.predictor.k_wind
+        row = index * k
+        for traj in trajs:
+            if row < traj.states.shape[0]:
+                break
+            row -= traj.states.shape[0]
+        ctx = self.predictor.cost_context(scenario)
+        shares = torch.stack([aircraft_violation(select_candidate(traj, row + w), ctx)[0] for w in range(k)])
+        return (shares > 0).any(0)
 
     def involved(self, scenario: Scenario, state: torch.Tensor, active: torch.Tensor,
                  anchors: torch.Tensor) -> torch.Tensor:
@@ -279,6 +300,10 @@ def assemble_plan(sampled: SampledStep, refinement=None) -> tuple[Plan, PlanInfo
         predicted=chosen,
     )
     return plan, info
+
+
+#: the min-conflict repair's draw: one involved aircraft's plan redrawn per candidate, nothing else
+_SINGLE_REDRAW = LocalProposal(p_involved=0.0, p_other=0.0)
 
 
 def _direct_plan(shape: tuple[int, int, int], z_range: float, dtype: torch.dtype) -> torch.Tensor:
