@@ -16,6 +16,7 @@ from nftorch.costs import CostContext, aircraft_violation, detours_nm, make_cost
 from nftorch.errors import ConfigError
 from nftorch.goals import GoalDomain, goals_from_params
 from nftorch.metrics import compute_metrics, encounter_summary
+from nftorch.planner.step import recombine
 from nftorch.proposals import LocalProposal, PlanContext
 from nftorch.scenario import Aircraft, Scenario
 from nftorch.simulation import ModelConfig, build_closed_loop, initial_state
@@ -259,22 +260,50 @@ def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_viola
                           [-60.0, 110.0, 0.0, 450.0], [60.0, 90.0, math.pi, 450.0]], dtype=torch.float64)
     planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=2, repair="min-conflict"))
     step = planner._step
+    batches, evaluate = [], step.predictor.evaluate
+
+    def recording(scenario, state, z, active=None, held=True):
+        traj, ev = evaluate(scenario, state, z, active, held=held)
+        if held:
+            batches.append((z.clone(), traj, ev))
+        return traj, ev
+
+    step.predictor.evaluate = recording
     sampled = step.sample(sc, state, None, None, planner.generator)
-    assert sampled.z.shape[0] == 100 and sampled.feasible_count == 0
-    # the search ranks the candidates as flown with the speed hold (the fallback re-scored them without)
-    traj, ev = step.predictor.evaluate(sc, sampled.state, sampled.z, sampled.active)
+    assert sampled.feasible_count == 0
+    sizes = [b[0].shape[0] for b in batches]
+
+    assert sizes[:4] == [20, 20, 20, 20] and sizes.count(20) == 5 and set(sizes) == {1, 20}
     ctx = step.predictor.cost_context(sc)
-    single = 0
-    for start in (60, 80):  # the two repair rounds of 20 candidates
-        anchor = min(range(start), key=lambda i: (float(ev.value[i]), float(ev.violation[i])))
-        shares = aircraft_violation(traj, ctx)[anchor]
-        conflicting = set((shares > 0).nonzero().flatten().tolist())
-        assert conflicting and conflicting <= {0, 1}
-        for row in range(start, start + 20):
-            changed = set((sampled.z[row] != sampled.z[anchor]).flatten(1).any(1).nonzero().flatten().tolist())
-            assert changed <= conflicting and len(changed) <= 1
-            single += len(changed) == 1
+    z_all = torch.cat([b[0] for b in batches])
+    violation = torch.cat([b[2].violation for b in batches])
+    shares = torch.cat([aircraft_violation(b[1], ctx) for b in batches])  # (candidates, A)
+    single, start = 0, 60
+    for n in range(3, len(batches)):
+        z, ev = batches[n][0], batches[n][2]
+        if z.shape[0] == 1:  # the merge of the previous round's best single redraws
+            prev = start - batches[n - 1][0].shape[0]
+            assert torch.equal(z[0], recombine(z_all[anchor], violation[anchor], z_all[prev:start], violation[prev:start]))
+        else:
+            anchor = int(torch.argmin(violation[:start]))  # the least-violating candidate so far
+            conflicting = set((shares[anchor] > 0).nonzero().flatten().tolist())
+            assert conflicting and conflicting <= {0, 1}
+            for c in z:
+                changed = set((c != z_all[anchor]).flatten(1).any(1).nonzero().flatten().tolist())
+                assert changed <= conflicting and len(changed) <= 1
+                single += len(changed) == 1
+        start += z.shape[0]
     assert single >= 36  # (a redraw clipped back onto the anchor's plan leaves a row unchanged)
+
+
+def test_recombine_takes_each_aircrafts_best_improving_redraw():
+    anchor = torch.zeros(3, 1, 2)
+    z = anchor.repeat(4, 1, 1, 1)
+    z[0, 0], z[1, 0], z[2, 1], z[3, 2] = 0.1, 0.2, 0.3, 0.4  # rows redraw aircraft 0, 0, 1, 2
+    violation = torch.tensor([5.0, 3.0, 4.0, 9.0])  # the anchor violates 6: row 3 is worse
+    merged = recombine(anchor, torch.tensor(6.0), z, violation)
+    assert torch.equal(merged[:, 0, 0], torch.tensor([0.2, 0.3, 0.0]))  # aircraft 0 from row 1 (3 < 5)
+    assert recombine(anchor, torch.tensor(3.5), z, violation) is None  # only aircraft 0 improves
 
 
 @pytest.mark.parametrize("clear", [None, 2])

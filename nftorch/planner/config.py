@@ -83,7 +83,9 @@ class MPCConfig:
             every candidate is the least-violating candidate so far with the plan of a *single*
             aircraft redrawn, one of those that lose separation (or leave the envelope) in it, so
             the search over all the conflicting aircraft's plans at once becomes many searches over
-            one aircraft's plan (a min-conflicts local search).
+            one aircraft's plan (a min-conflicts local search); after each such round one more
+            candidate merges, for every aircraft, its best redraw of the round if it lowered the
+            violation (:func:`~nftorch.planner.step.recombine`), so a round can fix many aircraft.
         clear_segments: None, or when no candidate is feasible over the whole horizon, the step
             applies the least-violating of those feasible over its first ``clear_segments``
             segments (flown with the speed hold; the rest of the horizon is replanned at the next

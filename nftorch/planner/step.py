@@ -8,7 +8,7 @@ in one batch, scores them,
 runs the annealing chain over the scores and picks the best (the chain's or the lowest-cost
 candidate). A search that found nothing feasible runs up to ``repair_rounds`` more rounds
 (``repair="min-conflict"``: each candidate the least-violating one with a single conflicting
-aircraft's plan redrawn). If no candidate is feasible, the step *falls back* to the candidate with the smallest
+aircraft's plan redrawn, then one candidate merging every aircraft's best redraw). If no candidate is feasible, the step *falls back* to the candidate with the smallest
 constraint violation. The result, a :class:`SampledStep`, goes to the refiner (if refinement is on)
 and then to :func:`assemble_plan`, which builds the :class:`Plan` and its :class:`PlanInfo`.
 """
@@ -172,8 +172,18 @@ class PlanStep:
             zs, logs, trajs, evs = [], [], [], []  # per round: (n_r, A, N, 2), (n_r,), rollouts, costs
             k = self.predictor.k_wind
 
+            def evaluate(z: torch.Tensor, log_g: torch.Tensor) -> CostEval:
+                traj, ev = self.predictor.evaluate(scenario, state, z, active)
+                finite = torch.isfinite(traj.states).flatten(1).all(-1).view(-1, k).all(1)
+                if not bool(finite.all()):  # a non-finite candidate is an infeasible candidate
+                    inf = torch.full_like(ev.value, math.inf)
+                    ev = type(ev)(torch.where(finite, ev.value, inf), ev.feasible & finite,
+                                  torch.where(finite, ev.violation, inf))
+                zs.append(z), logs.append(log_g), trajs.append(traj), evs.append(ev)
+                return ev
+
             def search_round(r: int, n_r: int, repair: bool = False) -> None:
-                proposal, ctx = self.proposal, context
+                proposal, ctx, anchor = self.proposal, context, None
                 if r > 0:  # later rounds search around the best candidates so far
                     z_all, ev_all = _cat(zs), _cat_evals(evs)
                     top = _ranking(ev_all.value, ev_all.violation)[: cfg.round_anchors]
@@ -181,7 +191,7 @@ class PlanStep:
                     if repair and cfg.repair == "min-conflict":
                         conflicting = self.conflicting(scenario, trajs, top[0]) & active
                         if bool(conflicting.any()):  # else (a non-finite rollout): a plain repair round
-                            proposal = _SINGLE_REDRAW
+                            proposal, anchor = _SINGLE_REDRAW, (z_all[top[0]], ev_all.violation[top[0]])
                             ctx = replace(context, anchors=z_all[top[:1]], involved=conflicting)
                 z, log_g = proposal.sample(ctx, n_r, generator)
                 if r == 0 and context.anchors is not None:  # the anchors themselves are the first candidates
@@ -191,13 +201,11 @@ class PlanStep:
                 elif r == 0 and cfg.warm_start:
                     z = torch.cat((shifted.unsqueeze(0).to(z), z[1:]), 0)
                     log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0).to(z)).to(log_g), log_g[1:]))
-                traj, ev = self.predictor.evaluate(scenario, state, z, active)
-                finite = torch.isfinite(traj.states).flatten(1).all(-1).view(-1, k).all(1)
-                if not bool(finite.all()):  # a non-finite candidate is an infeasible candidate
-                    inf = torch.full_like(ev.value, math.inf)
-                    ev = type(ev)(torch.where(finite, ev.value, inf), ev.feasible & finite,
-                                  torch.where(finite, ev.violation, inf))
-                zs.append(z), logs.append(log_g), trajs.append(traj), evs.append(ev)
+                ev = evaluate(z, log_g)
+                if anchor is not None:  # every aircraft's best single redraw, all at once
+                    merged = recombine(anchor[0].to(z), anchor[1], z, ev.violation)
+                    if merged is not None:
+                        evaluate(merged.unsqueeze(0), log_g[:1])
 
             for r, n_r in enumerate(sizes):
                 search_round(r, n_r)
@@ -300,6 +308,24 @@ def assemble_plan(sampled: SampledStep, refinement=None) -> tuple[Plan, PlanInfo
         predicted=chosen,
     )
     return plan, info
+
+
+def recombine(anchor: torch.Tensor, anchor_violation: torch.Tensor, z: torch.Tensor,
+              violation: torch.Tensor) -> torch.Tensor | None:
+    """The min-conflict round's merge: ``anchor`` ``(A, N, 2)`` with, for every aircraft, its plan
+    from the least-violating of the candidates ``z`` ``(n, A, N, 2)`` (each ``anchor`` with at most
+    one aircraft's plan changed) that changed it and violate less than the anchor. None unless at
+    least two aircraft improve (one alone is that candidate itself)."""
+    changed = (z != anchor).flatten(2).any(-1)  # (n, A)
+    better = changed & (violation < anchor_violation).unsqueeze(-1)
+    inf = torch.tensor(math.inf, dtype=violation.dtype, device=violation.device)
+    v = torch.where(better, violation.unsqueeze(-1), inf)
+    row = v.argmin(0)  # (A,)
+    take = torch.isfinite(v.amin(0))
+    if int(take.sum()) < 2:
+        return None
+    a = torch.arange(anchor.shape[0], device=anchor.device)
+    return torch.where(take[:, None, None], z[row, a], anchor)
 
 
 #: the min-conflict repair's draw: one involved aircraft's plan redrawn per candidate, nothing else
