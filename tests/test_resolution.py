@@ -231,18 +231,22 @@ def _blinded(planner: MPCPlanner, calls: int) -> MPCPlanner:
     return planner
 
 
-@pytest.mark.parametrize("repair, blind, candidates, held", [
-    (0, 3, 60, False),  # no repair: the step falls back (re-scored without the hold)
-    (2, 3, 80, True),  # one repair round finds a feasible candidate and the search stops
-    (2, 4, 100, True),  # two
-    (2, 0, 60, True),  # a search that found a feasible candidate is not extended
+@pytest.mark.parametrize("repair, blind, polish, candidates, held", [
+    (0, 3, 0, 60, False),  # no repair: the step falls back (re-scored without the hold)
+    (2, 3, 0, 80, True),  # one repair round finds a feasible candidate and the search stops
+    (2, 4, 0, 100, True),  # two
+    (2, 0, 0, 60, True),  # a search that found a feasible candidate is not extended
+    (2, 3, 1, 100, True),  # one polishing round after the repair
+    (2, 0, 1, 60, True),  # no repair ran, nothing to polish
+    (2, 5, 1, 100, False),  # the repair found nothing feasible: no polish, a fallback
 ])
-def test_repair_rounds_search_on_before_a_fallback(repair, blind, candidates, held):
+def test_repair_rounds_search_on_before_a_fallback(repair, blind, polish, candidates, held):
     sc = Scenario("head-on", 300.0, (
         Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 10.0, 0.0),
         Aircraft("AC2", 60.0, -10.0, 180.0, 470.0, -200.0, -10.0, 180.0),
     ))
-    planner = _blinded(MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=repair)), blind)
+    config = MPCConfig(samples=60, search_rounds=3, repair_rounds=repair, repair_polish=polish)
+    planner = _blinded(MPCPlanner(config), blind)
     sampled = planner._step.sample(sc, None, None, None, planner.generator)
     assert sampled.z.shape[0] == candidates
     assert sampled.held is held and not sampled.fallback and sampled.feasible_count > 0
@@ -361,6 +365,8 @@ def test_search_rounds_are_checked():
         MPCConfig(round_anchors=0)
     with pytest.raises(ConfigError, match="repair_rounds"):
         MPCConfig(repair_rounds=-1)
+    with pytest.raises(ConfigError, match="repair_polish"):
+        MPCConfig(repair_polish=-1)
     with pytest.raises(ConfigError, match="repair must be one of"):
         MPCConfig(repair="greedy")
     assert MPCConfig.paper().search_rounds == 1

@@ -86,6 +86,9 @@ class MPCConfig:
             one aircraft's plan (a min-conflicts local search); after each such round one more
             candidate merges, for every aircraft, its best redraw of the round if it lowered the
             violation (:func:`~nftorch.planner.step.recombine`), so a round can fix many aircraft.
+        repair_polish: after repair rounds that found a feasible candidate, this many ordinary
+            search rounds around the best candidates (the repair minimises the violation, not the
+            cost, so its first feasible plan may be a long detour).
         clear_segments: None, or when no candidate is feasible over the whole horizon, the step
             applies the least-violating of those feasible over its first ``clear_segments``
             segments (flown with the speed hold; the rest of the horizon is replanned at the next
@@ -117,6 +120,7 @@ class MPCConfig:
     round_anchors: int = 2
     repair_rounds: int = 0
     repair: str = "search"
+    repair_polish: int = 0
     clear_segments: int | None = None
     chain_best: str = "first"
 
@@ -135,6 +139,8 @@ class MPCConfig:
         positive("round_anchors", int)
         if isinstance(self.repair_rounds, bool) or not isinstance(self.repair_rounds, int) or self.repair_rounds < 0:
             raise ConfigError(f"repair_rounds must be an integer >= 0, got {self.repair_rounds!r}")
+        if isinstance(self.repair_polish, bool) or not isinstance(self.repair_polish, int) or self.repair_polish < 0:
+            raise ConfigError(f"repair_polish must be an integer >= 0, got {self.repair_polish!r}")
         if self.repair not in REPAIRS:
             raise ConfigError(f"repair must be one of {REPAIRS}, got {self.repair!r}")
         if self.clear_segments is not None and (isinstance(self.clear_segments, bool) or not isinstance(
