@@ -252,7 +252,8 @@ def test_repair_rounds_search_on_before_a_fallback(repair, blind, polish, candid
     assert sampled.held is held and not sampled.fallback and sampled.feasible_count > 0
 
 
-def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_violating_candidate():
+@pytest.mark.parametrize("repair", ["min-conflict", "min-conflict-merge"])
+def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_violating_candidate(repair):
     sc = Scenario("crossing", 300.0, (
         Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 1.5, 0.0),
         Aircraft("AC2", -60.0, -10.0, 0.0, 450.0, 200.0, -1.5, 0.0),
@@ -262,7 +263,7 @@ def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_viola
     # planned from a state where AC1 and AC2 fly 3 nm apart side by side: no plan is feasible
     state = torch.tensor([[-60.0, 1.5, 0.0, 450.0], [-60.0, -1.5, 0.0, 450.0],
                           [-60.0, 110.0, 0.0, 450.0], [60.0, 90.0, math.pi, 450.0]], dtype=torch.float64)
-    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=2, repair="min-conflict"))
+    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=2, repair=repair))
     step = planner._step
     batches, evaluate = [], step.predictor.evaluate
 
@@ -277,7 +278,8 @@ def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_viola
     assert sampled.feasible_count == 0
     sizes = [b[0].shape[0] for b in batches]
 
-    assert sizes[:4] == [20, 20, 20, 20] and sizes.count(20) == 5 and set(sizes) == {1, 20}
+    assert sizes[:4] == [20, 20, 20, 20] and sizes.count(20) == 5
+    assert set(sizes) == ({1, 20} if repair == "min-conflict-merge" else {20})
     ctx = step.predictor.cost_context(sc)
     z_all = torch.cat([b[0] for b in batches])
     violation = torch.cat([b[2].violation for b in batches])

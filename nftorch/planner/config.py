@@ -20,7 +20,7 @@ from ..wind import WindConfig
 #: ``MPCConfig.dtype`` -> the dtype candidates are rolled out in
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 #: how repair rounds draw (``MPCConfig.repair``)
-REPAIRS = ("search", "min-conflict")
+REPAIRS = ("search", "min-conflict", "min-conflict-merge")
 
 
 @dataclass(frozen=True)
@@ -83,9 +83,10 @@ class MPCConfig:
             every candidate is the least-violating candidate so far with the plan of a *single*
             aircraft redrawn, one of those that lose separation (or leave the envelope) in it, so
             the search over all the conflicting aircraft's plans at once becomes many searches over
-            one aircraft's plan (a min-conflicts local search); after each such round one more
-            candidate merges, for every aircraft, its best redraw of the round if it lowered the
-            violation (:func:`~nftorch.planner.step.recombine`), so a round can fix many aircraft.
+            one aircraft's plan (a min-conflicts local search). ``"min-conflict-merge"``: the same, and
+            after each round one more candidate merges, for every aircraft, its best redraw of the
+            round if it lowered the violation (:func:`~nftorch.planner.step.recombine`), so a round
+            can fix many aircraft.
         repair_polish: after repair rounds that found a feasible candidate, this many ordinary
             search rounds around the best candidates (the repair minimises the violation, not the
             cost, so its first feasible plan may be a long detour).

@@ -8,7 +8,8 @@ in one batch, scores them,
 runs the annealing chain over the scores and picks the best (the chain's or the lowest-cost
 candidate). A search that found nothing feasible runs up to ``repair_rounds`` more rounds
 (``repair="min-conflict"``: each candidate the least-violating one with a single conflicting
-aircraft's plan redrawn, then one candidate merging every aircraft's best redraw). If no candidate is feasible, the step *falls back* to the candidate with the smallest
+aircraft's plan redrawn; ``"min-conflict-merge"``: then one candidate merging every aircraft's
+best redraw). If no candidate is feasible, the step *falls back* to the candidate with the smallest
 constraint violation. The result, a :class:`SampledStep`, goes to the refiner (if refinement is on)
 and then to :func:`assemble_plan`, which builds the :class:`Plan` and its :class:`PlanInfo`.
 """
@@ -188,7 +189,7 @@ class PlanStep:
                     z_all, ev_all = _cat(zs), _cat_evals(evs)
                     top = _ranking(ev_all.value, ev_all.violation)[: cfg.round_anchors]
                     context.anchors = z_all[top]
-                    if repair and cfg.repair == "min-conflict":
+                    if repair and cfg.repair.startswith("min-conflict"):
                         conflicting = self.conflicting(scenario, trajs, top[0]) & active
                         if bool(conflicting.any()):  # else (a non-finite rollout): a plain repair round
                             proposal, anchor = _SINGLE_REDRAW, (z_all[top[0]], ev_all.violation[top[0]])
@@ -202,7 +203,7 @@ class PlanStep:
                     z = torch.cat((shifted.unsqueeze(0).to(z), z[1:]), 0)
                     log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0).to(z)).to(log_g), log_g[1:]))
                 ev = evaluate(z, log_g)
-                if anchor is not None:  # every aircraft's best single redraw, all at once
+                if anchor is not None and cfg.repair == "min-conflict-merge":  # each aircraft's best redraw at once
                     merged = recombine(anchor[0].to(z), anchor[1], z, ev.violation)
                     if merged is not None:
                         evaluate(merged.unsqueeze(0), log_g[:1])
