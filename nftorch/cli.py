@@ -146,6 +146,7 @@ def _run_field(args: argparse.Namespace) -> int:
 def _configure_run(p: argparse.ArgumentParser) -> None:
     from .costs import COSTS
     from .planner import MPCConfig
+    from .planner.config import REPAIRS
 
     d = MPCConfig()
     p.add_argument("--scenario", required=True, metavar="S",
@@ -180,6 +181,11 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                         "the paper preset has no hold anyway)")
     p.add_argument("--turn-rate-bank-deg", type=_positive_float, default=None, metavar="DEG",
                    help="reject plans turning faster than a bank angle of DEG degrees allows (default off)")
+    p.add_argument("--repair-rounds", type=_nonnegative_int, default=None, metavar="R",
+                   help="search rounds a step adds before it falls back when nothing is feasible "
+                        f"(default {d.repair_rounds}; the paper preset draws one round and never repairs)")
+    p.add_argument("--repair", choices=REPAIRS, default=None,
+                   help=f"how those rounds draw (default {d.repair}; see MPCConfig.repair)")
     p.add_argument("--refine-steps", type=_nonnegative_int, default=0, metavar="S",
                    help="gradient-refinement steps on the best sampled plans each MPC step (default 0: off)")
     p.add_argument("--refine-top-k", type=_positive_int, default=4, metavar="K",
@@ -230,6 +236,10 @@ def _run_run(args: argparse.Namespace) -> int:
         dtype=args.dtype, refine=RefineConfig(steps=args.refine_steps, top_k=args.refine_top_k, lr=args.refine_lr))
     if args.cost is not None:
         options["cost"] = args.cost
+    if args.repair_rounds is not None:
+        options["repair_rounds"] = args.repair_rounds
+    if args.repair is not None:
+        options["repair"] = args.repair
     if args.proposal is not None:
         options["proposal"] = args.proposal
         if args.proposal != "local":  # a proposal with a density: Table 2's chain

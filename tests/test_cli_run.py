@@ -118,7 +118,7 @@ def test_same_seed_is_reproducible_and_another_seed_differs(tmp_path):
 @pytest.mark.parametrize("option", [
     ["--samples", "0"], ["--samples", "2.5"], ["--cost", "nope"], ["--horizon", "-1"], ["--horizon", "0"],
     ["--sampling-time", "0"], ["--max-minutes", "nan"], ["--seed", "-1"], ["--dtype", "float16"],
-    ["--acceptance", "sometimes"], ["--turn-rate-bank-deg", "-5"],
+    ["--acceptance", "sometimes"], ["--turn-rate-bank-deg", "-5"], ["--repair-rounds", "-1"], ["--repair", "greedy"],
 ])
 def test_bad_options_are_argparse_usage_errors(tmp_path, capsys, option):
     with pytest.raises(SystemExit) as e:
@@ -130,6 +130,13 @@ def test_bad_options_are_argparse_usage_errors(tmp_path, capsys, option):
     assert last.startswith("nftorch run: error: argument " + option[0]), err
     assert err.startswith("usage: nftorch run")
     assert not (tmp_path / "o").exists()
+
+
+def test_repair_options_reach_the_planner(tmp_path):
+    out = tmp_path / "o"
+    assert _run(out, "--repair-rounds", "2", "--repair", "min-conflict-merge", "--no-plots") == 0
+    planner = _strict_json(out / "result.json")["planner"]
+    assert (planner["repair_rounds"], planner["repair"]) == (2, "min-conflict-merge")
 
 
 @pytest.mark.parametrize("option, words", [
