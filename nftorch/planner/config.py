@@ -119,8 +119,8 @@ class MPCConfig:
     direct_ranges: tuple[float, ...] = (1.0, 0.85, 0.7)
     search_rounds: int = 6
     round_anchors: int = 2
-    repair_rounds: int = 0
-    repair: str = "search"
+    repair_rounds: int = 6
+    repair: str = "min-conflict"
     repair_polish: int = 0
     clear_segments: int | None = None
     chain_best: str = "first"
@@ -185,7 +185,7 @@ class MPCConfig:
         one round and Table 2's chain with its index range and the latest state on ties
         (``chain_best="paper"``), the goal domain without the extend rule, and :meth:`ModelConfig.paper`."""
         base = cls(cost="distance", proposal="uniform", select="chain", chain_best="paper",
-                   domain=GoalDomain(extend=False), model=ModelConfig.paper(), search_rounds=1)
+                   domain=GoalDomain(extend=False), model=ModelConfig.paper(), search_rounds=1, repair_rounds=0)
         try:
             return replace(base, **overrides)
         except TypeError as exc:
