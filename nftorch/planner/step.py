@@ -211,15 +211,13 @@ class PlanStep:
             for r, n_r in enumerate(sizes):
                 search_round(r, n_r)
             if len(sizes) > 1:  # an iterated search that found nothing feasible searches on before it falls back
-                repaired, r = False, len(sizes)
-                for r in range(len(sizes), len(sizes) + cfg.repair_rounds):
+                for _ in range(cfg.repair_rounds):
                     if any(bool(e.feasible.any()) for e in evs):
                         break
-                    search_round(r, sizes[-1], repair=True)
-                    repaired = True
-                if repaired and any(bool(e.feasible.any()) for e in evs):
-                    for p in range(cfg.repair_polish):  # ordinary rounds around the repaired plan
-                        search_round(r + 1 + p, sizes[-1])
+                    search_round(len(sizes), sizes[-1], repair=True)
+                if len(evs) > len(sizes) and any(bool(e.feasible.any()) for e in evs):  # a repair found one
+                    for _ in range(cfg.repair_polish):  # ordinary rounds around the repaired plan
+                        search_round(len(sizes), sizes[-1])
             z, log_g, traj, ev = _cat(zs), _cat(logs), _cat_trajectories(trajs), _cat_evals(evs)
             rolled_out = time.perf_counter()
             chain = annealing_sampler(ev.value, log_g, generator, cfg.annealing, cfg.acceptance, cfg.chain_best)
