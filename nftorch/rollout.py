@@ -22,6 +22,7 @@ through the public ``law(state, field, goal)`` interface; docs/performance.md). 
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, replace
 from typing import Any, Callable, Union
@@ -168,6 +169,22 @@ class Trajectory:
 _CHECKPOINT_CHUNK = 10
 #: ``rollout(..., checkpoint=None)`` recomputes when the backward would keep more than this
 _AUTO_CHECKPOINT_BYTES = 1 << 30
+
+
+def hold_speed(loop: ClosedLoop, held: "torch.Tensor | bool") -> ClosedLoop:
+    """``loop`` with its speed hold (``speed_range``) kept only for the ``held`` aircraft (an
+    ``(A,)`` bool tensor, or one bool for all); the others fly the law's speed. A loop without a
+    speed hold is returned unchanged."""
+    if loop.speed_range is None:
+        return loop
+    if not isinstance(held, torch.Tensor) or held.dim() == 0 or bool(held.all()) or not bool(held.any()):
+        all_held = bool(held.all()) if isinstance(held, torch.Tensor) else bool(held)
+        return loop if all_held else replace(loop, speed_range=None)
+    dtype, device = loop.destinations.dtype, loop.destinations.device
+    mask = held.to(device).unsqueeze(-1)
+    lo, hi = (torch.as_tensor(v, dtype=dtype, device=device) for v in loop.speed_range)
+    inf = torch.tensor(math.inf, dtype=dtype, device=device)
+    return replace(loop, speed_range=(torch.where(mask, lo, -inf), torch.where(mask, hi, inf)))
 
 
 def backward_memory_bytes(batch: int, n_aircraft: int, n_steps: int, dtype: torch.dtype, manual: bool = True) -> int:

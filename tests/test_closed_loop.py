@@ -267,6 +267,28 @@ def test_speed_hold_saturates_the_commanded_speed_and_never_pushes_an_entry_spee
     torch.testing.assert_close(held.x, 0.1 * held.u)  # the position follows the held speed
 
 
+@pytest.mark.parametrize("held", [(True, False), (False, True)])
+def test_hold_speed_keeps_only_the_held_aircraft_inside_the_envelope(held):
+    from nftorch.rollout import hold_speed
+    from nftorch.scenario import Aircraft
+
+    # two aircraft 120 nm apart flying straight at goals 20 nm ahead: the law brakes them towards ~140 kt
+    sc = Scenario("two", 300.0, (Aircraft("AC1", -100.0, 60.0, 0.0, 450.0, -80.0, 60.0, 0.0),
+                                  Aircraft("AC2", -100.0, -60.0, 0.0, 450.0, -80.0, -60.0, 0.0)))
+    loop = build_closed_loop(sc, ModelConfig(), torch.float64)
+    x0, goals = initial_state(sc, torch.float64), loop.destinations[None, :, None, :]
+
+    def min_speed(h):
+        return rollout(hold_speed(loop, h), x0, goals, 1, 25).speeds_kt[0].amin(-1)
+
+    lo = sc.speed_limits_kt[0]
+    free, both, mixed = min_speed(False), min_speed(True), min_speed(torch.tensor(held))
+    assert bool((free < 200.0).all()) and bool((both >= lo).all())
+    for i, h in enumerate(held):
+        assert float(mixed[i]) == pytest.approx(float(both[i] if h else free[i]), abs=1e-9)
+    assert hold_speed(dataclasses.replace(loop, speed_range=None), torch.tensor(held)).speed_range is None
+
+
 def test_pure_navigation_function_flies_the_laws_speed_below_the_envelope():
     # no ground plan, no speed hold: near its destination the law slows the aircraft below 366 kt
     result = simulate(paper3(), 80.0)

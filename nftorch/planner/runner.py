@@ -21,7 +21,7 @@ import torch
 from ..errors import NumericalError
 from ..faults import Fault, GroundLink, parse_fault
 from ..metrics import Metrics, compute_metrics
-from ..rollout import ClosedLoop, Trajectory, check_finite, rollout
+from ..rollout import ClosedLoop, Trajectory, check_finite, hold_speed, rollout
 from ..scenario import Scenario
 from ..simulation import concat_trajectories, initial_state
 from ..wind import WindConfig, WindField
@@ -141,7 +141,7 @@ def run_closed_loop(
             previous = planned.z
             goals_now = link.deliver(step, t_min, planned.predicted.goals[0].to(torch.float64), plant.destinations)
             with torch.inference_mode():
-                part = rollout(_held(plant, (link.age == 0) & info.speed_hold), state.unsqueeze(0), goals_now[None, :, None, :], 1,
+                part = rollout(hold_speed(plant, (link.age == 0) & info.speed_hold), state.unsqueeze(0), goals_now[None, :, None, :], 1,
                                cfg.steps_per_segment, active.unsqueeze(0))
             try:
                 check_finite(part, scenario.ids, where=f"MPC step {step}", start_time_min=t_min)
@@ -172,21 +172,6 @@ def run_closed_loop(
         numerical.partial = result  # the run up to the last finite step, for the caller to save
         raise numerical
     return result
-
-
-def _held(plant: ClosedLoop, held: torch.Tensor) -> ClosedLoop:
-    """The plant of one executed segment: with the vehicle's speed hold
-    (``ModelConfig.speed_saturation``), only the ``held`` ``(A,)`` aircraft hold the envelope, those
-    flying a cleared plan computed this step; the others (a fallback step, a lost or late uplink) fly
-    the law's speed."""
-    if plant.speed_range is None or bool(held.all()):
-        return plant
-    if not bool(held.any()):
-        return replace(plant, speed_range=None)
-    held = held.unsqueeze(-1)
-    lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in plant.speed_range)
-    inf = torch.tensor(math.inf, dtype=torch.float64)
-    return replace(plant, speed_range=(torch.where(held, lo, -inf), torch.where(held, hi, inf)))
 
 
 def _result(scenario: Scenario, cfg: MPCConfig, parts: list[Trajectory], infos: list[PlanInfo],
