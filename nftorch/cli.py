@@ -21,6 +21,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
+from .argtypes import fraction as _fraction
 from .argtypes import nonnegative_int as _nonnegative_int
 from .argtypes import positive_float as _positive_float
 from .argtypes import positive_int as _positive_int
@@ -186,6 +187,9 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                         f"(default {d.repair_rounds}; the paper preset draws one round and never repairs)")
     p.add_argument("--repair", choices=REPAIRS, default=None,
                    help=f"how those rounds draw (default {d.repair}; see MPCConfig.repair)")
+    p.add_argument("--repair-min-gain", type=_fraction, default=None, metavar="G",
+                   help="stop the repair after a round that lowers the least violation by no more than this "
+                        "fraction (default: run every repair round; see MPCConfig.repair_min_gain)")
     p.add_argument("--refine-steps", type=_nonnegative_int, default=0, metavar="S",
                    help="gradient-refinement steps on the best sampled plans each MPC step (default 0: off)")
     p.add_argument("--refine-top-k", type=_positive_int, default=4, metavar="K",
@@ -240,6 +244,8 @@ def _run_run(args: argparse.Namespace) -> int:
         options["repair_rounds"] = args.repair_rounds
     if args.repair is not None:
         options["repair"] = args.repair
+    if args.repair_min_gain is not None:
+        options["repair_min_gain"] = args.repair_min_gain
     if args.proposal is not None:
         options["proposal"] = args.proposal
         if args.proposal != "local":  # a proposal with a density: Table 2's chain

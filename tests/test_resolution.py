@@ -400,3 +400,48 @@ def test_the_paper_preset_flies_the_whole_envelope_under_cost_13():
     assert m.los_count == 0 and m.all_arrived and not result.fallback_steps
     assert max(m.arrival_time_min.values()) < 50.5
     assert 366.0 <= m.min_speed_kt < 380.0 and 530.0 < m.max_speed_kt <= 540.0
+
+
+@pytest.mark.parametrize("gain", [None, 0.0, 0.3, 0.99])
+def test_a_stalled_repair_stops_early(gain):
+    sc = Scenario("crossing", 300.0, (
+        Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 1.5, 0.0),
+        Aircraft("AC2", -60.0, -10.0, 0.0, 450.0, 200.0, -1.5, 0.0),
+        Aircraft("AC3", -60.0, 110.0, 0.0, 450.0, 200.0, 110.0, 0.0),
+        Aircraft("AC4", 60.0, 90.0, 180.0, 450.0, -200.0, 90.0, 180.0),
+    ))
+    # AC1 and AC2 side by side 3 nm apart: no plan is feasible, so every repair round runs unless it stalls
+    state = torch.tensor([[-60.0, 1.5, 0.0, 450.0], [-60.0, -1.5, 0.0, 450.0],
+                          [-60.0, 110.0, 0.0, 450.0], [60.0, 90.0, math.pi, 450.0]], dtype=torch.float64)
+    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=6, repair_min_gain=gain))
+    step = planner._step
+    minima, evaluate = [], step.predictor.evaluate
+
+    def recording(scenario, state, z, active=None, held=True):
+        traj, ev = evaluate(scenario, state, z, active, held=held)
+        if held is True:
+            minima.append(float(ev.violation.min()))
+        return traj, ev
+
+    step.predictor.evaluate = recording
+    sampled = step.sample(sc, state, None, None, planner.generator)
+    assert sampled.fallback
+    best = [min(minima[: k + 1]) for k in range(len(minima))]  # least violation so far, per round
+    repairs = len(minima) - 3
+    assert 1 <= repairs <= 6
+    gains = [1.0 - best[k] / best[k - 1] for k in range(3, len(best))]
+    if gain is None:
+        assert repairs == 6
+        return
+    assert all(g > gain for g in gains[:-1])  # every round but the last lowered it by more than the gain
+    assert repairs == 6 or gains[-1] <= gain  # the last one hit the cap or stalled
+    if gain == 0.0:
+        assert repairs == 5  # round 5 did not lower it
+    if gain == 0.99:
+        assert repairs == 1
+
+
+def test_repair_min_gain_is_validated():
+    for bad in (-0.1, 1.0, True, "0.1"):
+        with pytest.raises(ConfigError, match="repair_min_gain"):
+            MPCConfig(repair_min_gain=bad)

@@ -90,6 +90,10 @@ class MPCConfig:
             after each round one more candidate merges, for every aircraft, its best redraw of the
             round if it lowered the violation (:func:`~nftorch.planner.step.recombine`), so a round
             can fix many aircraft.
+        repair_min_gain: None, or the repair stops early, after a round that lowered the least
+            violation so far by no more than this fraction of it (a stalled repair: the step then
+            falls back without running the remaining rounds; 0 stops at a round that did not lower
+            it at all). None runs up to ``repair_rounds``.
         repair_polish: after repair rounds that found a feasible candidate, this many ordinary
             search rounds around the best candidates (the repair minimises the violation, not the
             cost, so its first feasible plan may be a long detour).
@@ -125,6 +129,7 @@ class MPCConfig:
     repair_rounds: int = 6
     repair: str = "min-conflict"
     repair_polish: int = 0
+    repair_min_gain: float | None = None
     clear_segments: int | None = None
     chain_best: str = "first"
 
@@ -145,6 +150,10 @@ class MPCConfig:
             raise ConfigError(f"repair_rounds must be an integer >= 0, got {self.repair_rounds!r}")
         if isinstance(self.repair_polish, bool) or not isinstance(self.repair_polish, int) or self.repair_polish < 0:
             raise ConfigError(f"repair_polish must be an integer >= 0, got {self.repair_polish!r}")
+        if self.repair_min_gain is not None and not (
+                isinstance(self.repair_min_gain, (int, float)) and not isinstance(self.repair_min_gain, bool)
+                and 0.0 <= self.repair_min_gain < 1.0):
+            raise ConfigError(f"repair_min_gain must be None or in [0, 1), got {self.repair_min_gain!r}")
         if self.repair not in REPAIRS:
             raise ConfigError(f"repair must be one of {REPAIRS}, got {self.repair!r}")
         if self.clear_segments is not None and (isinstance(self.clear_segments, bool) or not isinstance(

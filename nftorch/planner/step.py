@@ -214,7 +214,11 @@ class PlanStep:
                 for _ in range(cfg.repair_rounds):
                     if any(bool(e.feasible.any()) for e in evs):
                         break
+                    before = min(float(e.violation.min()) for e in evs)
                     search_round(len(sizes), sizes[-1], repair=True)
+                    after = min(float(e.violation.min()) for e in evs)
+                    if cfg.repair_min_gain is not None and after >= (1.0 - cfg.repair_min_gain) * before:
+                        break  # stalled: the round lowered the least violation by no more than the gain
                 if len(evs) > len(sizes) and any(bool(e.feasible.any()) for e in evs):  # a repair found one
                     for _ in range(cfg.repair_polish):  # ordinary rounds around the repaired plan
                         search_round(len(sizes), sizes[-1])
