@@ -106,21 +106,6 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str
     return "\n".join(lines)
 
 
-def proposal_planner(**overrides):
-    """The planner the learned proposal is trained under and evaluated against
-    (``train_proposal.py``, ``eval_proposal.py``): the paper preset as the shipped checkpoint
-    ``checkpoints/proposal.pt`` was made, with the goal gain ``K_u = 0.18`` and goals 20-150 nm
-    ahead. ``MPCConfig.paper()`` has since widened both (issue 15: ``K_u = 0.198``, 10-150 nm), and
-    a ``z`` of the unit cube means a goal of the domain the checkpoint learnt, so the pipeline keeps
-    its own. ``overrides``: :class:`~nftorch.MPCConfig` fields."""
-    from nftorch import MPCConfig, ModelConfig
-    from nftorch.goals import GoalDomain
-
-    model = ModelConfig.paper()
-    model = dataclasses.replace(model, gains=dataclasses.replace(model.gains, k_u=0.18))
-    return MPCConfig.paper(**{"domain": GoalDomain(extend=False, range_nm=(20.0, 150.0)), "model": model, **overrides})
-
-
 def init_worker() -> None:
     """One torch thread per process (two on 2 shared cores were 40-250x slower, docs/performance.md)."""
     import torch

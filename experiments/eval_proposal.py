@@ -42,7 +42,7 @@ from matplotlib.figure import Figure
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import explicit_options, fmt, markdown_table, parse_args, proposal_planner  # noqa: E402
+from common import explicit_options, fmt, markdown_table, parse_args  # noqa: E402
 
 from nftorch import MPCConfig, MPCPlanner, resolve_scenario  # noqa: E402
 from nftorch.errors import CheckpointError, ConfigError  # noqa: E402
@@ -237,7 +237,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     weight = None if args.uniform_weight < 0 else args.uniform_weight
     learned = load_proposal(ckpt, uniform_weight=weight, horizon=horizon)
     proposals = {"uniform": "uniform", "learned": learned}
-    base = proposal_planner(horizon=horizon, cost=cost, max_minutes=args.max_minutes)  # the checkpoint's planner
+    base = MPCConfig.paper(horizon=horizon, cost=cost, max_minutes=args.max_minutes)  # the checkpoint's planner
     scenarios = [resolve_scenario(n) for n in names]
     started = time.perf_counter()
 

@@ -1,6 +1,4 @@
-"""Eq. (11)'s p_i on theta_i, on theta_id, or forward only: pure NF under the paper's on-board loop
-with the goal gain K_u = 0.18 that the preset had when docs/model.md's table was measured (the preset
-has K_u = 0.198 since; tests/test_closed_loop.py checks the same equalities under it).
+"""Eq. (11)'s p_i on theta_i, on theta_id, or forward only: pure NF under the paper's on-board loop.
 
     PYTHONPATH=. python experiments/p_axis.py [MINUTES]     # 300 by default, ~25 s on one core
 

@@ -53,10 +53,10 @@ import torch
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import explicit_options, parse_args, proposal_planner  # noqa: E402
+from common import explicit_options, parse_args  # noqa: E402
 
 import nftorch  # noqa: E402
-from nftorch import MPCPlanner, random_encounter  # noqa: E402
+from nftorch import MPCConfig, MPCPlanner, random_encounter  # noqa: E402
 from nftorch.errors import ConfigError  # noqa: E402
 from nftorch.io import atomic_write_bytes, atomic_write_text, dumps_strict  # noqa: E402
 from nftorch.learned_proposal import (  # noqa: E402
@@ -181,8 +181,8 @@ def run_scenario(seed: int, args: Args) -> dict[str, Any]:
     # no warm start: every chosen z is then the best of `samples` fresh uniform proposals (with it,
     # about half the steps keep the shifted previous plan, whose repeated last segment, and the
     # nominal z = 0.5 plan of the first step, are point masses a density would chase)
-    planner = MPCPlanner(proposal_planner(samples=args.samples, horizon=args.horizon, cost=args.cost,
-                                          max_minutes=args.max_minutes, seed=seed, warm_start=False))
+    planner = MPCPlanner(MPCConfig.paper(samples=args.samples, horizon=args.horizon, cost=args.cost,
+                                         max_minutes=args.max_minutes, seed=seed, warm_start=False))
     started = time.perf_counter()
     result = planner.run(scenario, progress=False)
     if not result.complete:  # run() returns a partial result on Ctrl-C: never store it as finished
@@ -442,7 +442,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     metrics = {k: evaluate(net, ex[k], args.uniform_weight) for k in ("train", "val", "test")}
 
     meta = {"uniform_weight": args.uniform_weight, "horizon": args.horizon, "cost": args.cost,
-            "samples": args.samples, "domain": dataclasses.asdict(proposal_planner().domain),
+            "samples": args.samples, "domain": dataclasses.asdict(MPCConfig.paper().domain),
             "trained_epochs": st["epoch"], "best_epoch": st["best_epoch"],
             "test_loglik_per_aircraft_step": metrics["test"]["loglik_per_aircraft_step"],
             "nftorch": str(nftorch.__version__), "torch": str(torch.__version__)}

@@ -25,10 +25,6 @@ from .scenario import Scenario
 from .units import kt_to_nm_per_min, lateral_accel_internal, state_to_internal
 
 
-#: the paper preset's goal gain: 1.10 x the default's 0.18, so that the law's settled speed reaches
-#: ~531 kt (538 kt flown) and the top of the [366, 540] kt envelope is flyable (docs/model.md, control law item 2)
-PAPER_K_U = 0.198
-
 #: the speed hold keeps this far inside the envelope (kt): a speed held exactly at 366 kt reads
 #: 365.99997 kt after a float32 round trip, and the planner's envelope check would call it a violation
 HOLD_INSET_KT = 1e-3
@@ -80,12 +76,9 @@ class ModelConfig:
     @classmethod
     def paper(cls, **overrides) -> "ModelConfig":
         """The on-board loop as the paper reproduction uses it (``--preset paper``): heading gain
-        ``K_theta = 1/min``, goal gain ``K_u = 0.198`` (``PAPER_K_U``: the settled speed then spans
-        the whole [366, 540] kt envelope over :meth:`MPCConfig.paper`'s goal range), sensing range
-        ``d_s = R/3`` (100 nm), the paper's workspace term (felt everywhere), no bank limit, no speed
-        saturation."""
-        base = cls(gains=ControlGains(k_theta=1.0, k_u=PAPER_K_U),
-                   field=FieldParams(sensing_range=1.0 / 3.0, boundary_range=None),
+        ``K_theta = 1/min``, sensing range ``d_s = R/3`` (100 nm), the paper's workspace term (felt
+        everywhere), no bank limit, no speed saturation."""
+        base = cls(gains=ControlGains(k_theta=1.0), field=FieldParams(sensing_range=1.0 / 3.0, boundary_range=None),
                    bank_limit_deg=None, speed_saturation=False)
         return replace(base, **overrides)
 

@@ -111,24 +111,23 @@ def test_arrived_aircraft_leave_the_sector():
 def test_paper3_pure_navigation_function_reproduces_fig3_4():
     """Fig. 3-4 with the paper preset's (saturated) law: conflict-free, speeds decaying far below 366 kt at
     the goal. The figure's aircraft need over 300 min and never exceed 454 kt; this model arrives
-    after about 55 min, cruising at up to the law's bound K_u / (K_b + M) = 584 kt (K_u = 0.198:
-    with no MPC choosing nearer goals it flies above the envelope; docs/model.md, departure 2), and
-    brakes only in the last ~3 minutes."""
+    after about an hour, cruising at up to the law's bound K_u / (K_b + M) = 531 kt
+    (docs/model.md, departure 2), and brakes only in the last ~3 minutes."""
     res = simulate(paper3(), 300.0, model=ModelConfig.paper())
     m = res.metrics
     assert m.los_count == 0 and 70.0 < m.min_separation_nm < 80.0
     assert m.all_arrived
-    assert m.arrival_time_min == pytest.approx({"AC1": 56.7, "AC2": 56.8, "AC3": 54.8}, abs=1.5)
+    assert m.arrival_time_min == pytest.approx({"AC1": 62.0, "AC2": 62.3, "AC3": 60.2}, abs=1.5)
     assert 30.0 < m.min_speed_kt < 0.5 * 366.0  # Fig. 4: decays towards zero
-    assert 575.0 < m.max_speed_kt < 584.0
+    assert 520.0 < m.max_speed_kt < 531.0
     traj = res.trajectory
     per_min = round(1.0 / traj.dt)
     for i, k in enumerate(traj.arrival_step()[0].tolist()):
         speed = traj.speeds_kt[0, i, :k]
         cruise, approach = speed[: k - round(3.5 * per_min)], speed[k - 2 * per_min:]
-        assert (cruise >= 366.0).all(), i  # never below the envelope until the final approach
+        assert ((cruise >= 366.0) & (cruise <= 540.0)).all(), i  # inside the envelope until the final approach
         assert (approach.diff() <= 1e-9).all(), i  # then a monotonic decay ...
-        assert 250.0 < float(approach[0]) < 340.0 and float(approach[-1]) < 50.0, i  # ... to below 50 kt
+        assert 200.0 < float(approach[0]) < 260.0 and float(approach[-1]) < 50.0, i  # ... to below 50 kt
 
 
 def test_forward_only_never_flies_backwards():

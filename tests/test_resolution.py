@@ -391,17 +391,6 @@ def test_destination_near_the_workspace_edge_is_captured_on_the_first_approach()
     assert not MPCPlanner(MPCConfig(max_minutes=10.0, model=paper_boundary)).run(_near_edge_approach()).metrics.all_arrived
 
 
-def test_the_paper_preset_flies_the_whole_envelope_under_cost_13():
-    """Issue 15: with K_u = 0.198 and goals 10-150 nm ahead, paper3 under cost (13) flies speeds that
-    span [366, 540] kt and arrives before ~50 min, as the paper's (13) run does. (The earlier preset,
-    K_u = 0.18 with goals 20-150 nm, peaked near 503 kt and arrived at 52.6-54.9 min.)"""
-    result = MPCPlanner(MPCConfig.paper(samples=100)).run(resolve_scenario("paper3"))
-    m = result.metrics
-    assert m.los_count == 0 and m.all_arrived and not result.fallback_steps
-    assert max(m.arrival_time_min.values()) < 50.5
-    assert 366.0 <= m.min_speed_kt < 380.0 and 530.0 < m.max_speed_kt <= 540.0
-
-
 @pytest.mark.parametrize("gain", [None, 0.0, 0.3, 0.99])
 def test_a_stalled_repair_stops_early(gain):
     sc = Scenario("crossing", 300.0, (

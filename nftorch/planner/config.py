@@ -19,9 +19,6 @@ from ..wind import WindConfig
 
 #: ``MPCConfig.dtype`` -> the dtype candidates are rolled out in
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
-#: the paper preset's goal range (nm ahead): down to 10 nm so that the bottom of the envelope is
-#: reachable too (docs/model.md, control law item 2)
-PAPER_GOAL_RANGE_NM = (10.0, 150.0)
 #: how repair rounds draw (``MPCConfig.repair``)
 REPAIRS = ("search", "min-conflict", "min-conflict-merge")
 
@@ -195,12 +192,9 @@ class MPCConfig:
     def paper(cls, **overrides) -> "MPCConfig":
         """The paper's planner (``--preset paper``): cost (13), the uniform proposal ``g`` drawn in
         one round and Table 2's chain with its index range and the latest state on ties
-        (``chain_best="paper"``), the goal domain without the extend rule and with goals 10-150 nm
-        ahead (``PAPER_GOAL_RANGE_NM``: with :meth:`ModelConfig.paper`'s ``K_u`` the settled speeds
-        then span the envelope: ~344 kt settled at 10 nm, ~531 kt at 30-40 nm), and :meth:`ModelConfig.paper`."""
+        (``chain_best="paper"``), the goal domain without the extend rule, and :meth:`ModelConfig.paper`."""
         base = cls(cost="distance", proposal="uniform", select="chain", chain_best="paper",
-                   domain=GoalDomain(extend=False, range_nm=PAPER_GOAL_RANGE_NM), model=ModelConfig.paper(),
-                   search_rounds=1, repair_rounds=0)
+                   domain=GoalDomain(extend=False), model=ModelConfig.paper(), search_rounds=1, repair_rounds=0)
         try:
             return replace(base, **overrides)
         except TypeError as exc:
