@@ -122,7 +122,8 @@ def test_gradients_match_the_frozen_code():
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-12)
 
 
-def test_custom_law_takes_the_generic_path_with_the_same_result():
+@pytest.mark.parametrize("p_axis", ["heading", "desired"])
+def test_custom_law_takes_the_generic_path_with_the_same_result(p_axis):
     class Wrapped:  # a plain callable law: not a DipolarNFLaw
         name = "dnf-saturated"
 
@@ -131,11 +132,14 @@ def test_custom_law_takes_the_generic_path_with_the_same_result():
             self.gains = self.inner.gains
 
         def __call__(self, state, field, goal):
+            assert goal.shape[-1] == 3  # the goal's theta_id reaches a custom law (issue 15)
             return self.inner(state, field, goal)
 
     sc = random_encounter(4, seed=1)
     loop, x0, z = _problem(sc, 3, 2, 5)
-    custom = dataclasses.replace(loop, law=Wrapped(loop.law.gains))
+    gains = dataclasses.replace(loop.law.gains, forward_only=False, p_axis=p_axis)  # p_i on theta_id needs it
+    loop = dataclasses.replace(loop, law=make_control_law("dnf-saturated", gains))
+    custom = dataclasses.replace(loop, law=Wrapped(gains))
     domain = GoalDomain(extend=False)  # the frozen code's goal rule
     a = rollout(loop, x0, ParamGoals(z, loop, domain), 2, 20)
     b = rollout(custom, x0, ParamGoals(z, custom, domain), 2, 20)

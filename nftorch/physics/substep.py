@@ -71,7 +71,7 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None) -> tup
         (goal,) = seg
         state = torch.stack((x, y, theta, u), -1).transpose(0, 1)
         field = navigation_field(state[..., :2], goal[..., :2], goal[..., 2], lp.radii, lp.field_params, active.t())
-        control = ControlOutput(*(c.t() for c in lp.law(state, field, goal[..., :2])))
+        control = ControlOutput(*(c.t() for c in lp.law(state, field, goal)))  # goal: (B, A, 3) with theta_id
         new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, speed_range=lp.speed_range)
     omega = new.omega
     new_x, new_y = new.x, new.y
