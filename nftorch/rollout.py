@@ -175,11 +175,11 @@ def hold_speed(loop: ClosedLoop, held: "torch.Tensor | bool") -> ClosedLoop:
     """``loop`` with its speed hold (``speed_range``) kept only for the ``held`` aircraft (an
     ``(A,)`` bool tensor, or one bool for all); the others fly the law's speed. A loop without a
     speed hold is returned unchanged."""
-    if loop.speed_range is None:
+    held = torch.as_tensor(held, dtype=torch.bool)
+    if loop.speed_range is None or bool(held.all()):
         return loop
-    if not isinstance(held, torch.Tensor) or held.dim() == 0 or bool(held.all()) or not bool(held.any()):
-        all_held = bool(held.all()) if isinstance(held, torch.Tensor) else bool(held)
-        return loop if all_held else replace(loop, speed_range=None)
+    if not bool(held.any()):
+        return replace(loop, speed_range=None)
     dtype, device = loop.destinations.dtype, loop.destinations.device
     mask = held.to(device).unsqueeze(-1)
     lo, hi = (torch.as_tensor(v, dtype=dtype, device=device) for v in loop.speed_range)

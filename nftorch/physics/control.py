@@ -2,8 +2,8 @@
 
 A control law is a callable ``law(state, field, goal) -> ControlOutput`` on internal units, batched
 over ``(B, A)``; the rollout hands it ``goal`` as ``(B, A, 3)``: the goal position and the desired
-heading ``theta_id`` of its dipole. It is a swappable component: laws live in the registry ``CONTROL_LAWS`` and a new
-one is a class plus a line (:func:`register_control_law`).
+heading ``theta_id`` of its dipole. It is a swappable component: laws live in the registry
+``CONTROL_LAWS`` and a new one is a class plus a line (:func:`register_control_law`).
 
 The acceleration is returned split as ``a = forcing - damping * u`` so that the integrator can treat
 the (possibly very stiff, near other aircraft) damping implicitly; see :mod:`nftorch.physics.dynamics`.
