@@ -119,7 +119,7 @@ def test_same_seed_is_reproducible_and_another_seed_differs(tmp_path):
     ["--samples", "0"], ["--samples", "2.5"], ["--cost", "nope"], ["--horizon", "-1"], ["--horizon", "0"],
     ["--sampling-time", "0"], ["--max-minutes", "nan"], ["--seed", "-1"], ["--dtype", "float16"],
     ["--acceptance", "sometimes"], ["--turn-rate-bank-deg", "-5"], ["--repair-rounds", "-1"], ["--repair", "greedy"],
-    ["--repair-min-gain", "1.0"], ["--repair-min-gain", "x"],
+    ["--repair-min-gain", "1.0"], ["--repair-min-gain", "x"], ["--repair-max-violation", "-1"],
 ])
 def test_bad_options_are_argparse_usage_errors(tmp_path, capsys, option):
     with pytest.raises(SystemExit) as e:
@@ -135,9 +135,11 @@ def test_bad_options_are_argparse_usage_errors(tmp_path, capsys, option):
 
 def test_repair_options_reach_the_planner(tmp_path):
     out = tmp_path / "o"
-    assert _run(out, "--repair-rounds", "2", "--repair", "min-conflict-merge", "--repair-min-gain", "0.1", "--no-plots") == 0
+    assert _run(out, "--repair-rounds", "2", "--repair", "min-conflict-merge", "--repair-min-gain", "0.1",
+                "--repair-max-violation", "3000", "--no-plots") == 0
     planner = _strict_json(out / "result.json")["planner"]
-    assert (planner["repair_rounds"], planner["repair"], planner["repair_min_gain"]) == (2, "min-conflict-merge", 0.1)
+    assert (planner["repair_rounds"], planner["repair"], planner["repair_min_gain"], planner["repair_max_violation"]) == (
+        2, "min-conflict-merge", 0.1, 3000.0)
 
 
 @pytest.mark.parametrize("option, words", [

@@ -434,3 +434,27 @@ def test_repair_min_gain_is_validated():
     for bad in (-0.1, 1.0, True, "0.1"):
         with pytest.raises(ConfigError, match="repair_min_gain"):
             MPCConfig(repair_min_gain=bad)
+
+
+@pytest.mark.parametrize("limit, repairs", [(None, 6), (1e6, 6), (100.0, 0)])
+def test_a_hopeless_repair_is_skipped(limit, repairs):
+    sc = Scenario("crossing", 300.0, (
+        Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 1.5, 0.0),
+        Aircraft("AC2", -60.0, -10.0, 0.0, 450.0, 200.0, -1.5, 0.0),
+        Aircraft("AC3", -60.0, 110.0, 0.0, 450.0, 200.0, 110.0, 0.0),
+        Aircraft("AC4", 60.0, 90.0, 180.0, 450.0, -200.0, 90.0, 180.0),
+    ))
+    # AC1 and AC2 side by side 3 nm apart: the least violation after the search is ~800
+    state = torch.tensor([[-60.0, 1.5, 0.0, 450.0], [-60.0, -1.5, 0.0, 450.0],
+                          [-60.0, 110.0, 0.0, 450.0], [60.0, 90.0, math.pi, 450.0]], dtype=torch.float64)
+    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=6, repair_max_violation=limit))
+    sampled = planner._step.sample(sc, state, None, None, planner.generator)
+    assert sampled.fallback
+    assert sampled.z.shape[0] == 60 + 20 * repairs
+
+
+def test_repair_max_violation_is_validated():
+    for bad in (-1.0, True, "10"):
+        with pytest.raises(ConfigError, match="repair_max_violation"):
+            MPCConfig(repair_max_violation=bad)
+

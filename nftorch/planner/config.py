@@ -91,6 +91,10 @@ class MPCConfig:
             violation so far by no more than this fraction of it (a stalled repair: the step then
             falls back without running the remaining rounds; 0 stops at a round that did not lower
             it at all). None runs up to ``repair_rounds``.
+        repair_max_violation: None, or the repair runs only when the least violation after the
+            search is at most this (units of :func:`~nftorch.costs.constraint_violation`, 1e3 x
+            nm-min of predicted intrusion): a step further from feasible falls back at once. On
+            the tuning encounters every repair that started above ~3000 failed (docs/model.md).
         repair_polish: after repair rounds that found a feasible candidate, this many ordinary
             search rounds around the best candidates (the repair minimises the violation, not the
             cost, so its first feasible plan may be a long detour).
@@ -127,6 +131,7 @@ class MPCConfig:
     repair: str = "min-conflict"
     repair_polish: int = 0
     repair_min_gain: float | None = None
+    repair_max_violation: float | None = None
     clear_segments: int | None = None
     chain_best: str = "first"
 
@@ -151,6 +156,10 @@ class MPCConfig:
                 isinstance(self.repair_min_gain, (int, float)) and not isinstance(self.repair_min_gain, bool)
                 and 0.0 <= self.repair_min_gain < 1.0):
             raise ConfigError(f"repair_min_gain must be None or in [0, 1), got {self.repair_min_gain!r}")
+        if self.repair_max_violation is not None and not (
+                isinstance(self.repair_max_violation, (int, float)) and not isinstance(self.repair_max_violation, bool)
+                and self.repair_max_violation >= 0):
+            raise ConfigError(f"repair_max_violation must be None or a number >= 0, got {self.repair_max_violation!r}")
         if self.repair not in REPAIRS:
             raise ConfigError(f"repair must be one of {REPAIRS}, got {self.repair!r}")
         if self.clear_segments is not None and (isinstance(self.clear_segments, bool) or not isinstance(
