@@ -252,17 +252,24 @@ def test_repair_rounds_search_on_before_a_fallback(repair, blind, polish, candid
     assert sampled.held is held and not sampled.fallback and sampled.feasible_count > 0
 
 
-@pytest.mark.parametrize("repair", ["min-conflict", "min-conflict-merge"])
-def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_violating_candidate(repair):
+def _no_feasible_plan() -> tuple[Scenario, torch.Tensor]:
+    """Four aircraft planned from a state where AC1 and AC2 fly 3 nm apart side by side, so that no
+    plan is feasible and every repair round runs; AC3 and AC4, head-on 20 nm apart 100 nm north, are
+    involved and resolvable. The least violation after a 60-sample search is about 800."""
     sc = Scenario("crossing", 300.0, (
         Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 1.5, 0.0),
         Aircraft("AC2", -60.0, -10.0, 0.0, 450.0, 200.0, -1.5, 0.0),
-        Aircraft("AC3", -60.0, 110.0, 0.0, 450.0, 200.0, 110.0, 0.0),  # head-on 20 nm apart, 100 nm
-        Aircraft("AC4", 60.0, 90.0, 180.0, 450.0, -200.0, 90.0, 180.0),  # north: involved, resolvable
+        Aircraft("AC3", -60.0, 110.0, 0.0, 450.0, 200.0, 110.0, 0.0),
+        Aircraft("AC4", 60.0, 90.0, 180.0, 450.0, -200.0, 90.0, 180.0),
     ))
-    # planned from a state where AC1 and AC2 fly 3 nm apart side by side: no plan is feasible
     state = torch.tensor([[-60.0, 1.5, 0.0, 450.0], [-60.0, -1.5, 0.0, 450.0],
                           [-60.0, 110.0, 0.0, 450.0], [60.0, 90.0, math.pi, 450.0]], dtype=torch.float64)
+    return sc, state
+
+
+@pytest.mark.parametrize("repair", ["min-conflict", "min-conflict-merge"])
+def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_violating_candidate(repair):
+    sc, state = _no_feasible_plan()
     planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=2, repair=repair))
     step = planner._step
     batches, evaluate = [], step.predictor.evaluate
@@ -393,15 +400,7 @@ def test_destination_near_the_workspace_edge_is_captured_on_the_first_approach()
 
 @pytest.mark.parametrize("gain", [None, 0.0, 0.3, 0.99])
 def test_a_stalled_repair_stops_early(gain):
-    sc = Scenario("crossing", 300.0, (
-        Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 1.5, 0.0),
-        Aircraft("AC2", -60.0, -10.0, 0.0, 450.0, 200.0, -1.5, 0.0),
-        Aircraft("AC3", -60.0, 110.0, 0.0, 450.0, 200.0, 110.0, 0.0),
-        Aircraft("AC4", 60.0, 90.0, 180.0, 450.0, -200.0, 90.0, 180.0),
-    ))
-    # AC1 and AC2 side by side 3 nm apart: no plan is feasible, so every repair round runs unless it stalls
-    state = torch.tensor([[-60.0, 1.5, 0.0, 450.0], [-60.0, -1.5, 0.0, 450.0],
-                          [-60.0, 110.0, 0.0, 450.0], [60.0, 90.0, math.pi, 450.0]], dtype=torch.float64)
+    sc, state = _no_feasible_plan()
     planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=6, repair_min_gain=gain))
     step = planner._step
     minima, evaluate = [], step.predictor.evaluate
@@ -438,15 +437,7 @@ def test_repair_min_gain_is_validated():
 
 @pytest.mark.parametrize("limit, repairs", [(None, 6), (1e6, 6), (100.0, 0)])
 def test_a_hopeless_repair_is_skipped(limit, repairs):
-    sc = Scenario("crossing", 300.0, (
-        Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 1.5, 0.0),
-        Aircraft("AC2", -60.0, -10.0, 0.0, 450.0, 200.0, -1.5, 0.0),
-        Aircraft("AC3", -60.0, 110.0, 0.0, 450.0, 200.0, 110.0, 0.0),
-        Aircraft("AC4", 60.0, 90.0, 180.0, 450.0, -200.0, 90.0, 180.0),
-    ))
-    # AC1 and AC2 side by side 3 nm apart: the least violation after the search is ~800
-    state = torch.tensor([[-60.0, 1.5, 0.0, 450.0], [-60.0, -1.5, 0.0, 450.0],
-                          [-60.0, 110.0, 0.0, 450.0], [60.0, 90.0, math.pi, 450.0]], dtype=torch.float64)
+    sc, state = _no_feasible_plan()
     planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=6, repair_max_violation=limit))
     sampled = planner._step.sample(sc, state, None, None, planner.generator)
     assert sampled.fallback
