@@ -267,11 +267,9 @@ def _no_feasible_plan() -> tuple[Scenario, torch.Tensor]:
     return sc, state
 
 
-@pytest.mark.parametrize("repair", ["min-conflict", "min-conflict-merge"])
-def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_violating_candidate(repair):
-    sc, state = _no_feasible_plan()
-    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=2, repair=repair))
-    step = planner._step
+def _record_held_evaluations(step) -> list:
+    """From now on, every held evaluation of ``step``'s predictor appends ``(z, trajectory,
+    evaluation)`` to the returned list, in order."""
     batches, evaluate = [], step.predictor.evaluate
 
     def recording(scenario, state, z, active=None, held=True):
@@ -281,6 +279,15 @@ def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_viola
         return traj, ev
 
     step.predictor.evaluate = recording
+    return batches
+
+
+@pytest.mark.parametrize("repair", ["min-conflict", "min-conflict-merge"])
+def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_violating_candidate(repair):
+    sc, state = _no_feasible_plan()
+    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=2, repair=repair))
+    step = planner._step
+    batches = _record_held_evaluations(step)
     sampled = step.sample(sc, state, None, None, planner.generator)
     assert sampled.feasible_count == 0
     sizes = [b[0].shape[0] for b in batches]
@@ -403,17 +410,10 @@ def test_a_stalled_repair_stops_early(gain):
     sc, state = _no_feasible_plan()
     planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=6, repair_min_gain=gain))
     step = planner._step
-    minima, evaluate = [], step.predictor.evaluate
-
-    def recording(scenario, state, z, active=None, held=True):
-        traj, ev = evaluate(scenario, state, z, active, held=held)
-        if held is True:
-            minima.append(float(ev.violation.min()))
-        return traj, ev
-
-    step.predictor.evaluate = recording
+    batches = _record_held_evaluations(step)
     sampled = step.sample(sc, state, None, None, planner.generator)
     assert sampled.fallback
+    minima = [float(ev.violation.min()) for _, _, ev in batches]  # per round
     best = [min(minima[: k + 1]) for k in range(len(minima))]  # least violation so far, per round
     repairs = len(minima) - 3
     assert 1 <= repairs <= 6

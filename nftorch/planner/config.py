@@ -152,14 +152,14 @@ class MPCConfig:
             raise ConfigError(f"repair_rounds must be an integer >= 0, got {self.repair_rounds!r}")
         if isinstance(self.repair_polish, bool) or not isinstance(self.repair_polish, int) or self.repair_polish < 0:
             raise ConfigError(f"repair_polish must be an integer >= 0, got {self.repair_polish!r}")
-        if self.repair_min_gain is not None and not (
-                isinstance(self.repair_min_gain, (int, float)) and not isinstance(self.repair_min_gain, bool)
-                and 0.0 <= self.repair_min_gain < 1.0):
-            raise ConfigError(f"repair_min_gain must be None or in [0, 1), got {self.repair_min_gain!r}")
-        if self.repair_max_violation is not None and not (
-                isinstance(self.repair_max_violation, (int, float)) and not isinstance(self.repair_max_violation, bool)
-                and self.repair_max_violation >= 0):
-            raise ConfigError(f"repair_max_violation must be None or a number >= 0, got {self.repair_max_violation!r}")
+
+        def optional_number(name, ok, what):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(v)):
+                raise ConfigError(f"{name} must be None or {what}, got {v!r}")
+
+        optional_number("repair_min_gain", lambda v: 0.0 <= v < 1.0, "in [0, 1)")
+        optional_number("repair_max_violation", lambda v: v >= 0, "a number >= 0")
         if self.repair not in REPAIRS:
             raise ConfigError(f"repair must be one of {REPAIRS}, got {self.repair!r}")
         if self.clear_segments is not None and (isinstance(self.clear_segments, bool) or not isinstance(

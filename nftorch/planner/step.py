@@ -215,8 +215,8 @@ class PlanStep:
                     if any(bool(e.feasible.any()) for e in evs):
                         break
                     before = min(float(e.violation.min()) for e in evs)
-                    if len(evs) == len(sizes) and cfg.repair_max_violation is not None and before > cfg.repair_max_violation:
-                        break  # hopeless: no repair that started this far from feasible was seen to succeed
+                    if cfg.repair_max_violation is not None and before > cfg.repair_max_violation:
+                        break  # hopeless (the least violation only falls, so this can stop the first round only)
                     search_round(len(sizes), sizes[-1], repair=True)
                     after = min(float(e.violation.min()) for e in evs)
                     if cfg.repair_min_gain is not None and after >= (1.0 - cfg.repair_min_gain) * before:
