@@ -47,6 +47,18 @@ def nonnegative_float(text: str) -> float:
     return _number(text, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 
 
+#: what :func:`nonnegative_float_or_none` returns for ``none``
+NONE = "none"
+
+
+def nonnegative_float_or_none(text: str) -> float | str:
+    """argparse type: a finite number >= 0, or ``none`` (returned as :data:`NONE`: the option's
+    "no limit")."""
+    if text.strip().lower() == NONE:
+        return NONE
+    return _number(text, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0 or 'none'")
+
+
 def fraction(text: str) -> float:
     """argparse type: a number in [0, 1)."""
     return _number(text, lambda v: 0.0 <= v < 1.0, "a number in [0, 1)")

@@ -22,7 +22,9 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 from .argtypes import fraction as _fraction
+from .argtypes import NONE as _NONE
 from .argtypes import nonnegative_float as _nonnegative_float
+from .argtypes import nonnegative_float_or_none as _limit_or_none
 from .argtypes import nonnegative_int as _nonnegative_int
 from .argtypes import positive_float as _positive_float
 from .argtypes import positive_int as _positive_int
@@ -191,9 +193,10 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repair-min-gain", type=_fraction, default=None, metavar="G",
                    help="stop the repair after a round that lowers the least violation by no more than this "
                         "fraction (default: run every repair round; see MPCConfig.repair_min_gain)")
-    p.add_argument("--repair-max-violation", type=_nonnegative_float, default=None, metavar="V",
-                   help="repair only when the least violation after the search is at most V "
-                        "(default: always; see MPCConfig.repair_max_violation)")
+    p.add_argument("--repair-max-violation", type=_limit_or_none, default=None, metavar="V",
+                   help="repair only when the least violation after the search is at most V, or 'none' to "
+                        f"repair whatever the violation (default {d.repair_max_violation:g}; "
+                        "see MPCConfig.repair_max_violation)")
     p.add_argument("--refine-steps", type=_nonnegative_int, default=0, metavar="S",
                    help="gradient-refinement steps on the best sampled plans each MPC step (default 0: off)")
     p.add_argument("--refine-top-k", type=_positive_int, default=4, metavar="K",
@@ -251,7 +254,7 @@ def _run_run(args: argparse.Namespace) -> int:
     if args.repair_min_gain is not None:
         options["repair_min_gain"] = args.repair_min_gain
     if args.repair_max_violation is not None:
-        options["repair_max_violation"] = args.repair_max_violation
+        options["repair_max_violation"] = None if args.repair_max_violation == _NONE else args.repair_max_violation
     if args.proposal is not None:
         options["proposal"] = args.proposal
         if args.proposal != "local":  # a proposal with a density: Table 2's chain

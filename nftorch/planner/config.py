@@ -91,10 +91,11 @@ class MPCConfig:
             violation so far by no more than this fraction of it (a stalled repair: the step then
             falls back without running the remaining rounds; 0 stops at a round that did not lower
             it at all). None runs up to ``repair_rounds``.
-        repair_max_violation: None, or the repair runs only when the least violation after the
-            search is at most this (units of :func:`~nftorch.costs.constraint_violation`, 1e3 x
-            nm-min of predicted intrusion): a step further from feasible falls back at once. On
-            the tuning encounters every repair that started above ~3000 failed (docs/model.md).
+        repair_max_violation: the repair runs only when the least violation after the search is at
+            most this (units of :func:`~nftorch.costs.constraint_violation`, 1e3 x nm-min of
+            predicted intrusion): a step further from feasible falls back at once. On the tuning
+            encounters every repair that started above ~3000 failed (docs/model.md), so the default
+            3000 skips the hopeless repairs only. None repairs whatever the violation.
         repair_polish: after repair rounds that found a feasible candidate, this many ordinary
             search rounds around the best candidates (the repair minimises the violation, not the
             cost, so its first feasible plan may be a long detour).
@@ -131,7 +132,7 @@ class MPCConfig:
     repair: str = "min-conflict"
     repair_polish: int = 0
     repair_min_gain: float | None = None
-    repair_max_violation: float | None = None
+    repair_max_violation: float | None = 3000.0
     clear_segments: int | None = None
     chain_best: str = "first"
 
