@@ -10,7 +10,7 @@ from nftorch.errors import ConfigError
 from nftorch.physics.control import CONTROL_LAWS, ControlGains, ControlOutput, make_control_law
 from nftorch.physics.field import navigation_field
 from nftorch.rollout import rollout
-from nftorch.scenario import Scenario, paper3, paper6, random_encounter, resolve_scenario
+from nftorch.scenario import Aircraft, Scenario, paper3, paper6, random_encounter, resolve_scenario
 from nftorch.simulation import ModelConfig, build_closed_loop, initial_state, simulate
 
 F64 = torch.float64
@@ -293,3 +293,26 @@ def test_pure_navigation_function_flies_the_laws_speed_below_the_envelope():
     result = simulate(paper3(), 80.0)
     speed = result.trajectory.speeds_kt[0][result.trajectory.active[0]]
     assert float(speed.min()) < 300.0
+
+
+def test_a_near_heading_goal_spreads_an_abreast_pair_less():
+    """Two aircraft abreast 6.5 nm apart, destinations 300 nm ahead: the field turns them apart; with
+    ``heading_goal_range`` (30 nm) the neighbour's pull on the heading weighs against a goal 30 nm
+    ahead instead of 300 nm, so they spread less, and still never come closer."""
+    from nftorch.physics.field import FieldParams
+
+    sc = Scenario("abreast", 300.0, (
+        Aircraft("AC1", -150.0, 3.25, 0.0, 450.0, 150.0, 3.25, 0.0),
+        Aircraft("AC2", -150.0, -3.25, 0.0, 450.0, 150.0, -3.25, 0.0),
+    ))
+
+    def spread(heading_goal):
+        field = FieldParams(heading_goal_range=None if heading_goal is None else heading_goal / 300.0)
+        result = simulate(sc, 20.0, model=ModelConfig(field=field))
+        y = result.trajectory.positions_nm[0, :, :, 1]
+        return float((y - y[:, :1]).abs().amax()), result.metrics.min_separation_nm
+
+    plain, plain_closest = spread(None)
+    near, near_closest = spread(30.0)
+    assert plain > 1.8 and near < 0.7 * plain
+    assert plain_closest == pytest.approx(6.5, abs=1e-6) and near_closest == pytest.approx(6.5, abs=1e-6)

@@ -174,3 +174,41 @@ def test_dipolar_integral_lines_arrive_along_the_desired_heading(heading_deg):
     assert (sharp > 0.95).all(), sharp
     default = _approach_cosines(theta_d, 1e-2)
     assert sharp.mean() > default.mean()
+
+
+def _heading_and_gradient(goal_nm: float, heading_goal_nm: float | None):
+    """The angle (deg) between -grad Phi and the direction the law steers to, and each one's angle
+    from the goal bearing, for aircraft 1 at the origin flying east to a goal ``goal_nm`` east with a
+    neighbour 6.5 nm north-east (R = 300 nm)."""
+    from nftorch.physics.field import field_components, field_constants
+
+    r = 300.0
+    p = FieldParams(heading_goal_range=None if heading_goal_nm is None else heading_goal_nm / r)
+    x = torch.tensor([[0.0], [4.6 / r]], dtype=torch.float64)
+    y = torch.tensor([[0.0], [4.6 / r]], dtype=torch.float64)
+    gx = torch.tensor([[goal_nm / r], [-200.0 / r]], dtype=torch.float64)
+    gy = torch.zeros_like(gx)
+    f = field_components(x, y, gx, gy, torch.ones_like(gx), torch.zeros_like(gx),
+                         field_constants(torch.full((2,), 2.5 / r, dtype=torch.float64), p))
+    hx, hy = (f.grad_x, f.grad_y) if f.heading_x is None else (f.heading_x, f.heading_y)
+    steer = math.degrees(math.atan2(-float(hy[0, 0]), -float(hx[0, 0])))
+    plain = math.degrees(math.atan2(-float(f.grad_y[0, 0]), -float(f.grad_x[0, 0])))
+    return steer, plain
+
+
+def test_a_near_heading_goal_weakens_a_neighbours_pull_on_the_heading_only():
+    steer_far, plain = _heading_and_gradient(150.0, None)
+    assert steer_far == plain and steer_far < -120.0  # a goal 150 nm ahead: turned 128 deg away
+    steer_30, plain_30 = _heading_and_gradient(150.0, 30.0)
+    steer_10, plain_10 = _heading_and_gradient(150.0, 10.0)
+    assert plain_30 == pytest.approx(plain, abs=1e-12) and plain_10 == pytest.approx(plain, abs=1e-12)  # speed law's
+    assert -90.0 < steer_30 < -70.0 and -25.0 < steer_10 < -10.0  # still away from it, by less
+    # a goal already within L_h: the heading is the plain field's
+    near, plain_near = _heading_and_gradient(20.0, 30.0)
+    assert near == pytest.approx(plain_near, abs=1e-9)
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.1, 11.0, True, "0.1"])
+def test_heading_goal_range_is_validated(bad):
+    with pytest.raises(ConfigError, match="heading_goal_range"):
+        FieldParams(heading_goal_range=bad)

@@ -114,6 +114,8 @@ def supported(loop) -> str | None:
         return "field coupling other than 'sensing' with sensing_range < 1"
     if p.f_level > 0:
         return "field f-term (f_level > 0)"
+    if p.heading_goal_range is not None:
+        return "heading goal range"
     if loop.wind is not None:
         return "wind"
     if loop.lateral_accel_max is not None:

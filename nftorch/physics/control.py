@@ -138,6 +138,8 @@ class DipolarNFLaw:
         cos_d: torch.Tensor | None = None,
         sin_d: torch.Tensor | None = None,
         tape: dict | None = None,
+        heading_x: torch.Tensor | None = None,
+        heading_y: torch.Tensor | None = None,
     ) -> ControlOutput:
         """The law on components of one shape (any, e.g. ``(A, B)`` in the rollout's hot path).
 
@@ -146,14 +148,16 @@ class DipolarNFLaw:
         :meth:`scalars` (made here if not given); ``cos_d, sin_d`` the desired heading ``theta_id``
         (needed by ``p_axis="desired"`` only). Same as ``__call__``. ``tape``: a dict to fill with
         the intermediates the hand-written backward needs (:class:`nftorch.physics.adjoint.Tape`; the
-        built-in laws only); None computes nothing extra.
+        built-in laws only); None computes nothing extra. ``heading_x, heading_y``: the vector whose
+        direction ``theta_nh`` follows instead of ``grad`` (the field's ``heading_goal_range``), or None.
         """
         g = self.gains
         c = scalars if scalars is not None else self.scalars(theta.dtype, theta.device)
         g2 = torch.addcmul(grad_x * grad_x, grad_y, grad_y)
+        hx, hy = (grad_x, grad_y) if heading_x is None else (heading_x, heading_y)  # what theta_nh follows
         if g.forward_only:  # sgn(p) = -1
             sign = None
-            sx, sy = -grad_x, -grad_y
+            sx, sy = -hx, -hy
         else:
             if g.p_axis == "desired":
                 if cos_d is None or sin_d is None:
@@ -162,7 +166,7 @@ class DipolarNFLaw:
             else:
                 p = torch.addcmul(cos_theta * dx, sin_theta, dy)
             sign = torch.where(p >= 0, 1.0, -1.0).to(theta.dtype)  # sgn(p), eq. (9)
-            sx, sy = sign * grad_x, sign * grad_y
+            sx, sy = sign * hx, sign * hy
         # atan2 of a zero gradient (exactly at the goal) has no direction and a NaN derivative: keep the
         # current heading there (double-where so the unused branch never sees (0, 0)).
         degenerate = g2 < c.degenerate

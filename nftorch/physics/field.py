@@ -55,6 +55,13 @@ class FieldParams:
             felt everywhere; a value ``d_b`` (units of the workspace radius): it is sensed like the
             other aircraft, ``tanh(beta0 / (2 d_b))``, about ``tanh(delta / d_b)`` at a distance
             ``delta`` from the boundary, so it acts only within a few ``d_b`` of the boundary.
+        heading_goal_range: None, or ``L_h`` (units of the workspace radius): the heading the law
+            steers to is taken from the field of a goal at most ``L_h`` away, on the same ray as the
+            real goal (same dipole), while the speed law keeps the real goal's field. The obstacles'
+            pull on the heading relative to the goal's grows with the goal distance
+            (``|q - q_d| |grad log G| / (2k)``), and the saturated law needs goals 100-150 nm ahead
+            for cruise speed, so without it a neighbour a few nm away outweighs a goal 150 nm ahead.
+            Built-in laws on the rollout's fused path only (a custom law sees the plain field).
     """
 
     k: float = 4.0
@@ -64,6 +71,7 @@ class FieldParams:
     f_level: float = 0.0
     f_threshold: float = 0.1
     boundary_range: float | None = 0.1
+    heading_goal_range: float | None = None
 
     def __post_init__(self) -> None:
         if not (self.k > 0):
@@ -79,6 +87,12 @@ class FieldParams:
         if self.boundary_range is not None and not (
                 isinstance(self.boundary_range, (int, float)) and 0 < self.boundary_range <= 1):
             raise ConfigError(f"field boundary_range must be None or in (0, 1], got {self.boundary_range!r}")
+        if self.heading_goal_range is not None and not (
+                isinstance(self.heading_goal_range, (int, float)) and not isinstance(self.heading_goal_range, bool)
+                and 0 < self.heading_goal_range <= 10):
+            raise ConfigError(f"field heading_goal_range must be None or in (0, 10], got {self.heading_goal_range!r}")
+        if self.heading_goal_range is not None and self.f_level > 0:
+            raise ConfigError("field heading_goal_range does not cover the f-term: use it with f_level = 0")
 
 
 class FieldEval(NamedTuple):
@@ -128,7 +142,9 @@ class FieldComponents(NamedTuple):
     """The field of every aircraft at its own position, aircraft first: each ``(A, B)``.
 
     phi: ``Phi_i`` (None unless asked for); grad_x, grad_y: ``d Phi_i / d q_i``; dx, dy:
-    ``q_i - q_id``; gamma: ``|q_i - q_id|^2`` (the last three are reused by the control law).
+    ``q_i - q_id``; gamma: ``|q_i - q_id|^2`` (the last three are reused by the control law);
+    heading_x, heading_y: with ``heading_goal_range``, a vector along the gradient of the field of the
+    nearer heading goal (its direction is all the law uses), else None.
     """
 
     phi: torch.Tensor | None
@@ -137,6 +153,8 @@ class FieldComponents(NamedTuple):
     dx: torch.Tensor
     dy: torch.Tensor
     gamma: torch.Tensor
+    heading_x: torch.Tensor | None = None
+    heading_y: torch.Tensor | None = None
 
 
 #: diagonal / far-away offset of the scaled pair term: tanh of it is exactly 1 in float32 and float64
@@ -265,11 +283,21 @@ def field_components(
     e_y = torch.addcmul(hs_y, s, hw_y, value=-1.0 / k)
     grad_x = e_x * factor2
     grad_y = e_y * factor2
+    hx = hy = None
+    if params.heading_goal_range is not None:
+        # the heading goal q - c d (c = min(1, L_h / |d|)): its grad is a positive multiple of
+        # c d - (c^2 gamma / k) (grad log W / 2), where only the dipole term of grad log W changes
+        c = (params.heading_goal_range * torch.rsqrt(gamma.clamp_min(_TINY**2))).clamp_max(1.0)
+        proj_h = proj * c
+        ch_h = proj_h / torch.addcmul(consts.eps_nh, proj_h, proj_h)
+        sk = c * c * gamma / k
+        hx = c * dx - sk * torch.addcmul(ch_h * normal_x, x, rb0, value=-1.0).add_(glx, alpha=inv_scale)
+        hy = c * dy - sk * torch.addcmul(ch_h * normal_y, y, rb0, value=-1.0).add_(gly, alpha=inv_scale)
     if tape is not None:
         tape.update(px=px, py=py, dlog_b=dlog_b, log_g=log_g, nx=normal_x, ny=normal_y, dx=dx, dy=dy, proj=proj,
                     h=h, beta0=beta0, ch=ch, rb0=rb0, hw_x=hw_x, hw_y=hw_y, s=s, sig1=torch.exp(ks - log_d),
                     factor2=factor2, e_x=e_x, e_y=e_y, grad_x=grad_x, grad_y=grad_y)
-    return FieldComponents(phi, grad_x, grad_y, dx, dy, gamma)
+    return FieldComponents(phi, grad_x, grad_y, dx, dy, gamma, hx, hy)
 
 
 def navigation_field(

@@ -64,7 +64,7 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None) -> tup
         f = field_components(x, y, goal_x, goal_y, normal_x, normal_y, lp.field, active, inactive_own=False,
                              tape=tape)
         control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma, lp.law_scalars,
-                                    normal_x, normal_y, tape=tape)
+                                    normal_x, normal_y, tape=tape, heading_x=f.heading_x, heading_y=f.heading_y)
         new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, tape=tape,
                               speed_range=lp.speed_range)
     else:  # any control law: (B, A, ...) states through the public interfaces
