@@ -95,4 +95,7 @@ def test_readme_quickstart_is_install_and_run_then_the_tests():
     assert steps[2].startswith("nftorch run ") and len(steps) == 3
     args = cli.build_parser().parse_args(steps[2].split()[1:])
     assert args.command == "run"
-    assert tests == "python -m pytest"
+    # the suite on both cores: pytest-xdist's -n must come from the extra the first line installs
+    assert tests == "python -m pytest -n 2"
+    pyproject = (REPO / "pyproject.toml").read_text(encoding="utf-8")
+    assert re.search(r'^test = \[[^\]]*"pytest-xdist', pyproject, re.M), "the test extra lacks pytest-xdist"
