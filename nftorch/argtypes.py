@@ -37,6 +37,10 @@ def _number(text: str, ok: Callable[[float], bool], what: str) -> float:
     return value
 
 
+def _finite_nonnegative(v: float) -> bool:
+    return math.isfinite(v) and v >= 0
+
+
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0."""
     return _number(text, lambda v: math.isfinite(v) and v > 0, "a positive finite number")
@@ -44,7 +48,7 @@ def positive_float(text: str) -> float:
 
 def nonnegative_float(text: str) -> float:
     """argparse type: a finite number >= 0."""
-    return _number(text, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
+    return _number(text, _finite_nonnegative, "a finite number >= 0")
 
 
 #: what :func:`nonnegative_float_or_none` returns for ``none``
@@ -56,7 +60,7 @@ def nonnegative_float_or_none(text: str) -> float | str:
     "no limit")."""
     if text.strip().lower() == NONE:
         return NONE
-    return _number(text, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0 or 'none'")
+    return _number(text, _finite_nonnegative, "a finite number >= 0 or 'none'")
 
 
 def fraction(text: str) -> float:

@@ -286,13 +286,14 @@ def field_components(
     hx = hy = None
     if params.heading_goal_range is not None:
         # the heading goal q - c d (c = min(1, L_h / |d|)): its grad is a positive multiple of
-        # c d - (c^2 gamma / k) (grad log W / 2), where only the dipole term of grad log W changes
+        # c d - (c^2 gamma / k) (grad log W / 2), where only the dipole term of grad log W changes:
+        # hw + (ch_h - ch) n
         c = (params.heading_goal_range * torch.rsqrt(gamma.clamp_min(_TINY**2))).clamp_max(1.0)
         proj_h = proj * c
-        ch_h = proj_h / torch.addcmul(consts.eps_nh, proj_h, proj_h)
+        dch = proj_h / torch.addcmul(consts.eps_nh, proj_h, proj_h) - ch
         sk = c * c * gamma / k
-        hx = c * dx - sk * torch.addcmul(ch_h * normal_x, x, rb0, value=-1.0).add_(glx, alpha=inv_scale)
-        hy = c * dy - sk * torch.addcmul(ch_h * normal_y, y, rb0, value=-1.0).add_(gly, alpha=inv_scale)
+        hx = c * dx - sk * torch.addcmul(hw_x, dch, normal_x)
+        hy = c * dy - sk * torch.addcmul(hw_y, dch, normal_y)
     if tape is not None:
         tape.update(px=px, py=py, dlog_b=dlog_b, log_g=log_g, nx=normal_x, ny=normal_y, dx=dx, dy=dy, proj=proj,
                     h=h, beta0=beta0, ch=ch, rb0=rb0, hw_x=hw_x, hw_y=hw_y, s=s, sig1=torch.exp(ks - log_d),
