@@ -197,6 +197,11 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                    help="repair only when the least violation after the search is at most V, or 'none' to "
                         f"repair whatever the violation (default {d.repair_max_violation:g}; "
                         "see MPCConfig.repair_max_violation)")
+    p.add_argument("--fallback-tolerance", type=_nonnegative_float, default=None, metavar="T",
+                   help="a fallback step flies the cheapest plan (cost without its feasibility barrier) among those within "
+                        "(1 + T) of the least violation "
+                        f"(default {d.fallback_tolerance:g}; 0: the least-violating plan, as the paper preset; "
+                        "see MPCConfig.fallback_tolerance)")
     p.add_argument("--refine-steps", type=_nonnegative_int, default=0, metavar="S",
                    help="gradient-refinement steps on the best sampled plans each MPC step (default 0: off)")
     p.add_argument("--refine-top-k", type=_positive_int, default=4, metavar="K",
@@ -255,6 +260,8 @@ def _run_run(args: argparse.Namespace) -> int:
         options["repair_min_gain"] = args.repair_min_gain
     if args.repair_max_violation is not None:
         options["repair_max_violation"] = None if args.repair_max_violation == _NONE else args.repair_max_violation
+    if args.fallback_tolerance is not None:
+        options["fallback_tolerance"] = args.fallback_tolerance
     if args.proposal is not None:
         options["proposal"] = args.proposal
         if args.proposal != "local":  # a proposal with a density: Table 2's chain

@@ -44,7 +44,7 @@ feasible trajectories that keep a margin (the finite barrier replaces the infini
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, NamedTuple
 
 import torch
@@ -182,6 +182,13 @@ def aircraft_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
         share = (1e3 * traj.length_scale_nm * traj.dt) * intrusion
         total = total.index_add(1, i, share).index_add(1, j, share)
     return total
+
+
+def separation_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
+    """``(B,)`` the separation part of :func:`constraint_violation` alone (the predicted intrusion,
+    without the envelope and turn-rate terms)."""
+    inf = math.inf
+    return constraint_violation(traj, replace(ctx, speed_limits_kt=(-inf, inf), turn_rate_limit=None))
 
 
 def constraint_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:

@@ -120,7 +120,8 @@ def test_same_seed_is_reproducible_and_another_seed_differs(tmp_path):
     ["--sampling-time", "0"], ["--max-minutes", "nan"], ["--seed", "-1"], ["--dtype", "float16"],
     ["--acceptance", "sometimes"], ["--turn-rate-bank-deg", "-5"], ["--repair-rounds", "-1"], ["--repair", "greedy"],
     ["--repair-min-gain", "1.0"], ["--repair-min-gain", "x"], ["--repair-max-violation", "-1"],
-    ["--repair-max-violation", "inf"], ["--repair-max-violation", "never"],
+    ["--repair-max-violation", "inf"], ["--repair-max-violation", "never"], ["--fallback-tolerance", "-0.5"],
+    ["--fallback-tolerance", "nan"],
 ])
 def test_bad_options_are_argparse_usage_errors(tmp_path, capsys, option):
     with pytest.raises(SystemExit) as e:
@@ -149,6 +150,14 @@ def test_the_repair_limit_defaults_to_3000_and_none_lifts_it(tmp_path, given, ex
     out = tmp_path / "o"
     assert _run(out, "--samples", "8", "--horizon", "2", "--max-minutes", "6", "--no-plots", *given) == 0
     assert _strict_json(out / "result.json")["planner"]["repair_max_violation"] == expected
+
+
+@pytest.mark.parametrize("given, expected", [([], 0.25), (["--fallback-tolerance", "0"], 0.0),
+                                             (["--fallback-tolerance", "1.5"], 1.5), (["--preset", "paper"], 0.0)])
+def test_the_fallback_tolerance_reaches_the_planner(tmp_path, given, expected):
+    out = tmp_path / "o"
+    assert _run(out, "--samples", "8", "--horizon", "2", "--max-minutes", "6", "--no-plots", *given) == 0
+    assert _strict_json(out / "result.json")["planner"]["fallback_tolerance"] == expected
 
 
 @pytest.mark.parametrize("option, words", [

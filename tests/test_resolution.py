@@ -12,11 +12,11 @@ import torch
 
 from nftorch import MPCConfig, MPCPlanner, ModelConfig, resolve_scenario
 from nftorch.baseline import fly_straight
-from nftorch.costs import CostContext, aircraft_violation, detours_nm, make_cost
+from nftorch.costs import CostContext, aircraft_violation, detours_nm, make_cost, separation_violation
 from nftorch.errors import ConfigError
 from nftorch.goals import GoalDomain, goals_from_params
 from nftorch.metrics import compute_metrics, encounter_summary
-from nftorch.planner.step import recombine
+from nftorch.planner.step import fallback_choice, recombine
 from nftorch.proposals import LocalProposal, PlanContext
 from nftorch.scenario import Aircraft, Scenario
 from nftorch.simulation import ModelConfig, build_closed_loop, initial_state
@@ -449,3 +449,53 @@ def test_repair_max_violation_is_validated():
         with pytest.raises(ConfigError, match="repair_max_violation"):
             MPCConfig(repair_max_violation=bad)
 
+
+
+def test_fallback_choice_is_the_cheapest_candidate_within_the_tolerance():
+    violation = torch.tensor([10.0, 11.0, 30.0, 12.4, 10.0, 12.0])
+    separation = torch.tensor([4.0, 2.0, 0.0, 4.0, 4.0, 5.0])  # candidate 5: more intrusion than the least-violating
+    performance = torch.tensor([5.0, 3.0, 1.0, 2.0, 4.0, 0.5])
+    assert fallback_choice(violation, separation, performance, 0.0) == 4  # the least violation, cheapest on ties
+    assert fallback_choice(violation, separation, performance, 0.25) == 3  # within 12.5 and no more intrusion
+    assert fallback_choice(violation, separation, performance, 0.05) == 4  # within 10.5: 0, 4
+    assert fallback_choice(violation, separation, performance, 2.0) == 2
+    # a non-finite performance never wins; with none finite, the least-violating candidate
+    assert fallback_choice(violation, separation, torch.tensor([5.0, math.nan, 1.0, -math.inf, 4.0, 0.5]), 0.25) == 4
+    assert fallback_choice(violation, separation, torch.full((6,), math.nan), 0.25) == 0
+
+
+@pytest.mark.parametrize("tolerance", [0.0, 0.25])
+def test_a_fallback_step_flies_the_fallback_choice_of_its_unheld_candidates(tolerance, monkeypatch):
+    import nftorch.planner.step as step_module
+
+    calls = []
+
+    def choice(violation, separation, performance, tol):  # records its inputs, picks the last candidate
+        calls.append((violation, separation, performance, tol))
+        return violation.shape[0] - 1
+
+    monkeypatch.setattr(step_module, "fallback_choice", choice)
+    sc, state = _no_feasible_plan()
+    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, fallback_tolerance=tolerance))
+    sampled = planner._step.sample(sc, state, None, None, planner.generator)
+    assert sampled.fallback and not sampled.held  # re-scored without the speed hold, as flown
+    if tolerance == 0.0:  # the least-violating candidate, without asking
+        assert not calls and sampled.best == int(torch.argmin(sampled.evaluation.violation))
+        return
+    (violation, separation, performance, tol), = calls
+    ctx = planner._cost_context(sc)
+    assert tol == 0.25 and sampled.best == violation.shape[0] - 1
+    assert torch.equal(violation, sampled.evaluation.violation)
+    head = sampled.trajectory.head(sampled.trajectory.steps_per_segment)  # the first segment
+    assert torch.equal(separation, separation_violation(head, ctx))
+    assert torch.equal(performance, planner.cost.performance(sampled.trajectory, ctx))
+    whole = separation_violation(sampled.trajectory, ctx)
+    assert bool((separation <= whole).all()) and bool((separation < whole).any())  # later intrusion is not counted
+
+
+def test_fallback_tolerance_is_validated_and_the_paper_preset_keeps_the_least_violating_plan():
+    for bad in (-0.1, math.inf, math.nan, True, "0.25", None):
+        with pytest.raises(ConfigError, match="fallback_tolerance"):
+            MPCConfig(fallback_tolerance=bad)
+    assert MPCConfig().fallback_tolerance == 0.25
+    assert MPCConfig.paper().fallback_tolerance == 0.0

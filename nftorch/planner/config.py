@@ -103,6 +103,15 @@ class MPCConfig:
             applies the least-violating of those feasible over its first ``clear_segments``
             segments (flown with the speed hold; the rest of the horizon is replanned at the next
             steps) before it falls back. Such steps are ``RunResult.partial_steps``.
+        fallback_tolerance: which candidate a fallback step (no feasible candidate) flies: of those
+            whose violation is at most ``(1 + fallback_tolerance)`` times the least and whose
+            predicted intrusion over the first segment (flown before the next plan) is no more than
+            the least-violating candidate's, the one of lowest performance (the cost without its
+            feasibility barrier, e.g. (13) plus the detour term;
+            :func:`~nftorch.planner.step.fallback_choice`): later predicted conflicts are replanned,
+            the next three minutes are not. 0 flies the least-violating candidate (the paper
+            preset). A cost without a ``performance`` method always flies the least-violating
+            candidate. docs/model.md has the measurements.
     """
 
     sampling_time_min: float = 3.0
@@ -135,6 +144,7 @@ class MPCConfig:
     repair_max_violation: float | None = 3000.0
     clear_segments: int | None = None
     chain_best: str = "first"
+    fallback_tolerance: float = 0.25
 
     def __post_init__(self) -> None:
         def positive(name, kind=(int, float)):
@@ -161,6 +171,9 @@ class MPCConfig:
 
         optional_number("repair_min_gain", lambda v: 0.0 <= v < 1.0, "in [0, 1)")
         optional_number("repair_max_violation", lambda v: v >= 0, "a number >= 0")
+        v = self.fallback_tolerance
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"fallback_tolerance must be a finite number >= 0, got {v!r}")
         if self.repair not in REPAIRS:
             raise ConfigError(f"repair must be one of {REPAIRS}, got {self.repair!r}")
         if self.clear_segments is not None and (isinstance(self.clear_segments, bool) or not isinstance(
@@ -204,7 +217,8 @@ class MPCConfig:
         one round and Table 2's chain with its index range and the latest state on ties
         (``chain_best="paper"``), the goal domain without the extend rule, and :meth:`ModelConfig.paper`."""
         base = cls(cost="distance", proposal="uniform", select="chain", chain_best="paper",
-                   domain=GoalDomain(extend=False), model=ModelConfig.paper(), search_rounds=1, repair_rounds=0)
+                   domain=GoalDomain(extend=False), model=ModelConfig.paper(), search_rounds=1, repair_rounds=0,
+                   fallback_tolerance=0.0)
         try:
             return replace(base, **overrides)
         except TypeError as exc:

@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from ..costs import CostEval, aircraft_violation
+from ..costs import CostEval, aircraft_violation, separation_violation
 from ..physics.geometry import pairwise_distances
 from ..errors import ConfigError
 from ..proposals import LocalProposal, PlanContext
@@ -247,7 +247,17 @@ class PlanStep:
                     fallback, best = False, _ranking(ev.value, ev.violation)[0]
                     feasible_count = int(ev.feasible.sum())
             if fallback:
-                best = int(torch.argmin(ev.violation))
+                performance = getattr(self.predictor.cost, "performance", None)
+                if cfg.fallback_tolerance > 0 and performance is not None:
+                    ctx = self.predictor.cost_context(scenario)
+                    # the intrusion predicted over the first segment: what is flown before the next plan
+                    separation = separation_violation(traj.head(traj.steps_per_segment), ctx)
+                    if self.predictor.k_wind > 1:
+                        separation = separation.view(-1, self.predictor.k_wind).mean(1)
+                    best = fallback_choice(ev.violation, separation, self.predictor.aggregate(performance(traj, ctx)),
+                                           cfg.fallback_tolerance)
+                else:
+                    best = int(torch.argmin(ev.violation))
             chained = time.perf_counter()
         return SampledStep(state, active, z, traj, ev, k, chain, best, feasible_count, fallback,
                            started, rolled_out, chained, held, cleared)
@@ -340,6 +350,20 @@ def recombine(anchor: torch.Tensor, anchor_violation: torch.Tensor, z: torch.Ten
 
 #: the min-conflict repair's draw: one involved aircraft's plan redrawn per candidate, nothing else
 _SINGLE_REDRAW = LocalProposal(p_involved=0.0, p_other=0.0)
+
+
+def fallback_choice(violation: torch.Tensor, separation: torch.Tensor, performance: torch.Tensor,
+                    tolerance: float) -> int:
+    """The candidate a fallback step flies (all arguments ``(B,)``): of those whose total
+    ``violation`` is at most ``(1 + tolerance)`` times the least and whose ``separation`` violation
+    (the planner passes the intrusion predicted over the first segment, the part flown before the
+    next plan) is no more than the least-violating candidate's, the one of lowest ``performance``
+    (the first on ties; a non-finite performance never wins). ``tolerance = 0``: the least-violating
+    candidate (the first of them), as is the case when no performance is finite."""
+    least = int(torch.argmin(violation))
+    within = (violation <= violation[least] * (1.0 + tolerance)) & (separation <= separation[least])
+    perf = torch.where(within & torch.isfinite(performance), performance, torch.full_like(performance, math.inf))
+    return int(torch.argmin(perf)) if bool(torch.isfinite(perf).any()) else least
 
 
 def _direct_plan(shape: tuple[int, int, int], z_range: float, dtype: torch.dtype) -> torch.Tensor:
