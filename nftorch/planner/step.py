@@ -9,8 +9,9 @@ runs the annealing chain over the scores and picks the best (the chain's or the 
 candidate). A search that found nothing feasible runs up to ``repair_rounds`` more rounds
 (``repair="min-conflict"``: each candidate the least-violating one with a single conflicting
 aircraft's plan redrawn; ``"min-conflict-merge"``: then one candidate merging every aircraft's
-best redraw). If no candidate is feasible, the step *falls back* to the candidate with the smallest
-constraint violation. The result, a :class:`SampledStep`, goes to the refiner (if refinement is on)
+best redraw). If no candidate is feasible, the step *falls back*: to the candidate with the smallest
+constraint violation, or with ``fallback_tolerance > 0`` to the cheapest of those within that
+tolerance of it (:func:`fallback_choice`). The result, a :class:`SampledStep`, goes to the refiner (if refinement is on)
 and then to :func:`assemble_plan`, which builds the :class:`Plan` and its :class:`PlanInfo`.
 """
 
