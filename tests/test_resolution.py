@@ -450,7 +450,6 @@ def test_repair_max_violation_is_validated():
             MPCConfig(repair_max_violation=bad)
 
 
-
 def test_fallback_choice_is_the_cheapest_candidate_within_the_tolerance():
     violation = torch.tensor([10.0, 11.0, 30.0, 12.4, 10.0, 12.0])
     separation = torch.tensor([4.0, 2.0, 0.0, 4.0, 4.0, 5.0])  # candidate 5: more intrusion than the least-violating
