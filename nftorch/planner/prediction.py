@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from ..costs import CostContext, CostEval, constraint_violation
+from ..costs import CostContext, CostEval, constraint_violation, separation_violation
 from ..goals import ParamGoals
 from ..rollout import ClosedLoop, Trajectory, rollout
 from ..scenario import Scenario
@@ -134,6 +134,13 @@ class Predictor:
         (0 exactly when every wind realisation is feasible there)."""
         v = constraint_violation(traj.head(segments * traj.steps_per_segment), ctx)
         return v if self.k_wind == 1 else v.view(-1, self.k_wind).amax(1)
+
+    def leading_separation(self, traj: Trajectory, ctx: CostContext, segments: int) -> torch.Tensor:
+        """``(B,)`` the predicted intrusion alone (:func:`~nftorch.costs.separation_violation`) over the
+        first ``segments`` segments, averaged over the wind realisations as :meth:`hard_cost` averages
+        the violation."""
+        v = separation_violation(traj.head(segments * traj.steps_per_segment), ctx)
+        return v if self.k_wind == 1 else v.view(-1, self.k_wind).mean(1)
 
     def aggregate(self, values: torch.Tensor) -> torch.Tensor:
         """``(B * K,)`` per-realisation values -> ``(B,)`` expected value (or quantile) over ``K``."""

@@ -24,7 +24,7 @@ from typing import Any
 
 import torch
 
-from ..costs import CostEval, aircraft_violation, separation_violation
+from ..costs import CostEval, aircraft_violation
 from ..physics.geometry import pairwise_distances
 from ..errors import ConfigError
 from ..proposals import LocalProposal, PlanContext
@@ -252,11 +252,8 @@ class PlanStep:
                 if cfg.fallback_tolerance > 0 and performance is not None:
                     ctx = self.predictor.cost_context(scenario)
                     # the intrusion predicted over the first segment: what is flown before the next plan
-                    separation = separation_violation(traj.head(traj.steps_per_segment), ctx)
-                    if self.predictor.k_wind > 1:
-                        separation = separation.view(-1, self.predictor.k_wind).mean(1)
-                    best = fallback_choice(ev.violation, separation, self.predictor.aggregate(performance(traj, ctx)),
-                                           cfg.fallback_tolerance)
+                    best = fallback_choice(ev.violation, self.predictor.leading_separation(traj, ctx, 1),
+                                           self.predictor.aggregate(performance(traj, ctx)), cfg.fallback_tolerance)
                 else:
                     best = int(torch.argmin(ev.violation))
             chained = time.perf_counter()
