@@ -404,12 +404,15 @@ def main(argv=None) -> int:
     rows = [r for r in load_rows(results) if r["encounter"] in wanted and "skipped" not in r]
     for r in rows:
         backfill_time_ratio(r, tracks_dir)
-    if args.report_only:  # only the encounters every resolver has flown, so the rows compare
-        flown = {p: {r["encounter"] for r in rows if r["planner"] == p} for p in planners}
-        common = set.intersection(*flown.values()) if flown else set()
-        rows = [r for r in rows if r["encounter"] in common]
+    # each resolver over the encounters it has flown (a resolver may be run on a subset, e.g. the
+    # paper preset with --seeds-per-size 3); where the sets differ, a second table compares them all on
+    # the encounters every resolver has flown
     rows_by = {p: sorted((r for r in rows if r["planner"] == p), key=lambda r: names.index(r["encounter"]))
                for p in planners}
+    flown = [{r["encounter"] for r in rs} for rs in rows_by.values()]
+    common = set.intersection(*flown) if flown else set()
+    same = all(f == common for f in flown)
+    common_by = {p: [r for r in rs if r["encounter"] in common] for p, rs in rows_by.items()}
     summary = {p: aggregate(rs) for p, rs in rows_by.items()}
     cmd = "python experiments/traffic_benchmark.py" + (" --quick" if args.quick else "")
     n_enc = len({r["encounter"] for r in rows})
@@ -418,16 +421,20 @@ def main(argv=None) -> int:
           f"rings {args.rings or 'none'}; {args.samples} samples; cap {args.max_minutes:g} min). "
           f"Wall time of this invocation: {time.perf_counter() - started:.0f} s on {os.cpu_count()} cores "
           f"with {args.workers} workers. Encounters reported: {n_enc} of {len(names)}"
-          + (" (report-only: those every resolver has finished)" if args.report_only else "") + ".", "",
+          + ("" if same else f"; flown by every resolver: {len(common)} (the second table)") + ".", "",
           "Means over aircraft within an encounter, then median / 95th percentile over encounters. Delay: "
           "arrival minus (direct distance - Delta) / initial speed; extra path: fraction of the direct route; "
           "time / direct: the largest arrival time over that direct time of any aircraft (rows written before "
           "the field existed: from the 1-min tracks, high by < 1 min over the direct time).", "",
-          table(rows_by), "", "## By aircraft count", "", by_size_table(rows_by), ""]
+          table(rows_by), ""]
+    if not same:
+        md += [f"## On the {len(common)} encounters every resolver has flown", "", table(common_by), ""]
+    md += ["## By aircraft count", "", by_size_table(rows_by), ""]
     from nftorch.io import atomic_write_text, write_result_json
 
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
-    write_result_json(out / "summary.json", {"args": vars(args), "summary": summary})
+    write_result_json(out / "summary.json", {"args": vars(args), "summary": summary,
+                                             "summary_common": {p: aggregate(rs) for p, rs in common_by.items()}})
     plot_against_n(rows_by, out / "extra_path_delay.png")
     plot_frontier(rows_by, out / "frontier.png")
     for p in planners:

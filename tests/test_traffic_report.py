@@ -1,0 +1,51 @@
+"""The traffic benchmark's report (experiments/traffic_benchmark.py --report-only) from hand-made rows."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _benchmark():
+    spec = importlib.util.spec_from_file_location("_experiment_traffic_benchmark",
+                                                  ROOT / "experiments" / "traffic_benchmark.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _row(encounter: str, planner: str, extra: float) -> dict:
+    return {"encounter": encounter, "planner": planner, "n_aircraft": 2, "los_pairs": 0,
+            "closest_approach_nm": 6.0, "all_arrived": True, "n_arrived": 2, "mean_delay_min": 0.0,
+            "max_delay_min": 0.0, "mean_extra_path": extra, "max_extra_path": extra, "envelope_violation": 0.0,
+            "max_turn_rate_deg_min": 0.0, "max_bank_deg": 0.0, "wall_time_s": 1.0, "max_time_ratio": 1.0}
+
+
+def test_a_resolver_flown_on_a_subset_keeps_the_others_whole_and_gets_a_common_table(tmp_path):
+    bench = _benchmark()
+    names = [f"traffic-2-s{s}" for s in (1000, 1001, 1002)]
+    rows = [_row(n, "nftorch", 0.01 * (k + 1)) for k, n in enumerate(names)] + [_row(names[0], "paper", 0.5)]
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert bench.main(["--report-only", "--planners", "nftorch,paper", "--sizes", "2", "--seeds-per-size", "3",
+                       "--rings", "", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["summary"]["nftorch"]["encounters"] == 3  # not cut to the paper preset's one
+    assert summary["summary"]["paper"]["encounters"] == 1
+    common = summary["summary_common"]
+    assert common["nftorch"]["encounters"] == common["paper"]["encounters"] == 1
+    assert abs(common["nftorch"]["extra_median"] - 0.01) < 1e-12
+    md = (tmp_path / "table.md").read_text()
+    assert "## On the 1 encounters every resolver has flown" in md
+
+
+def test_resolvers_on_the_same_encounters_get_one_table(tmp_path):
+    bench = _benchmark()
+    names = [f"traffic-2-s{s}" for s in (1000, 1001)]
+    rows = [_row(n, p, 0.01) for n in names for p in ("nftorch", "paper")]
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert bench.main(["--report-only", "--planners", "nftorch,paper", "--sizes", "2", "--seeds-per-size", "2",
+                       "--rings", "", "--out", str(tmp_path)]) == 0
+    assert "every resolver has flown" not in (tmp_path / "table.md").read_text()
