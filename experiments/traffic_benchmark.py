@@ -177,15 +177,15 @@ def append_row(path: Path, row: dict) -> None:
 TIME_RATIO_LIMIT = 1.3
 
 
-def backfill_time_ratio(row: dict, tracks_dir: Path, arrival_radius_nm: float = 2.0) -> None:
+def backfill_time_ratio(row: dict, tracks_dir: Path, arrival_radius_nm: float = 2.0) -> bool:
     """Give a row written before ``max_time_ratio`` existed that field, from its saved 1-min track:
     arrival at the first sample the aircraft no longer flies, so the ratio errs high by less than
-    one minute over the direct time; ``time_ratio_from_track`` marks it."""
+    one minute over the direct time; ``time_ratio_from_track`` marks it. True if it was given."""
     if "max_time_ratio" in row or not row.get("n_arrived"):
-        return
+        return False
     path = tracks_dir / row["planner"] / f"{row['encounter']}.npz"
     if not path.exists():
-        return
+        return False
     from nftorch import resolve_scenario
     from nftorch.metrics import direct_time_min
 
@@ -199,6 +199,7 @@ def backfill_time_ratio(row: dict, tracks_dir: Path, arrival_radius_nm: float = 
             ratios.append(float(stopped[0]) / direct_time)
     row["max_time_ratio"] = max(ratios) if ratios else None
     row["time_ratio_from_track"] = True
+    return True
 
 
 def size_of(row: dict) -> int:
@@ -401,9 +402,13 @@ def main(argv=None) -> int:
                 bar.set_postfix(los=los)
         bar.close()
     wanted = set(names)
-    rows = [r for r in load_rows(results) if r["encounter"] in wanted and "skipped" not in r]
-    for r in rows:
-        backfill_time_ratio(r, tracks_dir)
+    every = load_rows(results)
+    if sum(backfill_time_ratio(r, tracks_dir) for r in every if "skipped" not in r):
+        # kept in the rows, so that the report no longer needs the (uncommitted) tracks for them
+        from nftorch.io import atomic_write_text
+
+        atomic_write_text(results, "".join(json.dumps(r) + "\n" for r in every))
+    rows = [r for r in every if r["encounter"] in wanted and "skipped" not in r]
     # each resolver over the encounters it has flown (a resolver may be run on a subset, e.g. the
     # paper preset with --seeds-per-size 3); where the sets differ, a second table compares them all on
     # the encounters every resolver has flown
@@ -438,8 +443,12 @@ def main(argv=None) -> int:
     plot_against_n(rows_by, out / "extra_path_delay.png")
     plot_frontier(rows_by, out / "frontier.png")
     for p in planners:
-        if p != "straight":
+        if p == "straight":
+            continue
+        if any((tracks_dir / p / f"{r['encounter']}.npz").exists() for r in rows_by[p]):
             plot_tracks(rows_by[p], p, tracks_dir, out / f"tracks_{p}.png")
+        else:  # the tracks are not committed: a report on another machine keeps the figure it has
+            print(f"traffic: no tracks of {p} under {tracks_dir}; tracks_{p}.png left as it is")
     print("\n".join(md))
     return 0
 

@@ -49,3 +49,36 @@ def test_resolvers_on_the_same_encounters_get_one_table(tmp_path):
     assert bench.main(["--report-only", "--planners", "nftorch,paper", "--sizes", "2", "--seeds-per-size", "2",
                        "--rings", "", "--out", str(tmp_path)]) == 0
     assert "every resolver has flown" not in (tmp_path / "table.md").read_text()
+
+
+def test_a_time_ratio_backfilled_from_a_track_is_kept_in_the_rows(tmp_path):
+    import numpy as np
+
+    bench = _benchmark()
+    legacy = _row("traffic-2-s1000", "nftorch", 0.01)
+    del legacy["max_time_ratio"]  # a row written before the field existed
+    (tmp_path / "results.jsonl").write_text(json.dumps(legacy) + "\n")
+    track = tmp_path / "tracks" / "nftorch" / "traffic-2-s1000.npz"
+    track.parent.mkdir(parents=True)
+    active = np.ones((2, 61), dtype=bool)
+    active[:, 40:] = False  # both home at minute 40
+    np.savez_compressed(track, positions_nm=np.zeros((2, 61, 2), np.float32), active=active)
+    args = ["--report-only", "--planners", "nftorch", "--sizes", "2", "--seeds-per-size", "1", "--rings", "",
+            "--out", str(tmp_path)]
+    assert bench.main(args) == 0
+    kept = json.loads((tmp_path / "results.jsonl").read_text().splitlines()[0])
+    assert kept["time_ratio_from_track"] and kept["max_time_ratio"] > 0
+    track.unlink()  # another machine, without the tracks: the ratio is still there
+    assert bench.main(args) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["summary"]["nftorch"]["max_time_ratio"] == kept["max_time_ratio"]
+
+
+def test_a_report_without_tracks_leaves_the_track_figure_alone(tmp_path):
+    bench = _benchmark()
+    (tmp_path / "results.jsonl").write_text(json.dumps(_row("traffic-2-s1000", "nftorch", 0.01)) + "\n")
+    figure = tmp_path / "tracks_nftorch.png"
+    figure.write_bytes(b"the committed figure")
+    assert bench.main(["--report-only", "--planners", "nftorch", "--sizes", "2", "--seeds-per-size", "1",
+                       "--rings", "", "--out", str(tmp_path)]) == 0
+    assert figure.read_bytes() == b"the committed figure"
