@@ -306,3 +306,33 @@ def test_report_writes_the_rows_as_parquet_with_pyarrow(local_runs):
     by_id = {r["id"]: r for r in table}
     for key, row in rows.items():
         assert by_id[key]["error"] == row["error"] and by_id[key]["n_aircraft"] == row.get("n_aircraft")
+
+
+def test_stop_after_starts_no_more_encounters_keeps_those_in_flight_and_resumes(listed, local_runs, tmp_path,
+                                                                                monkeypatch):
+    import nftorch.campaign.runner as runner_mod
+
+    ticks = iter(range(10**6))
+    # the deadline is 60 s after the first reading; every later reading is 25 s on: three "free" checks
+    monkeypatch.setattr(runner_mod, "_now", lambda: 25.0 * next(ticks))
+    first = run_campaign(str(listed), tmp_path, planner=TINY, seed=3, workers=1, progress=False, stop_after_min=1.0)
+    rows = read_rows(tmp_path)
+    assert not first.complete and 0 < first.ran < 5 and len(rows) == first.ran
+    assert "encounters" in (tmp_path / "report.md").read_text()  # the report covers the rows so far
+    monkeypatch.setattr(runner_mod, "_now", time.monotonic)
+    second = run_campaign(str(listed), tmp_path, planner=TINY, seed=3, workers=1, progress=False)
+    assert second.complete and second.skipped == first.ran and second.ran == 5 - first.ran
+    assert _comparable(read_rows(tmp_path)) == _comparable(read_rows(local_runs[1][0]))
+
+
+def test_stop_after_is_validated(tmp_path):
+    with pytest.raises(ConfigError, match="stop_after_min"):
+        run_campaign("random-2-s0", tmp_path, planner=TINY, stop_after_min=-1.0, progress=False)
+
+
+def test_cli_stop_after_zero_runs_nothing_and_says_how_to_go_on(tmp_path, capsys):
+    assert main(["campaign", "--encounters", "random-2:0-1", "--out", str(tmp_path), "--samples", "8",
+                 "--max-minutes", "6", "--stop-after", "0", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "0 run now" in out and "2 encounters to go" in out and "rerun the same command" in out
+    assert read_rows(tmp_path) == {}

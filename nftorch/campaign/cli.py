@@ -13,6 +13,7 @@ import json
 
 
 def configure(p: argparse.ArgumentParser) -> None:
+    from ..argtypes import nonnegative_float as _nonnegative_float
     from ..argtypes import nonnegative_int as _nonnegative_int
     from ..argtypes import positive_float as _positive_float
     from ..argtypes import positive_int as _positive_int
@@ -47,6 +48,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="Ray cluster to join (default: start a local one with --workers CPUs)")
     p.add_argument("--keep-trajectories", action="store_true",
                    help="write every encounter's trajectory (default: only those with a LoS or a non-arrival)")
+    p.add_argument("--stop-after", type=_nonnegative_float, default=None, metavar="MIN",
+                   help="start no encounter after MIN minutes of wall time; those in flight finish, the report "
+                        "covers the rows so far, and the same command later goes on")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--rerun", metavar="ID", default=None,
                    help="run encounter ID of the campaign in --out again, alone, and compare with its row")
@@ -95,10 +99,14 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("campaign: --encounters SPEC is required (or --rerun ID to rerun one encounter)")
     s = run_campaign(args.encounters, args.out, planner=_planner(args), seed=args.seed, faults=args.fault,
                      workers=args.workers, engine=args.engine, ray_address=args.ray_address,
-                     keep_trajectories=args.keep_trajectories, progress=not args.no_progress)
+                     keep_trajectories=args.keep_trajectories, progress=not args.no_progress,
+                     stop_after_min=args.stop_after)
     print(f"campaign {s.out_dir}: {s.encounters} encounters, {s.skipped} already done, {s.ran} run now "
           f"({s.engine}, {s.workers} worker(s), {s.wall_time_s:.1f} s); failed {s.failed}, LoS {s.los}, "
           f"not arrived {s.not_arrived}")
+    if not s.complete:
+        print(f"stopped after {args.stop_after:g} min with {s.encounters - s.skipped - s.ran} encounters to go: "
+              f"rerun the same command to go on")
     if s.report is not None:
         from .report import format_bound
 

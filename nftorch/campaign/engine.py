@@ -12,7 +12,8 @@
 
 Both call :func:`~nftorch.campaign.worker.run_encounter` and keep at most ``2 x workers``
 encounters submitted, so a killed campaign loses at most those. :meth:`run` yields
-``(encounter, row, artifact)`` in completion order.
+``(encounter, row, artifact)`` in completion order; once its ``stop()`` returns True it submits no
+more encounters and yields the ones in flight as they finish (the campaign's ``--stop-after``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import multiprocessing
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from typing import Iterable, Iterator, Protocol
+from typing import Callable, Iterable, Iterator, Protocol
 
 from ..errors import ConfigError
 from .outcome import empty_row
@@ -34,11 +35,16 @@ MAX_ATTEMPTS = 3
 Outcome = tuple  # (Encounter, row dict, Artifact | None)
 
 
+def _never() -> bool:
+    return False
+
+
 class Engine(Protocol):
     name: str
     workers: int
 
-    def run(self, encounters: Iterable[Encounter], task: Task) -> Iterator[Outcome]: ...
+    def run(self, encounters: Iterable[Encounter], task: Task,
+            stop: Callable[[], bool] = _never) -> Iterator[Outcome]: ...
 
     def close(self, wait: bool = True) -> None: ...
 
@@ -64,13 +70,14 @@ class LocalEngine:
         return ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=init_worker)
 
-    def run(self, encounters: Iterable[Encounter], task: Task) -> Iterator[Outcome]:
+    def run(self, encounters: Iterable[Encounter], task: Task,
+            stop: Callable[[], bool] = _never) -> Iterator[Outcome]:
         queue = list(encounters)[::-1]  # pop() takes the next in SPEC order
         attempts: dict[str, int] = {}
         pending: dict = {}
         self._pool = self._new_pool()
-        while queue or pending:
-            while queue and len(pending) < 2 * self.workers:
+        while (queue and not stop()) or pending:
+            while queue and len(pending) < 2 * self.workers and not stop():
                 enc = queue.pop()
                 pending[self._pool.submit(run_encounter, enc, task)] = enc
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -140,13 +147,14 @@ class RayEngine:
             self._started = True
         self._remote = ray.remote(num_cpus=1, max_retries=MAX_ATTEMPTS - 1)(_ray_task)
 
-    def run(self, encounters: Iterable[Encounter], task: Task) -> Iterator[Outcome]:
+    def run(self, encounters: Iterable[Encounter], task: Task,
+            stop: Callable[[], bool] = _never) -> Iterator[Outcome]:
         ray = self.ray
         queue = list(encounters)[::-1]
         task_ref = ray.put(task)
         pending: dict = {}
-        while queue or pending:
-            while queue and len(pending) < 2 * self.workers:
+        while (queue and not stop()) or pending:
+            while queue and len(pending) < 2 * self.workers and not stop():
                 enc = queue.pop()
                 pending[self._remote.remote(enc, task_ref)] = enc
             done, _ = ray.wait(list(pending), num_returns=1)

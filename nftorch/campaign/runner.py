@@ -39,6 +39,7 @@ class CampaignSummary:
     engine: str
     workers: int
     report: dict[str, Any] | None = field(default=None, repr=False)
+    complete: bool = True  # every encounter has a row (False after a --stop-after)
 
 
 def _planner_dict(planner) -> dict[str, Any]:
@@ -75,6 +76,7 @@ def run_campaign(
     keep_trajectories: bool = False,
     progress: bool = True,
     report: bool = True,
+    stop_after_min: float | None = None,
 ) -> CampaignSummary:
     """Run (or resume) the campaign of ``encounters`` (a SPEC, see :mod:`nftorch.campaign.spec`) into ``out``.
 
@@ -88,11 +90,18 @@ def run_campaign(
         keep_trajectories: write every encounter's trajectory, not only those with a loss of
             separation or a non-arrival.
         report: write ``report.md``, ``report.json`` and the figures at the end.
+        stop_after_min: None, or start no encounter after this many minutes of wall time: the ones
+            in flight finish and are written, the report covers the rows so far, and the same call
+            later goes on (a campaign run in time slots). ``CampaignSummary.complete`` says whether
+            every encounter has a row.
 
     A directory made with a different SPEC, seed, planner or faults is refused (ConfigError).
     """
     from ..faults import parse_fault
 
+    if stop_after_min is not None and (isinstance(stop_after_min, bool) or not isinstance(stop_after_min, (int, float))
+                                       or not stop_after_min >= 0):
+        raise ConfigError(f"stop_after_min must be None or a number >= 0, got {stop_after_min!r}")
     faults = tuple(faults)
     for spec in faults:
         parse_fault(spec)  # malformed specs fail before any work
@@ -102,6 +111,11 @@ def run_campaign(
                             encounter_count=len(encounter_list), digest=encounters_digest(encounter_list))
     task = Task(planner=planner_json, faults=faults, keep_trajectories=keep_trajectories)
     started = time.perf_counter()
+    deadline = None if stop_after_min is None else _now() + 60.0 * stop_after_min
+
+    def stop() -> bool:
+        return deadline is not None and _now() >= deadline
+
     with ResultStore(out, config) as store:
         todo = [e for e in encounter_list if e.id not in store]
         skipped = len(encounter_list) - len(todo)
@@ -118,7 +132,7 @@ def run_campaign(
             runner = make_engine(engine, workers, ray_address)
             store.start_session(engine=engine, workers=workers, pid=os.getpid())
             try:
-                for enc, row, artifact in runner.run(todo, task):
+                for enc, row, artifact in runner.run(todo, task, stop):
                     if artifact is not None:
                         row["trajectory"] = write_artifact(store, enc.id, artifact)
                     if store.append(row):
@@ -138,6 +152,7 @@ def run_campaign(
         elif bar is not None:
             bar.close()
         out_dir = store.dir
+        complete = all(e.id in store for e in encounter_list)
     doc = None
     if report:
         from .report import write_report
@@ -145,7 +160,12 @@ def run_campaign(
         doc = write_report(out_dir)
     return CampaignSummary(out_dir=out_dir, encounters=len(encounter_list), skipped=skipped, ran=ran,
                            failed=counts["failed"], los=counts["LoS"], not_arrived=counts["not_arrived"],
-                           wall_time_s=time.perf_counter() - started, engine=engine, workers=workers, report=doc)
+                           wall_time_s=time.perf_counter() - started, engine=engine, workers=workers, report=doc,
+                           complete=complete)
+
+
+#: the clock of ``stop_after_min`` (a test replaces it)
+_now = time.monotonic
 
 
 def _flags(row: Mapping[str, Any]) -> dict[str, int]:
