@@ -294,12 +294,14 @@ def plot_against_n(rows_by: dict[str, list[dict]], path: Path) -> None:
             if ring:
                 ax.scatter(*zip(*ring), marker="D", s=36, color=line.get_color(), edgecolor="k", linewidth=0.5,
                            label=f"{planner}: ring-N", zorder=3)
-    ax1.set_ylabel("mean extra path per encounter (%)")
+    ax1.set_yscale("symlog", linthresh=1.0)  # linear below 1 %, so near-direct resolvers and the paper's fit
+    ax1.set_ylabel("mean extra path per encounter (%, log above 1)")
     ax2.set_ylabel("mean delay per encounter (min)")
     for ax in (ax1, ax2):
         ax.set_xlabel("aircraft N")
         ax.grid(alpha=0.3)
-    ax1.legend(title="traffic-N: median, 10-90 % band", fontsize=8)
+    ax2.legend(*ax1.get_legend_handles_labels(), title="traffic-N: median, 10-90 % band", fontsize=7,
+               loc="upper left")  # the delay panel has room in its upper left
     savefig_atomic(fig, path)
 
 
@@ -445,10 +447,11 @@ def main(argv=None) -> int:
     for p in planners:
         if p == "straight":
             continue
-        if any((tracks_dir / p / f"{r['encounter']}.npz").exists() for r in rows_by[p]):
+        missing = sum(not (tracks_dir / p / f"{r['encounter']}.npz").exists() for r in rows_by[p])
+        if not missing:
             plot_tracks(rows_by[p], p, tracks_dir, out / f"tracks_{p}.png")
         else:  # the tracks are not committed: a report on another machine keeps the figure it has
-            print(f"traffic: no tracks of {p} under {tracks_dir}; tracks_{p}.png left as it is")
+            print(f"traffic: {missing} tracks of {p} missing under {tracks_dir}; tracks_{p}.png left as it is")
     print("\n".join(md))
     return 0
 
