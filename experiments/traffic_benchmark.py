@@ -277,7 +277,7 @@ def plot_against_n(rows_by: dict[str, list[dict]], path: Path) -> None:
 
     fig = Figure(figsize=(11, 4), layout="constrained")
     ax1, ax2 = fig.subplots(1, 2)
-    for planner, rows in rows_by.items():
+    for k, (planner, rows) in enumerate(rows_by.items()):
         crossing = [r for r in rows if not r["encounter"].startswith("ring-")]  # the seeded family: a band per N
         rings = [r for r in rows if r["encounter"].startswith("ring-")]  # one encounter per N: markers
         sizes = sorted({size_of(r) for r in crossing})
@@ -288,7 +288,7 @@ def plot_against_n(rows_by: dict[str, list[dict]], path: Path) -> None:
                 med.append(pct(v, 50))
                 lo.append(pct(v, 10))
                 hi.append(pct(v, 90))
-            line, = ax.plot(sizes, med, marker="o", label=f"{planner}: traffic-N")
+            line, = ax.plot(sizes, med, marker="o", color=f"C{k}", label=f"{planner}: traffic-N")  # as frontier.png
             ax.fill_between(sizes, lo, hi, color=line.get_color(), alpha=0.15)
             ring = [(size_of(r), scale * r[key]) for r in rings if r[key] is not None]
             if ring:
@@ -310,16 +310,17 @@ def plot_frontier(rows_by: dict[str, list[dict]], path: Path) -> None:
 
     fig = Figure(figsize=(6.5, 5), layout="constrained")
     ax = fig.subplots()
-    for planner, rows in rows_by.items():
+    for k, (planner, rows) in enumerate(rows_by.items()):
         if planner == "straight":
             continue
+        color = f"C{k}"  # as in extra_path_delay.png
         x = [100 * r["mean_extra_path"] for r in rows if r["mean_extra_path"] is not None]
         y = [r["closest_approach_nm"] for r in rows if r["mean_extra_path"] is not None]
-        ax.scatter(x, y, s=12, alpha=0.5, label=f"{planner} (encounters)")
+        ax.scatter(x, y, s=12, alpha=0.5, color=color, label=f"{planner} (encounters)")
         if x:
-            ax.scatter([np.median(x)], [np.median(y)], s=120, marker="*", edgecolor="k",
-                       label=f"{planner} median")
-    ax.axhline(5.0, color="red", ls="--", lw=1, label="5 nm: loss of separation")
+            ax.scatter([np.median(x)], [np.median(y)], s=120, marker="*", edgecolor="k", color=color,
+                       label=f"{planner} median", zorder=3)
+    ax.axhline(5.0, color="k", ls="--", lw=1, label="5 nm: loss of separation")
     ax.set_xscale("symlog", linthresh=0.1)
     ax.set_xlabel("mean extra path per encounter (%)")
     ax.set_ylabel("closest approach in the encounter (nm)")
