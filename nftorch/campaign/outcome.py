@@ -13,7 +13,7 @@ Row fields (interface units; None where undefined):
 * ``mean_extra_path`` / ``max_extra_path`` over the arrived aircraft: flown path over direct
   distance minus 1 (``Metrics.extra_path_fraction``);
 * ``envelope_violation_fraction``: aircraft-samples outside the speed envelope;
-* ``mpc_steps``, ``fallback_steps`` (how many steps fell back to the previous plan);
+* ``mpc_steps``, ``fallback_steps`` (how many steps had no feasible candidate and flew their fallback choice);
 * ``plan_time_per_step_s``, ``wall_time_s`` (the encounter in its worker: build, plan, fly, metrics);
 * ``error``: None, or ``"ErrorType: message"`` if the encounter failed (then most fields are None);
 * ``trajectory``: the run directory written for it, relative to the campaign directory, or None.

@@ -176,7 +176,7 @@ def format_markdown(doc: Mapping[str, Any], directory: str | os.PathLike = "DIR"
              f"{doc['failed']} failed (error recorded)",
              _rate_line("loss of separation (some pair closer than r_i + r_j)", doc["los"]),
              _rate_line("non-arrival (some aircraft not at its destination by max_minutes)", doc["not_arrived"]),
-             f"- fallback steps (no feasible plan, previous one kept): {doc['fallback_steps']}",
+             f"- fallback steps (no feasible plan: the step flies its fallback choice, MPCConfig.fallback_tolerance): {doc['fallback_steps']}",
              f"- wall time: {_f(doc['wall_time_s'] / 60.0, '.1f')} min over {doc['sessions']} session(s); "
              f"{_f(doc['encounters_per_hour'], '.0f')} encounters/hour "
              f"(encounter time summed over workers: {_f(doc['encounter_time_s'] / 60.0, '.1f')} min)", "",
