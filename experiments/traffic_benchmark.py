@@ -404,12 +404,12 @@ def main(argv=None) -> int:
                 bar.update(1)
                 bar.set_postfix(los=los)
         bar.close()
+    from nftorch.io import atomic_write_text, write_result_json
+
     wanted = set(names)
     every = load_rows(results)
     if sum(backfill_time_ratio(r, tracks_dir) for r in every if "skipped" not in r):
         # kept in the rows, so that the report no longer needs the (uncommitted) tracks for them
-        from nftorch.io import atomic_write_text
-
         atomic_write_text(results, "".join(json.dumps(r) + "\n" for r in every))
     rows = [r for r in every if r["encounter"] in wanted and "skipped" not in r]
     # each resolver over the encounters it has flown (a resolver may be run on a subset, e.g. the
@@ -438,8 +438,6 @@ def main(argv=None) -> int:
     if not same:
         md += [f"## On the {len(common)} encounters every resolver has flown", "", table(common_by), ""]
     md += ["## By aircraft count", "", by_size_table(rows_by), ""]
-    from nftorch.io import atomic_write_text, write_result_json
-
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
     write_result_json(out / "summary.json", {"args": vars(args), "summary": summary,
                                              "summary_common": {p: aggregate(rs) for p, rs in common_by.items()}})
