@@ -148,7 +148,7 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
     act = traj.active[0, :, ::every].numpy()
     path = Path(tracks_dir) / planner / f"{name}.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, positions_nm=pos, active=act)
+    np.savez_compressed(path, positions_nm=pos, active=act, mean_extra_path=summary.mean_extra_path)
     return {"encounter": name, "planner": planner, **summary.to_dict(), **extra,
             "wall_time_s": time.perf_counter() - started}
 
@@ -329,22 +329,43 @@ def plot_frontier(rows_by: dict[str, list[dict]], path: Path) -> None:
     savefig_atomic(fig, path)
 
 
+def featured(rows: list[dict]) -> list[tuple[int, dict, dict]]:
+    """Per N of the ``traffic-N`` rows, ``(N, typical, worst)``: the encounter of median extra path and
+    the worst one (not everyone home first, then the largest extra path)."""
+    out = []
+    for n in sorted({size_of(r) for r in rows if r["encounter"].startswith("traffic-")}):
+        sel = sorted((r for r in rows if size_of(r) == n and r["encounter"].startswith("traffic-")),
+                     key=lambda r: (r["all_arrived"], -(r["mean_extra_path"] or 0.0)))
+        ranked = sorted(sel, key=lambda r: r["mean_extra_path"] if r["mean_extra_path"] is not None else math.inf)
+        out.append((n, ranked[len(ranked) // 2], sel[0]))
+    return out
+
+
+def _rerun_note(track: Path, row: dict) -> str:
+    """A title line when the saved track is of another run than the row (a rerun that diverged: the
+    closed loop amplifies float-level differences between machines), else ''."""
+    if not track.exists():
+        return ""
+    with np.load(track) as data:
+        if "mean_extra_path" not in data.files or row.get("mean_extra_path") is None:
+            return ""
+        flown = float(data["mean_extra_path"])
+    if abs(flown - row["mean_extra_path"]) <= 1e-4 * max(1.0, abs(row["mean_extra_path"])) + 1e-6:
+        return ""
+    return f"\ntrack: a rerun, {fmt(100 * flown, '.1f')}% extra"
+
+
 def plot_tracks(rows: list[dict], planner: str, tracks_dir: Path, path: Path) -> None:
     """One column per N: the encounter of median extra path (typical) and the worst one."""
     from nftorch import resolve_scenario
     from nftorch.io import savefig_atomic
 
-    sizes = sorted({size_of(r) for r in rows if r["encounter"].startswith("traffic-")})
-    if not sizes:
+    columns = featured(rows)
+    if not columns:
         return
-    fig = Figure(figsize=(2.6 * len(sizes), 5.4), layout="constrained")
-    axes = np.atleast_2d(fig.subplots(2, len(sizes))).reshape(2, len(sizes))
-    for col, n in enumerate(sizes):
-        sel = sorted((r for r in rows if size_of(r) == n and r["encounter"].startswith("traffic-")),
-                     key=lambda r: (r["all_arrived"], -(r["mean_extra_path"] or 0.0)))
-        worst = sel[0]
-        ranked = sorted(sel, key=lambda r: r["mean_extra_path"] if r["mean_extra_path"] is not None else math.inf)
-        typical = ranked[len(ranked) // 2]
+    fig = Figure(figsize=(2.6 * len(columns), 5.4), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(2, len(columns))).reshape(2, len(columns))
+    for col, (n, typical, worst) in enumerate(columns):
         for row, (label, r) in enumerate((("typical", typical), ("worst", worst))):
             ax = axes[row, col]
             sc = resolve_scenario(r["encounter"])
@@ -364,7 +385,7 @@ def plot_tracks(rows: list[dict], planner: str, tracks_dir: Path, path: Path) ->
             ax.set_yticks([])
             home = "all home" if r["all_arrived"] else f"{r['n_aircraft'] - r['n_arrived']} not home"
             ax.set_title(f"{label}: {r['encounter']}\n{fmt(100 * (r['mean_extra_path'] or 0), '.1f')}% extra, "
-                         f"{fmt(r['closest_approach_nm'])} nm, {home}", fontsize=7)
+                         f"{fmt(r['closest_approach_nm'])} nm, {home}" + _rerun_note(f, r), fontsize=7)
     savefig_atomic(fig, path)
 
 
@@ -446,11 +467,13 @@ def main(argv=None) -> int:
     for p in planners:
         if p == "straight":
             continue
-        missing = sum(not (tracks_dir / p / f"{r['encounter']}.npz").exists() for r in rows_by[p])
+        shown = sorted({r["encounter"] for _, typical, worst in featured(rows_by[p]) for r in (typical, worst)})
+        missing = [name for name in shown if not (tracks_dir / p / f"{name}.npz").exists()]
         if not missing:
             plot_tracks(rows_by[p], p, tracks_dir, out / f"tracks_{p}.png")
         else:  # the tracks are not committed: a report on another machine keeps the figure it has
-            print(f"traffic: {missing} tracks of {p} missing under {tracks_dir}; tracks_{p}.png left as it is")
+            print(f"traffic: {len(missing)} of the {len(shown)} tracks tracks_{p}.png shows are missing under "
+                  f"{tracks_dir} ({', '.join(missing)}); the figure is left as it is")
     print("\n".join(md))
     return 0
 

@@ -82,3 +82,43 @@ def test_a_report_without_tracks_leaves_the_track_figure_alone(tmp_path):
     assert bench.main(["--report-only", "--planners", "nftorch", "--sizes", "2", "--seeds-per-size", "1",
                        "--rings", "", "--out", str(tmp_path)]) == 0
     assert figure.read_bytes() == b"the committed figure"
+
+
+def test_the_track_figure_needs_only_the_tracks_it_shows(tmp_path, capsys):
+    import numpy as np
+
+    bench = _benchmark()
+    names = [f"traffic-2-s{s}" for s in (1000, 1001, 1002)]
+    rows = [_row(n, "nftorch", extra) for n, extra in zip(names, (0.01, 0.03, 0.02))]
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    columns = bench.featured(rows)
+    assert [(n, t["encounter"], w["encounter"]) for n, t, w in columns] == [(2, names[2], names[1])]
+    figure = tmp_path / "tracks_nftorch.png"
+    figure.write_bytes(b"the committed figure")
+    args = ["--report-only", "--planners", "nftorch", "--sizes", "2", "--seeds-per-size", "3", "--rings", "",
+            "--out", str(tmp_path)]
+    for name in names[1:]:  # the typical and the worst encounter; none of names[0]
+        track = tmp_path / "tracks" / "nftorch" / f"{name}.npz"
+        track.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(track, positions_nm=np.zeros((2, 61, 2), np.float32), active=np.ones((2, 61), bool))
+        assert bench.main(args) == 0
+        if name == names[1]:  # the typical one is still missing: named, and the figure kept
+            assert figure.read_bytes() == b"the committed figure"
+            assert names[2] in capsys.readouterr().out
+    assert figure.read_bytes().startswith(b"\x89PNG")
+
+
+def test_a_track_of_another_run_than_its_row_is_named_in_the_title(tmp_path):
+    import numpy as np
+
+    bench = _benchmark()
+    row = _row("traffic-2-s1000", "nftorch", 0.0603)
+    track = tmp_path / "t.npz"
+    np.savez_compressed(track, positions_nm=np.zeros((2, 3, 2), np.float32), active=np.ones((2, 3), bool))
+    assert bench._rerun_note(track, row) == ""  # a track that does not say (written before the field)
+    np.savez_compressed(track, positions_nm=np.zeros((2, 3, 2), np.float32), active=np.ones((2, 3), bool),
+                        mean_extra_path=0.0603)
+    assert bench._rerun_note(track, row) == ""
+    np.savez_compressed(track, positions_nm=np.zeros((2, 3, 2), np.float32), active=np.ones((2, 3), bool),
+                        mean_extra_path=0.0459)
+    assert "a rerun, 4.6% extra" in bench._rerun_note(track, row)
