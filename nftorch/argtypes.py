@@ -63,6 +63,13 @@ def nonnegative_float_or_none(text: str) -> float | str:
     return _number(text, _finite_nonnegative, "a finite number >= 0 or 'none'")
 
 
+def positive_float_or_none(text: str) -> float | str:
+    """argparse type: a finite number > 0, or ``none`` (returned as :data:`NONE`)."""
+    if text.strip().lower() == NONE:
+        return NONE
+    return _number(text, lambda v: math.isfinite(v) and v > 0, "a positive finite number or 'none'")
+
+
 def fraction(text: str) -> float:
     """argparse type: a number in [0, 1)."""
     return _number(text, lambda v: 0.0 <= v < 1.0, "a number in [0, 1)")

@@ -27,6 +27,7 @@ from .argtypes import nonnegative_float as _nonnegative_float
 from .argtypes import nonnegative_float_or_none as _limit_or_none
 from .argtypes import nonnegative_int as _nonnegative_int
 from .argtypes import positive_float as _positive_float
+from .argtypes import positive_float_or_none as _positive_or_none
 from .argtypes import positive_int as _positive_int
 from .errors import ConfigError, NFTorchError, NumericalError
 
@@ -202,6 +203,11 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                         "(1 + T) of the least violation "
                         f"(default {d.fallback_tolerance:g}; 0: the least-violating plan, as the paper preset; "
                         "see MPCConfig.fallback_tolerance)")
+    p.add_argument("--fallback-heading-goal-range", type=_positive_or_none, default=None, metavar="L",
+                   help="on a fallback step (no plan cleared, flown without the speed hold) the heading steers to "
+                        "a goal at most L workspace radii ahead on the plan goal's ray (default "
+                        f"{d.model.fallback_heading_goal_range:g}, 30 nm at R = 300 nm); 'none': to the plan's goal, "
+                        "as on every other step and in the paper preset (see ModelConfig.fallback_heading_goal_range)")
     p.add_argument("--refine-steps", type=_nonnegative_int, default=0, metavar="S",
                    help="gradient-refinement steps on the best sampled plans each MPC step (default 0: off)")
     p.add_argument("--refine-top-k", type=_positive_int, default=4, metavar="K",
@@ -231,6 +237,8 @@ def format_run_summary(result: Mapping) -> str:
              f"MPC steps: {steps}; plan time {_fmt(plan_time, '.2f')} s ({_fmt(per_step, '.3f')} s/step); "
              f"fallback steps: " + (f"{len(fallback)} ({', '.join(map(str, fallback[:10]))}"
                                      + (", ..." if len(fallback) > 10 else "") + ")" if fallback else "none")
+             + (f", {plain} in the plain field" if (plain := sum(bool(st.get("plain_field")) for st in
+                                                               result.get("steps") or [])) else "")
              + (f"; cleared over leading segments only: {len(partial)}" if partial else "")]
     if not result.get("complete", True):
         lines.append("run interrupted: partial result")
@@ -269,6 +277,9 @@ def _run_run(args: argparse.Namespace) -> int:
     config = MPCConfig.paper(**options) if args.preset == "paper" else replace(MPCConfig(), **options)
     if args.no_speed_hold:
         config = replace(config, model=replace(config.model, speed_saturation=False))
+    if args.fallback_heading_goal_range is not None:
+        reach = None if args.fallback_heading_goal_range == _NONE else args.fallback_heading_goal_range
+        config = replace(config, model=replace(config.model, fallback_heading_goal_range=reach))
     faults = tuple(parse_fault(spec) for spec in args.fault)
     planner = MPCPlanner(config)  # loads (and validates) a proposal checkpoint before any work
     scenario = resolve_scenario(args.scenario)

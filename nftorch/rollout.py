@@ -64,6 +64,8 @@ class ClosedLoop:
             ``(A, 1)`` tensors for per-aircraft bounds, ``-inf, inf`` for an aircraft not held): the
             commanded speed is saturated there (:func:`~nftorch.physics.dynamics.step_components`);
             None: no limit.
+        fallback_field: the field flown on a fallback step (no candidate the MPC could clear, flown
+            without the speed hold: :func:`fallback_flight`); None: ``field``.
     """
 
     radii: torch.Tensor
@@ -76,6 +78,7 @@ class ClosedLoop:
     wind: Any = None
     lateral_accel_max: float | None = None
     speed_range: tuple[float, float] | None = None
+    fallback_field: FieldParams | None = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0):
@@ -185,6 +188,16 @@ def hold_speed(loop: ClosedLoop, held: "torch.Tensor | bool") -> ClosedLoop:
     lo, hi = (torch.as_tensor(v, dtype=dtype, device=device) for v in loop.speed_range)
     inf = torch.tensor(math.inf, dtype=dtype, device=device)
     return replace(loop, speed_range=(torch.where(mask, lo, -inf), torch.where(mask, hi, inf)))
+
+
+def fallback_flight(loop: ClosedLoop, plain_field: bool = False) -> ClosedLoop:
+    """``loop`` as every aircraft flies a fallback step: without the speed hold, in the loop's
+    ``fallback_field`` if it has one (:attr:`~nftorch.simulation.ModelConfig.fallback_heading_goal_range`)
+    unless ``plain_field``."""
+    field = loop.field if plain_field or loop.fallback_field is None else loop.fallback_field
+    if loop.speed_range is None and loop.fallback_field is None:
+        return loop
+    return replace(loop, speed_range=None, field=field, fallback_field=None)
 
 
 def backward_memory_bytes(batch: int, n_aircraft: int, n_steps: int, dtype: torch.dtype, manual: bool = True) -> int:

@@ -51,6 +51,16 @@ class ModelConfig:
             a lost or late uplink, a fallback step) the law's speed is flown as commanded, down to
             0, so the field's braking keeps its avoidance. False: never saturated (the paper's
             vehicle).
+        fallback_heading_goal_range: on a fallback step (no candidate the MPC could clear: every
+            aircraft flies the step's plan without the speed hold), the law steers its heading by the
+            field of a goal at most this far ahead (units of the workspace radius; the field's
+            ``heading_goal_range``, which see) instead of the plan's goal 100-150 nm ahead, so that a
+            neighbour a few nm away turns it less; the candidates of such a step are re-scored the
+            same way. Such a step is flown in the plain field instead when its chosen plan, there, is
+            predicted to lose separation within the first segment (``PlanInfo.plain_field``; the
+            plain field's avoidance is the stronger), and when an aircraft did not receive the plan
+            (a lost uplink: the field is commanded with the plan). Cleared steps and ``simulate``
+            fly the plain field. None: the plain field on every step.
     """
 
     law: str = "dnf-saturated"
@@ -60,6 +70,7 @@ class ModelConfig:
     arrival_radius_nm: float = 2.0
     bank_limit_deg: float | None = 30.0
     speed_saturation: bool = True
+    fallback_heading_goal_range: float | None = 0.1
 
     def __post_init__(self) -> None:
         if not (isinstance(self.dt_min, (int, float)) and math.isfinite(self.dt_min) and 0 < self.dt_min <= 1.0):
@@ -72,6 +83,18 @@ class ModelConfig:
         if not isinstance(self.speed_saturation, bool):
             raise ConfigError(f"speed_saturation must be True or False, got {self.speed_saturation!r}")
         make_control_law(self.law, self.gains)  # validates the name
+        self.fallback_field  # validates fallback_heading_goal_range against the field
+
+    @property
+    def fallback_field(self) -> FieldParams | None:
+        """The field a fallback step is flown in, or None for ``field``."""
+        if self.fallback_heading_goal_range is None:
+            return None
+        try:
+            return replace(self.field, heading_goal_range=self.fallback_heading_goal_range)
+        except ConfigError as exc:
+            raise ConfigError(f"fallback_heading_goal_range={self.fallback_heading_goal_range!r}: {exc} "
+                              "(None flies fallback steps in the plain field)") from None
 
     @classmethod
     def paper(cls, **overrides) -> "ModelConfig":
@@ -79,7 +102,7 @@ class ModelConfig:
         ``K_theta = 1/min``, sensing range ``d_s = R/3`` (100 nm), the paper's workspace term (felt
         everywhere), no bank limit, no speed saturation."""
         base = cls(gains=ControlGains(k_theta=1.0), field=FieldParams(sensing_range=1.0 / 3.0, boundary_range=None),
-                   bank_limit_deg=None, speed_saturation=False)
+                   bank_limit_deg=None, speed_saturation=False, fallback_heading_goal_range=None)
         return replace(base, **overrides)
 
     @classmethod
@@ -91,7 +114,7 @@ class ModelConfig:
         cannot serve the MPC, whose goals must hold [366, 540] kt: that is :meth:`paper`."""
         base = cls(law="dnf", gains=ControlGains(k_u=0.015, k_b=1.0, k_theta=1.0),
                    field=FieldParams(coupling="product", boundary_range=None), bank_limit_deg=None,
-                   speed_saturation=False)
+                   speed_saturation=False, fallback_heading_goal_range=None)
         return replace(base, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
@@ -120,6 +143,7 @@ def build_closed_loop(
         lateral_accel_max=None if model.bank_limit_deg is None else lateral_accel_internal(model.bank_limit_deg, r),
         dt=model.dt_min,
         speed_range=speed_range,
+        fallback_field=model.fallback_field,
     )
 
 

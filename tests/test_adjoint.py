@@ -175,7 +175,7 @@ def test_unsupported_models_fall_back_to_autograd():
     sc = random_encounter(3, seed=1)
     cases = {
         "product": ModelConfig(field=FieldParams(coupling="product")),
-        "f-term": ModelConfig(field=FieldParams(f_level=0.05)),
+        "f-term": ModelConfig(field=FieldParams(f_level=0.05), fallback_heading_goal_range=None),
         "wide sensing": ModelConfig(field=FieldParams(sensing_range=1.5), bank_limit_deg=None, speed_saturation=False),
         "bank limit": ModelConfig(speed_saturation=False),
         "speed hold": ModelConfig(bank_limit_deg=None),

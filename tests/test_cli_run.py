@@ -121,7 +121,8 @@ def test_same_seed_is_reproducible_and_another_seed_differs(tmp_path):
     ["--acceptance", "sometimes"], ["--turn-rate-bank-deg", "-5"], ["--repair-rounds", "-1"], ["--repair", "greedy"],
     ["--repair-min-gain", "1.0"], ["--repair-min-gain", "x"], ["--repair-max-violation", "-1"],
     ["--repair-max-violation", "inf"], ["--repair-max-violation", "never"], ["--fallback-tolerance", "-0.5"],
-    ["--fallback-tolerance", "nan"],
+    ["--fallback-tolerance", "nan"], ["--fallback-heading-goal-range", "0"], ["--fallback-heading-goal-range", "-1"],
+    ["--fallback-heading-goal-range", "far"],
 ])
 def test_bad_options_are_argparse_usage_errors(tmp_path, capsys, option):
     with pytest.raises(SystemExit) as e:
@@ -158,6 +159,14 @@ def test_the_fallback_tolerance_reaches_the_planner(tmp_path, given, expected):
     out = tmp_path / "o"
     assert _run(out, "--samples", "8", "--horizon", "2", "--max-minutes", "6", "--no-plots", *given) == 0
     assert _strict_json(out / "result.json")["planner"]["fallback_tolerance"] == expected
+
+
+@pytest.mark.parametrize("given, expected", [([], 0.1), (["--fallback-heading-goal-range", "0.2"], 0.2),
+                                             (["--fallback-heading-goal-range", "none"], None), (["--preset", "paper"], None)])
+def test_the_fallback_field_reaches_the_model(tmp_path, given, expected):
+    out = tmp_path / "o"
+    assert _run(out, "--samples", "8", "--horizon", "2", "--max-minutes", "6", "--no-plots", *given) == 0
+    assert _strict_json(out / "result.json")["planner"]["model"]["fallback_heading_goal_range"] == expected
 
 
 @pytest.mark.parametrize("option, words", [
@@ -300,3 +309,7 @@ def test_run_summary_names_fallback_and_partially_cleared_steps():
     assert "fallback steps: none" in format_run_summary(base) and "leading" not in format_run_summary(base)
     text = format_run_summary({**base, "fallback_steps": [3], "partial_steps": [1, 2]})
     assert "fallback steps: 1 (3)" in text and "cleared over leading segments only: 2" in text
+    assert "plain field" not in text
+    steps = [{"plain_field": False}, {"plain_field": True}, {"plain_field": False}, {"plain_field": True}]
+    text = format_run_summary({**base, "fallback_steps": [1, 2, 3], "steps": steps})
+    assert "fallback steps: 3 (1, 2, 3), 2 in the plain field" in text

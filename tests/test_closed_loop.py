@@ -8,7 +8,7 @@ import torch
 
 from nftorch.errors import ConfigError
 from nftorch.physics.control import CONTROL_LAWS, ControlGains, ControlOutput, make_control_law
-from nftorch.physics.field import navigation_field
+from nftorch.physics.field import FieldParams, navigation_field
 from nftorch.rollout import rollout
 from nftorch.scenario import Aircraft, Scenario, paper3, paper6, random_encounter, resolve_scenario
 from nftorch.simulation import ModelConfig, build_closed_loop, initial_state, simulate
@@ -286,6 +286,27 @@ def test_hold_speed_keeps_only_the_held_aircraft_inside_the_envelope(held):
     for i, h in enumerate(held):
         assert float(mixed[i]) == pytest.approx(float(both[i] if h else free[i]), abs=1e-9)
     assert hold_speed(dataclasses.replace(loop, speed_range=None), torch.tensor(held)).speed_range is None
+
+
+def test_a_fallback_step_flies_without_the_hold_in_the_fallback_field():
+    from nftorch.errors import ConfigError
+    from nftorch.rollout import fallback_flight
+
+    sc = paper3()
+    loop = build_closed_loop(sc, ModelConfig(), torch.float64)
+    assert loop.speed_range is not None and loop.field.heading_goal_range is None
+    flown = fallback_flight(loop)
+    assert flown.speed_range is None and flown.field.heading_goal_range == 0.1 and flown.fallback_field is None
+    assert flown.field.sensing_range == loop.field.sensing_range  # only the heading's goal range changes
+    plain = build_closed_loop(sc, ModelConfig(fallback_heading_goal_range=None), torch.float64)
+    assert fallback_flight(plain).field == plain.field and fallback_flight(plain).speed_range is None
+    paper = build_closed_loop(sc, ModelConfig.paper(), torch.float64)
+    assert fallback_flight(paper) is paper  # the paper's vehicle: no hold, one field
+    for bad in (0.0, -0.1, 11.0, True):
+        with pytest.raises(ConfigError, match="fallback_heading_goal_range"):
+            ModelConfig(fallback_heading_goal_range=bad)
+    with pytest.raises(ConfigError, match="fallback_heading_goal_range.*f-term"):
+        ModelConfig(field=FieldParams(f_level=0.1))
 
 
 def test_pure_navigation_function_flies_the_laws_speed_below_the_envelope():

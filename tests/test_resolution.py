@@ -220,8 +220,8 @@ def _blinded(planner: MPCPlanner, calls: int) -> MPCPlanner:
     predictor, seen = planner._step.predictor, [0]
     evaluate = predictor.evaluate
 
-    def blind(scenario, state, z, active, held=True):
-        traj, ev = evaluate(scenario, state, z, active, held=held)
+    def blind(scenario, state, z, active, held=True, plain_field=False):
+        traj, ev = evaluate(scenario, state, z, active, held=held, plain_field=plain_field)
         if held and seen[0] < calls:
             seen[0] += 1
             ev = type(ev)(torch.full_like(ev.value, math.inf), torch.zeros_like(ev.feasible), ev.violation + 1.0)
@@ -267,13 +267,65 @@ def _no_feasible_plan() -> tuple[Scenario, torch.Tensor]:
     return sc, state
 
 
+def _head_on(gap_nm: float) -> Scenario:
+    return Scenario("head-on", 300.0, (Aircraft("AC1", -gap_nm / 2, 0.0, 0.0, 450.0, 200.0, 0.0, 0.0),
+                                       Aircraft("AC2", gap_nm / 2, 0.0, 180.0, 450.0, -200.0, 0.0, 180.0)))
+
+
+@pytest.mark.parametrize("fallback_range", [0.1, None])
+def test_a_fallback_step_is_flown_in_the_field_its_candidates_were_scored_in(fallback_range):
+    # head-on 10 nm apart: no held plan keeps 5 nm, so the step re-scores its candidates without the
+    # hold (in the fallback field) and every aircraft flies the chosen one that way
+    sc = _head_on(10.0)
+    cfg = MPCConfig(samples=24, search_rounds=2, repair_rounds=0, max_minutes=3.0, seed=0,
+                    model=ModelConfig(fallback_heading_goal_range=fallback_range))
+    result = MPCPlanner(cfg).run(sc)
+    plan, info = MPCPlanner(cfg).plan(sc, initial_state(sc)[0], None, None, internal=True)
+    assert not info.speed_hold and not result.plan_infos[0].speed_hold
+    assert not info.plain_field and not result.plan_infos[0].plain_field  # it keeps 5 nm in the fallback field
+    flown = result.trajectory.positions_nm[0].double()
+    torch.testing.assert_close(flown, plan.predicted.positions_nm[0, :, : flown.shape[1]].double(), rtol=0, atol=1e-3)
+    assert result.metrics.los_count == 0
+    # the heading steered by a goal 30 nm ahead, not 150: the pair turns less and gets on further
+    plain = MPCPlanner(replace(cfg, model=ModelConfig(fallback_heading_goal_range=None))).run(sc).trajectory
+    progress = float(flown[0, -1, 0] - flown[0, 0, 0])
+    plain_progress = float(plain.positions_nm[0, 0, -1, 0] - plain.positions_nm[0, 0, 0, 0])
+    if fallback_range is None:
+        assert progress == pytest.approx(plain_progress, abs=1e-9)
+    else:
+        assert progress > plain_progress + 3.0
+
+
+@pytest.mark.parametrize("plain, faults", [(False, ()), (True, ()), (False, ("link-loss:0-3:AC2",))])
+def test_the_closed_loop_flies_a_fallback_step_in_the_field_its_plan_names(plain, faults):
+    # (an aircraft that did not receive the step's plan cannot be told to fly the fallback field: a
+    # step with a lost uplink is flown in the plain field by everyone)
+    from nftorch.planner.runner import run_closed_loop
+    from nftorch.rollout import fallback_flight, rollout
+
+    sc = _head_on(10.0)
+    cfg = MPCConfig(samples=24, search_rounds=2, repair_rounds=0, max_minutes=3.0, seed=0)
+    planner = MPCPlanner(cfg)
+
+    def plan(scenario, state, active, previous, internal=True):  # the plan, flown as `plain` says
+        chosen, info = planner.plan(scenario, state, active, previous, internal=internal)
+        return chosen, replace(info, speed_hold=False, plain_field=plain)
+
+    plant = build_closed_loop(sc, cfg.model, torch.float64)
+    flown = run_closed_loop(sc, cfg, plan, plant, faults=faults).trajectory
+    x0, goals = initial_state(sc, torch.float64), flown.goals[:, :, :1]
+    expected = {p: rollout(fallback_flight(plant, p), x0, goals, 1, cfg.steps_per_segment).states for p in (False, True)}
+    torch.testing.assert_close(flown.states, expected[plain or bool(faults)], rtol=0, atol=1e-12)
+    assert float((expected[True] - expected[False]).abs().max()) > 1e-3  # the two fields fly apart
+
+
 def _record_held_evaluations(step) -> list:
     """From now on, every held evaluation of ``step``'s predictor appends ``(z, trajectory,
     evaluation)`` to the returned list, in order."""
     batches, evaluate = [], step.predictor.evaluate
 
-    def recording(scenario, state, z, active=None, held=True):
-        traj, ev = evaluate(scenario, state, z, active, held=held)
+    def recording(scenario, state, z, active=None, held=True, plain_field=False):
+        traj, ev = evaluate(scenario, state, z, active, held=held, plain_field=plain_field)
         if held:
             batches.append((z.clone(), traj, ev))
         return traj, ev
@@ -478,10 +530,14 @@ def test_a_fallback_step_flies_the_fallback_choice_of_its_unheld_candidates(tole
     planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, fallback_tolerance=tolerance))
     sampled = planner._step.sample(sc, state, None, None, planner.generator)
     assert sampled.fallback and not sampled.held  # re-scored without the speed hold, as flown
+    # AC1 and AC2 start 3 nm apart: in the fallback field the plan intrudes within the first segment,
+    # so the step is re-scored (and chosen, and flown) in the plain field
+    assert sampled.plain_field
     if tolerance == 0.0:  # the least-violating candidate, without asking
         assert not calls and sampled.best == int(torch.argmin(sampled.evaluation.violation))
         return
-    (violation, separation, performance, tol), = calls
+    assert len(calls) == 2  # in the fallback field, then in the plain field
+    violation, separation, performance, tol = calls[-1]
     ctx = planner._cost_context(sc)
     assert tol == 0.25 and sampled.best == violation.shape[0] - 1
     assert torch.equal(violation, sampled.evaluation.violation)

@@ -13,7 +13,7 @@ import torch
 
 from ..costs import CostContext, CostEval, constraint_violation, separation_violation
 from ..goals import ParamGoals
-from ..rollout import ClosedLoop, Trajectory, rollout
+from ..rollout import ClosedLoop, Trajectory, fallback_flight, rollout
 from ..scenario import Scenario
 from ..simulation import build_closed_loop
 from ..units import NOMINAL_SPEED_KT, bank_limited_turn_rate
@@ -85,11 +85,16 @@ class Predictor:
         #: wind realisations every candidate is rolled out under
         self.k_wind = config.wind_samples if self.windy else 1
 
-    def loop(self, scenario: Scenario, held: bool = True) -> ClosedLoop:
+    def loop(self, scenario: Scenario, held: bool = True, plain_field: bool = False) -> ClosedLoop:
         """The loop candidates are rolled out in: the planner's wind model, if any; with
-        ``held=False`` without the vehicle's speed hold (what the aircraft fly without a cleared plan)."""
+        ``held=False`` as a fallback step flies them (:func:`~nftorch.rollout.fallback_flight`: no
+        speed hold, the model's fallback field unless ``plain_field``)."""
         loop = self.loops.with_wind_model(scenario, self.dtype) if self.windy else self.loops.calm(scenario, self.dtype)
-        return loop if held or loop.speed_range is None else replace(loop, speed_range=None)
+        return loop if held else fallback_flight(loop, plain_field)
+
+    def has_fallback_field(self, scenario: Scenario) -> bool:
+        """Whether a fallback step flies a field of its own (``ModelConfig.fallback_heading_goal_range``)."""
+        return self.loops.calm(scenario, self.dtype).fallback_field is not None
 
     def holds_speed(self, scenario: Scenario) -> bool:
         """True if the aircraft hold the speed envelope while they fly a cleared plan."""
@@ -103,10 +108,10 @@ class Predictor:
         return CostContext(dest, scenario.radii(dtype=self.dtype), scenario.speed_limits_kt, turn_rate_limit=limit)
 
     def predict(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
-                active: torch.Tensor | None = None, held: bool = True) -> Trajectory:
+                active: torch.Tensor | None = None, held: bool = True, plain_field: bool = False) -> Trajectory:
         """Roll out candidates ``z`` ``(B, A, N, 2)`` from internal ``state`` ``(A, 4)`` over the horizon
-        (``held``: as :meth:`loop`)."""
-        loop = self.loop(scenario, held)
+        (``held``, ``plain_field``: as :meth:`loop`)."""
+        loop = self.loop(scenario, held, plain_field)
         cfg = self.config
         k = self.k_wind
         z = z.to(self.dtype) if k == 1 else z.to(self.dtype).repeat_interleave(k, 0)  # candidate-major
@@ -115,10 +120,11 @@ class Predictor:
         return rollout(loop, x0, ParamGoals(z, loop, cfg.domain), cfg.horizon, cfg.steps_per_segment, act)
 
     def evaluate(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
-                 active: torch.Tensor | None = None, held: bool = True) -> tuple[Trajectory, CostEval]:
+                 active: torch.Tensor | None = None, held: bool = True,
+                 plain_field: bool = False) -> tuple[Trajectory, CostEval]:
         """Candidates' trajectories (``B * K``, candidate-major) and hard costs aggregated over the
         realisations (``B``)."""
-        traj = self.predict(scenario, state, z, active, held)
+        traj = self.predict(scenario, state, z, active, held, plain_field)
         return traj, self.hard_cost(traj, self.cost_context(scenario))
 
     def hard_cost(self, traj: Trajectory, ctx: CostContext) -> CostEval:

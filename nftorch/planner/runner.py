@@ -21,7 +21,7 @@ import torch
 from ..errors import NumericalError
 from ..faults import Fault, GroundLink, parse_fault
 from ..metrics import Metrics, compute_metrics
-from ..rollout import ClosedLoop, Trajectory, check_finite, hold_speed, rollout
+from ..rollout import ClosedLoop, Trajectory, check_finite, fallback_flight, hold_speed, rollout
 from ..scenario import Scenario
 from ..simulation import concat_trajectories, initial_state
 from ..wind import WindConfig, WindField
@@ -140,8 +140,15 @@ def run_closed_loop(
             planned, info = plan(scenario, surveyed, active, previous, internal=True)
             previous = planned.z
             goals_now = link.deliver(step, t_min, planned.predicted.goals[0].to(torch.float64), plant.destinations)
+            # a cleared plan is flown with the speed hold by every aircraft with a fresh uplink; a
+            # fallback step's plan without it, in the field its candidates were scored in, unless an
+            # aircraft did not receive it: then everyone flies the plain field (the fallback field is
+            # uplinked with the plan; the loop has one field per step, and the plain one is the safer)
+            fresh = link.age == 0
+            flown = (hold_speed(plant, fresh) if info.speed_hold
+                     else fallback_flight(plant, info.plain_field or not bool(fresh.all())))
             with torch.inference_mode():
-                part = rollout(hold_speed(plant, (link.age == 0) & info.speed_hold), state.unsqueeze(0), goals_now[None, :, None, :], 1,
+                part = rollout(flown, state.unsqueeze(0), goals_now[None, :, None, :], 1,
                                cfg.steps_per_segment, active.unsqueeze(0))
             try:
                 check_finite(part, scenario.ids, where=f"MPC step {step}", start_time_min=t_min)

@@ -61,7 +61,10 @@ class PlanInfo:
     ``speed_hold``: the plan is flown with the vehicle's speed hold (False on a fallback step of a
     model with ``speed_saturation``: the candidates were re-scored without it, see :class:`PlanStep`,
     and the aircraft fly the law's speed); ``cleared_segments``: None if the plan is feasible over the
-    whole horizon, else the leading segments it is feasible over (``MPCConfig.clear_segments``)."""
+    whole horizon, else the leading segments it is feasible over (``MPCConfig.clear_segments``);
+    ``plain_field``: a fallback step flown in the plain field instead of the model's fallback field
+    (``ModelConfig.fallback_heading_goal_range``), because its plan there was predicted to lose
+    separation within the first segment."""
 
     best_cost: float
     best_index: int
@@ -78,6 +81,7 @@ class PlanInfo:
     nonfinite_grads: int = 0
     speed_hold: bool = True
     cleared_segments: int | None = None
+    plain_field: bool = False
 
     def to_dict(self, history: bool = False) -> dict[str, Any]:
         d = asdict(self)
@@ -96,7 +100,9 @@ class SampledStep:
     chain: the annealing chain over the costs; best: the chosen candidate; fallback: no candidate
     was feasible, ``best`` has the smallest violation; held: the trajectories are flown with the
     vehicle's speed hold; cleared_segments: None if ``best`` is feasible over the whole horizon (or
-    the step fell back), else the leading segments it is feasible over (``MPCConfig.clear_segments``).
+    the step fell back), else the leading segments it is feasible over (``MPCConfig.clear_segments``);
+    plain_field: a fallback step whose trajectories are in the plain field, not the model's fallback
+    field (its plan there lost separation within the first segment).
     ``*_at``: ``time.perf_counter()`` marks.
     """
 
@@ -115,6 +121,7 @@ class SampledStep:
     chained_at: float
     held: bool = True
     cleared_segments: int | None = None
+    plain_field: bool = False
 
     def candidate(self, index: int) -> Trajectory:
         """Candidate ``index``'s rollout under wind realisation 0 (the one whose goals are uplinked)."""
@@ -247,18 +254,35 @@ class PlanStep:
                 if bool(ev.feasible.any()):
                     fallback, best = False, _ranking(ev.value, ev.violation)[0]
                     feasible_count = int(ev.feasible.sum())
+            plain_field = False
             if fallback:
-                performance = getattr(self.predictor.cost, "performance", None)
-                if cfg.fallback_tolerance > 0 and performance is not None:
-                    ctx = self.predictor.cost_context(scenario)
-                    # the intrusion predicted over the first segment: what is flown before the next plan
-                    best = fallback_choice(ev.violation, self.predictor.leading_separation(traj, ctx, 1),
-                                           self.predictor.aggregate(performance(traj, ctx)), cfg.fallback_tolerance)
-                else:
-                    best = int(torch.argmin(ev.violation))
+                best, lead = self._fallback_choice(scenario, traj, ev)
+                if not held and lead > 0 and self.predictor.has_fallback_field(scenario):
+                    # in the fallback field the chosen plan loses separation before the next plan:
+                    # this step is flown in the plain field, whose avoidance is the stronger
+                    traj, ev = self.predictor.evaluate(scenario, state, z, active, held=False, plain_field=True)
+                    plain_field = True
+                    if bool(ev.feasible.any()):
+                        fallback, best = False, _ranking(ev.value, ev.violation)[0]
+                        feasible_count = int(ev.feasible.sum())
+                    else:
+                        best, _ = self._fallback_choice(scenario, traj, ev)
             chained = time.perf_counter()
         return SampledStep(state, active, z, traj, ev, k, chain, best, feasible_count, fallback,
-                           started, rolled_out, chained, held, cleared)
+                           started, rolled_out, chained, held, cleared, plain_field)
+
+    def _fallback_choice(self, scenario: Scenario, traj: Trajectory, ev: CostEval) -> tuple[int, float]:
+        """The candidate a fallback step flies (:func:`fallback_choice`, or the least-violating one),
+        and the intrusion it predicts over the first segment, the part flown before the next plan."""
+        ctx = self.predictor.cost_context(scenario)
+        lead = self.predictor.leading_separation(traj, ctx, 1)
+        performance = getattr(self.predictor.cost, "performance", None)
+        if self.config.fallback_tolerance > 0 and performance is not None:
+            best = fallback_choice(ev.violation, lead, self.predictor.aggregate(performance(traj, ctx)),
+                                   self.config.fallback_tolerance)
+        else:
+            best = int(torch.argmin(ev.violation))
+        return best, float(lead[best])
 
     def conflicting(self, scenario: Scenario, trajs: list[Trajectory], index: int) -> torch.Tensor:
         """``(A,)`` bool: the aircraft that violate a constraint (lose separation, leave the envelope)
@@ -318,6 +342,7 @@ def assemble_plan(sampled: SampledStep, refinement=None) -> tuple[Plan, PlanInfo
         nonfinite_grads=nonfinite,
         speed_hold=sampled.held,
         cleared_segments=sampled.cleared_segments,
+        plain_field=sampled.plain_field,
     )
     plan = Plan(
         z=z.detach().clone(),
