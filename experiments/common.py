@@ -50,12 +50,21 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults in the help, except for on/off flags, whose help already says which way they go."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+            return action.help or ""
+        return super()._get_help_string(action)
+
+
 def build_parser(cls: type, description: str | None = None) -> argparse.ArgumentParser:
     """An ``argparse.ArgumentParser`` with one option per field of the dataclass ``cls``."""
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
     parser = argparse.ArgumentParser(description=description or (inspect.getdoc(cls) or "").split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     formatter_class=_HelpFormatter)
     for f in dataclasses.fields(cls):
         kind = hints[f.name]
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
@@ -65,9 +74,9 @@ def build_parser(cls: type, description: str | None = None) -> argparse.Argument
         if kind is bool:
             if default:
                 parser.add_argument(*[n.replace("--", "--no-", 1) for n in names], dest=f.name,
-                                    action="store_false", help=help_text)
+                                    action="store_false", help=f"turn off (on by default): {help_text}")
             else:
-                parser.add_argument(*names, dest=f.name, action="store_true", help=help_text)
+                parser.add_argument(*names, dest=f.name, action="store_true", help=f"{help_text} (off by default)")
         elif kind in (int, float, str):
             parser.add_argument(*names, dest=f.name, type=kind, default=default, metavar=kind.__name__.upper(),
                                 help=help_text)

@@ -260,6 +260,11 @@ def test_snapshot_times() -> None:
     assert got == [pd.Timestamp(f"2024-05-01T{s}Z") for s in ("06:00", "06:30", "07:00")]
     assert snapshot_times("all", span) == [pd.Timestamp(f"2024-05-01T0{h}:00Z") for h in (6, 7, 8)]
     assert len(snapshot_times("all/20min", span)) == 7
+    # a time of day is on the recording's day (pandas alone would put it on today's)
+    assert snapshot_times("06:00", span) == snapshot_times("06:00Z", span) == [pd.Timestamp("2024-05-01T06:00Z")]
+    assert snapshot_times("06:00/07:00/1h", span) == [pd.Timestamp(f"2024-05-01T0{h}:00Z") for h in (6, 7)]
+    with pytest.raises(ConfigError, match="more than one day"):
+        snapshot_times("06:00", (span[0], pd.Timestamp("2024-05-02T01:00Z")))
     for bad, words in (("noon", "not a time"), ("2024-05-01T06:00/2024-05-01T07:00/soon", "not a positive duration"),
                        ("2024-05-01T07:00/2024-05-01T06:00/1h", "ends before it starts"), ("a/b", "expected")):
         with pytest.raises(ConfigError, match=words):

@@ -80,6 +80,33 @@ def test_a_percent_in_an_option_docstring_is_shown_as_written():
     assert "decays to 5% (of %(default)s, %d)" in " ".join(common.build_parser(Args).format_help().split())
 
 
+def _experiments_common():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("experiments_common", REPO / "experiments" / "common.py")
+    common = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(common)
+    return common
+
+
+def test_an_on_off_flag_says_which_way_it_goes():
+    from dataclasses import dataclass
+
+    @dataclass
+    class Args:
+        bluesky: bool = True
+        """also fly BlueSky MVP"""
+        quick: bool = False
+        """tiny budget"""
+
+    parser = _experiments_common().build_parser(Args)
+    text = " ".join(parser.format_help().split())
+    assert "--no-bluesky turn off (on by default): also fly BlueSky MVP" in text
+    assert "--quick tiny budget (off by default)" in text
+    assert "default: True" not in text and "default: False" not in text
+    assert parser.parse_args(["--no-bluesky"]).bluesky is False and parser.parse_args([]).bluesky is True
+
+
 def quickstart_commands() -> list[str]:
     """The commands between README.md's quickstart markers (what .ci/run runs)."""
     text = (REPO / "README.md").read_text(encoding="utf-8")

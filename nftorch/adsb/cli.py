@@ -17,7 +17,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "altitude, groundspeed, track[, vertical_rate]), a file traffic reads, "
                         "or a traffic sample name (e.g. switzerland)")
     p.add_argument("--at", required=True, metavar="TIME",
-                   help="snapshot time (ISO 8601, UTC unless an offset is given, e.g. 2018-08-01T10:00), "
+                   help="snapshot time (ISO 8601, UTC unless an offset is given, e.g. 2018-08-01T10:00; a bare "
+                        "10:00 is on the recording's day), "
                         "a range START/END/STEP (e.g. 2018-08-01T06:00/2018-08-01T21:00/1h), "
                         "'all' (every whole hour of the recording) or 'all/STEP'")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
