@@ -208,6 +208,11 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                         "a goal at most L workspace radii ahead on the plan goal's ray (default "
                         f"{d.model.fallback_heading_goal_range:g}, 30 nm at R = 300 nm); 'none': to the plan's goal, "
                         "as on every other step and in the paper preset (see ModelConfig.fallback_heading_goal_range)")
+    p.add_argument("--terminal-range", type=_positive_or_none, default=None, metavar="NM",
+                   help="terminal pursuit: within NM of its destination an aircraft's heading steers to the "
+                        f"destination itself instead of the segment's goal beyond it (default {d.model.terminal_range_nm:g}); "
+                        "'none': the segment's goal all the way, as in the paper preset "
+                        "(see ModelConfig.terminal_range_nm)")
     p.add_argument("--refine-steps", type=_nonnegative_int, default=0, metavar="S",
                    help="gradient-refinement steps on the best sampled plans each MPC step (default 0: off)")
     p.add_argument("--refine-top-k", type=_positive_int, default=4, metavar="K",
@@ -280,6 +285,9 @@ def _run_run(args: argparse.Namespace) -> int:
     if args.fallback_heading_goal_range is not None:
         reach = None if args.fallback_heading_goal_range == _NONE else args.fallback_heading_goal_range
         config = replace(config, model=replace(config.model, fallback_heading_goal_range=reach))
+    if args.terminal_range is not None:
+        reach = None if args.terminal_range == _NONE else args.terminal_range
+        config = replace(config, model=replace(config.model, terminal_range_nm=reach))
     faults = tuple(parse_fault(spec) for spec in args.fault)
     planner = MPCPlanner(config)  # loads (and validates) a proposal checkpoint before any work
     scenario = resolve_scenario(args.scenario)

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import torch
 
 from .errors import ConfigError
+from .physics.dynamics import turn_radius as _turn_radius
 from .physics.geometry import planar_norm
 from .rollout import ClosedLoop
 from .units import wrap_angle
@@ -71,13 +72,9 @@ class GoalDomain:
 
 
 def turn_radius(speed: torch.Tensor, loop: ClosedLoop) -> torch.Tensor:
-    """Radius (internal units) of the tightest turn the closed loop flies at ``speed``: the larger of
-    the heading law's ``u / K_theta`` and the bank limit's ``u^2 / (g tan phi)``."""
-    k_theta = getattr(getattr(loop.law, "gains", None), "k_theta", None)
-    radius = speed / k_theta if k_theta else torch.zeros_like(speed)
-    if loop.lateral_accel_max is not None:
-        radius = torch.maximum(radius, speed * speed / loop.lateral_accel_max)
-    return radius
+    """Radius (internal units) of the tightest turn ``loop`` flies at ``speed``
+    (:func:`nftorch.physics.dynamics.turn_radius`)."""
+    return _turn_radius(speed, getattr(getattr(loop.law, "gains", None), "k_theta", None), loop.lateral_accel_max)
 
 
 def goals_from_params(

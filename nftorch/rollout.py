@@ -66,6 +66,9 @@ class ClosedLoop:
             None: no limit.
         fallback_field: the field flown on a fallback step (no candidate the MPC could clear, flown
             without the speed hold: :func:`fallback_flight`); None: ``field``.
+        terminal_range: within this distance (internal units) of its destination an aircraft's
+            heading steers to the destination itself (:mod:`nftorch.physics.terminal`; the built-in
+            laws on the fused path); None: to the segment's goal all the way.
     """
 
     radii: torch.Tensor
@@ -79,6 +82,7 @@ class ClosedLoop:
     lateral_accel_max: float | None = None
     speed_range: tuple[float, float] | None = None
     fallback_field: FieldParams | None = None
+    terminal_range: float | None = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0):
@@ -221,7 +225,8 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
     return _Loop(field_constants(loop.radii.to(dtype), loop.field) if fused else None, loop.law,
                  loop.law.scalars(dtype, device) if fused else None, loop.dt, dest[:, :1], dest[:, 1:],
                  scalar(loop.arrival_radius**2), scalar(0.0), loop.radii, loop.field,
-                 lateral_accel_max=loop.lateral_accel_max, speed_range=loop.speed_range)
+                 lateral_accel_max=loop.lateral_accel_max, speed_range=loop.speed_range,
+                 terminal_range=loop.terminal_range if fused else None)
 
 
 def _run_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tuple[tuple, list[tuple]]:

@@ -61,6 +61,14 @@ class ModelConfig:
             plain field's avoidance is the stronger), and when an aircraft did not receive the plan
             (a lost uplink: the field is commanded with the plan). Cleared steps and ``simulate``
             fly the plain field. None: the plain field on every step.
+        terminal_range_nm: terminal pursuit: within this distance of its destination an aircraft's
+            heading steers to the destination itself (a point goal without the dipole; while the
+            destination lies inside one of its turning circles, to a point straight ahead), instead
+            of to the segment's goal beyond it, and the speed law keeps the segment's goal
+            (:mod:`nftorch.physics.terminal`). Without it an aircraft deflected a few nm before its
+            arrival disc reaches the goal's ray past the disc and loops back, for 60-140 nm. About
+            one 3-min segment at cruise speed (20 nm). None: the segment's goal all the way (the
+            paper's loop).
     """
 
     law: str = "dnf-saturated"
@@ -71,6 +79,7 @@ class ModelConfig:
     bank_limit_deg: float | None = 30.0
     speed_saturation: bool = True
     fallback_heading_goal_range: float | None = 0.1
+    terminal_range_nm: float | None = 20.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.dt_min, (int, float)) and math.isfinite(self.dt_min) and 0 < self.dt_min <= 1.0):
@@ -82,8 +91,15 @@ class ModelConfig:
             raise ConfigError(f"bank_limit_deg must be in (0, 80) degrees or None, got {self.bank_limit_deg!r}")
         if not isinstance(self.speed_saturation, bool):
             raise ConfigError(f"speed_saturation must be True or False, got {self.speed_saturation!r}")
+        if self.terminal_range_nm is not None:
+            if not (isinstance(self.terminal_range_nm, (int, float)) and not isinstance(self.terminal_range_nm, bool)
+                    and 0 < self.terminal_range_nm <= 1000):
+                raise ConfigError(f"terminal_range_nm must be in (0, 1000] nm or None, got {self.terminal_range_nm!r}")
         make_control_law(self.law, self.gains)  # validates the name
         self.fallback_field  # validates fallback_heading_goal_range against the field
+        if self.terminal_range_nm is not None and self.field.f_level > 0:
+            raise ConfigError("terminal_range_nm does not cover the field's f-term: use it with f_level = 0, "
+                              "or terminal_range_nm=None")
 
     @property
     def fallback_field(self) -> FieldParams | None:
@@ -102,7 +118,8 @@ class ModelConfig:
         ``K_theta = 1/min``, sensing range ``d_s = R/3`` (100 nm), the paper's workspace term (felt
         everywhere), no bank limit, no speed saturation."""
         base = cls(gains=ControlGains(k_theta=1.0), field=FieldParams(sensing_range=1.0 / 3.0, boundary_range=None),
-                   bank_limit_deg=None, speed_saturation=False, fallback_heading_goal_range=None)
+                   bank_limit_deg=None, speed_saturation=False, fallback_heading_goal_range=None,
+                   terminal_range_nm=None)
         return replace(base, **overrides)
 
     @classmethod
@@ -114,7 +131,7 @@ class ModelConfig:
         cannot serve the MPC, whose goals must hold [366, 540] kt: that is :meth:`paper`."""
         base = cls(law="dnf", gains=ControlGains(k_u=0.015, k_b=1.0, k_theta=1.0),
                    field=FieldParams(coupling="product", boundary_range=None), bank_limit_deg=None,
-                   speed_saturation=False, fallback_heading_goal_range=None)
+                   speed_saturation=False, fallback_heading_goal_range=None, terminal_range_nm=None)
         return replace(base, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
@@ -144,6 +161,7 @@ def build_closed_loop(
         dt=model.dt_min,
         speed_range=speed_range,
         fallback_field=model.fallback_field,
+        terminal_range=None if model.terminal_range_nm is None else model.terminal_range_nm / r,
     )
 
 

@@ -122,7 +122,7 @@ def test_same_seed_is_reproducible_and_another_seed_differs(tmp_path):
     ["--repair-min-gain", "1.0"], ["--repair-min-gain", "x"], ["--repair-max-violation", "-1"],
     ["--repair-max-violation", "inf"], ["--repair-max-violation", "never"], ["--fallback-tolerance", "-0.5"],
     ["--fallback-tolerance", "nan"], ["--fallback-heading-goal-range", "0"], ["--fallback-heading-goal-range", "-1"],
-    ["--fallback-heading-goal-range", "far"],
+    ["--fallback-heading-goal-range", "far"], ["--terminal-range", "0"], ["--terminal-range", "near"],
 ])
 def test_bad_options_are_argparse_usage_errors(tmp_path, capsys, option):
     with pytest.raises(SystemExit) as e:
@@ -167,6 +167,14 @@ def test_the_fallback_field_reaches_the_model(tmp_path, given, expected):
     out = tmp_path / "o"
     assert _run(out, "--samples", "8", "--horizon", "2", "--max-minutes", "6", "--no-plots", *given) == 0
     assert _strict_json(out / "result.json")["planner"]["model"]["fallback_heading_goal_range"] == expected
+
+
+@pytest.mark.parametrize("given, expected", [([], 20.0), (["--terminal-range", "12.5"], 12.5),
+                                             (["--terminal-range", "none"], None), (["--preset", "paper"], None)])
+def test_the_terminal_range_reaches_the_model(tmp_path, given, expected):
+    out = tmp_path / "o"
+    assert _run(out, "--samples", "8", "--horizon", "2", "--max-minutes", "6", "--no-plots", *given) == 0
+    assert _strict_json(out / "result.json")["planner"]["model"]["terminal_range_nm"] == expected
 
 
 @pytest.mark.parametrize("option, words", [

@@ -83,10 +83,13 @@ def test_terminal_capture_from_bad_angles(off):
 
 
 def test_without_extend_the_bad_angle_circles():
-    """The failure the extend rule removes (so the test above can fail)."""
+    """The failure the extend rule removes (so the test above can fail), without the terminal
+    pursuit, which removes it on its own (tests/test_terminal.py)."""
     sc = _one_aircraft_near_destination(100.0)
-    cfg = MPCConfig(samples=20, seed=0, max_minutes=30.0, domain=GoalDomain(extend=False))
+    cfg = MPCConfig(samples=20, seed=0, max_minutes=30.0, domain=GoalDomain(extend=False),
+                    model=ModelConfig(terminal_range_nm=None))
     assert MPCPlanner(cfg).run(sc).metrics.arrival_time_min["AC1"] is None
+    assert MPCPlanner(replace(cfg, model=ModelConfig())).run(sc).metrics.arrival_time_min["AC1"] < 10.0
 
 
 def test_extend_rule_places_goal_ahead_when_destination_unreachable():
@@ -453,8 +456,11 @@ def test_destination_near_the_workspace_edge_is_captured_on_the_first_approach()
     assert m.all_arrived and m.arrival_time_min["AC1"] < 4.0
     # the paper's workspace term, felt everywhere, turns the final approach 2 nm aside: it misses
     # the 2 nm arrival disc and circles (what traffic-25-s1001 did for 90 minutes)
-    paper_boundary = ModelConfig(field=replace(ModelConfig().field, boundary_range=None))
+    # (without the terminal pursuit, which steers the last 20 nm at the destination itself)
+    paper_boundary = ModelConfig(field=replace(ModelConfig().field, boundary_range=None), terminal_range_nm=None)
     assert not MPCPlanner(MPCConfig(max_minutes=10.0, model=paper_boundary)).run(_near_edge_approach()).metrics.all_arrived
+    pursued = replace(paper_boundary, terminal_range_nm=20.0)
+    assert MPCPlanner(MPCConfig(max_minutes=10.0, model=pursued)).run(_near_edge_approach()).metrics.all_arrived
 
 
 @pytest.mark.parametrize("gain", [None, 0.0, 0.3, 0.99])

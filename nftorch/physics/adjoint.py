@@ -116,6 +116,8 @@ def supported(loop) -> str | None:
         return "field f-term (f_level > 0)"
     if p.heading_goal_range is not None:
         return "heading goal range"
+    if loop.terminal_range is not None:
+        return "terminal pursuit (terminal_range)"
     if loop.wind is not None:
         return "wind"
     if loop.lateral_accel_max is not None:

@@ -92,3 +92,12 @@ def step(state: torch.Tensor, control: ControlOutput, dt: float,
     new_state = torch.stack((out.x, out.y, out.theta, out.u), -1)
     inputs = torch.stack((out.accel, out.omega), -1)
     return new_state, inputs
+
+
+def turn_radius(speed: torch.Tensor, k_theta: float | None, lateral_accel_max: float | None) -> torch.Tensor:
+    """Radius (internal units) of the tightest turn the closed loop flies at ``speed``: the larger of
+    the heading law's ``u / K_theta`` and the bank limit's ``u^2 / (g tan phi)`` (either may be None)."""
+    radius = speed / k_theta if k_theta else torch.zeros_like(speed)
+    if lateral_accel_max is not None:
+        radius = torch.maximum(radius, speed * speed / lateral_accel_max)
+    return radius

@@ -143,8 +143,8 @@ class FieldComponents(NamedTuple):
 
     phi: ``Phi_i`` (None unless asked for); grad_x, grad_y: ``d Phi_i / d q_i``; dx, dy:
     ``q_i - q_id``; gamma: ``|q_i - q_id|^2`` (the last three are reused by the control law);
-    heading_x, heading_y: with ``heading_goal_range``, a vector along the gradient of the field of the
-    nearer heading goal (its direction is all the law uses), else None.
+    heading_x, heading_y: with ``heading_goal_range`` or a ``heading_goal``, a vector along the
+    gradient of the field of the heading goal (its direction is all the law uses), else None.
     """
 
     phi: torch.Tensor | None
@@ -191,6 +191,7 @@ def field_components(
     need_phi: bool = False,
     inactive_own: bool = True,
     tape: dict | None = None,
+    heading_goal: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> FieldComponents:
     """Eq. (3) and its closed-form own-position gradient on components, aircraft first.
 
@@ -207,6 +208,11 @@ def field_components(
     ``tape``: a dict to fill with the intermediates the hand-written backward needs
     (:class:`nftorch.physics.adjoint.Tape`; "sensing" coupling without f-term only); None (the
     plain evaluation) computes nothing extra.
+
+    ``heading_goal``: None, or ``(mask, goal_x, goal_y)`` (each ``(A, B)``; the terminal pursuit of
+    :mod:`nftorch.physics.terminal`): where ``mask``, the heading follows the field of the point goal
+    ``(goal_x, goal_y)`` without the dipole (the obstacle and workspace terms unchanged), and
+    ``heading_x, heading_y`` are returned. Without the f-term only.
     """
     params = consts.params
     k = params.k
@@ -294,6 +300,16 @@ def field_components(
         sk = c * c * gamma / k
         hx = c * dx - sk * torch.addcmul(hw_x, dch, normal_x)
         hy = c * dy - sk * torch.addcmul(hw_y, dch, normal_y)
+    if heading_goal is not None:
+        # the point goal p without the dipole: its grad is a positive multiple of
+        # (q - p) - (|q - p|^2 / k) (grad log W / 2 without the dipole term: hw - ch n)
+        mask, hgx, hgy = heading_goal
+        tdx, tdy = x - hgx, y - hgy
+        tk = torch.addcmul(tdx * tdx, tdy, tdy) / k
+        tx = tdx - tk * torch.addcmul(hw_x, ch, normal_x, value=-1.0)
+        ty = tdy - tk * torch.addcmul(hw_y, ch, normal_y, value=-1.0)
+        hx = torch.where(mask, tx, grad_x if hx is None else hx)
+        hy = torch.where(mask, ty, grad_y if hy is None else hy)
     if tape is not None:
         tape.update(px=px, py=py, dlog_b=dlog_b, log_g=log_g, nx=normal_x, ny=normal_y, dx=dx, dy=dy, proj=proj,
                     h=h, beta0=beta0, ch=ch, rb0=rb0, hw_x=hw_x, hw_y=hw_y, s=s, sig1=torch.exp(ks - log_d),

@@ -19,6 +19,7 @@ import torch
 from .control import ControlLaw, ControlOutput, DipolarNFLaw, LawScalars
 from .dynamics import step_components
 from .field import FieldConstants, FieldParams, field_components, navigation_field
+from .terminal import terminal_heading_goal
 
 
 class Loop(NamedTuple):
@@ -37,6 +38,7 @@ class Loop(NamedTuple):
     wind: tuple | None = None  # (kx, ky, phi, ax, ay, mean_x, mean_y), each (B, M) or 0-d; None: calm
     lateral_accel_max: float | None = None
     speed_range: tuple[float, float] | None = None
+    terminal_range: float | None = None  # terminal pursuit (nftorch.physics.terminal), internal units
 
 
 def fused_law(law) -> bool:
@@ -61,8 +63,12 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None) -> tup
     x, y, theta, u, cos_t, sin_t, active = carry
     if lp.field is not None:
         goal_x, goal_y, normal_x, normal_y = seg
+        heading_goal = None
+        if lp.terminal_range is not None:
+            heading_goal = terminal_heading_goal(x, y, u, cos_t, sin_t, lp.dest_x, lp.dest_y, lp.terminal_range,
+                                                 lp.law.gains.k_theta, lp.lateral_accel_max)
         f = field_components(x, y, goal_x, goal_y, normal_x, normal_y, lp.field, active, inactive_own=False,
-                             tape=tape)
+                             tape=tape, heading_goal=heading_goal)
         control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma, lp.law_scalars,
                                     normal_x, normal_y, tape=tape, heading_x=f.heading_x, heading_y=f.heading_y)
         new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, tape=tape,

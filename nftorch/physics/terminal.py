@@ -1,0 +1,47 @@
+"""Terminal pursuit: the point the heading steers to near the destination.
+
+Far from its destination an aircraft's heading follows the field of the segment's goal, a point
+20-150 nm ahead whose dipole lines the aircraft up on a ray (eq. (3)-(4)). On the final approach
+that goal lies beyond the destination on the ray through it, and the dipole makes the trajectory
+converge onto the ray only gradually: an aircraft deflected off it a few nm out (by a neighbour, or
+entering off its bearing) reaches the ray past the 2 nm arrival disc, flies on and loops back, for
+60-140 nm (docs/model.md, "Terminal pursuit"). Within ``reach`` of its destination the heading
+therefore steers to the destination itself, a point goal without the dipole (the heading at arrival
+does not matter: the aircraft leaves the sector), unless the destination lies inside one of its
+turning circles, which no turn reaches: then it steers to a point straight ahead, flying on until
+the destination comes out of the circle and a turn reaches it. The field's obstacle and workspace
+terms act on either point as on any goal (:func:`~nftorch.physics.field.field_components`), and the
+speed law keeps the segment's goal.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .dynamics import turn_radius
+
+
+def terminal_heading_goal(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    u: torch.Tensor,
+    cos_theta: torch.Tensor,
+    sin_theta: torch.Tensor,
+    dest_x: torch.Tensor,
+    dest_y: torch.Tensor,
+    reach: float,
+    k_theta: float | None,
+    lateral_accel_max: float | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(mask, goal_x, goal_y)``, each of the shape of ``x`` (any, e.g. ``(A, B)``): ``mask`` the
+    aircraft within ``reach`` (internal units) of their destination, ``goal`` the point their heading
+    steers to (the destination, or a point straight ahead at the destination's distance while it is
+    inside a turning circle: ``dist^2 < 2 R |cross|``, ``cross`` = ``dist sin(bearing error)``)."""
+    tx, ty = dest_x - x, dest_y - y
+    dist2 = torch.addcmul(tx * tx, ty, ty)
+    dist = dist2.sqrt()
+    cross = torch.addcmul(cos_theta * ty, sin_theta, tx, value=-1.0).abs()
+    inside = dist2 < 2.0 * turn_radius(u, k_theta, lateral_accel_max) * cross
+    goal_x = torch.where(inside, torch.addcmul(x, dist, cos_theta), dest_x.expand_as(x))
+    goal_y = torch.where(inside, torch.addcmul(y, dist, sin_theta), dest_y.expand_as(y))
+    return dist < reach, goal_x, goal_y
