@@ -269,11 +269,17 @@ def detail_rows(results: list[dict]) -> list[list[Any]]:
 def plot_map(snapshot, trajs: dict[str, Trajectory], path: Path) -> Path:
     sc = snapshot.scenario
     ways = [w for w in ("straight", "nftorch", "mvp") if w in trajs]
-    fig = Figure(figsize=(6.0 * len(ways), 6.2))
+    rec = trajs["recorded"].positions_nm[0].numpy()
+    # one extent for every panel (so they compare), and a figure shaped to it
+    every = np.concatenate([rec.reshape(-1, 2)] + [trajs[w].positions_nm[0].numpy().reshape(-1, 2) for w in ways])
+    pad = 10.0
+    lo, hi = every.min(0) - pad, every.max(0) + pad
+    width = 5.5
+    height = min(2.0 * width, max(0.5 * width, width * (hi[1] - lo[1]) / (hi[0] - lo[0])))
+    fig = Figure(figsize=(width * len(ways), height + 1.0), layout="constrained")
     colors = [f"C{k % 10}" for k in range(sc.n_aircraft)]
     for k, way in enumerate(ways):
         ax = fig.add_subplot(1, len(ways), k + 1)
-        rec = trajs["recorded"].positions_nm[0].numpy()
         pos = trajs[way].positions_nm[0].numpy()
         act = trajs[way].active[0].numpy()
         for i, ac in enumerate(sc.aircraft):
@@ -282,11 +288,8 @@ def plot_map(snapshot, trajs: dict[str, Trajectory], path: Path) -> Path:
             ax.plot(pos[i, flying, 0], pos[i, flying, 1], color=colors[i], lw=1.0)
             ax.plot(ac.x_nm, ac.y_nm, "o", color=colors[i], ms=4)
             ax.plot(ac.dest_x_nm, ac.dest_y_nm, "x", color=colors[i], ms=6)
-        xs = np.concatenate([rec[..., 0].ravel(), pos[..., 0].ravel()])
-        ys = np.concatenate([rec[..., 1].ravel(), pos[..., 1].ravel()])
-        pad = 10.0
-        ax.set_xlim(xs.min() - pad, xs.max() + pad)
-        ax.set_ylim(ys.min() - pad, ys.max() + pad)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
         ax.set_aspect("equal")
         ax.set_xlabel("x (nm, east)")
         ax.set_ylabel("y (nm, north)")
