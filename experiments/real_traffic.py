@@ -69,6 +69,9 @@ class Args:
     """workspace radius, nm"""
     horizon: float = 30.0
     """destinations this many minutes ahead (or where the flight leaves layer, workspace, recording)"""
+    min_lead: float = 1.0
+    """leave out one of each pair whose recorded positions come within 5 nm in the first this many minutes
+    (vertically separated in the air; 0: only pairs that overlap at the start)"""
     samples: int = 0
     """proposals per MPC step (0: MPCConfig's default)"""
     max_minutes: float = 0.0
@@ -356,7 +359,7 @@ def main(argv=None) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ADSBWarning)
         snaps = snapshots(vectors, args.at, layer=(args.layer_lo, args.layer_hi), radius_nm=args.radius,
-                          horizon_min=args.horizon)
+                          horizon_min=args.horizon, min_lead_min=args.min_lead)
     notes = [" ".join(str(w.message).split()) for w in caught if issubclass(w.category, ADSBWarning)]
     print(f"{len(snaps)} snapshots of {vectors.source}: " + ", ".join(str(s.scenario.n_aircraft) for s in snaps)
           + " aircraft")
@@ -393,7 +396,8 @@ def main(argv=None) -> int:
     commit = git_commit()
     lines = [f"# Real traffic: {vectors.source}", "",
              f"Snapshots {args.at} in FL{args.layer_lo}-FL{args.layer_hi}, workspace {args.radius:g} nm, "
-             f"destinations {args.horizon:g} min ahead; planner `MPCConfig` "
+             f"destinations {args.horizon:g} min ahead, pairs within 5 nm in the first {args.min_lead:g} min of the "
+             f"recording left out; planner `MPCConfig` "
              f"(samples {cfg.samples}, horizon {cfg.horizon} x {cfg.sampling_time_min:g} min, max {cfg.max_minutes:g} min, "
              f"seed {cfg.seed}); nftorch commit {commit}" + (" (quick budget)" if args.quick else "") + ".",
              "", "## Summary (over snapshots)", "", markdown_table(SUMMARY_HEAD, summary_rows(results, ways)), "",

@@ -230,6 +230,38 @@ def test_overlapping_aircraft_are_dropped_with_a_warning_naming_them(tmp_path) -
     assert "BBB002" in snap.paths["metadata"].read_text()
 
 
+def _head_on(gap_nm: float) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Two flights head-on at 480 kt along y = 0 (closing at 16 nm/min), ``gap_nm`` apart at T0,
+    1000 ft apart vertically."""
+    return (flight("aaa001", -gap_nm / 2, 0.0, 90.0, alt_ft=35000.0),
+            flight("bbb002", gap_nm / 2, 0.0, 270.0, alt_ft=36000.0))
+
+
+def test_a_pair_that_loses_separation_within_the_min_lead_is_dropped_with_a_warning(tmp_path) -> None:
+    # 12 nm apart, within 5 nm after (12 - 5) / 16 = 0.44 min: flattened, no turn avoids it
+    path = recording(tmp_path, *_head_on(12.0), flight("ccc003", 20.0, 30.0, 180.0))
+    with pytest.warns(ADSBWarning, match=r"dropped 1 aircraft whose recorded positions come within 5 nm of "
+                                         r"another's in the first 1 min .*BBB002 \(0\.\d\d nm from AAA001 at "
+                                         r"0\.7\d min; 36000 ft vs 35000 ft\)"):
+        snap = one(tmp_path, path)
+    assert snap.scenario.ids == ("AAA001", "CCC003")
+    assert "BBB002" in snap.dropped[0] and '"min_lead_min": 1.0' in snap.paths["metadata"].read_text()
+
+
+def test_min_lead_zero_keeps_the_pair_and_a_later_conflict_is_kept(tmp_path) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ADSBWarning)
+        kept = one(tmp_path, recording(tmp_path, *_head_on(12.0)), min_lead_min=0.0)
+        later = one(tmp_path, recording(tmp_path, *_head_on(40.0), name="later.csv"))  # 5 nm at 2.2 min
+    assert kept.scenario.ids == ("AAA001", "BBB002") and later.scenario.ids == ("AAA001", "BBB002")
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan")])
+def test_min_lead_is_validated(tmp_path, bad) -> None:
+    with pytest.raises(ConfigError, match="min lead must be a number of minutes >= 0"):
+        one(tmp_path, recording(tmp_path, *_head_on(40.0)), min_lead_min=bad)
+
+
 def test_a_frozen_position_is_dropped_with_a_warning(tmp_path) -> None:
     frozen = flight("frz001", 20.0, 30.0, 180.0)
     frozen[["latitude", "longitude"]] = frozen[["latitude", "longitude"]].iloc[0].to_numpy()

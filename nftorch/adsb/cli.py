@@ -32,6 +32,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--horizon", type=float, default=30.0, metavar="MIN",
                    help="destination: where each flight was this many minutes later, or where it left the "
                         "layer, the workspace or the recording (default 30)")
+    p.add_argument("--min-lead", type=float, default=1.0, metavar="MIN",
+                   help="leave out one of each pair whose recorded positions come within the protected distance "
+                        "in the first MIN minutes: vertically separated in the air, flattened a loss of separation "
+                        "no turn avoids (default 1; 0 leaves out only pairs that overlap at the start)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ADSBWarning)
         snaps = import_adsb(args.source, args.at, args.out, layer=tuple(args.layer), radius_nm=args.radius,
-                            center=args.center, horizon_min=args.horizon)
+                            center=args.center, horizon_min=args.horizon, min_lead_min=args.min_lead)
     for w in caught:
         if issubclass(w.category, ADSBWarning):
             print(f"nftorch: warning: {' '.join(str(w.message).split())}", file=sys.stderr)

@@ -23,7 +23,7 @@ from ..io import dumps_strict
 from .project import SectorPlane
 from .read import StateVectors, load_state_vectors
 from .recorded import write_recorded_csv
-from .snapshot import ADSBWarning, Recording, Sector, Snapshot, take_snapshot
+from .snapshot import MIN_LEAD_MIN, ADSBWarning, Recording, Sector, Snapshot, take_snapshot
 from .times import snapshot_times
 
 DEFAULT_LAYER_FL = (340, 380)
@@ -54,7 +54,8 @@ def write_snapshot(snapshot: Snapshot, out: str | os.PathLike) -> dict[str, Path
 
 def snapshots(source: str | os.PathLike | StateVectors, at, *, layer: Sequence[int] = DEFAULT_LAYER_FL,
               radius_nm: float = DEFAULT_RADIUS_NM, center: Sequence[float] | None = None,
-              horizon_min: float = DEFAULT_HORIZON_MIN, protected_radius_nm: float = 2.5) -> list[Snapshot]:
+              horizon_min: float = DEFAULT_HORIZON_MIN, protected_radius_nm: float = 2.5,
+              min_lead_min: float = MIN_LEAD_MIN) -> list[Snapshot]:
     """The snapshots of ``source`` at ``at`` (see :func:`import_adsb`), not written."""
     vectors = source if isinstance(source, StateVectors) else load_state_vectors(source)
     if center is None:
@@ -62,7 +63,8 @@ def snapshots(source: str | os.PathLike | StateVectors, at, *, layer: Sequence[i
     if len(center) != 2 or len(layer) != 2:
         raise ConfigError(f"center must be (lat, lon) and layer (FL_LO, FL_HI), got {center!r}, {layer!r}")
     sector = Sector(SectorPlane(float(center[0]), float(center[1])), float(radius_nm),
-                    (int(layer[0]), int(layer[1])), float(horizon_min), float(protected_radius_nm))
+                    (int(layer[0]), int(layer[1])), float(horizon_min), float(protected_radius_nm),
+                    min_lead_min=float(min_lead_min))
     times = _times(at, vectors)
     recording = Recording(vectors, sector.plane)
     found, empty = [], []
@@ -103,20 +105,21 @@ def _times(at, vectors: StateVectors) -> list:
 def import_adsb(source: str | os.PathLike, at, out: str | os.PathLike, *,
                 layer: Sequence[int] = DEFAULT_LAYER_FL, radius_nm: float = DEFAULT_RADIUS_NM,
                 center: Sequence[float] | None = None, horizon_min: float = DEFAULT_HORIZON_MIN,
-                protected_radius_nm: float = 2.5) -> list[Snapshot]:
+                protected_radius_nm: float = 2.5, min_lead_min: float = MIN_LEAD_MIN) -> list[Snapshot]:
     """Turn the recorded state vectors of ``source`` into scenarios written into ``out``.
 
     ``source``: a CSV/Parquet file, a file ``traffic`` reads or a ``traffic`` sample name
     (:mod:`nftorch.adsb.read`); ``at``: a time, ``START/END/STEP``, ``all`` (:mod:`nftorch.adsb.times`),
     or a list of times; ``layer``: flight levels ``(FL_LO, FL_HI)``; ``radius_nm``: workspace radius
     around ``center`` ``(lat, lon)`` (default the middle of the recording); ``horizon_min``: how far
-    ahead the destination is taken (:mod:`nftorch.adsb.snapshot`). Returns the written snapshots
+    ahead the destination is taken; ``min_lead_min``: one of each pair whose recorded positions come
+    within the protected distance this soon is left out (:mod:`nftorch.adsb.snapshot`). Returns the written snapshots
     (``.scenario``, ``.recorded``, ``.paths``). Bad input is a ScenarioError or ConfigError naming the
     file, row or flight; aircraft left out are listed in an :class:`ADSBWarning`; times of a range
     with no aircraft are skipped with one.
     """
     found = snapshots(source, at, layer=layer, radius_nm=radius_nm, center=center, horizon_min=horizon_min,
-                      protected_radius_nm=protected_radius_nm)
+                      protected_radius_nm=protected_radius_nm, min_lead_min=min_lead_min)
     for snap in found:
         write_snapshot(snap, out)
     return found

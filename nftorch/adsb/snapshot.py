@@ -24,7 +24,12 @@ dropped with an :class:`ADSBWarning` naming it.
 
 Two aircraft whose protected discs overlap at the start (in the air they are vertically
 separated, the plane cannot be) cannot both be in a scenario: one of each such pair is dropped,
-keeping aircraft in order of id, with an :class:`ADSBWarning` listing who and why.
+keeping aircraft in order of id, with an :class:`ADSBWarning` listing who and why. So is one of each
+pair whose *recorded* positions come that close within the first ``Sector.min_lead_min`` minutes
+(default :data:`MIN_LEAD_MIN`): such a pair passes above or below each other in the air, and
+flattened into one plane it is a loss of separation within seconds that no resolver can avoid by a
+turn (on the Swiss sample, BlueSky MVP's only losses of separation were three such pairs,
+docs/model.md). ``min_lead_min = 0`` keeps them.
 
 Speeds: the scenario's envelope ``speed_limits_kt`` is the default [366, 540] kt, widened (to
 whole knots) just enough to hold every speed its aircraft were recorded at from the start to the
@@ -54,6 +59,8 @@ MAX_VERTICAL_RATE_FPM = 500.0
 LEVEL_TOLERANCE_FT = 200.0
 #: a recording is inconsistent when its positions move this fraction slower or faster than its ground speed
 MAX_SPEED_MISMATCH = 0.25
+#: pairs whose recorded positions come within the protected distance this soon are dropped (min)
+MIN_LEAD_MIN = 1.0
 
 
 class ADSBWarning(UserWarning):
@@ -70,6 +77,7 @@ class Sector:
     horizon_min: float = 30.0
     protected_radius_nm: float = DEFAULT_RADIUS_NM
     max_vertical_rate_fpm: float = MAX_VERTICAL_RATE_FPM
+    min_lead_min: float = MIN_LEAD_MIN
 
     def __post_init__(self) -> None:
         lo, hi = self.layer_fl
@@ -80,6 +88,8 @@ class Sector:
                               f"{self.protected_radius_nm:g} nm, got {self.radius_nm}")
         if not (math.isfinite(self.horizon_min) and self.horizon_min > 0):
             raise ConfigError(f"horizon must be a positive number of minutes, got {self.horizon_min}")
+        if not (math.isfinite(self.min_lead_min) and self.min_lead_min >= 0):
+            raise ConfigError(f"min lead must be a number of minutes >= 0, got {self.min_lead_min}")
 
     @property
     def altitude_band_ft(self) -> tuple[float, float]:
@@ -129,7 +139,8 @@ class Snapshot:
             "center_lat_deg": self.sector.plane.lat_deg, "center_lon_deg": self.sector.plane.lon_deg,
             "projection": "azimuthal equidistant (pyproj, WGS84), x east, y north, nm",
             "workspace_radius_nm": self.sector.radius_nm, "layer_fl": [lo, hi],
-            "horizon_min": self.sector.horizon_min, "speed_limits_kt": list(self.scenario.speed_limits_kt),
+            "horizon_min": self.sector.horizon_min, "min_lead_min": self.sector.min_lead_min,
+            "speed_limits_kt": list(self.scenario.speed_limits_kt),
             "envelope_widened": self.envelope_widened,
             "aircraft": [vars(f) for f in self.flights], "dropped": list(self.dropped),
         }
@@ -252,6 +263,20 @@ def _speed_mismatch(route: np.ndarray) -> tuple[float, float] | None:
     return (moved, stated) if abs(moved - stated) > MAX_SPEED_MISMATCH * stated else None
 
 
+def _closest_recorded(a: np.ndarray, b: np.ndarray, minutes: float) -> tuple[float, float]:
+    """``(distance_nm, t_min)`` of the closest approach of two recorded routes (``[t_min, x, y, ...]``
+    rows from the snapshot time) over their first ``minutes``, both linearly interpolated every second;
+    ``(inf, 0)`` when they share no such time."""
+    end = min(minutes, a[-1, 0], b[-1, 0])
+    if minutes <= 0 or end < 0:
+        return math.inf, 0.0
+    t = np.linspace(0.0, end, max(2, int(round(end * 60.0)) + 1))
+    d = np.hypot(np.interp(t, a[:, 0], a[:, 1]) - np.interp(t, b[:, 0], b[:, 1]),
+                 np.interp(t, a[:, 0], a[:, 2]) - np.interp(t, b[:, 0], b[:, 2]))
+    k = int(np.argmin(d))
+    return float(d[k]), float(t[k])
+
+
 def _unique_ids(chosen: list[_Flight]) -> list[str]:
     calls = [f.callsign for f in chosen]
     ids = []
@@ -311,21 +336,34 @@ def take_snapshot(recording: Recording, at, sector: Sector, name: str | None = N
                             f"{sector.describe()}")
     kept: list[int] = []
     overlaps: list[str] = []
+    imminent: list[str] = []
+    contact = 2.0 * sector.protected_radius_nm
     for j in order:
         xj, yj = chosen[j][1][:2]
-        clash = [i for i in kept if math.hypot(chosen[i][1][0] - xj, chosen[i][1][1] - yj)
-                 <= 2.0 * sector.protected_radius_nm]
+        alts = lambda i: f"{chosen[j][1][4]:.0f} ft vs {chosen[i][1][4]:.0f} ft"  # noqa: E731
+        clash = [i for i in kept if math.hypot(chosen[i][1][0] - xj, chosen[i][1][1] - yj) <= contact]
         if clash:
             i = clash[0]
             d = math.hypot(chosen[i][1][0] - xj, chosen[i][1][1] - yj)
-            overlaps.append(f"{ids[j]} ({d:.2f} nm from {ids[i]}; {chosen[j][1][4]:.0f} ft vs {chosen[i][1][4]:.0f} ft)")
-        else:
-            kept.append(j)
+            overlaps.append(f"{ids[j]} ({d:.2f} nm from {ids[i]}; {alts(i)})")
+            continue
+        soon = [(i, *_closest_recorded(chosen[i][2], chosen[j][2], sector.min_lead_min)) for i in kept]
+        soon = [c for c in soon if c[1] <= contact]
+        if soon:
+            i, d, t = min(soon, key=lambda c: c[2])
+            imminent.append(f"{ids[j]} ({d:.2f} nm from {ids[i]} at {t:.2f} min; {alts(i)})")
+            continue
+        kept.append(j)
     if overlaps:
         warnings.warn(f"{label}: dropped {len(overlaps)} aircraft whose protected zones overlap another's at the "
                       f"start (vertically separated in the recording): {', '.join(overlaps)}", ADSBWarning,
                       stacklevel=2)
-    dropped += overlaps
+    if imminent:
+        warnings.warn(f"{label}: dropped {len(imminent)} aircraft whose recorded positions come within "
+                      f"{contact:g} nm of another's in the first {sector.min_lead_min:g} min (vertically separated "
+                      f"in the recording; flattened, a loss of separation no turn avoids): {', '.join(imminent)}",
+                      ADSBWarning, stacklevel=2)
+    dropped += overlaps + imminent
     recorded, flights, aircraft = {}, [], []
     all_speeds = []
     for j in kept:
