@@ -6,7 +6,9 @@
 
 Encounters: ``traffic-N-sSEED`` (:func:`nftorch.scenario.traffic_encounter`) for every ``N`` of
 ``--sizes`` and ``--seeds-per-size`` seeds from ``--first-seed`` on (seeds never used to tune the
-planner: tuning used seeds 1-3), plus ``ring-N`` for ``--rings``. Resolvers (``--planners``):
+planner: tuning used seeds 1-8), plus ``ring-N`` for ``--rings``, plus the recorded snapshots of
+``--recorded`` (issue 16: every whole hour of ``traffic``'s Swiss sample by default, imported once into
+``OUT/recorded/`` and reused from there, so a report needs no extra). Resolvers (``--planners``):
 
     straight   the unresolved baseline: every aircraft straight to its destination at its initial speed
     nftorch    ``MPCPlanner(MPCConfig(...))``: the default planner
@@ -62,6 +64,13 @@ class Args:
     """seed of the first encounter of every N (the planner was tuned on seeds 1-3)"""
     rings: str = "8,12,16,24,32"
     """ring-N encounters (comma-separated, empty for none)"""
+    recorded: str = "switzerland"
+    """recorded traffic whose snapshots join the family (issue 16's importer with its defaults: FL340-FL380,
+    300 nm, destinations 30 min ahead, imminent pairs left out): a traffic sample name or a state-vector
+    file; empty for none. Needs pip install -e ".[traffic]" the first time; the scenarios are written
+    under OUT/recorded/ and reused from there"""
+    recorded_at: str = "all"
+    """snapshot times of --recorded (as import-adsb --at: all = every whole hour)"""
     planners: str = "straight,nftorch,paper,mvp"
     """resolvers to run: straight, nftorch, paper, mvp"""
     samples: int = 300
@@ -82,6 +91,63 @@ def encounter_names(args: Args) -> list[str]:
     sizes = [int(v) for v in args.sizes.split(",") if v.strip()]
     names = [f"traffic-{n}-s{args.first_seed + k}" for n in sizes for k in range(args.seeds_per_size)]
     return names + [f"ring-{int(v)}" for v in args.rings.split(",") if v.strip()]
+
+
+def recorded_dir(out: str | Path) -> Path:
+    return Path(out) / "recorded"
+
+
+def scenario_source(name: str, out: str | Path) -> str:
+    """What :func:`nftorch.resolve_scenario` reads for encounter ``name``: a recorded snapshot's file
+    under ``OUT/recorded/``, else the built-in name."""
+    path = recorded_dir(out) / f"{name}.json"
+    return str(path) if path.exists() else name
+
+
+def is_recorded(name: str) -> bool:
+    return not name.startswith(("traffic-", "ring-", "random-"))
+
+
+def recorded_names(args: Args, out: Path) -> list[str]:
+    """The recorded snapshots of ``--recorded`` at ``--recorded-at``: imported into ``OUT/recorded/`` the
+    first time (needs the ``traffic`` extra), reused from the manifest there afterwards."""
+    if not args.recorded:
+        return []
+    folder = recorded_dir(out)
+    manifest = folder / "manifest.json"
+    key = {"source": args.recorded, "at": args.recorded_at}
+    if manifest.exists():
+        saved = json.loads(manifest.read_text())
+        if {k: saved.get(k) for k in key} == key:
+            return list(saved["names"])
+    if args.report_only:
+        print(f"traffic: no recorded snapshots of {args.recorded} at {args.recorded_at} in {folder}; the report "
+              f"covers the others (a run without --report-only imports them)")
+        return []
+    from nftorch.adsb import _deps
+
+    missing = [m for m in ("pandas", "pyproj") if not _deps.has(m)]
+    if missing:
+        print(f"traffic: recorded snapshots of {args.recorded} skipped (missing {', '.join(missing)}); install "
+              f'them with pip install -e ".[traffic]"')
+        return []
+    import warnings
+
+    from nftorch.adsb import import_adsb
+    from nftorch.adsb.snapshot import ADSBWarning
+    from nftorch.io import atomic_write_text
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ADSBWarning)
+        snaps = import_adsb(args.recorded, args.recorded_at, folder)
+    left_out = [w for w in caught if issubclass(w.category, ADSBWarning)]
+    names = [s.scenario.name for s in snaps]
+    atomic_write_text(manifest, json.dumps({**key, "names": names,
+                                            "warnings": [" ".join(str(w.message).split()) for w in left_out]},
+                                           indent=1) + "\n")
+    print(f"traffic: {len(names)} recorded snapshots of {args.recorded} in {folder} "
+          f"({sum(s.scenario.n_aircraft for s in snaps)} aircraft; {len(left_out)} importer warnings in the manifest)")
+    return names
 
 
 def planner_config(planner: str, args: Args, seed: int):
@@ -116,8 +182,8 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
     from nftorch.baseline import fly_straight
     from nftorch.metrics import compute_metrics, encounter_summary
 
-    scenario = resolve_scenario(name)
-    seed = int(name.rsplit("-s", 1)[1]) if "-s" in name else 0
+    scenario = resolve_scenario(scenario_source(name, args.out))
+    seed = int(name.rsplit("-s", 1)[1]) if name.startswith(("traffic-", "random-")) else 0
     started = time.perf_counter()
     extra: dict = {}
     delta = 2.0
@@ -187,15 +253,15 @@ def backfill_time_ratio(row: dict, tracks_dir: Path, arrival_radius_nm: float = 
     if not path.exists():
         return False
     from nftorch import resolve_scenario
-    from nftorch.metrics import direct_time_min
+    from nftorch.metrics import MIN_RATIO_DIRECT_MIN, direct_time_min
 
     active = np.load(path)["active"]  # (A, minutes + 1)
-    scenario = resolve_scenario(row["encounter"])
+    scenario = resolve_scenario(scenario_source(row["encounter"], tracks_dir.parent))
     ratios = []
     for i, (ac, direct) in enumerate(zip(scenario.aircraft, scenario.direct_distance_nm())):
         stopped = np.flatnonzero(~active[i])
         direct_time = direct_time_min(direct, arrival_radius_nm, ac.speed_kt)
-        if stopped.size and direct_time > 0:
+        if stopped.size and direct_time >= MIN_RATIO_DIRECT_MIN:
             ratios.append(float(stopped[0]) / direct_time)
     row["max_time_ratio"] = max(ratios) if ratios else None
     row["time_ratio_from_track"] = True
@@ -278,8 +344,9 @@ def plot_against_n(rows_by: dict[str, list[dict]], path: Path) -> None:
     fig = Figure(figsize=(11, 4), layout="constrained")
     ax1, ax2 = fig.subplots(1, 2)
     for k, (planner, rows) in enumerate(rows_by.items()):
-        crossing = [r for r in rows if not r["encounter"].startswith("ring-")]  # the seeded family: a band per N
+        crossing = [r for r in rows if r["encounter"].startswith("traffic-")]  # the seeded family: a band per N
         rings = [r for r in rows if r["encounter"].startswith("ring-")]  # one encounter per N: markers
+        recorded = [r for r in rows if is_recorded(r["encounter"])]  # recorded snapshots: small markers
         sizes = sorted({size_of(r) for r in crossing})
         for ax, key, scale in ((ax1, "mean_extra_path", 100.0), (ax2, "mean_delay_min", 1.0)):
             med, lo, hi = [], [], []
@@ -294,6 +361,10 @@ def plot_against_n(rows_by: dict[str, list[dict]], path: Path) -> None:
             if ring:
                 ax.scatter(*zip(*ring), marker="D", s=36, color=line.get_color(), edgecolor="k", linewidth=0.5,
                            label=f"{planner}: ring-N", zorder=3)
+            rec = [(size_of(r), scale * r[key]) for r in recorded if r[key] is not None]
+            if rec:
+                ax.scatter(*zip(*rec), marker="s", s=14, color=line.get_color(), alpha=0.6,
+                           label=f"{planner}: recorded", zorder=2)
     ax1.set_yscale("symlog", linthresh=1.0)  # linear below 1 %, so near-direct resolvers and the paper's fit
     ax1.set_ylabel("mean extra path per encounter (%, log above 1)")
     ax2.set_ylabel("mean delay per encounter (min)")
@@ -392,7 +463,7 @@ def plot_tracks(rows: list[dict], planner: str, tracks_dir: Path, path: Path) ->
 def main(argv=None) -> int:
     args = parse_args(Args, argv)
     if args.quick:
-        args = replace(args, sizes="2,3", seeds_per_size=1, rings="", samples=16, max_minutes=90.0,
+        args = replace(args, sizes="2,3", seeds_per_size=1, rings="", recorded="", samples=16, max_minutes=90.0,
                        planners=",".join(p for p in args.planners.split(",") if p != "mvp"))
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
     unknown = [p for p in planners if p not in PLANNERS]
@@ -408,7 +479,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     tracks_dir = out / "tracks"
     results = out / "results.jsonl"
-    names = encounter_names(args)
+    names = encounter_names(args) + recorded_names(args, out)
     done = {(r["encounter"], r["planner"]) for r in load_rows(results)}
     todo = [] if args.report_only else [(n, p) for n in names for p in planners if (n, p) not in done]
     print(f"traffic: {len(names)} encounters x {len(planners)} resolvers, {len(todo)} runs to do -> {out}", flush=True)
@@ -447,7 +518,8 @@ def main(argv=None) -> int:
     n_enc = len({r["encounter"] for r in rows})
     md = ["# Traffic benchmark", "",
           f"Command: `{cmd}` (sizes {args.sizes}, {args.seeds_per_size} seeds per size from seed {args.first_seed}; "
-          f"rings {args.rings or 'none'}; {args.samples} samples; cap {args.max_minutes:g} min). "
+          f"rings {args.rings or 'none'}; recorded snapshots {args.recorded + ' ' + args.recorded_at if args.recorded else 'none'}; "
+          f"{args.samples} samples; cap {args.max_minutes:g} min). "
           f"Wall time of this invocation: {time.perf_counter() - started:.0f} s on {os.cpu_count()} cores "
           f"with {args.workers} workers. Encounters reported: {n_enc} of {len(names)}"
           + ("" if same else f"; flown by every resolver: {len(common)} (the second table)") + ".", "",
@@ -458,7 +530,13 @@ def main(argv=None) -> int:
           table(rows_by), ""]
     if not same:
         md += [f"## On the {len(common)} encounters every resolver has flown", "", table(common_by), ""]
-    md += ["## By aircraft count", "", by_size_table(rows_by), ""]
+    if any(is_recorded(r["encounter"]) for r in rows):
+        md += ["## Synthetic encounters (traffic-N, ring-N)", "",
+               table({p: [r for r in rs if not is_recorded(r["encounter"])] for p, rs in rows_by.items()}), "",
+               f"## Recorded snapshots ({args.recorded}, {args.recorded_at}; scenarios in recorded/)", "",
+               table({p: [r for r in rs if is_recorded(r["encounter"])] for p, rs in rows_by.items()}), ""]
+    md += ["## By aircraft count (synthetic encounters)", "",
+           by_size_table({p: [r for r in rs if not is_recorded(r["encounter"])] for p, rs in rows_by.items()}), ""]
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
     write_result_json(out / "summary.json", {"args": vars(args), "summary": summary,
                                              "summary_common": {p: aggregate(rs) for p, rs in common_by.items()}})

@@ -134,7 +134,9 @@ class EncounterSummary:
     aircraft-samples outside the speed envelope; ``max_turn_rate_deg_min``: the largest executed
     turn rate, and ``max_bank_deg`` the bank angle a coordinated turn at that rate and the flown
     speed needs, ``atan(omega V / g)``, over all flying samples; ``max_time_ratio``: the largest
-    arrival time over direct time (same direct time as the delay), over arrived aircraft.
+    arrival time over direct time (same direct time as the delay), over arrived aircraft whose direct
+    time is at least :data:`MIN_RATIO_DIRECT_MIN` (an arrival time is resolved to one sample, so below
+    that the ratio measures the sampling: a straight flight 0.2 nm outside its arrival disc gives 4.3).
     """
 
     n_aircraft: int
@@ -155,6 +157,10 @@ class EncounterSummary:
         return asdict(self)
 
 
+#: time ratios are taken over aircraft whose direct time is at least this (min)
+MIN_RATIO_DIRECT_MIN = 1.0
+
+
 def direct_time_min(direct_nm: float, arrival_radius_nm: float, speed_kt: float) -> float:
     """The direct time delays and time ratios are measured against: ``(direct - Delta)`` at ``speed_kt``."""
     return max(0.0, direct_nm - arrival_radius_nm) / kt_to_nm_per_min(speed_kt)
@@ -171,7 +177,7 @@ def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tup
             continue
         direct_time = direct_time_min(metrics.direct_distance_nm[name], arrival_radius_nm, initial_speeds_kt[i])
         delays.append(t - direct_time)
-        if direct_time > 0:
+        if direct_time >= MIN_RATIO_DIRECT_MIN:
             ratios.append(t / direct_time)
         if metrics.extra_path_fraction[name] is not None:
             extras.append(metrics.extra_path_fraction[name])

@@ -59,6 +59,15 @@ def test_direct_flight_has_zero_extra_path():
     assert s.max_time_ratio == pytest.approx(1.0, abs=0.003)  # arrival over (direct - Delta) / speed
 
 
+def test_the_time_ratio_skips_routes_shorter_than_a_minute():
+    # AC3 starts 0.2 nm outside its arrival disc: its arrival time is one sample, 4x its 1.6 s direct time
+    sc = Scenario("short", 300.0, _parallel_pair().aircraft + (Aircraft("AC3", 0.0, 100.0, 0.0, 450.0, 2.2, 100.0, 0.0),))
+    traj = fly_straight(sc)
+    s = encounter_summary(traj, _metrics(sc, traj), (450.0, 470.0, 450.0), 2.0)
+    assert s.all_arrived and s.max_time_ratio == pytest.approx(1.0, abs=0.003)  # AC3 not in the ratio
+    assert s.max_delay_min < 0.2  # its delay still counts
+
+
 def test_straight_baseline_finds_the_conflict():
     sc = resolve_scenario("paper3")  # three aircraft through the centre at once
     traj = fly_straight(sc)

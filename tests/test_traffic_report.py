@@ -122,3 +122,27 @@ def test_a_track_of_another_run_than_its_row_is_named_in_the_title(tmp_path):
     np.savez_compressed(track, positions_nm=np.zeros((2, 3, 2), np.float32), active=np.ones((2, 3), bool),
                         mean_extra_path=0.0459)
     assert "a rerun, 4.6% extra" in bench._rerun_note(track, row)
+
+
+def test_recorded_snapshots_are_read_from_the_manifest_and_reported_apart(tmp_path):
+    bench = _benchmark()
+    folder = tmp_path / "recorded"
+    folder.mkdir()
+    scenario = {"name": "rec-1000Z", "workspace_radius_nm": 300.0, "aircraft": [
+        {"id": f"A{k}", "x_nm": 10.0 * k, "y_nm": 0.0, "heading_deg": 90.0, "speed_kt": 450.0,
+         "dest_x_nm": 10.0 * k + 60.0, "dest_y_nm": 0.0} for k in range(7)]}
+    (folder / "rec-1000Z.json").write_text(json.dumps(scenario))
+    (folder / "manifest.json").write_text(json.dumps({"source": "sample", "at": "all", "names": ["rec-1000Z"]}))
+    assert bench.scenario_source("rec-1000Z", tmp_path) == str(folder / "rec-1000Z.json")
+    assert bench.scenario_source("traffic-2-s1000", tmp_path) == "traffic-2-s1000"
+    recorded = {**_row("rec-1000Z", "nftorch", 0.02), "n_aircraft": 7, "n_arrived": 7}
+    rows = [_row("traffic-2-s1000", "nftorch", 0.01), recorded]
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert bench.main(["--report-only", "--planners", "nftorch", "--sizes", "2", "--seeds-per-size", "1",
+                       "--rings", "", "--recorded", "sample", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "summary.json").read_text())["summary"]["nftorch"]["encounters"] == 2
+    md = (tmp_path / "table.md").read_text()
+    recorded_table = md.split("## Recorded snapshots")[1].split("##")[0]
+    assert "| nftorch | 1 |" in recorded_table
+    by_size = md.split("## By aircraft count")[1]
+    assert "| 2 |" in by_size and "| 7 |" not in by_size  # the recorded snapshot is not an N of the family
