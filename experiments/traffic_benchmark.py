@@ -518,7 +518,8 @@ def main(argv=None) -> int:
     n_enc = len({r["encounter"] for r in rows})
     md = ["# Traffic benchmark", "",
           f"Command: `{cmd}` (sizes {args.sizes}, {args.seeds_per_size} seeds per size from seed {args.first_seed}; "
-          f"rings {args.rings or 'none'}; recorded snapshots {args.recorded + ' ' + args.recorded_at if args.recorded else 'none'}; "
+          f"rings {args.rings or 'none'}; "
+          f"recorded snapshots {args.recorded + ' ' + args.recorded_at if args.recorded else 'none'}; "
           f"{args.samples} samples; cap {args.max_minutes:g} min). "
           f"Wall time of this invocation: {time.perf_counter() - started:.0f} s on {os.cpu_count()} cores "
           f"with {args.workers} workers. Encounters reported: {n_enc} of {len(names)}"
@@ -530,13 +531,12 @@ def main(argv=None) -> int:
           table(rows_by), ""]
     if not same:
         md += [f"## On the {len(common)} encounters every resolver has flown", "", table(common_by), ""]
+    synthetic_by = {p: [r for r in rs if not is_recorded(r["encounter"])] for p, rs in rows_by.items()}
     if any(is_recorded(r["encounter"]) for r in rows):
-        md += ["## Synthetic encounters (traffic-N, ring-N)", "",
-               table({p: [r for r in rs if not is_recorded(r["encounter"])] for p, rs in rows_by.items()}), "",
+        md += ["## Synthetic encounters (traffic-N, ring-N)", "", table(synthetic_by), "",
                f"## Recorded snapshots ({args.recorded}, {args.recorded_at}; scenarios in recorded/)", "",
                table({p: [r for r in rs if is_recorded(r["encounter"])] for p, rs in rows_by.items()}), ""]
-    md += ["## By aircraft count (synthetic encounters)", "",
-           by_size_table({p: [r for r in rs if not is_recorded(r["encounter"])] for p, rs in rows_by.items()}), ""]
+    md += ["## By aircraft count (synthetic encounters)", "", by_size_table(synthetic_by), ""]
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
     write_result_json(out / "summary.json", {"args": vars(args), "summary": summary,
                                              "summary_common": {p: aggregate(rs) for p, rs in common_by.items()}})

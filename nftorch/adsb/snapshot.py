@@ -267,14 +267,19 @@ def _closest_recorded(a: np.ndarray, b: np.ndarray, minutes: float) -> tuple[flo
     """``(distance_nm, t_min)`` of the closest approach of two recorded routes (``[t_min, x, y, ...]``
     rows from the snapshot time) over their first ``minutes``, both linearly interpolated every second;
     ``(inf, 0)`` when they share no such time."""
-    end = min(minutes, a[-1, 0], b[-1, 0])
-    if minutes <= 0 or end < 0:
+    if minutes <= 0:
         return math.inf, 0.0
+    end = min(minutes, a[-1, 0], b[-1, 0])  # routes start at t = 0
     t = np.linspace(0.0, end, max(2, int(round(end * 60.0)) + 1))
     d = np.hypot(np.interp(t, a[:, 0], a[:, 1]) - np.interp(t, b[:, 0], b[:, 1]),
                  np.interp(t, a[:, 0], a[:, 2]) - np.interp(t, b[:, 0], b[:, 2]))
     k = int(np.argmin(d))
     return float(d[k]), float(t[k])
+
+
+def _altitudes(start_j: tuple, start_i: tuple) -> str:
+    """The two start altitudes of a left-out pair, for its warning."""
+    return f"{start_j[4]:.0f} ft vs {start_i[4]:.0f} ft"
 
 
 def _unique_ids(chosen: list[_Flight]) -> list[str]:
@@ -340,18 +345,18 @@ def take_snapshot(recording: Recording, at, sector: Sector, name: str | None = N
     contact = 2.0 * sector.protected_radius_nm
     for j in order:
         xj, yj = chosen[j][1][:2]
-        alts = lambda i: f"{chosen[j][1][4]:.0f} ft vs {chosen[i][1][4]:.0f} ft"  # noqa: E731
         clash = [i for i in kept if math.hypot(chosen[i][1][0] - xj, chosen[i][1][1] - yj) <= contact]
         if clash:
             i = clash[0]
             d = math.hypot(chosen[i][1][0] - xj, chosen[i][1][1] - yj)
-            overlaps.append(f"{ids[j]} ({d:.2f} nm from {ids[i]}; {alts(i)})")
+            overlaps.append(f"{ids[j]} ({d:.2f} nm from {ids[i]}; {_altitudes(chosen[j][1], chosen[i][1])})")
             continue
         soon = [(i, *_closest_recorded(chosen[i][2], chosen[j][2], sector.min_lead_min)) for i in kept]
         soon = [c for c in soon if c[1] <= contact]
         if soon:
             i, d, t = min(soon, key=lambda c: c[2])
-            imminent.append(f"{ids[j]} ({d:.2f} nm from {ids[i]} at {t:.2f} min; {alts(i)})")
+            imminent.append(f"{ids[j]} ({d:.2f} nm from {ids[i]} at {t:.2f} min; "
+                            f"{_altitudes(chosen[j][1], chosen[i][1])})")
             continue
         kept.append(j)
     if overlaps:
