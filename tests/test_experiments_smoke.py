@@ -65,6 +65,10 @@ CASES = [
     Case("experiments/traffic_benchmark.py", ("--quick", "--out", "{out}"),
          ("table.md", "summary.json", "results.jsonl", "extra_path_delay.png", "frontier.png", "tracks_nftorch.png"),
          contains=tuple(("table.md", f"| {p} |") for p in ("straight", "nftorch", "paper")), slow=True),
+    Case("experiments/unassisted.py", ("--quick", "--out", "{out}"),
+         ("table.md", "results.jsonl", "summary.json", "closest.png"),
+         contains=tuple(("table.md", f"| {s} | 3.5 | {b} |") for s in ("random", "traffic", "rings", "recorded")
+                        for b in ("30", "none"))),
     Case("experiments/real_traffic.py", ("--quick", "--out", "{out}"),
          ("table.md", "results.json", "map.png", "snapshots.png"),
          contains=tuple(("table.md", f"| {w} |") for w in ("recorded", "straight", "nftorch")), slow=True,
