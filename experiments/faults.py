@@ -3,13 +3,18 @@
     python experiments/faults.py                       # defaults: ~15 min on 2 cores
     python experiments/faults.py --quick --out /tmp/f  # tiny budget (smoke test)
 
-Encounters: paper3, paper6, ring-8 and ``n_random`` seeded random encounters (3-6 aircraft).
+Encounters: paper3, paper6, ring-8 and ``n_random`` seeded random encounters (3-6 aircraft), or
+``--scenarios`` (names or scenario-file globs, e.g. the traffic benchmark's recorded snapshots)::
+
+    python experiments/faults.py --scenarios "experiments/results/traffic/recorded/*Z.json" \
+        --conditions link-loss,no-plan --link-start 0 --samples 300 --out /tmp/f
 Conditions (one closed-loop run each of the default planner, ``MPCConfig(samples=...)``):
 
     nominal                      no fault, calm air
     link-loss                    ground link lost for every aircraft during [link_start, link_end) min
     stale                        every plan applied one sampling period late
-    no-plan                      AC1 never receives a plan (the others do)
+    no-plan                      the first aircraft (AC1 in the built-in encounters) never receives a
+                                 plan (the others do)
     noise                        surveillance errors of 2 nm, 3 deg, 10 kt (1 sigma)
     wind-<level>-nominal         wind in the plant, the planner assumes calm air
     wind-<level>-expected        wind in the plant, the planner minimises the expected cost over
@@ -48,6 +53,9 @@ class Args:
     """proposals per MPC step"""
     n_random: int = 20
     """seeded random encounters besides paper3, paper6 and ring-8"""
+    scenarios: str = ""
+    """encounters to run instead of paper3, paper6, ring-8 and the random ones: comma-separated scenario
+    names (traffic-30-s1000, ring-16, ...) or scenario files, with globs (quote them)"""
     first_seed: int = 700
     """seed of the first random encounter"""
     link_start: float = 9.0
@@ -63,6 +71,9 @@ class Args:
     conditions: str = ""
     """conditions to run (comma-separated names, e.g. nominal,link-loss; empty: all). nominal is always run
     (the arrival delays are against it)"""
+    link_aware: bool = True
+    """the ground predicts the aircraft its uplink does not reach as they fly (MPCConfig.link_aware);
+    --no-link-aware plans as if every uplink arrived"""
     seed: int = 0
     """planner seed (fault and wind seeds derive from it)"""
     out: str = "experiments/results/faults"
@@ -72,6 +83,21 @@ class Args:
 
 
 def encounters(args: Args):
+    if args.scenarios.strip():
+        import glob
+        import warnings
+
+        from nftorch import resolve_scenario
+
+        specs = []
+        for item in (v.strip() for v in args.scenarios.split(",") if v.strip()):
+            matches = sorted(glob.glob(item)) if any(c in item for c in "*?[") else [item]
+            if not matches:
+                raise SystemExit(f"faults.py: error: no scenario file matches {item!r}")
+            specs += [m for m in matches if not m.endswith(".adsb.json")]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # recorded snapshots warn about what their import left out
+            return [resolve_scenario(spec) for spec in (specs[:1] if args.quick else specs)]
     found = [paper3(), paper6(), ring(8)] if not args.quick else [paper3()]
     for k in range(args.n_random if not args.quick else 1):
         found.append(random_encounter(3 + k % 4, seed=args.first_seed + k))
@@ -84,7 +110,7 @@ def conditions(args: Args) -> dict[str, dict]:
         "nominal": {},
         "link-loss": {"faults": [f"link-loss:{args.link_start:g}-{args.link_end:g}"]},
         "stale": {"faults": ["stale:1"]},
-        "no-plan": {"faults": ["no-plan:AC1"]},
+        "no-plan": {"faults": ["no-plan:{first}"]},  # the scenario's first aircraft
         "noise": {"faults": ["noise:2,3,10"]},
     }
     for level in (float(v) for v in args.wind_kt.split(",") if v.strip()):
@@ -120,7 +146,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     horizon = 3 if args.quick else MPCConfig().horizon
-    base = MPCConfig(samples=args.samples, seed=args.seed, max_minutes=args.max_minutes, horizon=horizon)
+    base = MPCConfig(samples=args.samples, seed=args.seed, max_minutes=args.max_minutes, horizon=horizon,
+                     link_aware=args.link_aware)
     scs = encounters(args)
     conds = conditions(args)
     if args.conditions.strip():
@@ -135,7 +162,8 @@ def main(argv=None) -> int:
     for k, sc in enumerate(scs):
         for name, spec in conds.items():
             cfg = replace(base, **spec.get("config", {}))
-            result = MPCPlanner(cfg).run(sc, progress=False, faults=spec.get("faults", ()),
+            faults = [f.format(first=sc.aircraft[0].id) for f in spec.get("faults", ())]
+            result = MPCPlanner(cfg).run(sc, progress=False, faults=faults,
                                          fault_seed=args.seed + k, wind=spec.get("wind"), wind_seed=args.seed + k)
             rows[name].append(result)
             bar.update(1)
@@ -147,7 +175,9 @@ def main(argv=None) -> int:
         delays = [last_arrival(r) - n for r, n in zip(runs, nominal_last) if not math.isnan(last_arrival(r) - n)]
         entry = {
             "los": sum(r.metrics.los_count for r in runs),
+            "encounters_with_los": [r.scenario.name for r in runs if r.metrics.los_count > 0],
             "min_separation_nm": min(r.metrics.min_separation_nm for r in runs),
+            "closest_encounter": min(runs, key=lambda r: r.metrics.min_separation_nm).scenario.name,
             "speed_violation_mean": statistics.fmean(r.metrics.speed_violation_fraction for r in runs),
             "all_arrived": sum(r.metrics.all_arrived for r in runs),
             "arrival_delay_mean_min": statistics.fmean(delays) if delays else math.nan,
@@ -161,8 +191,9 @@ def main(argv=None) -> int:
                 entry[f"violation_{phase}"] = statistics.fmean(vals) if vals else math.nan
         summary[name] = entry
 
-    headers = ["condition", "LoS", "min sep (nm)", "speed viol.", "all arrived", "arrival delay (min)", "fallback steps"]
-    table = [[name, s["los"], fmt(s["min_separation_nm"], ".1f"), fmt(100 * s["speed_violation_mean"], ".2f") + "%",
+    headers = ["condition", "LoS", "encounters with LoS", "min sep (nm)", "closest in", "speed viol.", "all arrived", "arrival delay (min)", "fallback steps"]
+    table = [[name, s["los"], len(s["encounters_with_los"]), fmt(s["min_separation_nm"], ".2f"), s["closest_encounter"],
+              fmt(100 * s["speed_violation_mean"], ".2f") + "%",
               f"{s['all_arrived']}/{len(scs)}", fmt(s["arrival_delay_mean_min"], "+.1f"), s["fallback_steps"]]
              for name, s in summary.items()]
     ll = summary.get("link-loss")
@@ -170,7 +201,14 @@ def main(argv=None) -> int:
         "# Degraded operation: ground faults, noisy surveillance and wind", "",
         f"Command: `python experiments/faults.py{' --quick' if args.quick else ''}"
         f"{f' --n-random {args.n_random}' if args.n_random != Args.n_random else ''}"
-        f"{f' --conditions {args.conditions}' if args.conditions else ''}`; the default planner "
+        f"{f' --conditions {args.conditions}' if args.conditions else ''}"
+        f"{f' --scenarios {chr(34)}{args.scenarios}{chr(34)}' if args.scenarios else ''}"
+        f"{f' --link-start {args.link_start:g}' if args.link_start != Args.link_start else ''}"
+        f"{f' --link-end {args.link_end:g}' if args.link_end != Args.link_end else ''}"
+        f"{f' --samples {args.samples}' if args.samples != Args.samples else ''}"
+        f"{f' --max-minutes {args.max_minutes:g}' if args.max_minutes != Args.max_minutes else ''}"
+        f"{'' if args.link_aware else ' --no-link-aware'}"
+        f"{f' --out {args.out}' if args.out != Args.out else ''}`; the default planner "
         f"(cost `{base.cost}`, proposal `{base.proposal}`), "
         f"{args.samples} samples, horizon {horizon}; link loss {args.link_start:g}-{args.link_end:g} min for every "
         f"aircraft; wind levels {args.wind_kt} kt (uniform east component and random component of that size, "

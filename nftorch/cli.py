@@ -181,6 +181,9 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
                    help=f"Metropolis-Hastings acceptance ratio of the annealing chain (default {d.acceptance})")
     p.add_argument("--no-warm-start", action="store_true",
                    help="do not seed each step with the previous plan shifted by one segment")
+    p.add_argument("--no-link-aware", action="store_true",
+                   help="under --fault, plan as if every uplink reached its aircraft (MPCConfig.link_aware=False; "
+                        "the paper preset's behaviour)")
     p.add_argument("--no-speed-hold", action="store_true",
                    help="aircraft fly the law's speed even on a cleared plan (ModelConfig.speed_saturation=False; "
                         "the paper preset has no hold anyway)")
@@ -280,6 +283,8 @@ def _run_run(args: argparse.Namespace) -> int:
         if args.proposal != "local":  # a proposal with a density: Table 2's chain
             options["select"] = "chain"
     config = MPCConfig.paper(**options) if args.preset == "paper" else replace(MPCConfig(), **options)
+    if args.no_link_aware:
+        config = replace(config, link_aware=False)
     if args.no_speed_hold:
         config = replace(config, model=replace(config.model, speed_saturation=False))
     if args.fallback_heading_goal_range is not None:

@@ -60,7 +60,9 @@ class CostContext:
     """What the costs compare a trajectory against (interface units).
 
     destinations_nm: ``(A, 2)``; radii_nm: ``(A,)``; speed_limits_kt: ``(lo, hi)``;
-    turn_rate_limit: rad/min or None; check_separation: count a loss of separation as infeasible.
+    turn_rate_limit: rad/min or None; check_separation: count a loss of separation as infeasible;
+    unplanned: None, or ``(A,)`` bool, aircraft the plan does not reach (a lost ground link): their
+    speed and turn rate are not the plan's to keep, so only their separation from others is checked.
     """
 
     destinations_nm: torch.Tensor
@@ -68,6 +70,7 @@ class CostContext:
     speed_limits_kt: tuple[float, float]
     turn_rate_limit: float | None = None
     check_separation: bool = True
+    unplanned: torch.Tensor | None = None
 
 
 class CostEval(NamedTuple):
@@ -109,6 +112,14 @@ def _counted(traj: Trajectory) -> torch.Tensor:
     """``(B, A, K)`` bool: the samples the constraints apply to, 1..K of aircraft flying at the start
     of the substep that leads to them."""
     return traj.active[:, :, :-1]
+
+
+def _planned(flying: torch.Tensor, ctx: CostContext) -> torch.Tensor:
+    """``flying`` without the aircraft the plan does not reach (their envelope and turn rate are not
+    checked, :attr:`CostContext.unplanned`)."""
+    if ctx.unplanned is None:
+        return flying
+    return flying & ~ctx.unplanned.to(flying.device).view(1, -1, 1)
 
 
 def _envelope_excess(speed_kt: torch.Tensor, ctx: CostContext, penalty: Penalty) -> torch.Tensor:
@@ -153,7 +164,7 @@ def aircraft_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
     flying = _counted(traj)
     states = traj.states[:, :, 1:]
     dtype = states.dtype
-    fly = flying.to(dtype)
+    fly = _planned(flying, ctx).to(dtype)
     speed = states[..., 3] * nm_per_min_to_kt(traj.length_scale_nm)
     excess = _envelope_excess(speed, ctx, _excess)
     total = (excess * fly).sum(2) * traj.dt  # (B, A)
@@ -213,12 +224,13 @@ def soft_barrier(traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> to
     """``(B,)`` the smooth version of :func:`constraint_violation` (same samples, same excesses through
     the Huber hinge, separation with a margin), exactly 0 on trajectories feasible with margin."""
     flying = _counted(traj)
+    planned = _planned(flying, ctx)
     speed = traj.speeds_kt[:, :, 1:]
     pen = _envelope_excess(speed, ctx, lambda v: hinge(v, temps.tau_speed_kt))
-    total = temps.w_speed * torch.where(flying, pen, torch.zeros_like(pen)).sum((1, 2)) * traj.dt
+    total = temps.w_speed * torch.where(planned, pen, torch.zeros_like(pen)).sum((1, 2)) * traj.dt
     if ctx.turn_rate_limit is not None:
         over = _turn_excess(traj, ctx, lambda v: hinge(v, 1e-3))
-        total = total + temps.w_turn * torch.where(flying, over, torch.zeros_like(over)).sum((1, 2)) * traj.dt
+        total = total + temps.w_turn * torch.where(planned, over, torch.zeros_like(over)).sum((1, 2)) * traj.dt
     n = traj.states.shape[1]
     if ctx.check_separation and n > 1:
         pos = traj.positions_nm[:, :, 1:]

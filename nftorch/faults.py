@@ -162,6 +162,54 @@ class GroundLink:
                 noisy = noisy + (n * scale * mask).to(state)
         return noisy
 
+    def _uplink(self, ac: str, t_min: float) -> tuple[int, bool]:
+        """``(delay, blocked)`` of the uplink to aircraft ``ac`` at ``t_min``."""
+        delay, blocked = 0, False
+        for f in self.faults:
+            if not f.affects(ac):
+                continue
+            if f.kind == "no-plan":
+                blocked = True
+            elif f.kind == "link-loss" and f.active_at(t_min):
+                blocked = True
+            elif f.kind == "stale" and f.active_at(t_min):
+                delay = max(delay, f.delay_steps)
+        return delay, blocked
+
+    def unplanned(self, step: int, t_min: float, destinations: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """What the plan of MPC step ``step`` cannot change, for a ground that knows what its uplinks
+        reach (an acknowledged datalink): ``(pinned, goals, unheld)``.
+
+        ``pinned`` ``(A, N)``: the horizon segments each aircraft flies goals other than this plan's,
+        ``goals`` ``(A, N, 3)`` those absolute goals (destinations elsewhere), ``unheld`` ``(A,)`` the
+        aircraft without a fresh plan this step (they fly the law's speed). A blocked aircraft keeps
+        what it has, goal ``age + 1`` onwards of its last plan, then its destination, over the whole
+        horizon. A late one (``stale``, delay ``d``) flies during segment ``s < d`` goal ``d`` of the
+        plan of step ``step + s - d`` (its destination before the first), and this plan from segment
+        ``d`` on. None if this plan reaches every aircraft now. Call it before :meth:`deliver`."""
+        n, horizon = len(self.ids), self.horizon
+        pinned = torch.zeros(n, horizon, dtype=torch.bool)
+        unheld = torch.zeros(n, dtype=torch.bool)
+        goals = destinations.unsqueeze(1).expand(-1, horizon, -1).clone()
+        for i, ac in enumerate(self.ids):
+            delay, blocked = self._uplink(ac, t_min)
+            if not blocked and delay == 0:
+                continue
+            unheld[i] = True
+            if blocked:
+                pinned[i] = True
+                first = int(self.age[i]) + 1 if self.age[i] >= 0 else horizon
+                for s in range(max(0, horizon - first)):
+                    goals[i, s] = self.on_board[i, first + s].to(goals)
+                continue
+            for s in range(min(delay, horizon)):
+                pinned[i, s] = True
+                source = step + s - delay
+                if source >= 0 and delay < horizon:
+                    goals[i, s] = self.sent[source][i, delay].to(goals)
+        return (pinned, goals, unheld) if bool(unheld.any()) else None
+
     def deliver(self, step: int, t_min: float, plan_goals: torch.Tensor, destinations: torch.Tensor) -> torch.Tensor:
         """Uplink the plan of MPC step ``step`` (``(A, N, 3)`` absolute goals); goals flown now ``(A, 3)``."""
         self.sent.append(plan_goals)
@@ -169,16 +217,7 @@ class GroundLink:
             self.on_board = plan_goals.new_zeros(plan_goals.shape)
         events = []
         for i, ac in enumerate(self.ids):
-            delay, blocked = 0, False
-            for f in self.faults:
-                if not f.affects(ac):
-                    continue
-                if f.kind == "no-plan":
-                    blocked = True
-                elif f.kind == "link-loss" and f.active_at(t_min):
-                    blocked = True
-                elif f.kind == "stale" and f.active_at(t_min):
-                    delay = max(delay, f.delay_steps)
+            delay, blocked = self._uplink(ac, t_min)
             source = step - delay
             if blocked or source < 0:
                 if self.age[i] >= 0:

@@ -166,3 +166,81 @@ def test_only_aircraft_flying_a_cleared_plan_hold_the_envelope():
         sp, fl = speed[1:, seg], flying[1:, seg]
         assert bool(((sp[fl] >= 366.0 - 1e-6) & (sp[fl] <= 540.0 + 1e-6)).all()), step
     assert result.metrics.los_count == 0
+
+
+def test_ground_link_says_what_each_aircraft_flies_when_the_plan_does_not_reach_it():
+    # A: link lost from 3 min; B: always reached; C: plans one step late
+    link = GroundLink((Fault("link-loss", 3.0, 9.0, aircraft=("A",)), Fault("stale", delay_steps=1, aircraft=("C",))),
+                      ("A", "B", "C"), horizon=3)
+    dest = torch.full((3, 3), -1.0, dtype=torch.float64)
+    plans = [torch.full((3, 3, 3), float(k + 1), dtype=torch.float64) + torch.tensor([0.0, 0.25, 0.5]).view(1, 3, 1)
+             for k in range(4)]  # goal j of plan k = k + 1 + j / 4
+    pinned, goals, unheld = link.unplanned(0, 0.0, dest)  # C has nothing yet: its destination, then this plan
+    assert unheld.tolist() == [False, False, True]
+    assert pinned.tolist() == [[False] * 3, [False] * 3, [True, False, False]]
+    assert goals[2, 0, 0].item() == -1.0
+    link.deliver(0, 0.0, plans[0], dest)
+    pinned, goals, unheld = link.unplanned(1, 3.0, dest)  # A keeps plan 0 from goal 1 on; C gets goal 1 of plan 0
+    assert unheld.tolist() == [True, False, True]
+    assert pinned.tolist() == [[True] * 3, [False] * 3, [True, False, False]]
+    assert goals[0, :, 0].tolist() == [1.25, 1.5, -1.0]
+    assert goals[2, 0, 0].item() == 1.25
+    link.deliver(1, 3.0, plans[1], dest)
+    pinned, goals, unheld = link.unplanned(2, 6.0, dest)  # A: goal 2 of plan 0, then its destination
+    assert goals[0, :, 0].tolist() == [1.5, -1.0, -1.0]
+    assert goals[2, 0, 0].item() == 2.25
+    late = GroundLink((Fault("stale", delay_steps=2),), ("A",), horizon=3)
+    for k in range(2):
+        late.deliver(k, 3.0 * k, plans[k][:1], dest[:1])
+    pinned, goals, _ = late.unplanned(2, 6.0, dest[:1])  # flies goal 2 of plans 0 and 1, then this plan
+    assert pinned.tolist() == [[True, True, False]]
+    assert goals[0, :2, 0].tolist() == [1.5, 2.5]
+    fault_free = GroundLink((), ("A", "B"), horizon=3)
+    assert fault_free.unplanned(0, 0.0, dest[:2]) is None
+
+
+def _cluster():
+    """Six aircraft of the recorded 12:00 snapshot (experiments/results/traffic/recorded): BAW2591
+    crosses a stream of four within its first 3 min (straight-line misses of 1.4, 2.2 and 4.9 nm)."""
+    from nftorch.scenario import Aircraft, Scenario
+
+    rows = [("BAW2591", -56.301, 39.626, 169.630, 448.974, -91.676, 45.825, 169.689),
+            ("BEL5HR", -63.544, 53.294, 254.642, 411.584, -86.936, -10.468, 281.647),
+            ("CFG2CY", -66.214, 40.520, 248.800, 415.047, -93.985, -30.893, 248.534),
+            ("DAH2062", -80.158, 19.285, 85.156, 503.893, -70.508, 59.764, 49.309),
+            ("EZY69ML", -51.505, 44.169, 160.927, 436.716, -90.742, 59.343, 148.448),
+            ("RYR829J", -76.057, 14.380, 90.802, 478.302, -77.479, 59.760, 91.640)]
+    ac = [Aircraft(*row) for row in rows]
+    return Scenario("cluster-1200", 300.0, tuple(ac))
+
+
+def test_a_link_aware_ground_clears_the_others_against_an_aircraft_it_cannot_reach():
+    # BAW2591 never receives a plan and flies its field to its destination. Planned as if it flew the
+    # plan, the others pass within 5 nm of it; predicted as it flies, they are cleared against it.
+    sc = _cluster()
+    blind = MPCPlanner(link_aware=False).run(sc, progress=False, faults=["no-plan:BAW2591"])
+    aware = MPCPlanner().run(sc, progress=False, faults=["no-plan:BAW2591"])
+    assert blind.metrics.los_count > 0
+    assert aware.metrics.los_count == 0 and aware.metrics.all_arrived
+    assert len(aware.fallback_steps) == 0
+
+
+def test_a_link_aware_plan_predicts_the_unreached_aircraft_as_it_flies():
+    sc = paper3()
+    planner = MPCPlanner(**SMALL)
+    result = planner.run(sc, progress=False, faults=["no-plan:AC2"])
+    flown = result.trajectory.positions_nm[0, 1]  # AC2, as flown
+    s = result.config.steps_per_segment
+    # replan step 0 the way the closed loop did and compare AC2's predicted first segment with its flight
+    from nftorch.faults import GroundLink as Link
+    from nftorch.planner import Unplanned
+    from nftorch.simulation import initial_state
+
+    link = Link((parse_fault("no-plan:AC2"),), sc.ids, result.config.horizon)
+    loop = planner._loop(sc, torch.float64)
+    plan, _ = MPCPlanner(**SMALL).plan(sc, initial_state(sc, torch.float64)[0], internal=True,
+                                       unplanned=Unplanned(*link.unplanned(0, 0.0, loop.destinations)))
+    predicted = plan.predicted.positions_nm[0, 1, : s + 1].double()
+    assert float((predicted - flown[: s + 1]).norm(dim=-1).max()) < 0.05
+    blind, _ = MPCPlanner(**SMALL).plan(sc)
+    assert float((blind.predicted.positions_nm[0, 1, : s + 1].double() - flown[: s + 1]).norm(dim=-1).max()) > 1.0

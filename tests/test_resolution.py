@@ -319,8 +319,8 @@ def test_the_closed_loop_flies_a_fallback_step_in_the_field_its_plan_names(plain
     cfg = MPCConfig(samples=24, search_rounds=2, repair_rounds=0, max_minutes=3.0, seed=0)
     planner = MPCPlanner(cfg)
 
-    def plan(scenario, state, active, previous, internal=True):  # the plan, flown as `plain` says
-        chosen, info = planner.plan(scenario, state, active, previous, internal=internal)
+    def plan(scenario, state, active, previous, internal=True, **kw):  # the plan, flown as `plain` says
+        chosen, info = planner.plan(scenario, state, active, previous, internal=internal, **kw)
         return chosen, replace(info, speed_hold=False, plain_field=plain)
 
     plant = build_closed_loop(sc, cfg.model, torch.float64)

@@ -30,7 +30,7 @@ composing them).
 
 from .config import DTYPES, MPCConfig
 from .mpc import MPCPlanner
-from .prediction import LoopCache, LoopKey, Predictor, select_candidate
+from .prediction import LoopCache, LoopKey, PinnedGoals, Predictor, Unplanned, select_candidate
 from .refiner import RefinementResult, Refiner, _not_worse
 from .runner import RunResult, run_closed_loop
 from .step import Plan, PlanInfo, PlanStep, SampledStep, _direct_plan, _ranking, assemble_plan
@@ -39,6 +39,6 @@ _select = select_candidate
 
 __all__ = [
     "MPCConfig", "MPCPlanner", "Plan", "PlanInfo", "RunResult", "RefinementResult",
-    "PlanStep", "SampledStep", "Refiner", "Predictor", "LoopCache", "LoopKey", "DTYPES",
+    "PlanStep", "SampledStep", "Refiner", "Predictor", "LoopCache", "LoopKey", "DTYPES", "Unplanned", "PinnedGoals",
     "assemble_plan", "run_closed_loop", "select_candidate",
 ]

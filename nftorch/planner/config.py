@@ -112,6 +112,12 @@ class MPCConfig:
             the next three minutes are not. 0 flies the least-violating candidate (the paper
             preset). A cost without a ``performance`` method always flies the least-violating
             candidate. docs/model.md has the measurements.
+        link_aware: under ground-link faults (``run(..., faults=...)``), the ground knows which
+            aircraft its uplink reaches (an acknowledged datalink) and predicts the others as they
+            fly: their last received goals, then their destination, at the law's speed
+            (:meth:`nftorch.faults.GroundLink.unplanned`), so the planned aircraft are cleared
+            against where they really go. Off: every aircraft is predicted flying the new plan (the
+            paper preset). No effect without faults.
     """
 
     sampling_time_min: float = 3.0
@@ -145,6 +151,7 @@ class MPCConfig:
     clear_segments: int | None = None
     chain_best: str = "first"
     fallback_tolerance: float = 0.25
+    link_aware: bool = True
 
     def __post_init__(self) -> None:
         def positive(name, kind=(int, float)):
@@ -174,6 +181,8 @@ class MPCConfig:
         v = self.fallback_tolerance
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
             raise ConfigError(f"fallback_tolerance must be a finite number >= 0, got {v!r}")
+        if not isinstance(self.link_aware, bool):
+            raise ConfigError(f"link_aware must be True or False, got {self.link_aware!r}")
         if self.repair not in REPAIRS:
             raise ConfigError(f"repair must be one of {REPAIRS}, got {self.repair!r}")
         if self.clear_segments is not None and (isinstance(self.clear_segments, bool) or not isinstance(
@@ -218,7 +227,7 @@ class MPCConfig:
         (``chain_best="paper"``), the goal domain without the extend rule, and :meth:`ModelConfig.paper`."""
         base = cls(cost="distance", proposal="uniform", select="chain", chain_best="paper",
                    domain=GoalDomain(extend=False), model=ModelConfig.paper(), search_rounds=1, repair_rounds=0,
-                   fallback_tolerance=0.0)
+                   fallback_tolerance=0.0, link_aware=False)
         try:
             return replace(base, **overrides)
         except TypeError as exc:

@@ -15,7 +15,7 @@ from ..rollout import ClosedLoop, Trajectory
 from ..scenario import Scenario
 from ..wind import WindConfig
 from .config import MPCConfig
-from .prediction import LoopCache, Predictor
+from .prediction import LoopCache, Predictor, Unplanned
 from .refiner import Refiner
 from .runner import RunResult, run_closed_loop
 from .step import Plan, PlanInfo, PlanStep, assemble_plan
@@ -75,6 +75,7 @@ class MPCPlanner:
         previous: torch.Tensor | None = None,
         *,
         internal: bool = False,
+        unplanned: Unplanned | None = None,
     ) -> tuple[Plan, PlanInfo]:
         """Plan one MPC step: sample (:class:`~nftorch.planner.step.PlanStep`), refine if
         ``config.refine.steps > 0`` (:class:`~nftorch.planner.refiner.Refiner`), assemble.
@@ -85,9 +86,14 @@ class MPCPlanner:
                 units with ``internal=True``); default the scenario's initial state.
             active: ``(A,)`` bool, aircraft still flying (default all).
             previous: ``(A, N, 2)`` previous plan's ``z`` for the warm start.
+            unplanned: aircraft this plan will not reach and the goals they fly instead
+                (:class:`~nftorch.planner.prediction.Unplanned`; the closed loop passes them under
+                link faults when ``config.link_aware``): predicted as they fly, and only their
+                separation from the others is checked.
         """
-        sampled = self._step.sample(scenario, state, active, previous, self.generator, internal=internal)
-        refinement = self._refiner.refine(scenario, sampled) if self.config.refine.steps > 0 else None
+        with self._predictor.pinned(unplanned):
+            sampled = self._step.sample(scenario, state, active, previous, self.generator, internal=internal)
+            refinement = self._refiner.refine(scenario, sampled) if self.config.refine.steps > 0 else None
         return assemble_plan(sampled, refinement)
 
     def run(

@@ -7,13 +7,14 @@ scores them, aggregating over the wind realisations (expected value or a quantil
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 
 import torch
 
 from ..costs import CostContext, CostEval, constraint_violation, separation_violation
 from ..goals import ParamGoals
-from ..rollout import ClosedLoop, Trajectory, fallback_flight, rollout
+from ..rollout import ClosedLoop, Trajectory, fallback_flight, hold_speed, rollout
 from ..scenario import Scenario
 from ..simulation import build_closed_loop
 from ..units import NOMINAL_SPEED_KT, bank_limited_turn_rate
@@ -29,6 +30,35 @@ class LoopKey:
     scenario: Scenario
     dtype: torch.dtype
     wind_model: bool = False
+
+
+@dataclass(frozen=True)
+class Unplanned:
+    """Aircraft this step's plan does not reach, and what they fly instead (a lost or late ground
+    link, :meth:`nftorch.faults.GroundLink.unplanned`).
+
+    pinned: ``(A, N)`` bool, the segments an aircraft flies goals other than the plan's, and goals:
+    ``(A, N, 3)`` those absolute goals (internal units): the candidates' rollouts fly them whatever
+    their ``z``. unheld: ``(A,)`` bool, aircraft without a fresh plan this step: rolled out without the
+    speed hold, and the constraints check only their separation from the others.
+    """
+
+    pinned: torch.Tensor
+    goals: torch.Tensor
+    unheld: torch.Tensor
+
+
+class PinnedGoals:
+    """``goal_fn`` that replaces the goals of ``unplanned.pinned`` segments by ``unplanned.goals``."""
+
+    def __init__(self, inner, unplanned: Unplanned):
+        self.inner, self.unplanned = inner, unplanned
+
+    def __call__(self, segment: int, state: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+        goals = self.inner(segment, state, active)  # (B, A, 3)
+        pinned = self.unplanned.goals[:, segment].to(goals).unsqueeze(0)
+        mask = self.unplanned.pinned[:, segment].to(goals.device).view(1, -1, 1)
+        return torch.where(mask, pinned, goals)
 
 
 class LoopCache:
@@ -84,6 +114,17 @@ class Predictor:
         self.windy = not (config.wind_model is None or config.wind_model.calm)
         #: wind realisations every candidate is rolled out under
         self.k_wind = config.wind_samples if self.windy else 1
+        #: aircraft the step being planned does not reach (:meth:`pinned`), or None
+        self.unplanned: Unplanned | None = None
+
+    @contextmanager
+    def pinned(self, unplanned: Unplanned | None):
+        """Within the block, predictions fly ``unplanned`` aircraft to their own goals."""
+        previous, self.unplanned = self.unplanned, unplanned
+        try:
+            yield self
+        finally:
+            self.unplanned = previous
 
     def loop(self, scenario: Scenario, held: bool = True, plain_field: bool = False) -> ClosedLoop:
         """The loop candidates are rolled out in: the planner's wind model, if any; with
@@ -105,7 +146,8 @@ class Predictor:
         if self.config.turn_rate_limit_bank_deg is not None:
             limit = bank_limited_turn_rate(self.config.turn_rate_limit_bank_deg, NOMINAL_SPEED_KT)
         dest = scenario.destinations(dtype=self.dtype)[:, :2]
-        return CostContext(dest, scenario.radii(dtype=self.dtype), scenario.speed_limits_kt, turn_rate_limit=limit)
+        return CostContext(dest, scenario.radii(dtype=self.dtype), scenario.speed_limits_kt, turn_rate_limit=limit,
+                           unplanned=None if self.unplanned is None else self.unplanned.unheld)
 
     def predict(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
                 active: torch.Tensor | None = None, held: bool = True, plain_field: bool = False) -> Trajectory:
@@ -117,7 +159,10 @@ class Predictor:
         z = z.to(self.dtype) if k == 1 else z.to(self.dtype).repeat_interleave(k, 0)  # candidate-major
         x0 = state.to(self.dtype).unsqueeze(0).expand(z.shape[0], -1, -1)
         act = None if active is None else active.unsqueeze(0).expand(z.shape[0], -1)
-        return rollout(loop, x0, ParamGoals(z, loop, cfg.domain), cfg.horizon, cfg.steps_per_segment, act)
+        goals = ParamGoals(z, loop, cfg.domain)
+        if self.unplanned is not None:  # flown as on board: their own goals, the law's speed
+            loop, goals = hold_speed(loop, ~self.unplanned.unheld), PinnedGoals(goals, self.unplanned)
+        return rollout(loop, x0, goals, cfg.horizon, cfg.steps_per_segment, act)
 
     def evaluate(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
                  active: torch.Tensor | None = None, held: bool = True,

@@ -3,7 +3,9 @@
 :func:`run_closed_loop` applies the first segment of each plan to the aircraft (re-simulated in
 float64 from the true state, in the plant's wind if one is given), until every aircraft is within
 ``Delta`` of its destination or ``max_minutes`` have passed. The planner sees the state through
-the ground link's surveillance (faults, noise) and its goals reach the aircraft through the uplink.
+the ground link's surveillance (faults, noise) and its goals reach the aircraft through the uplink;
+with ``config.link_aware`` each plan predicts the aircraft it will not reach (yet) as they fly
+(:meth:`~nftorch.faults.GroundLink.unplanned`).
 A KeyboardInterrupt after the first step returns the run so far (``complete=False``); a non-finite
 value in the executed loop raises :class:`~nftorch.errors.NumericalError` with the run up to the
 last finite step as its ``partial`` attribute.
@@ -26,6 +28,7 @@ from ..scenario import Scenario
 from ..simulation import concat_trajectories, initial_state
 from ..wind import WindConfig, WindField
 from .config import MPCConfig
+from .prediction import Unplanned
 from .step import Plan, PlanInfo
 
 
@@ -87,7 +90,8 @@ class RunResult:
         }
 
 
-#: ``plan(scenario, state, active, previous, internal=True)`` -> one MPC step
+#: ``plan(scenario, state, active, previous, internal=True[, unplanned=Unplanned])`` -> one MPC step
+#: (``unplanned`` is passed only under faults with ``config.link_aware``: :meth:`MPCPlanner.plan`)
 PlanFn = Callable[..., "tuple[Plan, PlanInfo]"]
 
 
@@ -137,7 +141,11 @@ def run_closed_loop(
                 break
             t_min = step * cfg.sampling_time_min
             surveyed = link.perceive(state, t_min, scenario.workspace_radius_nm, noise_gen) if faults else state
-            planned, info = plan(scenario, surveyed, active, previous, internal=True)
+            pinned = link.unplanned(step, t_min, plant.destinations) if faults and cfg.link_aware else None
+            if pinned is None:
+                planned, info = plan(scenario, surveyed, active, previous, internal=True)
+            else:  # predict the aircraft this plan will not reach as they fly
+                planned, info = plan(scenario, surveyed, active, previous, internal=True, unplanned=Unplanned(*pinned))
             previous = planned.z
             goals_now = link.deliver(step, t_min, planned.predicted.goals[0].to(torch.float64), plant.destinations)
             # a cleared plan is flown with the speed hold by every aircraft with a fresh uplink; a
