@@ -336,3 +336,17 @@ def test_cli_stop_after_zero_runs_nothing_and_says_how_to_go_on(tmp_path, capsys
     out = capsys.readouterr().out
     assert "0 run now" in out and "2 encounters to go" in out and "rerun the same command" in out
     assert read_rows(tmp_path) == {}
+
+
+def test_the_committed_campaign_resumes_under_todays_default_planner():
+    # experiments/results/campaign/traffic-2-30 is issue 17's campaign of the default planner. A change of
+    # MPCConfig() (or a new planner field) makes the directory refuse to resume and its report describe
+    # another planner: restart it, or, for a field without effect on it, record the field in campaign.json
+    from nftorch.campaign.store import read_config
+
+    directory = Path(__file__).resolve().parents[1] / "experiments/results/campaign/traffic-2-30"
+    stored = read_config(directory)
+    assert stored is not None and not stored.faults
+    today = CampaignConfig(spec=stored.spec, seed=stored.seed, planner=planner_to_dict(MPCConfig()),
+                           encounter_count=stored.encounter_count, digest=stored.digest)
+    assert stored.differences(today) == []
