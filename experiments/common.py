@@ -115,6 +115,13 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str
     return "\n".join(lines)
 
 
+def is_scenario_file(path) -> bool:
+    """False for the files an ADS-B import writes beside its scenarios (``NAME.adsb.json`` metadata,
+    ``manifest.json``), True for any other path."""
+    name = str(path).replace("\\", "/").rsplit("/", 1)[-1]
+    return not (name.endswith(".adsb.json") or name == "manifest.json")
+
+
 def init_worker() -> None:
     """One torch thread per process (two on 2 shared cores were 40-250x slower, docs/performance.md)."""
     import torch

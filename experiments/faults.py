@@ -38,7 +38,7 @@ from matplotlib.figure import Figure
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import fmt, markdown_table, parse_args  # noqa: E402
+from common import fmt, is_scenario_file, markdown_table, parse_args  # noqa: E402
 
 from nftorch import MPCConfig, MPCPlanner, paper3, paper6, random_encounter, ring  # noqa: E402
 from nftorch.io import atomic_write_text, savefig_atomic, write_result_json  # noqa: E402
@@ -94,7 +94,7 @@ def encounters(args: Args):
             matches = sorted(glob.glob(item)) if any(c in item for c in "*?[") else [item]
             if not matches:
                 raise SystemExit(f"faults.py: error: no scenario file matches {item!r}")
-            specs += [m for m in matches if not m.endswith(".adsb.json")]
+            specs += [m for m in matches if is_scenario_file(m)]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # recorded snapshots warn about what their import left out
             return [resolve_scenario(spec) for spec in (specs[:1] if args.quick else specs)]

@@ -40,7 +40,7 @@ from pathlib import Path
 from matplotlib.figure import Figure
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import fmt, markdown_table, parse_args, run_jobs  # noqa: E402
+from common import fmt, is_scenario_file, markdown_table, parse_args, run_jobs  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SETS = ("random", "traffic", "rings", "recorded")
@@ -89,8 +89,7 @@ def encounters(args: Args) -> list[tuple[str, str]]:
     if "rings" in chosen:
         out += [("rings", f"ring-{int(n)}") for n in args.rings.split(",") if n]
     if "recorded" in chosen:
-        files = sorted((REPO / args.recorded_dir).glob("*.json"))
-        files = [f for f in files if not f.name.endswith(".adsb.json") and f.name != "manifest.json"]
+        files = [f for f in sorted((REPO / args.recorded_dir).glob("*.json")) if is_scenario_file(f)]
         if not files:
             raise SystemExit(f"unassisted.py: no recorded scenarios in {args.recorded_dir} "
                              "(python experiments/traffic_benchmark.py imports them)")
