@@ -74,6 +74,9 @@ class Args:
     link_aware: bool = True
     """the ground predicts the aircraft its uplink does not reach as they fly (MPCConfig.link_aware);
     --no-link-aware plans as if every uplink arrived"""
+    survey_margin_sigmas: float = 1.0
+    """under noise, the ground widens each protected radius it clears by this many standard deviations of the
+    predicted-position error (MPCConfig.survey_margin_sigmas; 0: clear on the surveys as if exact)"""
     seed: int = 0
     """planner seed (fault and wind seeds derive from it)"""
     out: str = "experiments/results/faults"
@@ -147,7 +150,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     horizon = 3 if args.quick else MPCConfig().horizon
     base = MPCConfig(samples=args.samples, seed=args.seed, max_minutes=args.max_minutes, horizon=horizon,
-                     link_aware=args.link_aware)
+                     link_aware=args.link_aware, survey_margin_sigmas=args.survey_margin_sigmas)
     scs = encounters(args)
     conds = conditions(args)
     if args.conditions.strip():
@@ -208,6 +211,7 @@ def main(argv=None) -> int:
         f"{f' --samples {args.samples}' if args.samples != Args.samples else ''}"
         f"{f' --max-minutes {args.max_minutes:g}' if args.max_minutes != Args.max_minutes else ''}"
         f"{'' if args.link_aware else ' --no-link-aware'}"
+        f"{f' --survey-margin-sigmas {args.survey_margin_sigmas:g}' if args.survey_margin_sigmas != Args.survey_margin_sigmas else ''}"
         f"{f' --out {args.out}' if args.out != Args.out else ''}`; the default planner "
         f"(cost `{base.cost}`, proposal `{base.proposal}`), "
         f"{args.samples} samples, horizon {horizon}; link loss {args.link_start:g}-{args.link_end:g} min for every "

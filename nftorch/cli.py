@@ -184,6 +184,10 @@ def _configure_run(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-link-aware", action="store_true",
                    help="under --fault, plan as if every uplink reached its aircraft (MPCConfig.link_aware=False; "
                         "the paper preset's behaviour)")
+    p.add_argument("--survey-margin-sigmas", type=_nonnegative_float, default=None, metavar="S",
+                   help="under a noise fault, widen each protected radius the ground clears by S standard deviations "
+                        f"of the aircraft's predicted-position error (MPCConfig.survey_margin_sigmas; default "
+                        f"{d.survey_margin_sigmas:g}, the paper preset 0)")
     p.add_argument("--no-speed-hold", action="store_true",
                    help="aircraft fly the law's speed even on a cleared plan (ModelConfig.speed_saturation=False; "
                         "the paper preset has no hold anyway)")
@@ -285,6 +289,8 @@ def _run_run(args: argparse.Namespace) -> int:
     config = MPCConfig.paper(**options) if args.preset == "paper" else replace(MPCConfig(), **options)
     if args.no_link_aware:
         config = replace(config, link_aware=False)
+    if args.survey_margin_sigmas is not None:
+        config = replace(config, survey_margin_sigmas=args.survey_margin_sigmas)
     if args.no_speed_hold:
         config = replace(config, model=replace(config.model, speed_saturation=False))
     if args.fallback_heading_goal_range is not None:

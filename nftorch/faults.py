@@ -162,6 +162,20 @@ class GroundLink:
                 noisy = noisy + (n * scale * mask).to(state)
         return noisy
 
+    def survey_error_nm(self, t_min: float, ahead_min: float, speed_kt: float) -> torch.Tensor:
+        """``(A,)`` one standard deviation (nm) of the error in each aircraft's predicted position
+        ``ahead_min`` after a survey at ``t_min`` under the active noise faults (0 without any):
+        the position error and what the heading and speed errors add by then at ``speed_kt``,
+        ``sqrt(s_pos^2 + (v t s_hdg)^2 + (t s_spd)^2)`` (independent errors, summed over faults)."""
+        var = torch.zeros(len(self.ids), dtype=torch.float64)
+        hours = ahead_min / 60.0
+        for f in self.faults:
+            if f.kind == "noise" and f.active_at(t_min):
+                pos, hdg, spd = f.sigma
+                v = pos**2 + (speed_kt * hours * math.radians(hdg)) ** 2 + (hours * spd) ** 2
+                var = var + v * torch.tensor([f.affects(a) for a in self.ids], dtype=torch.float64)
+        return var.sqrt()
+
     def _uplink(self, ac: str, t_min: float) -> tuple[int, bool]:
         """``(delay, blocked)`` of the uplink to aircraft ``ac`` at ``t_min``."""
         delay, blocked = 0, False

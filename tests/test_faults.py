@@ -1,10 +1,12 @@
 """Degraded operation: each ground fault changes the run the way it says; safety stays on board."""
 
 
+import math
+
 import pytest
 import torch
 
-from nftorch import MPCPlanner, paper3, random_encounter
+from nftorch import MPCConfig, MPCPlanner, paper3, random_encounter
 from nftorch.errors import ConfigError
 from nftorch.faults import Fault, GroundLink, parse_fault
 
@@ -244,3 +246,66 @@ def test_a_link_aware_plan_predicts_the_unreached_aircraft_as_it_flies():
     assert float((predicted - flown[: s + 1]).norm(dim=-1).max()) < 0.05
     blind, _ = MPCPlanner(**SMALL).plan(sc)
     assert float((blind.predicted.positions_nm[0, 1, : s + 1].double() - flown[: s + 1]).norm(dim=-1).max()) > 1.0
+
+
+# ----------------------------------------------------------------------------- survey margin
+def test_survey_error_adds_what_heading_and_speed_errors_do_over_the_period():
+    link = GroundLink((Fault("noise", sigma=(2.0, 3.0, 10.0), aircraft=("A",)),), ("A", "B"), horizon=3)
+    error = link.survey_error_nm(0.0, 3.0, 454.0)
+    along = 454.0 * 3.0 / 60.0  # nm flown in 3 min
+    assert error[0].item() == pytest.approx((2.0**2 + (along * math.radians(3.0)) ** 2 + 0.5**2) ** 0.5)
+    assert error[1].item() == 0.0  # not surveyed with noise
+    assert link.survey_error_nm(0.0, 0.0, 454.0)[0].item() == pytest.approx(2.0)
+    assert not GroundLink((), ("A",), horizon=3).survey_error_nm(0.0, 3.0, 454.0).any()
+
+
+def _crossing(offset_nm: float):
+    """Two aircraft crossing at right angles, 450 kt, straight-line closest approach
+    ``offset_nm / sqrt(2)`` about 9 min in: nothing else near."""
+    from nftorch.scenario import Aircraft, Scenario
+
+    return Scenario("crossing", 300.0, (Aircraft("A", -60.0, 0.0, 0.0, 450.0, 100.0, 0.0, 0.0),
+                                        Aircraft("B", offset_nm, -60.0, 90.0, 450.0, offset_nm, 100.0, 90.0)))
+
+
+def _predicted_separation(plan) -> float:
+    pos = plan.predicted.positions_nm[0].double()
+    return float((pos[0] - pos[1]).norm(dim=-1).min())
+
+
+def test_a_survey_margin_clears_the_plan_with_the_pair_widened_by_both_margins():
+    sc = _crossing(12.0)  # 8.5 nm apart flying straight
+    plain, info = MPCPlanner(samples=32).plan(sc)
+    assert not info.fallback and 8.0 < _predicted_separation(plain) < 9.0  # no manoeuvre needed at 5 nm
+    widened, info = MPCPlanner(samples=32).plan(sc, margin_nm=torch.tensor([2.0, 2.0]))
+    assert not info.fallback and _predicted_separation(widened) >= 9.0  # 5 nm + 2 + 2
+
+
+def test_the_closed_loop_passes_a_margin_only_under_surveillance_noise():
+    from nftorch.planner.runner import link_knowledge
+
+    sc = paper3()
+    planner = MPCPlanner(**SMALL)
+    loop = planner._loop(sc, torch.float64)
+    noisy = GroundLink((parse_fault("noise:2,3,10"),), sc.ids, 3)
+    kw = link_knowledge(noisy, planner.config, 0, 0.0, loop)
+    assert set(kw) == {"margin_nm"} and torch.allclose(kw["margin_nm"],
+                                                          noisy.survey_error_nm(0.0, 3.0, 454.0) / math.sqrt(2.0))
+    off = MPCPlanner(**SMALL, survey_margin_sigmas=0.0).config
+    assert link_knowledge(noisy, off, 0, 0.0, loop) == {}
+    assert link_knowledge(GroundLink((parse_fault("link-loss:0-30"),), sc.ids, 3), planner.config, 0, 0.0,
+                          loop).keys() == {"unplanned"}
+    assert MPCConfig.paper().survey_margin_sigmas == 0.0
+
+
+@pytest.mark.slow
+def test_noisy_surveys_cleared_with_the_margin_keep_separation_on_paper6():
+    # the faults experiment's paper6 run under noise:2,3,10 (fault seed 1): cleared on the raw surveys,
+    # the held plans bring AC2 and AC3 to 0.66 nm; with the margin every pair keeps 5 nm
+    from nftorch import paper6
+
+    kw = dict(samples=100, max_minutes=150.0)
+    raw = MPCPlanner(**kw, survey_margin_sigmas=0.0).run(paper6(), faults=["noise:2,3,10"], fault_seed=1)
+    assert raw.metrics.los_count > 0
+    kept = MPCPlanner(**kw).run(paper6(), faults=["noise:2,3,10"], fault_seed=1)
+    assert kept.metrics.los_count == 0 and kept.metrics.all_arrived

@@ -118,6 +118,17 @@ class MPCConfig:
             (:meth:`nftorch.faults.GroundLink.unplanned`), so the planned aircraft are cleared
             against where they really go. Off: every aircraft is predicted flying the new plan (the
             paper preset). No effect without faults.
+        survey_margin_sigmas: under a surveillance-noise fault (``noise:...``), the ground clears
+            its plans with every pair's separation widened by this many standard deviations of the
+            error in their relative predicted position one sampling period after the survey, so
+            that a plan it clears, which the aircraft fly with the speed hold, keeps 5 nm from
+            where they really are. Each aircraft's protected radius grows by ``n sigma_i /
+            sqrt(2)``, ``sigma_i`` the error in its own predicted position
+            (:meth:`nftorch.faults.GroundLink.survey_error_nm`: the survey's position error and
+            what its heading and speed errors add over ``T`` at 454 kt): exact for two equally
+            noisy aircraft (independent errors: ``sqrt(2) sigma``), 0.71 of it when only one is.
+            0 clears on the surveys as if they were exact (the paper preset). No effect without
+            noise.
     """
 
     sampling_time_min: float = 3.0
@@ -152,6 +163,7 @@ class MPCConfig:
     chain_best: str = "first"
     fallback_tolerance: float = 0.25
     link_aware: bool = True
+    survey_margin_sigmas: float = 1.0
 
     def __post_init__(self) -> None:
         def positive(name, kind=(int, float)):
@@ -166,6 +178,9 @@ class MPCConfig:
         positive("encounter_distance_nm")
         positive("search_rounds", int)
         positive("round_anchors", int)
+        m = self.survey_margin_sigmas
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not (math.isfinite(m) and m >= 0):
+            raise ConfigError(f"survey_margin_sigmas must be a finite number >= 0, got {m!r}")
         if isinstance(self.repair_rounds, bool) or not isinstance(self.repair_rounds, int) or self.repair_rounds < 0:
             raise ConfigError(f"repair_rounds must be an integer >= 0, got {self.repair_rounds!r}")
         if isinstance(self.repair_polish, bool) or not isinstance(self.repair_polish, int) or self.repair_polish < 0:
@@ -227,7 +242,7 @@ class MPCConfig:
         (``chain_best="paper"``), the goal domain without the extend rule, and :meth:`ModelConfig.paper`."""
         base = cls(cost="distance", proposal="uniform", select="chain", chain_best="paper",
                    domain=GoalDomain(extend=False), model=ModelConfig.paper(), search_rounds=1, repair_rounds=0,
-                   fallback_tolerance=0.0, link_aware=False)
+                   fallback_tolerance=0.0, link_aware=False, survey_margin_sigmas=0.0)
         try:
             return replace(base, **overrides)
         except TypeError as exc:

@@ -76,6 +76,7 @@ class MPCPlanner:
         *,
         internal: bool = False,
         unplanned: Unplanned | None = None,
+        margin_nm: torch.Tensor | None = None,
     ) -> tuple[Plan, PlanInfo]:
         """Plan one MPC step: sample (:class:`~nftorch.planner.step.PlanStep`), refine if
         ``config.refine.steps > 0`` (:class:`~nftorch.planner.refiner.Refiner`), assemble.
@@ -90,8 +91,11 @@ class MPCPlanner:
                 (:class:`~nftorch.planner.prediction.Unplanned`; the closed loop passes them under
                 link faults when ``config.link_aware``): predicted as they fly, and only their
                 separation from the others is checked.
+            margin_nm: ``(A,)`` nm by which the constraint check widens each aircraft's protected
+                radius (the closed loop passes it under surveillance noise:
+                ``config.survey_margin_sigmas``); a pair then needs ``r_i + r_j + m_i + m_j``.
         """
-        with self._predictor.pinned(unplanned):
+        with self._predictor.link_state(unplanned, margin_nm):
             sampled = self._step.sample(scenario, state, active, previous, self.generator, internal=internal)
             refinement = self._refiner.refine(scenario, sampled) if self.config.refine.steps > 0 else None
         return assemble_plan(sampled, refinement)

@@ -114,17 +114,21 @@ class Predictor:
         self.windy = not (config.wind_model is None or config.wind_model.calm)
         #: wind realisations every candidate is rolled out under
         self.k_wind = config.wind_samples if self.windy else 1
-        #: aircraft the step being planned does not reach (:meth:`pinned`), or None
+        #: aircraft the step being planned does not reach (:meth:`link_state`), or None
         self.unplanned: Unplanned | None = None
+        #: ``(A,)`` nm the step being planned widens each protected radius by (:meth:`link_state`), or None
+        self.margin_nm: torch.Tensor | None = None
 
     @contextmanager
-    def pinned(self, unplanned: Unplanned | None):
-        """Within the block, predictions fly ``unplanned`` aircraft to their own goals."""
-        previous, self.unplanned = self.unplanned, unplanned
+    def link_state(self, unplanned: Unplanned | None = None, margin_nm: torch.Tensor | None = None):
+        """Within the block, predictions fly ``unplanned`` aircraft to their own goals, and the
+        constraint check widens each aircraft's protected radius by ``margin_nm`` ``(A,)``."""
+        previous = self.unplanned, self.margin_nm
+        self.unplanned, self.margin_nm = unplanned, margin_nm
         try:
             yield self
         finally:
-            self.unplanned = previous
+            self.unplanned, self.margin_nm = previous
 
     def loop(self, scenario: Scenario, held: bool = True, plain_field: bool = False) -> ClosedLoop:
         """The loop candidates are rolled out in: the planner's wind model, if any; with
@@ -146,7 +150,10 @@ class Predictor:
         if self.config.turn_rate_limit_bank_deg is not None:
             limit = bank_limited_turn_rate(self.config.turn_rate_limit_bank_deg, NOMINAL_SPEED_KT)
         dest = scenario.destinations(dtype=self.dtype)[:, :2]
-        return CostContext(dest, scenario.radii(dtype=self.dtype), scenario.speed_limits_kt, turn_rate_limit=limit,
+        radii = scenario.radii(dtype=self.dtype)
+        if self.margin_nm is not None:
+            radii = radii + self.margin_nm.to(radii)
+        return CostContext(dest, radii, scenario.speed_limits_kt, turn_rate_limit=limit,
                            unplanned=None if self.unplanned is None else self.unplanned.unheld)
 
     def predict(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,

@@ -5,7 +5,9 @@ float64 from the true state, in the plant's wind if one is given), until every a
 ``Delta`` of its destination or ``max_minutes`` have passed. The planner sees the state through
 the ground link's surveillance (faults, noise) and its goals reach the aircraft through the uplink;
 with ``config.link_aware`` each plan predicts the aircraft it will not reach (yet) as they fly
-(:meth:`~nftorch.faults.GroundLink.unplanned`).
+(:meth:`~nftorch.faults.GroundLink.unplanned`), and with ``config.survey_margin_sigmas`` it clears
+plans made from noisy surveys with each protected radius widened by the survey's error
+(:meth:`~nftorch.faults.GroundLink.survey_error_nm`).
 A KeyboardInterrupt after the first step returns the run so far (``complete=False``); a non-finite
 value in the executed loop raises :class:`~nftorch.errors.NumericalError` with the run up to the
 last finite step as its ``partial`` attribute.
@@ -26,6 +28,7 @@ from ..metrics import Metrics, compute_metrics
 from ..rollout import ClosedLoop, Trajectory, check_finite, fallback_flight, hold_speed, rollout
 from ..scenario import Scenario
 from ..simulation import concat_trajectories, initial_state
+from ..units import NOMINAL_SPEED_KT
 from ..wind import WindConfig, WindField
 from .config import MPCConfig
 from .prediction import Unplanned
@@ -90,9 +93,29 @@ class RunResult:
         }
 
 
-#: ``plan(scenario, state, active, previous, internal=True[, unplanned=Unplanned])`` -> one MPC step
-#: (``unplanned`` is passed only under faults with ``config.link_aware``: :meth:`MPCPlanner.plan`)
+#: ``plan(scenario, state, active, previous, internal=True[, unplanned=..., margin_nm=...])`` -> one MPC
+#: step (the keywords are passed only under faults: :func:`link_knowledge`, :meth:`MPCPlanner.plan`)
 PlanFn = Callable[..., "tuple[Plan, PlanInfo]"]
+
+
+def link_knowledge(link: GroundLink, config: MPCConfig, step: int, t_min: float, plant: ClosedLoop) -> dict:
+    """What the ground knows about its own link at MPC step ``step``, as keywords of the plan
+    function: ``unplanned`` (with ``config.link_aware``), the aircraft this plan will not reach and
+    the goals they fly instead, predicted as they fly; ``margin_nm`` (with
+    ``config.survey_margin_sigmas > 0`` and surveillance noise), each aircraft's widening of its
+    protected radius, ``n sigma_i / sqrt(2)`` for ``n = survey_margin_sigmas`` and ``sigma_i`` its
+    predicted-position error one period ahead, so that a pair of equal errors is widened by ``n``
+    standard deviations of their relative position. Empty when neither applies."""
+    out: dict = {}
+    if config.link_aware:
+        pinned = link.unplanned(step, t_min, plant.destinations)
+        if pinned is not None:
+            out["unplanned"] = Unplanned(*pinned)
+    if config.survey_margin_sigmas > 0:
+        error = link.survey_error_nm(t_min, config.sampling_time_min, NOMINAL_SPEED_KT)
+        if bool((error > 0).any()):
+            out["margin_nm"] = config.survey_margin_sigmas * error / math.sqrt(2.0)
+    return out
 
 
 def run_closed_loop(
@@ -141,11 +164,8 @@ def run_closed_loop(
                 break
             t_min = step * cfg.sampling_time_min
             surveyed = link.perceive(state, t_min, scenario.workspace_radius_nm, noise_gen) if faults else state
-            pinned = link.unplanned(step, t_min, plant.destinations) if faults and cfg.link_aware else None
-            if pinned is None:
-                planned, info = plan(scenario, surveyed, active, previous, internal=True)
-            else:  # predict the aircraft this plan will not reach as they fly
-                planned, info = plan(scenario, surveyed, active, previous, internal=True, unplanned=Unplanned(*pinned))
+            link_kw = link_knowledge(link, cfg, step, t_min, plant) if faults else {}
+            planned, info = plan(scenario, surveyed, active, previous, internal=True, **link_kw)
             previous = planned.z
             goals_now = link.deliver(step, t_min, planned.predicted.goals[0].to(torch.float64), plant.destinations)
             # a cleared plan is flown with the speed hold by every aircraft with a fresh uplink; a
