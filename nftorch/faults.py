@@ -152,15 +152,19 @@ class GroundLink:
     def perceive(self, state: torch.Tensor, t_min: float, length_scale_nm: float, generator: torch.Generator):
         """The surveyed internal state ``(A, 4)`` the ground plans from (noise faults)."""
         noisy = state.clone()
+        for (pos, hdg, spd), mask in self._noise(t_min):
+            n = torch.randn(state.shape, generator=generator, dtype=torch.float64)
+            scale = torch.tensor([pos / length_scale_nm, pos / length_scale_nm, math.radians(hdg),
+                                  spd / nm_per_min_to_kt(length_scale_nm)], dtype=torch.float64)
+            noisy = noisy + (n * scale * mask.unsqueeze(-1)).to(state)
+        return noisy
+
+    def _noise(self, t_min: float):
+        """The noise faults active at ``t_min``: ``(sigma, mask)`` each, ``mask`` ``(A,)`` float64
+        1 for the aircraft it affects."""
         for f in self.faults:
             if f.kind == "noise" and f.active_at(t_min):
-                pos, hdg, spd = f.sigma
-                n = torch.randn(state.shape, generator=generator, dtype=torch.float64)
-                scale = torch.tensor([pos / length_scale_nm, pos / length_scale_nm, math.radians(hdg),
-                                      spd / nm_per_min_to_kt(length_scale_nm)], dtype=torch.float64)
-                mask = torch.tensor([f.affects(a) for a in self.ids], dtype=torch.float64).unsqueeze(-1)
-                noisy = noisy + (n * scale * mask).to(state)
-        return noisy
+                yield f.sigma, torch.tensor([f.affects(a) for a in self.ids], dtype=torch.float64)
 
     def survey_error_nm(self, t_min: float, ahead_min: float, speed_kt: float) -> torch.Tensor:
         """``(A,)`` one standard deviation (nm) of the error in each aircraft's predicted position
@@ -169,11 +173,8 @@ class GroundLink:
         ``sqrt(s_pos^2 + (v t s_hdg)^2 + (t s_spd)^2)`` (independent errors, summed over faults)."""
         var = torch.zeros(len(self.ids), dtype=torch.float64)
         hours = ahead_min / 60.0
-        for f in self.faults:
-            if f.kind == "noise" and f.active_at(t_min):
-                pos, hdg, spd = f.sigma
-                v = pos**2 + (speed_kt * hours * math.radians(hdg)) ** 2 + (hours * spd) ** 2
-                var = var + v * torch.tensor([f.affects(a) for a in self.ids], dtype=torch.float64)
+        for (pos, hdg, spd), mask in self._noise(t_min):
+            var = var + mask * (pos**2 + (speed_kt * hours * math.radians(hdg)) ** 2 + (hours * spd) ** 2)
         return var.sqrt()
 
     def _uplink(self, ac: str, t_min: float) -> tuple[int, bool]:

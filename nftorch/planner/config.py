@@ -178,9 +178,6 @@ class MPCConfig:
         positive("encounter_distance_nm")
         positive("search_rounds", int)
         positive("round_anchors", int)
-        m = self.survey_margin_sigmas
-        if isinstance(m, bool) or not isinstance(m, (int, float)) or not (math.isfinite(m) and m >= 0):
-            raise ConfigError(f"survey_margin_sigmas must be a finite number >= 0, got {m!r}")
         if isinstance(self.repair_rounds, bool) or not isinstance(self.repair_rounds, int) or self.repair_rounds < 0:
             raise ConfigError(f"repair_rounds must be an integer >= 0, got {self.repair_rounds!r}")
         if isinstance(self.repair_polish, bool) or not isinstance(self.repair_polish, int) or self.repair_polish < 0:
@@ -193,9 +190,13 @@ class MPCConfig:
 
         optional_number("repair_min_gain", lambda v: 0.0 <= v < 1.0, "in [0, 1)")
         optional_number("repair_max_violation", lambda v: v >= 0, "a number >= 0")
-        v = self.fallback_tolerance
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
-            raise ConfigError(f"fallback_tolerance must be a finite number >= 0, got {v!r}")
+        def nonnegative(name):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
+
+        nonnegative("fallback_tolerance")
+        nonnegative("survey_margin_sigmas")
         if not isinstance(self.link_aware, bool):
             raise ConfigError(f"link_aware must be True or False, got {self.link_aware!r}")
         if self.repair not in REPAIRS:
