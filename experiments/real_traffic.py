@@ -81,7 +81,8 @@ class Args:
     bluesky: bool = True
     """also fly BlueSky MVP when bluesky-simulator is installed"""
     map_time: str = ""
-    """snapshot drawn in map.png (default: the one whose straight baseline loses most separation)"""
+    """snapshot drawn in map.png: a time of day (12:00), an ISO time or a scenario name (default: the one
+    whose straight baseline loses most separation)"""
     out: str = "experiments/results/real_traffic"
     """output directory"""
     quick: bool = False
@@ -330,6 +331,20 @@ def git_commit() -> str:
         return "unknown"
 
 
+def map_snapshot(snaps: list, spec: str):
+    """The snapshot of ``snaps`` that ``--map-time`` ``spec`` names: its scenario name, the start of its
+    ISO time (``2018-08-01T12``), or its UTC time of day (``12:00``); ConfigError naming the choices if none."""
+    for s in snaps:
+        iso = s.time.isoformat()
+        if s.scenario.name == spec or iso.startswith(spec) or iso[11:].startswith(spec):
+            return s
+    from nftorch.errors import ConfigError
+
+    raise ConfigError(f"--map-time {spec!r} names none of the snapshots: "
+                      + ", ".join(s.time.strftime("%H:%M") for s in snaps)
+                      + " (a time of day, an ISO time or a scenario name)")
+
+
 def main(argv=None) -> int:
     args = parse_args(Args, argv)
     from nftorch.adsb._deps import require
@@ -364,6 +379,8 @@ def main(argv=None) -> int:
     print(f"{len(snaps)} snapshots of {vectors.source}: " + ", ".join(str(s.scenario.n_aircraft) for s in snaps)
           + " aircraft")
 
+    mapped = map_snapshot(snaps, args.map_time) if args.map_time else None  # checked before anything is flown
+
     results, trajs_of = [], {}
     for snap in snaps:
         trajs, runs, reference = {}, {}, {}
@@ -385,8 +402,8 @@ def main(argv=None) -> int:
                         "destination_reasons": {f.id: f.destination_reason for f in snap.flights},
                         "runs": runs})
 
-    if args.map_time:
-        chosen = next(s for s in snaps if s.time.isoformat().startswith(args.map_time) or s.scenario.name == args.map_time)
+    if mapped is not None:
+        chosen = mapped
     else:
         chosen = max(snaps, key=lambda s: (next(r for r in results if r["scenario"] == s.scenario.name)
                                            ["runs"]["straight"]["los_pairs"], s.scenario.n_aircraft))

@@ -126,3 +126,29 @@ def test_readme_quickstart_is_install_and_run_then_the_tests():
     assert tests == "python -m pytest -n 2"
     pyproject = (REPO / "pyproject.toml").read_text(encoding="utf-8")
     assert re.search(r'^test = \[[^\]]*"pytest-xdist', pyproject, re.M), "the test extra lacks pytest-xdist"
+
+
+def _experiment(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"_experiment_{name}", REPO / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_real_traffic_map_time_takes_a_time_of_day_and_names_the_choices_when_it_matches_none():
+    from datetime import datetime, timezone
+    from types import SimpleNamespace
+
+    from nftorch.errors import ConfigError
+
+    snaps = [SimpleNamespace(time=datetime(2018, 8, 1, h, tzinfo=timezone.utc),
+                             scenario=SimpleNamespace(name=f"switzerland-20180801T{h:02d}00Z")) for h in (11, 12)]
+    pick = _experiment("real_traffic").map_snapshot
+    assert pick(snaps, "12:00") is snaps[1]  # a time of day (it crashed with StopIteration)
+    assert pick(snaps, "2018-08-01T11") is snaps[0]
+    assert pick(snaps, "switzerland-20180801T1200Z") is snaps[1]
+    with pytest.raises(ConfigError, match="11:00, 12:00"):
+        pick(snaps, "13:00")

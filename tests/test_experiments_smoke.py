@@ -73,6 +73,11 @@ CASES = [
          ("table.md", "results.json", "map.png", "snapshots.png"),
          contains=tuple(("table.md", f"| {w} |") for w in ("recorded", "straight", "nftorch")), slow=True,
          needs="traffic"),
+    Case("experiments/recorded_levels.py", ("--quick", "--out", "{out}"),
+         ("table.md", "census.jsonl", "levels.jsonl", "levels.png", "scenarios/fl340/*.json"),
+         contains=(("table.md", "## Census of the flattened snapshots"),)
+         + tuple(("table.md", f"| {w} | 3 |") for w in ("straight", "nftorch", "field alone")), slow=True,
+         needs="traffic"),
 ]
 
 
