@@ -262,18 +262,21 @@ def plot(rows: list[dict], flat: dict[str, dict], path: Path) -> None:
     x = range(len(hours))
     for ax, key, scale, label in ((ax_r, "max_time_ratio", 1.0, "largest time / direct"),
                                   (ax_e, "mean_extra_path", 100.0, "mean extra path (%)")):
-        for dx, data, name, colour in ((-0.2, flat, "flattened FL340-FL380 (benchmark)", "tab:red"),
-                                       (0.2, levels, "one flight level at a time", "tab:blue")):
+        series = [(flat, "flattened FL340-FL380 (benchmark)", "tab:red"), (levels, "one flight level at a time", "tab:blue")]
+        series = [s for s in series if s[0]]  # hours without benchmark rows: the levels alone
+        width = 0.8 / len(series)
+        for k, (data, name, colour) in enumerate(series):
             ys = [data.get(h, {}).get(key) for h in hours]
-            ax.bar([i + dx for i in x], [0 if y is None else scale * y for y in ys], width=0.4, color=colour,
-                   label=name)
+            ax.bar([i + (k - (len(series) - 1) / 2) * width for i in x], [0 if y is None else scale * y for y in ys],
+                   width=width, color=colour, label=name)
         ax.set_ylabel(label)
     ax_r.axhline(1.3, color="k", ls="--", lw=0.8)
     ax_r.set_ylim(0.9, None)
     ax_r.legend(loc="upper left", fontsize=8)
     ax_e.set_xticks(list(x), hours, rotation=60, fontsize=8)
     ax_e.set_xlabel("snapshot (UTC, 2018-08-01)")
-    fig.suptitle("nftorch on recorded traffic: flattened into one plane against one flight level at a time")
+    fig.suptitle("nftorch on recorded traffic: " + ("flattened into one plane against one flight level at a time"
+                                                    if flat else "one flight level at a time"))
     fig.savefig(path, dpi=110)
 
 
@@ -298,8 +301,8 @@ def main(argv=None) -> int:
     (out / "census.jsonl").write_text("".join(json.dumps(c) + "\n" for c in census), encoding="utf-8")
     (out / "levels.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows), encoding="utf-8")
     flat = {h: r for h, r in benchmark_rows(REPO / args.benchmark).items() if h in {hour_of(f.stem) for f in flat_files}}
-    text = (f"# Recorded traffic by flight level\n\n`python experiments/recorded_levels.py"
-            f"{' --quick' if args.quick else ''}`: {len(flat_files)} hours of {args.source}, levels {args.levels}, "
+    command = " ".join(["python experiments/recorded_levels.py", *(sys.argv[1:] if argv is None else argv)])
+    text = (f"# Recorded traffic by flight level\n\n`{command}`: {len(flat_files)} hours of {args.source}, levels {args.levels}, "
             f"{args.minutes:g} min cap, {time.perf_counter() - started:.0f} s.\n\n"
             + tables(census, rows, flat, args.vertical_ft))
     (out / "table.md").write_text(text, encoding="utf-8")
