@@ -15,12 +15,16 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 
 from .physics.geometry import pairwise_distances, step_lengths
 from .rollout import Trajectory
 from .units import G_NM_PER_MIN2, kt_to_nm_per_min
+
+if TYPE_CHECKING:
+    from .scenario import Scenario
 
 
 @dataclass
@@ -124,6 +128,14 @@ def compute_metrics(
     )
 
 
+def scenario_metrics(traj: Trajectory, scenario: Scenario, start_time_min: float = 0.0) -> Metrics:
+    """:func:`compute_metrics` of ``traj`` flown from ``scenario``: its aircraft's radii, speed limits,
+    direct distances and destinations (arrival read at the destination)."""
+    return compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt,
+                           scenario.direct_distance_nm(), start_time_min=start_time_min,
+                           destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2])
+
+
 @dataclass
 class EncounterSummary:
     """One encounter flown by one resolver, as the traffic benchmark and campaigns report it.
@@ -166,6 +178,14 @@ def direct_time_min(direct_nm: float, arrival_radius_nm: float, speed_kt: float)
     return max(0.0, direct_nm - arrival_radius_nm) / kt_to_nm_per_min(speed_kt)
 
 
+def time_ratio(arrival_time_min: float | None, direct_time: float) -> float | None:
+    """Arrival time over direct time (:func:`direct_time_min`); None if the aircraft did not arrive or its
+    direct time is under :data:`MIN_RATIO_DIRECT_MIN`."""
+    if arrival_time_min is None or direct_time < MIN_RATIO_DIRECT_MIN:
+        return None
+    return arrival_time_min / direct_time
+
+
 def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tuple[float, ...],
                       arrival_radius_nm: float) -> EncounterSummary:
     """The :class:`EncounterSummary` of an executed trajectory (candidate 0) and its metrics."""
@@ -177,8 +197,8 @@ def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tup
             continue
         direct_time = direct_time_min(metrics.direct_distance_nm[name], arrival_radius_nm, initial_speeds_kt[i])
         delays.append(t - direct_time)
-        if direct_time >= MIN_RATIO_DIRECT_MIN:
-            ratios.append(t / direct_time)
+        if (ratio := time_ratio(t, direct_time)) is not None:
+            ratios.append(ratio)
         if metrics.extra_path_fraction[name] is not None:
             extras.append(metrics.extra_path_fraction[name])
     flying = traj.active[0, :, :-1]

@@ -17,7 +17,7 @@ from typing import Any
 import torch
 
 from .errors import ConfigError
-from .metrics import Metrics, compute_metrics
+from .metrics import Metrics, scenario_metrics
 from .physics.control import ControlGains, make_control_law
 from .physics.field import FieldParams
 from .rollout import ClosedLoop, Trajectory, check_finite, rollout
@@ -242,9 +242,6 @@ def simulate(
             if not active.any():
                 break
     traj = concat_trajectories(parts)
-    metrics = compute_metrics(
-        traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt, scenario.direct_distance_nm(),
-        destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2],
-    )
+    metrics = scenario_metrics(traj, scenario)
     metrics.wall_time_s = time.perf_counter() - started
     return SimulationResult(scenario, model, traj, metrics, minutes=traj.n_steps * model.dt_min)

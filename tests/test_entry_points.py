@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+from experiment_scripts import load_experiment
 from nftorch import cli
 from test_experiments_smoke import CASES
 
@@ -65,12 +66,9 @@ def test_subcommand_help(command: str, capsys) -> None:
 
 
 def test_a_percent_in_an_option_docstring_is_shown_as_written():
-    import importlib.util
     from dataclasses import dataclass
 
-    spec = importlib.util.spec_from_file_location("experiments_common", REPO / "experiments" / "common.py")
-    common = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(common)
+    common = load_experiment("common")
 
     @dataclass
     class Args:
@@ -78,15 +76,6 @@ def test_a_percent_in_an_option_docstring_is_shown_as_written():
         """decays to 5% (of %(default)s, %d)"""
 
     assert "decays to 5% (of %(default)s, %d)" in " ".join(common.build_parser(Args).format_help().split())
-
-
-def _experiments_common():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("experiments_common", REPO / "experiments" / "common.py")
-    common = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(common)
-    return common
 
 
 def test_an_on_off_flag_says_which_way_it_goes():
@@ -99,7 +88,7 @@ def test_an_on_off_flag_says_which_way_it_goes():
         quick: bool = False
         """tiny budget"""
 
-    parser = _experiments_common().build_parser(Args)
+    parser = load_experiment("common").build_parser(Args)
     text = " ".join(parser.format_help().split())
     assert "--no-bluesky turn off (on by default): also fly BlueSky MVP" in text
     assert "--quick tiny budget (off by default)" in text
@@ -128,16 +117,6 @@ def test_readme_quickstart_is_install_and_run_then_the_tests():
     assert re.search(r'^test = \[[^\]]*"pytest-xdist', pyproject, re.M), "the test extra lacks pytest-xdist"
 
 
-def _experiment(name: str):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(f"_experiment_{name}", REPO / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_real_traffic_map_time_takes_a_time_of_day_and_names_the_choices_when_it_matches_none():
     from datetime import datetime, timezone
     from types import SimpleNamespace
@@ -146,7 +125,7 @@ def test_real_traffic_map_time_takes_a_time_of_day_and_names_the_choices_when_it
 
     snaps = [SimpleNamespace(time=datetime(2018, 8, 1, h, tzinfo=timezone.utc),
                              scenario=SimpleNamespace(name=f"switzerland-20180801T{h:02d}00Z")) for h in (11, 12)]
-    pick = _experiment("real_traffic").map_snapshot
+    pick = load_experiment("real_traffic").map_snapshot
     assert pick(snaps, "12:00") is snaps[1]  # a time of day (it crashed with StopIteration)
     assert pick(snaps, "2018-08-01T11") is snaps[0]
     assert pick(snaps, "switzerland-20180801T1200Z") is snaps[1]

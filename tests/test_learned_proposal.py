@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from experiment_scripts import load_experiment
 
 from nftorch import MPCConfig, MPCPlanner, random_encounter
 from nftorch.errors import CheckpointError, ConfigError
@@ -263,18 +264,8 @@ def test_mh_chain_with_learned_g_targets_pi():
 
 
 # ----------------------------------------------------------------------------- experiment scripts
-def _import_script(name):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(f"_experiment_{name}", ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_train_and_eval_in_process(tmp_path):
-    train = _import_script("train_proposal")
+    train = load_experiment("train_proposal")
     info = train.main(["--quick", "--out", str(tmp_path), "--n-train", "2", "--n-val", "1", "--n-test", "1",
                        "--samples", "8", "--max-minutes", "6"])
     ckpt = tmp_path / "proposal.pt"
@@ -284,7 +275,7 @@ def test_train_and_eval_in_process(tmp_path):
     again = train.main(["--quick", "--out", str(tmp_path), "--n-train", "2", "--n-val", "1", "--n-test", "1",
                         "--samples", "8", "--max-minutes", "6"])
     assert again["data"]["generation_wall_this_run_s"] < 5 and again["metrics"] == info["metrics"]
-    ev = _import_script("eval_proposal")
+    ev = load_experiment("eval_proposal")
     res = ev.main(["--quick", "--checkpoint", str(ckpt), "--out", str(tmp_path / "eval"), "--n-scenarios", "1",
                    "--max-minutes", "6", "--budgets", "3,5"])
     assert (tmp_path / "eval" / "table.md").exists() and (tmp_path / "eval" / "samples_to_quality.png").exists()
@@ -326,7 +317,7 @@ def _fake_examples(m=40, a=3, horizon=2, seed=0):
 
 
 def test_training_resumes_exactly_after_an_interruption(tmp_path, monkeypatch):
-    tp = _import_script("train_proposal")
+    tp = load_experiment("train_proposal")
     args = tp.Args(epochs=3, batch=16, hidden=16, components=2, heads=2, horizon=2, patience=10)
     ex_train, ex_val = _fake_examples(), _fake_examples(seed=1)
 
@@ -356,7 +347,7 @@ def test_training_resumes_exactly_after_an_interruption(tmp_path, monkeypatch):
 
 
 def test_data_generation_keeps_finished_scenarios(tmp_path, monkeypatch):
-    tp = _import_script("train_proposal")
+    tp = load_experiment("train_proposal")
     args = tp.Args(data=str(tmp_path), quick=True, samples=4, horizon=2, workers=1)
     calls = []
 

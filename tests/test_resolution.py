@@ -15,7 +15,7 @@ from nftorch.baseline import fly_straight
 from nftorch.costs import CostContext, aircraft_violation, detours_nm, make_cost, separation_violation
 from nftorch.errors import ConfigError
 from nftorch.goals import GoalDomain, goals_from_params
-from nftorch.metrics import compute_metrics, encounter_summary
+from nftorch.metrics import encounter_summary, scenario_metrics
 from nftorch.planner.step import fallback_choice, recombine
 from nftorch.proposals import LocalProposal, PlanContext
 from nftorch.scenario import Aircraft, Scenario
@@ -24,9 +24,7 @@ from nftorch.units import G_NM_PER_MIN2
 
 
 def _metrics(scenario, traj):
-    return compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt,
-                           scenario.direct_distance_nm(),
-                           destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2])
+    return scenario_metrics(traj, scenario)
 
 
 def _parallel_pair(gap_nm: float = 60.0) -> Scenario:

@@ -24,7 +24,7 @@ import torch
 
 from ..errors import NumericalError
 from ..faults import Fault, GroundLink, parse_fault
-from ..metrics import Metrics, compute_metrics
+from ..metrics import Metrics, scenario_metrics
 from ..rollout import ClosedLoop, Trajectory, check_finite, fallback_flight, hold_speed, rollout
 from ..scenario import Scenario
 from ..simulation import concat_trajectories, initial_state
@@ -214,9 +214,7 @@ def _result(scenario: Scenario, cfg: MPCConfig, parts: list[Trajectory], infos: 
             error: str | None) -> RunResult:
     """The :class:`RunResult` of the executed segments ``parts``, with their metrics."""
     traj = concat_trajectories(parts)
-    metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64),
-                              scenario.speed_limits_kt, scenario.direct_distance_nm(),
-                              destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2])
+    metrics = scenario_metrics(traj, scenario)
     metrics.wall_time_s = time.perf_counter() - started
     goals = traj.goals[0]  # (A, steps, 3) the goals actually flown
     goals = torch.cat((goals[..., :2] * scenario.workspace_radius_nm, goals[..., 2:]), -1)
