@@ -27,6 +27,7 @@ import ast
 import dataclasses
 import inspect
 import math
+import re
 import textwrap
 import typing
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -120,6 +121,17 @@ def is_scenario_file(path) -> bool:
     ``manifest.json``), True for any other path."""
     name = str(path).replace("\\", "/").rsplit("/", 1)[-1]
     return not (name.endswith(".adsb.json") or name == "manifest.json")
+
+
+def level_name(level: int, name: str) -> str:
+    """The traffic benchmark's name for recorded snapshot ``name`` imported at flight level ``level`` alone."""
+    return f"fl{level}/{name}"
+
+
+def level_of(name: str) -> int | None:
+    """The flight level of a benchmark encounter imported one level at a time (:func:`level_name`), else None."""
+    match = re.match(r"fl(\d+)/", name)
+    return int(match.group(1)) if match else None
 
 
 def init_worker() -> None:

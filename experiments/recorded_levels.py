@@ -40,7 +40,7 @@ from pathlib import Path
 from matplotlib.figure import Figure
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import fmt, is_scenario_file, markdown_table, parse_args, run_jobs  # noqa: E402
+from common import fmt, is_scenario_file, level_of, markdown_table, parse_args, run_jobs  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 WAYS = ("straight", "nftorch", "field alone")
@@ -81,14 +81,13 @@ def _scenario(path: str):
 
 def _aircraft_rows(scenario, metrics) -> list[dict]:
     """Per aircraft: arrived, time over direct time (None under a minute of direct time), extra path."""
-    from nftorch.metrics import MIN_RATIO_DIRECT_MIN, direct_time_min
+    from nftorch.metrics import direct_time_min, time_ratio
 
     rows = []
     for a in scenario.aircraft:
         t = metrics.arrival_time_min[a.id]
         direct = direct_time_min(metrics.direct_distance_nm[a.id], 2.0, a.speed_kt)
-        rows.append({"id": a.id, "arrived": t is not None,
-                     "time_ratio": t / direct if t is not None and direct >= MIN_RATIO_DIRECT_MIN else None,
+        rows.append({"id": a.id, "arrived": t is not None, "time_ratio": time_ratio(t, direct),
                      "extra_path": metrics.extra_path_fraction[a.id]})
     return rows
 
@@ -97,7 +96,7 @@ def _fly(scenario, way: str, minutes: float, quick: bool):
     """``(trajectory, metrics)`` of ``scenario`` flown ``way``."""
     from nftorch import MPCConfig, MPCPlanner, simulate
     from nftorch.baseline import fly_straight
-    from nftorch.metrics import compute_metrics
+    from nftorch.metrics import scenario_metrics
 
     if way == "field alone":
         result = simulate(scenario, minutes=minutes)
@@ -108,12 +107,8 @@ def _fly(scenario, way: str, minutes: float, quick: bool):
             cfg = MPCConfig(max_minutes=minutes, samples=12, horizon=3)
         result = MPCPlanner(cfg).run(scenario)
         return result.trajectory, result.metrics
-    import torch
-
     traj = fly_straight(scenario, max_minutes=minutes)
-    return traj, compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt,
-                                 scenario.direct_distance_nm(),
-                                 destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2])
+    return traj, scenario_metrics(traj, scenario)
 
 
 def census_one(path: str, minutes: float) -> list[dict]:
@@ -210,11 +205,12 @@ def census_summary(census: list[dict], way: str, vertical_ft: float) -> tuple[in
 
 
 def benchmark_rows(path: Path) -> dict[str, dict]:
-    """The traffic benchmark's nftorch rows of recorded snapshots, by hour."""
+    """The traffic benchmark's nftorch rows of the flattened recorded snapshots, by hour."""
     if not path.exists():
         return {}
     rows = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
-    return {hour_of(r["encounter"]): r for r in rows if r["planner"] == "nftorch" and _STAMP.search(r["encounter"])}
+    return {hour_of(r["encounter"]): r for r in rows
+            if r["planner"] == "nftorch" and _STAMP.search(r["encounter"]) and level_of(r["encounter"]) is None}
 
 
 def tables(census: list[dict], rows: list[dict], flat: dict[str, dict], vertical_ft: float) -> str:

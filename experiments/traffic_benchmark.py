@@ -8,7 +8,12 @@ Encounters: ``traffic-N-sSEED`` (:func:`nftorch.scenario.traffic_encounter`) for
 ``--sizes`` and ``--seeds-per-size`` seeds from ``--first-seed`` on (seeds never used to tune the
 planner: tuning used seeds 1-8), plus ``ring-N`` for ``--rings``, plus the recorded snapshots of
 ``--recorded`` (issue 16: every whole hour of ``traffic``'s Swiss sample by default, imported once into
-``OUT/recorded/`` and reused from there, so a report needs no extra). Resolvers (``--planners``):
+``OUT/recorded/`` and reused from there, so a report needs no extra) in two forms: one flight level at a
+time (``--recorded-levels``, encounters ``flL/NAME`` under ``OUT/recorded/flL/``: the traffic as it flew)
+and flattened (FL340-FL380 in one plane, the importer's default layer: a density stress test, since most
+of its planar conflicts were 1000 ft apart in the air; ``experiments/recorded_levels.py``). The first
+table (the benchmark) covers the synthetic encounters and the recorded traffic by level; the flattened
+snapshots get a table of their own. Resolvers (``--planners``):
 
     straight   the unresolved baseline: every aircraft straight to its destination at its initial speed
     nftorch    ``MPCPlanner(MPCConfig(...))``: the default planner
@@ -46,7 +51,7 @@ from matplotlib.figure import Figure
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import fmt, markdown_table, parse_args  # noqa: E402
+from common import fmt, level_name, level_of, markdown_table, parse_args  # noqa: E402
 
 PLANNERS = ("straight", "nftorch", "paper", "mvp")
 
@@ -71,6 +76,9 @@ class Args:
     under OUT/recorded/ and reused from there"""
     recorded_at: str = "all"
     """snapshot times of --recorded (as import-adsb --at: all = every whole hour)"""
+    recorded_levels: str = "340,350,360,370,380"
+    """flight levels at which --recorded is also imported one level at a time (import-adsb --layer L L, the
+    importer's +-200 ft), each level's snapshot an encounter flL/NAME (comma-separated, empty for none)"""
     planners: str = "straight,nftorch,paper,mvp"
     """resolvers to run: straight, nftorch, paper, mvp"""
     samples: int = 300
@@ -108,29 +116,28 @@ def is_recorded(name: str) -> bool:
     return not name.startswith(("traffic-", "ring-", "random-"))
 
 
-def recorded_names(args: Args, out: Path) -> list[str]:
-    """The recorded snapshots of ``--recorded`` at ``--recorded-at``: imported into ``OUT/recorded/`` the
-    first time (needs the ``traffic`` extra), reused from the manifest there afterwards."""
-    if not args.recorded:
-        return []
-    folder = recorded_dir(out)
+def is_flattened(name: str) -> bool:
+    """A recorded snapshot with its whole layer (FL340-FL380 by default) in one plane."""
+    return is_recorded(name) and level_of(name) is None
+
+
+def _levels(args: Args) -> list[int]:
+    return [int(v) for v in args.recorded_levels.split(",") if v.strip()]
+
+
+def _manifest_names(folder: Path, key: dict) -> list[str] | None:
+    """The snapshot names of ``folder/manifest.json`` if it was imported for ``key``, else None."""
     manifest = folder / "manifest.json"
-    key = {"source": args.recorded, "at": args.recorded_at}
     if manifest.exists():
         saved = json.loads(manifest.read_text())
         if {k: saved.get(k) for k in key} == key:
             return list(saved["names"])
-    if args.report_only:
-        print(f"traffic: no recorded snapshots of {args.recorded} at {args.recorded_at} in {folder}; the report "
-              f"covers the others (a run without --report-only imports them)")
-        return []
-    from nftorch.adsb import _deps
+    return None
 
-    missing = [m for m in ("pandas", "pyproj") if not _deps.has(m)]
-    if missing:
-        print(f"traffic: recorded snapshots of {args.recorded} skipped (missing {', '.join(missing)}); install "
-              f'them with pip install -e ".[traffic]"')
-        return []
+
+def _import(args: Args, folder: Path, key: dict, layer: tuple[int, int] | None) -> list[str]:
+    """Import ``--recorded`` at ``--recorded-at`` into ``folder`` (the importer's default layer, or ``layer``)
+    and write its manifest: the names and the importer's warnings."""
     import warnings
 
     from nftorch.adsb import import_adsb
@@ -139,14 +146,47 @@ def recorded_names(args: Args, out: Path) -> list[str]:
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ADSBWarning)
-        snaps = import_adsb(args.recorded, args.recorded_at, folder)
+        snaps = import_adsb(args.recorded, args.recorded_at, folder, **({} if layer is None else {"layer": layer}))
     left_out = [w for w in caught if issubclass(w.category, ADSBWarning)]
     names = [s.scenario.name for s in snaps]
-    atomic_write_text(manifest, json.dumps({**key, "names": names,
-                                            "warnings": [" ".join(str(w.message).split()) for w in left_out]},
-                                           indent=1) + "\n")
+    folder.mkdir(parents=True, exist_ok=True)  # a level with no aircraft at any time writes no scenario
+    for replay in folder.glob("*.recorded.csv"):  # the recorded flights' replay (real_traffic.py's): not flown here
+        replay.unlink()
+    atomic_write_text(folder / "manifest.json", json.dumps(
+        {**key, "names": names, "warnings": [" ".join(str(w.message).split()) for w in left_out]}, indent=1) + "\n")
     print(f"traffic: {len(names)} recorded snapshots of {args.recorded} in {folder} "
           f"({sum(s.scenario.n_aircraft for s in snaps)} aircraft; {len(left_out)} importer warnings in the manifest)")
+    return names
+
+
+def recorded_names(args: Args, out: Path) -> list[str]:
+    """The recorded snapshots of ``--recorded`` at ``--recorded-at``, flattened (``OUT/recorded/``) and at
+    every level of ``--recorded-levels`` (``OUT/recorded/flL/``, named ``flL/NAME``): imported the first
+    time (needs the ``traffic`` extra), reused from the manifests afterwards."""
+    if not args.recorded:
+        return []
+    key = {"source": args.recorded, "at": args.recorded_at}
+    forms = [(recorded_dir(out), key, None, "")]
+    forms += [(recorded_dir(out) / f"fl{level}", {**key, "layer": [level, level]}, (level, level),
+               level_name(level, "")) for level in _levels(args)]
+    names: list[str] = []
+    for folder, wanted, layer, prefix in forms:
+        found = _manifest_names(folder, wanted)
+        if found is None:
+            what = f"{args.recorded} at {args.recorded_at}" + ("" if layer is None else f", FL{layer[0]}")
+            if args.report_only:
+                print(f"traffic: no recorded snapshots of {what} in {folder}; the report covers the others "
+                      f"(a run without --report-only imports them)")
+                continue
+            from nftorch.adsb import _deps
+
+            missing = [m for m in ("pandas", "pyproj") if not _deps.has(m)]
+            if missing:
+                print(f"traffic: recorded snapshots of {what} skipped (missing {', '.join(missing)}); install "
+                      f'them with pip install -e ".[traffic]"')
+                continue
+            found = _import(args, folder, wanted, layer)
+        names += [prefix + name for name in found]
     return names
 
 
@@ -180,7 +220,7 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
     torch.set_num_threads(1)
     from nftorch import MPCPlanner, resolve_scenario
     from nftorch.baseline import fly_straight
-    from nftorch.metrics import compute_metrics, encounter_summary
+    from nftorch.metrics import encounter_summary, scenario_metrics
 
     scenario = resolve_scenario(scenario_source(name, args.out))
     seed = int(name.rsplit("-s", 1)[1]) if name.startswith(("traffic-", "random-")) else 0
@@ -205,9 +245,7 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
         traj = nbs.run_bluesky(scenario, "MVP", max_minutes=args.max_minutes).trajectory
     else:
         raise ValueError(f"unknown planner {planner!r}; known: {', '.join(PLANNERS)}")
-    metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt,
-                              scenario.direct_distance_nm(),
-                              destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2])
+    metrics = scenario_metrics(traj, scenario)
     summary = encounter_summary(traj, metrics, tuple(a.speed_kt for a in scenario.aircraft), delta)
     every = max(1, round(1.0 / traj.dt))
     pos = traj.positions_nm[0, :, ::every].double().numpy().astype(np.float32)
@@ -253,16 +291,17 @@ def backfill_time_ratio(row: dict, tracks_dir: Path, arrival_radius_nm: float = 
     if not path.exists():
         return False
     from nftorch import resolve_scenario
-    from nftorch.metrics import MIN_RATIO_DIRECT_MIN, direct_time_min
+    from nftorch.metrics import direct_time_min, time_ratio
 
     active = np.load(path)["active"]  # (A, minutes + 1)
     scenario = resolve_scenario(scenario_source(row["encounter"], tracks_dir.parent))
     ratios = []
     for i, (ac, direct) in enumerate(zip(scenario.aircraft, scenario.direct_distance_nm())):
         stopped = np.flatnonzero(~active[i])
-        direct_time = direct_time_min(direct, arrival_radius_nm, ac.speed_kt)
-        if stopped.size and direct_time >= MIN_RATIO_DIRECT_MIN:
-            ratios.append(float(stopped[0]) / direct_time)
+        ratio = time_ratio(float(stopped[0]) if stopped.size else None,
+                           direct_time_min(direct, arrival_radius_nm, ac.speed_kt))
+        if ratio is not None:
+            ratios.append(ratio)
     row["max_time_ratio"] = max(ratios) if ratios else None
     row["time_ratio_from_track"] = True
     return True
@@ -346,7 +385,8 @@ def plot_against_n(rows_by: dict[str, list[dict]], path: Path) -> None:
     for k, (planner, rows) in enumerate(rows_by.items()):
         crossing = [r for r in rows if r["encounter"].startswith("traffic-")]  # the seeded family: a band per N
         rings = [r for r in rows if r["encounter"].startswith("ring-")]  # one encounter per N: markers
-        recorded = [r for r in rows if is_recorded(r["encounter"])]  # recorded snapshots: small markers
+        recorded = [r for r in rows if is_flattened(r["encounter"])]  # recorded snapshots: small markers
+        levels = [r for r in rows if level_of(r["encounter"]) is not None]
         sizes = sorted({size_of(r) for r in crossing})
         for ax, key, scale in ((ax1, "mean_extra_path", 100.0), (ax2, "mean_delay_min", 1.0)):
             med, lo, hi = [], [], []
@@ -364,7 +404,11 @@ def plot_against_n(rows_by: dict[str, list[dict]], path: Path) -> None:
             rec = [(size_of(r), scale * r[key]) for r in recorded if r[key] is not None]
             if rec:
                 ax.scatter(*zip(*rec), marker="s", s=14, color=line.get_color(), alpha=0.6,
-                           label=f"{planner}: recorded", zorder=2)
+                           label=f"{planner}: recorded, flattened", zorder=2)
+            lev = [(size_of(r), scale * r[key]) for r in levels if r[key] is not None]
+            if lev:
+                ax.scatter(*zip(*lev), marker="v", s=14, color=line.get_color(), alpha=0.6,
+                           label=f"{planner}: recorded, by level", zorder=2)
     ax1.set_yscale("symlog", linthresh=1.0)  # linear below 1 %, so near-direct resolvers and the paper's fit
     ax1.set_ylabel("mean extra path per encounter (%, log above 1)")
     ax2.set_ylabel("mean delay per encounter (min)")
@@ -509,37 +553,62 @@ def main(argv=None) -> int:
     # the encounters every resolver has flown
     rows_by = {p: sorted((r for r in rows if r["planner"] == p), key=lambda r: names.index(r["encounter"]))
                for p in planners}
-    flown = [{r["encounter"] for r in rs} for rs in rows_by.values()]
+
+    def family(keep) -> dict[str, list[dict]]:
+        return {p: [r for r in rs if keep(r["encounter"])] for p, rs in rows_by.items()}
+
+    by_level = any(level_of(r["encounter"]) is not None for r in rows)
+    # the benchmark: the synthetic encounters and the recorded traffic as it flew (by level); the flattened
+    # snapshots join it only when no level was flown
+    headline_by = family(lambda n: not is_flattened(n)) if by_level else rows_by
+    flown = [{r["encounter"] for r in rs} for rs in headline_by.values()]
     common = set.intersection(*flown) if flown else set()
     same = all(f == common for f in flown)
-    common_by = {p: [r for r in rs if r["encounter"] in common] for p, rs in rows_by.items()}
-    summary = {p: aggregate(rs) for p, rs in rows_by.items()}
+    common_by = {p: [r for r in rs if r["encounter"] in common] for p, rs in headline_by.items()}
+    families = {"synthetic": family(lambda n: not is_recorded(n)),
+                "recorded_by_level": family(lambda n: level_of(n) is not None),
+                "recorded_flattened": family(is_flattened)}
+    summary = {p: aggregate(rs) for p, rs in headline_by.items()}
     cmd = "python experiments/traffic_benchmark.py" + (" --quick" if args.quick else "")
-    n_enc = len({r["encounter"] for r in rows})
+    n_enc = len({r["encounter"] for rs in headline_by.values() for r in rs})
+    levels = ", ".join(f"FL{v}" for v in _levels(args))
+    recorded = (f"recorded snapshots {args.recorded} {args.recorded_at}, flattened and by level ({levels})"
+                if args.recorded and levels else
+                f"recorded snapshots {args.recorded} {args.recorded_at}" if args.recorded else "no recorded snapshots")
+    covered = ("synthetic encounters and recorded traffic by flight level; the flattened snapshots are apart, "
+               "below" if by_level else "every encounter")
     md = ["# Traffic benchmark", "",
           f"Command: `{cmd}` (sizes {args.sizes}, {args.seeds_per_size} seeds per size from seed {args.first_seed}; "
-          f"rings {args.rings or 'none'}; "
-          f"recorded snapshots {args.recorded + ' ' + args.recorded_at if args.recorded else 'none'}; "
+          f"rings {args.rings or 'none'}; {recorded}; "
           f"{args.samples} samples; cap {args.max_minutes:g} min). "
           f"Wall time of this invocation: {time.perf_counter() - started:.0f} s on {os.cpu_count()} cores "
-          f"with {args.workers} workers. Encounters reported: {n_enc} of {len(names)}"
+          f"with {args.workers} workers. Encounters in the first table ({covered}): {n_enc}"
           + ("" if same else f"; flown by every resolver: {len(common)} (the second table)") + ".", "",
           "Means over aircraft within an encounter, then median / 95th percentile over encounters. Delay: "
           "arrival minus (direct distance - Delta) / initial speed; extra path: fraction of the direct route; "
           "time / direct: the largest arrival time over that direct time of any aircraft (rows written before "
           "the field existed: from the 1-min tracks, high by < 1 min over the direct time).", "",
-          table(rows_by), ""]
+          table(headline_by), ""]
     if not same:
         md += [f"## On the {len(common)} encounters every resolver has flown", "", table(common_by), ""]
-    synthetic_by = {p: [r for r in rs if not is_recorded(r["encounter"])] for p, rs in rows_by.items()}
+    synthetic_by = families["synthetic"]
     if any(is_recorded(r["encounter"]) for r in rows):
-        md += ["## Synthetic encounters (traffic-N, ring-N)", "", table(synthetic_by), "",
-               f"## Recorded snapshots ({args.recorded}, {args.recorded_at}; scenarios in recorded/)", "",
-               table({p: [r for r in rs if is_recorded(r["encounter"])] for p, rs in rows_by.items()}), ""]
+        md += ["## Synthetic encounters (traffic-N, ring-N)", "", table(synthetic_by), ""]
+    if by_level:
+        md += [f"## Recorded traffic by flight level ({args.recorded}, {args.recorded_at}; {levels} one at a time; "
+               "scenarios in recorded/flL/)", "", table(families["recorded_by_level"]), ""]
+    if any(is_flattened(r["encounter"]) for r in rows):
+        title = (f"## Recorded snapshots, flattened ({args.recorded}, {args.recorded_at}; the importer's layer in one "
+                 "plane, a density stress test: most of its planar conflicts were vertically separated in the air; "
+                 "scenarios in recorded/)" if by_level else
+                 f"## Recorded snapshots ({args.recorded}, {args.recorded_at}; scenarios in recorded/)")
+        md += [title, "", table(families["recorded_flattened"]), ""]
     md += ["## By aircraft count (synthetic encounters)", "", by_size_table(synthetic_by), ""]
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
-    write_result_json(out / "summary.json", {"args": vars(args), "summary": summary,
-                                             "summary_common": {p: aggregate(rs) for p, rs in common_by.items()}})
+    write_result_json(out / "summary.json", {
+        "args": vars(args), "summary": summary,
+        "summary_common": {p: aggregate(rs) for p, rs in common_by.items()},
+        "summary_families": {f: {p: aggregate(rs) for p, rs in by.items() if rs} for f, by in families.items()}})
     plot_against_n(rows_by, out / "extra_path_delay.png")
     plot_frontier(rows_by, out / "frontier.png")
     for p in planners:

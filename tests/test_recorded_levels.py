@@ -1,21 +1,8 @@
 """The reading of experiments/recorded_levels.py (flattened snapshots against one flight level at a time)
 from hand-made rows."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _levels():
-    spec = importlib.util.spec_from_file_location("_experiment_recorded_levels", ROOT / "experiments" / "recorded_levels.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
+from experiment_scripts import load_experiment
 
 
 def _run(level: int, way: str, los: int, closest: float, aircraft: list[tuple]) -> dict:
@@ -26,7 +13,7 @@ def _run(level: int, way: str, los: int, closest: float, aircraft: list[tuple]) 
 
 
 def test_an_hour_is_the_union_of_its_levels():
-    mod = _levels()
+    mod = load_experiment("recorded_levels")
     rows = [_run(340, "nftorch", 0, 12.0, [("A", True, 1.05, 0.01), ("B", True, None, 0.03)]),
             _run(370, "nftorch", 1, 4.5, [("C", True, 1.42, 0.05), ("D", False, None, None)]),
             _run(370, "straight", 0, 3.0, [("C", True, 1.0, 0.0)])]
@@ -39,7 +26,7 @@ def test_an_hour_is_the_union_of_its_levels():
 
 
 def test_the_census_counts_pairs_at_least_the_threshold_apart():
-    mod = _levels()
+    mod = load_experiment("recorded_levels")
     census = [{"snapshot": "s1", "way": "straight", "vertical_ft": 975.0},
               {"snapshot": "s1", "way": "straight", "vertical_ft": 50.0},
               {"snapshot": "s2", "way": "straight", "vertical_ft": 3000.0},
@@ -49,8 +36,21 @@ def test_the_census_counts_pairs_at_least_the_threshold_apart():
 
 
 def test_snapshot_names_give_their_time_and_anything_else_is_refused():
-    mod = _levels()
+    mod = load_experiment("recorded_levels")
     assert mod.snapshot_time("switzerland-20180801T1200Z") == "2018-08-01T12:00"
     assert mod.hour_of("my-recording-20190302T0730Z") == "07:30"
     with pytest.raises(SystemExit, match="not a snapshot name"):
         mod.snapshot_time("traffic-10-s1000")
+
+
+def test_the_flattened_benchmark_rows_are_read_by_hour_and_the_benchmark_s_level_rows_left_out(tmp_path):
+    import json
+
+    mod = load_experiment("recorded_levels")
+    rows = [{"encounter": "switzerland-20180801T1200Z", "planner": "nftorch", "max_time_ratio": 1.41},
+            {"encounter": "fl340/switzerland-20180801T1200Z", "planner": "nftorch", "max_time_ratio": 1.08},
+            {"encounter": "switzerland-20180801T1200Z", "planner": "mvp", "max_time_ratio": 5.79},
+            {"encounter": "traffic-2-s1000", "planner": "nftorch", "max_time_ratio": 1.0}]
+    path = tmp_path / "results.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert {h: r["max_time_ratio"] for h, r in mod.benchmark_rows(path).items()} == {"12:00": 1.41}

@@ -1,20 +1,8 @@
 """The traffic benchmark's report (experiments/traffic_benchmark.py --report-only) from hand-made rows."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _benchmark():
-    spec = importlib.util.spec_from_file_location("_experiment_traffic_benchmark",
-                                                  ROOT / "experiments" / "traffic_benchmark.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
+from experiment_scripts import load_experiment
 
 
 def _row(encounter: str, planner: str, extra: float) -> dict:
@@ -25,7 +13,7 @@ def _row(encounter: str, planner: str, extra: float) -> dict:
 
 
 def test_a_resolver_flown_on_a_subset_keeps_the_others_whole_and_gets_a_common_table(tmp_path):
-    bench = _benchmark()
+    bench = load_experiment("traffic_benchmark")
     names = [f"traffic-2-s{s}" for s in (1000, 1001, 1002)]
     rows = [_row(n, "nftorch", 0.01 * (k + 1)) for k, n in enumerate(names)] + [_row(names[0], "paper", 0.5)]
     (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -42,7 +30,7 @@ def test_a_resolver_flown_on_a_subset_keeps_the_others_whole_and_gets_a_common_t
 
 
 def test_resolvers_on_the_same_encounters_get_one_table(tmp_path):
-    bench = _benchmark()
+    bench = load_experiment("traffic_benchmark")
     names = [f"traffic-2-s{s}" for s in (1000, 1001)]
     rows = [_row(n, p, 0.01) for n in names for p in ("nftorch", "paper")]
     (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -54,7 +42,7 @@ def test_resolvers_on_the_same_encounters_get_one_table(tmp_path):
 def test_a_time_ratio_backfilled_from_a_track_is_kept_in_the_rows(tmp_path):
     import numpy as np
 
-    bench = _benchmark()
+    bench = load_experiment("traffic_benchmark")
     legacy = _row("traffic-2-s1000", "nftorch", 0.01)
     del legacy["max_time_ratio"]  # a row written before the field existed
     (tmp_path / "results.jsonl").write_text(json.dumps(legacy) + "\n")
@@ -75,7 +63,7 @@ def test_a_time_ratio_backfilled_from_a_track_is_kept_in_the_rows(tmp_path):
 
 
 def test_a_report_without_tracks_leaves_the_track_figure_alone(tmp_path):
-    bench = _benchmark()
+    bench = load_experiment("traffic_benchmark")
     (tmp_path / "results.jsonl").write_text(json.dumps(_row("traffic-2-s1000", "nftorch", 0.01)) + "\n")
     figure = tmp_path / "tracks_nftorch.png"
     figure.write_bytes(b"the committed figure")
@@ -87,7 +75,7 @@ def test_a_report_without_tracks_leaves_the_track_figure_alone(tmp_path):
 def test_the_track_figure_needs_only_the_tracks_it_shows(tmp_path, capsys):
     import numpy as np
 
-    bench = _benchmark()
+    bench = load_experiment("traffic_benchmark")
     names = [f"traffic-2-s{s}" for s in (1000, 1001, 1002)]
     rows = [_row(n, "nftorch", extra) for n, extra in zip(names, (0.01, 0.03, 0.02))]
     (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -111,7 +99,7 @@ def test_the_track_figure_needs_only_the_tracks_it_shows(tmp_path, capsys):
 def test_a_track_of_another_run_than_its_row_is_named_in_the_title(tmp_path):
     import numpy as np
 
-    bench = _benchmark()
+    bench = load_experiment("traffic_benchmark")
     row = _row("traffic-2-s1000", "nftorch", 0.0603)
     track = tmp_path / "t.npz"
     np.savez_compressed(track, positions_nm=np.zeros((2, 3, 2), np.float32), active=np.ones((2, 3), bool))
@@ -125,7 +113,7 @@ def test_a_track_of_another_run_than_its_row_is_named_in_the_title(tmp_path):
 
 
 def test_recorded_snapshots_are_read_from_the_manifest_and_reported_apart(tmp_path):
-    bench = _benchmark()
+    bench = load_experiment("traffic_benchmark")
     folder = tmp_path / "recorded"
     folder.mkdir()
     scenario = {"name": "rec-1000Z", "workspace_radius_nm": 300.0, "aircraft": [
@@ -146,3 +134,37 @@ def test_recorded_snapshots_are_read_from_the_manifest_and_reported_apart(tmp_pa
     assert "| nftorch | 1 |" in recorded_table
     by_size = md.split("## By aircraft count")[1]
     assert "| 2 |" in by_size and "| 7 |" not in by_size  # the recorded snapshot is not an N of the family
+
+
+def test_recorded_traffic_by_level_joins_the_benchmark_and_the_flattened_snapshots_are_reported_apart(tmp_path):
+    bench = load_experiment("traffic_benchmark")
+    scenario = {"name": "rec-1000Z", "workspace_radius_nm": 300.0, "aircraft": [
+        {"id": f"A{k}", "x_nm": 10.0 * k, "y_nm": 0.0, "heading_deg": 90.0, "speed_kt": 450.0,
+         "dest_x_nm": 10.0 * k + 60.0, "dest_y_nm": 0.0} for k in range(3)]}
+    for folder, key in ((tmp_path / "recorded", {}), (tmp_path / "recorded" / "fl350", {"layer": [350, 350]})):
+        folder.mkdir(parents=True)
+        (folder / "rec-1000Z.json").write_text(json.dumps(scenario))
+        (folder / "manifest.json").write_text(json.dumps({"source": "sample", "at": "all", **key,
+                                                          "names": ["rec-1000Z"]}))
+    level = bench.level_name(350, "rec-1000Z")
+    assert bench.level_of(level) == 350 and bench.level_of("rec-1000Z") is None
+    assert bench.is_flattened("rec-1000Z") and not bench.is_flattened(level)
+    assert not bench.is_flattened("traffic-2-s1000")
+    assert bench.scenario_source(level, tmp_path) == str(tmp_path / "recorded" / "fl350" / "rec-1000Z.json")
+    rows = [_row("traffic-2-s1000", "nftorch", 0.01), {**_row(level, "nftorch", 0.0), "n_aircraft": 3},
+            {**_row("rec-1000Z", "nftorch", 0.02), "n_aircraft": 3, "max_time_ratio": 1.41}]
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert bench.main(["--report-only", "--planners", "nftorch", "--sizes", "2", "--seeds-per-size", "1",
+                       "--rings", "", "--recorded", "sample", "--recorded-levels", "350,360",
+                       "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    headline = summary["summary"]["nftorch"]
+    assert headline["encounters"] == 2 and headline["max_time_ratio"] == 1.0  # synthetic + by level
+    families = summary["summary_families"]
+    assert {f: families[f]["nftorch"]["encounters"] for f in families} == {
+        "synthetic": 1, "recorded_by_level": 1, "recorded_flattened": 1}
+    md = (tmp_path / "table.md").read_text()
+    first = md.split("##")[0]
+    assert "| nftorch | 2 |" in first and "1.00 (0)" in first
+    assert "| nftorch | 1 |" in md.split("## Recorded traffic by flight level")[1].split("##")[0]
+    assert "1.41 (1)" in md.split("## Recorded snapshots, flattened")[1].split("##")[0]
