@@ -292,6 +292,20 @@ def test_compare_bluesky_smoke(tmp_path):
 
 
 @needs_bluesky
+def test_a_bluesky_run_is_measured_as_nftorch_s_runs_are():
+    """The same metrics as nftorch's own runs (arrival read at the destination): a straight flight with
+    nothing to resolve has 0 extra path, not minus the arrival radius over the route."""
+    from nftorch.metrics import scenario_metrics
+
+    lone = Scenario("lone", 300.0, (Aircraft("A", 0, 100, 0, 454, 40, 100, 0, 2.5),
+                                    Aircraft("B", 0, -100, 0, 454, 40, -100, 0, 2.5)))
+    run = nbs.run_bluesky(lone, "OFF", max_minutes=10.0)
+    assert run.metrics.all_arrived
+    assert run.metrics.extra_path_fraction == scenario_metrics(run.trajectory, lone).extra_path_fraction
+    assert all(abs(v) < 2e-3 for v in run.metrics.extra_path_fraction.values())  # 2 nm of 40 would be -5 %
+
+
+@needs_bluesky
 @pytest.mark.slow
 def test_bearing_trap_and_fair_settings_on_ring8(tmp_path):
     fair = nbs.run_bluesky("ring-8", "MVP")

@@ -75,7 +75,7 @@ class BlueSkyRun:
     """A headless BlueSky run of a scenario, in nftorch's terms.
 
     trajectory: the executed trajectory (:class:`~nftorch.rollout.Trajectory`, one candidate,
-    samples every ``simdt``); metrics: :func:`~nftorch.metrics.compute_metrics` of it, with
+    samples every ``simdt``); metrics: :func:`~nftorch.metrics.scenario_metrics` of it (as nftorch's runs), with
     ``wall_time_s`` the time BlueSky took to fly it (init excluded); report: the settings in force
     as BlueSky reported them (geo functions, CD/CR/performance implementations, zone, look-ahead,
     TAS read back, ...), and BlueSky's own conflict and LoS counts.
@@ -117,7 +117,7 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
     import torch
 
     from ..errors import ConfigError
-    from ..metrics import compute_metrics
+    from ..metrics import scenario_metrics
     from ..rollout import Trajectory
     from ..scenario import resolve_scenario
 
@@ -187,8 +187,7 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
                       active=torch.from_numpy(active).unsqueeze(0),
                       goals=torch.zeros(1, st.shape[1], 1, 3, dtype=st.dtype), dt=dt_min,
                       steps_per_segment=st.shape[2] - 1, length_scale_nm=R)
-    metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64),
-                              scenario.speed_limits_kt, scenario.direct_distance_nm())
+    metrics = scenario_metrics(traj, scenario)
     metrics.wall_time_s = float(report["run_s"])
     return BlueSkyRun(scenario, resolution.upper(), traj, metrics, report, float(report["init_s"]),
                       float(report["run_s"]))
