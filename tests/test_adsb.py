@@ -421,3 +421,40 @@ def test_traffic_sample_loads_offline(tmp_path, monkeypatch) -> None:
     for ac in sc.aircraft:  # the recorded track starts at the scenario's start and ends at its destination
         assert tracks[ac.id][0, 1:3] == pytest.approx([ac.x_nm, ac.y_nm], abs=1e-3)
         assert tracks[ac.id][-1, 1:3] == pytest.approx([ac.dest_x_nm, ac.dest_y_nm], abs=1e-3)
+
+
+def test_by_level_puts_each_flight_level_in_a_folder_of_its_own(tmp_path) -> None:
+    from nftorch.adsb.importer import import_adsb_by_level
+
+    # a head-on pair 1000 ft apart (vertically separated) and a third aircraft on the upper level
+    path = recording(tmp_path, flight("aaa001", -40.0, 0.0, 90.0, alt_ft=34000.0),
+                     flight("bbb002", 40.0, 0.0, 270.0, alt_ft=35000.0),
+                     flight("ccc003", 0.0, 40.0, 180.0, alt_ft=35050.0),
+                     flight("ddd004", 0.0, -40.0, 0.0, alt_ft=35500.0))  # between levels: in neither
+    flat = one(tmp_path, path)
+    assert flat.scenario.n_aircraft == 4
+    with pytest.warns(ADSBWarning, match="FL360 skipped: .*no aircraft"):
+        by_level = import_adsb_by_level(path, T0, tmp_path / "lv", layer=(340, 360), center=CENTER,
+                                        radius_nm=100.0, horizon_min=10.0)
+    assert sorted(by_level) == [340, 350]
+    assert [a.id for a in by_level[340][0].scenario.aircraft] == ["AAA001"]
+    assert sorted(a.id for a in by_level[350][0].scenario.aircraft) == ["BBB002", "CCC003"]
+    assert (tmp_path / "lv" / "fl350" / "rec-20240501T1200Z.json").is_file()
+    # the same plane as the flattened import: positions agree
+    flat_a = next(a for a in flat.scenario.aircraft if a.id == "AAA001")
+    assert by_level[340][0].scenario.aircraft[0].x_nm == pytest.approx(flat_a.x_nm, abs=1e-9)
+    with pytest.raises(ScenarioError, match="no aircraft on any flight level of FL200-FL250"), \
+            pytest.warns(ADSBWarning, match="FL2[0-5]0 skipped"):
+        import_adsb_by_level(path, T0, tmp_path / "none", layer=(200, 250), center=CENTER, radius_nm=100.0)
+
+
+@needs_subcommand
+def test_cli_by_level(tmp_path, capsys) -> None:
+    path = recording(tmp_path, flight("aaa001", -40.0, 0.0, 90.0, alt_ft=34000.0),
+                     flight("bbb002", 40.0, 0.0, 270.0, alt_ft=35000.0))
+    rc = cli.main(["import-adsb", str(path), "--at", "2024-05-01T12:00", "--out", str(tmp_path / "scn"), "--center",
+                   "47", "8", "--layer", "340", "350", "--radius", "100", "--horizon", "10", "--by-level"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "2 scenario(s) on 2 flight levels (FL340, FL350)" in out
+    assert load_scenario(tmp_path / "scn" / "fl350" / "rec-20240501T1200Z.json").n_aircraft == 1

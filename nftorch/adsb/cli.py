@@ -24,6 +24,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--layer", nargs=2, type=int, default=[340, 380], metavar=("FL_LO", "FL_HI"),
                    help="altitude layer in flight levels, both included (default 340 380)")
+    p.add_argument("--by-level", action="store_true",
+                   help="import every flight level of --layer apart (FL_LO, FL_LO + 10, ..., FL_HI, each aircraft "
+                        "within 200 ft of its level) into DIR/flL/: aircraft on different levels are vertically "
+                        "separated in the air, which the planar model cannot see (without it the whole layer is "
+                        "one plane)")
     p.add_argument("--radius", type=float, default=300.0, metavar="NM",
                    help="workspace radius around the centre, nm (default 300, the built-in scenarios' workspace: "
                         "the on-board model is scaled by it, see docs/model.md)")
@@ -42,13 +47,18 @@ def run(args: argparse.Namespace) -> int:
     from ._deps import require
 
     require("pandas", "pyproj")
-    from .importer import import_adsb
+    from .importer import import_adsb, import_adsb_by_level
     from .snapshot import ADSBWarning
 
+    options = dict(layer=tuple(args.layer), radius_nm=args.radius, center=args.center, horizon_min=args.horizon,
+                   min_lead_min=args.min_lead)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ADSBWarning)
-        snaps = import_adsb(args.source, args.at, args.out, layer=tuple(args.layer), radius_nm=args.radius,
-                            center=args.center, horizon_min=args.horizon, min_lead_min=args.min_lead)
+        if args.by_level:
+            by_level = import_adsb_by_level(args.source, args.at, args.out, **options)
+            snaps = [s for level in sorted(by_level) for s in by_level[level]]
+        else:
+            snaps = import_adsb(args.source, args.at, args.out, **options)
     for w in caught:
         if issubclass(w.category, ADSBWarning):
             print(f"nftorch: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
@@ -62,5 +72,7 @@ def run(args: argparse.Namespace) -> int:
               + (f", envelope widened to [{lo:g}, {hi:g}] kt" if s.envelope_widened else "")
               + f"; recorded: {s.paths['recorded'].name}")
     first = snaps[0].paths["scenario"]
-    print(f"{len(snaps)} scenario(s); run one with: nftorch run --scenario {first} --out runs/{first.stem}")
+    levels = f" on {len(by_level)} flight levels ({', '.join(f'FL{v:03d}' for v in sorted(by_level))})" if args.by_level else ""
+    print(f"{len(snaps)} scenario(s){levels}; run one with: nftorch run --scenario {first} "
+          f"--out runs/{first.parent.name + '-' if args.by_level else ''}{first.stem}")
     return 0

@@ -9,6 +9,7 @@ For each snapshot time, into ``out``:
                          where it is, and the aircraft dropped with the reason
 
 with ``NAME = <source name>-<YYYYmmddTHHMM>Z`` (seconds added when not zero).
+:func:`import_adsb_by_level` writes one such folder per flight level, ``out/flL/``.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from ..io import dumps_strict
 from .project import SectorPlane
 from .read import StateVectors, load_state_vectors
 from .recorded import write_recorded_csv
-from .snapshot import MIN_LEAD_MIN, ADSBWarning, Recording, Sector, Snapshot, take_snapshot
+from .snapshot import MIN_LEAD_MIN, ADSBWarning, NoAircraftError, Recording, Sector, Snapshot, take_snapshot
 from .times import snapshot_times
 
 DEFAULT_LAYER_FL = (340, 380)
@@ -76,7 +77,7 @@ def snapshots(source: str | os.PathLike | StateVectors, at, *, layer: Sequence[i
                 raise
             empty.append(f"{t:%Y-%m-%dT%H:%M:%SZ}")
     if not found:
-        raise ScenarioError(f"{vectors.source}: no aircraft at any of the {len(times)} times in {sector.describe()}")
+        raise NoAircraftError(f"{vectors.source}: no aircraft at any of the {len(times)} times in {sector.describe()}")
     if empty:
         warnings.warn(f"{vectors.source}: no aircraft in {sector.describe()} at {len(empty)} of {len(times)} "
                       f"times, no scenario written for them: {', '.join(empty)}", ADSBWarning, stacklevel=2)
@@ -122,4 +123,41 @@ def import_adsb(source: str | os.PathLike, at, out: str | os.PathLike, *,
                       protected_radius_nm=protected_radius_nm, min_lead_min=min_lead_min)
     for snap in found:
         write_snapshot(snap, out)
+    return found
+
+
+#: flight levels between adjacent cruise levels (1000 ft, RVSM)
+LEVEL_STEP_FL = 10
+
+
+def import_adsb_by_level(source: str | os.PathLike, at, out: str | os.PathLike, *,
+                         layer: Sequence[int] = DEFAULT_LAYER_FL, step_fl: int = LEVEL_STEP_FL,
+                         **kwargs) -> dict[int, list[Snapshot]]:
+    """:func:`import_adsb` one flight level at a time: every level ``L`` of ``layer`` (``FL_LO``,
+    ``FL_LO + step_fl``, ..., up to ``FL_HI``), each aircraft within 200 ft of it, into ``out/flL/``.
+
+    Aircraft on different levels are vertically separated in the air; the planar model cannot see
+    that, so a whole layer imported flat (:func:`import_adsb`) counts their crossings as conflicts.
+    Levels share the workspace centre (given, or the middle of the recording). Aircraft more than
+    200 ft off every level are in no snapshot. A level with no aircraft at any time is skipped with
+    an :class:`ADSBWarning`; ``kwargs`` as for :func:`import_adsb`. Returns the snapshots by level.
+    """
+    lo, hi = (int(v) for v in layer)
+    if not (step_fl > 0 and lo <= hi):
+        raise ConfigError(f"layer must be (FL_LO, FL_HI) with FL_LO <= FL_HI and step_fl > 0, got {layer!r}, {step_fl!r}")
+    vectors = load_state_vectors(source)
+    if kwargs.get("center") is None:
+        kwargs["center"] = default_center(vectors)
+    found: dict[int, list[Snapshot]] = {}
+    for level in range(lo, hi + 1, step_fl):
+        try:
+            snaps = snapshots(vectors, at, layer=(level, level), **kwargs)
+        except NoAircraftError as e:
+            warnings.warn(f"FL{level:03d} skipped: {e}", ADSBWarning, stacklevel=2)
+            continue
+        for snap in snaps:
+            write_snapshot(snap, Path(out) / f"fl{level}")
+        found[level] = snaps
+    if not found:
+        raise NoAircraftError(f"{vectors.source}: no aircraft on any flight level of FL{lo:03d}-FL{hi:03d} at {at!r:.80}")
     return found

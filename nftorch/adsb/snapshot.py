@@ -63,6 +63,11 @@ MAX_SPEED_MISMATCH = 0.25
 MIN_LEAD_MIN = 1.0
 
 
+class NoAircraftError(ScenarioError):
+    """No aircraft qualifies for a snapshot (none in level flight in the layer and workspace, or none
+    with a consistent recording)."""
+
+
 class ADSBWarning(UserWarning):
     """Recorded aircraft left out of a scenario (the message lists them and why)."""
 
@@ -322,7 +327,7 @@ def take_snapshot(recording: Recording, at, sector: Sector, name: str | None = N
         route, reason = _route(f, t0, start, sector)
         chosen.append((f, start, route, reason))
     if not chosen:
-        raise ScenarioError(f"{vectors.source}: no aircraft at {when} in {sector.describe()}")
+        raise NoAircraftError(f"{vectors.source}: no aircraft at {when} in {sector.describe()}")
     ids = _unique_ids([c[0] for c in chosen])
     label = name or f"{vectors.name}-{at.strftime('%Y%m%dT%H%M' + ('%S' if at.second else '') + 'Z')}"
     order, dropped = [], []
@@ -337,7 +342,7 @@ def take_snapshot(recording: Recording, at, sector: Sector, name: str | None = N
         warnings.warn(f"{label}: dropped {len(dropped)} aircraft whose recorded positions disagree with their "
                       f"ground speed: {', '.join(dropped)}", ADSBWarning, stacklevel=2)
     if not order:
-        raise ScenarioError(f"{vectors.source}: no aircraft with a consistent recording at {when} in "
+        raise NoAircraftError(f"{vectors.source}: no aircraft with a consistent recording at {when} in "
                             f"{sector.describe()}")
     kept: list[int] = []
     overlaps: list[str] = []
