@@ -141,12 +141,18 @@ def _import(args: Args, folder: Path, key: dict, layer: tuple[int, int] | None) 
     import warnings
 
     from nftorch.adsb import import_adsb
-    from nftorch.adsb.snapshot import ADSBWarning
+    from nftorch.adsb.snapshot import ADSBWarning, NoAircraftError
     from nftorch.io import atomic_write_text
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ADSBWarning)
-        snaps = import_adsb(args.recorded, args.recorded_at, folder, **({} if layer is None else {"layer": layer}))
+        try:
+            snaps = import_adsb(args.recorded, args.recorded_at, folder, **({} if layer is None else {"layer": layer}))
+        except NoAircraftError as e:
+            if layer is None:
+                raise
+            print(f"traffic: {e}")  # a level nobody flew at any of the times: an empty manifest, nothing to fly
+            snaps = []
     left_out = [w for w in caught if issubclass(w.category, ADSBWarning)]
     names = [s.scenario.name for s in snaps]
     folder.mkdir(parents=True, exist_ok=True)  # a level with no aircraft at any time writes no scenario
