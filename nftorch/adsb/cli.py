@@ -72,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
               + (f", envelope widened to [{lo:g}, {hi:g}] kt" if s.envelope_widened else "")
               + f"; recorded: {s.paths['recorded'].name}")
     first = snaps[0].paths["scenario"]
-    levels = f" on {len(by_level)} flight levels ({', '.join(f'FL{v:03d}' for v in sorted(by_level))})" if args.by_level else ""
+    levels = (f" on {len(by_level)} flight levels ({', '.join(f'FL{v:03d}' for v in sorted(by_level))})"
+              if args.by_level else "")
     print(f"{len(snaps)} scenario(s){levels}; run one with: nftorch run --scenario {first} "
           f"--out runs/{first.parent.name + '-' if args.by_level else ''}{first.stem}")
     return 0

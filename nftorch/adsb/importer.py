@@ -144,7 +144,8 @@ def import_adsb_by_level(source: str | os.PathLike, at, out: str | os.PathLike, 
     """
     lo, hi = (int(v) for v in layer)
     if not (step_fl > 0 and lo <= hi):
-        raise ConfigError(f"layer must be (FL_LO, FL_HI) with FL_LO <= FL_HI and step_fl > 0, got {layer!r}, {step_fl!r}")
+        raise ConfigError(f"layer must be (FL_LO, FL_HI) with FL_LO <= FL_HI and step_fl > 0, "
+                          f"got {layer!r}, {step_fl!r}")
     vectors = load_state_vectors(source)
     if kwargs.get("center") is None:
         kwargs["center"] = default_center(vectors)
@@ -159,5 +160,6 @@ def import_adsb_by_level(source: str | os.PathLike, at, out: str | os.PathLike, 
             write_snapshot(snap, Path(out) / f"fl{level}")
         found[level] = snaps
     if not found:
-        raise NoAircraftError(f"{vectors.source}: no aircraft on any flight level of FL{lo:03d}-FL{hi:03d} at {at!r:.80}")
+        raise NoAircraftError(f"{vectors.source}: no aircraft on any flight level of FL{lo:03d}-FL{hi:03d} "
+                              f"at {at!r:.80}")
     return found
