@@ -443,6 +443,8 @@ def test_by_level_puts_each_flight_level_in_a_folder_of_its_own(tmp_path) -> Non
     # the same plane as the flattened import: positions agree
     flat_a = next(a for a in flat.scenario.aircraft if a.id == "AAA001")
     assert by_level[340][0].scenario.aircraft[0].x_nm == pytest.approx(flat_a.x_nm, abs=1e-9)
+    with pytest.raises(ConfigError, match="FL_LO <= FL_HI"):
+        import_adsb_by_level(path, T0, tmp_path / "bad", layer=(350, 340), center=CENTER)
     with pytest.raises(ScenarioError, match="no aircraft on any flight level of FL200-FL250"), \
             pytest.warns(ADSBWarning, match="FL2[0-5]0 skipped"):
         import_adsb_by_level(path, T0, tmp_path / "none", layer=(200, 250), center=CENTER, radius_nm=100.0)
