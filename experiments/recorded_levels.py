@@ -151,9 +151,7 @@ def level_scenarios(args: Args, hours: list[str], out: Path) -> list[tuple[int, 
 
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # the importer's notes are in the folder's manifest.json
-                import_adsb(args.source, hours, folder, layer=(level, level))
-            for replay in folder.glob("*.recorded.csv"):  # the recorded flights' replay: not flown here
-                replay.unlink()
+                import_adsb(args.source, hours, folder, layer=(level, level), write_recorded=False)
             request.write_text(json.dumps(key), encoding="utf-8")
         found += [(level, str(f)) for f in sorted(folder.glob("*.json")) if is_scenario_file(f)]
     return found

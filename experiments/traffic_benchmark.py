@@ -147,7 +147,8 @@ def _import(args: Args, folder: Path, key: dict, layer: tuple[int, int] | None) 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ADSBWarning)
         try:
-            snaps = import_adsb(args.recorded, args.recorded_at, folder, **({} if layer is None else {"layer": layer}))
+            snaps = import_adsb(args.recorded, args.recorded_at, folder, write_recorded=False,  # not replayed here
+                                **({} if layer is None else {"layer": layer}))
         except NoAircraftError as e:
             if layer is None:
                 raise
@@ -156,8 +157,6 @@ def _import(args: Args, folder: Path, key: dict, layer: tuple[int, int] | None) 
     left_out = [w for w in caught if issubclass(w.category, ADSBWarning)]
     names = [s.scenario.name for s in snaps]
     folder.mkdir(parents=True, exist_ok=True)  # a level with no aircraft at any time writes no scenario
-    for replay in folder.glob("*.recorded.csv"):  # the recorded flights' replay (real_traffic.py's): not flown here
-        replay.unlink()
     atomic_write_text(folder / "manifest.json", json.dumps(
         {**key, "names": names, "warnings": [" ".join(str(w.message).split()) for w in left_out]}, indent=1) + "\n")
     print(f"traffic: {len(names)} recorded snapshots of {args.recorded} in {folder} "

@@ -163,6 +163,14 @@ def test_recorded_trajectory_is_written_beside_the_scenario(tmp_path) -> None:
     np.testing.assert_allclose(track[:, 1], -40.0 + 8.0 * track[:, 0], atol=1e-3)
 
 
+def test_without_the_replay_only_the_scenario_and_its_metadata_are_written(tmp_path) -> None:
+    path = recording(tmp_path, flight("aaa001", -40.0, 0.0), flight("bbb002", 0.0, 40.0))
+    snap = one(tmp_path, path, write_recorded=False)
+    assert "recorded" not in snap.paths and snap.recorded  # still returned, not written
+    assert sorted(f.name for f in (tmp_path / "out").iterdir()) == ["rec-20240501T1200Z.adsb.json",
+                                                                    "rec-20240501T1200Z.json"]
+
+
 def test_unix_seconds_and_no_optional_columns(tmp_path) -> None:
     path = recording(tmp_path, flight("aaa001", -40.0, 0.0), flight("bbb002", 0.0, 40.0))
     frame = pd.read_csv(path).drop(columns=["callsign", "vertical_rate"])

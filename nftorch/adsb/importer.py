@@ -39,16 +39,18 @@ def default_center(vectors: StateVectors) -> tuple[float, float]:
             float(d["longitude"].min() + d["longitude"].max()) / 2.0)
 
 
-def write_snapshot(snapshot: Snapshot, out: str | os.PathLike) -> dict[str, Path]:
-    """Write the three files of ``snapshot`` into ``out`` (see the module docstring)."""
+def write_snapshot(snapshot: Snapshot, out: str | os.PathLike, recorded: bool = True) -> dict[str, Path]:
+    """Write the three files of ``snapshot`` into ``out`` (see the module docstring); without
+    ``NAME.recorded.csv`` when ``recorded`` is False (nothing will replay the recorded flights)."""
     from ..io import atomic_write_text
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     name = snapshot.scenario.name
     paths = {"scenario": snapshot.scenario.save(out / f"{name}.json"),
-             "recorded": write_recorded_csv(out / f"{name}.recorded.csv", snapshot.recorded),
              "metadata": atomic_write_text(out / f"{name}.adsb.json", dumps_strict(snapshot.metadata()))}
+    if recorded:
+        paths["recorded"] = write_recorded_csv(out / f"{name}.recorded.csv", snapshot.recorded)
     snapshot.paths.update(paths)
     return paths
 
@@ -106,7 +108,8 @@ def _times(at, vectors: StateVectors) -> list:
 def import_adsb(source: str | os.PathLike, at, out: str | os.PathLike, *,
                 layer: Sequence[int] = DEFAULT_LAYER_FL, radius_nm: float = DEFAULT_RADIUS_NM,
                 center: Sequence[float] | None = None, horizon_min: float = DEFAULT_HORIZON_MIN,
-                protected_radius_nm: float = 2.5, min_lead_min: float = MIN_LEAD_MIN) -> list[Snapshot]:
+                protected_radius_nm: float = 2.5, min_lead_min: float = MIN_LEAD_MIN,
+                write_recorded: bool = True) -> list[Snapshot]:
     """Turn the recorded state vectors of ``source`` into scenarios written into ``out``.
 
     ``source``: a CSV/Parquet file, a file ``traffic`` reads or a ``traffic`` sample name
@@ -114,7 +117,8 @@ def import_adsb(source: str | os.PathLike, at, out: str | os.PathLike, *,
     or a list of times; ``layer``: flight levels ``(FL_LO, FL_HI)``; ``radius_nm``: workspace radius
     around ``center`` ``(lat, lon)`` (default the middle of the recording); ``horizon_min``: how far
     ahead the destination is taken; ``min_lead_min``: one of each pair whose recorded positions come
-    within the protected distance this soon is left out (:mod:`nftorch.adsb.snapshot`). Returns the written snapshots
+    within the protected distance this soon is left out (:mod:`nftorch.adsb.snapshot`);
+    ``write_recorded=False`` writes no ``NAME.recorded.csv``. Returns the written snapshots
     (``.scenario``, ``.recorded``, ``.paths``). Bad input is a ScenarioError or ConfigError naming the
     file, row or flight; aircraft left out are listed in an :class:`ADSBWarning`; times of a range
     with no aircraft are skipped with one.
@@ -122,7 +126,7 @@ def import_adsb(source: str | os.PathLike, at, out: str | os.PathLike, *,
     found = snapshots(source, at, layer=layer, radius_nm=radius_nm, center=center, horizon_min=horizon_min,
                       protected_radius_nm=protected_radius_nm, min_lead_min=min_lead_min)
     for snap in found:
-        write_snapshot(snap, out)
+        write_snapshot(snap, out, recorded=write_recorded)
     return found
 
 
@@ -132,7 +136,7 @@ LEVEL_STEP_FL = 10
 
 def import_adsb_by_level(source: str | os.PathLike, at, out: str | os.PathLike, *,
                          layer: Sequence[int] = DEFAULT_LAYER_FL, step_fl: int = LEVEL_STEP_FL,
-                         **kwargs) -> dict[int, list[Snapshot]]:
+                         write_recorded: bool = True, **kwargs) -> dict[int, list[Snapshot]]:
     """:func:`import_adsb` one flight level at a time: every level ``L`` of ``layer`` (``FL_LO``,
     ``FL_LO + step_fl``, ..., up to ``FL_HI``), each aircraft within 200 ft of it, into ``out/flL/``.
 
@@ -140,7 +144,7 @@ def import_adsb_by_level(source: str | os.PathLike, at, out: str | os.PathLike, 
     that, so a whole layer imported flat (:func:`import_adsb`) counts their crossings as conflicts.
     Levels share the workspace centre (given, or the middle of the recording). Aircraft more than
     200 ft off every level are in no snapshot. A level with no aircraft at any time is skipped with
-    an :class:`ADSBWarning`; ``kwargs`` as for :func:`import_adsb`. Returns the snapshots by level.
+    an :class:`ADSBWarning`; ``write_recorded`` and ``kwargs`` as for :func:`import_adsb`. Returns the snapshots by level.
     """
     lo, hi = (int(v) for v in layer)
     if not (step_fl > 0 and lo <= hi):
@@ -157,7 +161,7 @@ def import_adsb_by_level(source: str | os.PathLike, at, out: str | os.PathLike, 
             warnings.warn(f"FL{level:03d} skipped: {e}", ADSBWarning, stacklevel=2)
             continue
         for snap in snaps:
-            write_snapshot(snap, Path(out) / f"fl{level}")
+            write_snapshot(snap, Path(out) / f"fl{level}", recorded=write_recorded)
         found[level] = snaps
     if not found:
         raise NoAircraftError(f"{vectors.source}: no aircraft on any flight level of FL{lo:03d}-FL{hi:03d} "
