@@ -15,7 +15,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import torch
 
@@ -140,11 +140,11 @@ def scenario_metrics(traj: Trajectory, scenario: Scenario, start_time_min: float
 class EncounterSummary:
     """One encounter flown by one resolver, as the traffic benchmark and campaigns report it.
 
-    ``delay``: arrival time minus the direct time ``(direct - Delta) / initial speed`` (0 for the
-    unresolved straight-line flight), in minutes, over arrived aircraft; ``extra_path``: fraction
-    of the direct route, over arrived aircraft; ``envelope_violation``: fraction of flying
-    aircraft-samples outside the speed envelope; ``max_turn_rate_deg_min``: the largest executed
-    turn rate, and ``max_bank_deg`` the bank angle a coordinated turn at that rate and the flown
+    ``delay``: :func:`delays_min`, arrival time minus the direct time ``(direct - Delta) / initial
+    speed`` (0 for the unresolved straight-line flight), in minutes, over arrived aircraft;
+    ``extra_path``: fraction of the direct route, over arrived aircraft; ``envelope_violation``:
+    fraction of flying aircraft-samples outside the speed envelope; ``max_turn_rate_deg_min``: the
+    largest executed turn rate, and ``max_bank_deg`` the bank angle a coordinated turn at that rate and the flown
     speed needs, ``atan(omega V / g)``, over all flying samples; ``max_time_ratio``: the largest
     arrival time over direct time (same direct time as the delay), over arrived aircraft whose direct
     time is at least :data:`MIN_RATIO_DIRECT_MIN` (an arrival time is resolved to one sample, so below
@@ -178,6 +178,18 @@ def direct_time_min(direct_nm: float, arrival_radius_nm: float, speed_kt: float)
     return max(0.0, direct_nm - arrival_radius_nm) / kt_to_nm_per_min(speed_kt)
 
 
+def delays_min(metrics: Metrics, initial_speeds_kt: Sequence[float], arrival_radius_nm: float) -> dict[str, float | None]:
+    """Per aircraft (in the order of ``metrics.arrival_time_min``, the scenario's, as
+    ``initial_speeds_kt``): arrival time minus its direct time (:func:`direct_time_min`), in minutes,
+    so a straight flight at its initial speed has delay 0 (to within a sample); None if it did not
+    arrive. The delay of the traffic benchmark and of campaigns."""
+    out: dict[str, float | None] = {}
+    for i, (name, t) in enumerate(metrics.arrival_time_min.items()):
+        direct_time = direct_time_min(metrics.direct_distance_nm[name], arrival_radius_nm, initial_speeds_kt[i])
+        out[name] = None if t is None else t - direct_time
+    return out
+
+
 def time_ratio(arrival_time_min: float | None, direct_time: float) -> float | None:
     """Arrival time over direct time (:func:`direct_time_min`); None if the aircraft did not arrive or its
     direct time is under :data:`MIN_RATIO_DIRECT_MIN`."""
@@ -190,13 +202,14 @@ def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tup
                       arrival_radius_nm: float) -> EncounterSummary:
     """The :class:`EncounterSummary` of an executed trajectory (candidate 0) and its metrics."""
     ids = list(metrics.arrival_time_min)
+    delay = delays_min(metrics, initial_speeds_kt, arrival_radius_nm)
     delays, extras, ratios = [], [], []
     for i, name in enumerate(ids):
         t = metrics.arrival_time_min[name]
         if t is None:
             continue
+        delays.append(delay[name])
         direct_time = direct_time_min(metrics.direct_distance_nm[name], arrival_radius_nm, initial_speeds_kt[i])
-        delays.append(t - direct_time)
         if (ratio := time_ratio(t, direct_time)) is not None:
             ratios.append(ratio)
         if metrics.extra_path_fraction[name] is not None:

@@ -8,6 +8,7 @@ no aircraft arrives; the rows are compared, not judged.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -104,6 +105,24 @@ def test_planner_json_round_trip():
     assert planner_from_dict({"refine": {"steps": 2}}).refine.steps == 2
     with pytest.raises(ConfigError, match="unknown field"):
         planner_from_dict({"sample": 3})
+
+
+def test_a_rows_delay_is_the_benchmarks_delay_of_the_same_run():
+    # one definition: arrival time minus (direct - Delta) / initial speed (nftorch.metrics.delays_min)
+    from nftorch import MPCPlanner, Scenario
+    from nftorch.campaign.outcome import result_row
+    from nftorch.campaign.spec import Encounter
+    from nftorch.metrics import encounter_summary
+    from nftorch.scenario import Aircraft
+
+    sc = Scenario("short-pair", 100.0, (Aircraft("AC1", -30.0, 20.0, 0.0, 450.0, 30.0, 20.0, 0.0),
+                                        Aircraft("AC2", 30.0, -20.0, 180.0, 470.0, -30.0, -20.0, 180.0)))
+    result = MPCPlanner(MPCConfig(samples=8, horizon=2, max_minutes=15.0, seed=0)).run(sc, progress=False)
+    assert result.metrics.all_arrived
+    row = result_row(Encounter(sc.name, sc.name, 0), result, 0.0)
+    bench = encounter_summary(result.trajectory, result.metrics, (450.0, 470.0), result.config.model.arrival_radius_nm)
+    assert row["max_delay_min"] is not None and math.isfinite(row["max_delay_min"])  # finite values compared
+    assert (row["mean_delay_min"], row["max_delay_min"]) == (bench.mean_delay_min, bench.max_delay_min)
 
 
 # ---------------------------------------------------------------------- Clopper-Pearson

@@ -8,8 +8,9 @@ Row fields (interface units; None where undefined):
   ``closest_approach_nm`` (smallest centre distance of two flying aircraft; None for one aircraft);
 * ``all_arrived``, ``arrived`` (how many);
 * ``mean_delay_min`` / ``max_delay_min`` over the arrived aircraft: arrival time minus the direct
-  distance over the initial speed. Arrival counts within ``arrival_radius_nm`` (2 nm) of the
-  destination, so an aircraft flying straight at constant speed has a delay slightly below 0;
+  time ``(direct - Delta) / initial speed`` (:func:`nftorch.metrics.delays_min`, the traffic
+  benchmark's delay), ``Delta`` the run's ``arrival_radius_nm``, so an aircraft flying straight at
+  constant speed has delay 0 (to within a sample);
 * ``mean_extra_path`` / ``max_extra_path`` over the arrived aircraft: flown path over direct
   distance minus 1 (``Metrics.extra_path_fraction``);
 * ``envelope_violation_fraction``: aircraft-samples outside the speed envelope;
@@ -18,8 +19,7 @@ Row fields (interface units; None where undefined):
 * ``error``: None, or ``"ErrorType: message"`` if the encounter failed (then most fields are None);
 * ``trajectory``: the run directory written for it, relative to the campaign directory, or None.
 
-The per-aircraft delay and the per-encounter means and maxima are computed here (not in
-:mod:`nftorch.metrics`).
+The per-encounter means and maxima are computed here, the per-aircraft delay in :mod:`nftorch.metrics`.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from ..units import MIN_PER_HOUR
+from ..metrics import delays_min
 from .spec import Encounter
 
 #: fields that differ between two runs of the same encounter (timings and bookkeeping)
@@ -37,15 +37,6 @@ ROW_FIELDS = ("id", "scenario", "source", "seed", "n_aircraft", "los_pairs", "lo
               "closest_approach_nm", "all_arrived", "arrived", "mean_delay_min", "max_delay_min",
               "mean_extra_path", "max_extra_path", "envelope_violation_fraction", "mpc_steps",
               "fallback_steps", "plan_time_per_step_s", "wall_time_s", "error", "trajectory")
-
-
-def delays_min(scenario, arrival_time_min: dict[str, float | None]) -> dict[str, float | None]:
-    """Per aircraft: arrival time minus direct distance / initial speed (minutes); None if not arrived."""
-    out = {}
-    for ac, direct in zip(scenario.aircraft, scenario.direct_distance_nm()):
-        t = arrival_time_min.get(ac.id)
-        out[ac.id] = None if t is None else t - direct / ac.speed_kt * MIN_PER_HOUR
-    return out
 
 
 def _mean_max(values) -> tuple[float | None, float | None]:
@@ -65,7 +56,7 @@ def empty_row(encounter: Encounter) -> dict[str, Any]:
 def result_row(encounter: Encounter, result, wall_time_s: float) -> dict[str, Any]:
     """The row of a finished run (``result`` a :class:`~nftorch.RunResult`)."""
     m, sc = result.metrics, result.scenario
-    delay = delays_min(sc, m.arrival_time_min)
+    delay = delays_min(m, tuple(ac.speed_kt for ac in sc.aircraft), result.config.model.arrival_radius_nm)
     mean_delay, max_delay = _mean_max(delay.values())
     mean_extra, max_extra = _mean_max(m.extra_path_fraction.values())
     steps = result.mpc_steps
