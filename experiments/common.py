@@ -16,7 +16,8 @@
   A ``bool`` field defaulting to False is a flag (``--quick``); one defaulting to True gets
   ``--no-name``. Supported types: bool, int, float, str. A ``%`` in a docstring is shown as
   written (escaped for argparse's %-formatting of help strings).
-* :func:`markdown_table` and :func:`fmt`: formatting for result tables.
+* :func:`markdown_table` and :func:`fmt`: formatting for result tables (those of :mod:`nftorch.tables`,
+  re-exported here for the scripts).
 * :func:`run_jobs`: a list of jobs on spawned worker processes (one torch thread each), with a bar.
 """
 
@@ -26,13 +27,14 @@ import argparse
 import ast
 import dataclasses
 import inspect
-import math
 import re
 import textwrap
 import typing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
-from typing import Any, Sequence
+from typing import Sequence
+
+from nftorch.tables import fmt, markdown_table  # noqa: F401 - re-exported for the scripts
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -97,23 +99,6 @@ def explicit_options(cls: type, argv: Sequence[str]) -> set[str]:
     return {f.name for f in dataclasses.fields(cls)
             if given & {"--" + f.name, "--" + f.name.replace("_", "-"), "--no-" + f.name.replace("_", "-"),
                         "--no-" + f.name}}
-
-
-def fmt(value: Any, spec: str = ".1f", none: str = "n/a") -> str:
-    """``value`` formatted with ``spec``; None/NaN/inf as ``none``."""
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return none
-    return format(value, spec)
-
-
-def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    """A GitHub markdown table (cells converted with ``str``, ``|`` escaped)."""
-    def cell(v: Any) -> str:
-        return str(v).replace("|", "\\|").replace("\n", " ")
-
-    lines = ["| " + " | ".join(map(cell, headers)) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(map(cell, r)) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def is_scenario_file(path) -> bool:

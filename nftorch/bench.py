@@ -48,6 +48,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
+from .tables import markdown_table
+
 SCENARIOS = {3: "paper3", 6: "paper6", 12: "ring-12", 24: "ring-24"}
 SECTIONS = ("throughput", "reference", "e2e", "memory", "accuracy", "compile", "io")
 
@@ -161,22 +163,15 @@ def _finite(obj):
 
 
 def md_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
-    """Markdown table of ``rows`` with ``columns`` = (key, header, format)."""
-    head = "| " + " | ".join(h for _, h, _ in columns) + " |"
-    sep = "| " + " | ".join("---:" if f else "---" for _, _, f in columns) + " |"
-    lines = [head, sep]
-    for r in rows:
-        cells = []
-        for key, _, f in columns:
-            v = r.get(key)
-            if v is None:
-                cells.append("-")
-            elif f and isinstance(v, (int, float)) and not isinstance(v, bool):
-                cells.append(format(v, f))
-            else:
-                cells.append(str(v))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    """Markdown table of ``rows`` with ``columns`` = (key, header, format): a column with a format is
+    right-aligned and formats its numbers; None is ``-``."""
+    def cell(v: Any, f: str) -> str:
+        if v is None:
+            return "-"
+        return format(v, f) if f and isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+
+    return markdown_table([h for _, h, _ in columns], [[cell(r.get(k), f) for k, _, f in columns] for r in rows],
+                          align=["right" if f else "" for _, _, f in columns])
 
 
 def _fmt_rate(v: float) -> str:

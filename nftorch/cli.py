@@ -15,7 +15,6 @@ interrupted (Ctrl-C).
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -30,6 +29,7 @@ from .argtypes import positive_float as _positive_float
 from .argtypes import positive_float_or_none as _positive_or_none
 from .argtypes import positive_int as _positive_int
 from .errors import ConfigError, NFTorchError, NumericalError
+from .tables import fmt as _fmt
 
 PROG = "nftorch"
 EXIT_OK, EXIT_OS_ERROR, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -57,12 +57,6 @@ def _out_dir(path: str) -> Path:
         raise ConfigError(f"--out {out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     return out
-
-
-def _fmt(value, spec: str = ".1f", none: str = "n/a") -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return none
-    return format(value, spec)
 
 
 def format_summary(result: Mapping, out_dir: Path | None = None) -> str:

@@ -30,6 +30,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..errors import ConfigError
+from ..tables import fmt, markdown_table
 from .stats import clopper_pearson, upper_bound
 from .store import CONFIG, RESULTS, read_config, read_rows, read_sessions
 
@@ -143,24 +144,22 @@ def format_bound(x: float | None) -> str:
     return f"{mantissa}e{int(exponent)}"
 
 
-def _f(x: Any, spec: str = ".2f") -> str:
-    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
-
-
 def _rate_line(what: str, r: Mapping[str, Any]) -> str:
     if not r["n"]:
         return f"- {what}: no completed encounter"
     lo, hi = r["ci95"]
-    return (f"- {what}: {r['count']} in {r['n']} ({_f(100 * r['rate'], '.2f')} %); "
+    return (f"- {what}: {r['count']} in {r['n']} ({fmt(100 * r['rate'], '.2f')} %); "
             f"below {format_bound(r['upper95'])} at 95 % (one-sided Clopper-Pearson; "
             f"two-sided 95 %: {format_bound(lo)} to {format_bound(hi)})")
 
 
-def _pct_row(name: str, p: Mapping[str, Any] | None, scale: float = 1.0, spec: str = ".2f") -> str:
+PCT_COLUMNS = ("mean", "p50", "p90", "p95", "p99", "max")
+
+
+def _pct_row(name: str, p: Mapping[str, Any] | None, scale: float = 1.0, spec: str = ".2f") -> list[str]:
     if p is None:
-        return f"| {name} | n/a | | | | | |"
-    cells = [_f(p[k] * scale, spec) for k in ("mean", "p50", "p90", "p95", "p99", "max")]
-    return f"| {name} | " + " | ".join(cells) + " |"
+        return [name, "n/a"] + [""] * (len(PCT_COLUMNS) - 1)
+    return [name] + [fmt(p[k] * scale, spec) for k in PCT_COLUMNS]
 
 
 def format_markdown(doc: Mapping[str, Any], directory: str | os.PathLike = "DIR") -> str:
@@ -177,28 +176,30 @@ def format_markdown(doc: Mapping[str, Any], directory: str | os.PathLike = "DIR"
              _rate_line("loss of separation (some pair closer than r_i + r_j)", doc["los"]),
              _rate_line("non-arrival (some aircraft not at its destination by max_minutes)", doc["not_arrived"]),
              f"- fallback steps (no feasible plan: the step flies its fallback choice, MPCConfig.fallback_tolerance): {doc['fallback_steps']}",
-             f"- wall time: {_f(doc['wall_time_s'] / 60.0, '.1f')} min over {doc['sessions']} session(s); "
-             f"{_f(doc['encounters_per_hour'], '.0f')} encounters/hour "
-             f"(encounter time summed over workers: {_f(doc['encounter_time_s'] / 60.0, '.1f')} min)", "",
+             f"- wall time: {fmt(doc['wall_time_s'] / 60.0, '.1f')} min over {doc['sessions']} session(s); "
+             f"{fmt(doc['encounters_per_hour'], '.0f')} encounters/hour "
+             f"(encounter time summed over workers: {fmt(doc['encounter_time_s'] / 60.0, '.1f')} min)", "",
              "## Delay and extra path", "",
              "Delay: arrival time minus direct distance over initial speed (arrival counts within the "
              "arrival radius, so straight flight reads slightly below 0). Extra path: flown over direct "
              "distance minus 1. Per encounter, the mean and the maximum over its arrived aircraft.", "",
-             "| quantity | mean | p50 | p90 | p95 | p99 | max |", "|---|---|---|---|---|---|---|",
-             _pct_row("mean delay (min)", doc["mean_delay_min"]),
-             _pct_row("max delay (min)", doc["max_delay_min"]),
-             _pct_row("mean extra path (%)", doc["mean_extra_path"], 100.0),
-             _pct_row("max extra path (%)", doc["max_extra_path"], 100.0),
-             _pct_row("closest approach (nm)", doc["closest_approach_nm"]), "",
-             "## By aircraft count", "",
-             "| aircraft | encounters | LoS | not arrived | mean delay p50 (min) | max delay p95 (min) "
-             "| mean extra p50 (%) | max extra p95 (%) |", "|---|---|---|---|---|---|---|---|"]
-    for n, g in doc["by_aircraft"].items():
-        def get(key, p, scale=1.0):
-            return _f(g[key][p] * scale) if g[key] else "n/a"
-        lines.append(f"| {n} | {g['encounters']} | {g['los']} | {g['not_arrived']} | {get('mean_delay_min', 'p50')} "
-                     f"| {get('max_delay_min', 'p95')} | {get('mean_extra_path', 'p50', 100.0)} "
-                     f"| {get('max_extra_path', 'p95', 100.0)} |")
+             markdown_table(("quantity",) + PCT_COLUMNS, [
+                 _pct_row("mean delay (min)", doc["mean_delay_min"]),
+                 _pct_row("max delay (min)", doc["max_delay_min"]),
+                 _pct_row("mean extra path (%)", doc["mean_extra_path"], 100.0),
+                 _pct_row("max extra path (%)", doc["max_extra_path"], 100.0),
+                 _pct_row("closest approach (nm)", doc["closest_approach_nm"])]), "",
+             "## By aircraft count", ""]
+
+    def pct(g, key, p, scale=1.0):
+        return fmt(g[key][p] * scale, ".2f") if g[key] else "n/a"
+
+    lines.append(markdown_table(
+        ("aircraft", "encounters", "LoS", "not arrived", "mean delay p50 (min)", "max delay p95 (min)",
+         "mean extra p50 (%)", "max extra p95 (%)"),
+        [(n, g["encounters"], g["los"], g["not_arrived"], pct(g, "mean_delay_min", "p50"),
+          pct(g, "max_delay_min", "p95"), pct(g, "mean_extra_path", "p50", 100.0),
+          pct(g, "max_extra_path", "p95", 100.0)) for n, g in doc["by_aircraft"].items()]))
     lines += ["", "## Worst encounters", "",
               f"Rerun one alone (same seed, same row): `nftorch campaign --rerun ID --out {directory}`.", ""]
     titles = {"los": "Loss of separation", "not_arrived": "Not arrived", "closest_approach": "Closest approach",
@@ -207,15 +208,16 @@ def format_markdown(doc: Mapping[str, Any], directory: str | os.PathLike = "DIR"
         items = doc["worst"][key]
         if not items:
             continue
-        lines += [f"**{title}**", "", "| id | aircraft | LoS pairs | closest (nm) | all arrived | max delay (min) "
-                  "| max extra (%) | trajectory / error |", "|---|---|---|---|---|---|---|---|"]
+        body = []
         for r in items:
             extra = None if r["max_extra_path"] is None else 100.0 * r["max_extra_path"]
             tail = r["error"] if r["error"] else (r["trajectory"] or "")
-            lines.append(f"| {r['id']} | {r['n_aircraft'] if r['n_aircraft'] is not None else 'n/a'} "
-                         f"| {_f(r['los_pairs'], 'd')} | {_f(r['closest_approach_nm'])} | {r['all_arrived']} "
-                         f"| {_f(r['max_delay_min'])} | {_f(extra)} | {tail[:160].replace('|', '/')} |")
-        lines.append("")
+            body.append((r["id"], fmt(r["n_aircraft"], "d"), fmt(r["los_pairs"], "d"),
+                         fmt(r["closest_approach_nm"], ".2f"), r["all_arrived"], fmt(r["max_delay_min"], ".2f"),
+                         fmt(extra, ".2f"), tail[:160].replace("|", "/")))
+        lines += [f"**{title}**", "", markdown_table(
+            ("id", "aircraft", "LoS pairs", "closest (nm)", "all arrived", "max delay (min)", "max extra (%)",
+             "trajectory / error"), body), ""]
     lines += ["## Figures", "", f"![histograms]({FIGURES['histograms']})", "",
               f"![by aircraft count]({FIGURES['by_aircraft']})", ""]
     return "\n".join(lines)
