@@ -389,10 +389,22 @@ def _run_animate(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------- bench
 def _run_bench(args: argparse.Namespace) -> int:
-    from .bench import main as bench_main
+    """Run the source checkout's ``experiments/bench.py`` as ``__main__`` (the benchmark is not part of
+    the installed package); its ``sys.exit`` status ends the command."""
+    import runpy
 
+    script = Path(__file__).resolve().parents[1] / "experiments" / "bench.py"
+    if not script.is_file():
+        raise NFTorchError("the benchmark is not installed with nftorch: it lives in the source repository's "
+                           "experiments/bench.py (run nftorch bench, or python experiments/bench.py, in a checkout)")
+    saved = sys.argv
     # the global --threads first, so that a --threads after ``bench`` overrides it
-    return bench_main(["--threads", str(args.threads), *args.forwarded])
+    sys.argv = [str(script), "--threads", str(args.threads), *args.forwarded]
+    try:
+        runpy.run_path(str(script), init_globals={"PROG": f"{PROG} bench"}, run_name="__main__")
+    finally:
+        sys.argv = saved
+    return EXIT_OK
 
 
 #: subcommand name -> Command; add entries here
@@ -405,8 +417,9 @@ COMMANDS: dict[str, Command] = {
                    _configure_run, _run_run),
     "animate": Command("write an animated GIF of a run directory",
                        _configure_animate, _run_animate),
-    "bench": Command("benchmark rollouts and end-to-end runs (docs/performance.md); "
-                     "`nftorch bench --help` lists its options", lambda p: None, _run_bench, forward=True),
+    "bench": Command("benchmark rollouts and end-to-end runs (docs/performance.md): runs a source checkout's "
+                     "experiments/bench.py; `nftorch bench --help` lists its options", lambda p: None, _run_bench,
+                     forward=True),
     "export-scn": Command("write a scenario (optionally a flown trajectory as waypoints) as a BlueSky .scn file",
                           lambda p: _bluesky().add_export_arguments(p), lambda a: _bluesky().run_export_scn(a)),
     "campaign": Command("run or resume a safety campaign over many encounters (results.jsonl, report.md)",

@@ -50,7 +50,7 @@ from typing import Callable, NamedTuple
 import torch
 
 from .errors import ConfigError
-from .physics.geometry import planar_norm, step_lengths
+from .physics.geometry import masked_pairwise_distances, planar_norm, step_lengths
 from .rollout import Trajectory
 from .units import nm_per_min_to_kt
 
@@ -234,13 +234,11 @@ def soft_barrier(traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> to
     n = traj.states.shape[1]
     if ctx.check_separation and n > 1:
         pos = traj.positions_nm[:, :, 1:]
-        dist2 = (pos.unsqueeze(2) - pos.unsqueeze(1)).square().sum(-1)  # (B, A, A, K)
-        eye = torch.eye(n, dtype=torch.bool, device=pos.device).unsqueeze(-1)
-        dist = torch.sqrt(torch.where(eye, torch.ones_like(dist2), dist2).clamp_min(1e-12))
+        # (B, A, A, K), inf (so no penalty) unless both fly; finite gradients for the refiner
+        dist = masked_pairwise_distances(pos[..., 0], pos[..., 1], flying, differentiable=True)
         limit = (ctx.radii_nm.unsqueeze(0) + ctx.radii_nm.unsqueeze(1)).to(dist).unsqueeze(-1) + temps.margin_nm
-        both = flying.unsqueeze(2) & flying.unsqueeze(1) & ~eye
         pen = hinge(limit - dist, temps.tau_sep_nm)
-        total = total + temps.w_sep * torch.where(both, pen, torch.zeros_like(pen)).sum((1, 2, 3)) * traj.dt / 2
+        total = total + temps.w_sep * pen.sum((1, 2, 3)) * traj.dt / 2
     return total
 
 

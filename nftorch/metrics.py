@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import torch
 
-from .physics.geometry import pairwise_distances, step_lengths
+from .physics.geometry import masked_pairwise_distances, step_lengths
 from .rollout import Trajectory
 from .units import G_NM_PER_MIN2, kt_to_nm_per_min
 
@@ -46,11 +46,6 @@ class Metrics:
         return asdict(self)
 
 
-def pairwise_distances_nm(positions_nm: torch.Tensor) -> torch.Tensor:
-    """``(A, K, 2)`` -> ``(A, A, K)`` centre distances."""
-    return pairwise_distances(positions_nm[..., 0], positions_nm[..., 1])
-
-
 def compute_metrics(
     traj: Trajectory,
     ids: tuple[str, ...],
@@ -70,10 +65,7 @@ def compute_metrics(
     # separation between aircraft both flying; an aircraft's arrival sample still counts
     flying = active.clone()
     flying[:, 1:] |= active[:, :-1]
-    dist = pairwise_distances_nm(pos)  # (A, A, K+1)
-    both = flying.unsqueeze(1) & flying.unsqueeze(0)
-    eye = torch.eye(n, dtype=torch.bool).unsqueeze(-1)
-    masked = torch.where(both & ~eye, dist, torch.full_like(dist, float("inf")))
+    masked = masked_pairwise_distances(pos[..., 0], pos[..., 1], flying)  # (A, A, K+1), inf unless both fly
     min_sep = float(masked.min()) if n > 1 else float("inf")
     limit = (radii_nm.double().unsqueeze(1) + radii_nm.double().unsqueeze(0)).unsqueeze(-1)
     events = []
@@ -144,8 +136,8 @@ class EncounterSummary:
     speed`` (0 for the unresolved straight-line flight), in minutes, over arrived aircraft;
     ``extra_path``: fraction of the direct route, over arrived aircraft; ``envelope_violation``:
     fraction of flying aircraft-samples outside the speed envelope; ``max_turn_rate_deg_min``: the
-    largest executed turn rate, and ``max_bank_deg`` the bank angle a coordinated turn at that rate and the flown
-    speed needs, ``atan(omega V / g)``, over all flying samples; ``max_time_ratio``: the largest
+    largest executed turn rate, and ``max_bank_deg`` the bank angle a coordinated turn at that rate
+    and the flown speed needs, ``atan(omega V / g)``, over all flying samples; ``max_time_ratio``: the largest
     arrival time over direct time (same direct time as the delay), over arrived aircraft whose direct
     time is at least :data:`MIN_RATIO_DIRECT_MIN` (an arrival time is resolved to one sample, so below
     that the ratio measures the sampling: a straight flight 0.2 nm outside its arrival disc gives 4.3).
@@ -178,7 +170,8 @@ def direct_time_min(direct_nm: float, arrival_radius_nm: float, speed_kt: float)
     return max(0.0, direct_nm - arrival_radius_nm) / kt_to_nm_per_min(speed_kt)
 
 
-def delays_min(metrics: Metrics, initial_speeds_kt: Sequence[float], arrival_radius_nm: float) -> dict[str, float | None]:
+def delays_min(metrics: Metrics, initial_speeds_kt: Sequence[float],
+               arrival_radius_nm: float) -> dict[str, float | None]:
     """Per aircraft (in the order of ``metrics.arrival_time_min``, the scenario's, as
     ``initial_speeds_kt``): arrival time minus its direct time (:func:`direct_time_min`), in minutes,
     so a straight flight at its initial speed has delay 0 (to within a sample); None if it did not

@@ -1,5 +1,6 @@
-"""The installed package holds library code: frozen references and oracles live with the tests, and
-no module is named like a third-party package (which would need sys.path surgery to import it)."""
+"""The installed package holds library code: frozen references and oracles live with the tests, the
+benchmark with the experiments, and no module is named like a third-party package (which would need
+sys.path surgery to import it)."""
 
 import pkgutil
 import re
@@ -15,11 +16,12 @@ def modules() -> list[str]:
     return [m.name for m in pkgutil.walk_packages([str(PACKAGE)], "nftorch.")]
 
 
-def test_no_frozen_references_in_the_package():
-    assert "nftorch.bench" in modules()  # the walk sees the package
-    assert not [m for m in modules() if m.rsplit(".", 1)[-1] == "reference"]
-    importing = [p.name for p in SOURCES
-                 if re.search(r"from \.+reference import|nftorch\.reference", p.read_text(encoding="utf-8"))]
+def test_no_frozen_references_and_no_benchmark_in_the_package():
+    assert "nftorch.tables" in modules()  # the walk sees the package
+    assert not [m for m in modules() if m.rsplit(".", 1)[-1] in ("reference", "bench")]
+    importing = [p.name for p in SOURCES if re.search(r"from \.+(reference|bench) import|nftorch\.(reference|bench)\b"
+                                                      r"|^\s*(from|import) (experiments|bench|reference)\b",
+                                                      p.read_text(encoding="utf-8"), re.M)]
     assert not importing, importing
 
 

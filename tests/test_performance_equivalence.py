@@ -261,12 +261,15 @@ def test_bad_checkpoint_values_are_refused():
 
 
 def test_bench_quick_smoke(tmp_path):
-    import reference
+    """``nftorch bench --quick``: the checkout's experiments/bench.py, with the references, every section."""
+    from nftorch import cli
 
-    from nftorch.bench import main
-
-    assert main(["--quick", "--out", str(tmp_path)], reference=reference) == 0
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["bench", "--quick", "--out", str(tmp_path)])
+    assert exit_info.value.code == 0
     report = json.loads((tmp_path / "bench.json").read_text())
+    assert report["command"].startswith("nftorch bench --threads 1 --quick")
     assert report["reference"]["max_state_difference"] < 1e-8
     assert {"throughput", "e2e", "memory", "accuracy", "machine"} <= set(report)
+    assert not [r for r in report["memory"] if r.get("error")], report["memory"]  # its spawned probes ran
     assert (tmp_path / "bench.md").exists()
