@@ -3,6 +3,9 @@
     python experiments/bench.py [--quick] [--out DIR] [--threads N] [--compile]
     nftorch bench [--quick] ...          # the same, from a source checkout (runs this file)
 
+A full run writes into ``experiments/results/bench`` (the committed results), a ``--quick`` one into
+``runs/bench`` (gitignored), unless ``--out`` says otherwise.
+
 The comparisons against the frozen pre-optimisation rollout and the NumPy loop use
 ``tests/reference.py``, loaded by path; without that file those rows and the ``reference``
 section are skipped, with a note in the report.
@@ -49,8 +52,11 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from nftorch.tables import markdown_table
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import default_out  # noqa: E402
+from nftorch.tables import markdown_table  # noqa: E402
 
+OUT = "experiments/results/bench"  # a full run's output directory (committed)
 REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "reference.py"  # frozen implementations
 SCENARIOS = {3: "paper3", 6: "paper6", 12: "ring-12", 24: "ring-24"}
 SECTIONS = ("throughput", "reference", "e2e", "memory", "accuracy", "compile", "io")
@@ -580,12 +586,13 @@ def render(report: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
-def main(argv: Sequence[str] | None = None, prog: str = "python experiments/bench.py") -> int:
-    """Run the benchmark on ``argv`` (default ``sys.argv[1:]``); print the markdown report and write
-    ``bench.json`` / ``bench.md``. ``prog``: the command's name in its usage and in the report."""
+def options(argv: Sequence[str] | None = None, prog: str = "python experiments/bench.py") -> argparse.Namespace:
+    """The benchmark's options from ``argv`` (default ``sys.argv[1:]``); ``prog`` names the command in its
+    usage. ``out`` is resolved: the committed ``experiments/results/bench``, or under ``runs/`` for --quick."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run of every section (seconds)")
-    parser.add_argument("--out", default="experiments/results/bench", help="output directory")
+    parser.add_argument("--out", default=None,
+                        help=f"output directory (default {OUT}; with --quick: {default_out('bench', OUT, quick=True)})")
     parser.add_argument("--plot", default=None, help="scaling plot path (default OUT/performance_scaling.png)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default 1: see docs/performance.md; 0 keeps torch's default)")
@@ -597,6 +604,15 @@ def main(argv: Sequence[str] | None = None, prog: str = "python experiments/benc
     args = parser.parse_args(list(argv) if argv is not None else None)
     if args.threads < 0 or args.loop_candidates < 1:
         parser.error("--threads must be >= 0 and --loop-candidates >= 1")
+    if args.out is None:
+        args.out = default_out("bench", OUT, args.quick)
+    return args
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "python experiments/bench.py") -> int:
+    """Run the benchmark on ``argv`` (default ``sys.argv[1:]``); print the markdown report and write
+    ``bench.json`` / ``bench.md``. ``prog``: the command's name in its usage and in the report."""
+    args = options(argv, prog)
     if args.threads:
         torch.set_num_threads(args.threads)
     sections = set(args.only or [s for s in SECTIONS if s != "compile" or args.compile])

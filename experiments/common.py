@@ -16,6 +16,9 @@
   A ``bool`` field defaulting to False is a flag (``--quick``); one defaulting to True gets
   ``--no-name``. Supported types: bool, int, float, str. A ``%`` in a docstring is shown as
   written (escaped for argparse's %-formatting of help strings).
+* :func:`default_out`: where a script writes without ``--out``. Its ``out`` default (the committed
+  results) for a full run; ``runs/<script>/`` for a ``--quick`` one (:func:`parse_args` applies it),
+  so a smoke run never overwrites committed results.
 * :func:`markdown_table` and :func:`fmt`: formatting for result tables (those of :mod:`nftorch.tables`,
   re-exported here for the scripts).
 * :func:`run_jobs`: a list of jobs on spawned worker processes (one torch thread each), with a bar.
@@ -28,13 +31,17 @@ import ast
 import dataclasses
 import inspect
 import re
+import sys
 import textwrap
 import typing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
+from pathlib import Path
 from typing import Sequence
 
 from nftorch.tables import fmt, markdown_table  # noqa: F401 - re-exported for the scripts
+
+RUNS = "runs"  #: gitignored folder of the quick (smoke) runs' outputs, :func:`default_out`
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -74,6 +81,8 @@ def build_parser(cls: type, description: str | None = None) -> argparse.Argument
         dashed, under = "--" + f.name.replace("_", "-"), "--" + f.name
         names = [dashed] + ([under] if under != dashed else [])
         help_text = docs.get(f.name, "").replace("%", "%%")  # argparse %-formats help strings
+        if f.name == "out" and _writes_quick_runs(cls):
+            help_text += f"; with --quick: {default_out(_script_of(cls), default, quick=True)}"
         if kind is bool:
             if default:
                 parser.add_argument(*[n.replace("--", "--no-", 1) for n in names], dest=f.name,
@@ -88,9 +97,33 @@ def build_parser(cls: type, description: str | None = None) -> argparse.Argument
     return parser
 
 
+def default_out(script: str, committed: str, quick: bool) -> str:
+    """Where ``experiments/<script>.py`` writes when not given ``--out``: its committed results folder
+    ``committed`` for a full run, ``runs/<script>`` (gitignored) for a ``--quick`` one, so that a smoke
+    run never overwrites committed results. Relative to the working directory (the repository root)."""
+    return f"{RUNS}/{script}" if quick else committed
+
+
 def parse_args(cls: type, argv: Sequence[str] | None = None, description: str | None = None):
-    """Parse ``argv`` (default ``sys.argv[1:]``) into an instance of the dataclass ``cls``."""
-    return cls(**vars(build_parser(cls, description).parse_args(argv)))
+    """Parse ``argv`` (default ``sys.argv[1:]``) into an instance of the dataclass ``cls``.
+
+    A script with ``quick`` and ``out`` options run with ``--quick`` and no ``--out`` gets
+    :func:`default_out`'s folder, not the ``out`` default (its committed results)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = cls(**vars(build_parser(cls, description).parse_args(argv)))
+    if _writes_quick_runs(cls) and "out" not in explicit_options(cls, argv):
+        args = dataclasses.replace(args, out=default_out(_script_of(cls), args.out, args.quick))
+    return args
+
+
+def _writes_quick_runs(cls: type) -> bool:
+    """Whether the options ``cls`` have ``quick`` and ``out`` (the scripts :func:`default_out` is for)."""
+    return {"quick", "out"} <= {f.name for f in dataclasses.fields(cls)}
+
+
+def _script_of(cls: type) -> str:
+    """``NAME`` of the ``experiments/NAME.py`` that defines ``cls``."""
+    return Path(inspect.getfile(cls)).stem
 
 
 def explicit_options(cls: type, argv: Sequence[str]) -> set[str]:

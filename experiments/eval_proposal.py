@@ -42,7 +42,7 @@ from matplotlib.figure import Figure
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import explicit_options, fmt, markdown_table, parse_args  # noqa: E402
+from common import default_out, explicit_options, fmt, markdown_table, parse_args  # noqa: E402
 
 from nftorch import MPCConfig, MPCPlanner, resolve_scenario  # noqa: E402
 from nftorch.errors import CheckpointError, ConfigError  # noqa: E402
@@ -79,7 +79,7 @@ class Args:
     than 2 when the cores are shared)"""
     quick: bool = False
     """smoke test: budgets 4,8, 1 seed, 2 scenarios, every 2nd step, max_minutes 9; default checkpoint
-    runs/proposal-quick/proposal.pt (train_proposal.py --quick) and out runs/proposal-quick/eval"""
+    runs/train_proposal/proposal.pt (what train_proposal.py --quick writes)"""
 
 
 QUICK = {"budgets": "4,8", "seeds": 1, "n_scenarios": 2, "state_every": 2, "max_minutes": 9.0}
@@ -217,9 +217,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         given = explicit_options(Args, argv)
         args = dataclasses.replace(args, **{k: v for k, v in QUICK.items() if k not in given})
         if "checkpoint" not in given:  # what train_proposal.py --quick writes
-            args.checkpoint = "runs/proposal-quick/proposal.pt"
-        if "out" not in given:  # never over the committed results
-            args.out = "runs/proposal-quick/eval"
+            args.checkpoint = str(Path(default_out("train_proposal", "", quick=True)) / "proposal.pt")
     if args.threads:
         torch.set_num_threads(args.threads)
     try:

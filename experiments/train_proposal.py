@@ -126,7 +126,7 @@ class Args:
     """ignore a saved training state and train from scratch (the dataset is still reused)"""
     quick: bool = False
     """smoke test: 3+1+1 tiny scenarios (2-3 aircraft), samples 16, horizon 2, 15 min, 2 epochs, 1 worker;
-    writes to --out (default runs/proposal-quick) and keeps its data there too"""
+    writes to --out (default runs/train_proposal) and keeps its data there too"""
 
 
 QUICK = {"n_train": 3, "n_val": 1, "n_test": 1, "samples": 16, "horizon": 2, "max_minutes": 15.0,
@@ -412,8 +412,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     given = explicit_options(Args, argv)
     if args.quick:
         args = dataclasses.replace(args, **{k: v for k, v in QUICK.items() if k not in given})
-        if "out" not in given:
-            args.out = "runs/proposal-quick"
         if "data" not in given:
             args.data = str(Path(args.out) / "data")
     if args.threads:
