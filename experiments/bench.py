@@ -39,7 +39,6 @@ variants in turn, round after round, so that their ratios see the same load.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -54,6 +53,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import default_out  # noqa: E402
+from nftorch.io import atomic_write_text, write_result_json  # noqa: E402
 from nftorch.tables import markdown_table  # noqa: E402
 
 OUT = "experiments/results/bench"  # a full run's output directory (committed)
@@ -157,17 +157,6 @@ def _rollout_fns(rollout_fn, loop, x0, z, n_segments: int, steps: int, **kw):
         _loss(traj, loop).backward()
 
     return fwd, fwd_grad, fwd_bwd
-
-
-def _finite(obj):
-    """``obj`` with non-finite floats replaced by None (strict JSON)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 def md_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
@@ -652,8 +641,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "python experiments/benc
         report["plot"] = str(plot)
     text = render(report)
     print(text)
-    (out / "bench.md").write_text(text + "\n")
-    (out / "bench.json").write_text(json.dumps(_finite(report), indent=2, allow_nan=False, default=str) + "\n")
+    atomic_write_text(out / "bench.md", text + "\n")
+    write_result_json(out / "bench.json", report)  # non-finite floats as null
     return 0
 
 
