@@ -27,7 +27,7 @@ import torch
 
 from .errors import ConfigError
 from .physics.dynamics import turn_radius as _turn_radius
-from .physics.geometry import planar_norm
+from .physics.geometry import inside_turning_circle, planar_norm
 from .rollout import ClosedLoop
 from .units import wrap_angle
 
@@ -100,11 +100,13 @@ def goals_from_params(
         dist = planar_norm(to_dest)
         capture = rng >= dist
         if domain.extend:
-            # the destination is out of reach of a turn from the current heading when it lies
-            # inside a turning circle: dist < 2 R sin|err|; then fly straight on (extend) and come back
+            # the destination is out of reach of a turn from the current heading when it lies inside a
+            # turning circle; then fly straight on (extend) and come back. The bearing error is clamped
+            # at 90 deg, so that behind the aircraft a destination within 2 R counts as out of reach even
+            # outside the circles (kept as flown: the circles' own test changes trajectories)
             err = wrap_angle(psi_ref - state[..., 2])
-            reach = 2.0 * turn_radius(state[..., 3], loop) * torch.sin(err.abs().clamp_max(0.5 * math.pi))
-            extend = capture & (dist < reach)
+            sin_err = torch.sin(err.abs().clamp_max(0.5 * math.pi))
+            extend = capture & inside_turning_circle(dist, sin_err, turn_radius(state[..., 3], loop))
             psi = torch.where(extend, state[..., 2], psi)
             capture = capture & ~extend
         psi = torch.where(capture, psi_ref, psi)

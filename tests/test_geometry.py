@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from nftorch.costs import CostContext, SoftCostTemps, hinge, soft_barrier
-from nftorch.physics.geometry import masked_pairwise_distances, pairwise_distances
+from nftorch.physics.geometry import inside_turning_circle, masked_pairwise_distances, pairwise_distances
 from nftorch.rollout import Trajectory
 
 
@@ -106,3 +106,54 @@ def test_differentiable_distances_have_finite_gradients_where_hypot_has_none():
         d = masked_pairwise_distances(xy[..., 0], xy[..., 1], active, differentiable=differentiable)
         (grad,) = torch.autograd.grad(torch.where(torch.isfinite(d), d, 0.0).sum(), xy)
         assert bool(torch.isfinite(grad).all()) == differentiable
+
+
+
+def test_inside_turning_circle_is_the_two_circles_at_every_bearing():
+    # brute force: the point in the aircraft's frame against the circles centred abeam at (0, +-R), at
+    # headings and bearing errors all round (behind the aircraft included), away from the circles' edges
+    g = torch.Generator().manual_seed(5)
+    n = 20000
+    theta = 2 * math.pi * torch.rand(n, generator=g, dtype=torch.float64)
+    err = 2 * math.pi * torch.rand(n, generator=g, dtype=torch.float64) - math.pi
+    d = 12.0 * torch.rand(n, generator=g, dtype=torch.float64)
+    radius = 2.0 + 4.0 * torch.rand(n, generator=g, dtype=torch.float64)
+    px, py = d * torch.cos(err), d * torch.sin(err)  # in the aircraft's frame
+    gap = torch.minimum(torch.hypot(px, py - radius), torch.hypot(px, py + radius)) - radius
+    clear = gap.abs() > 1e-9
+    inside = inside_turning_circle(d, torch.sin(err), radius)
+    assert torch.equal(inside[clear], (gap < 0)[clear])
+    # the homogeneous form of terminal_heading_goal: (d^2, cross product of the heading with the offset)
+    dx, dy = d * torch.cos(theta + err), d * torch.sin(theta + err)
+    cross = torch.cos(theta) * dy - torch.sin(theta) * dx
+    assert torch.equal(inside_turning_circle(dx * dx + dy * dy, cross, radius)[clear], (gap < 0)[clear])
+    behind = err.abs() > 0.5 * math.pi
+    assert (inside & behind).any() and (~inside & behind & (d < 2 * radius)).any()  # both kinds seen
+    one = torch.ones((), dtype=torch.float64)
+    assert not inside_turning_circle(0.0 * one, 0.0 * one, 5.0 * one)  # the aircraft itself, (d^2, d sin e)
+    assert not inside_turning_circle(4.0 * one, math.sin(math.pi) * one, 5.0 * one)  # 4 nm dead astern
+    assert inside_turning_circle(4.0 * one, math.sin(math.radians(150)) * one, 5.0 * one)  # 4 < 2 R sin 150
+
+
+def _capture_heading(dist_nm: float, off_deg: float) -> float:
+    """The heading (deg) goals_from_params gives an aircraft at 450 kt heading ``off_deg`` away from a
+    destination ``dist_nm`` east, on a capturing range (0: aimed at it; ``off_deg``: straight on)."""
+    from nftorch.goals import GoalDomain, goals_from_params
+    from nftorch.scenario import Aircraft, Scenario
+    from nftorch.simulation import ModelConfig, build_closed_loop, initial_state
+
+    sc = Scenario("terminal", 300.0, (Aircraft("AC1", 0.0, 0.0, off_deg, 450.0, dist_nm, 0.0, 0.0),))
+    loop = build_closed_loop(sc, ModelConfig(), torch.float64)
+    z = torch.tensor([[[1.0, 0.5]]], dtype=torch.float64)
+    return math.degrees(float(goals_from_params(z, initial_state(sc), loop, GoalDomain())[0, 0, 2]))
+
+
+def test_the_extend_rule_clamps_the_bearing_error_at_90_degrees():
+    # goals_from_params tests the turning circles with the bearing error clamped at 90 deg: behind the
+    # aircraft a destination within 2 R (10.2 nm at 450 kt) counts as out of reach even outside the
+    # circles, where the terminal pursuit's test (tests/test_terminal.py) turns to it. Kept as flown:
+    # the circles' own test changes the trajectories of such aircraft
+    assert _capture_heading(6.0, 100.0) == pytest.approx(100.0)  # inside: 6 < 2 R sin 100 = 10.07
+    assert _capture_heading(12.0, 150.0) == pytest.approx(0.0)  # beyond 2 R: aimed at the destination
+    assert _capture_heading(8.0, 150.0) == pytest.approx(150.0)  # outside the circles (8 > 2 R sin 150), on
+    assert _capture_heading(6.0, 180.0) == pytest.approx(180.0)  # dead astern, on

@@ -1,4 +1,4 @@
-"""Planar geometry: lengths of ``(..., 2)`` vectors, distances between aircraft.
+"""Planar geometry: lengths of ``(..., 2)`` vectors, distances between aircraft, turning circles.
 
 ``torch.linalg.vector_norm(v, dim=-1)`` over a last dimension of 2 runs a general reduction kernel;
 on the CPU it was 3-10x slower than the elementwise ``hypot`` of the two components, and in the
@@ -54,3 +54,26 @@ def masked_pairwise_distances(x: torch.Tensor, y: torch.Tensor, active: torch.Te
         dist = pairwise_distances(x, y)
     both = active.unsqueeze(-2) & active.unsqueeze(-3)
     return torch.where(both & ~eye, dist, torch.full_like(dist, math.inf))
+
+
+def inside_turning_circle(distance: torch.Tensor, sin_error: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
+    """Does a point lie strictly inside one of the two turning circles of an aircraft?
+
+    Args (broadcast together, any shape, one length unit): ``distance`` ``d`` of the point from the
+    aircraft, ``sin_error`` the sine of its bearing off the heading ``e``, ``radius`` ``R`` of the
+    aircraft's tightest turn (:func:`~nftorch.physics.dynamics.turn_radius`). The test is homogeneous,
+    so ``d`` and ``sin e`` may both be scaled by ``d``: ``(d^2, d sin e)``, where ``d sin e`` is the
+    cross product of the unit heading with the point's offset, needs no angle.
+
+    Returns:
+        bool, ``d < 2 R |sin e|``.
+
+    In the aircraft's frame (heading along +x) the circles are centred abeam at ``c = (0, +-R)``. The
+    point ``p = d (cos e, sin e)`` lies inside one of them iff ``|p - c|^2 < R^2`` for one sign, i.e.
+    ``d^2 - 2 R d sin e < 0`` or ``d^2 + 2 R d sin e < 0``, i.e. ``d^2 < 2 R d |sin e|``: for ``d > 0``,
+    ``d < 2 R |sin e|`` at every bearing, behind the aircraft (``|e| > 90`` deg) included. The aircraft
+    itself (``d = 0``) lies on both circles, not inside: so says the scaled form; the plain one, given a
+    bearing there, says inside unless ``sin e = 0``. No turn reaches a point inside a circle; a turn
+    and a straight line reach any other.
+    """
+    return distance < 2.0 * radius * sin_error.abs()

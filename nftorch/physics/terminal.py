@@ -19,6 +19,7 @@ from __future__ import annotations
 import torch
 
 from .dynamics import turn_radius
+from .geometry import inside_turning_circle
 
 
 def terminal_heading_goal(
@@ -36,12 +37,13 @@ def terminal_heading_goal(
     """``(mask, goal_x, goal_y)``, each of the shape of ``x`` (any, e.g. ``(A, B)``): ``mask`` the
     aircraft within ``reach`` (internal units) of their destination, ``goal`` the point their heading
     steers to (the destination, or a point straight ahead at the destination's distance while it is
-    inside a turning circle: ``dist^2 < 2 R |cross|``, ``cross`` = ``dist sin(bearing error)``)."""
+    inside a turning circle, :func:`~nftorch.physics.geometry.inside_turning_circle` of ``dist^2`` and
+    the cross product ``dist sin(bearing error)``)."""
     tx, ty = dest_x - x, dest_y - y
     dist2 = torch.addcmul(tx * tx, ty, ty)
     dist = dist2.sqrt()
-    cross = torch.addcmul(cos_theta * ty, sin_theta, tx, value=-1.0).abs()
-    inside = dist2 < 2.0 * turn_radius(u, k_theta, lateral_accel_max) * cross
+    cross = torch.addcmul(cos_theta * ty, sin_theta, tx, value=-1.0)
+    inside = inside_turning_circle(dist2, cross, turn_radius(u, k_theta, lateral_accel_max))
     goal_x = torch.where(inside, torch.addcmul(x, dist, cos_theta), dest_x.expand_as(x))
     goal_y = torch.where(inside, torch.addcmul(y, dist, sin_theta), dest_y.expand_as(y))
     return dist < reach, goal_x, goal_y
