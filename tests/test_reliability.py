@@ -2,13 +2,16 @@
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
 
-from nftorch import MPCPlanner, Scenario, paper3, random_encounter, ring, simulate
+from broken_planners import breakable, direct_planner  # noqa: F401  (fixtures)
+from nftorch import MPCPlanner, Scenario, paper3, random_encounter, simulate
 from nftorch.cli import main
 from nftorch.errors import NumericalError
+from nftorch.scenario import load_scenario
 
 SMALL = dict(samples=16, horizon=3, max_minutes=30.0)
 
@@ -49,12 +52,38 @@ def test_an_aircraft_at_its_destination_has_arrived_at_once():
     assert result.metrics.arrival_time_min["AC1"] == 0.0
 
 
+RECORDED_1200 = (Path(__file__).resolve().parents[1]
+                 / "experiments/results/traffic/recorded/switzerland-20180801T1200Z.json")
+
+
+def _thirty_aircraft():
+    """The traffic benchmark's recorded 12:00 snapshot (flight levels flattened): 30 aircraft, and
+    conflicts from the first minutes: BAW2591 crosses a stream of four 1.6-3.6 min in."""
+    sc = load_scenario(RECORDED_1200)
+    assert sc.n_aircraft == 30
+    return sc
+
+
+THIRTY = dict(samples=8, horizon=2, max_minutes=9.0)
+
+
+@pytest.mark.usefixtures("breakable")
 def test_thirty_aircraft():
-    sc = ring(30)
-    nf = simulate(sc, 20.0)
-    assert torch.isfinite(nf.trajectory.states).all() and nf.metrics.los_count == 0
-    mpc = MPCPlanner(samples=8, horizon=2, max_minutes=9.0).run(sc, progress=False)
-    assert torch.isfinite(mpc.trajectory.states).all() and mpc.metrics.los_count == 0
+    """Thirty aircraft where the field alone loses separation (four pairs, closest 4.71 nm): the
+    planner keeps 5 nm (measured 5.30 nm; planner seeds 0-4 in float32 and float64: 5.05-5.30), a
+    planner flying the direct plan does not (4.86 nm: the test below)."""
+    sc = _thirty_aircraft()
+    nf = simulate(sc, 9.0)
+    assert torch.isfinite(nf.trajectory.states).all() and nf.metrics.los_count > 0
+    mpc = MPCPlanner(**THIRTY).run(sc, progress=False)
+    assert torch.isfinite(mpc.trajectory.states).all()
+    assert mpc.metrics.los_count == 0, mpc.metrics.los_events
+
+
+def test_thirty_aircraft_need_the_plan(direct_planner):
+    """The encounter of ``test_thirty_aircraft`` tells a planner from none: flying the direct plan at
+    every step (tests/broken_planners.py) loses separation there."""
+    assert MPCPlanner(**THIRTY).run(_thirty_aircraft(), progress=False).metrics.los_count > 0
 
 
 def test_a_non_finite_state_stops_the_run_naming_step_aircraft_and_quantity(monkeypatch, tmp_path, capsys):
@@ -103,37 +132,63 @@ def test_non_finite_candidates_are_infeasible_not_fatal(monkeypatch):
     assert info.best_index != 0 and math.isfinite(info.best_cost)
 
 
-def _safety_suite(n_encounters, mpc_every):
+def _encounter(k):
+    return random_encounter(2 + k % 9, seed=1000 + k)  # 2..10 aircraft
+
+
+def _safety_suite(n_encounters, mpc_encounters, cleared=False):
+    """The field alone on encounters ``0..n_encounters-1``, the planner on ``mpc_encounters``: no
+    loss of separation, and the speed envelope held in every step flown on a cleared plan (with
+    ``cleared``, every step's plan is cleared: no fallback step leaves the envelope unchecked)."""
     for k in range(n_encounters):
-        n = 2 + k % 9  # 2..10 aircraft
-        sc = random_encounter(n, seed=1000 + k)
+        sc = _encounter(k)
         nf = simulate(sc, 120.0).metrics
         assert nf.los_count == 0, (sc.name, "pure NF", nf.los_events)
-        if k % mpc_every == 0:
-            result = MPCPlanner(samples=16, horizon=3, max_minutes=45.0, seed=k).run(sc, progress=False)
-            m = result.metrics
-            assert m.los_count == 0, (sc.name, "MPC", m.los_events)
-            fell_back = set(result.fallback_steps)
-            # whenever a feasible plan was found, the executed segment stays inside the envelope
-            traj = result.trajectory
-            s = result.config.steps_per_segment
-            for step in range(result.mpc_steps):
-                if step in fell_back:
-                    continue
-                seg = slice(step * s + 1, (step + 1) * s + 1)
-                flying = traj.active[0, :, step * s : (step + 1) * s]
-                speed = traj.speeds_kt[0, :, seg][flying]
-                assert ((speed >= 366 - 1e-6) & (speed <= 540 + 1e-6)).all(), (sc.name, step)
+    for k in mpc_encounters:
+        sc = _encounter(k)
+        result = MPCPlanner(samples=16, horizon=3, max_minutes=45.0, seed=k).run(sc, progress=False)
+        m = result.metrics
+        assert m.los_count == 0, (sc.name, "MPC", m.los_events)
+        fell_back = set(result.fallback_steps)
+        assert not (cleared and fell_back), (sc.name, "fallback steps", sorted(fell_back))
+        # whenever a feasible plan was found, the executed segment stays inside the envelope
+        traj = result.trajectory
+        s = result.config.steps_per_segment
+        for step in range(result.mpc_steps):
+            if step in fell_back:
+                continue
+            seg = slice(step * s + 1, (step + 1) * s + 1)
+            flying = traj.active[0, :, step * s : (step + 1) * s]
+            speed = traj.speeds_kt[0, :, seg][flying]
+            assert ((speed >= 366 - 1e-6) & (speed <= 540 + 1e-6)).all(), (sc.name, step)
 
 
+#: the encounters of the short sweep the planner flies: the field alone keeps 5 nm in every encounter
+#: of the sweep, so these are the ones in which a planner flying the direct plan at every step does
+#: not (random-9-s1007: 4.86 nm at 21.1 min, random-10-s1008: 4.88 nm at 23.5 min; the only two of
+#: encounters 0-11, four of 0-23). The planner clears every step's plan there (planner seeds 0-3:
+#: no fallback step, closest 5.72-7.13 nm).
+SHORT_SWEEP_MPC = (7, 8)
+
+
+@pytest.mark.usefixtures("breakable")
 def test_safety_short_sweep():
     """A short seeded version of the property suite (the long one is marked slow)."""
-    _safety_suite(12, mpc_every=3)
+    _safety_suite(12, SHORT_SWEEP_MPC, cleared=True)
+
+
+@pytest.mark.slow
+def test_safety_short_sweep_needs_the_plan(direct_planner):
+    """The short sweep's planner encounters tell a planner from none: flying the direct plan at every
+    step (tests/broken_planners.py) loses separation in each of them."""
+    for k in SHORT_SWEEP_MPC:
+        result = MPCPlanner(samples=16, horizon=3, max_minutes=30.0, seed=k).run(_encounter(k), progress=False)
+        assert result.metrics.los_count > 0, _encounter(k).name
 
 
 @pytest.mark.slow
 def test_safety_property_suite_200_encounters():
-    _safety_suite(200, mpc_every=1)
+    _safety_suite(200, range(200))
 
 
 def test_same_command_same_seed_same_result_json(tmp_path):
