@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from broken_planners import breakable  # noqa: F401  (a fixture)
 from nftorch.errors import ConfigError
 from nftorch.sampler import AnnealingSchedule, annealing_sampler, log_cost_ratio
 
@@ -77,10 +78,29 @@ def test_infinite_costs_are_never_entered_and_are_left():
     assert tv < 0.03, tv
 
 
+@pytest.mark.usefixtures("breakable")
 def test_all_infinite_costs_do_not_crash_and_move_by_the_proposal_ratio():
     costs = np.full(100, np.inf)
     chain = annealing_sampler(costs, np.zeros(100), torch.Generator().manual_seed(0))
-    assert chain.acceptance_rate == 1.0 and chain.best in range(100)
+    # inf / inf counts as a cost ratio of 1, and so is a uniform g's: every proposal is accepted
+    assert chain.acceptance_rate == 1.0 and np.array_equal(chain.states, np.arange(100))
+    # every state ties: the "first" rule keeps the earliest (the warm start), "paper" the latest
+    assert chain.best == 0
+    paper = annealing_sampler(costs, np.zeros(100), torch.Generator().manual_seed(0), best="paper")
+    assert paper.best == 99
+    # with a non-uniform g the chain moves by g's ratio alone, as it does over equal finite costs
+    log_g = np.log(np.random.default_rng(1).uniform(0.1, 2.0, 100))
+    moved = annealing_sampler(costs, log_g, torch.Generator().manual_seed(4))
+    equal = annealing_sampler(np.ones(100), log_g, torch.Generator().manual_seed(4))
+    assert np.array_equal(moved.states, equal.states) and 0.3 < moved.acceptance_rate < 0.95
+    assert moved.best == 0
+    # finite costs among them: the first is always entered, a lower one too (80 only with
+    # probability 2 / 2.5), and the best is the lowest finite cost the chain visited
+    costs[[30, 60, 80]] = [3.0, 2.0, 2.5]
+    mixed = annealing_sampler(costs, np.zeros(100), torch.Generator().manual_seed(0))
+    visited = np.unique(mixed.states)
+    finite = visited[np.isfinite(costs[visited])]
+    assert {30, 60} <= set(finite.tolist()) and mixed.best == finite[np.argmin(costs[finite])] == 60
 
 
 def test_best_state_is_the_lowest_cost_chain_state():
