@@ -5,23 +5,55 @@ import math
 import pytest
 import torch
 
+from broken_planners import breakable  # noqa: F401  (a fixture)
 from nftorch import GoalDomain, MPCConfig, MPCPlanner, paper3, paper6, random_encounter
 from nftorch.errors import ConfigError
 from nftorch.goals import goals_from_params
 from nftorch.scenario import Scenario
 from nftorch.simulation import build_closed_loop, initial_state
+from nftorch.units import state_to_internal
 
 SMALL = dict(samples=24, horizon=3, max_minutes=15.0)
 
 
+@pytest.mark.usefixtures("breakable")
 def test_plan_returns_goals_and_info():
+    """From paper3 60 nm out, where the direct plan conflicts within the horizon (the three meet at
+    the centre in 8 min), the paper's planner returns a cleared plan, not the direct one, whose goals
+    lie in the goal domain, and the chain's best state."""
     sc = paper3()
-    plan, info = MPCPlanner(MPCConfig.paper(**SMALL)).plan(sc)  # the paper's planner: every sample drawn
+    state = sc.initial_state()
+    state[:, :2] *= 0.3  # 60 nm from the centre, heading for it
+    planner = MPCPlanner(MPCConfig.paper(**SMALL))  # the paper's planner: every sample drawn
+    plan, info = planner.plan(sc, state)
     assert plan.z.shape == (3, 3, 2) and plan.goals_nm.shape == (3, 3, 2) and plan.goal_headings_deg.shape == (3, 3)
     assert ((plan.z >= 0) & (plan.z <= 1)).all()
-    assert 0 <= info.feasible_count <= 24 and 0 <= info.acceptance_rate <= 1
-    assert len(info.cost_history) == 24
-    assert info.best_cost == min(info.cost_history[1:])  # Table 2: the best of states 1..maxsteps
+    # the direct plan (the nominal one: mid range, straight at the destination) conflicts; the plan
+    # does not, and is what the info says it is
+    internal = state_to_internal(state, sc.workspace_radius_nm)
+    _, direct = planner.evaluate(sc, internal, torch.full((1, 3, 3, 2), 0.5, dtype=torch.float64))
+    _, chosen = planner.evaluate(sc, internal, plan.z.unsqueeze(0))
+    assert not bool(direct.feasible[0]) and 0 < float(direct.violation[0]) < math.inf
+    assert bool(chosen.feasible[0]) and float(chosen.violation[0]) == 0.0
+    assert not info.fallback and 0 < info.feasible_count < 24
+    assert math.isfinite(info.best_cost) and float(chosen.value[0]) == pytest.approx(info.best_cost, rel=1e-6)
+    assert float((plan.z - 0.5).abs().max()) > 0.05
+    # Table 2: the best of the chain's states 1..maxsteps (the lowest finite cost it visited)
+    assert len(info.cost_history) == 24 and 0 < info.acceptance_rate < 1
+    assert info.best_cost == min(info.cost_history[1:])
+    # each goal within the domain's range of where the aircraft is predicted at its segment's start,
+    # in the bearing window around its destination, and inside the workspace
+    domain, s = GoalDomain(), planner.config.steps_per_segment
+    start = plan.predicted.positions_nm[0, :, 0 : 3 * s : s].double()  # (A, N, 2)
+    goals = plan.goals_nm.double()
+    reach = (goals - start).norm(dim=-1)
+    assert ((reach >= domain.range_nm[0] - 1e-3) & (reach <= domain.range_nm[1] + 1e-3)).all(), reach
+    to_goal, to_dest = goals - start, sc.destinations()[:, None, :2] - start
+    off = torch.atan2(to_goal[..., 1], to_goal[..., 0]) - torch.atan2(to_dest[..., 1], to_dest[..., 0])
+    off = torch.rad2deg(torch.remainder(off + math.pi, 2 * math.pi) - math.pi)
+    assert (off.abs() <= domain.bearing_deg + 1e-3).all(), off
+    limit = sc.workspace_radius_nm - sc.radii() - domain.margin_nm
+    assert (goals.norm(dim=-1) <= limit[:, None] + 1e-3).all()
     assert info.plan_time_s >= info.rollout_time_s > 0
 
 
