@@ -6,7 +6,8 @@ import math
 import pytest
 import torch
 
-from nftorch import MPCConfig, MPCPlanner, paper3, random_encounter
+from broken_planners import breakable, direct_planner  # noqa: F401  (fixtures)
+from nftorch import MPCConfig, MPCPlanner, paper3, random_encounter, simulate
 from nftorch.errors import ConfigError
 from nftorch.faults import Fault, GroundLink, parse_fault
 
@@ -91,13 +92,32 @@ def test_ground_link_bookkeeping():
     assert flown == [[1.0, 1.0], [1.5, 1.5], [0.0, 0.0], [4.0, 4.0], [5.0, 5.0]]
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_link_loss_sweep_keeps_separation(seed):
-    sc = random_encounter(4 + seed % 3, seed=300 + seed)
-    result = MPCPlanner(samples=16, horizon=3, max_minutes=60.0, seed=seed).run(
-        sc, progress=False, faults=["link-loss:3-30"]
+LINK_LOSSES = [("link-loss:3-30", 0), ("link-loss:6-30", 1), ("link-loss:3-30:BAW2591,BEL5HR,CFG2CY", 2),
+               ("link-loss:3-30:BAW2591", 3)]
+
+
+@pytest.mark.usefixtures("breakable")
+@pytest.mark.parametrize("fault, seed", LINK_LOSSES)
+def test_link_loss_sweep_keeps_separation(fault, seed):
+    """On the recorded cluster (``_cluster``), whose conflicts come 1.6-3.6 min in, the field alone
+    loses separation (4 pairs, closest 4.72 nm), and so does a planner flying the direct plan
+    (4.86 nm, and nobody home in 30 min: the test below). The plans received before the link is
+    lost carry the aircraft through those conflicts and home within 30 min (measured for each fault
+    at planner seeds 0-3: closest 5.06-5.30 nm)."""
+    result = MPCPlanner(samples=16, horizon=3, max_minutes=30.0, seed=seed).run(
+        _cluster(), progress=False, faults=[fault]
     )
-    assert result.metrics.los_count == 0
+    assert result.metrics.los_count == 0, result.metrics.los_events
+    assert result.metrics.all_arrived
+
+
+def test_link_loss_sweep_needs_the_plan(direct_planner):
+    """The sweep's encounter tells a planner from none: the field alone loses separation there, and
+    so does a planner that flies the direct plan at every step (tests/broken_planners.py)."""
+    assert simulate(_cluster(), 6.0).metrics.los_count > 0
+    result = MPCPlanner(samples=16, horizon=3, max_minutes=6.0).run(_cluster(), progress=False,
+                                                                    faults=["link-loss:3-30"])
+    assert result.metrics.los_count > 0
 
 
 # ----------------------------------------------------------------------------------- wind
