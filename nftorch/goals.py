@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import torch
 
 from .errors import ConfigError
+from .modes import GoalReference, coerce_modes
 from .physics.dynamics import turn_radius as _turn_radius
 from .physics.geometry import inside_turning_circle, planar_norm
 from .rollout import ClosedLoop
@@ -54,7 +55,7 @@ class GoalDomain:
 
     range_nm: tuple[float, float] = (20.0, 150.0)
     bearing_deg: float = 30.0
-    reference: str = "destination"
+    reference: GoalReference = GoalReference.DESTINATION
     margin_nm: float = 5.0
     capture: bool = True
     extend: bool = True
@@ -65,8 +66,7 @@ class GoalDomain:
             raise ConfigError(f"goal range_nm must satisfy 0 < min < max, got {self.range_nm!r}")
         if not (0 < self.bearing_deg <= 180):
             raise ConfigError(f"goal bearing_deg must be in (0, 180], got {self.bearing_deg!r}")
-        if self.reference not in ("destination", "heading"):
-            raise ConfigError(f"goal reference must be 'destination' or 'heading', got {self.reference!r}")
+        coerce_modes(self, "goal ", reference=GoalReference)
         if not (self.margin_nm >= 0):
             raise ConfigError(f"goal margin_nm must be >= 0, got {self.margin_nm!r}")
 

@@ -57,6 +57,8 @@ def to_jsonable(obj: Any, _where: str = "result") -> Any:
     be dumped with ``json.dumps(..., allow_nan=False)``. Anything else is a TypeError naming where
     in ``obj`` it sits.
     """
+    if isinstance(obj, enum.Enum):  # before str: a mode is a str enum
+        return to_jsonable(obj.value, _where)
     if obj is None or isinstance(obj, (str, bool)):
         return obj
     if isinstance(obj, float):

@@ -19,23 +19,31 @@ from typing import Callable
 
 import torch
 
+from .costs import better as ranks_better
 from .costs import CostEval, SoftCostTemps, hinge, huber_abs, soft_barrier, soft_cost  # noqa: F401 - re-exported
 from .errors import ConfigError
+from .modes import Optimizer, coerce_modes
 
 
 @dataclass(frozen=True)
 class RefineConfig:
-    """Refinement settings (``steps = 0`` disables refinement).
+    """Gradient refinement of each step's best sampled plans (``steps = 0`` disables it).
 
-    steps: optimiser steps; lr: learning rate in the unconstrained ``w = logit(z)`` space;
-    top_k: how many of the best sampled candidates are refined (batched); optimizer: ``adam`` or
-    ``lbfgs``; temps: the surrogate's temperatures.
+    Attributes:
+        steps: optimiser steps on the softened cost per MPC step; each costs a forward and a backward
+            rollout of ``top_k`` plans. 0: off.
+        lr: learning rate in the unconstrained ``w = logit(z)`` space: larger moves the goals
+            further per step, and overshoots more.
+        top_k: how many of the best sampled candidates are refined, in one batch: more start points,
+            at a proportional cost.
+        optimizer: ``adam`` or ``lbfgs`` (:class:`~nftorch.modes.Optimizer`).
+        temps: the softened cost's temperatures and weights.
     """
 
     steps: int = 0
     lr: float = 0.3
     top_k: int = 4
-    optimizer: str = "adam"
+    optimizer: Optimizer = Optimizer.ADAM
     temps: SoftCostTemps = field(default_factory=SoftCostTemps)
 
     def __post_init__(self) -> None:
@@ -45,8 +53,7 @@ class RefineConfig:
             raise ConfigError(f"refine top_k must be a positive integer, got {self.top_k!r}")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and 0 < self.lr <= 100):
             raise ConfigError(f"refine lr must be in (0, 100], got {self.lr!r}")
-        if self.optimizer not in ("adam", "lbfgs"):
-            raise ConfigError(f"refine optimizer must be 'adam' or 'lbfgs', got {self.optimizer!r}")
+        coerce_modes(self, "refine ", optimizer=Optimizer)
 
 
 @dataclass
@@ -78,7 +85,7 @@ class BestIterates:
 
     def update(self, z: torch.Tensor, value: torch.Tensor, violation: torch.Tensor) -> None:
         """Record the iterates ``z`` of the next evaluation and their hard cost."""
-        better = (value < self.value) | ((value == self.value) & (violation < self.violation))
+        better = ranks_better(value, violation, self.value, self.violation)
         self.z[better] = z[better]
         self.value[better], self.violation[better] = value[better], violation[better]
         self.evaluation[better] = self.values.shape[0]

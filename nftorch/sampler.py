@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from .errors import ConfigError
+from .modes import Acceptance, AnnealingKind, ChainBest, coerce_modes
 
 
 @dataclass(frozen=True)
@@ -48,13 +49,12 @@ class AnnealingSchedule:
     ``"geometric"`` (``j_start (j_end / j_start)^(k/K)``).
     """
 
-    kind: str = "constant"
+    kind: AnnealingKind = AnnealingKind.CONSTANT
     j_start: float = 1.0
     j_end: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.kind not in ("constant", "linear", "geometric"):
-            raise ConfigError(f"annealing kind must be constant, linear or geometric, got {self.kind!r}")
+        coerce_modes(self, "annealing ", kind=AnnealingKind)
         for name in ("j_start", "j_end"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -69,8 +69,8 @@ class AnnealingSchedule:
         return self.j_start * (self.j_end / self.j_start) ** frac
 
 
-#: the rules ``annealing_sampler(best=...)`` knows (module docstring)
-BEST_RULES = ("first", "paper")
+#: the rules ``annealing_sampler(best=...)`` knows (module docstring; :class:`~nftorch.modes.ChainBest`)
+BEST_RULES = ChainBest.choices()
 
 
 class ChainResult(NamedTuple):
@@ -100,8 +100,8 @@ def annealing_sampler(
     log_g: torch.Tensor | np.ndarray,
     generator: torch.Generator,
     schedule: AnnealingSchedule = AnnealingSchedule(),
-    acceptance: str = "correct",
-    best: str = "first",
+    acceptance: Acceptance | str = Acceptance.CORRECT,
+    best: ChainBest | str = ChainBest.FIRST,
 ) -> ChainResult:
     """Run the chain over candidates ``0..K-1`` in order; candidate 0 is ``Theta_0``.
 
@@ -113,10 +113,8 @@ def annealing_sampler(
         acceptance: ``"correct"`` or ``"printed"``.
         best: which state is returned as ``best``, ``"first"`` or ``"paper"`` (module docstring).
     """
-    if acceptance not in ("correct", "printed"):
-        raise ConfigError(f"acceptance must be 'correct' or 'printed', got {acceptance!r}")
-    if best not in BEST_RULES:
-        raise ConfigError(f"best must be one of {BEST_RULES}, got {best!r}")
+    acceptance = Acceptance.coerce(acceptance, "acceptance")
+    best = ChainBest.coerce(best, "best")
     c = np.asarray(torch.as_tensor(costs).detach().cpu().double())
     lg = np.asarray(torch.as_tensor(log_g).detach().cpu().double())
     if c.ndim != 1 or c.shape != lg.shape or c.size == 0:

@@ -37,6 +37,7 @@ from typing import Callable, NamedTuple
 import torch
 
 from ..errors import ConfigError
+from ..modes import PAxis, coerce_modes
 from .field import FieldEval
 
 
@@ -49,7 +50,7 @@ class ControlOutput(NamedTuple):
 
 
 #: the axes ``p_i`` can be projected on (:class:`ControlGains`)
-P_AXES = ("heading", "desired")
+P_AXES = PAxis.choices()
 
 
 @dataclass(frozen=True)
@@ -75,11 +76,10 @@ class ControlGains:
     m: float = 0.1
     length_scale: float = 1.0 / 3.0
     forward_only: bool = True
-    p_axis: str = "heading"
+    p_axis: PAxis = PAxis.HEADING
 
     def __post_init__(self) -> None:
-        if self.p_axis not in P_AXES:
-            raise ConfigError(f"p_axis must be one of {P_AXES}, got {self.p_axis!r}")
+        coerce_modes(self, p_axis=PAxis)
         if self.p_axis != "heading" and self.forward_only:
             raise ConfigError(f"p_axis={self.p_axis!r} needs forward_only=False (forward_only fixes sgn(p) = -1)")
         for name in ("k_u", "k_b", "k_theta", "length_scale"):

@@ -34,6 +34,7 @@ from typing import NamedTuple
 import torch
 
 from ..errors import ConfigError
+from ..modes import Coupling, coerce_modes
 
 #: clamp for quantities that vanish only on contact / at the boundary (normalised length^2)
 _TINY = 1e-12
@@ -66,7 +67,7 @@ class FieldParams:
 
     k: float = 4.0
     eps_nh: float = 1e-3
-    coupling: str = "sensing"
+    coupling: Coupling = Coupling.SENSING
     sensing_range: float = 3.5 / 300.0
     f_level: float = 0.0
     f_threshold: float = 0.1
@@ -78,8 +79,7 @@ class FieldParams:
             raise ConfigError(f"field k must be positive, got {self.k!r}")
         if not (self.eps_nh > 0):
             raise ConfigError(f"field eps_nh must be positive, got {self.eps_nh!r}")
-        if self.coupling not in ("sensing", "product"):
-            raise ConfigError(f"field coupling must be 'sensing' or 'product', got {self.coupling!r}")
+        coerce_modes(self, "field ", coupling=Coupling)
         if not (self.sensing_range > 0):
             raise ConfigError(f"field sensing_range must be positive, got {self.sensing_range!r}")
         if not (self.f_level >= 0) or not (self.f_threshold > 0):
