@@ -103,14 +103,14 @@ def methods(args: Args, base: MPCConfig, same_time_samples: int | None) -> dict[
     rows = {
         "(a) sampler": base,
         "(b) sampler+refine": replace(base, refine=refine),
-        "(d) refine only": replace(base, samples=1, refine=replace(refine, top_k=1)),
+        "(d) refine only": base.with_options(samples=1, refine=replace(refine, top_k=1)),
     }
     if same_time_samples is not None:
-        rows["(c) sampler, same time"] = replace(base, samples=same_time_samples)
+        rows["(c) sampler, same time"] = base.with_options(samples=same_time_samples)
     checkpoint = ROOT / args.proposal if not Path(args.proposal).is_absolute() else Path(args.proposal)
     if checkpoint.exists():
-        rows["(e) learned-30"] = replace(base, samples=30, proposal=str(checkpoint))
-        rows[f"(e) learned-{base.samples}"] = replace(base, proposal=str(checkpoint))
+        rows["(e) learned-30"] = base.with_options(samples=30, proposal=str(checkpoint))
+        rows[f"(e) learned-{base.search.samples}"] = base.with_options(proposal=str(checkpoint))
     return dict(sorted(rows.items()))
 
 
@@ -153,7 +153,7 @@ def calibrate_same_time(base: MPCConfig, scenario, samples: int, t_a: float, t_b
     points = [(samples, t_a)]
     n = max(samples + 1, round(samples * t_b / t_a))
     for _ in range(rounds):
-        t = _time_per_step(replace(base, samples=n), scenario)
+        t = _time_per_step(base.with_options(samples=n), scenario)
         points.append((n, t))
         if abs(t - t_b) <= 0.1 * t_b:
             break
@@ -243,7 +243,7 @@ def main(argv=None) -> int:
         summary[name]["same_state_cost_mean"] = float(np.mean(c[np.isfinite(c)])) if np.isfinite(c).any() else math.nan
         summary[name]["same_state_ratio_median"] = float(np.median(c[ok] / ref[ok])) if ok.any() else math.nan
         summary[name]["same_state_win_rate"] = float(np.mean(c[ok] < ref[ok] - 1e-9)) if ok.any() else math.nan
-        summary[name]["samples"] = rows[name].samples
+        summary[name]["samples"] = rows[name].search.samples
         summary[name]["refine_steps"] = rows[name].refine.steps
 
     headers = ["method", "samples", "refine", "same-state cost", "ratio to (a)", "wins vs (a)",

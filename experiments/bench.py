@@ -280,7 +280,7 @@ def bench_e2e(quick: bool) -> list[dict[str, Any]]:
         res = MPCPlanner(cfg).run(sc, progress=False)
         wall = time.perf_counter() - t
         sim_min = res.trajectory.n_steps * res.trajectory.dt
-        rows.append({"scenario": name, "cost": cost, "samples": cfg.samples, "wall_s": wall,
+        rows.append({"scenario": name, "cost": cost, "samples": cfg.search.samples, "wall_s": wall,
                      "simulated_min": sim_min, "real_time_factor": sim_min / (wall / 60.0),
                      "mpc_steps": res.mpc_steps, "plan_ms_per_step": res.plan_time_s / max(1, res.mpc_steps) * 1e3,
                      "all_arrived": res.metrics.all_arrived, "min_separation_nm": res.metrics.min_separation_nm})

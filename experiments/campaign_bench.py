@@ -58,7 +58,7 @@ class Args:
     """output directory (default: a temporary one)"""
 
 
-TRIVIAL = MPCConfig(samples=1, horizon=1, max_minutes=3.0)
+TRIVIAL = MPCConfig().with_options(samples=1, horizon=1, max_minutes=3.0)
 
 
 def _in_process(spec: str, planner: MPCConfig) -> float:
@@ -96,7 +96,7 @@ def main(args: Args) -> dict:
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="campaign_bench_"))
     out.mkdir(parents=True, exist_ok=True)
     engines = [("local", 1), ("local", 2)] + ([("ray", 2)] if args.ray else [])
-    real = MPCConfig(samples=args.samples, max_minutes=args.max_minutes)
+    real = MPCConfig().with_options(samples=args.samples, max_minutes=args.max_minutes)
     results: dict = {"args": asdict(args), "cpus": os.cpu_count()}
 
     inproc = _in_process(args.overhead_spec, TRIVIAL)

@@ -219,7 +219,7 @@ def settings_text(args: Args, report: dict, mpc_cfg: MPCConfig, mapping: nbs.Blu
         f"The replay flies `nftorch_trajectory.scn`: nftorch's executed trajectory as waypoints every "
         f"{args.replay_every:g} min with the speed of the leg after each, then the destination, `RESO OFF` "
         "(detection on).",
-        f"- nftorch: `MPCPlanner(MPCConfig(cost={mpc_cfg.cost!r}, samples={mpc_cfg.samples}, "
+        f"- nftorch: `MPCPlanner(MPCConfig().with_options(cost={mpc_cfg.cost!r}, samples={mpc_cfg.search.samples}, "
         f"horizon={mpc_cfg.horizon}, seed={mpc_cfg.seed}, max_minutes={mpc_cfg.max_minutes:g}, "
         f"turn_rate_limit_bank_deg={mpc_cfg.turn_rate_limit_bank_deg}))`, "
         f"T = {mpc_cfg.sampling_time_min:g} min, dt = {mpc_cfg.model.dt_min:g} min, candidate rollouts "

@@ -19,7 +19,7 @@ seeds never used for training or validation). Two comparisons, for every budget 
    flat). Regret = cost minus the best cost any method found from that state (nm of summed
    distance-to-go at the end of the horizon); "feasible" = share of (state, seed) with a feasible
    plan (the mean regret is over those).
-2. **Closed loop**: full MPC runs (``MPCConfig(samples=K, proposal=...)``, warm start on) on every
+2. **Closed loop**: full MPC runs (``MPCConfig().with_options(samples=K, proposal=...)``, warm start on) on every
    held-out scenario: mean per-step cost, arrival, separation and fallback steps.
 
 Writes ``<out>/table.md``, ``<out>/results.json`` and ``<out>/samples_to_quality.png``.
@@ -112,19 +112,19 @@ def closed_loop_row(result) -> dict[str, Any]:
 
 def one_step(config: MPCConfig, scenario, state, active, proposal, seed: int) -> tuple[float, float]:
     """``(chain cost, best-of-K cost)`` of one MPC step from ``state`` (internal units) with planner
-    seed ``seed`` and ``config.samples`` candidates (``config.warm_start`` should be off).
+    seed ``seed`` and ``config.search.samples`` candidates (``config.search.warm_start`` should be off).
 
     The chain cost is :meth:`MPCPlanner.plan`'s; best-of-K re-draws the same candidates (the plan
     samples them first from its freshly seeded generator) and takes the lowest cost among them.
     """
-    planner = MPCPlanner(dataclasses.replace(config, proposal=proposal, seed=seed))
+    planner = MPCPlanner(config.with_options(proposal=proposal, seed=seed))
     _, info = planner.plan(scenario, state, active, internal=True)
     chain_cost = math.inf if info.fallback else info.best_cost
     loop = build_closed_loop(scenario, config.model, planner.dtype)
     ctx = PlanContext(state.to(planner.dtype), active, loop.destinations, loop.radii, config.horizon,
                       scenario.workspace_radius_nm)
     with torch.inference_mode():
-        z, _ = planner.proposal.sample(ctx, config.samples, torch.Generator().manual_seed(seed))
+        z, _ = planner.proposal.sample(ctx, config.search.samples, torch.Generator().manual_seed(seed))
         _, ev = planner.evaluate(scenario, state, z, active)
     best = float(ev.value.double().min()) if bool(ev.feasible.any()) else math.inf
     if best > chain_cost:  # the plan's choice is one of these candidates
@@ -245,7 +245,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     jobs = [(m, k, sc) for sc in scenarios for m in proposals for k in budgets[::-1]
             if args.closed_loop or (m == "uniform" and k == budgets[-1])]
     for m, k, sc in tqdm(jobs, desc="closed loops", unit="run"):
-        res = MPCPlanner(dataclasses.replace(base, samples=k, proposal=proposals[m], seed=0)).run(sc, progress=False)
+        res = MPCPlanner(base.with_options(samples=k, proposal=proposals[m], seed=0)).run(sc, progress=False)
         loops[m][k].append({"scenario": sc.name, **closed_loop_row(res)})
         if m == "uniform" and k == budgets[-1]:
             for s in range(0, res.mpc_steps, args.state_every):
@@ -254,12 +254,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     # per-step comparison from identical states
     records = []
     uniform = UniformProposal()
-    step_cfg = dataclasses.replace(base, warm_start=False)  # K fresh proposals, nothing else
+    step_cfg = base.with_options(warm_start=False)  # K fresh proposals, nothing else
     bar = tqdm(total=len(ref_states) * len(budgets) * args.seeds, desc="per-step", unit="step")
     for i, (sc, state, active) in enumerate(ref_states):
         for k in budgets:
             for seed in range(args.seeds):
-                cfg = dataclasses.replace(step_cfg, samples=k)
+                cfg = step_cfg.with_options(samples=k)
                 c_u = one_step(cfg, sc, state, active, uniform, seed)[0]  # best-of-K = chain for uniform g
                 c_l, b_l = one_step(cfg, sc, state, active, learned, seed)
                 records += [{"state": i, "seed": seed, "k": k, "method": "uniform chain", "cost": c_u},

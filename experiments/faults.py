@@ -8,7 +8,7 @@ Encounters: paper3, paper6, ring-8 and ``n_random`` seeded random encounters (3-
 
     python experiments/faults.py --scenarios "experiments/results/traffic/recorded/*Z.json" \
         --conditions link-loss,no-plan --link-start 0 --samples 300 --out /tmp/f
-Conditions (one closed-loop run each of the default planner, ``MPCConfig(samples=...)``):
+Conditions (one closed-loop run each of the default planner, ``MPCConfig().with_options(samples=...)``):
 
     nominal                      no fault, calm air
     link-loss                    ground link lost for every aircraft during [link_start, link_end) min
@@ -72,11 +72,11 @@ class Args:
     """conditions to run (comma-separated names, e.g. nominal,link-loss; empty: all). nominal is always run
     (the arrival delays are against it)"""
     link_aware: bool = True
-    """the ground predicts the aircraft its uplink does not reach as they fly (MPCConfig.link_aware);
+    """the ground predicts the aircraft its uplink does not reach as they fly (MPCConfig.faults.link_aware);
     --no-link-aware plans as if every uplink arrived"""
     survey_margin_sigmas: float = 1.0
     """under noise, the ground widens each protected radius it clears by this many standard deviations of the
-    predicted-position error (MPCConfig.survey_margin_sigmas; 0: clear on the surveys as if exact)"""
+    predicted-position error (MPCConfig.faults.survey_margin_sigmas; 0: clear on the surveys as if exact)"""
     seed: int = 0
     """planner seed (fault and wind seeds derive from it)"""
     out: str = "experiments/results/faults"
@@ -149,7 +149,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     horizon = 3 if args.quick else MPCConfig().horizon
-    base = MPCConfig(samples=args.samples, seed=args.seed, max_minutes=args.max_minutes, horizon=horizon,
+    base = MPCConfig().with_options(samples=args.samples, seed=args.seed, max_minutes=args.max_minutes, horizon=horizon,
                      link_aware=args.link_aware, survey_margin_sigmas=args.survey_margin_sigmas)
     scs = encounters(args)
     conds = conditions(args)
@@ -164,7 +164,7 @@ def main(argv=None) -> int:
     bar = tqdm(total=len(scs) * len(conds), desc="fault runs", unit="run")
     for k, sc in enumerate(scs):
         for name, spec in conds.items():
-            cfg = replace(base, **spec.get("config", {}))
+            cfg = base.with_options(**spec.get("config", {}))
             faults = [f.format(first=sc.aircraft[0].id) for f in spec.get("faults", ())]
             result = MPCPlanner(cfg).run(sc, progress=False, faults=faults,
                                          fault_seed=args.seed + k, wind=spec.get("wind"), wind_seed=args.seed + k)
@@ -213,7 +213,7 @@ def main(argv=None) -> int:
         f"{'' if args.link_aware else ' --no-link-aware'}"
         f"{f' --survey-margin-sigmas {args.survey_margin_sigmas:g}' if args.survey_margin_sigmas != Args.survey_margin_sigmas else ''}"
         f"{f' --out {args.out}' if args.out != Args.out else ''}`; the default planner "
-        f"(cost `{base.cost}`, proposal `{base.proposal}`), "
+        f"(cost `{base.cost}`, proposal `{base.search.proposal}`), "
         f"{args.samples} samples, horizon {horizon}; link loss {args.link_start:g}-{args.link_end:g} min for every "
         f"aircraft; wind levels {args.wind_kt} kt (uniform east component and random component of that size, "
         f"correlation 150 nm); expected-value planning over {args.wind_samples} realisations.", "",

@@ -361,7 +361,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     cfg = MPCConfig(seed=args.seed)
     if args.samples:
-        cfg = replace(cfg, samples=args.samples)
+        cfg = cfg.with_options(samples=args.samples)
     if args.max_minutes:
         cfg = replace(cfg, max_minutes=args.max_minutes)
     if args.quick:
@@ -415,7 +415,7 @@ def main(argv=None) -> int:
              f"Snapshots {args.at} in FL{args.layer_lo}-FL{args.layer_hi}, workspace {args.radius:g} nm, "
              f"destinations {args.horizon:g} min ahead, pairs within 5 nm in the first {args.min_lead:g} min of the "
              f"recording left out; planner `MPCConfig` "
-             f"(samples {cfg.samples}, horizon {cfg.horizon} x {cfg.sampling_time_min:g} min, max {cfg.max_minutes:g} min, "
+             f"(samples {cfg.search.samples}, horizon {cfg.horizon} x {cfg.sampling_time_min:g} min, max {cfg.max_minutes:g} min, "
              f"seed {cfg.seed}); nftorch commit {commit}" + (" (quick budget)" if args.quick else "") + ".",
              "", "## Summary (over snapshots)", "", markdown_table(SUMMARY_HEAD, summary_rows(results, ways)), "",
              "Delays and extra paths are means over the aircraft that arrived in both runs; LoS = pairs closer "

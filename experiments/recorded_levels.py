@@ -104,7 +104,7 @@ def _fly(scenario, way: str, minutes: float, quick: bool):
     if way == "nftorch":
         cfg = MPCConfig(max_minutes=minutes)
         if quick:
-            cfg = MPCConfig(max_minutes=minutes, samples=12, horizon=3)
+            cfg = MPCConfig().with_options(max_minutes=minutes, samples=12, horizon=3)
         result = MPCPlanner(cfg).run(scenario)
         return result.trajectory, result.metrics
     traj = fly_straight(scenario, max_minutes=minutes)

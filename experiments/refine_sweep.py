@@ -95,12 +95,12 @@ def main(argv=None) -> int:
 
     configs: dict[str, tuple[str, MPCConfig]] = {}
     for n in samples:
-        configs[f"sampler {n}"] = ("sampler", replace(base, samples=n))
+        configs[f"sampler {n}"] = ("sampler", base.with_options(samples=n))
     for s in steps:
         for k in top_ks:
             refine = RefineConfig(steps=s, top_k=k, lr=args.refine_lr)
             configs[f"refine {s}x top-{k}"] = ("refine", replace(base, refine=refine))
-    order = sorted(configs, key=lambda name: -configs[name][1].samples)  # the biggest batches first
+    order = sorted(configs, key=lambda name: -configs[name][1].search.samples)  # the biggest batches first
     done = dict(zip(order, run_jobs(same_state_costs, [(configs[n][1], probes, True) for n in order], args.workers,
                                     "configurations", "config")))
     ref = np.array(done[f"sampler {samples[0]}"][0])
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
     for name, (family, cfg) in configs.items():
         c, t = np.array(done[name][0]), done[name][1]
         ok = np.isfinite(c) & np.isfinite(ref) & (ref > 0)
-        rows.append({"name": name, "family": family, "samples": cfg.samples, "refine_steps": cfg.refine.steps,
+        rows.append({"name": name, "family": family, "samples": cfg.search.samples, "refine_steps": cfg.refine.steps,
                      "top_k": cfg.refine.top_k if cfg.refine.steps else 0,
                      "ratio_median": float(np.median(c[ok] / ref[ok])) if ok.any() else math.nan,
                      "ratio_mean": float(np.mean(c[ok] / ref[ok])) if ok.any() else math.nan,

@@ -330,7 +330,7 @@ def run_config(spec: RunSpec, args: Args, planner: str = "paper", seed: int | No
                   seed=args.seed if seed is None else seed, dtype=args.dtype, max_minutes=args.max_minutes)
     if planner == "paper":
         return MPCConfig.paper(model=run_model(spec), **common)
-    return MPCConfig(**common)
+    return MPCConfig().with_options(**common)
 
 
 def run_one(spec: RunSpec, args: Args):

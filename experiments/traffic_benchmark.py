@@ -199,7 +199,7 @@ def planner_config(planner: str, args: Args, seed: int):
     from nftorch import MPCConfig
 
     if planner == "nftorch":
-        return MPCConfig(samples=args.samples, max_minutes=args.max_minutes, seed=seed)
+        return MPCConfig().with_options(samples=args.samples, max_minutes=args.max_minutes, seed=seed)
     if planner == "paper":
         return MPCConfig.paper(samples=args.samples, max_minutes=args.max_minutes, seed=seed)
     raise ValueError(planner)
@@ -240,7 +240,6 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
         result = MPCPlanner(config).run(scenario)
         traj = result.trajectory
         extra = {"mpc_steps": result.mpc_steps, "fallback_steps": len(result.fallback_steps),
-                 "partial_steps": len(result.partial_steps),
                  "unheld_steps": sum(not info.speed_hold for info in result.plan_infos),
                  "plan_time_per_step_s": result.plan_time_s / max(1, result.mpc_steps)}
     elif planner == "mvp":

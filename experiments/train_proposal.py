@@ -187,7 +187,7 @@ def run_scenario(seed: int, args: Args) -> dict[str, Any]:
     result = planner.run(scenario, progress=False)
     if not result.complete:  # run() returns a partial result on Ctrl-C: never store it as finished
         raise KeyboardInterrupt
-    loop = planner._loop(scenario, torch.float64)  # the planner's own destinations / radii (internal)
+    loop = planner.closed_loop(scenario, torch.float64)  # the planner's own destinations / radii (internal)
     fallback = torch.zeros(result.mpc_steps, dtype=torch.bool)
     fallback[result.fallback_steps] = True
     costs = torch.tensor([info.best_cost for info in result.plan_infos], dtype=torch.float64)
@@ -440,7 +440,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     metrics = {k: evaluate(net, ex[k], args.uniform_weight) for k in ("train", "val", "test")}
 
     meta = {"uniform_weight": args.uniform_weight, "horizon": args.horizon, "cost": args.cost,
-            "samples": args.samples, "domain": dataclasses.asdict(MPCConfig.paper().domain),
+            "samples": args.samples, "domain": MPCConfig.paper().to_dict()["domain"],
             "trained_epochs": st["epoch"], "best_epoch": st["best_epoch"],
             "test_loglik_per_aircraft_step": metrics["test"]["loglik_per_aircraft_step"],
             "nftorch": str(nftorch.__version__), "torch": str(torch.__version__)}

@@ -143,91 +143,21 @@ def _run_field(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------------------------------ run
 def _configure_run(p: argparse.ArgumentParser) -> None:
-    from .costs import COSTS
-    from .planner import MPCConfig
-    from .planner.config import REPAIRS
+    from .config_args import add_config_arguments
 
-    d = MPCConfig()
     p.add_argument("--scenario", required=True, metavar="S",
-                   help="built-in name (paper3, paper6, ring-N, random-N-sSEED) or JSON scenario file")
+                   help="built-in name (paper3, paper6, ring-N, random-N-sSEED, traffic-N-sSEED) or JSON scenario file")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--preset", choices=("default", "paper"), default="default",
-                   help="planner and on-board loop: 'default' (the traffic resolver, with the speed hold on "
-                        "cleared plans, docs/model.md) or 'paper' "
+                   help="planner and on-board loop: 'default' (the traffic resolver, docs/model.md) or 'paper' "
                         "(the paper's settings: cost distance, uniform proposal, Table 2's chain, d_s = 100 nm, "
-                        "K_theta = 1/min, no bank limit)")
-    p.add_argument("--cost", choices=sorted(COSTS), default=None,
-                   help="MPC cost, any registered in nftorch.costs.COSTS: feasibility (eq. 12), distance (13), "
-                        "straightness (14), straightness-reg, detour, ... (default: the preset's, detour / distance)")
-    p.add_argument("--samples", type=_positive_int, default=d.samples, metavar="K",
-                   help=f"proposals per MPC step (default {d.samples})")
-    p.add_argument("--seed", type=_nonnegative_int, default=0, help="planner random seed (default 0)")
-    p.add_argument("--horizon", type=_positive_int, default=d.horizon, metavar="N",
-                   help=f"horizon segments per plan (default {d.horizon})")
-    p.add_argument("--sampling-time", type=_positive_float, default=d.sampling_time_min, metavar="MIN",
-                   help=f"minutes between plans, T (default {d.sampling_time_min:g})")
-    p.add_argument("--max-minutes", type=_positive_float, default=d.max_minutes, metavar="M",
-                   help=f"simulated time limit in minutes (default {d.max_minutes:g}; "
-                        "stops early once all have arrived)")
-    p.add_argument("--dtype", choices=("float32", "float64"), default=d.dtype,
-                   help=f"precision of the candidate rollouts (default {d.dtype}; execution is float64)")
-    p.add_argument("--acceptance", choices=("correct", "printed"), default=d.acceptance,
-                   help=f"Metropolis-Hastings acceptance ratio of the annealing chain (default {d.acceptance})")
-    p.add_argument("--no-warm-start", action="store_true",
-                   help="do not seed each step with the previous plan shifted by one segment")
-    p.add_argument("--no-link-aware", action="store_true",
-                   help="under --fault, plan as if every uplink reached its aircraft (MPCConfig.link_aware=False; "
-                        "the paper preset's behaviour)")
-    p.add_argument("--survey-margin-sigmas", type=_nonnegative_float, default=None, metavar="S",
-                   help="under a noise fault, widen each protected radius the ground clears by S standard deviations "
-                        f"of the aircraft's predicted-position error (MPCConfig.survey_margin_sigmas; default "
-                        f"{d.survey_margin_sigmas:g}, the paper preset 0)")
-    p.add_argument("--no-speed-hold", action="store_true",
-                   help="aircraft fly the law's speed even on a cleared plan (ModelConfig.speed_saturation=False; "
-                        "the paper preset has no hold anyway)")
-    p.add_argument("--turn-rate-bank-deg", type=_positive_float, default=None, metavar="DEG",
-                   help="reject plans turning faster than a bank angle of DEG degrees allows (default off)")
-    p.add_argument("--repair-rounds", type=_nonnegative_int, default=None, metavar="R",
-                   help="search rounds a step adds before it falls back when nothing is feasible "
-                        f"(default {d.repair_rounds}; the paper preset draws one round and never repairs)")
-    p.add_argument("--repair", choices=REPAIRS, default=None,
-                   help=f"how those rounds draw (default {d.repair}; see MPCConfig.repair)")
-    p.add_argument("--repair-min-gain", type=_fraction, default=None, metavar="G",
-                   help="stop the repair after a round that lowers the least violation by no more than this "
-                        "fraction (default: run every repair round; see MPCConfig.repair_min_gain)")
-    p.add_argument("--repair-max-violation", type=_limit_or_none, default=None, metavar="V",
-                   help="repair only when the least violation after the search is at most V, or 'none' to "
-                        f"repair whatever the violation (default {d.repair_max_violation:g}; "
-                        "see MPCConfig.repair_max_violation)")
-    p.add_argument("--fallback-tolerance", type=_nonnegative_float, default=None, metavar="T",
-                   help="a fallback step flies the cheapest plan (cost without its feasibility barrier) among those within "
-                        "(1 + T) of the least violation "
-                        f"(default {d.fallback_tolerance:g}; 0: the least-violating plan, as the paper preset; "
-                        "see MPCConfig.fallback_tolerance)")
-    p.add_argument("--fallback-heading-goal-range", type=_positive_or_none, default=None, metavar="L",
-                   help="on a fallback step (no plan cleared, flown without the speed hold) the heading steers to "
-                        "a goal at most L workspace radii ahead on the plan goal's ray (default "
-                        f"{d.model.fallback_heading_goal_range:g}, 30 nm at R = 300 nm); 'none': to the plan's goal, "
-                        "as on every other step and in the paper preset (see ModelConfig.fallback_heading_goal_range)")
-    p.add_argument("--terminal-range", type=_positive_or_none, default=None, metavar="NM",
-                   help="terminal pursuit: within NM of its destination an aircraft's heading steers to the "
-                        f"destination itself instead of the segment's goal beyond it (default {d.model.terminal_range_nm:g}); "
-                        "'none': the segment's goal all the way, as in the paper preset "
-                        "(see ModelConfig.terminal_range_nm)")
-    p.add_argument("--refine-steps", type=_nonnegative_int, default=0, metavar="S",
-                   help="gradient-refinement steps on the best sampled plans each MPC step (default 0: off)")
-    p.add_argument("--refine-top-k", type=_positive_int, default=4, metavar="K",
-                   help="how many of the best sampled plans are refined (default 4)")
-    p.add_argument("--refine-lr", type=_positive_float, default=0.3, metavar="LR",
-                   help="refinement learning rate in logit space (default 0.3)")
-    p.add_argument("--proposal", default=None, metavar="P",
-                   help="proposal g: 'local' (default preset), 'uniform' (paper) or a learned-proposal checkpoint "
-                        ".pt (loaded weights-only; applies the chain's best state)")
+                        "K_theta = 1/min, no bank limit); the settings below change it")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="ground-link/surveillance fault, repeatable: link-loss:START-END[:AC1,AC2], "
                         "stale:DELAY[:START-END][:IDS], no-plan:AC1[,AC2], noise:POS_NM,HDG_DEG,SPD_KT")
     p.add_argument("--fault-seed", type=_nonnegative_int, default=0, help="seed of the surveillance noise (default 0)")
     p.add_argument("--no-plots", action="store_true", help="write result.json and trajectory.csv only")
+    add_config_arguments(p)
 
 
 def format_run_summary(result: Mapping) -> str:
@@ -237,62 +167,28 @@ def format_run_summary(result: Mapping) -> str:
     plan_time = result.get("plan_time_s")
     per_step = plan_time / steps if steps and isinstance(plan_time, (int, float)) else None
     fallback = result.get("fallback_steps") or []
-    partial = result.get("partial_steps") or []
-    lines = [f"planner: cost {cfg.get('cost')}, {cfg.get('samples')} samples, horizon {cfg.get('horizon')} "
+    lines = [f"planner: cost {cfg.get('cost')}, {cfg.get('search', {}).get('samples')} samples, horizon {cfg.get('horizon')} "
              f"x {_fmt(cfg.get('sampling_time_min'), 'g')} min, seed {cfg.get('seed')}",
              f"MPC steps: {steps}; plan time {_fmt(plan_time, '.2f')} s ({_fmt(per_step, '.3f')} s/step); "
              f"fallback steps: " + (f"{len(fallback)} ({', '.join(map(str, fallback[:10]))}"
                                      + (", ..." if len(fallback) > 10 else "") + ")" if fallback else "none")
              + (f", {plain} in the plain field" if (plain := sum(bool(st.get("plain_field")) for st in
                                                                result.get("steps") or [])) else "")
-             + (f"; cleared over leading segments only: {len(partial)}" if partial else "")]
+]
     if not result.get("complete", True):
         lines.append("run interrupted: partial result")
     return "\n".join(lines)
 
 
 def _run_run(args: argparse.Namespace) -> int:
+    from .config_args import given_options
+    from .faults import check_faults, parse_fault
     from .io import write_run
     from .planner import MPCConfig, MPCPlanner
     from .scenario import resolve_scenario
 
-    from .faults import check_faults, parse_fault
-    from .refine import RefineConfig
-
-    options = dict(
-        sampling_time_min=args.sampling_time, horizon=args.horizon, samples=args.samples,
-        acceptance=args.acceptance, warm_start=not args.no_warm_start,
-        turn_rate_limit_bank_deg=args.turn_rate_bank_deg, max_minutes=args.max_minutes, seed=args.seed,
-        dtype=args.dtype, refine=RefineConfig(steps=args.refine_steps, top_k=args.refine_top_k, lr=args.refine_lr))
-    if args.cost is not None:
-        options["cost"] = args.cost
-    if args.repair_rounds is not None:
-        options["repair_rounds"] = args.repair_rounds
-    if args.repair is not None:
-        options["repair"] = args.repair
-    if args.repair_min_gain is not None:
-        options["repair_min_gain"] = args.repair_min_gain
-    if args.repair_max_violation is not None:
-        options["repair_max_violation"] = None if args.repair_max_violation == _NONE else args.repair_max_violation
-    if args.fallback_tolerance is not None:
-        options["fallback_tolerance"] = args.fallback_tolerance
-    if args.proposal is not None:
-        options["proposal"] = args.proposal
-        if args.proposal != "local":  # a proposal with a density: Table 2's chain
-            options["select"] = "chain"
-    config = MPCConfig.paper(**options) if args.preset == "paper" else replace(MPCConfig(), **options)
-    if args.no_link_aware:
-        config = replace(config, link_aware=False)
-    if args.survey_margin_sigmas is not None:
-        config = replace(config, survey_margin_sigmas=args.survey_margin_sigmas)
-    if args.no_speed_hold:
-        config = replace(config, model=replace(config.model, speed_saturation=False))
-    if args.fallback_heading_goal_range is not None:
-        reach = None if args.fallback_heading_goal_range == _NONE else args.fallback_heading_goal_range
-        config = replace(config, model=replace(config.model, fallback_heading_goal_range=reach))
-    if args.terminal_range is not None:
-        reach = None if args.terminal_range == _NONE else args.terminal_range
-        config = replace(config, model=replace(config.model, terminal_range_nm=reach))
+    base = MPCConfig.paper() if args.preset == "paper" else MPCConfig()
+    config = base.with_options(**given_options(args))
     faults = tuple(parse_fault(spec) for spec in args.fault)
     planner = MPCPlanner(config)  # loads (and validates) a proposal checkpoint before any work
     scenario = resolve_scenario(args.scenario)

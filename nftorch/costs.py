@@ -83,6 +83,19 @@ class CostEval(NamedTuple):
     violation: torch.Tensor
 
 
+def better(value_a, violation_a, value_b, violation_b):
+    """The one ranking rule of candidates and plans: ``a`` is better than ``b`` when it costs less,
+    or costs the same and violates the constraints less. Elementwise on tensors, or on floats."""
+    return (value_a < value_b) | ((value_a == value_b) & (violation_a < violation_b))
+
+
+def ranking(ev: CostEval) -> list[int]:
+    """The candidates of ``ev`` best first, by the rule of :func:`better` (a stable order: the
+    first of equals first; non-finite costs last, ranked by their violation)."""
+    keys = list(zip(ev.value.double().tolist(), ev.violation.double().tolist()))
+    return sorted(range(len(keys)), key=keys.__getitem__)
+
+
 @dataclass(frozen=True)
 class SoftCostTemps:
     """Temperatures and weights of the softened costs.

@@ -32,7 +32,7 @@ from nftorch import cli
 from nftorch.cli import main
 from nftorch.errors import ConfigError
 
-TINY = MPCConfig(samples=8, horizon=2, max_minutes=6.0)
+TINY = MPCConfig().with_options(samples=8, horizon=2, max_minutes=6.0)
 TINY_JSON = {"samples": 8, "horizon": 2, "max_minutes": 6.0}
 
 
@@ -99,7 +99,7 @@ def test_duplicate_list_entries_are_refused(tmp_path):
 
 
 def test_planner_json_round_trip():
-    cfg = MPCConfig(samples=8, horizon=2, max_minutes=6.0, seed=5)
+    cfg = MPCConfig().with_options(samples=8, horizon=2, max_minutes=6.0, seed=5)
     back = planner_from_dict(planner_to_dict(cfg), seed=5)
     assert back == cfg
     assert planner_from_dict({"refine": {"steps": 2}}).refine.steps == 2
@@ -117,7 +117,7 @@ def test_a_rows_delay_is_the_benchmarks_delay_of_the_same_run():
 
     sc = Scenario("short-pair", 100.0, (Aircraft("AC1", -30.0, 20.0, 0.0, 450.0, 30.0, 20.0, 0.0),
                                         Aircraft("AC2", 30.0, -20.0, 180.0, 470.0, -30.0, -20.0, 180.0)))
-    result = MPCPlanner(MPCConfig(samples=8, horizon=2, max_minutes=15.0, seed=0)).run(sc, progress=False)
+    result = MPCPlanner(MPCConfig().with_options(samples=8, horizon=2, max_minutes=15.0, seed=0)).run(sc, progress=False)
     assert result.metrics.all_arrived
     row = result_row(Encounter(sc.name, sc.name, 0), result, 0.0)
     bench = encounter_summary(result.trajectory, result.metrics, (450.0, 470.0), result.config.model.arrival_radius_nm)
@@ -186,8 +186,8 @@ def test_store_refuses_another_config_and_a_second_writer(tmp_path):
     with ResultStore(tmp_path, _config()):
         with pytest.raises(ConfigError, match="another campaign"):
             ResultStore(tmp_path, _config())
-    with pytest.raises(ConfigError, match="planner.samples"):
-        ResultStore(tmp_path, _config(planner=planner_to_dict(MPCConfig(samples=9, horizon=2, max_minutes=6.0))))
+    with pytest.raises(ConfigError, match="planner.search.samples"):
+        ResultStore(tmp_path, _config(planner=planner_to_dict(MPCConfig().with_options(samples=9, horizon=2, max_minutes=6.0))))
     with pytest.raises(ConfigError, match="encounters"):
         ResultStore(tmp_path, _config(digest="other"))
 

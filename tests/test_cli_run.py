@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from nftorch import MPCConfig
+
 from nftorch import io as nio
 from nftorch.cli import main
 from cli_helpers import one_error_line as _one_error_line
@@ -59,9 +61,9 @@ def test_run_writes_every_file_with_the_required_keys(run_dir, capsys):
         assert key in result, key
     assert result["mode"] == "mpc" and result["complete"] is True
     assert result["scenario"]["name"] == "paper3"
-    planner = result["planner"]
-    assert (planner["samples"], planner["horizon"], planner["max_minutes"], planner["seed"]) == (16, 2, 9.0, 3)
-    assert (planner["cost"], planner["sampling_time_min"], planner["warm_start"]) == ("detour", 3.0, True)
+    planner = MPCConfig.from_dict(result["planner"])
+    assert (planner.search.samples, planner.horizon, planner.max_minutes, planner.seed) == (16, 2, 9.0, 3)
+    assert (planner.cost, planner.sampling_time_min, planner.search.warm_start) == ("detour", 3.0, True)
     assert result["mpc_steps"] == 3 == len(result["steps"])  # 9 min / T = 3 min, nobody arrives
     assert isinstance(result["plan_time_s"], float) and result["plan_time_s"] > 0
     assert isinstance(result["fallback_steps"], list)
@@ -93,11 +95,11 @@ def test_run_options_reach_the_planner(tmp_path):
                 "--acceptance", "printed", "--no-warm-start", "--turn-rate-bank-deg", "30", "--no-plots",
                 "--no-speed-hold", scenario="ring-2") == 0
     result = _strict_json(out / "result.json")
-    p = result["planner"]
-    assert (p["cost"], p["seed"], p["sampling_time_min"], p["dtype"], p["acceptance"], p["warm_start"],
-            p["turn_rate_limit_bank_deg"]) == ("straightness-reg", 5, 1.5, "float64", "printed", False, 30.0)
+    p = MPCConfig.from_dict(result["planner"])
+    assert (p.cost, p.seed, p.sampling_time_min, p.dtype, p.search.acceptance, p.search.warm_start,
+            p.turn_rate_limit_bank_deg) == ("straightness-reg", 5, 1.5, "float64", "printed", False, 30.0)
     assert result["mpc_steps"] == 6 and result["scenario"]["name"] == "ring-2"
-    assert p["model"]["speed_saturation"] is False
+    assert p.model.speed_saturation is False
 
 
 def test_same_seed_is_reproducible_and_another_seed_differs(tmp_path):
@@ -119,7 +121,8 @@ def test_same_seed_is_reproducible_and_another_seed_differs(tmp_path):
     ["--samples", "0"], ["--samples", "2.5"], ["--cost", "nope"], ["--horizon", "-1"], ["--horizon", "0"],
     ["--sampling-time", "0"], ["--max-minutes", "nan"], ["--seed", "-1"], ["--dtype", "float16"],
     ["--acceptance", "sometimes"], ["--turn-rate-bank-deg", "-5"], ["--repair-rounds", "-1"], ["--repair", "greedy"],
-    ["--repair-min-gain", "1.0"], ["--repair-min-gain", "x"], ["--repair-max-violation", "-1"],
+    ["--repair-max-violation", "-1"], ["--horizon", "51"], ["--turn-rate-bank-deg", "85"],
+    ["--sampling-time", "0.25"], ["--select", "best"], ["--wind-quantile", "1.5"], ["--refine-steps", "-2"],
     ["--repair-max-violation", "inf"], ["--repair-max-violation", "never"], ["--fallback-tolerance", "-0.5"],
     ["--fallback-tolerance", "nan"], ["--fallback-heading-goal-range", "0"], ["--fallback-heading-goal-range", "-1"],
     ["--fallback-heading-goal-range", "far"], ["--terminal-range", "0"], ["--terminal-range", "near"],
@@ -131,18 +134,18 @@ def test_bad_options_are_argparse_usage_errors(tmp_path, capsys, option):
     err = capsys.readouterr().err
     assert "Traceback" not in err
     last = err.strip().splitlines()[-1]
-    assert last.startswith("nftorch run: error: argument " + option[0]), err
+    flag = last.removeprefix("nftorch run: error: argument ").split(":")[0]  # the flag and its alias
+    assert option[0] in flag.split("/"), err
     assert err.startswith("usage: nftorch run")
     assert not (tmp_path / "o").exists()
 
 
 def test_repair_options_reach_the_planner(tmp_path):
     out = tmp_path / "o"
-    assert _run(out, "--repair-rounds", "2", "--repair", "min-conflict-merge", "--repair-min-gain", "0.1",
+    assert _run(out, "--repair-rounds", "2", "--repair", "min-conflict-merge",
                 "--repair-max-violation", "3000", "--no-plots") == 0
     planner = _strict_json(out / "result.json")["planner"]
-    assert (planner["repair_rounds"], planner["repair"], planner["repair_min_gain"], planner["repair_max_violation"]) == (
-        2, "min-conflict-merge", 0.1, 3000.0)
+    assert planner["repair"] == {"rounds": 2, "mode": "min-conflict-merge", "max_violation": 3000.0}
 
 
 @pytest.mark.parametrize("given, expected", [([], 3000.0), (["--repair-max-violation", "none"], None),
@@ -150,7 +153,7 @@ def test_repair_options_reach_the_planner(tmp_path):
 def test_the_repair_limit_defaults_to_3000_and_none_lifts_it(tmp_path, given, expected):
     out = tmp_path / "o"
     assert _run(out, "--samples", "8", "--horizon", "2", "--max-minutes", "6", "--no-plots", *given) == 0
-    assert _strict_json(out / "result.json")["planner"]["repair_max_violation"] == expected
+    assert _strict_json(out / "result.json")["planner"]["repair"]["max_violation"] == expected
 
 
 @pytest.mark.parametrize("given, expected", [([], 0.25), (["--fallback-tolerance", "0"], 0.0),
@@ -158,7 +161,7 @@ def test_the_repair_limit_defaults_to_3000_and_none_lifts_it(tmp_path, given, ex
 def test_the_fallback_tolerance_reaches_the_planner(tmp_path, given, expected):
     out = tmp_path / "o"
     assert _run(out, "--samples", "8", "--horizon", "2", "--max-minutes", "6", "--no-plots", *given) == 0
-    assert _strict_json(out / "result.json")["planner"]["fallback_tolerance"] == expected
+    assert _strict_json(out / "result.json")["planner"]["fallback"]["tolerance"] == expected
 
 
 @pytest.mark.parametrize("given, expected", [([], 0.1), (["--fallback-heading-goal-range", "0.2"], 0.2),
@@ -178,9 +181,8 @@ def test_the_terminal_range_reaches_the_model(tmp_path, given, expected):
 
 
 @pytest.mark.parametrize("option, words", [
-    (["--sampling-time", "0.25"], ("sampling_time_min", "multiple")),  # not a multiple of dt = 0.1 min
-    (["--horizon", "51"], ("horizon", "50")),
-    (["--turn-rate-bank-deg", "85"], ("turn_rate_limit_bank_deg",)),
+    (["--dt-min", "0.2", "--sampling-time", "0.3"], ("sampling_time_min", "multiple")),  # each alone is fine
+    (["--select", "chain"], ("local", "select='candidate'")),  # the local proposal has no density
 ])
 def test_bad_planner_settings_are_one_line_errors(tmp_path, capsys, option, words):
     assert main(["run", "--scenario", "paper3", "--out", str(tmp_path / "o"), *option]) == 2
@@ -309,14 +311,13 @@ def test_refinement_faults_and_proposal_options(tmp_path, capsys):
     _one_error_line(capsys.readouterr().err, "missing.pt")
 
 
-def test_run_summary_names_fallback_and_partially_cleared_steps():
+def test_run_summary_names_fallback_steps():
     from nftorch.cli import format_run_summary
 
-    base = {"planner": {"cost": "detour", "samples": 300, "horizon": 6, "sampling_time_min": 3.0, "seed": 0},
-            "mpc_steps": 4, "plan_time_s": 2.0, "fallback_steps": []}
-    assert "fallback steps: none" in format_run_summary(base) and "leading" not in format_run_summary(base)
-    text = format_run_summary({**base, "fallback_steps": [3], "partial_steps": [1, 2]})
-    assert "fallback steps: 1 (3)" in text and "cleared over leading segments only: 2" in text
+    base = {"planner": MPCConfig().to_dict(), "mpc_steps": 4, "plan_time_s": 2.0, "fallback_steps": []}
+    assert "fallback steps: none" in format_run_summary(base) and "300 samples" in format_run_summary(base)
+    text = format_run_summary({**base, "fallback_steps": [3]})
+    assert "fallback steps: 1 (3)" in text
     assert "plain field" not in text
     steps = [{"plain_field": False}, {"plain_field": True}, {"plain_field": False}, {"plain_field": True}]
     text = format_run_summary({**base, "fallback_steps": [1, 2, 3], "steps": steps})

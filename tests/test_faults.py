@@ -163,12 +163,12 @@ def test_expected_value_mode_evaluates_k_realisations_in_one_batch():
     assert traj.states.shape[0] == 24 and ev.value.shape == (8,)
     # candidate-major: rows 3j..3j+2 are candidate j under realisations 0, 1, 2 (different winds)
     assert not torch.equal(traj.states[0], traj.states[1])
-    per = planner.cost(traj, planner._cost_context(sc)).value.view(8, 3)
+    per = planner.cost(traj, planner.cost_context(sc)).value.view(8, 3)
     torch.testing.assert_close(ev.value, per.mean(1))
     worst = MPCPlanner(samples=8, horizon=2, wind_model=WIND, wind_samples=3, wind_quantile=1.0)
     _, ev_w = worst.evaluate(sc, initial_state(sc)[0], z)
     torch.testing.assert_close(ev_w.value, per.max(1).values)
-    with pytest.raises(ConfigError, match="wind_samples"):
+    with pytest.raises(ConfigError, match="wind samples"):
         MPCPlanner(wind_samples=0)
 
 
@@ -259,7 +259,7 @@ def test_a_link_aware_plan_predicts_the_unreached_aircraft_as_it_flies():
     from nftorch.simulation import initial_state
 
     link = Link((parse_fault("no-plan:AC2"),), sc.ids, result.config.horizon)
-    loop = planner._loop(sc, torch.float64)
+    loop = planner.closed_loop(sc, torch.float64)
     plan, _ = MPCPlanner(**SMALL).plan(sc, initial_state(sc, torch.float64)[0], internal=True,
                                        unplanned=Unplanned(*link.unplanned(0, 0.0, loop.destinations)))
     predicted = plan.predicted.positions_nm[0, 1, : s + 1].double()
@@ -306,7 +306,7 @@ def test_the_closed_loop_passes_a_margin_only_under_surveillance_noise():
 
     sc = paper3()
     planner = MPCPlanner(**SMALL)
-    loop = planner._loop(sc, torch.float64)
+    loop = planner.closed_loop(sc, torch.float64)
     noisy = GroundLink((parse_fault("noise:2,3,10"),), sc.ids, 3)
     kw = link_knowledge(noisy, planner.config, 0, 0.0, loop)
     assert set(kw) == {"margin_nm"} and torch.allclose(kw["margin_nm"],
@@ -315,7 +315,7 @@ def test_the_closed_loop_passes_a_margin_only_under_surveillance_noise():
     assert link_knowledge(noisy, off, 0, 0.0, loop) == {}
     assert link_knowledge(GroundLink((parse_fault("link-loss:0-30"),), sc.ids, 3), planner.config, 0, 0.0,
                           loop).keys() == {"unplanned"}
-    assert MPCConfig.paper().survey_margin_sigmas == 0.0
+    assert MPCConfig.paper().faults.survey_margin_sigmas == 0.0
 
 
 @pytest.mark.slow

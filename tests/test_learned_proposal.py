@@ -200,7 +200,7 @@ def test_bad_checkpoints_raise_checkpoint_error_naming_the_file(tmp_path):
     with pytest.raises(CheckpointError, match="missing.pt.*not found"):
         load_proposal(missing)
     with pytest.raises(CheckpointError, match="missing.pt"):
-        MPCPlanner(MPCConfig(proposal=str(missing)))
+        MPCPlanner(MPCConfig().with_options(proposal=str(missing)))
     corrupt = tmp_path / "corrupt.pt"
     good = save_checkpoint(tmp_path / "good.pt", make_net())
     corrupt.write_bytes(good.read_bytes()[:300])
@@ -232,12 +232,12 @@ def test_bad_checkpoints_raise_checkpoint_error_naming_the_file(tmp_path):
 def test_planner_runs_with_a_checkpoint(tmp_path):
     path = save_checkpoint(tmp_path / "p.pt", make_net(horizon=2))
     sc = random_encounter(3, seed=2)
-    planner = MPCPlanner(MPCConfig(samples=12, horizon=2, max_minutes=9.0, proposal=str(path), seed=1))
+    planner = MPCPlanner(MPCConfig().with_options(samples=12, horizon=2, max_minutes=9.0, proposal=str(path), seed=1))
     res = planner.run(sc, progress=False)
     assert res.mpc_steps == 3 and res.applied_z.shape == (3, 3, 2, 2)
-    again = MPCPlanner(MPCConfig(samples=12, horizon=2, max_minutes=9.0, proposal=path, seed=1)).run(sc, progress=False)
+    again = MPCPlanner(MPCConfig().with_options(samples=12, horizon=2, max_minutes=9.0, proposal=path, seed=1)).run(sc, progress=False)
     assert torch.equal(res.applied_z, again.applied_z)
-    assert str(path) in planner.config.to_dict()["proposal"]
+    assert str(path) in planner.config.to_dict()["search"]["proposal"]
 
 
 def test_mh_chain_with_learned_g_targets_pi():
@@ -376,7 +376,7 @@ def test_committed_checkpoint_loads_and_plans():
     net, meta = load_net(path, horizon=6)
     assert count_parameters(net) <= 100_000 and raw["config"]["horizon"] == 6
     assert 0.0 <= meta["uniform_weight"] <= 1.0
-    plan, info = MPCPlanner(MPCConfig(samples=16, proposal=str(path), seed=0)).plan(random_encounter(4, seed=3))
+    plan, info = MPCPlanner(MPCConfig().with_options(samples=16, proposal=str(path), seed=0)).plan(random_encounter(4, seed=3))
     assert plan.z.shape == (4, 6, 2) and math.isfinite(info.best_cost)
 
 

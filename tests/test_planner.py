@@ -120,7 +120,7 @@ def test_no_feasible_candidate_falls_back_and_is_flagged():
 
 def test_config_validation():
     with pytest.raises(ConfigError, match="samples"):
-        MPCConfig(samples=0)
+        MPCConfig().with_options(samples=0)
     with pytest.raises(ConfigError, match="horizon"):
         MPCConfig(horizon=2.5)
     with pytest.raises(ConfigError, match="multiple of dt_min"):
@@ -208,7 +208,7 @@ def test_a_planner_reused_across_scenarios_rolls_out_the_right_one():
     planner = MPCPlanner(samples=4, horizon=1)
     for i in range(12):
         sc = ring(3, radius_nm=100.0 + i)
-        loop = planner._loop(sc, planner.dtype)
+        loop = planner.closed_loop(sc, planner.dtype)
         expected = sc.destinations(dtype=planner.dtype)[:, :2] / sc.workspace_radius_nm
         torch.testing.assert_close(loop.destinations[:, :2], expected)
         del sc
@@ -240,7 +240,7 @@ def test_paper_chain_rule_does_not_pin_the_warm_start_under_cost_12():
     latest on ties (``chain_best="paper"``, the paper preset) applies the last feasible chain state."""
     sc = paper3()
     cfg = MPCConfig.paper(cost="feasibility", samples=60, max_minutes=15.0)
-    assert cfg.chain_best == "paper" and MPCConfig().chain_best == "first"
+    assert cfg.search.chain_best == "paper" and MPCConfig().search.chain_best == "first"
     paper = MPCPlanner(cfg).run(sc, progress=False)
     first = MPCPlanner(MPCConfig.paper(cost="feasibility", samples=60, max_minutes=15.0, chain_best="first")).run(
         sc, progress=False)
@@ -251,7 +251,7 @@ def test_paper_chain_rule_does_not_pin_the_warm_start_under_cost_12():
         hist = info.cost_history[1:]
         assert info.best_cost == min(hist) and hist[-1] == min(hist)
     with pytest.raises(ConfigError, match="chain_best"):
-        MPCConfig(chain_best="last")
+        MPCConfig().with_options(chain_best="last")
 
 
 def _cost12_arrivals(seed: int, max_minutes: float, **overrides) -> dict:

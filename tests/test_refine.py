@@ -29,7 +29,7 @@ def test_surrogate_equals_hard_cost_on_feasible_plans_with_margin(cost):
     sc = paper3()
     z = torch.rand(64, 3, 2, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     traj, ev = planner.evaluate(sc, initial_state(sc)[0], z)
-    soft = soft_cost(cost, traj, planner._cost_context(sc))
+    soft = soft_cost(cost, traj, planner.cost_context(sc))
     # feasible with margin: every speed at least tau inside the envelope
     speeds = traj.speeds_kt[:, :, 1:]
     margin = ((speeds > 366 + 5) & (speeds < 540 - 5)).flatten(1).all(-1)
@@ -48,7 +48,7 @@ def test_gradcheck_through_a_small_rollout_and_softened_cost():
     planner = MPCPlanner(samples=2, horizon=2, sampling_time_min=0.5, cost="distance", dtype="float64")
     sc = paper3()
     state = initial_state(sc)[0]
-    ctx = planner._cost_context(sc)
+    ctx = planner.cost_context(sc)
     z = torch.tensor([[[[0.4, 0.6], [0.5, 0.3]]] * 3], dtype=torch.float64, requires_grad=True)
 
     def f(zz):
@@ -61,7 +61,7 @@ def test_refinement_lowers_the_softened_cost_from_a_non_stationary_sampled_optim
     planner = MPCPlanner(samples=32, cost="distance", dtype="float64")
     sc = paper3()
     state = initial_state(sc)[0]
-    ctx = planner._cost_context(sc)
+    ctx = planner.cost_context(sc)
     z = torch.rand(32, 3, 6, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     traj, ev = planner.evaluate(sc, state, z)
     best = int(torch.argmin(ev.value))
@@ -101,7 +101,7 @@ def test_more_refinement_steps_never_give_a_worse_step():
     from nftorch import MPCConfig, paper6
 
     sc = paper6()
-    base = MPCConfig(cost="distance", samples=300, seed=0, max_minutes=21.0)
+    base = MPCConfig().with_options(cost="distance", samples=300, seed=0, max_minutes=21.0)
     run = MPCPlanner(base).run(sc, progress=False)
     k = 6
     state, active, previous = run.step_states()[k], run.step_active()[k], run.applied_z[k - 1]
@@ -130,7 +130,7 @@ def test_lbfgs_lowers_the_softened_cost_and_improves_planned_steps():
     planner = MPCPlanner(samples=32, cost="distance", dtype="float64")
     sc = paper3()
     state = initial_state(sc)[0]
-    ctx = planner._cost_context(sc)
+    ctx = planner.cost_context(sc)
     z = torch.rand(32, 3, 6, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     _, ev = planner.evaluate(sc, state, z)
     best = int(torch.argmin(ev.value))
@@ -185,21 +185,23 @@ def test_the_refiner_returns_its_best_iterate_and_never_a_plan_worse_than_its_st
     refinement only makes things worse and the sampled plan is kept."""
     from nftorch import MPCConfig
     from nftorch.costs import make_cost
-    from nftorch.planner import LoopCache, PlanStep, Predictor, RefinementResult, Refiner, _ranking
+    from nftorch.costs import ranking
+    from nftorch.planner import LoopCache, PlanStep, Predictor, RefinementResult, Refiner
     from nftorch.proposals import make_proposal
 
     sc = paper3()
     # the paper's uniform proposal: 16 drawn candidates (the default's local proposal flies only its
     # anchors here, paper3 having no encounter within a 3-segment horizon)
-    cfg = MPCConfig(samples=16, horizon=3, cost="distance", dtype="float64", proposal="uniform",
+    cfg = MPCConfig().with_options(samples=16, horizon=3, cost="distance", dtype="float64", proposal="uniform",
                     refine=RefineConfig(steps=6, top_k=3, lr=lr, optimizer=optimizer))
     predictor = Predictor(cfg, make_cost(cfg.cost), LoopCache(cfg))
-    sampled = PlanStep(cfg, make_proposal(cfg.proposal), predictor).sample(sc, None, None, None,
-                                                                           torch.Generator().manual_seed(0))
-    result = Refiner(cfg.cost, cfg.refine, predictor).refine(sc, sampled)
+    ctx = predictor.context(sc, initial_state(sc)[0])
+    sampled = PlanStep(cfg, make_proposal(cfg.search.proposal), predictor).sample(ctx, None,
+                                                                                  torch.Generator().manual_seed(0))
+    result = Refiner(cfg.cost, cfg.refine, predictor).refine(sampled)
     assert isinstance(result, RefinementResult)
     ev = sampled.evaluation
-    assert result.candidates == _ranking(ev.value, ev.violation)[:3]
+    assert result.candidates == ranking(ev)[:3]
     evaluations = len(result.cost_history)
     assert evaluations == 6 if optimizer == "adam" else evaluations >= 6
     assert result.hard_history.shape == (evaluations + 1, 3)
@@ -215,7 +217,7 @@ def test_the_refiner_returns_its_best_iterate_and_never_a_plan_worse_than_its_st
         assert result.cost == pytest.approx(at, rel=1e-12)
     else:
         assert result.origin == sampled.best and torch.equal(result.z, sampled.z[sampled.best])
-    _, check = predictor.evaluate(sc, sampled.state, result.z.unsqueeze(0), sampled.active)
+    _, check = predictor.evaluate(sampled.context, result.z.unsqueeze(0))
     assert float(check.value[0]) == pytest.approx(result.cost, rel=1e-12)  # the plan is the one scored
     if (optimizer, lr) == ("adam", 1.0):
         assert 0 <= result.best_iteration < evaluations  # an earlier iterate beats the last ones

@@ -16,7 +16,7 @@ from nftorch.costs import CostContext, aircraft_violation, detours_nm, make_cost
 from nftorch.errors import ConfigError
 from nftorch.goals import GoalDomain, goals_from_params
 from nftorch.metrics import encounter_summary, scenario_metrics
-from nftorch.planner.step import fallback_choice, recombine
+from nftorch.planner.step import Candidates, fallback_choice, recombine
 from nftorch.proposals import LocalProposal, PlanContext
 from nftorch.scenario import Aircraft, Scenario
 from nftorch.simulation import ModelConfig, build_closed_loop, initial_state
@@ -93,7 +93,7 @@ def test_without_extend_the_bad_angle_circles():
     """The failure the extend rule removes (so the test above can fail), without the terminal
     pursuit, which removes it on its own (tests/test_terminal.py)."""
     sc = _one_aircraft_near_destination(100.0)
-    cfg = MPCConfig(samples=20, seed=0, max_minutes=30.0, domain=GoalDomain(extend=False),
+    cfg = MPCConfig().with_options(samples=20, seed=0, max_minutes=30.0, domain=GoalDomain(extend=False),
                     model=ModelConfig(terminal_range_nm=None))
     assert MPCPlanner(cfg).run(sc).metrics.arrival_time_min["AC1"] is None
     assert MPCPlanner(replace(cfg, model=ModelConfig())).run(sc).metrics.arrival_time_min["AC1"] < 10.0
@@ -123,7 +123,7 @@ def test_executed_turn_rate_respects_the_bank_limit():
 
 def test_no_bank_limit_turns_faster():
     sc = _one_aircraft_near_destination(150.0)
-    cfg = MPCConfig(samples=20, seed=0, max_minutes=15.0, model=ModelConfig(bank_limit_deg=None))
+    cfg = MPCConfig().with_options(samples=20, seed=0, max_minutes=15.0, model=ModelConfig(bank_limit_deg=None))
     traj = MPCPlanner(cfg).run(sc).trajectory
     rate = torch.rad2deg(traj.inputs[0, 0, :, 1].abs().max())
     assert float(rate) > 100.0  # deg/min: more than a 30 degree bank allows at cruise
@@ -153,7 +153,7 @@ def test_local_proposal_redraws_only_involved_aircraft():
 
 def test_local_proposal_needs_candidate_selection():
     with pytest.raises(ConfigError, match="select='candidate'"):
-        MPCPlanner(MPCConfig(proposal="local", select="chain"))
+        MPCPlanner(MPCConfig().with_options(proposal="local", select="chain"))
 
 
 def test_detour_cost_charges_a_detour_not_the_direct_route():
@@ -175,14 +175,14 @@ def test_detour_cost_charges_a_detour_not_the_direct_route():
 
 def test_paper_preset_keeps_the_paper_settings():
     cfg = MPCConfig.paper(samples=50)
-    assert (cfg.cost, cfg.proposal, cfg.select, cfg.samples) == ("distance", "uniform", "chain", 50)
+    assert (cfg.cost, cfg.search.proposal, cfg.search.select, cfg.search.samples) == ("distance", "uniform", "chain", 50)
     assert cfg.model.field.sensing_range == pytest.approx(1.0 / 3.0) and cfg.model.field.boundary_range is None
     assert cfg.model.gains.k_theta == 1.0 and cfg.model.bank_limit_deg is None and not cfg.domain.extend
-    assert cfg.chain_best == "paper" and cfg.model.gains.forward_only  # issue 15
+    assert cfg.search.chain_best == "paper" and cfg.model.gains.forward_only  # issue 15
     nf = ModelConfig.paper_nf()  # the pure-NF figures (issue 15)
     assert (nf.law, nf.field.coupling, nf.gains.k_u, nf.gains.k_b, nf.gains.k_theta) == ("dnf", "product", 0.015, 1.0, 1.0)
     default = MPCConfig()
-    assert (default.cost, default.proposal, default.select) == ("detour", "local", "candidate")
+    assert (default.cost, default.search.proposal, default.search.select) == ("detour", "local", "candidate")
     assert default.model.bank_limit_deg == 30.0 and default.domain.extend
     with pytest.raises(ConfigError, match="unknown planner option"):
         MPCConfig.paper(no_such_option=1)
@@ -194,6 +194,22 @@ def test_dense_crossing_everybody_home():
     assert base.los_count > 0  # there is something to resolve
     m = MPCPlanner(samples=60, seed=0).run(sc).metrics
     assert m.los_count == 0 and m.all_arrived
+
+
+def _sample(planner: MPCPlanner, scenario: Scenario, state: torch.Tensor | None = None):
+    """One step's sampled half, planned from the scenario's initial ``state`` (internal) or ``state`` (nm, kt)."""
+    ctx = planner.context(scenario, state, internal=state is None)
+    return planner._step.sample(ctx, None, planner.generator)
+
+
+def _stages(planner: MPCPlanner, scenario: Scenario, state: torch.Tensor | None = None):
+    """The step's context, its search start, and its candidates after the search stage."""
+    step = planner._step
+    ctx = planner.context(scenario, state, internal=state is None)
+    start = step.start(ctx, None)
+    candidates = Candidates(step.predictor.k_wind)
+    step.search(ctx, start, candidates, planner.generator)
+    return ctx, start, candidates
 
 
 class _RecordingLocal(LocalProposal):
@@ -214,15 +230,17 @@ def test_later_search_rounds_search_around_the_best_candidates_so_far():
         Aircraft("AC2", 60.0, -10.0, 180.0, 470.0, -200.0, -10.0, 180.0),
     ))
     proposal = _RecordingLocal()
-    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, round_anchors=2, proposal=proposal))
-    sampled = planner._step.sample(sc, None, None, None, planner.generator)
-    assert len(proposal.anchors) == 3 and sampled.z.shape[0] == 60
-    value, violation = sampled.evaluation.value, sampled.evaluation.violation
+    planner = MPCPlanner(MPCConfig().with_options(samples=60, search_rounds=3, round_anchors=2, proposal=proposal))
+    ctx, start, candidates = _stages(planner, sc)
+    assert start.sizes == [20, 20, 20] and len(proposal.anchors) == 3
+    value, violation = candidates.evaluation.value, candidates.evaluation.violation
     for r, size in ((1, 20), (2, 40)):  # round r's anchors: the two best of the candidates before it
         keys = sorted(range(size), key=lambda i: (float(value[i]), float(violation[i])))[:2]
-        assert torch.equal(proposal.anchors[r], sampled.z[keys].to(proposal.anchors[r]))
-    # and the applied plan is the best of all rounds
-    assert sampled.best == min(range(60), key=lambda i: (float(value[i]), float(violation[i])))
+        assert torch.equal(proposal.anchors[r], candidates.z[keys].to(proposal.anchors[r]))
+    # and the applied plan is the best of all rounds, feasible
+    _, choice = planner._step.choose(candidates, planner.generator)
+    assert choice.best == min(range(60), key=lambda i: (float(value[i]), float(violation[i])))
+    assert not choice.fallback and bool(candidates.evaluation.feasible[choice.best])
 
 
 def _blinded(planner: MPCPlanner, calls: int) -> MPCPlanner:
@@ -230,8 +248,8 @@ def _blinded(planner: MPCPlanner, calls: int) -> MPCPlanner:
     predictor, seen = planner._step.predictor, [0]
     evaluate = predictor.evaluate
 
-    def blind(scenario, state, z, active, held=True, plain_field=False):
-        traj, ev = evaluate(scenario, state, z, active, held=held, plain_field=plain_field)
+    def blind(ctx, z, held=True, plain_field=False):
+        traj, ev = evaluate(ctx, z, held=held, plain_field=plain_field)
         if held and seen[0] < calls:
             seen[0] += 1
             ev = type(ev)(torch.full_like(ev.value, math.inf), torch.zeros_like(ev.feasible), ev.violation + 1.0)
@@ -241,25 +259,31 @@ def _blinded(planner: MPCPlanner, calls: int) -> MPCPlanner:
     return planner
 
 
-@pytest.mark.parametrize("repair, blind, polish, candidates, held", [
-    (0, 3, 0, 60, False),  # no repair: the step falls back (re-scored without the hold)
-    (2, 3, 0, 80, True),  # one repair round finds a feasible candidate and the search stops
-    (2, 4, 0, 100, True),  # two
-    (2, 0, 0, 60, True),  # a search that found a feasible candidate is not extended
-    (2, 3, 1, 100, True),  # one polishing round after the repair
-    (2, 0, 1, 60, True),  # no repair ran, nothing to polish
-    (2, 5, 1, 100, False),  # the repair found nothing feasible: no polish, a fallback
+@pytest.mark.parametrize("repair, blind, added, fallback", [
+    (0, 3, 0, True),  # no repair: the step falls back (re-scored without the hold)
+    (2, 3, 1, False),  # one repair round finds a feasible candidate and the repair stops
+    (2, 4, 2, False),  # two
+    (2, 0, 0, False),  # a search that found a feasible candidate is not extended
+    (2, 5, 2, True),  # the repair found nothing feasible: a fallback
 ])
-def test_repair_rounds_search_on_before_a_fallback(repair, blind, polish, candidates, held):
+def test_repair_rounds_search_on_before_a_fallback(repair, blind, added, fallback):
     sc = Scenario("head-on", 300.0, (
         Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 10.0, 0.0),
         Aircraft("AC2", 60.0, -10.0, 180.0, 470.0, -200.0, -10.0, 180.0),
     ))
-    config = MPCConfig(samples=60, search_rounds=3, repair_rounds=repair, repair_polish=polish)
-    planner = _blinded(MPCPlanner(config), blind)
-    sampled = planner._step.sample(sc, None, None, None, planner.generator)
-    assert sampled.z.shape[0] == candidates
-    assert sampled.held is held and not sampled.fallback and sampled.feasible_count > 0
+    planner = _blinded(MPCPlanner(MPCConfig().with_options(samples=60, search_rounds=3, repair_rounds=repair)), blind)
+    ctx, start, candidates = _stages(planner, sc)
+    assert candidates.any_feasible is (blind == 0)
+    planner._step.repair(ctx, start, candidates, planner.generator)
+    assert len(candidates) == 60 + 20 * added  # rounds of the last search round's size
+    assert candidates.any_feasible is not fallback
+    _, choice = planner._step.choose(candidates, planner.generator)
+    assert choice.fallback is fallback
+    if not fallback:  # a repaired step is flown held: its best candidate is the best feasible one
+        assert choice.held and bool(candidates.evaluation.feasible[choice.best])
+    else:  # re-scored without the hold, where the head-on pair (20 nm apart at 1 min) is resolvable
+        unheld = planner._step.fall_back(ctx, candidates, choice)
+        assert not unheld.held and not unheld.fallback and unheld.feasible_count > 0
 
 
 def _no_feasible_plan() -> tuple[Scenario, torch.Tensor]:
@@ -287,7 +311,7 @@ def test_a_fallback_step_is_flown_in_the_field_its_candidates_were_scored_in(fal
     # head-on 10 nm apart: no held plan keeps 5 nm, so the step re-scores its candidates without the
     # hold (in the fallback field) and every aircraft flies the chosen one that way
     sc = _head_on(10.0)
-    cfg = MPCConfig(samples=24, search_rounds=2, repair_rounds=0, max_minutes=3.0, seed=0,
+    cfg = MPCConfig().with_options(samples=24, search_rounds=2, repair_rounds=0, max_minutes=3.0, seed=0,
                     model=ModelConfig(fallback_heading_goal_range=fallback_range))
     result = MPCPlanner(cfg).run(sc)
     plan, info = MPCPlanner(cfg).plan(sc, initial_state(sc)[0], None, None, internal=True)
@@ -314,7 +338,7 @@ def test_the_closed_loop_flies_a_fallback_step_in_the_field_its_plan_names(plain
     from nftorch.rollout import fallback_flight, rollout
 
     sc = _head_on(10.0)
-    cfg = MPCConfig(samples=24, search_rounds=2, repair_rounds=0, max_minutes=3.0, seed=0)
+    cfg = MPCConfig().with_options(samples=24, search_rounds=2, repair_rounds=0, max_minutes=3.0, seed=0)
     planner = MPCPlanner(cfg)
 
     def plan(scenario, state, active, previous, internal=True, **kw):  # the plan, flown as `plain` says
@@ -334,8 +358,8 @@ def _record_held_evaluations(step) -> list:
     evaluation)`` to the returned list, in order."""
     batches, evaluate = [], step.predictor.evaluate
 
-    def recording(scenario, state, z, active=None, held=True, plain_field=False):
-        traj, ev = evaluate(scenario, state, z, active, held=held, plain_field=plain_field)
+    def recording(ctx, z, held=True, plain_field=False):
+        traj, ev = evaluate(ctx, z, held=held, plain_field=plain_field)
         if held:
             batches.append((z.clone(), traj, ev))
         return traj, ev
@@ -347,16 +371,16 @@ def _record_held_evaluations(step) -> list:
 @pytest.mark.parametrize("repair", ["min-conflict", "min-conflict-merge"])
 def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_violating_candidate(repair):
     sc, state = _no_feasible_plan()
-    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=2, repair=repair))
+    planner = MPCPlanner(MPCConfig().with_options(samples=60, search_rounds=3, repair_rounds=2, repair_mode=repair))
     step = planner._step
     batches = _record_held_evaluations(step)
-    sampled = step.sample(sc, state, None, None, planner.generator)
+    sampled = _sample(planner, sc, state)
     assert sampled.feasible_count == 0
     sizes = [b[0].shape[0] for b in batches]
 
     assert sizes[:4] == [20, 20, 20, 20] and sizes.count(20) == 5
     assert set(sizes) == ({1, 20} if repair == "min-conflict-merge" else {20})
-    ctx = step.predictor.cost_context(sc)
+    ctx = planner.cost_context(sc)
     z_all = torch.cat([b[0] for b in batches])
     violation = torch.cat([b[2].violation for b in batches])
     shares = torch.cat([aircraft_violation(b[1], ctx) for b in batches])  # (candidates, A)
@@ -388,47 +412,10 @@ def test_recombine_takes_each_aircrafts_best_improving_redraw():
     assert recombine(anchor, torch.tensor(3.5), z, violation) is None  # only aircraft 0 improves
 
 
-@pytest.mark.parametrize("clear", [None, 2])
-def test_a_plan_clear_over_its_leading_segments_is_flown_held_before_a_fallback(clear):
-    sc = Scenario("head-on", 300.0, (  # nose to nose, 5 nm apart after 5 min unless they turn
-        Aircraft("AC1", -40.0, 0.0, 0.0, 450.0, 200.0, 0.0, 0.0),
-        Aircraft("AC2", 40.0, 0.0, 180.0, 450.0, -200.0, 0.0, 180.0),
-    ))
-    planner = _blinded(MPCPlanner(MPCConfig(samples=60, search_rounds=3, clear_segments=clear)), 10**6)
-    sampled = planner._step.sample(sc, None, None, None, planner.generator)
-    if clear is None:  # nothing feasible over the horizon: re-scored and flown without the hold
-        assert not sampled.held and sampled.cleared_segments is None
-        return
-    predictor = planner._step.predictor
-    lead = predictor.leading_violation(sampled.trajectory, predictor.cost_context(sc), clear)
-    assert bool((lead == 0).any()) and bool((lead > 0).any())  # some candidates clear the first 6 min, some not
-    assert sampled.held and not sampled.fallback and sampled.cleared_segments == clear
-    assert float(lead[sampled.best]) == 0.0
-    masked = torch.where(lead == 0, sampled.evaluation.violation, torch.full_like(lead, math.inf))
-    assert sampled.best == int(torch.argmin(masked))  # the least-violating of the cleared candidates
-    plan, info = planner.plan(sc)
-    assert info.cleared_segments == clear and info.speed_hold
-
-
-def test_leading_violation_counts_only_the_leading_segments():
-    sc = Scenario("head-on", 300.0, (  # nose to nose, 80 nm apart, closing at 15 nm/min: 5 nm after 5 min
-        Aircraft("AC1", -40.0, 0.0, 0.0, 450.0, 200.0, 0.0, 0.0),
-        Aircraft("AC2", 40.0, 0.0, 180.0, 450.0, -200.0, 0.0, 180.0),
-    ))
-    planner = MPCPlanner(MPCConfig(samples=4, model=ModelConfig(field=replace(ModelConfig().field, sensing_range=1e-6))))
-    predictor = planner._step.predictor
-    z = torch.full((1, 2, 6, 2), 0.5)
-    traj = predictor.predict(sc, initial_state(sc, torch.float64)[0], z)
-    ctx = predictor.cost_context(sc)
-    assert float(predictor.leading_violation(traj, ctx, 6)) > 0
-    assert float(predictor.leading_violation(traj, ctx, 1)) == 0.0  # the first 3 min are clear
-    assert float(predictor.leading_violation(traj, ctx, 2)) > 0
-
-
 def test_no_encounter_only_the_anchors_are_flown():
     proposal = _RecordingLocal()
-    planner = MPCPlanner(MPCConfig(samples=30, search_rounds=3, proposal=proposal))
-    sampled = planner._step.sample(_parallel_pair(gap_nm=60.0), None, None, None, planner.generator)
+    planner = MPCPlanner(MPCConfig().with_options(samples=30, search_rounds=3, proposal=proposal))
+    sampled = _sample(planner, _parallel_pair(gap_nm=60.0))
     assert len(proposal.anchors) == 1  # no later rounds
     # the candidates are the warm start and the direct plans, nothing drawn around them
     assert torch.equal(sampled.z, proposal.anchors[0].to(sampled.z))
@@ -437,17 +424,15 @@ def test_no_encounter_only_the_anchors_are_flown():
 
 
 def test_search_rounds_are_checked():
-    with pytest.raises(ConfigError, match="search_rounds"):
-        MPCConfig(search_rounds=0)
-    with pytest.raises(ConfigError, match="round_anchors"):
-        MPCConfig(round_anchors=0)
-    with pytest.raises(ConfigError, match="repair_rounds"):
-        MPCConfig(repair_rounds=-1)
-    with pytest.raises(ConfigError, match="repair_polish"):
-        MPCConfig(repair_polish=-1)
-    with pytest.raises(ConfigError, match="repair must be one of"):
-        MPCConfig(repair="greedy")
-    assert MPCConfig.paper().search_rounds == 1
+    with pytest.raises(ConfigError, match="search rounds"):
+        MPCConfig().with_options(search_rounds=0)
+    with pytest.raises(ConfigError, match="search anchors"):
+        MPCConfig().with_options(round_anchors=0)
+    with pytest.raises(ConfigError, match="repair rounds"):
+        MPCConfig().with_options(repair_rounds=-1)
+    with pytest.raises(ConfigError, match="repair mode must be one of search, min-conflict, min-conflict-merge"):
+        MPCConfig().with_options(repair_mode="greedy")
+    assert MPCConfig.paper().search.rounds == 1
 
 
 def _near_edge_approach() -> Scenario:
@@ -470,49 +455,21 @@ def test_destination_near_the_workspace_edge_is_captured_on_the_first_approach()
     assert MPCPlanner(MPCConfig(max_minutes=10.0, model=pursued)).run(_near_edge_approach()).metrics.all_arrived
 
 
-@pytest.mark.parametrize("gain", [None, 0.0, 0.3, 0.99])
-def test_a_stalled_repair_stops_early(gain):
-    sc, state = _no_feasible_plan()
-    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=6, repair_min_gain=gain))
-    step = planner._step
-    batches = _record_held_evaluations(step)
-    sampled = step.sample(sc, state, None, None, planner.generator)
-    assert sampled.fallback
-    minima = [float(ev.violation.min()) for _, _, ev in batches]  # per round
-    best = [min(minima[: k + 1]) for k in range(len(minima))]  # least violation so far, per round
-    repairs = len(minima) - 3
-    assert 1 <= repairs <= 6
-    gains = [1.0 - best[k] / best[k - 1] for k in range(3, len(best))]
-    if gain is None:
-        assert repairs == 6
-        return
-    assert all(g > gain for g in gains[:-1])  # every round but the last lowered it by more than the gain
-    assert repairs == 6 or gains[-1] <= gain  # the last one hit the cap or stalled
-    if gain == 0.0:
-        assert repairs == 5  # round 5 did not lower it
-    if gain == 0.99:
-        assert repairs == 1
-
-
-def test_repair_min_gain_is_validated():
-    for bad in (-0.1, 1.0, True, "0.1"):
-        with pytest.raises(ConfigError, match="repair_min_gain"):
-            MPCConfig(repair_min_gain=bad)
-
-
 @pytest.mark.parametrize("limit, repairs", [(None, 6), (1e6, 6), (100.0, 0)])
 def test_a_hopeless_repair_is_skipped(limit, repairs):
     sc, state = _no_feasible_plan()
-    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, repair_rounds=6, repair_max_violation=limit))
-    sampled = planner._step.sample(sc, state, None, None, planner.generator)
-    assert sampled.fallback
-    assert sampled.z.shape[0] == 60 + 20 * repairs
+    planner = MPCPlanner(MPCConfig().with_options(samples=60, search_rounds=3, repair_rounds=6, repair_max_violation=limit))
+    ctx, start, candidates = _stages(planner, sc, state)
+    assert 100.0 < candidates.least_violation < 1e6 and not candidates.any_feasible
+    planner._step.repair(ctx, start, candidates, planner.generator)
+    assert len(candidates) == 60 + 20 * repairs  # the rounds the repair ran
+    assert _sample(MPCPlanner(planner.config), sc, state).fallback
 
 
 def test_repair_max_violation_is_validated():
     for bad in (-1.0, True, "10"):
-        with pytest.raises(ConfigError, match="repair_max_violation"):
-            MPCConfig(repair_max_violation=bad)
+        with pytest.raises(ConfigError, match="repair max_violation"):
+            MPCConfig().with_options(repair_max_violation=bad)
 
 
 def test_fallback_choice_is_the_cheapest_candidate_within_the_tolerance():
@@ -540,8 +497,8 @@ def test_a_fallback_step_flies_the_fallback_choice_of_its_unheld_candidates(tole
 
     monkeypatch.setattr(step_module, "fallback_choice", choice)
     sc, state = _no_feasible_plan()
-    planner = MPCPlanner(MPCConfig(samples=60, search_rounds=3, fallback_tolerance=tolerance))
-    sampled = planner._step.sample(sc, state, None, None, planner.generator)
+    planner = MPCPlanner(MPCConfig().with_options(samples=60, search_rounds=3, fallback_tolerance=tolerance))
+    sampled = _sample(planner, sc, state)
     assert sampled.fallback and not sampled.held  # re-scored without the speed hold, as flown
     # AC1 and AC2 start 3 nm apart: in the fallback field the plan intrudes within the first segment,
     # so the step is re-scored (and chosen, and flown) in the plain field
@@ -551,7 +508,7 @@ def test_a_fallback_step_flies_the_fallback_choice_of_its_unheld_candidates(tole
         return
     assert len(calls) == 2  # in the fallback field, then in the plain field
     violation, separation, performance, tol = calls[-1]
-    ctx = planner._cost_context(sc)
+    ctx = planner.cost_context(sc)
     assert tol == 0.25 and sampled.best == violation.shape[0] - 1
     assert torch.equal(violation, sampled.evaluation.violation)
     head = sampled.trajectory.head(sampled.trajectory.steps_per_segment)  # the first segment
@@ -563,7 +520,7 @@ def test_a_fallback_step_flies_the_fallback_choice_of_its_unheld_candidates(tole
 
 def test_fallback_tolerance_is_validated_and_the_paper_preset_keeps_the_least_violating_plan():
     for bad in (-0.1, math.inf, math.nan, True, "0.25", None):
-        with pytest.raises(ConfigError, match="fallback_tolerance"):
-            MPCConfig(fallback_tolerance=bad)
-    assert MPCConfig().fallback_tolerance == 0.25
-    assert MPCConfig.paper().fallback_tolerance == 0.0
+        with pytest.raises(ConfigError, match="fallback tolerance"):
+            MPCConfig().with_options(fallback_tolerance=bad)
+    assert MPCConfig().fallback.tolerance == 0.25
+    assert MPCConfig.paper().fallback.tolerance == 0.0

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -22,38 +20,14 @@ from ..errors import ConfigError
 CAMPAIGN_FORMAT = 1
 
 
-def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
-    """``cls(**data)`` with nested dataclass fields built from dicts and lists made tuples where typed so."""
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{where}: must be a JSON object, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)} (fields: {', '.join(fields)})")
-    kwargs = {}
-    for name, value in data.items():
-        kinds = [hints[name]]
-        if typing.get_origin(hints[name]) in (typing.Union, types.UnionType):
-            kinds = [k for k in typing.get_args(hints[name]) if k is not type(None)]
-        nested = next((k for k in kinds if dataclasses.is_dataclass(k)), None)
-        if nested is not None and isinstance(value, Mapping):
-            value = _build(nested, value, f"{where}.{name}")
-        elif isinstance(value, list) and any(typing.get_origin(k) is tuple or k is tuple for k in kinds):
-            value = tuple(value)
-        kwargs[name] = value
-    try:
-        return cls(**kwargs)
-    except TypeError as e:
-        raise ConfigError(f"{where}: {e}") from None
-
-
 def planner_from_dict(data: Mapping[str, Any], seed: int = 0, where: str = "planner config"):
     """An :class:`~nftorch.MPCConfig` from JSON-style ``data`` (any subset of its fields) and ``seed``."""
     from ..planner import MPCConfig
 
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: must be a JSON object, got {type(data).__name__}")
     data = {k: v for k, v in data.items() if k != "seed"}
-    return _build(MPCConfig, {**data, "seed": seed}, where)
+    return MPCConfig.from_dict({**data, "seed": seed}, where)
 
 
 def planner_to_dict(config) -> dict[str, Any]:
@@ -109,10 +83,14 @@ class CampaignConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], where: str) -> "CampaignConfig":
         try:
-            return cls(spec=d["spec"], seed=d["seed"], planner=d["planner"], faults=tuple(d.get("faults", ())),
-                       encounter_count=d["encounter_count"], digest=d["digest"], format=d.get("format", 0))
+            planner = d["planner"]
+            config = cls(spec=d["spec"], seed=d["seed"], planner=planner, faults=tuple(d.get("faults", ())),
+                         encounter_count=d["encounter_count"], digest=d["digest"], format=d.get("format", 0))
         except (KeyError, TypeError) as e:
             raise ConfigError(f"{where}: not a campaign config (missing {e})") from None
+        # the planner as today's MPCConfig writes it (a file written before the settings were
+        # grouped holds them flat: MPCConfig.from_dict reads both)
+        return dataclasses.replace(config, planner=planner_to_dict(planner_from_dict(planner, where=f"{where}: planner")))
 
     def differences(self, other: "CampaignConfig") -> list[str]:
         """The identity fields on which ``self`` and ``other`` differ (planner fields by dotted name)."""
@@ -120,8 +98,19 @@ class CampaignConfig:
         a, b = self.to_dict(), other.to_dict()
         for key in self.identity:
             if key == "planner":
-                out += [f"planner.{k}" for k in sorted(set(a[key]) | set(b[key]))
-                        if a[key].get(k) != b[key].get(k)]
+                pa, pb = _flatten(a[key], "planner"), _flatten(b[key], "planner")
+                out += [k for k in sorted(set(pa) | set(pb)) if pa.get(k) != pb.get(k)]
             elif a[key] != b[key]:
                 out.append("encounters" if key in ("digest", "encounter_count") else key)
         return sorted(set(out))
+
+
+def _flatten(d: Mapping[str, Any], prefix: str) -> dict[str, Any]:
+    """Nested dicts as one dict of dotted names (``planner.search.samples``)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, f"{prefix}.{k}"))
+        else:
+            out[f"{prefix}.{k}"] = v
+    return out

@@ -162,20 +162,30 @@ def _pct_row(name: str, p: Mapping[str, Any] | None, scale: float = 1.0, spec: s
     return [name] + [fmt(p[k] * scale, spec) for k in PCT_COLUMNS]
 
 
+def _planner_line(planner: Mapping[str, Any] | None) -> str:
+    """"cost C, K samples, horizon N x T min, max M min" of a campaign's planner JSON (grouped, or
+    flat as campaigns wrote it before the settings were grouped)."""
+    from ..planner import MPCConfig
+
+    if not planner:
+        return "unknown"
+    c = MPCConfig.from_dict({k: v for k, v in planner.items() if k != "seed"})
+    return (f"cost {c.cost}, {c.search.samples} samples, horizon {c.horizon} x {c.sampling_time_min} min, "
+            f"max {c.max_minutes} min")
+
+
 def format_markdown(doc: Mapping[str, Any], directory: str | os.PathLike = "DIR") -> str:
     """``report.md`` from :func:`summarize`'s dict."""
     camp = doc.get("campaign") or {}
-    planner = camp.get("planner") or {}
+    planner = _planner_line(camp.get("planner"))
     lines = ["# Campaign report", "",
-             f"Encounters `{camp.get('spec', '?')}` (campaign seed {camp.get('seed', '?')}); planner: cost "
-             f"{planner.get('cost')}, {planner.get('samples')} samples, horizon {planner.get('horizon')} x "
-             f"{planner.get('sampling_time_min')} min, max {planner.get('max_minutes')} min"
+             f"Encounters `{camp.get('spec', '?')}` (campaign seed {camp.get('seed', '?')}); planner: {planner}"
              + (f"; faults {', '.join(camp['faults'])}" if camp.get("faults") else "") + ".", "",
              f"- encounters: {doc['rows']} of {doc['encounters']} run; {doc['completed']} completed, "
              f"{doc['failed']} failed (error recorded)",
              _rate_line("loss of separation (some pair closer than r_i + r_j)", doc["los"]),
              _rate_line("non-arrival (some aircraft not at its destination by max_minutes)", doc["not_arrived"]),
-             f"- fallback steps (no feasible plan: the step flies its fallback choice, MPCConfig.fallback_tolerance): {doc['fallback_steps']}",
+             f"- fallback steps (no feasible plan: the step flies its fallback choice, MPCConfig.fallback.tolerance): {doc['fallback_steps']}",
              f"- wall time: {fmt(doc['wall_time_s'] / 60.0, '.1f')} min over {doc['sessions']} session(s); "
              f"{fmt(doc['encounters_per_hour'], '.0f')} encounters/hour "
              f"(encounter time summed over workers: {fmt(doc['encounter_time_s'] / 60.0, '.1f')} min)", "",

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Sequence
 
 import torch
@@ -10,12 +9,15 @@ import torch
 from ..costs import CostContext, CostEval, make_cost
 from ..errors import ConfigError
 from ..faults import Fault
+from ..modes import Select
 from ..proposals import make_proposal
 from ..rollout import ClosedLoop, Trajectory
 from ..scenario import Scenario
+from ..simulation import initial_state
+from ..units import state_to_internal
 from ..wind import WindConfig
 from .config import MPCConfig
-from .prediction import LoopCache, Predictor, Unplanned
+from .prediction import LoopCache, Predictor, StepContext, Unplanned
 from .refiner import Refiner
 from .runner import RunResult, run_closed_loop
 from .step import Plan, PlanInfo, PlanStep, assemble_plan
@@ -29,16 +31,13 @@ class MPCPlanner:
     candidate rollouts.
     """
 
-    def __init__(self, config: MPCConfig | None = None, *, generator: torch.Generator | None = None, **overrides):
+    def __init__(self, config: MPCConfig | None = None, *, generator: torch.Generator | None = None, **options):
         config = config or MPCConfig()
-        if overrides:
-            try:
-                config = replace(config, **overrides)
-            except TypeError as exc:
-                raise ConfigError(f"unknown planner option: {exc}") from None
+        if options:  # fields or flat options (MPCConfig.with_options): MPCPlanner(samples=30)
+            config = config.with_options(**options)
         self.config = config
-        self.proposal = make_proposal(config.proposal)
-        if getattr(self.proposal, "needs_anchors", False) and config.select == "chain":
+        self.proposal = make_proposal(config.search.proposal)
+        if getattr(self.proposal, "needs_anchors", False) and config.search.select == Select.CHAIN:
             raise ConfigError(f"proposal {getattr(self.proposal, 'name', 'custom')!r} has no density for Table 2's "
                               "chain: use select='candidate'")
         self.cost = make_cost(config.cost)
@@ -49,23 +48,35 @@ class MPCPlanner:
         self._step = PlanStep(config, self.proposal, self._predictor)
         self._refiner = Refiner(config.cost, config.refine, self._predictor)
 
+    def context(self, scenario: Scenario, state: torch.Tensor | None = None, active: torch.Tensor | None = None,
+                *, internal: bool = True, unplanned: Unplanned | None = None,
+                margin_nm: torch.Tensor | None = None) -> StepContext:
+        """The :class:`~nftorch.planner.prediction.StepContext` a step plans from (arguments as
+        :meth:`plan`; ``state`` in internal units unless ``internal=False``)."""
+        if state is None:
+            state = initial_state(scenario, torch.float64)[0]
+        elif not internal:
+            state = state_to_internal(torch.as_tensor(state, dtype=torch.float64), scenario.workspace_radius_nm)
+        return self._predictor.context(scenario, state, active, unplanned, margin_nm)
+
     def predict(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
                 active: torch.Tensor | None = None) -> Trajectory:
         """Roll out candidates ``z`` ``(B, A, N, 2)`` from internal ``state`` ``(A, 4)`` over the horizon."""
-        return self._predictor.predict(scenario, state, z, active)
+        return self._predictor.predict(self.context(scenario, state, active), z)
 
     def evaluate(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
                  active: torch.Tensor | None = None) -> tuple[Trajectory, CostEval]:
         """Candidates' trajectories (``B * K`` with ``K`` wind realisations, candidate-major) and
-        hard costs aggregated over the realisations: ``(Trajectory, CostEval (B,))``."""
-        return self._predictor.evaluate(scenario, state, z, active)
+        hard costs over the realisations: ``(Trajectory, CostEval (B,))``."""
+        return self._predictor.evaluate(self.context(scenario, state, active), z)
 
-    def _loop(self, scenario: Scenario, dtype: torch.dtype) -> ClosedLoop:
+    def closed_loop(self, scenario: Scenario, dtype: torch.dtype) -> ClosedLoop:
         """The calm-air closed loop of ``scenario`` in ``dtype`` (cached)."""
         return self._loops.calm(scenario, dtype)
 
-    def _cost_context(self, scenario: Scenario) -> CostContext:
-        return self._predictor.cost_context(scenario)
+    def cost_context(self, scenario: Scenario) -> CostContext:
+        """The constraints and cost terms candidates of ``scenario`` are scored with (no faults)."""
+        return self.context(scenario).costs
 
     def plan(
         self,
@@ -89,15 +100,15 @@ class MPCPlanner:
             previous: ``(A, N, 2)`` previous plan's ``z`` for the warm start.
             unplanned: aircraft this plan will not reach and the goals they fly instead
                 (:class:`~nftorch.planner.prediction.Unplanned`; the closed loop passes them under
-                link faults when ``config.link_aware``): predicted as they fly, and only their
+                link faults when ``config.faults.link_aware``): predicted as they fly, and only their
                 separation from the others is checked.
             margin_nm: ``(A,)`` nm by which the constraint check widens each aircraft's protected
                 radius (the closed loop passes it under surveillance noise:
-                ``config.survey_margin_sigmas``); a pair then needs ``r_i + r_j + m_i + m_j``.
+                ``config.faults.survey_margin_sigmas``); a pair then needs ``r_i + r_j + m_i + m_j``.
         """
-        with self._predictor.link_state(unplanned, margin_nm):
-            sampled = self._step.sample(scenario, state, active, previous, self.generator, internal=internal)
-            refinement = self._refiner.refine(scenario, sampled) if self.config.refine.steps > 0 else None
+        ctx = self.context(scenario, state, active, internal=internal, unplanned=unplanned, margin_nm=margin_nm)
+        sampled = self._step.sample(ctx, previous, self.generator)
+        refinement = self._refiner.refine(sampled) if self.config.refine.steps > 0 else None
         return assemble_plan(sampled, refinement)
 
     def run(
@@ -116,8 +127,8 @@ class MPCPlanner:
                 or spec strings such as ``"link-loss:6-15"``.
             fault_seed: seed of the surveillance-noise generator (separate from the planner's).
             wind: the true wind the aircraft fly in (one realisation, seeded by ``wind_seed``);
-                the planner only knows ``config.wind_model``.
+                the planner only knows ``config.wind.model``.
         """
-        return run_closed_loop(scenario, self.config, self.plan, self._loop(scenario, torch.float64),
+        return run_closed_loop(scenario, self.config, self.plan, self.closed_loop(scenario, torch.float64),
                                progress=progress, faults=faults, fault_seed=fault_seed, wind=wind,
                                wind_seed=wind_seed)

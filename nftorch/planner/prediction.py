@@ -2,17 +2,18 @@
 
 :class:`LoopCache` holds the closed loops (calm air, or the planner's wind model with its ``K``
 realisations) of the most recent scenarios; :class:`Predictor` rolls candidates out in them and
-scores them, aggregating over the wind realisations (expected value or a quantile).
+scores them over the wind realisations, from the :class:`StepContext` each step plans from.
 """
 
 from __future__ import annotations
 
-from contextlib import contextmanager
+import math
 from dataclasses import dataclass, replace
 
 import torch
 
-from ..costs import CostContext, CostEval, constraint_violation, separation_violation
+from ..costs import CostContext, CostEval, separation_violation
+from ..errors import ConfigError
 from ..goals import ParamGoals
 from ..rollout import ClosedLoop, Trajectory, fallback_flight, hold_speed, rollout
 from ..scenario import Scenario
@@ -81,12 +82,12 @@ class LoopCache:
         return self._loops[key]
 
     def with_wind_model(self, scenario: Scenario, dtype: torch.dtype) -> ClosedLoop:
-        """That loop in the ``wind_samples`` realisations of the planner's ``wind_model`` (seeded from
+        """That loop in the ``wind.samples`` realisations of the planner's ``wind.model`` (seeded from
         ``seed``, fixed per planner)."""
         cfg = self.config
         key = LoopKey(scenario, dtype, wind_model=True)
         if key not in self._loops:
-            wind = WindField(cfg.wind_model, scenario.workspace_radius_nm, cfg.wind_samples, seed=cfg.seed + 7919,
+            wind = WindField(cfg.wind.model, scenario.workspace_radius_nm, cfg.wind.samples, seed=cfg.seed + 7919,
                              dtype=dtype)
             self._insert(key, replace(self.calm(scenario, dtype), wind=wind))
         return self._loops[key]
@@ -97,12 +98,36 @@ class LoopCache:
         self._loops[key] = loop
 
 
+@dataclass(frozen=True)
+class StepContext:
+    """Everything one MPC step plans from, fixed for the step (:meth:`Predictor.context`).
+
+    scenario; state: ``(A, 4)`` the internal state planned from (float64); active: ``(A,)`` bool,
+    the flying aircraft; loop: the scenario's calm-air closed loop in the planner's dtype (its
+    destinations and radii are the proposals'); costs: the constraints and cost terms every
+    candidate is scored with (each protected radius widened by the step's survey margin, the
+    unplanned aircraft's constraints relaxed); unplanned: the aircraft this step's plan does not
+    reach, or None.
+    """
+
+    scenario: Scenario
+    state: torch.Tensor
+    active: torch.Tensor
+    loop: ClosedLoop
+    costs: CostContext
+    unplanned: Unplanned | None = None
+
+
 class Predictor:
     """Rolls candidates ``z`` out over the horizon in the planner's dtype and model, and scores them.
 
-    With a wind model, every candidate is rolled out under ``K = wind_samples`` realisations
-    (candidate-major: rows ``b K .. b K + K - 1`` of a trajectory are candidate ``b``) and its
-    costs are aggregated over them.
+    With a wind model, every candidate is rolled out under ``K = wind.samples`` realisations
+    (candidate-major: rows ``b K .. b K + K - 1`` of a trajectory are candidate ``b``), and its
+    scores are gathered over them by three rules, each named for what it is for:
+    :meth:`cost_over_winds` (the cost the search minimises: the expected value, or
+    ``wind.quantile`` of it), :meth:`all_over_winds` (a candidate is feasible only if it is under
+    every realisation) and :meth:`mean_over_winds` (violations and intrusions, which rank the
+    infeasible candidates, are averaged).
     """
 
     def __init__(self, config: MPCConfig, cost, loops: LoopCache):
@@ -111,104 +136,102 @@ class Predictor:
         self.loops = loops
         self.dtype = DTYPES[config.dtype]
         #: candidates fly the planner's wind model (else calm air)
-        self.windy = not (config.wind_model is None or config.wind_model.calm)
+        self.windy = config.wind.active
         #: wind realisations every candidate is rolled out under
-        self.k_wind = config.wind_samples if self.windy else 1
-        #: aircraft the step being planned does not reach (:meth:`link_state`), or None
-        self.unplanned: Unplanned | None = None
-        #: ``(A,)`` nm the step being planned widens each protected radius by (:meth:`link_state`), or None
-        self.margin_nm: torch.Tensor | None = None
+        self.k_wind = config.wind.samples if self.windy else 1
 
-    @contextmanager
-    def link_state(self, unplanned: Unplanned | None = None, margin_nm: torch.Tensor | None = None):
-        """Within the block, predictions fly ``unplanned`` aircraft to their own goals, and the
-        constraint check widens each aircraft's protected radius by ``margin_nm`` ``(A,)``."""
-        previous = self.unplanned, self.margin_nm
-        self.unplanned, self.margin_nm = unplanned, margin_nm
-        try:
-            yield self
-        finally:
-            self.unplanned, self.margin_nm = previous
-
-    def loop(self, scenario: Scenario, held: bool = True, plain_field: bool = False) -> ClosedLoop:
-        """The loop candidates are rolled out in: the planner's wind model, if any; with
-        ``held=False`` as a fallback step flies them (:func:`~nftorch.rollout.fallback_flight`: no
-        speed hold, the model's fallback field unless ``plain_field``)."""
-        loop = self.loops.with_wind_model(scenario, self.dtype) if self.windy else self.loops.calm(scenario, self.dtype)
-        return loop if held else fallback_flight(loop, plain_field)
-
-    def has_fallback_field(self, scenario: Scenario) -> bool:
-        """Whether a fallback step flies a field of its own (``ModelConfig.fallback_heading_goal_range``)."""
-        return self.loops.calm(scenario, self.dtype).fallback_field is not None
-
-    def holds_speed(self, scenario: Scenario) -> bool:
-        """True if the aircraft hold the speed envelope while they fly a cleared plan."""
-        return self.loops.calm(scenario, self.dtype).speed_range is not None
-
-    def cost_context(self, scenario: Scenario) -> CostContext:
+    def context(self, scenario: Scenario, state: torch.Tensor, active: torch.Tensor | None = None,
+                unplanned: Unplanned | None = None, margin_nm: torch.Tensor | None = None) -> StepContext:
+        """The :class:`StepContext` of a step planned from internal ``state`` ``(A, 4)``: ``unplanned``
+        aircraft flown to their own goals, each protected radius widened by ``margin_nm`` ``(A,)``."""
+        if state.shape != (scenario.n_aircraft, 4):
+            raise ConfigError(f"state must be ({scenario.n_aircraft}, 4), got {tuple(state.shape)}")
+        if active is None:
+            active = torch.ones(scenario.n_aircraft, dtype=torch.bool)
         limit = None
         if self.config.turn_rate_limit_bank_deg is not None:
             limit = bank_limited_turn_rate(self.config.turn_rate_limit_bank_deg, NOMINAL_SPEED_KT)
         dest = scenario.destinations(dtype=self.dtype)[:, :2]
         radii = scenario.radii(dtype=self.dtype)
-        if self.margin_nm is not None:
-            radii = radii + self.margin_nm.to(radii)
-        return CostContext(dest, radii, scenario.speed_limits_kt, turn_rate_limit=limit,
-                           unplanned=None if self.unplanned is None else self.unplanned.unheld)
+        if margin_nm is not None:
+            radii = radii + margin_nm.to(radii)
+        costs = CostContext(dest, radii, scenario.speed_limits_kt, turn_rate_limit=limit,
+                            unplanned=None if unplanned is None else unplanned.unheld)
+        return StepContext(scenario, state, active, self.loops.calm(scenario, self.dtype), costs, unplanned)
 
-    def predict(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
-                active: torch.Tensor | None = None, held: bool = True, plain_field: bool = False) -> Trajectory:
-        """Roll out candidates ``z`` ``(B, A, N, 2)`` from internal ``state`` ``(A, 4)`` over the horizon
+    def loop(self, ctx: StepContext, held: bool = True, plain_field: bool = False) -> ClosedLoop:
+        """The loop candidates are rolled out in: the planner's wind model, if any; with
+        ``held=False`` as a fallback step flies them (:func:`~nftorch.rollout.fallback_flight`: no
+        speed hold, the model's fallback field unless ``plain_field``)."""
+        loop = self.loops.with_wind_model(ctx.scenario, self.dtype) if self.windy else ctx.loop
+        return loop if held else fallback_flight(loop, plain_field)
+
+    def has_fallback_field(self, ctx: StepContext) -> bool:
+        """Whether a fallback step flies a field of its own (``ModelConfig.fallback_heading_goal_range``)."""
+        return ctx.loop.fallback_field is not None
+
+    def holds_speed(self, ctx: StepContext) -> bool:
+        """True if the aircraft hold the speed envelope while they fly a cleared plan."""
+        return ctx.loop.speed_range is not None
+
+    def predict(self, ctx: StepContext, z: torch.Tensor, held: bool = True, plain_field: bool = False) -> Trajectory:
+        """Roll out candidates ``z`` ``(B, A, N, 2)`` from the step's state over the horizon
         (``held``, ``plain_field``: as :meth:`loop`)."""
-        loop = self.loop(scenario, held, plain_field)
+        loop = self.loop(ctx, held, plain_field)
         cfg = self.config
         k = self.k_wind
         z = z.to(self.dtype) if k == 1 else z.to(self.dtype).repeat_interleave(k, 0)  # candidate-major
-        x0 = state.to(self.dtype).unsqueeze(0).expand(z.shape[0], -1, -1)
-        act = None if active is None else active.unsqueeze(0).expand(z.shape[0], -1)
+        x0 = ctx.state.to(self.dtype).unsqueeze(0).expand(z.shape[0], -1, -1)
+        act = ctx.active.unsqueeze(0).expand(z.shape[0], -1)
         goals = ParamGoals(z, loop, cfg.domain)
-        if self.unplanned is not None:  # flown as on board: their own goals, the law's speed
-            loop, goals = hold_speed(loop, ~self.unplanned.unheld), PinnedGoals(goals, self.unplanned)
+        if ctx.unplanned is not None:  # flown as on board: their own goals, the law's speed
+            loop, goals = hold_speed(loop, ~ctx.unplanned.unheld), PinnedGoals(goals, ctx.unplanned)
         return rollout(loop, x0, goals, cfg.horizon, cfg.steps_per_segment, act)
 
-    def evaluate(self, scenario: Scenario, state: torch.Tensor, z: torch.Tensor,
-                 active: torch.Tensor | None = None, held: bool = True,
+    def evaluate(self, ctx: StepContext, z: torch.Tensor, held: bool = True,
                  plain_field: bool = False) -> tuple[Trajectory, CostEval]:
-        """Candidates' trajectories (``B * K``, candidate-major) and hard costs aggregated over the
+        """Candidates' trajectories (``B * K``, candidate-major) and hard costs over the
         realisations (``B``)."""
-        traj = self.predict(scenario, state, z, active, held, plain_field)
-        return traj, self.hard_cost(traj, self.cost_context(scenario))
+        traj = self.predict(ctx, z, held, plain_field)
+        return traj, self.hard_cost(traj, ctx.costs)
 
-    def hard_cost(self, traj: Trajectory, ctx: CostContext) -> CostEval:
-        """The hard cost of predicted trajectories, aggregated over the wind realisations."""
-        ev = self.cost(traj, ctx)
+    def hard_cost(self, traj: Trajectory, costs: CostContext) -> CostEval:
+        """The hard cost of predicted trajectories over the wind realisations; a candidate with a
+        non-finite rollout under any realisation is infeasible, at infinite cost and violation."""
+        ev = self.cost(traj, costs)
         if self.k_wind > 1:
-            k = self.k_wind
-            ev = type(ev)(self.aggregate(ev.value), ev.feasible.view(-1, k).all(1), ev.violation.view(-1, k).mean(1))
+            ev = type(ev)(self.cost_over_winds(ev.value), self.all_over_winds(ev.feasible),
+                          self.mean_over_winds(ev.violation))
+        finite = self.all_over_winds(torch.isfinite(traj.states).flatten(1).all(-1))
+        if not bool(finite.all()):
+            inf = torch.full_like(ev.value, math.inf)
+            ev = type(ev)(torch.where(finite, ev.value, inf), ev.feasible & finite,
+                          torch.where(finite, ev.violation, inf))
         return ev
 
-    def leading_violation(self, traj: Trajectory, ctx: CostContext, segments: int) -> torch.Tensor:
-        """``(B,)`` the constraint violation over the first ``segments`` segments of the horizon only
-        (0 exactly when every wind realisation is feasible there)."""
-        v = constraint_violation(traj.head(segments * traj.steps_per_segment), ctx)
-        return v if self.k_wind == 1 else v.view(-1, self.k_wind).amax(1)
-
-    def leading_separation(self, traj: Trajectory, ctx: CostContext, segments: int) -> torch.Tensor:
+    def leading_separation(self, traj: Trajectory, costs: CostContext, segments: int) -> torch.Tensor:
         """``(B,)`` the predicted intrusion alone (:func:`~nftorch.costs.separation_violation`) over the
-        first ``segments`` segments, averaged over the wind realisations as :meth:`hard_cost` averages
-        the violation."""
-        v = separation_violation(traj.head(segments * traj.steps_per_segment), ctx)
-        return v if self.k_wind == 1 else v.view(-1, self.k_wind).mean(1)
+        first ``segments`` segments, averaged over the wind realisations."""
+        return self.mean_over_winds(separation_violation(traj.head(segments * traj.steps_per_segment), costs))
 
-    def aggregate(self, values: torch.Tensor) -> torch.Tensor:
-        """``(B * K,)`` per-realisation values -> ``(B,)`` expected value (or quantile) over ``K``."""
+    def cost_over_winds(self, values: torch.Tensor) -> torch.Tensor:
+        """``(B * K,)`` per-realisation costs -> ``(B,)`` the cost the search minimises: their expected
+        value, or their ``wind.quantile``."""
         k = self.k_wind
         if k == 1:
             return values
         v = values.view(-1, k)
-        if self.config.wind_quantile is None:
+        if self.config.wind.quantile is None:
             return v.mean(1)
-        return torch.quantile(v, self.config.wind_quantile, dim=1, interpolation="higher")  # no inf - inf
+        return torch.quantile(v, self.config.wind.quantile, dim=1, interpolation="higher")  # no inf - inf
+
+    def mean_over_winds(self, values: torch.Tensor) -> torch.Tensor:
+        """``(B * K,)`` -> ``(B,)`` the mean over the realisations (violations and intrusions)."""
+        return values if self.k_wind == 1 else values.view(-1, self.k_wind).mean(1)
+
+    def all_over_winds(self, flags: torch.Tensor) -> torch.Tensor:
+        """``(B * K,)`` bool -> ``(B,)``: true under every realisation (feasibility)."""
+        return flags if self.k_wind == 1 else flags.view(-1, self.k_wind).all(1)
 
 
 def select_candidate(traj: Trajectory, index: int) -> Trajectory:

@@ -15,12 +15,11 @@ from dataclasses import dataclass
 
 import torch
 
-from ..costs import CostEval
+from ..costs import CostEval, better, ranking
 from ..refine import RefineConfig, refine, soft_cost
 from ..rollout import Trajectory
-from ..scenario import Scenario
 from .prediction import Predictor, select_candidate
-from .step import SampledStep, _ranking
+from .step import SampledStep
 
 
 @dataclass(frozen=True)
@@ -62,19 +61,19 @@ class Refiner:
         self.config = config
         self.predictor = predictor
 
-    def refine(self, scenario: Scenario, sampled: SampledStep) -> RefinementResult:
+    def refine(self, sampled: SampledStep) -> RefinementResult:
         cfg = self.config
         predictor = self.predictor
-        state, active, ev, best = sampled.state, sampled.active, sampled.evaluation, sampled.best
-        ctx = predictor.cost_context(scenario)
-        top = _ranking(ev.value, ev.violation)[: cfg.top_k]
+        step, ev, best = sampled.context, sampled.evaluation, sampled.best
+        ctx = step.costs
+        top = ranking(ev)[: cfg.top_k]
         n = len(top)
 
         def objective(z: torch.Tensor) -> tuple[torch.Tensor, CostEval]:
-            traj = predictor.predict(scenario, state, z, active)
+            traj = predictor.predict(step, z)
             with torch.no_grad():
                 hard = predictor.hard_cost(traj, ctx)
-            return predictor.aggregate(soft_cost(self.cost_name, traj, ctx, cfg.temps)), hard
+            return predictor.cost_over_winds(soft_cost(self.cost_name, traj, ctx, cfg.temps)), hard
 
         start = CostEval(ev.value[top], ev.feasible[top], ev.violation[top])
         info = refine(sampled.z[top], objective, cfg, start=start)
@@ -85,7 +84,7 @@ class Refiner:
         origin = list(range(n)) + improved.nonzero().flatten().tolist()
         iteration = [len(info.history)] * n + tracked.evaluation[improved].tolist()
         with torch.no_grad():
-            r_traj, r_ev = predictor.evaluate(scenario, state, plans, active)
+            r_traj, r_ev = predictor.evaluate(step, plans)
         hard_history = torch.cat((tracked.values, r_ev.value[:n].detach().unsqueeze(0).to(tracked.values)))
         common = dict(start_cost=float(ev.value[best]), start_violation=float(ev.violation[best]),
                       candidates=list(top), cost_history=info.history, hard_history=hard_history,
@@ -93,7 +92,8 @@ class Refiner:
         # each plan may replace its sampled origin only if it is not worse under the hard cost
         keep = [k for k in range(len(origin)) if _not_worse(r_ev, k, ev, int(top[origin[k]]))]
         if keep:
-            k = min(keep, key=lambda i: (float(r_ev.value[i]), float(r_ev.violation[i])))
+            kept = set(keep)
+            k = next(i for i in ranking(r_ev) if i in kept)
             if _not_worse(r_ev, k, ev, best):
                 return RefinementResult(plans[k], select_candidate(r_traj, k * predictor.k_wind),
                                         float(r_ev.value[k]), float(r_ev.violation[k]), refined=True,
@@ -102,9 +102,6 @@ class Refiner:
                                 float(ev.violation[best]), refined=False, origin=best, best_iteration=-1, **common)
 
 
-def _not_worse(ev_a, i: int, ev_b, j: int) -> bool:
-    """Is candidate ``i`` of ``ev_a`` not worse than ``j`` of ``ev_b`` (cost, then violation)?"""
-    va, vb = float(ev_a.value[i]), float(ev_b.value[j])
-    if va != vb:
-        return va < vb
-    return float(ev_a.violation[i]) <= float(ev_b.violation[j])
+def _not_worse(ev_a: CostEval, i: int, ev_b: CostEval, j: int) -> bool:
+    """Is candidate ``i`` of ``ev_a`` not worse than ``j`` of ``ev_b`` (:func:`~nftorch.costs.better`)?"""
+    return not bool(better(float(ev_b.value[j]), float(ev_b.violation[j]), float(ev_a.value[i]), float(ev_a.violation[i])))

@@ -4,8 +4,8 @@
 float64 from the true state, in the plant's wind if one is given), until every aircraft is within
 ``Delta`` of its destination or ``max_minutes`` have passed. The planner sees the state through
 the ground link's surveillance (faults, noise) and its goals reach the aircraft through the uplink;
-with ``config.link_aware`` each plan predicts the aircraft it will not reach (yet) as they fly
-(:meth:`~nftorch.faults.GroundLink.unplanned`), and with ``config.survey_margin_sigmas`` it clears
+with ``config.faults.link_aware`` each plan predicts the aircraft it will not reach (yet) as they fly
+(:meth:`~nftorch.faults.GroundLink.unplanned`), and with ``config.faults.survey_margin_sigmas`` it clears
 plans made from noisy surveys with each protected radius widened by the survey's error
 (:meth:`~nftorch.faults.GroundLink.survey_error_nm`).
 A KeyboardInterrupt after the first step returns the run so far (``complete=False``); a non-finite
@@ -70,11 +70,6 @@ class RunResult:
     def fallback_steps(self) -> list[int]:
         return [k for k, info in enumerate(self.plan_infos) if info.fallback]
 
-    @property
-    def partial_steps(self) -> list[int]:
-        """Steps whose plan was cleared over its leading segments only (``MPCConfig.clear_segments``)."""
-        return [k for k, info in enumerate(self.plan_infos) if info.cleared_segments is not None]
-
     def to_dict(self) -> dict[str, Any]:
         return {
             "scenario": self.scenario.to_dict(),
@@ -85,7 +80,6 @@ class RunResult:
             "mpc_steps": self.mpc_steps,
             "plan_time_s": self.plan_time_s,
             "fallback_steps": self.fallback_steps,
-            "partial_steps": self.partial_steps,
             "metrics": self.metrics.to_dict(),
             "steps": [info.to_dict() for info in self.plan_infos],
             **({"faults": self.faults} if self.faults is not None else {}),
@@ -100,21 +94,21 @@ PlanFn = Callable[..., "tuple[Plan, PlanInfo]"]
 
 def link_knowledge(link: GroundLink, config: MPCConfig, step: int, t_min: float, plant: ClosedLoop) -> dict:
     """What the ground knows about its own link at MPC step ``step``, as keywords of the plan
-    function: ``unplanned`` (with ``config.link_aware``), the aircraft this plan will not reach and
+    function: ``unplanned`` (with ``config.faults.link_aware``), the aircraft this plan will not reach and
     the goals they fly instead, predicted as they fly; ``margin_nm`` (with
-    ``config.survey_margin_sigmas > 0`` and surveillance noise), each aircraft's widening of its
-    protected radius, ``n sigma_i / sqrt(2)`` for ``n = survey_margin_sigmas`` and ``sigma_i`` its
+    ``config.faults.survey_margin_sigmas > 0`` and surveillance noise), each aircraft's widening of its
+    protected radius, ``n sigma_i / sqrt(2)`` for ``n = faults.survey_margin_sigmas`` and ``sigma_i`` its
     predicted-position error one period ahead, so that a pair of equal errors is widened by ``n``
     standard deviations of their relative position. Empty when neither applies."""
     out: dict = {}
-    if config.link_aware:
+    if config.faults.link_aware:
         pinned = link.unplanned(step, t_min, plant.destinations)
         if pinned is not None:
             out["unplanned"] = Unplanned(*pinned)
-    if config.survey_margin_sigmas > 0:
+    if config.faults.survey_margin_sigmas > 0:
         error = link.survey_error_nm(t_min, config.sampling_time_min, NOMINAL_SPEED_KT)
         if bool((error > 0).any()):
-            out["margin_nm"] = config.survey_margin_sigmas * error / math.sqrt(2.0)
+            out["margin_nm"] = config.faults.survey_margin_sigmas * error / math.sqrt(2.0)
     return out
 
 

@@ -1,18 +1,24 @@
-"""One MPC step without refinement: sample candidates, evaluate them, run the chain, fall back.
+"""One MPC step without refinement, in stages over one candidate accumulator.
 
-:meth:`PlanStep.sample` draws ``samples`` goal sequences ``Theta`` from the proposal ``g``
-(candidate 0 is the previous plan shifted by one segment when ``warm_start`` is on; for proposals
-that need anchors, the anchors are the first candidates, and the samples are drawn in
-``search_rounds`` rounds, each later round around the best candidates so far), rolls each round out
-in one batch, scores them,
-runs the annealing chain over the scores and picks the best (the chain's or the lowest-cost
-candidate). A search that found nothing feasible runs up to ``repair_rounds`` more rounds
-(``repair="min-conflict"``: each candidate the least-violating one with a single conflicting
-aircraft's plan redrawn; ``"min-conflict-merge"``: then one candidate merging every aircraft's
-best redraw). If no candidate is feasible, the step *falls back*: to the candidate with the smallest
-constraint violation, or with ``fallback_tolerance > 0`` to the cheapest of those within that
-tolerance of it (:func:`fallback_choice`). The result, a :class:`SampledStep`, goes to the refiner (if refinement is on)
-and then to :func:`assemble_plan`, which builds the :class:`Plan` and its :class:`PlanInfo`.
+:meth:`PlanStep.sample` reads top to bottom:
+
+1. :meth:`~PlanStep.start`: the warm start (the previous plan shifted by one segment), and for an
+   anchored proposal (``local``) its anchors (the warm start and the direct plans) and the
+   aircraft in a predicted encounter under them;
+2. :meth:`~PlanStep.search`: ``search.samples`` candidates drawn from the proposal ``g`` in
+   ``search.rounds`` rounds, each rolled out in one batch and scored into the step's
+   :class:`Candidates`; round 0 around the anchors, every later round around the best so far;
+3. :meth:`~PlanStep.repair`: if nothing is feasible, up to ``repair.rounds`` more rounds
+   (``min-conflict``: each candidate the least-violating one with a single conflicting aircraft's
+   plan redrawn);
+4. :meth:`~PlanStep.choose`: the annealing chain over the costs (Table 2), and the applied
+   candidate, the chain's best or the lowest-cost one;
+5. :meth:`~PlanStep.fall_back`: if no candidate is feasible, the step *falls back*: the
+   candidates are re-scored as flown without the speed hold, and the step flies the cheapest of
+   those within ``fallback.tolerance`` of the least violation (:func:`fallback_choice`).
+
+The result, a :class:`SampledStep`, goes to the refiner (if refinement is on) and then to
+:func:`assemble_plan`, which builds the :class:`Plan` and its :class:`PlanInfo`.
 """
 
 from __future__ import annotations
@@ -24,17 +30,14 @@ from typing import Any
 
 import torch
 
-from ..costs import CostEval, aircraft_violation
-from ..physics.geometry import pairwise_distances
-from ..errors import ConfigError
+from ..costs import CostEval, aircraft_violation, ranking
+from ..modes import Repair, Select
+from ..physics.geometry import masked_pairwise_distances
 from ..proposals import LocalProposal, PlanContext
 from ..rollout import Trajectory
 from ..sampler import ChainResult, annealing_sampler
-from ..scenario import Scenario
-from ..simulation import initial_state
-from ..units import state_to_internal
 from .config import MPCConfig
-from .prediction import Predictor, select_candidate
+from .prediction import Predictor, StepContext, select_candidate
 
 
 @dataclass
@@ -60,9 +63,7 @@ class PlanInfo:
     gradient entries refinement found NaN or infinite and zeroed (it warns when there are any);
     ``speed_hold``: the plan is flown with the vehicle's speed hold (False on a fallback step of a
     model with ``speed_saturation``: the candidates were re-scored without it, see :class:`PlanStep`,
-    and the aircraft fly the law's speed); ``cleared_segments``: None if the plan is feasible over the
-    whole horizon, else the leading segments it is feasible over (``MPCConfig.clear_segments``);
-    ``plain_field``: a fallback step flown in the plain field instead of the model's fallback field
+    and the aircraft fly the law's speed); ``plain_field``: a fallback step flown in the plain field instead of the model's fallback field
     (``ModelConfig.fallback_heading_goal_range``), because its plan there was predicted to lose
     separation within the first segment."""
 
@@ -80,7 +81,6 @@ class PlanInfo:
     refine_time_s: float = 0.0
     nonfinite_grads: int = 0
     speed_hold: bool = True
-    cleared_segments: int | None = None
     plain_field: bool = False
 
     def to_dict(self, history: bool = False) -> dict[str, Any]:
@@ -91,23 +91,110 @@ class PlanInfo:
 
 
 @dataclass
+class SearchStart:
+    """Where a step's search starts: ``context``, what the proposal conditions on (its anchors, the
+    warm start then the direct plans, and the involved aircraft, for an anchored proposal);
+    ``shifted`` ``(A, N, 2)``, the warm start (the previous plan shifted by one segment, at the first
+    step the nominal plan); ``sizes``, the candidates of each search round."""
+
+    context: PlanContext
+    shifted: torch.Tensor
+    sizes: list[int]
+
+
+class Candidates:
+    """The step's candidates so far, in the order drawn (search rounds, then repair rounds):
+    ``z`` ``(n, A, N, 2)``, ``log_g`` ``(n,)``, their rollouts (``n * K`` rows, candidate-major)
+    and hard costs ``(n,)``; each part joined on first use after an :meth:`add`."""
+
+    def __init__(self, k_wind: int):
+        self.k_wind = k_wind
+        self._parts: list[tuple[torch.Tensor, torch.Tensor, Trajectory, CostEval]] = []
+        self._joined = None
+
+    def __len__(self) -> int:
+        return sum(z.shape[0] for z, *_ in self._parts)
+
+    def add(self, z: torch.Tensor, log_g: torch.Tensor, traj: Trajectory, ev: CostEval) -> CostEval:
+        self._parts.append((z, log_g, traj, ev))
+        self._joined = None
+        return ev
+
+    def _join(self):
+        if self._joined is None:
+            z, log_g, traj, ev = zip(*self._parts)
+            self._joined = (_cat(list(z)), _cat(list(log_g)), _cat_trajectories(list(traj)), _cat_evals(list(ev)))
+        return self._joined
+
+    @property
+    def z(self) -> torch.Tensor:
+        return self._join()[0]
+
+    @property
+    def log_g(self) -> torch.Tensor:
+        return self._join()[1]
+
+    @property
+    def trajectory(self) -> Trajectory:
+        return self._join()[2]
+
+    @property
+    def evaluation(self) -> CostEval:
+        return self._join()[3]
+
+    @property
+    def any_feasible(self) -> bool:
+        return any(bool(ev.feasible.any()) for *_, ev in self._parts)
+
+    @property
+    def least_violation(self) -> float:
+        return min(float(ev.violation.min()) for *_, ev in self._parts)
+
+    def ranking(self) -> list[int]:
+        """Candidate indices, best first (:func:`~nftorch.costs.ranking`)."""
+        return ranking(self.evaluation)
+
+    def rows(self, index: int) -> list[Trajectory]:
+        """Candidate ``index``'s rollouts, one per wind realisation."""
+        row = index * self.k_wind
+        for *_, traj, _ in self._parts:
+            if row < traj.states.shape[0]:
+                break
+            row -= traj.states.shape[0]
+        return [select_candidate(traj, row + w) for w in range(self.k_wind)]
+
+
+@dataclass
+class Choice:
+    """The candidate a step applies, and how: ``best``; ``fallback``, no candidate was feasible
+    (``best`` is the fallback choice); ``feasible_count``; ``trajectory`` and ``evaluation``, the
+    candidates' rollouts and hard costs as the choice was made on them; ``held``, flown with the
+    vehicle's speed hold; ``plain_field``, a fallback step flown in the plain field, not the model's
+    fallback field (its plan there lost separation within the first segment)."""
+
+    best: int
+    fallback: bool
+    feasible_count: int
+    trajectory: Trajectory
+    evaluation: CostEval
+    held: bool = True
+    plain_field: bool = False
+
+
+@dataclass
 class SampledStep:
     """The sampled half of one MPC step.
 
-    state, active: the internal ``(A, 4)`` state planned from and the ``(A,)`` flying aircraft;
-    z: ``(B, A, N, 2)`` the candidates; trajectory: their rollouts (``B * k_wind`` rows,
-    candidate-major); evaluation: their hard costs ``(B,)`` (non-finite rollouts infeasible);
-    chain: the annealing chain over the costs; best: the chosen candidate; fallback: no candidate
-    was feasible, ``best`` has the smallest violation; held: the trajectories are flown with the
-    vehicle's speed hold; cleared_segments: None if ``best`` is feasible over the whole horizon (or
-    the step fell back), else the leading segments it is feasible over (``MPCConfig.clear_segments``);
-    plain_field: a fallback step whose trajectories are in the plain field, not the model's fallback
-    field (its plan there lost separation within the first segment).
-    ``*_at``: ``time.perf_counter()`` marks.
+    context: the :class:`~nftorch.planner.prediction.StepContext` planned from; z: ``(B, A, N, 2)``
+    the candidates; trajectory, evaluation: their rollouts (``B * k_wind`` rows, candidate-major)
+    and hard costs ``(B,)`` as the step's choice was made on them (re-scored unheld, or in the plain
+    field, on a fallback step); chain: the annealing chain over the search's costs; best: the chosen
+    candidate; fallback: no candidate was feasible, ``best`` is the fallback choice; held: flown with
+    the vehicle's speed hold; plain_field: a fallback step flown in the plain field. ``*_at``:
+    ``time.perf_counter()`` marks.
     """
 
-    state: torch.Tensor
-    active: torch.Tensor
+    context: StepContext
     z: torch.Tensor
     trajectory: Trajectory
     evaluation: CostEval
@@ -120,8 +207,15 @@ class SampledStep:
     rolled_out_at: float
     chained_at: float
     held: bool = True
-    cleared_segments: int | None = None
     plain_field: bool = False
+
+    @property
+    def state(self) -> torch.Tensor:
+        return self.context.state
+
+    @property
+    def active(self) -> torch.Tensor:
+        return self.context.active
 
     def candidate(self, index: int) -> Trajectory:
         """Candidate ``index``'s rollout under wind realisation 0 (the one whose goals are uplinked)."""
@@ -129,7 +223,8 @@ class SampledStep:
 
 
 class PlanStep:
-    """Sampling, evaluation, chain and fallback of one MPC step (see the module docstring)."""
+    """One MPC step without refinement, in stages (see the module docstring):
+    :meth:`start` -> :meth:`search` -> :meth:`repair` -> :meth:`choose` -> :meth:`fall_back`."""
 
     def __init__(self, config: MPCConfig, proposal, predictor: Predictor):
         self.config = config
@@ -137,182 +232,161 @@ class PlanStep:
         self.predictor = predictor
         self.dtype = predictor.dtype
 
-    def sample(
-        self,
-        scenario: Scenario,
-        state: torch.Tensor | None,
-        active: torch.Tensor | None,
-        previous: torch.Tensor | None,
-        generator: torch.Generator,
-        *,
-        internal: bool = False,
-    ) -> SampledStep:
-        """Arguments as :meth:`MPCPlanner.plan`; draws from ``generator``."""
-        cfg = self.config
+    def sample(self, ctx: StepContext, previous: torch.Tensor | None, generator: torch.Generator) -> SampledStep:
+        """The step planned from ``ctx``, warm-started from ``previous`` ``(A, N, 2)`` (or None);
+        draws from ``generator``."""
         started = time.perf_counter()
-        if state is None:
-            state = initial_state(scenario, torch.float64)[0]
-        elif not internal:
-            state = state_to_internal(torch.as_tensor(state, dtype=torch.float64), scenario.workspace_radius_nm)
-        if state.shape != (scenario.n_aircraft, 4):
-            raise ConfigError(f"state must be ({scenario.n_aircraft}, 4), got {tuple(state.shape)}")
-        if active is None:
-            active = torch.ones(scenario.n_aircraft, dtype=torch.bool)
-        loop = self.predictor.loops.calm(scenario, self.dtype)
-        context = PlanContext(state.to(self.dtype), active, loop.destinations, loop.radii, cfg.horizon,
-                              scenario.workspace_radius_nm)
         with torch.inference_mode():
-            shape = (scenario.n_aircraft, cfg.horizon, 2)
-            if previous is None:  # first step: the nominal plan, straight at the destination at mid range
-                shifted = torch.full(shape, 0.5, dtype=self.dtype)
-            else:
-                shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1).to(self.dtype)
-            if getattr(self.proposal, "needs_anchors", False):  # warm start (if on), then the direct plans
-                context.anchors = torch.stack(([shifted] if cfg.warm_start else [])
-                                              + [_direct_plan(shape, r, self.dtype) for r in cfg.direct_ranges])
-                context.involved = self.involved(scenario, state, active, context.anchors)
-            if context.involved is not None and not bool(context.involved.any()):
-                # nothing to resolve: no aircraft in a predicted encounter under any anchor, so the
-                # candidates are the anchors alone (the warm start and the direct plans)
-                sizes = [context.anchors.shape[0]]
-            else:  # later rounds only where there is something to resolve
-                rounds = min(cfg.search_rounds, cfg.samples) if context.involved is not None else 1
-                sizes = [cfg.samples // rounds + (1 if r < cfg.samples % rounds else 0) for r in range(rounds)]
-            zs, logs, trajs, evs = [], [], [], []  # per round: (n_r, A, N, 2), (n_r,), rollouts, costs
-            k = self.predictor.k_wind
-
-            def evaluate(z: torch.Tensor, log_g: torch.Tensor) -> CostEval:
-                traj, ev = self.predictor.evaluate(scenario, state, z, active)
-                finite = torch.isfinite(traj.states).flatten(1).all(-1).view(-1, k).all(1)
-                if not bool(finite.all()):  # a non-finite candidate is an infeasible candidate
-                    inf = torch.full_like(ev.value, math.inf)
-                    ev = type(ev)(torch.where(finite, ev.value, inf), ev.feasible & finite,
-                                  torch.where(finite, ev.violation, inf))
-                zs.append(z), logs.append(log_g), trajs.append(traj), evs.append(ev)
-                return ev
-
-            def search_round(r: int, n_r: int, repair: bool = False) -> None:
-                proposal, ctx, anchor = self.proposal, context, None
-                if r > 0:  # later rounds search around the best candidates so far
-                    z_all, ev_all = _cat(zs), _cat_evals(evs)
-                    top = _ranking(ev_all.value, ev_all.violation)[: cfg.round_anchors]
-                    context.anchors = z_all[top]
-                    if repair and cfg.repair.startswith("min-conflict"):
-                        conflicting = self.conflicting(scenario, trajs, top[0]) & active
-                        if bool(conflicting.any()):  # else (a non-finite rollout): a plain repair round
-                            proposal, anchor = _SINGLE_REDRAW, (z_all[top[0]], ev_all.violation[top[0]])
-                            ctx = replace(context, anchors=z_all[top[:1]], involved=conflicting)
-                z, log_g = proposal.sample(ctx, n_r, generator)
-                if r == 0 and context.anchors is not None:  # the anchors themselves are the first candidates
-                    m = min(context.anchors.shape[0], n_r)
-                    z = torch.cat((context.anchors[:m].to(z), z[m:]), 0)
-                    log_g = torch.cat((self.proposal.log_prob(context, z[:m]).to(log_g), log_g[m:]))
-                elif r == 0 and cfg.warm_start:
-                    z = torch.cat((shifted.unsqueeze(0).to(z), z[1:]), 0)
-                    log_g = torch.cat((self.proposal.log_prob(context, shifted.unsqueeze(0).to(z)).to(log_g), log_g[1:]))
-                ev = evaluate(z, log_g)
-                if anchor is not None and cfg.repair == "min-conflict-merge":  # each aircraft's best redraw at once
-                    merged = recombine(anchor[0].to(z), anchor[1], z, ev.violation)
-                    if merged is not None:
-                        evaluate(merged.unsqueeze(0), log_g[:1])
-
-            for r, n_r in enumerate(sizes):
-                search_round(r, n_r)
-            if len(sizes) > 1:  # an iterated search that found nothing feasible searches on before it falls back
-                for _ in range(cfg.repair_rounds):
-                    if any(bool(e.feasible.any()) for e in evs):
-                        break
-                    before = min(float(e.violation.min()) for e in evs)
-                    if cfg.repair_max_violation is not None and before > cfg.repair_max_violation:
-                        break  # hopeless (the least violation only falls, so this can stop the first round only)
-                    search_round(len(sizes), sizes[-1], repair=True)
-                    after = min(float(e.violation.min()) for e in evs)
-                    if cfg.repair_min_gain is not None and after >= (1.0 - cfg.repair_min_gain) * before:
-                        break  # stalled: the round lowered the least violation by no more than the gain
-                if len(evs) > len(sizes) and any(bool(e.feasible.any()) for e in evs):  # a repair found one
-                    for _ in range(cfg.repair_polish):  # ordinary rounds around the repaired plan
-                        search_round(len(sizes), sizes[-1])
-            z, log_g, traj, ev = _cat(zs), _cat(logs), _cat_trajectories(trajs), _cat_evals(evs)
+            start = self.start(ctx, previous)
+            candidates = Candidates(self.predictor.k_wind)
+            self.search(ctx, start, candidates, generator)
+            if len(start.sizes) > 1:  # an iterated search that found nothing feasible searches on
+                self.repair(ctx, start, candidates, generator)
             rolled_out = time.perf_counter()
-            chain = annealing_sampler(ev.value, log_g, generator, cfg.annealing, cfg.acceptance, cfg.chain_best)
-            feasible_count = int(ev.feasible.sum())
-            best = chain.best if cfg.select == "chain" else _ranking(ev.value, ev.violation)[0]
-            fallback = feasible_count == 0
-            held, cleared = True, None
-            if fallback and cfg.clear_segments is not None and cfg.clear_segments < cfg.horizon:
-                # no candidate clears the whole horizon: take the least-violating one of those that
-                # clear its first segments (they are flown, with the hold; the rest is replanned)
-                lead = self.predictor.leading_violation(traj, self.predictor.cost_context(scenario), cfg.clear_segments)
-                if bool((lead == 0).any()):
-                    best = int(torch.argmin(torch.where(lead == 0, ev.violation, torch.full_like(ev.violation, math.inf))))
-                    fallback, cleared = False, cfg.clear_segments
-            if fallback and self.predictor.holds_speed(scenario):
-                # no cleared plan, so no speed hold: the candidates are re-scored as the aircraft would
-                # fly them, braking below the envelope where the field brakes (the paper's vehicle)
-                traj, ev = self.predictor.evaluate(scenario, state, z, active, held=False)
-                held = False
-                if bool(ev.feasible.any()):
-                    fallback, best = False, _ranking(ev.value, ev.violation)[0]
-                    feasible_count = int(ev.feasible.sum())
-            plain_field = False
-            if fallback:
-                best, lead = self._fallback_choice(scenario, traj, ev)
-                if not held and lead > 0 and self.predictor.has_fallback_field(scenario):
-                    # in the fallback field the chosen plan loses separation before the next plan:
-                    # this step is flown in the plain field, whose avoidance is the stronger
-                    traj, ev = self.predictor.evaluate(scenario, state, z, active, held=False, plain_field=True)
-                    plain_field = True
-                    if bool(ev.feasible.any()):
-                        fallback, best = False, _ranking(ev.value, ev.violation)[0]
-                        feasible_count = int(ev.feasible.sum())
-                    else:
-                        best, _ = self._fallback_choice(scenario, traj, ev)
+            chain, choice = self.choose(candidates, generator)
+            if choice.fallback:
+                choice = self.fall_back(ctx, candidates, choice)
             chained = time.perf_counter()
-        return SampledStep(state, active, z, traj, ev, k, chain, best, feasible_count, fallback,
-                           started, rolled_out, chained, held, cleared, plain_field)
+        return SampledStep(ctx, candidates.z, choice.trajectory, choice.evaluation, self.predictor.k_wind, chain,
+                           choice.best, choice.feasible_count, choice.fallback, started, rolled_out, chained,
+                           choice.held, choice.plain_field)
 
-    def _fallback_choice(self, scenario: Scenario, traj: Trajectory, ev: CostEval) -> tuple[int, float]:
+    def start(self, ctx: StepContext, previous: torch.Tensor | None) -> SearchStart:
+        """The warm start, the proposal's context (with its anchors and involved aircraft, for an
+        anchored proposal) and the size of each search round. With an anchored proposal and no
+        aircraft in a predicted encounter, the one round is the anchors alone."""
+        search = self.config.search
+        shape = (ctx.scenario.n_aircraft, self.config.horizon, 2)
+        if previous is None:  # first step: the nominal plan, straight at the destination at mid range
+            shifted = torch.full(shape, 0.5, dtype=self.dtype)
+        else:
+            shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1).to(self.dtype)
+        context = PlanContext(ctx.state.to(self.dtype), ctx.active, ctx.loop.destinations, ctx.loop.radii,
+                              self.config.horizon, ctx.scenario.workspace_radius_nm)
+        if getattr(self.proposal, "needs_anchors", False):  # warm start (if on), then the direct plans
+            context.anchors = torch.stack(([shifted] if search.warm_start else [])
+                                          + [_direct_plan(shape, r, self.dtype) for r in DIRECT_RANGES])
+            context.involved = self.involved(ctx, context.anchors)
+            if not bool(context.involved.any()):  # nothing to resolve: the anchors alone
+                return SearchStart(context, shifted, [context.anchors.shape[0]])
+            rounds = min(search.rounds, search.samples)
+        else:
+            rounds = 1
+        n = search.samples
+        return SearchStart(context, shifted, [n // rounds + (1 if r < n % rounds else 0) for r in range(rounds)])
+
+    def search(self, ctx: StepContext, start: SearchStart, candidates: Candidates,
+               generator: torch.Generator) -> None:
+        """The search rounds: round 0 draws around the anchors and its first candidates are the
+        anchors themselves (or the warm start); each later round draws around the
+        ``search.anchors`` best candidates so far."""
+        first = start.context
+        for r, n_r in enumerate(start.sizes):
+            if r == 0:
+                z, log_g = self.proposal.sample(first, n_r, generator)
+                if first.anchors is not None:  # the anchors themselves are the first candidates
+                    m = min(first.anchors.shape[0], n_r)
+                    z = torch.cat((first.anchors[:m].to(z), z[m:]), 0)
+                    log_g = torch.cat((self.proposal.log_prob(first, z[:m]).to(log_g), log_g[m:]))
+                elif self.config.search.warm_start:
+                    warm = start.shifted.unsqueeze(0).to(z)
+                    z = torch.cat((warm, z[1:]), 0)
+                    log_g = torch.cat((self.proposal.log_prob(first, warm).to(log_g), log_g[1:]))
+            else:
+                top = candidates.ranking()[: self.config.search.anchors]
+                z, log_g = self.proposal.sample(replace(first, anchors=candidates.z[top]), n_r, generator)
+            candidates.add(z, log_g, *self.predictor.evaluate(ctx, z))
+
+    def repair(self, ctx: StepContext, start: SearchStart, candidates: Candidates,
+               generator: torch.Generator) -> None:
+        """Up to ``repair.rounds`` more rounds of the last search round's size while no candidate is
+        feasible, unless the least violation exceeds ``repair.max_violation`` (:class:`RepairConfig`)."""
+        cfg = self.config.repair
+        min_conflict = cfg.mode in (Repair.MIN_CONFLICT, Repair.MIN_CONFLICT_MERGE)
+        for _ in range(cfg.rounds):
+            if candidates.any_feasible:
+                break
+            if cfg.max_violation is not None and candidates.least_violation > cfg.max_violation:
+                break  # hopeless (the least violation only falls, so this can stop the first round only)
+            top = candidates.ranking()[: self.config.search.anchors]
+            z_all, violation = candidates.z, candidates.evaluation.violation
+            proposal, context, anchor = self.proposal, replace(start.context, anchors=z_all[top]), None
+            if min_conflict:
+                conflicting = self.conflicting(ctx, candidates, top[0]) & ctx.active
+                if bool(conflicting.any()):  # else (a non-finite rollout): a plain repair round
+                    proposal, anchor = _SINGLE_REDRAW, (z_all[top[0]], violation[top[0]])
+                    context = replace(context, anchors=z_all[top[:1]], involved=conflicting)
+            z, log_g = proposal.sample(context, start.sizes[-1], generator)
+            ev = candidates.add(z, log_g, *self.predictor.evaluate(ctx, z))
+            if anchor is not None and cfg.mode == Repair.MIN_CONFLICT_MERGE:  # each aircraft's best redraw at once
+                merged = recombine(anchor[0].to(z), anchor[1], z, ev.violation)
+                if merged is not None:
+                    candidates.add(merged.unsqueeze(0), log_g[:1], *self.predictor.evaluate(ctx, merged.unsqueeze(0)))
+
+    def choose(self, candidates: Candidates, generator: torch.Generator) -> tuple[ChainResult, Choice]:
+        """The annealing chain over the candidates' costs (Table 2) and the applied candidate: the
+        chain's best, or the lowest-cost candidate (``search.select``)."""
+        search = self.config.search
+        ev = candidates.evaluation
+        chain = annealing_sampler(ev.value, candidates.log_g, generator, search.annealing, search.acceptance,
+                                  search.chain_best)
+        feasible = int(ev.feasible.sum())
+        best = chain.best if search.select == Select.CHAIN else candidates.ranking()[0]
+        return chain, Choice(best, feasible == 0, feasible, candidates.trajectory, ev)
+
+    def fall_back(self, ctx: StepContext, candidates: Candidates, choice: Choice) -> Choice:
+        """A step with no cleared plan. Without a cleared plan there is no speed hold, so the
+        candidates are re-scored as the aircraft would fly them (braking below the envelope where
+        the field brakes); if one is feasible so, it is flown. Else the step flies
+        :meth:`fallback_choice`, in the plain field instead of the model's fallback field when that
+        choice is predicted to lose separation within the first segment."""
+        z = candidates.z
+        held, traj, ev = True, choice.trajectory, choice.evaluation
+        if self.predictor.holds_speed(ctx):
+            traj, ev = self.predictor.evaluate(ctx, z, held=False)
+            held = False
+            if bool(ev.feasible.any()):
+                return Choice(ranking(ev)[0], False, int(ev.feasible.sum()), traj, ev, held=False)
+        best, lead = self.fallback_choice(ctx, traj, ev)
+        if held or lead <= 0 or not self.predictor.has_fallback_field(ctx):
+            return Choice(best, True, choice.feasible_count, traj, ev, held=held)
+        traj, ev = self.predictor.evaluate(ctx, z, held=False, plain_field=True)
+        if bool(ev.feasible.any()):
+            return Choice(ranking(ev)[0], False, int(ev.feasible.sum()), traj, ev, held=False, plain_field=True)
+        best, _ = self.fallback_choice(ctx, traj, ev)
+        return Choice(best, True, choice.feasible_count, traj, ev, held=False, plain_field=True)
+
+    def fallback_choice(self, ctx: StepContext, traj: Trajectory, ev: CostEval) -> tuple[int, float]:
         """The candidate a fallback step flies (:func:`fallback_choice`, or the least-violating one),
         and the intrusion it predicts over the first segment, the part flown before the next plan."""
-        ctx = self.predictor.cost_context(scenario)
-        lead = self.predictor.leading_separation(traj, ctx, 1)
+        lead = self.predictor.leading_separation(traj, ctx.costs, 1)
         performance = getattr(self.predictor.cost, "performance", None)
-        if self.config.fallback_tolerance > 0 and performance is not None:
-            best = fallback_choice(ev.violation, lead, self.predictor.aggregate(performance(traj, ctx)),
-                                   self.config.fallback_tolerance)
+        tolerance = self.config.fallback.tolerance
+        if tolerance > 0 and performance is not None:
+            best = fallback_choice(ev.violation, lead, self.predictor.cost_over_winds(performance(traj, ctx.costs)),
+                                   tolerance)
         else:
             best = int(torch.argmin(ev.violation))
         return best, float(lead[best])
 
-    def conflicting(self, scenario: Scenario, trajs: list[Trajectory], index: int) -> torch.Tensor:
+    def conflicting(self, ctx: StepContext, candidates: Candidates, index: int) -> torch.Tensor:
         """``(A,)`` bool: the aircraft that violate a constraint (lose separation, leave the envelope)
-        in candidate ``index`` of the rounds' rollouts ``trajs``, under any wind realisation."""
-        k = self.predictor.k_wind
-        row = index * k
-        for traj in trajs:
-            if row < traj.states.shape[0]:
-                break
-            row -= traj.states.shape[0]
-        ctx = self.predictor.cost_context(scenario)
-        shares = torch.stack([aircraft_violation(select_candidate(traj, row + w), ctx)[0] for w in range(k)])
+        in candidate ``index``, under any wind realisation."""
+        shares = torch.stack([aircraft_violation(row, ctx.costs)[0] for row in candidates.rows(index)])
         return (shares > 0).any(0)
 
-    def involved(self, scenario: Scenario, state: torch.Tensor, active: torch.Tensor,
-                 anchors: torch.Tensor) -> torch.Tensor:
+    def involved(self, ctx: StepContext, anchors: torch.Tensor) -> torch.Tensor:
         """``(A,)`` bool: aircraft that, under any of the ``anchors`` ``(M, A, N, 2)``, come within
-        ``encounter_distance_nm`` of another flying aircraft or leave the speed envelope."""
-        traj = self.predictor.predict(scenario, state, anchors, active)
+        ``search.encounter_nm`` of another flying aircraft or leave the speed envelope."""
+        traj = self.predictor.predict(ctx, anchors)
         pos = traj.positions_nm  # (M*K, A, T, 2)
         flying = traj.active
-        d = pairwise_distances(pos[..., 0], pos[..., 1])  # (M, A, A, T)
-        both = flying.unsqueeze(2) & flying.unsqueeze(1)
-        eye = torch.eye(scenario.n_aircraft, dtype=torch.bool).unsqueeze(-1)
-        d = torch.where(both & ~eye, d, torch.full_like(d, math.inf))
-        close = (d.amin(-1) < self.config.encounter_distance_nm).any(-1)  # (M, A)
-        lo, hi = scenario.speed_limits_kt
+        d = masked_pairwise_distances(pos[..., 0], pos[..., 1], flying)  # (M*K, A, A, T)
+        close = (d.amin(-1) < self.config.search.encounter_nm).any(-1)  # (M, A)
+        lo, hi = ctx.scenario.speed_limits_kt
         speed = traj.speeds_kt
         outside = (((speed < lo) | (speed > hi)) & flying).any(-1)
-        return (close | outside).any(0) & active
+        return (close | outside).any(0) & ctx.active
 
 
 def assemble_plan(sampled: SampledStep, refinement=None) -> tuple[Plan, PlanInfo]:
@@ -341,7 +415,6 @@ def assemble_plan(sampled: SampledStep, refinement=None) -> tuple[Plan, PlanInfo
         refine_time_s=finished - sampled.chained_at,
         nonfinite_grads=nonfinite,
         speed_hold=sampled.held,
-        cleared_segments=sampled.cleared_segments,
         plain_field=sampled.plain_field,
     )
     plan = Plan(
@@ -389,18 +462,18 @@ def fallback_choice(violation: torch.Tensor, separation: torch.Tensor, performan
     return int(torch.argmin(perf)) if bool(torch.isfinite(perf).any()) else least
 
 
+#: the direct plans an anchored proposal starts from besides the warm start: straight at the
+#: destination with every goal at these fractions of the range domain (different speeds on the
+#: direct route; with capture, straight through the destination)
+DIRECT_RANGES = (1.0, 0.85, 0.7)
+
+
 def _direct_plan(shape: tuple[int, int, int], z_range: float, dtype: torch.dtype) -> torch.Tensor:
     """``(A, N, 2)`` a direct plan: every goal at ``z_range`` of the range domain, on the bearing to
     the destination (with capture, straight through it)."""
     z = torch.full(shape, 0.5, dtype=dtype)
     z[..., 0] = z_range
     return z
-
-
-def _ranking(value: torch.Tensor, violation: torch.Tensor) -> list[int]:
-    """Candidate indices, best first: by cost, ties (and infinities) broken by violation."""
-    keys = list(zip(value.double().tolist(), violation.double().tolist()))
-    return sorted(range(len(keys)), key=keys.__getitem__)
 
 
 def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
