@@ -223,7 +223,7 @@ def main(argv=None) -> int:
 
     rows = methods(args, base, same_time)
     jobs = [(name, i) for name in rows for i in range(len(scs))]
-    jobs.sort(key=lambda j: rows[j[0]].samples == args.samples and rows[j[0]].refine.steps == 0)  # slow first
+    jobs.sort(key=lambda j: rows[j[0]].search.samples == args.samples and rows[j[0]].refine.steps == 0)  # slow first
     runs = run_jobs(_run, [(rows[n], scs[i]) for n, i in jobs], args.workers, "ablation runs", "run")
     results: dict[str, list] = {name: [None] * len(scs) for name in rows}
     for (name, i), run in zip(jobs, runs):
