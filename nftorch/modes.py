@@ -108,6 +108,17 @@ class PAxis(Mode):
     DESIRED = "desired"
 
 
+class SpeedEnvelope(Mode):
+    """When the vehicle holds the scenario's speed envelope (:class:`~nftorch.simulation.ModelConfig`):
+    ``off``, never (the paper's vehicle, which the field may brake to a stop); ``cleared-plans``, while
+    it flies a plan the ground cleared (without one, the field brakes and accelerates it freely);
+    ``always``, in every mode, as an aircraft's autothrottle and flight envelope do."""
+
+    OFF = "off"
+    CLEARED_PLANS = "cleared-plans"
+    ALWAYS = "always"
+
+
 def coerce_modes(obj: Any, prefix: str = "", **modes: type[Mode]) -> None:
     """In a frozen dataclass's ``__post_init__``: replace each named field by its mode member
     (errors name the field as ``prefix + name``)."""

@@ -66,6 +66,10 @@ class ClosedLoop:
             None: no limit.
         fallback_field: the field flown on a fallback step (no candidate the MPC could clear, flown
             without the speed hold: :func:`fallback_flight`); None: ``field``.
+        hard_envelope: the vehicle holds ``speed_range`` in every mode (a fallback step, a lost
+            uplink, no plan): :func:`hold_speed` and :func:`fallback_flight` keep it for everyone.
+        accel_max: the vehicle's longitudinal acceleration limit, ``(A, 1)`` (internal units,
+            ``inf`` for an aircraft without one), in every mode; None: no limit.
         terminal_range: within this distance (internal units) of its destination an aircraft's
             heading steers to the destination itself (:mod:`nftorch.physics.terminal`; the built-in
             laws on the fused path); None: to the segment's goal all the way.
@@ -83,6 +87,8 @@ class ClosedLoop:
     speed_range: tuple[float, float] | None = None
     fallback_field: FieldParams | None = None
     terminal_range: float | None = None
+    hard_envelope: bool = False
+    accel_max: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0):
@@ -181,9 +187,9 @@ _AUTO_CHECKPOINT_BYTES = 1 << 30
 def hold_speed(loop: ClosedLoop, held: "torch.Tensor | bool") -> ClosedLoop:
     """``loop`` with its speed hold (``speed_range``) kept only for the ``held`` aircraft (an
     ``(A,)`` bool tensor, or one bool for all); the others fly the law's speed. A loop without a
-    speed hold is returned unchanged."""
+    speed hold, or whose vehicle holds it in every mode (``hard_envelope``), is returned unchanged."""
     held = torch.as_tensor(held, dtype=torch.bool)
-    if loop.speed_range is None or bool(held.all()):
+    if loop.speed_range is None or loop.hard_envelope or bool(held.all()):
         return loop
     if not bool(held.any()):
         return replace(loop, speed_range=None)
@@ -195,13 +201,14 @@ def hold_speed(loop: ClosedLoop, held: "torch.Tensor | bool") -> ClosedLoop:
 
 
 def fallback_flight(loop: ClosedLoop, plain_field: bool = False) -> ClosedLoop:
-    """``loop`` as every aircraft flies a fallback step: without the speed hold, in the loop's
-    ``fallback_field`` if it has one (:attr:`~nftorch.simulation.ModelConfig.fallback_heading_goal_range`)
-    unless ``plain_field``."""
+    """``loop`` as every aircraft flies a fallback step: without the speed hold (unless the vehicle
+    holds it in every mode, ``hard_envelope``), in the loop's ``fallback_field`` if it has one
+    (:attr:`~nftorch.simulation.ModelConfig.fallback_heading_goal_range`) unless ``plain_field``."""
     field = loop.field if plain_field or loop.fallback_field is None else loop.fallback_field
-    if loop.speed_range is None and loop.fallback_field is None:
+    if (loop.speed_range is None or loop.hard_envelope) and loop.fallback_field is None:
         return loop
-    return replace(loop, speed_range=None, field=field, fallback_field=None)
+    return replace(loop, speed_range=loop.speed_range if loop.hard_envelope else None, field=field,
+                   fallback_field=None)
 
 
 def backward_memory_bytes(batch: int, n_aircraft: int, n_steps: int, dtype: torch.dtype, manual: bool = True) -> int:
@@ -226,7 +233,8 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
                  loop.law.scalars(dtype, device) if fused else None, loop.dt, dest[:, :1], dest[:, 1:],
                  scalar(loop.arrival_radius**2), scalar(0.0), loop.radii, loop.field,
                  lateral_accel_max=loop.lateral_accel_max, speed_range=loop.speed_range,
-                 terminal_range=loop.terminal_range if fused else None)
+                 terminal_range=loop.terminal_range if fused else None,
+                 accel_max=None if loop.accel_max is None else loop.accel_max.to(dtype=dtype, device=device))
 
 
 def _run_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tuple[tuple, list[tuple]]:

@@ -13,7 +13,9 @@ JSON format (``load_scenario`` / ``Scenario.save``), exactly these keys::
 
 ``speed_limits_kt`` defaults to ``[366, 540]``; per aircraft, ``dest_heading_deg`` defaults to the
 bearing from start to destination (or the initial heading if they coincide) and ``radius_nm`` (the
-protected radius r_i; aircraft i and j must stay ``r_i + r_j`` apart) to 2.5. Headings are kept as
+protected radius r_i; aircraft i and j must stay ``r_i + r_j`` apart) to 2.5. Optional, at the top
+level or per aircraft (which wins): ``accel_limit_kt_s``, the vehicle's longitudinal acceleration
+limit in kt per second (default: the model's, :attr:`~nftorch.simulation.ModelConfig.accel_limit_kt_s`). Headings are kept as
 given (any finite number). A scenario is refused with :class:`ScenarioError` if a protected disc
 at a start or destination is not strictly inside the workspace, or protected discs overlap at the
 start. Destinations may coincide; start may equal destination.
@@ -50,9 +52,11 @@ DEFAULT_SPEED_LIMITS_KT = (366.0, 540.0)
 DEFAULT_RADIUS_NM = 2.5
 
 _AC_REQUIRED = ("id", "x_nm", "y_nm", "heading_deg", "speed_kt", "dest_x_nm", "dest_y_nm")
-_AC_KEYS = _AC_REQUIRED + ("dest_heading_deg", "radius_nm")
+_AC_KEYS = _AC_REQUIRED + ("dest_heading_deg", "radius_nm", "accel_limit_kt_s")
 _TOP_REQUIRED = ("name", "workspace_radius_nm", "aircraft")
-_TOP_KEYS = ("name", "workspace_radius_nm", "speed_limits_kt", "aircraft")
+_TOP_KEYS = ("name", "workspace_radius_nm", "speed_limits_kt", "accel_limit_kt_s", "aircraft")
+#: the largest longitudinal acceleration limit a scenario may set (kt/s)
+MAX_ACCEL_KT_S = 100.0
 
 
 def _real(value: Any, where: str, key: str) -> float:
@@ -66,6 +70,16 @@ def _real(value: Any, where: str, key: str) -> float:
     if not math.isfinite(result):
         raise ScenarioError(f"{where}: {key} must be finite, got {result}")
     return result
+
+
+def _accel_limit(value: Any, where: str) -> float | None:
+    """An acceleration limit (kt/s) in (0, MAX_ACCEL_KT_S], or None."""
+    if value is None:
+        return None
+    v = _real(value, where, "accel_limit_kt_s")
+    if not 0.0 < v <= MAX_ACCEL_KT_S:
+        raise ScenarioError(f"{where}: accel_limit_kt_s must be in (0, {MAX_ACCEL_KT_S:g}] kt/s, got {v}")
+    return v
 
 
 def _bearing_deg(dx: float, dy: float) -> float:
@@ -102,13 +116,16 @@ class Aircraft:
     dest_y_nm: float
     dest_heading_deg: float
     radius_nm: float = DEFAULT_RADIUS_NM
+    accel_limit_kt_s: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.id, str) or not self.id.strip():
             raise ScenarioError(f"aircraft id must be a non-empty string, got {self.id!r:.60}")
         where = _label(self.id)
         for f in dataclasses.fields(self)[1:]:
-            object.__setattr__(self, f.name, _real(getattr(self, f.name), where, f.name))
+            if f.name != "accel_limit_kt_s":
+                object.__setattr__(self, f.name, _real(getattr(self, f.name), where, f.name))
+        object.__setattr__(self, "accel_limit_kt_s", _accel_limit(self.accel_limit_kt_s, where))
         if not 0.0 < self.speed_kt <= MAX_SPEED_KT:
             raise ScenarioError(f"{where}: speed_kt must be in (0, {MAX_SPEED_KT:g}] kt, got {self.speed_kt}")
         if not 0.0 < self.radius_nm <= MAX_WORKSPACE_NM:
@@ -123,15 +140,18 @@ class Aircraft:
         _check_keys(d, _AC_REQUIRED, _AC_KEYS, where)
         if not isinstance(d["id"], str) or not d["id"].strip():
             raise ScenarioError(f"{where}: id must be a non-empty string, got {d['id']!r:.60}")
-        vals = {k: _real(d[k], where, k) for k in _AC_KEYS[1:] if k in d}
+        vals = {k: d[k] if k == "accel_limit_kt_s" else _real(d[k], where, k) for k in _AC_KEYS[1:] if k in d}
         if "dest_heading_deg" not in vals:
             dx, dy = vals["dest_x_nm"] - vals["x_nm"], vals["dest_y_nm"] - vals["y_nm"]
             vals["dest_heading_deg"] = _bearing_deg(dx, dy) if (dx or dy) else vals["heading_deg"]
         return cls(id=d["id"], **vals)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-style dict with every key."""
-        return dataclasses.asdict(self)
+        """JSON-style dict with every key (``accel_limit_kt_s`` only when set)."""
+        d = dataclasses.asdict(self)
+        if d["accel_limit_kt_s"] is None:
+            del d["accel_limit_kt_s"]
+        return d
 
 
 @dataclass(frozen=True)
@@ -142,8 +162,10 @@ class Scenario:
     workspace_radius_nm: float
     aircraft: tuple[Aircraft, ...]
     speed_limits_kt: tuple[float, float] = DEFAULT_SPEED_LIMITS_KT
+    accel_limit_kt_s: float | None = None
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "accel_limit_kt_s", _accel_limit(self.accel_limit_kt_s, "scenario"))
         if not isinstance(self.name, str):
             raise ScenarioError(f"name must be a string, got {type(self.name).__name__}")
         R = _real(self.workspace_radius_nm, "scenario", "workspace_radius_nm")
@@ -200,12 +222,14 @@ class Scenario:
             workspace_radius_nm=d["workspace_radius_nm"],
             aircraft=tuple(Aircraft.from_dict(a, i) for i, a in enumerate(acs)),
             speed_limits_kt=d.get("speed_limits_kt", DEFAULT_SPEED_LIMITS_KT),
+            accel_limit_kt_s=d.get("accel_limit_kt_s"),
         )
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-style dict with every key (``Scenario.from_dict(s.to_dict()) == s``)."""
         return {"name": self.name, "workspace_radius_nm": self.workspace_radius_nm,
                 "speed_limits_kt": list(self.speed_limits_kt),
+                **({} if self.accel_limit_kt_s is None else {"accel_limit_kt_s": self.accel_limit_kt_s}),
                 "aircraft": [ac.to_dict() for ac in self.aircraft]}
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -243,6 +267,12 @@ class Scenario:
     def radii(self, dtype: torch.dtype = torch.float64, device: Any = None) -> torch.Tensor:
         """``(A,)`` protected radii in nm."""
         return torch.tensor([a.radius_nm for a in self.aircraft], dtype=dtype, device=device)
+
+    def accel_limits_kt_s(self, default: float | None) -> tuple[float | None, ...]:
+        """Each aircraft's longitudinal acceleration limit (kt/s): its own, else the scenario's,
+        else ``default`` (the model's); None is no limit."""
+        top = default if self.accel_limit_kt_s is None else self.accel_limit_kt_s
+        return tuple(top if a.accel_limit_kt_s is None else a.accel_limit_kt_s for a in self.aircraft)
 
     def direct_distance_nm(self) -> tuple[float, ...]:
         """Straight-line start-to-destination distance of each aircraft, nm."""

@@ -20,9 +20,10 @@ from .errors import ConfigError
 from .metrics import Metrics, scenario_metrics
 from .physics.control import ControlGains, make_control_law
 from .physics.field import FieldParams
-from .rollout import ClosedLoop, Trajectory, check_finite, rollout
+from .rollout import ClosedLoop, Trajectory, check_finite, hold_speed, rollout
 from .scenario import Scenario
-from .units import kt_to_nm_per_min, lateral_accel_internal, state_to_internal
+from .modes import SpeedEnvelope, coerce_modes
+from .units import accel_internal, kt_to_nm_per_min, lateral_accel_internal, state_to_internal
 
 
 #: the speed hold keeps this far inside the envelope (kt): a speed held exactly at 366 kt reads
@@ -43,14 +44,20 @@ class ModelConfig:
             leaves the sector.
         bank_limit_deg: the vehicle's bank limit ``phi``: turn rates are saturated at
             ``g tan(phi) / V`` (a coordinated turn); None: no limit.
-        speed_saturation: while an aircraft flies a ground plan the MPC cleared (a feasible
-            candidate: no predicted loss of separation over the horizon), it holds its speed inside
-            the scenario's envelope ``speed_limits_kt``: a commanded speed beyond it is saturated
-            (a speed already outside, at entry, is only kept from moving further out), in the
-            candidate rollouts and in execution. Without a cleared plan (pure navigation function,
-            a lost or late uplink, a fallback step) the law's speed is flown as commanded, down to
-            0, so the field's braking keeps its avoidance. False: never saturated (the paper's
-            vehicle).
+        speed_envelope: when the vehicle holds the scenario's speed envelope ``speed_limits_kt``
+            (:class:`~nftorch.modes.SpeedEnvelope`): a commanded speed beyond it is saturated (a
+            speed already outside, at entry, is only kept from moving further out), in the candidate
+            rollouts and in execution alike. ``cleared-plans``: while an aircraft flies a ground
+            plan the MPC cleared (no predicted loss of separation over the horizon); without one
+            (pure navigation function, a lost or late uplink, a fallback step) the law's speed is
+            flown as commanded, down to 0, so the field's braking keeps its avoidance, at speeds no
+            airliner flies. ``always``: in every mode (a flyable vehicle; separation must then be
+            won with flyable manoeuvres). ``off``: never (the paper's vehicle).
+        accel_limit_kt_s: the vehicle's longitudinal acceleration limit in kt per second, in every
+            mode (about 1 kt/s for an airliner in cruise: thrust minus drag over mass), so that a
+            speed change takes its real time; a scenario or an aircraft may set its own
+            (``accel_limit_kt_s`` in the scenario file). None: the speed changes as fast as the law
+            commands (the paper's vehicle, and today's default).
         fallback_heading_goal_range: on a fallback step (no candidate the MPC could clear: every
             aircraft flies the step's plan without the speed hold), the law steers its heading by the
             field of a goal at most this far ahead (units of the workspace radius; the field's
@@ -77,7 +84,8 @@ class ModelConfig:
     dt_min: float = 0.1
     arrival_radius_nm: float = 2.0
     bank_limit_deg: float | None = 30.0
-    speed_saturation: bool = True
+    speed_envelope: SpeedEnvelope = SpeedEnvelope.CLEARED_PLANS
+    accel_limit_kt_s: float | None = None
     fallback_heading_goal_range: float | None = 0.1
     terminal_range_nm: float | None = 20.0
 
@@ -89,8 +97,10 @@ class ModelConfig:
         if self.bank_limit_deg is not None and not (
                 isinstance(self.bank_limit_deg, (int, float)) and 0 < self.bank_limit_deg < 80):
             raise ConfigError(f"bank_limit_deg must be in (0, 80) degrees or None, got {self.bank_limit_deg!r}")
-        if not isinstance(self.speed_saturation, bool):
-            raise ConfigError(f"speed_saturation must be True or False, got {self.speed_saturation!r}")
+        coerce_modes(self, speed_envelope=SpeedEnvelope)
+        if self.accel_limit_kt_s is not None and (isinstance(self.accel_limit_kt_s, bool) or not isinstance(
+                self.accel_limit_kt_s, (int, float)) or not 0 < self.accel_limit_kt_s <= 100):
+            raise ConfigError(f"accel_limit_kt_s must be in (0, 100] kt/s or None, got {self.accel_limit_kt_s!r}")
         if self.terminal_range_nm is not None:
             if not (isinstance(self.terminal_range_nm, (int, float)) and not isinstance(self.terminal_range_nm, bool)
                     and 0 < self.terminal_range_nm <= 1000):
@@ -116,9 +126,10 @@ class ModelConfig:
     def paper(cls, **overrides) -> "ModelConfig":
         """The on-board loop as the paper reproduction uses it (``--preset paper``): heading gain
         ``K_theta = 1/min``, sensing range ``d_s = R/3`` (100 nm), the paper's workspace term (felt
-        everywhere), no bank limit, no speed saturation."""
+        everywhere), no bank limit, no speed envelope, no acceleration limit (the paper's
+        unconstrained vehicle)."""
         base = cls(gains=ControlGains(k_theta=1.0), field=FieldParams(sensing_range=1.0 / 3.0, boundary_range=None),
-                   bank_limit_deg=None, speed_saturation=False, fallback_heading_goal_range=None,
+                   bank_limit_deg=None, speed_envelope=SpeedEnvelope.OFF, fallback_heading_goal_range=None,
                    terminal_range_nm=None)
         return replace(base, **overrides)
 
@@ -131,8 +142,14 @@ class ModelConfig:
         cannot serve the MPC, whose goals must hold [366, 540] kt: that is :meth:`paper`."""
         base = cls(law="dnf", gains=ControlGains(k_u=0.015, k_b=1.0, k_theta=1.0),
                    field=FieldParams(coupling="product", boundary_range=None), bank_limit_deg=None,
-                   speed_saturation=False, fallback_heading_goal_range=None, terminal_range_nm=None)
+                   speed_envelope=SpeedEnvelope.OFF, fallback_heading_goal_range=None, terminal_range_nm=None)
         return replace(base, **overrides)
+
+    @classmethod
+    def flyable(cls, **overrides) -> "ModelConfig":
+        """The default loop on an aircraft's limits in every mode: the speed envelope always held,
+        a 1 kt/s acceleration limit and the 30 deg bank limit (issue 33's vehicle)."""
+        return replace(cls(speed_envelope=SpeedEnvelope.ALWAYS, accel_limit_kt_s=1.0), **overrides)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -147,9 +164,14 @@ def build_closed_loop(
     dest = scenario.destinations(dtype=dtype, device=device)
     dest = torch.cat((dest[:, :2] / r, dest[:, 2:]), -1)
     speed_range = None
-    if model.speed_saturation:  # HOLD_INSET_KT inside: a held speed never rounds to outside in float32
+    if model.speed_envelope != SpeedEnvelope.OFF:  # HOLD_INSET_KT inside: a held speed never rounds out in float32
         lo, hi = scenario.speed_limits_kt
         speed_range = (kt_to_nm_per_min(lo + HOLD_INSET_KT) / r, kt_to_nm_per_min(hi - HOLD_INSET_KT) / r)
+    limits = scenario.accel_limits_kt_s(model.accel_limit_kt_s)
+    accel_max = None
+    if any(a is not None for a in limits):
+        accel_max = torch.tensor([math.inf if a is None else accel_internal(a, r) for a in limits],
+                                 dtype=dtype, device=device).unsqueeze(-1)
     return ClosedLoop(
         radii=scenario.radii(dtype=dtype, device=device) / r,
         destinations=dest,
@@ -162,6 +184,8 @@ def build_closed_loop(
         speed_range=speed_range,
         fallback_field=model.fallback_field,
         terminal_range=None if model.terminal_range_nm is None else model.terminal_range_nm / r,
+        hard_envelope=model.speed_envelope == SpeedEnvelope.ALWAYS,
+        accel_max=accel_max,
     )
 
 
@@ -220,7 +244,7 @@ def simulate(
         raise ConfigError(f"minutes must be a positive number, got {minutes!r}")
     model = model or ModelConfig()
     started = time.perf_counter()
-    loop = replace(build_closed_loop(scenario, model, dtype), speed_range=None)  # no ground plan: no speed hold
+    loop = hold_speed(build_closed_loop(scenario, model, dtype), False)  # no ground plan: no hold (unless always)
     goals = loop.destinations[None, :, None, :]  # (1, A, 1, 3)
     steps_per_chunk = max(1, round(chunk_min / model.dt_min))
     total_steps = max(1, round(minutes / model.dt_min))

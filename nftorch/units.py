@@ -57,6 +57,12 @@ def lateral_accel_internal(bank_deg: float, radius_nm: float) -> float:
     return G_NM_PER_MIN2 * math.tan(deg_to_rad(bank_deg)) / radius_nm
 
 
+def accel_internal(accel_kt_s, radius_nm: float):
+    """A longitudinal acceleration in kt per second, in internal units (``R`` per minute squared):
+    1 kt/s is 60 kt/min, i.e. 1 nm/min per minute."""
+    return kt_to_nm_per_min(accel_kt_s * 60.0) / radius_nm
+
+
 def state_to_internal(state_phys: torch.Tensor, radius_nm: float) -> torch.Tensor:
     """``(..., 4)`` ``[x_nm, y_nm, heading_rad, speed_kt]`` -> normalised ``[x, y, theta, u]``."""
     scale = state_phys.new_tensor([1.0 / radius_nm, 1.0 / radius_nm, 1.0, 1.0 / (MIN_PER_HOUR * radius_nm)])

@@ -93,13 +93,13 @@ def test_run_options_reach_the_planner(tmp_path):
     out = tmp_path / "o"
     assert _run(out, "--cost", "straightness-reg", "--seed", "5", "--sampling-time", "1.5", "--dtype", "float64",
                 "--acceptance", "printed", "--no-warm-start", "--turn-rate-bank-deg", "30", "--no-plots",
-                "--no-speed-hold", scenario="ring-2") == 0
+                "--speed-envelope", "off", scenario="ring-2") == 0
     result = _strict_json(out / "result.json")
     p = MPCConfig.from_dict(result["planner"])
     assert (p.cost, p.seed, p.sampling_time_min, p.dtype, p.search.acceptance, p.search.warm_start,
             p.turn_rate_limit_bank_deg) == ("straightness-reg", 5, 1.5, "float64", "printed", False, 30.0)
     assert result["mpc_steps"] == 6 and result["scenario"]["name"] == "ring-2"
-    assert p.model.speed_saturation is False
+    assert p.model.speed_envelope == "off"
 
 
 def test_same_seed_is_reproducible_and_another_seed_differs(tmp_path):

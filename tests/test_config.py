@@ -29,11 +29,11 @@ def test_every_grouped_setting_has_one_flat_option():
 
 def test_flat_options_and_groups_build_the_same_config():
     flat = MPCConfig().with_options(samples=30, repair_rounds=0, repair_mode="search", link_aware=False,
-                                    wind_samples=4, refine_steps=2, speed_hold=False, horizon=4)
+                                    wind_samples=4, refine_steps=2, speed_envelope="off", horizon=4)
     nested = MPCConfig(horizon=4, search=SearchConfig(samples=30), repair=RepairConfig(rounds=0, mode=Repair.SEARCH),
                        faults=FaultsConfig(link_aware=False), wind=WindPlanning(samples=4),
                        refine=dataclasses.replace(MPCConfig().refine, steps=2),
-                       model=dataclasses.replace(MPCConfig().model, speed_saturation=False))
+                       model=dataclasses.replace(MPCConfig().model, speed_envelope="off"))
     assert flat == nested
     assert MPCPlanner(samples=30, repair_rounds=0).config == MPCConfig().with_options(samples=30, repair_rounds=0)
     # a group first, then a flat option changes it

@@ -124,6 +124,8 @@ def supported(loop) -> str | None:
         return "bank-limited turn rate (lateral_accel_max)"
     if loop.speed_range is not None:
         return "speed-saturated vehicle (speed_range)"
+    if loop.accel_max is not None:
+        return "acceleration-limited vehicle (accel_max)"
     return None
 
 

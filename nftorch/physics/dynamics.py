@@ -9,6 +9,7 @@ control law, the speed is updated implicitly in the damping ``c`` and explicitly
 
     u+     = (u + dt F) / (1 + dt c)
     u+     = clamp(u+, min(u, u_lo), max(u, u_hi))            (speed range, if set)
+    u+     = clamp(u+, u - dt a_lim, u + dt a_lim)             (acceleration limit, if set)
     omega  = clamp(omega_cmd, -a_max / u+, a_max / u+)        (bank limit, if a_max is set)
     theta+ = theta + dt omega
     q+     = q + dt u+ [cos theta+, sin theta+]
@@ -26,6 +27,12 @@ The optional speed range ``[u_lo, u_hi]`` is the vehicle's too: the speed the la
 saturated there, as an aircraft's autothrottle holds its speed between the minimum and maximum
 operating speeds of its flight level. A speed already outside the range (an aircraft entering the
 sector slower or faster) is never pushed towards it, only kept from moving further out.
+
+The optional acceleration limit ``a_lim`` is the vehicle's longitudinal one (thrust minus drag over
+mass for an accelerating airliner, about 1 kt/s in cruise; the airbrakes' for a decelerating one):
+the speed changes by at most ``dt a_lim`` a step (internal units, normalised length per minute
+squared, a float or ``(A, 1)`` per aircraft; :func:`nftorch.units.accel_internal`). Applied after
+the speed range, so an aircraft inside the envelope stays inside.
 """
 
 from __future__ import annotations
@@ -55,17 +62,21 @@ class StepComponents(NamedTuple):
 def step_components(
     x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, u: torch.Tensor, control: ControlOutput, dt: float,
     lateral_accel_max: float | None = None, tape: dict | None = None,
-    speed_range: tuple[float, float] | None = None,
+    speed_range: tuple[float, float] | None = None, accel_max: "torch.Tensor | float | None" = None,
 ) -> StepComponents:
     """The semi-implicit Euler step of the module docstring on components (the rollout's hot path).
 
     ``tape``: a dict to fill with what the hand-written backward needs (no bank limit, no speed
-    range); None computes nothing extra. ``speed_range``: ``(u_lo, u_hi)`` internal units, or None."""
+    range, no acceleration limit); None computes nothing extra. ``speed_range``: ``(u_lo, u_hi)``
+    internal units, or None. ``accel_max``: the acceleration limit (internal units), or None."""
     den = 1.0 + dt * control.damping
     u_new = torch.add(u, control.forcing, alpha=dt) / den
     if speed_range is not None:
         lo, hi = speed_range
         u_new = torch.minimum(torch.maximum(u_new, u.clamp(max=lo)), u.clamp(min=hi))
+    if accel_max is not None:
+        step = accel_max * dt
+        u_new = torch.minimum(torch.maximum(u_new, u - step), u + step)
     omega = control.omega
     if lateral_accel_max is not None:
         limit = lateral_accel_max / u_new.clamp_min(1e-9)

@@ -39,6 +39,7 @@ class Loop(NamedTuple):
     lateral_accel_max: float | None = None
     speed_range: tuple[float, float] | None = None
     terminal_range: float | None = None  # terminal pursuit (nftorch.physics.terminal), internal units
+    accel_max: torch.Tensor | None = None  # (A, 1) longitudinal acceleration limit, internal units; None: none
 
 
 def fused_law(law) -> bool:
@@ -72,13 +73,14 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None) -> tup
         control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma, lp.law_scalars,
                                     normal_x, normal_y, tape=tape, heading_x=f.heading_x, heading_y=f.heading_y)
         new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, tape=tape,
-                              speed_range=lp.speed_range)
+                              speed_range=lp.speed_range, accel_max=lp.accel_max)
     else:  # any control law: (B, A, ...) states through the public interfaces
         (goal,) = seg
         state = torch.stack((x, y, theta, u), -1).transpose(0, 1)
         field = navigation_field(state[..., :2], goal[..., :2], goal[..., 2], lp.radii, lp.field_params, active.t())
         control = ControlOutput(*(c.t() for c in lp.law(state, field, goal)))  # goal: (B, A, 3) with theta_id
-        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, speed_range=lp.speed_range)
+        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, speed_range=lp.speed_range,
+                              accel_max=lp.accel_max)
     omega = new.omega
     new_x, new_y = new.x, new.y
     if lp.wind is not None:  # ground velocity = air velocity + wind at the substep's start

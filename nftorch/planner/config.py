@@ -396,7 +396,8 @@ OPTIONS: dict[str, str] = {
     "dt_min": "model.dt_min",
     "arrival_radius_nm": "model.arrival_radius_nm",
     "bank_limit_deg": "model.bank_limit_deg",
-    "speed_hold": "model.speed_saturation",
+    "speed_envelope": "model.speed_envelope",
+    "accel_limit_kt_s": "model.accel_limit_kt_s",
     "fallback_heading_goal_range": "model.fallback_heading_goal_range",
     "terminal_range_nm": "model.terminal_range_nm",
 }
@@ -420,6 +421,11 @@ def build_config(data: Mapping[str, Any], where: str = "planner config") -> MPCC
             value = data.pop(name)
             if value != inert and not (isinstance(value, (list, tuple)) and list(value) == inert):
                 raise ConfigError(f"{where}: {name} no longer exists; {value!r} is not its old default {inert!r}")
+    model = data.get("model")
+    if isinstance(model, Mapping) and "speed_saturation" in model:  # the envelope's bool before the modes
+        model = dict(model)
+        data["model"] = {**model, "speed_envelope": "cleared-plans" if model.pop("speed_saturation") else "off"}
+        del data["model"]["speed_saturation"]
     top = {f.name for f in fields(MPCConfig)}
     grouped = {k: v for k, v in data.items() if k in top}
     flat = {k: v for k, v in data.items() if k not in top}

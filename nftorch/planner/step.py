@@ -62,7 +62,7 @@ class PlanInfo:
     ``sampled_cost``: the cost of the best sampled candidate before refinement; ``nonfinite_grads``:
     gradient entries refinement found NaN or infinite and zeroed (it warns when there are any);
     ``speed_hold``: the plan is flown with the vehicle's speed hold (False on a fallback step of a
-    model with ``speed_saturation``: the candidates were re-scored without it, see :class:`PlanStep`,
+    model whose speed envelope is held on cleared plans only: the candidates were re-scored without it, see :class:`PlanStep`,
     and the aircraft fly the law's speed); ``plain_field``: a fallback step flown in the plain field instead of the model's fallback field
     (``ModelConfig.fallback_heading_goal_range``), because its plan there was predicted to lose
     separation within the first segment."""
