@@ -8,8 +8,8 @@ after the global options (``nftorch --threads 2 bench --quick``) have been parse
 
 Exit status: 0 success; 2 bad input (argparse usage errors, and any
 :class:`~nftorch.errors.NFTorchError`, reported as one line ``nftorch: error: <message>`` on stderr,
-no traceback); 1 an operating-system error reading or writing files (one line too); 130
-interrupted (Ctrl-C).
+no traceback); 1 an operating-system error reading or writing files (one line too), and for
+``audit`` a failed check (it reports an unreadable file as bad input, 2); 130 interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
@@ -228,37 +228,10 @@ def _configure_animate(p: argparse.ArgumentParser) -> None:
 
 
 def _load_run_dir(run_dir: Path):
-    """``(result dict, Scenario, tracks)`` of a run directory; ConfigError naming the bad file."""
-    import csv
-    import json
+    """``(result dict, Scenario, tracks)`` of a run directory (:func:`nftorch.run_dir.read_run_dir`)."""
+    from .run_dir import read_run_dir
 
-    from .errors import ScenarioError
-    from .io import RUN_FILES, read_trajectory_csv
-    from .scenario import Scenario
-
-    if not run_dir.is_dir():
-        raise ConfigError(f"{run_dir}: no such run directory")
-    csv_path, json_path = run_dir / RUN_FILES["trajectory"], run_dir / RUN_FILES["result"]
-    for path in (json_path, csv_path):
-        if not path.is_file():
-            raise ConfigError(f"{path}: missing (not a run directory written by 'nftorch run' or 'simulate')")
-    try:
-        result = json.loads(json_path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{json_path}: not valid JSON ({e})") from None
-    if not isinstance(result, dict) or "scenario" not in result:
-        raise ConfigError(f"{json_path}: not a run result (no \"scenario\" object)")
-    try:
-        scenario = Scenario.from_dict(result["scenario"])
-    except ScenarioError as e:
-        raise ConfigError(f"{json_path}: bad scenario: {e}") from None
-    try:
-        tracks = read_trajectory_csv(csv_path)
-    except (UnicodeDecodeError, csv.Error) as e:
-        raise ConfigError(f"{csv_path}: not a trajectory CSV ({e})") from None
-    if not tracks:
-        raise ConfigError(f"{csv_path}: no trajectory rows")
-    return result, scenario, tracks
+    return read_run_dir(run_dir)
 
 
 def _run_animate(args: argparse.Namespace) -> int:
@@ -281,6 +254,80 @@ def _run_animate(args: argparse.Namespace) -> int:
                                                           and result.get("mode") else ""))
     print(f"wrote {path} ({n_frames} frames, {n_frames / args.fps:.1f} s at {args.fps:g} fps)")
     return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------- audit
+EXIT_AUDIT_FAILED = 1
+
+
+def _configure_audit(p: argparse.ArgumentParser) -> None:
+    from .audit import AuditLimits
+
+    d = AuditLimits()
+    p.add_argument("dir", metavar="DIR", help="run directory (trajectory.csv and result.json: from run or simulate, "
+                                              "or another resolver's run written in that format)")
+    p.add_argument("--accel-limit", type=_positive_float, default=d.accel_limit_kt_s, metavar="KT_S",
+                   help=f"longitudinal acceleration limit, kt per second (default {d.accel_limit_kt_s:g})")
+    p.add_argument("--bank-deg", type=_positive_float, default=d.bank_deg, metavar="DEG",
+                   help=f"bank limit phi: heading rates up to g tan(phi) / V at the flown speed V (default {d.bank_deg:g})")
+    p.add_argument("--envelope-tolerance", type=_nonnegative_float, default=d.envelope_tolerance_kt, metavar="KT",
+                   help=f"how far outside the scenario's speed envelope a sample may lie (default {d.envelope_tolerance_kt:g} kt)")
+    p.add_argument("--json", action="store_true", help="print the audit as JSON (nftorch.audit.Audit.to_dict)")
+    p.epilog = ("exit status: 0 every check passes; 1 some check fails; 2 bad input (a missing or malformed "
+                "run directory, a bad option; also an unreadable file)")
+
+
+def format_audit(audit) -> str:
+    """One line per check of an :class:`~nftorch.audit.Audit` (value, limit, PASS/FAIL, where), then the
+    speed range, the sharpest turn and the verdict."""
+    from .audit import CHECKS
+
+    lo, hi = audit.speed_limits_kt
+    t0, t1 = audit.t_range_min
+    lines = [f"audit of {audit.scenario or 'a run'}: {audit.n_aircraft} aircraft, {audit.n_samples} samples, "
+             f"{t0:g}-{t1:g} min"]
+    labels = {"separation": "separation", "envelope": "envelope excess", "heading_rate": "heading rate",
+              "acceleration": "acceleration"}
+    specs = {"separation": ".3f", "envelope": ".2f", "heading_rate": ".1f", "acceleration": ".2f"}
+    for name, c in zip(CHECKS, audit.checks):
+        head = f"{labels[name]:<16} {_fmt(c.value, specs[name]):>9} {c.unit:<7}  limit {_fmt(c.limit, specs[name])} {c.unit}"
+        if c.value is None:
+            lines.append(f"{head}  PASS  (no sample: single aircraft)")
+            continue
+        failing = audit.failing_aircraft(name)
+        where = f"{', '.join(c.aircraft)} at {c.t_min:.2f} min"
+        if name == "envelope":
+            where += f" ({c.speed_kt:.1f} kt; envelope {lo:g}-{hi:g} kt)"
+        elif name == "heading_rate":
+            where += f" (at {c.speed_kt:.1f} kt: bank ratio {c.ratio:.3f} of {audit.limits.bank_deg:g} deg)"
+        elif name == "acceleration":
+            where += f" (to {c.speed_kt:.1f} kt)"
+        count = (f"; {c.violations} {'pair-samples' if name == 'separation' else 'samples'} fail, "
+                 f"{len(failing)} of {audit.n_aircraft} aircraft" if not c.passed else "")
+        lines.append(f"{head}  {'PASS' if c.passed else 'FAIL'}  {where}{count}")
+    s, f, turn = audit.slowest, audit.fastest, audit.sharpest_turn
+    lines.append(f"speed            {s.value:.1f} kt ({s.aircraft} at {s.t_min:.2f} min) to {f.value:.1f} kt "
+                 f"({f.aircraft} at {f.t_min:.2f} min)")
+    if turn is not None:
+        lines.append(f"sharpest turn    {turn.value:.1f} deg/min ({turn.aircraft} at {turn.t_min:.2f} min, "
+                     f"at {turn.speed_kt:.1f} kt)")
+    lines.append("audit: " + ("PASS" if audit.passed else
+                              "FAIL (" + ", ".join(n for n, c in zip(CHECKS, audit.checks) if not c.passed) + ")"))
+    return "\n".join(lines)
+
+
+def _run_audit(args: argparse.Namespace) -> int:
+    from .audit import AuditLimits, audit_run
+    from .io import dumps_strict
+
+    limits = AuditLimits(accel_limit_kt_s=args.accel_limit, bank_deg=args.bank_deg,
+                         envelope_tolerance_kt=args.envelope_tolerance)
+    try:
+        audit = audit_run(args.dir, limits)
+    except OSError as e:  # an unreadable file is bad input here: exit 1 means a failed check
+        raise ConfigError(f"{getattr(e, 'filename', None) or args.dir}: {e.strerror or e}") from None
+    sys.stdout.write(dumps_strict(audit.to_dict()) if args.json else format_audit(audit) + "\n")
+    return EXIT_OK if audit.passed else EXIT_AUDIT_FAILED
 
 
 # ---------------------------------------------------------------------------------- bench
@@ -313,6 +360,8 @@ COMMANDS: dict[str, Command] = {
                    _configure_run, _run_run),
     "animate": Command("write an animated GIF of a run directory",
                        _configure_animate, _run_animate),
+    "audit": Command("check a run directory against the vehicle's limits: separation, speed envelope, heading "
+                     "rate at the flown speed, acceleration (exit 1 if a check fails)", _configure_audit, _run_audit),
     "bench": Command("benchmark rollouts and end-to-end runs (docs/performance.md): runs a source checkout's "
                      "experiments/bench.py; `nftorch bench --help` lists its options", lambda p: None, _run_bench,
                      forward=True),

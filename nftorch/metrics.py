@@ -6,6 +6,16 @@
   least once; ``los_events`` lists them with the time and distance of the closest approach.
 * ``max_speed_kt`` / ``min_speed_kt`` / ``speed_violation_fraction``: over the samples at which an
   aircraft is flying (before it arrives); the fraction counts aircraft-samples outside the envelope.
+* Flyability, the quantities :mod:`nftorch.audit` checks (NaN where nothing was flown):
+  ``max_envelope_excess_kt``, how far a flown speed lies outside the envelope (0 inside), over the
+  same samples as ``min_speed_kt``; ``max_accel_kt_s``, ``max_turn_rate_deg_min`` and
+  ``max_bank_ratio`` over the substeps an aircraft starts flying (the one onto its arrival sample
+  included), from consecutive samples of the trajectory's states (speed and heading differences
+  over ``dt``: what a trajectory CSV shows, and measurable on any trajectory, a BlueSky one with
+  no recorded inputs included; on nftorch's own they equal the applied ``inputs`` to rounding).
+  The bank ratio is :func:`nftorch.audit.bank_ratio` at :data:`BANK_LIMIT_DEG`: ``|omega| V / (g
+  tan 30 deg)``, ``V`` the speed the substep ends with (the one it is flown at), i.e. the tangent of
+  the bank the turn needs over ``tan 30 deg``; above 1, beyond the 30 deg bank limit.
 * ``arrival_time_min``: first time an aircraft is within ``Delta`` of its destination, else None.
 * ``path_length_nm`` and ``extra_path_fraction``: flown distance against the direct route (with
   ``destinations_nm``, an arrived aircraft's remaining distance to its destination, at most
@@ -14,17 +24,26 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Sequence
 
 import torch
 
+from .audit import bank_ratio, envelope_excess_kt, speed_rate_kt_s, turn_rate_rad_min
 from .physics.geometry import masked_pairwise_distances, step_lengths
 from .rollout import Trajectory
-from .units import G_NM_PER_MIN2, kt_to_nm_per_min
+from .units import G_NM_PER_MIN2, kt_to_nm_per_min, rad_to_deg
 
 if TYPE_CHECKING:
     from .scenario import Scenario
+
+#: the bank angle ``Metrics.max_bank_ratio`` is relative to (deg)
+BANK_LIMIT_DEG = 30.0
+
+
+def _max(values: torch.Tensor) -> float:
+    return float(values.max()) if values.numel() else math.nan
 
 
 @dataclass
@@ -41,6 +60,10 @@ class Metrics:
     extra_path_fraction: dict[str, float | None]
     los_events: list[dict] = field(default_factory=list)
     wall_time_s: float = 0.0
+    max_envelope_excess_kt: float = math.nan
+    max_accel_kt_s: float = math.nan
+    max_turn_rate_deg_min: float = math.nan
+    max_bank_ratio: float = math.nan
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -88,6 +111,13 @@ def compute_metrics(
         max_speed = min_speed = float("nan")
         violation = 0.0
 
+    # flyability: each substep k -> k+1 an aircraft starts flying, at the speed it ends with
+    stepping = active[:, :-1]  # (A, K)
+    t = times.expand_as(speed)  # (A, K+1)
+    accel = speed_rate_kt_s(speed, t).abs()[stepping]
+    omega = turn_rate_rad_min(traj.states[0, ..., 2].double(), t).abs()  # (A, K) rad/min
+    ratio = bank_ratio(omega, speed[:, 1:], BANK_LIMIT_DEG)[stepping]
+
     arrival = traj.arrival_step()[0]
     k_total = active.shape[-1]
     arrival_time = {ids[i]: (float(times[int(arrival[i])]) if int(arrival[i]) < k_total else None) for i in range(n)}
@@ -117,6 +147,10 @@ def compute_metrics(
         direct_distance_nm=direct,
         extra_path_fraction=extra,
         los_events=events,
+        max_envelope_excess_kt=_max(envelope_excess_kt(flown_speed, lo, hi)),
+        max_accel_kt_s=_max(accel),
+        max_turn_rate_deg_min=_max(rad_to_deg(omega[stepping])),
+        max_bank_ratio=_max(ratio),
     )
 
 

@@ -17,6 +17,8 @@ import torch
 
 #: minutes per hour: 1 kt = 1 nm/h = 1/60 nm/min
 MIN_PER_HOUR = 60.0
+#: seconds per minute: rates of speed are in kt per second
+S_PER_MIN = 60.0
 #: metres per international nautical mile
 M_PER_NM = 1852.0
 #: standard gravity in nm/min^2 (9.80665 m/s^2 * 3600 s^2/min^2 / 1852 m/nm)
