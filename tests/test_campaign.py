@@ -107,22 +107,42 @@ def test_planner_json_round_trip():
         planner_from_dict({"sample": 3})
 
 
-def test_a_rows_delay_is_the_benchmarks_delay_of_the_same_run():
-    # one definition: arrival time minus (direct - Delta) / initial speed (nftorch.metrics.delays_min)
+@pytest.fixture(scope="module")
+def short_pair():
+    """``(scenario, RunResult)``: two aircraft that arrive within 15 minutes, on a tiny budget."""
     from nftorch import MPCPlanner, Scenario
-    from nftorch.campaign.outcome import result_row
-    from nftorch.campaign.spec import Encounter
-    from nftorch.metrics import encounter_summary
     from nftorch.scenario import Aircraft
 
     sc = Scenario("short-pair", 100.0, (Aircraft("AC1", -30.0, 20.0, 0.0, 450.0, 30.0, 20.0, 0.0),
                                         Aircraft("AC2", 30.0, -20.0, 180.0, 470.0, -30.0, -20.0, 180.0)))
-    result = MPCPlanner(MPCConfig().with_options(samples=8, horizon=2, max_minutes=15.0, seed=0)).run(sc, progress=False)
+    return sc, MPCPlanner(MPCConfig().with_options(samples=8, horizon=2, max_minutes=15.0, seed=0)).run(sc, progress=False)
+
+
+def test_a_rows_delay_is_the_benchmarks_delay_of_the_same_run(short_pair):
+    # one definition: arrival time minus (direct - Delta) / initial speed (nftorch.metrics.delays_min)
+    from nftorch.campaign.outcome import result_row
+    from nftorch.campaign.spec import Encounter
+    from nftorch.metrics import encounter_summary
+
+    sc, result = short_pair
     assert result.metrics.all_arrived
     row = result_row(Encounter(sc.name, sc.name, 0), result, 0.0)
     bench = encounter_summary(result.trajectory, result.metrics, (450.0, 470.0), result.config.model.arrival_radius_nm)
     assert row["max_delay_min"] is not None and math.isfinite(row["max_delay_min"])  # finite values compared
     assert (row["mean_delay_min"], row["max_delay_min"]) == (bench.mean_delay_min, bench.max_delay_min)
+
+
+def test_a_rows_flyability_figures_are_its_metrics(short_pair):
+    from nftorch.campaign.outcome import FLYABILITY_FIELDS, ROW_FIELDS, result_row
+    from nftorch.campaign.spec import Encounter
+
+    sc, result = short_pair
+    row = result_row(Encounter(sc.name, sc.name, 0), result, 0.0)
+    assert set(FLYABILITY_FIELDS) <= set(ROW_FIELDS) and list(row) == list(ROW_FIELDS)
+    m = result.metrics
+    for key in FLYABILITY_FIELDS:
+        assert row[key] is not None and math.isfinite(row[key]) and row[key] == getattr(m, key), key
+    assert row["min_speed_kt"] <= 450.0 <= row["max_speed_kt"] and row["max_accel_kt_s"] > 0
 
 
 # ---------------------------------------------------------------------- Clopper-Pearson
@@ -159,6 +179,55 @@ def test_report_states_the_bound_and_the_worst_encounters():
     md = format_markdown(doc, "runs/c")
     assert "0 in 2999 (0.00 %); below 1.0e-3 at 95 %" in md
     assert "nftorch campaign --rerun ID --out runs/c" in md and "traffic-14-s2999" in md
+
+
+def test_report_flyability_block_counts_what_was_measured_and_says_na_for_the_rest():
+    base = {"n_aircraft": 2, "los_pairs": 0, "all_arrived": True, "arrived": 2, "closest_approach_nm": 9.0,
+            "fallback_steps": 0, "error": None, "envelope_violation_fraction": 0.0}
+    old = [dict(base, id=f"old-{i}") for i in range(3)]  # written before the flyability fields
+    old[0]["envelope_violation_fraction"] = 0.02
+    doc = summarize(old)
+    f = doc["flyability"]
+    assert f["leaving_envelope"] == {"count": 1, "n": 3, "rate": pytest.approx(1 / 3)}
+    assert f["max_accel_kt_s"] is None and f["over_accel_limit"]["n"] == 0
+    md = format_markdown(doc)
+    assert "## Flyability" in md and "leaving the speed envelope (some sample outside it): 1 in 3 (33.33 %)" in md
+    assert "- largest acceleration: n/a (not measured)" in md and "slowest speed: n/a (not measured)" in md
+
+    fly = {"min_speed_kt": 380.0, "max_speed_kt": 480.0, "max_envelope_excess_kt": 0.0, "max_accel_kt_s": 0.8,
+           "max_turn_rate_deg_min": 60.0, "max_bank_ratio": 0.7}
+    new = [dict(base, id="new-a", **dict(fly, max_envelope_excess_kt=0.3)),  # outside, within the tolerance
+           dict(base, id="new-b", **dict(fly, min_speed_kt=21.7, max_envelope_excess_kt=344.3, max_accel_kt_s=58.0,
+                                         max_turn_rate_deg_min=528.0, max_bank_ratio=1.0 + 1e-12)),
+           dict(base, id="new-c", **dict(fly, max_speed_kt=541.0, max_envelope_excess_kt=1.0, max_bank_ratio=1.2))]
+    f = summarize(old + new)["flyability"]
+    assert f["beyond_envelope_tolerance"] == {"count": 2, "n": 3, "rate": pytest.approx(2 / 3)}
+    assert f["over_accel_limit"]["count"] == 1 and f["beyond_bank_limit"]["count"] == 1  # 1 + 1e-12 is the limit
+    assert f["slowest_kt"] == {"value": 21.7, "id": "new-b"} and f["fastest_kt"] == {"value": 541.0, "id": "new-c"}
+    assert f["max_accel_kt_s"] == {"value": 58.0, "id": "new-b"} and f["max_bank_ratio"]["id"] == "new-c"
+    md = format_markdown(summarize(old + new))
+    assert "more than 0.5 kt outside the envelope: 2 in 3 measured (of 6 completed) (66.67 %)" in md
+    assert "slowest speed: 21.7 kt (new-b); fastest: 541.0 kt (new-c)" in md
+    assert "largest heading rate: 528.0 deg/min (new-b)" in md
+
+
+def test_the_committed_campaign_report_only_gains_the_flyability_block():
+    # experiments/results/campaign/traffic-2-30's rows predate the flyability fields: its report keeps
+    # every line and adds the block, with the envelope count from envelope_violation_fraction
+    from nftorch.campaign.store import read_config, read_sessions
+
+    directory = Path(__file__).resolve().parents[1] / "experiments/results/campaign/traffic-2-30"
+    rows = list(read_rows(directory).values())
+    doc = summarize(rows, read_sessions(directory), read_config(directory).to_dict())
+    md = format_markdown(doc, directory).splitlines()
+    without = format_markdown({k: v for k, v in doc.items() if k != "flyability"}, directory).splitlines()
+    block = md[md.index("## Flyability"):md.index("## Worst encounters")]
+    assert md[:md.index("## Flyability")] + md[md.index("## Worst encounters"):] == without
+    assert "- leaving the speed envelope (some sample outside it): 99 in 2000 (4.95 %)" in block
+    assert sum("n/a (not measured)" in line for line in block) == 6  # every line but the envelope count
+    # and report.md as committed, but for lines the report has reworded since, is today's without the block
+    committed = (directory / "report.md").read_text().splitlines()
+    assert len(committed) == len(without) and sum(a != b for a, b in zip(committed, without)) <= 2
 
 
 # -------------------------------------------------------------------------------- store

@@ -14,6 +14,12 @@ Row fields (interface units; None where undefined):
 * ``mean_extra_path`` / ``max_extra_path`` over the arrived aircraft: flown path over direct
   distance minus 1 (``Metrics.extra_path_fraction``);
 * ``envelope_violation_fraction``: aircraft-samples outside the speed envelope;
+* flyability (``Metrics``' fields of the same names, None where nothing was flown; rows written
+  before they existed lack them): ``min_speed_kt`` / ``max_speed_kt``, the slowest and fastest flown
+  speed; ``max_envelope_excess_kt``, how far a speed lies outside the envelope (0 inside);
+  ``max_accel_kt_s``, the largest speed change per second; ``max_turn_rate_deg_min``; ``max_bank_ratio``,
+  the tangent of the bank the sharpest turn needs at its flown speed over ``tan 30 deg`` (above 1:
+  beyond the bank limit);
 * ``mpc_steps``, ``fallback_steps`` (how many steps had no feasible candidate and flew their fallback choice);
 * ``plan_time_per_step_s``, ``wall_time_s`` (the encounter in its worker: build, plan, fly, metrics);
 * ``error``: None, or ``"ErrorType: message"`` if the encounter failed (then most fields are None);
@@ -33,10 +39,17 @@ from .spec import Encounter
 #: fields that differ between two runs of the same encounter (timings and bookkeeping)
 VOLATILE_FIELDS = ("plan_time_per_step_s", "wall_time_s", "session", "finished_utc")
 
+#: the flyability fields of a row, each the ``Metrics`` field of the same name
+FLYABILITY_FIELDS = ("min_speed_kt", "max_speed_kt", "max_envelope_excess_kt", "max_accel_kt_s",
+                     "max_turn_rate_deg_min", "max_bank_ratio")
 ROW_FIELDS = ("id", "scenario", "source", "seed", "n_aircraft", "los_pairs", "los_pair_ids",
               "closest_approach_nm", "all_arrived", "arrived", "mean_delay_min", "max_delay_min",
-              "mean_extra_path", "max_extra_path", "envelope_violation_fraction", "mpc_steps",
+              "mean_extra_path", "max_extra_path", "envelope_violation_fraction", *FLYABILITY_FIELDS, "mpc_steps",
               "fallback_steps", "plan_time_per_step_s", "wall_time_s", "error", "trajectory")
+
+
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
 
 
 def _mean_max(values) -> tuple[float | None, float | None]:
@@ -64,13 +77,14 @@ def result_row(encounter: Encounter, result, wall_time_s: float) -> dict[str, An
     row.update(
         scenario=sc.name, n_aircraft=sc.n_aircraft, los_pairs=m.los_count,
         los_pair_ids=[list(e["pair"]) for e in m.los_events],
-        closest_approach_nm=m.min_separation_nm if math.isfinite(m.min_separation_nm) else None,
+        closest_approach_nm=_finite(m.min_separation_nm),
         all_arrived=bool(m.all_arrived), arrived=sum(t is not None for t in m.arrival_time_min.values()),
         mean_delay_min=mean_delay, max_delay_min=max_delay, mean_extra_path=mean_extra, max_extra_path=max_extra,
         envelope_violation_fraction=m.speed_violation_fraction, mpc_steps=steps,
         fallback_steps=len(result.fallback_steps),
         plan_time_per_step_s=result.plan_time_s / steps if steps else None,
         wall_time_s=wall_time_s, error=result.error)
+    row.update({k: _finite(getattr(m, k)) for k in FLYABILITY_FIELDS})
     return row
 
 

@@ -4,7 +4,11 @@ Rates are per encounter over the encounters that completed (rows without ``error
 (some pair lost separation) and the non-arrival rate (some aircraft did not arrive within
 ``max_minutes``), each with its one-sided 95 % Clopper-Pearson upper bound ("below U at 95 %")
 and the two-sided 95 % interval. Delay and extra path are summarised by percentiles of the
-per-encounter mean and maximum, overall and by aircraft count. The worst encounters are listed
+per-encounter mean and maximum, overall and by aircraft count. Flyability: the encounters leaving
+the speed envelope, exceeding it by more than the audit's tolerance, changing speed faster than its
+acceleration limit or turning beyond its bank limit (:class:`nftorch.audit.AuditLimits`' defaults),
+and the slowest and fastest speed, the largest acceleration, heading rate and bank ratio, each with
+its encounter; rows written before a field existed count as not measured ("n/a"). The worst encounters are listed
 by id with the command that reruns one. The wall time is the sum over sessions of the time from
 the session's start to its last row; encounters per hour = rows / wall time.
 
@@ -29,6 +33,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ..audit import AuditLimits
 from ..errors import ConfigError
 from ..tables import fmt, markdown_table
 from .stats import clopper_pearson, upper_bound
@@ -39,6 +44,8 @@ FIGURES = {"histograms": "report_histograms.png", "by_aircraft": "report_by_airc
 PERCENTILES = (50, 90, 95, 99, 100)
 WORST = 10
 CONFIDENCE = 0.95
+#: a bank ratio counts as beyond the bank limit above 1 + this (a saturated turn reads 1 to rounding)
+BANK_RATIO_TOLERANCE = 1e-6
 
 
 def _rate(k: int, n: int) -> dict[str, Any]:
@@ -72,6 +79,39 @@ def _brief(r: Mapping[str, Any]) -> dict[str, Any]:
     keys = ("id", "n_aircraft", "los_pairs", "closest_approach_nm", "all_arrived", "max_delay_min",
             "max_extra_path", "fallback_steps", "trajectory", "error")
     return {k: r.get(k) for k in keys}
+
+
+def _count(rows: Sequence[Mapping[str, Any]], key: str, beyond: float) -> dict[str, Any]:
+    """How many of the rows that have ``key`` exceed ``beyond`` there: ``{"count", "n", "rate"}``."""
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    k = sum(v > beyond for v in vals)
+    return {"count": k, "n": len(vals), "rate": k / len(vals) if vals else None}
+
+
+def _extreme(rows: Sequence[Mapping[str, Any]], key: str, largest: bool = True) -> dict[str, Any] | None:
+    """The largest (or smallest) ``key`` over the rows that have it, with its encounter's id."""
+    have = [r for r in rows if r.get(key) is not None]
+    if not have:
+        return None
+    pick = (max if largest else min)(have, key=lambda r: (r[key], r["id"]))
+    return {"value": pick[key], "id": pick["id"]}
+
+
+def flyability(rows: Sequence[Mapping[str, Any]], limits: AuditLimits = AuditLimits()) -> dict[str, Any]:
+    """The flyability block of the report from completed rows (see the module docstring)."""
+    return {
+        "leaving_envelope": _count(rows, "envelope_violation_fraction", 0.0),
+        "beyond_envelope_tolerance": _count(rows, "max_envelope_excess_kt", limits.envelope_tolerance_kt),
+        "over_accel_limit": _count(rows, "max_accel_kt_s", limits.accel_limit_kt_s),
+        "beyond_bank_limit": _count(rows, "max_bank_ratio", 1.0 + BANK_RATIO_TOLERANCE),
+        "slowest_kt": _extreme(rows, "min_speed_kt", largest=False),
+        "fastest_kt": _extreme(rows, "max_speed_kt"),
+        "max_accel_kt_s": _extreme(rows, "max_accel_kt_s"),
+        "max_turn_rate_deg_min": _extreme(rows, "max_turn_rate_deg_min"),
+        "max_bank_ratio": _extreme(rows, "max_bank_ratio"),
+        "limits": {"envelope_tolerance_kt": limits.envelope_tolerance_kt,
+                   "accel_limit_kt_s": limits.accel_limit_kt_s, "bank_deg": limits.bank_deg},
+    }
 
 
 def summarize(rows: Sequence[Mapping[str, Any]], sessions: Sequence[Mapping[str, Any]] = (),
@@ -117,6 +157,7 @@ def summarize(rows: Sequence[Mapping[str, Any]], sessions: Sequence[Mapping[str,
         "closest_approach_nm": _percentiles([r.get("closest_approach_nm") for r in ok]),
         "fallback_steps": sum(r.get("fallback_steps") or 0 for r in ok),
         "by_aircraft": by_aircraft,
+        "flyability": flyability(ok),
         "worst": {
             "los": worst(los, lambda r: (r["los_pairs"], -(r.get("closest_approach_nm") or 0.0))),
             "not_arrived": worst(not_arrived, lambda r: r["n_aircraft"] - (r.get("arrived") or 0)),
@@ -174,6 +215,37 @@ def _planner_line(planner: Mapping[str, Any] | None) -> str:
             f"max {c.max_minutes} min")
 
 
+def _flyability_lines(f: Mapping[str, Any] | None, completed: int) -> list[str]:
+    """The report's "Flyability" block (its lines, ending with a blank one)."""
+    if f is None:  # a report.json written before the block existed
+        return []
+
+    def count(c: Mapping[str, Any]) -> str:
+        if not c["n"]:
+            return "n/a (not measured)"
+        tail = "" if c["n"] == completed else f" measured (of {completed} completed)"
+        return f"{c['count']} in {c['n']}{tail} ({fmt(100 * c['rate'], '.2f')} %)"
+
+    def extreme(e: Mapping[str, Any] | None, spec: str, unit: str) -> str:
+        return "n/a (not measured)" if e is None else f"{fmt(e['value'], spec)}{unit} ({e['id']})"
+
+    lim = f["limits"]
+    return ["## Flyability", "",
+            "Per encounter, over its flown samples (`nftorch.metrics`; `nftorch audit DIR` checks one run's "
+            "trajectory.csv against the same limits). Rows written before a figure was recorded count as not measured.",
+            "",
+            f"- leaving the speed envelope (some sample outside it): {count(f['leaving_envelope'])}",
+            f"- more than {lim['envelope_tolerance_kt']:g} kt outside the envelope: {count(f['beyond_envelope_tolerance'])}",
+            f"- speed change faster than {lim['accel_limit_kt_s']:g} kt/s: {count(f['over_accel_limit'])}",
+            f"- turn beyond the {lim['bank_deg']:g} deg bank limit at the flown speed (bank ratio above 1): "
+            f"{count(f['beyond_bank_limit'])}",
+            f"- slowest speed: {extreme(f['slowest_kt'], '.1f', ' kt')}; fastest: {extreme(f['fastest_kt'], '.1f', ' kt')}",
+            f"- largest acceleration: {extreme(f['max_accel_kt_s'], '.2f', ' kt/s')}",
+            f"- largest heading rate: {extreme(f['max_turn_rate_deg_min'], '.1f', ' deg/min')}; largest bank ratio "
+            f"(tan of the bank needed over tan {lim['bank_deg']:g} deg): {extreme(f['max_bank_ratio'], '.3f', '')}",
+            ""]
+
+
 def format_markdown(doc: Mapping[str, Any], directory: str | os.PathLike = "DIR") -> str:
     """``report.md`` from :func:`summarize`'s dict."""
     camp = doc.get("campaign") or {}
@@ -210,7 +282,8 @@ def format_markdown(doc: Mapping[str, Any], directory: str | os.PathLike = "DIR"
         [(n, g["encounters"], g["los"], g["not_arrived"], pct(g, "mean_delay_min", "p50"),
           pct(g, "max_delay_min", "p95"), pct(g, "mean_extra_path", "p50", 100.0),
           pct(g, "max_extra_path", "p95", 100.0)) for n, g in doc["by_aircraft"].items()]))
-    lines += ["", "## Worst encounters", "",
+    lines += ["", *_flyability_lines(doc.get("flyability"), doc["completed"])]
+    lines += ["## Worst encounters", "",
               f"Rerun one alone (same seed, same row): `nftorch campaign --rerun ID --out {directory}`.", ""]
     titles = {"los": "Loss of separation", "not_arrived": "Not arrived", "closest_approach": "Closest approach",
               "max_delay": "Largest delay", "max_extra_path": "Largest extra path", "failed": "Failed"}
