@@ -282,10 +282,12 @@ def _separation(ids: Sequence[str], rows: torch.Tensor, valid: torch.Tensor, rad
 
 def audit_tracks(tracks: Mapping[str, np.ndarray], radii_nm: Mapping[str, float],
                  speed_limits_kt: tuple[float, float], limits: AuditLimits = AuditLimits(),
-                 scenario: str = "") -> Audit:
+                 scenario: str = "", accel_limits_kt_s: Mapping[str, float | None] | None = None) -> Audit:
     """The audit of ``tracks`` (``{id: (n, 5) [t_min, x_nm, y_nm, heading_deg, speed_kt]}``, as
     :func:`nftorch.io.read_trajectory_csv` returns them) with each aircraft's protected radius
-    ``radii_nm`` and the envelope ``speed_limits_kt``; see the module docstring."""
+    ``radii_nm`` and the envelope ``speed_limits_kt``; see the module docstring. An aircraft's own
+    acceleration limit in ``accel_limits_kt_s`` (kt/s; None or absent: ``limits``') replaces
+    ``limits.accel_limit_kt_s`` for it."""
     if not tracks or any(len(v) == 0 for v in tracks.values()):
         raise ConfigError("audit: no trajectory rows" if not tracks else
                           f"audit: aircraft {next(k for k, v in tracks.items() if len(v) == 0)!r} has no rows")
@@ -309,7 +311,9 @@ def audit_tracks(tracks: Mapping[str, np.ndarray], radii_nm: Mapping[str, float]
     t_end, v_end = t[:, 1:], spd[:, 1:]
     accel = speed_rate_kt_s(spd, t).abs()
     accel_lo = (torch.diff(spd, dim=-1).abs() - q).clamp_min(0.0) / ((dt + q) * S_PER_MIN)
-    a_lim = torch.full_like(accel, limits.accel_limit_kt_s)
+    own = accel_limits_kt_s or {}
+    a_lim = torch.tensor([limits.accel_limit_kt_s if own.get(a) is None else float(own[a]) for a in ids],
+                         dtype=accel.dtype).unsqueeze(-1).expand_as(accel)
     acceleration = _worst(ids, "acceleration", "kt/s", accel, a_lim, accel, accel_lo > a_lim, interval, t_end, v_end)
 
     omega = turn_rate_rad_min(hdg, t).abs()  # rad/min
@@ -349,7 +353,8 @@ def audit_run(run_dir: str | Path, limits: AuditLimits = AuditLimits()) -> Audit
     run_dir = Path(run_dir)
     _, scenario, tracks = read_run_dir(run_dir)
     radii = {a.id: a.radius_nm for a in scenario.aircraft}
+    own = dict(zip(scenario.ids, scenario.accel_limits_kt_s(None)))  # the scenario's or aircraft's own
     try:
-        return audit_tracks(tracks, radii, scenario.speed_limits_kt, limits, scenario.name)
+        return audit_tracks(tracks, radii, scenario.speed_limits_kt, limits, scenario.name, own)
     except ConfigError as e:
         raise ConfigError(f"{run_dir}: {e}") from None

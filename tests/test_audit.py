@@ -263,3 +263,14 @@ def test_metrics_of_a_real_run_match_its_audit_and_its_inputs(tmp_path):
     assert audit.check("acceleration").value == pytest.approx(m.max_accel_kt_s, abs=1e-3)
     assert audit.check("heading_rate").ratio == pytest.approx(m.max_bank_ratio, abs=1e-4)
     assert audit.check("envelope").value >= m.max_envelope_excess_kt - 1e-4
+
+
+def test_an_aircrafts_own_acceleration_limit_is_audited():
+    # the 10 kt/s jump of JUMP passes where that aircraft may accelerate at 12 kt/s, and only there
+    tracks = _bad_tracks()
+    radii = {a: 2.5 for a in tracks}
+    assert audit_tracks(tracks, radii, (366.0, 540.0)).failing_aircraft("acceleration") == ("JUMP",)
+    own = audit_tracks(tracks, radii, (366.0, 540.0), accel_limits_kt_s={"JUMP": 12.0, "SLOW": None})
+    assert own.check("acceleration").passed and own.failing_aircraft("acceleration") == ()
+    strict = audit_tracks(tracks, radii, (366.0, 540.0), accel_limits_kt_s={"SLOW": 0.01})
+    assert strict.failing_aircraft("acceleration") == ("JUMP", "SLOW")  # SLOW slows at 0.08 kt/s
