@@ -1,0 +1,111 @@
+"""The on-board MVP backup (issue 33): nftorch.physics.mvp.mvp_resolution against BlueSky's MVP on
+hand-made pairs."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from nftorch.physics.mvp import HEAD_ON_FRACTION, mvp_resolution
+
+RADII = torch.tensor([2.5, 2.5], dtype=torch.float64)
+LOOK_AHEAD, MARGIN, RANGE = 5.0, 1.0, 40.0  # min, nm, nm
+ZONE = 5.0 + MARGIN
+
+
+def _bluesky_dv(p1, v1, p2, v2, rpz):
+    """The horizontal part of BlueSky's ``MVP.MVP`` (bluesky/traffic/asas/mvp.py) and ``resolve``'s
+    ``dv[idx1] -= dv_mvp`` for ownship 1 and intruder 2, transcribed on plain floats; ``tcpa`` as
+    ``statebased.detect``; the head-on threshold is ``HEAD_ON_FRACTION * rpz`` instead of 10 m."""
+    drel = [p2[0] - p1[0], p2[1] - p1[1]]
+    dist = math.hypot(*drel)
+    vrel = [v2[0] - v1[0], v2[1] - v1[1]]
+    tcpa = -(vrel[0] * drel[0] + vrel[1] * drel[1]) / (vrel[0] ** 2 + vrel[1] ** 2)
+    dcpa = [drel[0] + vrel[0] * tcpa, drel[1] + vrel[1] * tcpa]
+    dabsH = math.hypot(*dcpa)
+    iH = rpz - dabsH
+    if dabsH <= HEAD_ON_FRACTION * rpz:
+        dabsH = HEAD_ON_FRACTION * rpz
+        dcpa = [drel[1] / dist * dabsH, -drel[0] / dist * dabsH]
+    if rpz < dist and dabsH < dist:
+        erratum = math.cos(math.asin(rpz / dist) - math.asin(dabsH / dist))
+        dv = [((rpz / erratum - dabsH) * c) / (abs(tcpa) * dabsH) for c in dcpa]
+    else:
+        dv = [(iH * c) / (abs(tcpa) * dabsH) for c in dcpa]
+    return [-dv[0], -dv[1]]
+
+
+def _pair(p1, v1, p2, v2, **kw):
+    pos = torch.tensor([p1, p2], dtype=torch.float64)
+    vel = torch.tensor([v1, v2], dtype=torch.float64)
+    args = dict(look_ahead=LOOK_AHEAD, margin=MARGIN, sensing_range=RANGE) | kw
+    return mvp_resolution(pos, vel, None, RADII, **args)
+
+
+def _cpa(p1, v1, p2, v2):
+    d = [p2[0] - p1[0], p2[1] - p1[1]]
+    v = [v2[0] - v1[0], v2[1] - v1[1]]
+    t = -(d[0] * v[0] + d[1] * v[1]) / (v[0] ** 2 + v[1] ** 2)
+    return math.hypot(d[0] + v[0] * t, d[1] + v[1] * t)
+
+
+def test_head_on_pair_both_turn_left_by_the_mvp_push():
+    # 40 nm apart on the x axis, 450 kt (7.5 nm/min) each: CPA 0 in 2.67 min
+    p1, v1, p2, v2 = [0.0, 0.0], [7.5, 0.0], [40.0, 0.0], [-7.5, 0.0]
+    res = _pair(p1, v1, p2, v2)
+    assert res.conflict.tolist() == [True, True]
+    assert res.pairs.tolist() == [[False, True], [True, False]]
+    want1, want2 = _bluesky_dv(p1, v1, p2, v2, ZONE), _bluesky_dv(p2, v2, p1, v1, ZONE)
+    assert res.dv[0].tolist() == pytest.approx(want1, abs=1e-12)
+    assert res.dv[1].tolist() == pytest.approx(want2, abs=1e-12)
+    # purely lateral, to each aircraft's left (+y for the one flying +x), ~ R / tcpa each
+    assert res.dv[0, 0] == pytest.approx(0.0, abs=1e-12) and res.dv[1, 0] == pytest.approx(0.0, abs=1e-12)
+    assert res.dv[0, 1] > 0 > res.dv[1, 1]
+    assert float(res.dv[0, 1]) == pytest.approx(ZONE / (40.0 / 15.0), rel=0.02)
+
+
+def test_crossing_pair_pushes_the_cpa_out_to_the_zone():
+    # crossing at right angles, CPA 1.41 nm in 2.8 min: (20, -22) flying +y meets (0, 0) flying +x
+    p1, v1, p2, v2 = [0.0, 0.0], [7.5, 0.0], [20.0, -22.0], [0.0, 7.5]
+    assert _cpa(p1, v1, p2, v2) == pytest.approx(math.sqrt(2.0))
+    res = _pair(p1, v1, p2, v2)
+    assert res.conflict.tolist() == [True, True]
+    assert res.dv[0].tolist() == pytest.approx(_bluesky_dv(p1, v1, p2, v2, ZONE), abs=1e-12)
+    assert res.dv[1].tolist() == pytest.approx(_bluesky_dv(p2, v2, p1, v1, ZONE), abs=1e-12)
+    # the intruder's CPA lies at (-1, -1) from the ownship: the ownship is pushed to (+1, +1) (ahead,
+    # faster), the intruder the other way, by the same amount
+    dv1, dv2 = res.dv[0].tolist(), res.dv[1].tolist()
+    assert dv1[0] > 0 and dv1[1] > 0 and dv1[0] == pytest.approx(dv1[1])
+    assert dv2 == pytest.approx([-dv1[0], -dv1[1]], abs=1e-12)
+    # the push alone (the intruder unchanged) puts the CPA on the zone's edge (MVP's erratum factor)
+    moved = [v1[0] + dv1[0], v1[1] + dv1[1]]
+    assert _cpa(p1, moved, p2, v2) == pytest.approx(ZONE, rel=1e-9)
+
+
+def test_no_conflict_no_change():
+    far = _pair([0.0, 0.0], [7.5, 0.0], [45.0, 0.0], [-7.5, 0.0])  # head-on but beyond ADS-B range
+    wide = _pair([0.0, 0.0], [7.5, 0.0], [30.0, 6.5], [-7.5, 0.0])  # CPA 6.5 nm > zone 6 nm
+    late = _pair([0.0, 0.0], [7.5, 0.0], [38.0, 0.0], [-7.5, 0.0], look_ahead=2.0)  # enters at 2.13 min
+    apart = _pair([0.0, 0.0], [7.5, 0.0], [-10.0, 0.0], [-7.5, 0.0])  # diverging
+    for res in (far, wide, late, apart):
+        assert res.conflict.tolist() == [False, False]
+        assert torch.equal(res.dv, torch.zeros(2, 2, dtype=torch.float64))
+    near = _pair([0.0, 0.0], [7.5, 0.0], [30.0, 5.5], [-7.5, 0.0])
+    assert near.conflict.tolist() == [True, True]
+    # an aircraft not flying neither sees nor is seen
+    pos = torch.tensor([[0.0, 0.0], [40.0, 0.0]], dtype=torch.float64)
+    vel = torch.tensor([[7.5, 0.0], [-7.5, 0.0]], dtype=torch.float64)
+    gone = mvp_resolution(pos, vel, torch.tensor([True, False]), RADII, look_ahead=LOOK_AHEAD, margin=MARGIN,
+                          sensing_range=RANGE)
+    assert gone.conflict.tolist() == [False, False] and not gone.dv.any()
+
+
+def test_batched_over_leading_dimensions():
+    pos = torch.tensor([[[0.0, 0.0], [40.0, 0.0]], [[0.0, 0.0], [20.0, -22.0]]], dtype=torch.float64)
+    vel = torch.tensor([[[7.5, 0.0], [-7.5, 0.0]], [[7.5, 0.0], [0.0, 7.5]]], dtype=torch.float64)
+    res = mvp_resolution(pos, vel, None, RADII, look_ahead=LOOK_AHEAD, margin=MARGIN, sensing_range=RANGE)
+    for b in range(2):
+        one = mvp_resolution(pos[b], vel[b], None, RADII, look_ahead=LOOK_AHEAD, margin=MARGIN, sensing_range=RANGE)
+        assert torch.equal(res.dv[b], one.dv) and torch.equal(res.conflict[b], one.conflict)
