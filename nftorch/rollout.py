@@ -225,6 +225,7 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
     """The constants of the hot loop, once per rollout."""
     fused = _fused_law(loop.law)
     dest = loop.destinations[:, :2].to(dtype)
+    onboard = getattr(loop.law, "onboard_filter", None)  # e.g. the MVP backup, nftorch.physics.backup
 
     def scalar(v: float) -> torch.Tensor:
         return torch.tensor(v, dtype=dtype, device=device)
@@ -234,7 +235,8 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
                  scalar(loop.arrival_radius**2), scalar(0.0), loop.radii, loop.field,
                  lateral_accel_max=loop.lateral_accel_max, speed_range=loop.speed_range,
                  terminal_range=loop.terminal_range if fused else None,
-                 accel_max=None if loop.accel_max is None else loop.accel_max.to(dtype=dtype, device=device))
+                 accel_max=None if loop.accel_max is None else loop.accel_max.to(dtype=dtype, device=device),
+                 onboard=None if onboard is None else onboard(loop.radii.to(dtype=dtype, device=device), loop.length_scale_nm))
 
 
 def _run_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tuple[tuple, list[tuple]]:

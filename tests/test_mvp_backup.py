@@ -1,5 +1,5 @@
 """The on-board MVP backup (issue 33): nftorch.physics.mvp.mvp_resolution against BlueSky's MVP on
-hand-made pairs."""
+hand-made pairs, and the "dnf-mvp" law (nftorch.physics.backup) on the flyable vehicle."""
 
 from __future__ import annotations
 
@@ -8,7 +8,12 @@ import math
 import pytest
 import torch
 
+from nftorch import ModelConfig, simulate
+from nftorch.physics.backup import MVPBackup, MVPBackupLaw
+from nftorch.physics.control import CONTROL_LAWS
 from nftorch.physics.mvp import HEAD_ON_FRACTION, mvp_resolution
+from nftorch.scenario import Aircraft, Scenario
+from nftorch.units import G_NM_PER_MIN2, kt_to_nm_per_min
 
 RADII = torch.tensor([2.5, 2.5], dtype=torch.float64)
 LOOK_AHEAD, MARGIN, RANGE = 5.0, 1.0, 40.0  # min, nm, nm
@@ -109,3 +114,46 @@ def test_batched_over_leading_dimensions():
     for b in range(2):
         one = mvp_resolution(pos[b], vel[b], None, RADII, look_ahead=LOOK_AHEAD, margin=MARGIN, sensing_range=RANGE)
         assert torch.equal(res.dv[b], one.dv) and torch.equal(res.conflict[b], one.conflict)
+
+
+def _head_on(gap_nm: float) -> Scenario:
+    return Scenario("head-on", 300.0, (Aircraft("AC1", -gap_nm / 2, 0.0, 0.0, 450.0, 200.0, 0.0, 0.0),
+                                       Aircraft("AC2", gap_nm / 2, 0.0, 180.0, 450.0, -200.0, 0.0, 180.0)))
+
+
+def test_dnf_mvp_is_registered_with_the_chosen_defaults():
+    assert CONTROL_LAWS["dnf-mvp"] is MVPBackupLaw
+    assert MVPBackupLaw().backup == MVPBackup(look_ahead_min=5.0, margin_nm=1.0, sensing_range_nm=40.0)
+
+
+def test_without_conflict_the_backup_flies_the_default_law_bit_for_bit():
+    # three aircraft on parallel tracks 30 nm apart, never within a zone of one another
+    sc = Scenario("parallel", 300.0, tuple(
+        Aircraft(f"AC{k}", -150.0, 30.0 * k, 0.0, 430.0 + 10 * k, 150.0, 30.0 * k, 0.0) for k in range(3)))
+    plain = simulate(sc, minutes=50, model=ModelConfig.flyable())
+    backup = simulate(sc, minutes=50, model=ModelConfig.flyable(law="dnf-mvp"))
+    assert plain.metrics.all_arrived
+    assert torch.equal(plain.trajectory.states, backup.trajectory.states)
+    assert torch.equal(plain.trajectory.inputs, backup.trajectory.inputs)
+    assert torch.equal(plain.trajectory.active, backup.trajectory.active)
+
+
+def test_the_backup_keeps_a_head_on_pair_apart_within_the_vehicle_limits():
+    sc = _head_on(60.0)
+    plain = simulate(sc, minutes=12, model=ModelConfig.flyable())
+    assert plain.metrics.los_count == 1 and plain.metrics.min_separation_nm < 3.0  # measured 2.77 nm
+    backup = simulate(sc, minutes=12, model=ModelConfig.flyable(law="dnf-mvp"))
+    m = backup.metrics
+    assert m.los_count == 0 and m.min_separation_nm > ZONE - 0.01  # measured 6.0006 nm
+    # the limits hold: speed envelope, 1 kt/s, turn rate at most g tan 30 deg / V
+    traj = backup.trajectory
+    speed = traj.speeds_kt[0].double()
+    flying = traj.active[0, :, :-1]
+    assert float(speed[traj.active[0]].min()) >= 366.0 - 1e-6 and float(speed[traj.active[0]].max()) <= 540.0 + 1e-6
+    accel = ((speed[:, 1:] - speed[:, :-1]) / (traj.dt * 60.0)).abs()[flying]
+    assert float(accel.max()) <= 1.0 + 1e-9
+    heading = traj.states[0, :, :, 2].double()
+    omega = ((heading[:, 1:] - heading[:, :-1]) / traj.dt).abs()
+    limit = G_NM_PER_MIN2 * math.tan(math.radians(30.0)) / kt_to_nm_per_min(speed[:, 1:])
+    assert float((omega / limit)[flying].max()) <= 1.0 + 1e-9
+    assert float(omega[flying].max()) > 0.5 * float(limit[flying].min())  # it did turn

@@ -8,11 +8,16 @@ different trajectories, and the plain path computes nothing for the tape.
 
 Everything is on components in an aircraft-first layout: ``(A, B)`` per quantity, ``(A, A, B)`` per
 pair (reductions over partners then run over a leading dimension).
+
+A law may carry an on-board filter (``law.onboard_filter(radii, length_scale_nm)``, prepared once
+per rollout into ``Loop.onboard``): it sees the positions, headings and speeds of every aircraft and
+who is flying, and may replace the law's commands before the vehicle step saturates them (the MVP
+backup, :mod:`nftorch.physics.backup`).
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 
@@ -40,6 +45,7 @@ class Loop(NamedTuple):
     speed_range: tuple[float, float] | None = None
     terminal_range: float | None = None  # terminal pursuit (nftorch.physics.terminal), internal units
     accel_max: torch.Tensor | None = None  # (A, 1) longitudinal acceleration limit, internal units; None: none
+    onboard: Callable | None = None  # the law's on-board filter of its output (a law's ``onboard_filter``); None: none
 
 
 def fused_law(law) -> bool:
@@ -72,15 +78,15 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None) -> tup
                              tape=tape, heading_goal=heading_goal)
         control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma, lp.law_scalars,
                                     normal_x, normal_y, tape=tape, heading_x=f.heading_x, heading_y=f.heading_y)
-        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, tape=tape,
-                              speed_range=lp.speed_range, accel_max=lp.accel_max)
     else:  # any control law: (B, A, ...) states through the public interfaces
         (goal,) = seg
         state = torch.stack((x, y, theta, u), -1).transpose(0, 1)
         field = navigation_field(state[..., :2], goal[..., :2], goal[..., 2], lp.radii, lp.field_params, active.t())
         control = ControlOutput(*(c.t() for c in lp.law(state, field, goal)))  # goal: (B, A, 3) with theta_id
-        new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, speed_range=lp.speed_range,
-                              accel_max=lp.accel_max)
+    if lp.onboard is not None:  # e.g. the MVP backup (nftorch.physics.backup): aircraft in conflict escape
+        control = lp.onboard(x, y, theta, u, cos_t, sin_t, active, control)
+    new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, tape=tape,
+                          speed_range=lp.speed_range, accel_max=lp.accel_max)
     omega = new.omega
     new_x, new_y = new.x, new.y
     if lp.wind is not None:  # ground velocity = air velocity + wind at the substep's start
