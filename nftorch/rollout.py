@@ -226,6 +226,7 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
     fused = _fused_law(loop.law)
     dest = loop.destinations[:, :2].to(dtype)
     onboard = getattr(loop.law, "onboard_filter", None)  # e.g. the MVP backup, nftorch.physics.backup
+    accel_max = None if loop.accel_max is None else loop.accel_max.to(dtype=dtype, device=device)
 
     def scalar(v: float) -> torch.Tensor:
         return torch.tensor(v, dtype=dtype, device=device)
@@ -235,8 +236,10 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
                  scalar(loop.arrival_radius**2), scalar(0.0), loop.radii, loop.field,
                  lateral_accel_max=loop.lateral_accel_max, speed_range=loop.speed_range,
                  terminal_range=loop.terminal_range if fused else None,
-                 accel_max=None if loop.accel_max is None else loop.accel_max.to(dtype=dtype, device=device),
-                 onboard=None if onboard is None else onboard(loop.radii.to(dtype=dtype, device=device), loop.length_scale_nm))
+                 accel_max=accel_max,
+                 onboard=None if onboard is None else onboard(loop.radii.to(dtype=dtype, device=device),
+                                                               loop.length_scale_nm, speed_range=loop.speed_range,
+                                                               accel_max=accel_max))
 
 
 def _run_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tuple[tuple, list[tuple]]:

@@ -12,7 +12,7 @@ from nftorch import ModelConfig, simulate
 from nftorch.physics.backup import MVPBackup, MVPBackupLaw
 from nftorch.physics.control import CONTROL_LAWS
 from nftorch.physics.mvp import HEAD_ON_FRACTION, mvp_resolution
-from nftorch.scenario import Aircraft, Scenario
+from nftorch.scenario import Aircraft, Scenario, ring
 from nftorch.units import G_NM_PER_MIN2, kt_to_nm_per_min
 
 RADII = torch.tensor([2.5, 2.5], dtype=torch.float64)
@@ -123,7 +123,8 @@ def _head_on(gap_nm: float) -> Scenario:
 
 def test_dnf_mvp_is_registered_with_the_chosen_defaults():
     assert CONTROL_LAWS["dnf-mvp"] is MVPBackupLaw
-    assert MVPBackupLaw().backup == MVPBackup(look_ahead_min=5.0, margin_nm=1.0, sensing_range_nm=40.0)
+    assert MVPBackupLaw().backup == MVPBackup(look_ahead_min=5.0, margin_nm=1.0, sensing_range_nm=40.0,
+                                              turn_window_min=0.25, cancel_ratio=0.15)
 
 
 def test_without_conflict_the_backup_flies_the_default_law_bit_for_bit():
@@ -144,7 +145,7 @@ def test_the_backup_keeps_a_head_on_pair_apart_within_the_vehicle_limits():
     assert plain.metrics.los_count == 1 and plain.metrics.min_separation_nm < 3.0  # measured 2.77 nm
     backup = simulate(sc, minutes=12, model=ModelConfig.flyable(law="dnf-mvp"))
     m = backup.metrics
-    assert m.los_count == 0 and m.min_separation_nm > ZONE - 0.01  # measured 6.0006 nm
+    assert m.los_count == 0 and m.min_separation_nm > ZONE - 0.01  # measured 6.0012 nm (6.0006 before the escapes)
     # the limits hold: speed envelope, 1 kt/s, turn rate at most g tan 30 deg / V
     traj = backup.trajectory
     speed = traj.speeds_kt[0].double()
@@ -157,3 +158,44 @@ def test_the_backup_keeps_a_head_on_pair_apart_within_the_vehicle_limits():
     limit = G_NM_PER_MIN2 * math.tan(math.radians(30.0)) / kt_to_nm_per_min(speed[:, 1:])
     assert float((omega / limit)[flying].max()) <= 1.0 + 1e-9
     assert float(omega[flying].max()) > 0.5 * float(limit[flying].min())  # it did turn
+
+
+class _PlainMVPLaw(MVPBackupLaw):
+    """The backup with both escapes off: BlueSky's MVP target, its speed clamped by the vehicle."""
+
+    name = "dnf-mvp-plain"
+
+    def __init__(self, gains=None, backup=None):
+        super().__init__(gains, MVPBackup(turn_window_min=None, cancel_ratio=0.0))
+
+
+def test_a_converging_ring_keeps_separation_by_turning_the_cancelled_push(monkeypatch):
+    # 28 aircraft on an 80 nm ring, all to the antipodal point: neighbours' MVP pushes cancel, and
+    # the plain MVP target (measured 28 pairs at 4.49 nm) leaves the ring to close; with the
+    # cancelled part flown as a turn to the left the ring rotates (measured 6.000 nm, all home)
+    monkeypatch.setitem(CONTROL_LAWS, _PlainMVPLaw.name, _PlainMVPLaw)
+    sc = ring(28, radius_nm=80.0)
+    plain = simulate(sc, minutes=25, model=ModelConfig.flyable(law=_PlainMVPLaw.name)).metrics
+    assert plain.los_count > 0 and plain.min_separation_nm < 4.6
+    m = simulate(sc, minutes=25, model=ModelConfig.flyable(law="dnf-mvp")).metrics
+    assert m.los_count == 0 and m.min_separation_nm > ZONE - 0.01 and m.all_arrived
+    assert m.max_accel_kt_s <= 1.0 + 1e-9 and m.max_bank_ratio <= 1.0 + 1e-9
+    assert m.min_speed_kt >= 366.0 - 1e-6 and m.max_speed_kt <= 540.0 + 1e-6
+
+
+def test_a_target_below_the_reachable_speeds_is_flown_as_a_turn():
+    from nftorch.physics.backup import reachable_target
+
+    lo, hi = 6.0, 9.0
+    along = torch.tensor([5.0, 5.0, 7.0, 8.0, 0.0], dtype=torch.float64)
+    lateral = torch.tensor([0.0, -1.0, 1.0, 6.0, 10.0], dtype=torch.float64)
+    a, l, speed = reachable_target(along, lateral, lo, hi)
+    # too slow: along-track kept, a turn to the lateral side (left without one) makes up the speed
+    assert a[:2].tolist() == [5.0, 5.0] and l[0] > 0 > l[1]
+    assert torch.hypot(a[:2], l[:2]).tolist() == pytest.approx([lo, lo], abs=1e-12)
+    # reachable: unchanged
+    assert (a[2].item(), l[2].item()) == (7.0, 1.0)
+    # too fast: lateral kept (up to the top speed), along-track given up
+    assert l[3].item() == 6.0 and math.hypot(a[3], l[3]) == pytest.approx(hi, abs=1e-12)
+    assert (a[4].item(), l[4].item()) == (pytest.approx(0.0), 9.0)
+    assert speed.tolist() == pytest.approx([lo, lo, math.hypot(7.0, 1.0), hi, hi])

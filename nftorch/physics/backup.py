@@ -6,10 +6,23 @@ aircraft that see a conflict. Every substep, from the positions and velocities o
 flying within ``sensing_range_nm`` of it (what ADS-B gives it), each aircraft computes BlueSky's MVP
 resolution ``dv`` (:func:`~nftorch.physics.mvp.mvp_resolution`) over its conflicts: pairs whose
 CPA is closer than ``r_i + r_j + margin_nm`` and whose intrusion starts within ``look_ahead_min``.
-An aircraft with a conflict replaces the law's commands by a move to the target velocity
-``v_t = u J + dv``::
+Two escapes make the push flyable (:class:`MVPBackup`), in the ownship's frame (along-track,
+lateral to the left):
 
-    omega = -K_theta wrap(theta - atan2(v_t))                 turn towards its heading, as (7b)
+* **cancelled pushes turn left.** Where the pair pushes cancel (``|dv|`` below ``cancel_ratio``
+  times the sum of their magnitudes ``P``, e.g. the two neighbours of an aircraft in a converging
+  ring), the cancelled part ``P - |dv|`` is added to ``dv`` as a lateral push to the left: every
+  squeezed aircraft turns the same way and the ring rotates instead of closing.
+* **speed out of reach is flown as a turn.** The target ``v_t = u J + dv`` is moved onto the speeds
+  reachable within ``turn_window_min`` at the acceleration limit (and inside the envelope): a target
+  too slow keeps its along-track component and turns (to its lateral side, left if none) to reach
+  the lowest such speed; a target too fast keeps its lateral component and gives up along-track
+  speed. (BlueSky's MVP keeps the target's heading and clamps its speed: a push that asks for
+  braking is then lost.)
+
+An aircraft with a conflict replaces the law's commands by a move to the target::
+
+    omega = -K_theta wrap(theta - heading(v_t))             turn towards its heading, as (7b)
     a     = (K_b + M) (|v_t| - u)                             speed towards its magnitude
 
 and the vehicle saturates them (:func:`~nftorch.physics.dynamics.step_components`): the turn rate
@@ -17,8 +30,8 @@ at the bank limit ``g tan(phi) / u``, the speed at the envelope and its change a
 limit. An aircraft without a conflict flies the default law's commands, bit for bit.
 
 The law keeps the fused substep (it changes no method of the built-in law): the rollout asks it for
-an :meth:`~MVPBackupLaw.onboard_filter` on the scenario's radii and length scale
-(:func:`nftorch.rollout.rollout`), which the substep applies to the law's output
+an :meth:`~MVPBackupLaw.onboard_filter` on the scenario's radii, length scale, speed envelope and
+acceleration limits (:func:`nftorch.rollout.rollout`), which the substep applies to the law's output
 (:func:`nftorch.physics.substep.substep`). No state is kept from one substep to the next.
 """
 
@@ -42,30 +55,43 @@ class MVPBackup:
         look_ahead_min: ``T``: a conflict whose intrusion starts later than this is not acted on.
         margin_nm: added to ``r_i + r_j`` for the zone a conflict is detected and resolved on.
         sensing_range_nm: ADS-B reception: an aircraft sees the others within this distance.
+        turn_window_min: the speeds reachable within this time at the acceleration limit (inside the
+            envelope) are the target speeds; a target outside them is flown as a turn. None: off (the
+            target's heading kept, its speed clamped by the vehicle; also off without an envelope).
+        cancel_ratio: an aircraft whose net push is below this fraction of the sum of its pair
+            pushes turns left by the cancelled part. 0: off.
     """
 
     look_ahead_min: float = 5.0
     margin_nm: float = 1.0
     sensing_range_nm: float = 40.0
+    turn_window_min: float | None = 0.25
+    cancel_ratio: float = 0.15
 
     def __post_init__(self) -> None:
         for name in ("look_ahead_min", "sensing_range_nm"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"MVP backup {name} must be a positive number, got {value!r}")
-        if not (isinstance(self.margin_nm, (int, float)) and math.isfinite(self.margin_nm) and self.margin_nm >= 0):
-            raise ConfigError(f"MVP backup margin_nm must be a non-negative number, got {self.margin_nm!r}")
+        for name in ("margin_nm", "cancel_ratio") + (() if self.turn_window_min is None else ("turn_window_min",)):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ConfigError(f"MVP backup {name} must be a non-negative number, got {value!r}")
 
 
 class MVPFilter:
     """The backup on the substep's components (aircraft first, each ``(A, B)``): the law's output with
     the MVP escape for the aircraft in conflict (module docstring). Internal units: ``radii`` ``(A,)``
-    normalised, ``look_ahead`` minutes, ``margin`` and ``sensing_range`` normalised lengths."""
+    normalised, ``look_ahead`` minutes, ``margin`` and ``sensing_range`` normalised lengths;
+    ``speed_range`` the envelope ``(lo, hi)`` and ``speed_reach`` ``(A, 1)`` the speed change possible
+    within the turn window (None: the envelope only), or ``speed_range`` None: no speed escape."""
 
     def __init__(self, gains: ControlGains, radii: torch.Tensor, look_ahead: float, margin: float,
-                 sensing_range: float):
+                 sensing_range: float, speed_range: tuple[float, float] | None = None,
+                 speed_reach: torch.Tensor | None = None, cancel_ratio: float = 0.0):
         self.gains, self.radii = gains, radii
         self.look_ahead, self.margin, self.sensing_range = look_ahead, margin, sensing_range
+        self.speed_range, self.speed_reach, self.cancel_ratio = speed_range, speed_reach, cancel_ratio
 
     def __call__(self, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, u: torch.Tensor,
                  cos_t: torch.Tensor, sin_t: torch.Tensor, active: torch.Tensor,
@@ -76,15 +102,48 @@ class MVPFilter:
                              active.t(), self.radii, look_ahead=self.look_ahead, margin=self.margin,
                              sensing_range=self.sensing_range)
         conflict = res.conflict.t()  # (A, B)
-        tx, ty = vx + res.dv[..., 0].t(), vy + res.dv[..., 1].t()  # target velocity
-        target = torch.atan2(ty, tx)
+        dvx, dvy = res.dv[..., 0].t(), res.dv[..., 1].t()
+        if self.cancel_ratio > 0:  # the cancelled part of the pair pushes, as a push to the left
+            total, net = res.push_total.t(), torch.hypot(dvx, dvy)
+            cancelled = torch.where(net < self.cancel_ratio * total, total - net, torch.zeros_like(net))
+            dvx, dvy = dvx - cancelled * sin_t, dvy + cancelled * cos_t
+        if self.speed_range is None:
+            tx, ty = vx + dvx, vy + dvy  # target velocity
+            target = torch.atan2(ty, tx)
+            speed = torch.hypot(tx, ty)
+        else:  # the target in the ownship's frame, moved onto the reachable speeds
+            lo, hi = self.speed_range
+            if self.speed_reach is not None:
+                lo, hi = (u - self.speed_reach).clamp_min(lo), (u + self.speed_reach).clamp_max(hi)
+            along, lateral, speed = reachable_target(u + dvx * cos_t + dvy * sin_t, dvy * cos_t - dvx * sin_t, lo, hi)
+            target = theta + torch.atan2(lateral, along)
         turn = torch.remainder(theta - target + math.pi, 2.0 * math.pi)  # wrap(theta - target) + pi
         omega = g.k_theta * math.pi - g.k_theta * turn
         rate = g.k_b + g.m
-        forcing = rate * torch.hypot(tx, ty)
+        forcing = rate * speed
         return ControlOutput(torch.where(conflict, forcing, control.forcing),
                              torch.where(conflict, torch.full_like(control.damping, rate), control.damping),
                              torch.where(conflict, omega, control.omega))
+
+
+def reachable_target(along: torch.Tensor, lateral: torch.Tensor, lo, hi):
+    """A target velocity ``(along, lateral)`` (ownship frame) moved onto the speeds ``[lo, hi]``
+    (floats or tensors broadcasting with it, ``0 < lo <= hi``): one slower than ``lo`` keeps its
+    along-track component (within ``+-lo``) and turns to its lateral side (left if none) to reach
+    ``lo``; one faster than ``hi`` keeps its lateral component (within ``+-hi``) and gives up
+    along-track speed; one in between is unchanged. Returns ``(along, lateral, speed)``."""
+    lo, hi = (torch.as_tensor(b, dtype=along.dtype, device=along.device) for b in (lo, hi))
+    speed = torch.hypot(along, lateral)
+    left = torch.where(lateral < 0, -torch.ones_like(lateral), torch.ones_like(lateral))
+    ahead = torch.where(along < 0, -torch.ones_like(along), torch.ones_like(along))
+    slow_along = torch.minimum(torch.maximum(along, -lo), lo)
+    slow_lateral = left * (lo * lo - slow_along * slow_along).clamp_min(0.0).sqrt()
+    fast_lateral = torch.minimum(torch.maximum(lateral, -hi), hi)
+    fast_along = ahead * (hi * hi - fast_lateral * fast_lateral).clamp_min(0.0).sqrt()
+    slow, fast = speed < lo, speed > hi
+    along = torch.where(slow, slow_along, torch.where(fast, fast_along, along))
+    lateral = torch.where(slow, slow_lateral, torch.where(fast, fast_lateral, lateral))
+    return along, lateral, torch.minimum(torch.maximum(speed, lo), hi)
 
 
 @register_control_law
@@ -101,11 +160,17 @@ class MVPBackupLaw(SaturatedDipolarNFLaw):
         super().__init__(gains)
         self.backup = backup or MVPBackup()
 
-    def onboard_filter(self, radii: torch.Tensor, length_scale_nm: float) -> MVPFilter:
-        """The backup on a scenario's protected radii ``(A,)`` (internal units) and workspace radius."""
+    def onboard_filter(self, radii: torch.Tensor, length_scale_nm: float,
+                       speed_range: tuple[float, float] | None = None,
+                       accel_max: torch.Tensor | None = None) -> MVPFilter:
+        """The backup on a scenario's protected radii ``(A,)``, workspace radius, speed envelope
+        ``(lo, hi)`` and acceleration limits ``(A, 1)`` (internal units; None: none)."""
         b = self.backup
+        escape = b.turn_window_min is not None and speed_range is not None
         return MVPFilter(self.gains, radii, b.look_ahead_min, b.margin_nm / length_scale_nm,
-                         b.sensing_range_nm / length_scale_nm)
+                         b.sensing_range_nm / length_scale_nm, speed_range if escape else None,
+                         accel_max * b.turn_window_min if escape and accel_max is not None else None,
+                         b.cancel_ratio)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.gains}, {self.backup})"

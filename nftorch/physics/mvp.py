@@ -54,11 +54,14 @@ class MVPResolution(NamedTuple):
         0 where it has no conflict.
     conflict: ``(..., A)`` bool, the aircraft has at least one conflict.
     pairs: ``(..., A, A)`` bool, ``pairs[..., i, j]``: ``i`` sees a conflict with ``j``.
+    push_total: ``(..., A)`` the sum of the magnitudes of each aircraft's pair pushes,
+        ``sum_j conflict_ij s_ij / |tcpa_ij|`` (``|dv|`` where they do not cancel).
     """
 
     dv: torch.Tensor
     conflict: torch.Tensor
     pairs: torch.Tensor
+    push_total: torch.Tensor
 
 
 def mvp_resolution(
@@ -83,7 +86,7 @@ def mvp_resolution(
         sensing_range: an aircraft sees the others within this distance of it (ADS-B, 40 nm).
 
     Returns:
-        :class:`MVPResolution` ``(dv (..., A, 2), conflict (..., A), pairs (..., A, A))``.
+        :class:`MVPResolution` ``(dv (..., A, 2), conflict (..., A), pairs (..., A, A), push_total (..., A))``.
     """
     d = pos.unsqueeze(-3) - pos.unsqueeze(-2)  # (..., A, A, 2): d[..., i, j] = q_j - q_i
     v = vel.unsqueeze(-3) - vel.unsqueeze(-2)
@@ -124,4 +127,4 @@ def mvp_resolution(
     push = torch.where(outside, zone / erratum - dcpa, zone - torch.where(head_on, torch.zeros_like(dcpa), dcpa))
     scale = torch.where(pairs, push / tcpa.abs().clamp_min(TCPA_FLOOR_FRACTION * look_ahead), torch.zeros_like(push))
     dv = -torch.stack(((scale * ux).sum(-1), (scale * uy).sum(-1)), -1)
-    return MVPResolution(dv, pairs.any(-1), pairs)
+    return MVPResolution(dv, pairs.any(-1), pairs, scale.abs().sum(-1))

@@ -9,8 +9,8 @@ different trajectories, and the plain path computes nothing for the tape.
 Everything is on components in an aircraft-first layout: ``(A, B)`` per quantity, ``(A, A, B)`` per
 pair (reductions over partners then run over a leading dimension).
 
-A law may carry an on-board filter (``law.onboard_filter(radii, length_scale_nm)``, prepared once
-per rollout into ``Loop.onboard``): it sees the positions, headings and speeds of every aircraft and
+A law may carry an on-board filter (``law.onboard_filter(radii, length_scale_nm, speed_range=...,
+accel_max=...)``, prepared once per rollout into ``Loop.onboard``): it sees the positions, headings and speeds of every aircraft and
 who is flying, and may replace the law's commands before the vehicle step saturates them (the MVP
 backup, :mod:`nftorch.physics.backup`).
 """
