@@ -353,52 +353,33 @@ def test_the_closed_loop_flies_a_fallback_step_in_the_field_its_plan_names(plain
     assert float((expected[True] - expected[False]).abs().max()) > 1e-3  # the two fields fly apart
 
 
-def _record_held_evaluations(step) -> list:
-    """From now on, every held evaluation of ``step``'s predictor appends ``(z, trajectory,
-    evaluation)`` to the returned list, in order."""
-    batches, evaluate = [], step.predictor.evaluate
-
-    def recording(ctx, z, held=True, plain_field=False):
-        traj, ev = evaluate(ctx, z, held=held, plain_field=plain_field)
-        if held:
-            batches.append((z.clone(), traj, ev))
-        return traj, ev
-
-    step.predictor.evaluate = recording
-    return batches
-
-
 @pytest.mark.parametrize("repair", ["min-conflict", "min-conflict-merge"])
 def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_violating_candidate(repair):
     sc, state = _no_feasible_plan()
     planner = MPCPlanner(MPCConfig().with_options(samples=60, search_rounds=3, repair_rounds=2, repair_mode=repair))
-    step = planner._step
-    batches = _record_held_evaluations(step)
-    sampled = _sample(planner, sc, state)
-    assert sampled.feasible_count == 0
-    sizes = [b[0].shape[0] for b in batches]
-
-    assert sizes[:4] == [20, 20, 20, 20] and sizes.count(20) == 5
-    assert set(sizes) == ({1, 20} if repair == "min-conflict-merge" else {20})
-    ctx = planner.cost_context(sc)
-    z_all = torch.cat([b[0] for b in batches])
-    violation = torch.cat([b[2].violation for b in batches])
-    shares = torch.cat([aircraft_violation(b[1], ctx) for b in batches])  # (candidates, A)
-    single, start = 0, 60
-    for n in range(3, len(batches)):
-        z, ev = batches[n][0], batches[n][2]
+    ctx, start, candidates = _stages(planner, sc, state)
+    assert not candidates.any_feasible
+    planner._step.repair(ctx, start, candidates, planner.generator)
+    assert not candidates.any_feasible  # nothing is feasible from this state: both repair rounds ran
+    rounds = candidates.rounds[3:]  # what the repair added, in order
+    sizes = [r.stop - r.start for r in rounds]
+    assert sizes == ([20, 1, 20, 1] if repair == "min-conflict-merge" else [20, 20])
+    z_all, violation = candidates.z, candidates.evaluation.violation
+    shares = aircraft_violation(candidates.trajectory, planner.cost_context(sc))  # (candidates, A)
+    single = 0
+    for k, r in enumerate(rounds):
+        z = z_all[r]
         if z.shape[0] == 1:  # the merge of the previous round's best single redraws
-            prev = start - batches[n - 1][0].shape[0]
-            assert torch.equal(z[0], recombine(z_all[anchor], violation[anchor], z_all[prev:start], violation[prev:start]))
-        else:
-            anchor = int(torch.argmin(violation[:start]))  # the least-violating candidate so far
-            conflicting = set((shares[anchor] > 0).nonzero().flatten().tolist())
-            assert conflicting and conflicting <= {0, 1}
-            for c in z:
-                changed = set((c != z_all[anchor]).flatten(1).any(1).nonzero().flatten().tolist())
-                assert changed <= conflicting and len(changed) <= 1
-                single += len(changed) == 1
-        start += z.shape[0]
+            prev = rounds[k - 1]
+            assert torch.equal(z[0], recombine(z_all[anchor], violation[anchor], z_all[prev], violation[prev]))
+            continue
+        anchor = int(torch.argmin(violation[: r.start]))  # the least-violating candidate so far
+        conflicting = set((shares[anchor] > 0).nonzero().flatten().tolist())
+        assert conflicting and conflicting <= {0, 1}  # AC1 and AC2, 3 nm apart; AC3/AC4 are resolvable
+        for c in z:
+            changed = set((c != z_all[anchor]).flatten(1).any(1).nonzero().flatten().tolist())
+            assert changed <= conflicting and len(changed) <= 1
+            single += len(changed) == 1
     assert single >= 36  # (a redraw clipped back onto the anchor's plan leaves a row unchanged)
 
 

@@ -143,6 +143,15 @@ class Candidates:
         return self._join()[3]
 
     @property
+    def rounds(self) -> list[slice]:
+        """The candidates each :meth:`add` brought, in order (a search or repair round, or a merge)."""
+        out, start = [], 0
+        for z, *_ in self._parts:
+            out.append(slice(start, start + z.shape[0]))
+            start += z.shape[0]
+        return out
+
+    @property
     def any_feasible(self) -> bool:
         return any(bool(ev.feasible.any()) for *_, ev in self._parts)
 
