@@ -10,7 +10,7 @@ the end of the horizon, 0 once it has arrived (it has left the sector).
     "distance"           (13)  sum_i D(i) if feasible else inf
     "straightness"       (14)  sum_i D(i) (prod_j |dtheta_ij|)^(1/N) if feasible else inf
     "straightness-reg"         sum_i D(i) (prod_j (|dtheta_ij| + eps_theta))^(1/N) if feasible else inf
-    "detour"                   sum_i D(i) + w (L(i) - (D0(i) - D(i))) if feasible else inf
+    "detour"                   sum_i D(i) + w (L(i) - (D0(i) - D(i))) + w S(i) if feasible else inf
 
 ``dtheta_ij`` is the heading change of aircraft ``i`` over segment ``j`` in radians (net turn of the
 continuous heading). In the literal (14) a single straight segment zeroes an aircraft's term
@@ -20,6 +20,10 @@ horizon: the path ``L(i)`` it flies minus the progress ``D0(i) - D(i)`` it makes
 destination (0 on the direct route). Under (13) alone a turn of 10 degrees held for the whole
 horizon costs about 2 nm of progress, less than a 25 kt speed difference gains, so the cheapest
 resolution is often a detour; the weight makes a nm of detour cost more than a nm of progress.
+With filed speeds (:attr:`CostContext.filed_speeds_kt`, the vehicle's
+:attr:`~nftorch.simulation.ModelConfig.filed_speed`) it also counts each aircraft's speed change as a
+manoeuvre of the same weight: ``S(i)`` the integral over the horizon of ``|u_i - u_filed,i|`` while
+it flies (nm: the distance the speed change gains or loses), 0 when no filed speed is given.
 A new cost is a class with ``__call__(traj, ctx) -> CostEval`` registered with :func:`register_cost`.
 
 Gradient refinement (:mod:`nftorch.refine`) minimises a cost's smooth surrogate, :func:`soft_cost`:
@@ -63,6 +67,8 @@ class CostContext:
     turn_rate_limit: rad/min or None; check_separation: count a loss of separation as infeasible;
     unplanned: None, or ``(A,)`` bool, aircraft the plan does not reach (a lost ground link): their
     speed and turn rate are not the plan's to keep, so only their separation from others is checked.
+    filed_speeds_kt: None, or ``(A,)`` the filed speeds a speed change is measured from (the
+    ``detour`` cost's ``S(i)``).
     """
 
     destinations_nm: torch.Tensor
@@ -71,6 +77,7 @@ class CostContext:
     turn_rate_limit: float | None = None
     check_separation: bool = True
     unplanned: torch.Tensor | None = None
+    filed_speeds_kt: torch.Tensor | None = None
 
 
 class CostEval(NamedTuple):
@@ -274,6 +281,16 @@ def detours_nm(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
     return (path - (d0 - d)).clamp_min(0.0)  # >= 0 by the triangle inequality, up to round-off
 
 
+def speed_changes_nm(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
+    """``(B, A)`` ``S(i)``: the integral of ``|u_i - u_filed,i|`` over the substeps aircraft ``i``
+    flies (nm); zeros without filed speeds (:attr:`CostContext.filed_speeds_kt`)."""
+    if ctx.filed_speeds_kt is None:
+        return traj.states.new_zeros(traj.states.shape[:2])
+    speed = traj.speeds_kt[:, :, 1:]  # (B, A, K): the speed each flying substep leads to
+    off = (speed - ctx.filed_speeds_kt.to(speed).view(1, -1, 1)).abs() * _counted(traj).to(speed.dtype)
+    return off.sum(-1) * (traj.dt / 60.0)
+
+
 def heading_changes(traj: Trajectory) -> torch.Tensor:
     """``(B, A, N)`` ``|theta(t + jT) - theta(t + (j-1)T)|`` in radians (continuous heading)."""
     theta = traj.segment_boundaries()[..., 2]
@@ -347,10 +364,14 @@ class DetourCost(DistanceCost):
     detour_weight = 4.0
 
     def performance(self, traj: Trajectory, ctx: CostContext) -> torch.Tensor:
-        return final_distances_nm(traj, ctx).sum(-1) + self.detour_weight * detours_nm(traj, ctx).sum(-1)
+        manoeuvres = detours_nm(traj, ctx)
+        if ctx.filed_speeds_kt is not None:
+            manoeuvres = manoeuvres + speed_changes_nm(traj, ctx)
+        return final_distances_nm(traj, ctx).sum(-1) + self.detour_weight * manoeuvres.sum(-1)
 
     def soft_performance(self, traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> torch.Tensor:
-        """:meth:`performance` (already smooth)."""
+        """:meth:`performance` (smooth but for ``|u - u_filed|`` at 0, which is where a held filed
+        speed sits)."""
         return self.performance(traj, ctx)
 
 

@@ -73,6 +73,9 @@ class ClosedLoop:
         terminal_range: within this distance (internal units) of its destination an aircraft's
             heading steers to the destination itself (:mod:`nftorch.physics.terminal`; the built-in
             laws on the fused path); None: to the segment's goal all the way.
+        forcing_scale: ``(A, 1)`` per-aircraft factor on the law's goal-seeking forcing (its ``K_u``;
+            the filed speed, :attr:`~nftorch.simulation.ModelConfig.filed_speed`), applied before the
+            on-board filter; None: 1.
     """
 
     radii: torch.Tensor
@@ -89,6 +92,7 @@ class ClosedLoop:
     terminal_range: float | None = None
     hard_envelope: bool = False
     accel_max: torch.Tensor | None = None
+    forcing_scale: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0):
@@ -227,6 +231,10 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
     dest = loop.destinations[:, :2].to(dtype)
     onboard = getattr(loop.law, "onboard_filter", None)  # e.g. the MVP backup, nftorch.physics.backup
     accel_max = None if loop.accel_max is None else loop.accel_max.to(dtype=dtype, device=device)
+    forcing_scale = None if loop.forcing_scale is None else loop.forcing_scale.to(dtype=dtype, device=device)
+    speed_range = loop.speed_range
+    if speed_range is not None and isinstance(speed_range[0], torch.Tensor):
+        speed_range = tuple(b.to(dtype=dtype, device=device) for b in speed_range)
 
     def scalar(v: float) -> torch.Tensor:
         return torch.tensor(v, dtype=dtype, device=device)
@@ -234,11 +242,11 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
     return _Loop(field_constants(loop.radii.to(dtype), loop.field) if fused else None, loop.law,
                  loop.law.scalars(dtype, device) if fused else None, loop.dt, dest[:, :1], dest[:, 1:],
                  scalar(loop.arrival_radius**2), scalar(0.0), loop.radii, loop.field,
-                 lateral_accel_max=loop.lateral_accel_max, speed_range=loop.speed_range,
+                 lateral_accel_max=loop.lateral_accel_max, speed_range=speed_range,
                  terminal_range=loop.terminal_range if fused else None,
-                 accel_max=accel_max,
+                 accel_max=accel_max, forcing_scale=forcing_scale,
                  onboard=None if onboard is None else onboard(loop.radii.to(dtype=dtype, device=device),
-                                                               loop.length_scale_nm, speed_range=loop.speed_range,
+                                                               loop.length_scale_nm, speed_range=speed_range,
                                                                accel_max=accel_max))
 
 

@@ -45,6 +45,7 @@ class Loop(NamedTuple):
     speed_range: tuple[float, float] | None = None
     terminal_range: float | None = None  # terminal pursuit (nftorch.physics.terminal), internal units
     accel_max: torch.Tensor | None = None  # (A, 1) longitudinal acceleration limit, internal units; None: none
+    forcing_scale: torch.Tensor | None = None  # (A, 1) factor on the law's forcing (filed speed); None: 1
     onboard: Callable | None = None  # the law's on-board filter of its output (a law's ``onboard_filter``); None: none
 
 
@@ -83,6 +84,8 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None) -> tup
         state = torch.stack((x, y, theta, u), -1).transpose(0, 1)
         field = navigation_field(state[..., :2], goal[..., :2], goal[..., 2], lp.radii, lp.field_params, active.t())
         control = ControlOutput(*(c.t() for c in lp.law(state, field, goal)))  # goal: (B, A, 3) with theta_id
+    if lp.forcing_scale is not None:  # a per-aircraft K_u (the filed speed)
+        control = control._replace(forcing=control.forcing * lp.forcing_scale)
     if lp.onboard is not None:  # e.g. the MVP backup (nftorch.physics.backup): aircraft in conflict escape
         control = lp.onboard(x, y, theta, u, cos_t, sin_t, active, control)
     new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, tape=tape,

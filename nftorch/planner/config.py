@@ -400,6 +400,7 @@ OPTIONS: dict[str, str] = {
     "accel_limit_kt_s": "model.accel_limit_kt_s",
     "fallback_heading_goal_range": "model.fallback_heading_goal_range",
     "terminal_range_nm": "model.terminal_range_nm",
+    "filed_speed": "model.filed_speed",
 }
 
 #: flat options of grouped-away settings that no longer exist, with the only value they may hold in

@@ -17,7 +17,7 @@ from ..errors import ConfigError
 from ..goals import ParamGoals
 from ..rollout import ClosedLoop, Trajectory, fallback_flight, hold_speed, rollout
 from ..scenario import Scenario
-from ..simulation import build_closed_loop
+from ..simulation import build_closed_loop, filed_speeds_kt
 from ..units import NOMINAL_SPEED_KT, bank_limited_turn_rate
 from ..wind import WindField
 from .config import DTYPES, MPCConfig
@@ -155,8 +155,9 @@ class Predictor:
         radii = scenario.radii(dtype=self.dtype)
         if margin_nm is not None:
             radii = radii + margin_nm.to(radii)
+        filed = filed_speeds_kt(scenario, dtype=self.dtype) if self.config.model.filed_speed else None
         costs = CostContext(dest, radii, scenario.speed_limits_kt, turn_rate_limit=limit,
-                            unplanned=None if unplanned is None else unplanned.unheld)
+                            unplanned=None if unplanned is None else unplanned.unheld, filed_speeds_kt=filed)
         return StepContext(scenario, state, active, self.loops.calm(scenario, self.dtype), costs, unplanned)
 
     def loop(self, ctx: StepContext, held: bool = True, plain_field: bool = False) -> ClosedLoop:
