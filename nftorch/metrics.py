@@ -20,6 +20,9 @@
 * ``path_length_nm`` and ``extra_path_fraction``: flown distance against the direct route (with
   ``destinations_nm``, an arrived aircraft's remaining distance to its destination, at most
   ``Delta``, counts as flown).
+* Fuel (:func:`fuel_summary`, needs the ``openap`` extra; not part of ``Metrics``): the fuel each
+  aircraft burns level at a cruise altitude (:mod:`nftorch.fuel`) against the direct route flown at
+  its filed (initial) speed, in kg and as a fraction.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from typing import TYPE_CHECKING, Sequence
 import torch
 
 from .audit import bank_ratio, envelope_excess_kt, speed_rate_kt_s, turn_rate_rad_min
+from .fuel import DEFAULT_ALTITUDE_FT, direct_fuel_kg, fuel_burnt_kg, fuel_conditions
 from .physics.geometry import masked_pairwise_distances, step_lengths
 from .rollout import Trajectory
 from .units import G_NM_PER_MIN2, kt_to_nm_per_min, rad_to_deg
@@ -260,6 +264,87 @@ def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tup
         max_turn_rate_deg_min=float(torch.rad2deg(omega.max())) if omega.numel() else 0.0,
         max_bank_deg=float(bank.max()) if bank.numel() else 0.0,
         max_time_ratio=max(ratios) if ratios else None,
+    )
+
+
+@dataclass
+class FuelSummary:
+    """Fuel of one executed trajectory (candidate 0), per aircraft id, against the direct route.
+
+    ``fuel_kg``: burnt flying (:func:`nftorch.fuel.fuel_burnt_kg`), up to arrival or the end of the
+    trajectory; an arrived aircraft's remaining distance to its destination (at most ``Delta``) counts
+    as flown straight at its arrival speed, as for the extra path, so a direct flight at the filed speed
+    has extra fuel 0; None where OpenAP's model overflows (speeds far below the envelope).
+    ``direct_fuel_kg``: the direct distance flown level at the filed (initial) speed
+    (:func:`nftorch.fuel.direct_fuel_kg`; None where the model overflows). ``extra_fuel_kg`` =
+    ``fuel_kg - direct_fuel_kg`` and ``extra_fuel_fraction`` = ``fuel_kg / direct_fuel_kg - 1``, over
+    arrived aircraft (None otherwise, and for a zero direct distance); the mean, maximum and total
+    over those. ``types``, ``altitude_ft`` and ``mass_kg``: the conditions assumed for each aircraft.
+    """
+
+    types: dict[str, str]
+    altitude_ft: dict[str, float]
+    mass_kg: dict[str, float]
+    fuel_kg: dict[str, float | None]
+    direct_fuel_kg: dict[str, float | None]
+    extra_fuel_kg: dict[str, float | None]
+    extra_fuel_fraction: dict[str, float | None]
+    mean_extra_fuel_fraction: float | None
+    max_extra_fuel_fraction: float | None
+    total_extra_fuel_kg: float | None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def fuel_summary(traj: Trajectory, scenario: Scenario, *, altitude_ft: float | Sequence[float] = DEFAULT_ALTITUDE_FT,
+                 mass_kg: float | Sequence[float] | None = None) -> FuelSummary:
+    """The :class:`FuelSummary` of ``traj`` (candidate 0, nftorch's or BlueSky's) flown from ``scenario``:
+    each aircraft's type (:meth:`~nftorch.scenario.Scenario.aircraft_types`, default A320) level at
+    ``altitude_ft`` (default FL350; a number or one per aircraft) with ``mass_kg`` (None: each type's
+    reference mass, :func:`nftorch.fuel.reference_mass_kg`). Needs OpenAP (``pip install -e ".[openap]"``)."""
+    ids = scenario.ids
+    n = len(ids)
+    types, alt, mass = fuel_conditions(scenario.aircraft_types(), n, altitude_ft, mass_kg)
+    speed = traj.speeds_kt[0].double()  # (A, K + 1)
+    active = traj.active[0]  # (A, K + 1)
+    flown = fuel_burnt_kg(speed, active, traj.dt, types, altitude_ft=alt, mass_kg=mass)  # (A,)
+    filed = [ac.speed_kt for ac in scenario.aircraft]
+    direct = direct_fuel_kg(scenario.direct_distance_nm(), filed, types, altitude_ft=alt, mass_kg=mass)
+    # an arrived aircraft's rest of the way (within Delta of its destination), straight at its arrival speed
+    arrival = traj.arrival_step()[0]
+    k_total = active.shape[-1]
+    pos = traj.positions_nm[0].double()
+    dest = scenario.destinations(dtype=torch.float64)[:, :2]
+    fuel: dict[str, float | None] = {}
+    extra_kg: dict[str, float | None] = {}
+    extra_frac: dict[str, float | None] = {}
+    for i, name in enumerate(ids):
+        arrived = int(arrival[i]) < k_total
+        total = float(flown[i])
+        if arrived:
+            k = int(arrival[i])
+            left = float(torch.linalg.vector_norm(pos[i, k] - dest[i]))
+            v = float(speed[i, k])
+            if left > 0.0 and v > 0.0:
+                total += float(direct_fuel_kg(left, v, types[i], altitude_ft=alt[i], mass_kg=mass[i])[0])
+        fuel[name] = total if math.isfinite(total) else None
+        usable = arrived and fuel[name] is not None and math.isfinite(direct[i])
+        extra_kg[name] = total - float(direct[i]) if usable else None
+        extra_frac[name] = total / float(direct[i]) - 1.0 if usable and direct[i] > 0 else None
+    fracs = [v for v in extra_frac.values() if v is not None]
+    kgs = [v for v in extra_kg.values() if v is not None]
+    return FuelSummary(
+        types=dict(zip(ids, types)),
+        altitude_ft={name: float(alt[i]) for i, name in enumerate(ids)},
+        mass_kg={name: float(mass[i]) for i, name in enumerate(ids)},
+        fuel_kg=fuel,
+        direct_fuel_kg={name: float(d) if math.isfinite(d) else None for name, d in zip(ids, direct)},
+        extra_fuel_kg=extra_kg,
+        extra_fuel_fraction=extra_frac,
+        mean_extra_fuel_fraction=sum(fracs) / len(fracs) if fracs else None,
+        max_extra_fuel_fraction=max(fracs) if fracs else None,
+        total_extra_fuel_kg=sum(kgs) if kgs else None,
     )
 
 

@@ -18,7 +18,9 @@ level or per aircraft (which wins): ``accel_limit_kt_s``, the vehicle's longitud
 limit in kt per second (default: the model's, :attr:`~nftorch.simulation.ModelConfig.accel_limit_kt_s`). Headings are kept as
 given (any finite number). A scenario is refused with :class:`ScenarioError` if a protected disc
 at a start or destination is not strictly inside the workspace, or protected discs overlap at the
-start. Destinations may coincide; start may equal destination.
+start. Destinations may coincide; start may equal destination. Optional per aircraft: ``type``, its
+ICAO aircraft type for the fuel model (:mod:`nftorch.fuel`), a non-empty string; absent means
+:data:`DEFAULT_AIRCRAFT_TYPE` (A320).
 
 Built-ins (usable by name in :func:`resolve_scenario`): ``paper3``, ``paper6``, ``ring-N``
 (:func:`ring`), ``random-N-sSEED`` (:func:`random_encounter`) and ``traffic-N-sSEED``
@@ -52,11 +54,15 @@ DEFAULT_SPEED_LIMITS_KT = (366.0, 540.0)
 DEFAULT_RADIUS_NM = 2.5
 
 _AC_REQUIRED = ("id", "x_nm", "y_nm", "heading_deg", "speed_kt", "dest_x_nm", "dest_y_nm")
-_AC_KEYS = _AC_REQUIRED + ("dest_heading_deg", "radius_nm", "accel_limit_kt_s")
+_AC_KEYS = _AC_REQUIRED + ("dest_heading_deg", "radius_nm", "accel_limit_kt_s", "type")
+#: keys of an aircraft that are not numbers (validated by ``Aircraft`` itself)
+_AC_NON_REAL = ("accel_limit_kt_s", "type")
 _TOP_REQUIRED = ("name", "workspace_radius_nm", "aircraft")
 _TOP_KEYS = ("name", "workspace_radius_nm", "speed_limits_kt", "accel_limit_kt_s", "aircraft")
 #: the largest longitudinal acceleration limit a scenario may set (kt/s)
 MAX_ACCEL_KT_S = 100.0
+#: the aircraft type of an aircraft whose ``type`` is None (the fuel model's, :mod:`nftorch.fuel`)
+DEFAULT_AIRCRAFT_TYPE = "A320"
 
 
 def _real(value: Any, where: str, key: str) -> float:
@@ -82,6 +88,16 @@ def _accel_limit(value: Any, where: str) -> float | None:
     return v
 
 
+def _aircraft_type(value: Any, where: str) -> str | None:
+    """An aircraft type: a non-empty string (surrounding blanks dropped), or None."""
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value.strip():
+        raise ScenarioError(f"{where}: type must be a non-empty string (an ICAO type such as "
+                            f"{DEFAULT_AIRCRAFT_TYPE!r}), got {value!r:.60}")
+    return value.strip()
+
+
 def _bearing_deg(dx: float, dy: float) -> float:
     """Bearing of ``(dx, dy)`` in degrees in [0, 360), mathematical convention."""
     b = math.degrees(math.atan2(dy, dx)) % 360.0
@@ -105,7 +121,8 @@ def _check_keys(d: Mapping, required: tuple, allowed: tuple, where: str) -> None
 
 @dataclass(frozen=True)
 class Aircraft:
-    """One aircraft: start state, destination pose and protected radius (interface units)."""
+    """One aircraft: start state, destination pose and protected radius (interface units); ``type``, its
+    ICAO aircraft type for the fuel model (None: :data:`DEFAULT_AIRCRAFT_TYPE`)."""
 
     id: str
     x_nm: float
@@ -117,15 +134,17 @@ class Aircraft:
     dest_heading_deg: float
     radius_nm: float = DEFAULT_RADIUS_NM
     accel_limit_kt_s: float | None = None
+    type: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.id, str) or not self.id.strip():
             raise ScenarioError(f"aircraft id must be a non-empty string, got {self.id!r:.60}")
         where = _label(self.id)
         for f in dataclasses.fields(self)[1:]:
-            if f.name != "accel_limit_kt_s":
+            if f.name not in _AC_NON_REAL:
                 object.__setattr__(self, f.name, _real(getattr(self, f.name), where, f.name))
         object.__setattr__(self, "accel_limit_kt_s", _accel_limit(self.accel_limit_kt_s, where))
+        object.__setattr__(self, "type", _aircraft_type(self.type, where))
         if not 0.0 < self.speed_kt <= MAX_SPEED_KT:
             raise ScenarioError(f"{where}: speed_kt must be in (0, {MAX_SPEED_KT:g}] kt, got {self.speed_kt}")
         if not 0.0 < self.radius_nm <= MAX_WORKSPACE_NM:
@@ -140,17 +159,18 @@ class Aircraft:
         _check_keys(d, _AC_REQUIRED, _AC_KEYS, where)
         if not isinstance(d["id"], str) or not d["id"].strip():
             raise ScenarioError(f"{where}: id must be a non-empty string, got {d['id']!r:.60}")
-        vals = {k: d[k] if k == "accel_limit_kt_s" else _real(d[k], where, k) for k in _AC_KEYS[1:] if k in d}
+        vals = {k: d[k] if k in _AC_NON_REAL else _real(d[k], where, k) for k in _AC_KEYS[1:] if k in d}
         if "dest_heading_deg" not in vals:
             dx, dy = vals["dest_x_nm"] - vals["x_nm"], vals["dest_y_nm"] - vals["y_nm"]
             vals["dest_heading_deg"] = _bearing_deg(dx, dy) if (dx or dy) else vals["heading_deg"]
         return cls(id=d["id"], **vals)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-style dict with every key (``accel_limit_kt_s`` only when set)."""
+        """JSON-style dict with every key (``accel_limit_kt_s`` and ``type`` only when set)."""
         d = dataclasses.asdict(self)
-        if d["accel_limit_kt_s"] is None:
-            del d["accel_limit_kt_s"]
+        for key in _AC_NON_REAL:
+            if d[key] is None:
+                del d[key]
         return d
 
 
@@ -273,6 +293,10 @@ class Scenario:
         else ``default`` (the model's); None is no limit."""
         top = default if self.accel_limit_kt_s is None else self.accel_limit_kt_s
         return tuple(top if a.accel_limit_kt_s is None else a.accel_limit_kt_s for a in self.aircraft)
+
+    def aircraft_types(self, default: str = DEFAULT_AIRCRAFT_TYPE) -> tuple[str, ...]:
+        """Each aircraft's type (for the fuel model): its own, else ``default``."""
+        return tuple(default if a.type is None else a.type for a in self.aircraft)
 
     def direct_distance_nm(self) -> tuple[float, ...]:
         """Straight-line start-to-destination distance of each aircraft, nm."""
