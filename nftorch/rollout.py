@@ -34,6 +34,8 @@ from .errors import ConfigError, NumericalError
 from .physics import adjoint
 from .physics.control import ControlLaw
 from .physics.field import FieldParams, field_constants
+from .physics.pairs import near_pairs as _near_pairs
+from .physics.pairs import pair_reach as _pair_reach
 from .physics.substep import Loop as _Loop
 from .physics.substep import fused_law as _fused_law
 from .physics.substep import substep as _substep
@@ -250,8 +252,45 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
                                                                accel_max=accel_max))
 
 
+#: near pairs are used when they are at most this fraction of all pairs (below, the dense pair
+#: tensors are as fast as gathering and scattering them)
+_NEAR_PAIR_FRACTION = 0.5
+
+
+def _with_near_pairs(lp: _Loop, n_steps: int, carry: tuple) -> _Loop:
+    """``lp`` with the near pairs of the ``n_steps`` substeps from ``carry`` (:mod:`nftorch.physics.pairs`),
+    or unchanged where the loop has no bound for them or they would be most pairs."""
+    if lp.pair_reach is None:
+        return lp
+    x, y, active = carry[0], carry[1], carry[6]
+    n_air = x.shape[0]
+    px, py = torch.where(active, x, lp.field.far), torch.where(active, y, lp.field.far)
+    # each aircraft moves at most speed_max dt a substep (q+ = q + dt u+), so a pair closes by twice that
+    reach = lp.pair_reach + 2.0 * n_steps * lp.dt * lp.speed_max * (1.0 + 1e-6) + 1e-9
+    pairs = _near_pairs(px, py, lp.field.pair_offset, reach)
+    if pairs.i.numel() > _NEAR_PAIR_FRACTION * n_air * (n_air - 1):
+        return lp
+    return lp._replace(pairs=pairs)
+
+
+def _near_pair_bounds(lp: _Loop, loop: ClosedLoop, x0: torch.Tensor) -> _Loop:
+    """``lp`` with what :func:`_with_near_pairs` needs, where it applies: the "sensing" coupling and a
+    bound on every speed, which a vehicle holding its speed range for everyone gives (the range's top,
+    or a faster initial speed, which the vehicle only keeps from rising)."""
+    p = loop.field
+    if lp.speed_range is None or p.coupling != "sensing" or p.f_level > 0 or loop.n_aircraft < 2:
+        return lp
+    hi = lp.speed_range[1]
+    top = float(hi.max()) if isinstance(hi, torch.Tensor) else float(hi)
+    speed_max = max(top, float(x0[..., 3].max()))
+    if not math.isfinite(speed_max):
+        return lp
+    return lp._replace(pair_reach=_pair_reach(loop.radii, p.sensing_range, x0.dtype), speed_max=speed_max)
+
+
 def _run_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tuple[tuple, list[tuple]]:
     """``n_steps`` substeps; the carry and, per substep, ``(x, y, theta, u, accel, omega, active)``."""
+    lp = _with_near_pairs(lp, n_steps, carry)
     out = []
     for _ in range(n_steps):
         carry, accel, omega = substep(lp, carry, seg)
@@ -317,6 +356,7 @@ def rollout(
     checkpoint: bool | int | None = None,
     compile: bool = False,
     backward: str = "auto",
+    near_pairs: bool = True,
 ) -> Trajectory:
     """Roll the closed loop out from ``x0`` ``(B, A, 4)`` over ``n_segments`` goal segments.
 
@@ -342,6 +382,10 @@ def rollout(
             the hand-written backward (the default model only: ``physics.adjoint.supported``);
             ``"autograd"`` records every operation; ``"auto"`` (default) takes ``"manual"``
             wherever it is supported and ``compile`` is off. Values are the same either way.
+        near_pairs: evaluate the field's pair terms on the near pairs of each chunk only
+            (:mod:`nftorch.physics.pairs`) where a speed bound makes that exact: a vehicle holding
+            its speed range for everyone, no wind, the "sensing" coupling, not on the hand-written
+            backward or under ``compile``. The same trajectory up to floating-point summation order.
 
     Returns:
         the :class:`Trajectory` (``K = n_segments * steps_per_segment`` substeps).
@@ -377,6 +421,8 @@ def rollout(
 
     if loop.wind is not None:
         lp = lp._replace(wind=loop.wind.components(x0.shape[0], x0.dtype, x0.device))
+    elif fused and not manual and not compile and near_pairs:
+        lp = _near_pair_bounds(lp, loop, x0)
     x, y, theta, u = x0.permute(2, 1, 0).contiguous().unbind(0)  # (A, B) each
     active = torch.ones_like(x, dtype=torch.bool) if active0 is None else active0.t().contiguous()
     ex, ey = x - lp.dest_x, y - lp.dest_y

@@ -192,6 +192,7 @@ def field_components(
     inactive_own: bool = True,
     tape: dict | None = None,
     heading_goal: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    pairs: "PairList | None" = None,
 ) -> FieldComponents:
     """Eq. (3) and its closed-form own-position gradient on components, aircraft first.
 
@@ -213,6 +214,10 @@ def field_components(
     :mod:`nftorch.physics.terminal`): where ``mask``, the heading follows the field of the point goal
     ``(goal_x, goal_y)`` without the dipole (the obstacle and workspace terms unchanged), and
     ``heading_x, heading_y`` are returned. Without the f-term only.
+
+    ``pairs``: None (every pair), or the near pairs of :func:`nftorch.physics.pairs.near_pairs`
+    (the "sensing" coupling with ``inactive_own=False``, no ``tape``): the pair terms are evaluated
+    on those pairs only; every other pair's must be exactly zero (its ``tanh`` exactly 1).
     """
     params = consts.params
     k = params.k
@@ -225,6 +230,11 @@ def field_components(
             px, py = torch.where(active, x, consts.far), torch.where(active, y, consts.far)
         else:  # partner j must be active (the diagonal is already taken care of by pair_offset)
             pair_mask = active.to(x.dtype).unsqueeze(0)
+    if pairs is not None:
+        if consts.offdiag is not None or pair_mask is not None or tape is not None:
+            raise ConfigError("near pairs need the 'sensing' coupling, inactive_own=False and no tape")
+        return _field_rest(x, y, goal_x, goal_y, normal_x, normal_y, consts, need_phi, tape, heading_goal,
+                           *_near_pair_terms(px, py, pairs, inv_scale))
     pdx = px.unsqueeze(1) - px.unsqueeze(0)  # q_i - q_j
     pdy = py.unsqueeze(1) - py.unsqueeze(0)
     dist2 = torch.addcmul(pdx * pdx, pdy, pdy)
@@ -248,7 +258,34 @@ def field_components(
     # grad_i log G_i = 2 sum_j (d log b / d beta) (q_i - q_j) = (2 / scale) * (glx, gly)
     glx = (dlog_b * pdx).sum(1)
     gly = (dlog_b * pdy).sum(1)
+    if tape is not None:
+        tape.update(px=px, py=py, dlog_b=dlog_b)
+    return _field_rest(x, y, goal_x, goal_y, normal_x, normal_y, consts, need_phi, tape, heading_goal, log_g, glx, gly)
 
+
+def _near_pair_terms(px: torch.Tensor, py: torch.Tensor, pairs, inv_scale: float):
+    """``log G_i`` and ``sum_j (d log b / d beta) (q_i - q_j)`` of the sensing coupling over the near
+    pairs only (each ``(A, B)``)."""
+    pdx = px.index_select(0, pairs.i) - px.index_select(0, pairs.j)  # (P, B)
+    pdy = py.index_select(0, pairs.i) - py.index_select(0, pairs.j)
+    dist2 = torch.addcmul(pdx * pdx, pdy, pdy)
+    t = torch.tanh(torch.add(pairs.offset, dist2, alpha=inv_scale).clamp_min_(_TINY * inv_scale))
+    if inv_scale <= 1.0:
+        t = t.clamp_min(_TINY)
+    dlog_b = torch.reciprocal(t) - t
+    zero = px.new_zeros(px.shape)
+    log_g = zero.index_add(0, pairs.i, torch.log(t))
+    glx = zero.index_add(0, pairs.i, dlog_b * pdx)
+    gly = zero.index_add(0, pairs.i, dlog_b * pdy)
+    return log_g, glx, gly
+
+
+def _field_rest(x, y, goal_x, goal_y, normal_x, normal_y, consts: FieldConstants, need_phi: bool, tape, heading_goal,
+                log_g: torch.Tensor, glx: torch.Tensor, gly: torch.Tensor) -> FieldComponents:
+    """:func:`field_components` from the pair sums on: the own terms, ``Phi`` and its gradient."""
+    params = consts.params
+    k = params.k
+    inv_scale = consts.inv_scale
     # ---- own terms: goal distance gamma, dipole H, workspace beta0
     dx, dy = x - goal_x, y - goal_y
     gamma = torch.addcmul(dx * dx, dy, dy)
@@ -311,7 +348,7 @@ def field_components(
         hx = torch.where(mask, tx, grad_x if hx is None else hx)
         hy = torch.where(mask, ty, grad_y if hy is None else hy)
     if tape is not None:
-        tape.update(px=px, py=py, dlog_b=dlog_b, log_g=log_g, nx=normal_x, ny=normal_y, dx=dx, dy=dy, proj=proj,
+        tape.update(log_g=log_g, nx=normal_x, ny=normal_y, dx=dx, dy=dy, proj=proj,
                     h=h, beta0=beta0, ch=ch, rb0=rb0, hw_x=hw_x, hw_y=hw_y, s=s, sig1=torch.exp(ks - log_d),
                     factor2=factor2, e_x=e_x, e_y=e_y, grad_x=grad_x, grad_y=grad_y)
     return FieldComponents(phi, grad_x, grad_y, dx, dy, gamma, hx, hy)

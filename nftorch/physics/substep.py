@@ -24,6 +24,7 @@ import torch
 from .control import ControlLaw, ControlOutput, DipolarNFLaw, LawScalars
 from .dynamics import step_components
 from .field import FieldConstants, FieldParams, field_components, navigation_field
+from .pairs import PairList
 from .terminal import terminal_heading_goal
 
 
@@ -46,6 +47,9 @@ class Loop(NamedTuple):
     terminal_range: float | None = None  # terminal pursuit (nftorch.physics.terminal), internal units
     accel_max: torch.Tensor | None = None  # (A, 1) longitudinal acceleration limit, internal units; None: none
     forcing_scale: torch.Tensor | None = None  # (A, 1) factor on the law's forcing (filed speed); None: 1
+    pair_reach: float | None = None  # near pairs (nftorch.physics.pairs): beyond it a pair's terms are 0; None: all pairs
+    speed_max: float | None = None  # bound on every aircraft's speed over the rollout (internal units), with pair_reach
+    pairs: PairList | None = None  # the near pairs of the current chunk (set by the rollout); None: all pairs
     onboard: Callable | None = None  # the law's on-board filter of its output (a law's ``onboard_filter``); None: none
 
 
@@ -76,7 +80,7 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None) -> tup
             heading_goal = terminal_heading_goal(x, y, u, cos_t, sin_t, lp.dest_x, lp.dest_y, lp.terminal_range,
                                                  lp.law.gains.k_theta, lp.lateral_accel_max)
         f = field_components(x, y, goal_x, goal_y, normal_x, normal_y, lp.field, active, inactive_own=False,
-                             tape=tape, heading_goal=heading_goal)
+                             tape=tape, heading_goal=heading_goal, pairs=lp.pairs)
         control = lp.law.components(theta, cos_t, sin_t, f.grad_x, f.grad_y, f.dx, f.dy, f.gamma, lp.law_scalars,
                                     normal_x, normal_y, tape=tape, heading_x=f.heading_x, heading_y=f.heading_y)
     else:  # any control law: (B, A, ...) states through the public interfaces
