@@ -32,7 +32,7 @@ import torch.utils.checkpoint
 
 from .errors import ConfigError, NumericalError
 from .physics import adjoint
-from .physics.control import ControlLaw
+from .physics.control import FILED_HEADROOM, ControlLaw
 from .physics.field import FieldParams, field_constants
 from .physics.pairs import near_pairs as _near_pairs
 from .physics.pairs import pair_reach as _pair_reach
@@ -75,9 +75,10 @@ class ClosedLoop:
         terminal_range: within this distance (internal units) of its destination an aircraft's
             heading steers to the destination itself (:mod:`nftorch.physics.terminal`; the built-in
             laws on the fused path); None: to the segment's goal all the way.
-        forcing_scale: ``(A, 1)`` per-aircraft factor on the law's goal-seeking forcing (its ``K_u``;
-            the filed speed, :attr:`~nftorch.simulation.ModelConfig.filed_speed`), applied before the
-            on-board filter; None: 1.
+        filed_speed: ``(A, 1)`` the speed each aircraft's law holds (internal units;
+            :attr:`~nftorch.simulation.ModelConfig.filed_speed`,
+            :func:`~nftorch.physics.control.hold_filed_speed`), applied before the on-board filter;
+            None: the law's own speed.
     """
 
     radii: torch.Tensor
@@ -94,7 +95,7 @@ class ClosedLoop:
     terminal_range: float | None = None
     hard_envelope: bool = False
     accel_max: torch.Tensor | None = None
-    forcing_scale: torch.Tensor | None = None
+    filed_speed: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0):
@@ -233,7 +234,10 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
     dest = loop.destinations[:, :2].to(dtype)
     onboard = getattr(loop.law, "onboard_filter", None)  # e.g. the MVP backup, nftorch.physics.backup
     accel_max = None if loop.accel_max is None else loop.accel_max.to(dtype=dtype, device=device)
-    forcing_scale = None if loop.forcing_scale is None else loop.forcing_scale.to(dtype=dtype, device=device)
+    filed = None
+    if loop.filed_speed is not None:
+        ceiling = loop.filed_speed.to(dtype=dtype, device=device)
+        filed = (ceiling * (FILED_HEADROOM / loop.law.cruise_speed()), ceiling)
     speed_range = loop.speed_range
     if speed_range is not None and isinstance(speed_range[0], torch.Tensor):
         speed_range = tuple(b.to(dtype=dtype, device=device) for b in speed_range)
@@ -246,7 +250,7 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
                  scalar(loop.arrival_radius**2), scalar(0.0), loop.radii, loop.field,
                  lateral_accel_max=loop.lateral_accel_max, speed_range=speed_range,
                  terminal_range=loop.terminal_range if fused else None,
-                 accel_max=accel_max, forcing_scale=forcing_scale,
+                 accel_max=accel_max, filed_speed=filed,
                  onboard=None if onboard is None else onboard(loop.radii.to(dtype=dtype, device=device),
                                                                loop.length_scale_nm, speed_range=speed_range,
                                                                accel_max=accel_max))

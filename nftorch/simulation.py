@@ -30,11 +30,6 @@ from .units import accel_internal, kt_to_nm_per_min, lateral_accel_internal, sta
 #: 365.99997 kt after a float32 round trip, and the planner's envelope check would call it a violation
 HOLD_INSET_KT = 1e-3
 
-#: with ``ModelConfig.filed_speed``, each aircraft's goal-seeking gain is scaled so that the law's
-#: cruise bound is this many times its filed speed: the law's settled speed (85-91 % of the bound over
-#: the goal domain's 20-150 nm) then stays above the filed speed, which the vehicle holds as its ceiling
-FILED_HEADROOM = 1.25
-
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -81,14 +76,15 @@ class ModelConfig:
             arrival disc reaches the goal's ray past the disc and loops back, for 60-140 nm. About
             one 3-min segment at cruise speed (20 nm). None: the segment's goal all the way (the
             paper's loop).
-        filed_speed: each aircraft's filed speed (its speed at entry) is its speed ceiling, in the
-            modes where the vehicle holds the envelope (``speed_envelope``), and its goal-seeking gain
-            ``K_u`` is scaled so that the law's cruise bound is ``FILED_HEADROOM`` (1.25) times it. An
-            aircraft with nothing in conflict then flies its filed speed whatever its goal's distance,
-            and only slows below it where the field brakes it or the on-board backup asks (a speed
-            change is a manoeuvre the ``detour`` cost counts); it never flies faster than filed. Needs
-            a law with a finite cruise bound (``dnf-saturated``, ``dnf-mvp``). False: the law's speed,
-            which settles at its own peak (454-483 kt over the goal domain, above most filed speeds).
+        filed_speed: each aircraft's filed speed (its speed at entry) is the speed its law holds: the
+            goal-seeking forcing is scaled so that the law's cruise bound is ``FILED_HEADROOM`` (1.25)
+            times it, and capped so that the law never commands a speed above it
+            (:func:`~nftorch.physics.control.hold_filed_speed`). An aircraft with nothing in conflict
+            then flies its filed speed whatever its goal's distance, and slows below it only where the
+            field brakes it; an on-board escape (``dnf-mvp``) may still command any speed in the
+            envelope. A speed change is a manoeuvre the ``detour`` cost counts. Needs a law with a
+            finite cruise bound (``dnf-saturated``, ``dnf-mvp``). False: the law's own speed, which
+            settles at its peak (454-483 kt over the goal domain, above most filed speeds).
     """
 
     law: str = "dnf-saturated"
@@ -125,9 +121,6 @@ class ModelConfig:
         if self.filed_speed and not math.isfinite(law.cruise_speed()):
             raise ConfigError(f"filed_speed needs a law with a finite cruise bound (dnf-saturated, dnf-mvp), "
                               f"not {self.law!r}")
-        if self.filed_speed and self.speed_envelope == SpeedEnvelope.OFF:
-            raise ConfigError("filed_speed is held by the vehicle's speed envelope: use it with speed_envelope "
-                              "'always' or 'cleared-plans', not 'off'")
         self.fallback_field  # validates fallback_heading_goal_range against the field
         if self.terminal_range_nm is not None and self.field.f_level > 0:
             raise ConfigError("terminal_range_nm does not cover the field's f-term: use it with f_level = 0, "
@@ -170,7 +163,7 @@ class ModelConfig:
     @classmethod
     def flyable(cls, **overrides) -> "ModelConfig":
         """The default loop on an aircraft's limits in every mode: the speed envelope always held,
-        a 1 kt/s acceleration limit, the 30 deg bank limit and the filed speed as the ceiling
+        a 1 kt/s acceleration limit, the 30 deg bank limit, and the law holding the filed speed
         (issue 33's vehicle)."""
         return replace(cls(speed_envelope=SpeedEnvelope.ALWAYS, accel_limit_kt_s=1.0, filed_speed=True), **overrides)
 
@@ -186,16 +179,13 @@ def build_closed_loop(
     r = scenario.workspace_radius_nm
     dest = scenario.destinations(dtype=dtype, device=device)
     dest = torch.cat((dest[:, :2] / r, dest[:, 2:]), -1)
-    speed_range = forcing_scale = None
+    speed_range = None
     if model.speed_envelope != SpeedEnvelope.OFF:  # HOLD_INSET_KT inside: a held speed never rounds out in float32
         lo, hi = scenario.speed_limits_kt
         speed_range = (kt_to_nm_per_min(lo + HOLD_INSET_KT) / r, kt_to_nm_per_min(hi - HOLD_INSET_KT) / r)
-        if model.filed_speed:  # per aircraft: the filed speed (inside the envelope) is the ceiling
-            filed = filed_speeds_kt(scenario, dtype=dtype, device=device)
-            ceiling = kt_to_nm_per_min(filed.clamp(lo + 2 * HOLD_INSET_KT, hi) - HOLD_INSET_KT) / r
-            cruise = make_control_law(model.law, model.gains).cruise_speed()
-            speed_range = (torch.full_like(ceiling, speed_range[0]).unsqueeze(-1), ceiling.unsqueeze(-1))
-            forcing_scale = (FILED_HEADROOM * kt_to_nm_per_min(filed) / r / cruise).unsqueeze(-1)
+    filed = None
+    if model.filed_speed:  # (A, 1) internal speeds the law holds
+        filed = (kt_to_nm_per_min(filed_speeds_kt(scenario, dtype=dtype, device=device)) / r).unsqueeze(-1)
     limits = scenario.accel_limits_kt_s(model.accel_limit_kt_s)
     accel_max = None
     if any(a is not None for a in limits):
@@ -215,7 +205,7 @@ def build_closed_loop(
         terminal_range=None if model.terminal_range_nm is None else model.terminal_range_nm / r,
         hard_envelope=model.speed_envelope == SpeedEnvelope.ALWAYS,
         accel_max=accel_max,
-        forcing_scale=forcing_scale,
+        filed_speed=filed,
     )
 
 

@@ -41,8 +41,7 @@ def test_without_the_filed_speed_the_law_settles_at_its_own_speed():
 
 def test_planned_aircraft_are_never_faster_than_filed_and_unconflicted_ones_hold_it():
     scenario = resolve_scenario("paper3")
-    result = MPCPlanner(samples=20, search_rounds=1, max_minutes=12.0, model=ModelConfig.flyable(law="dnf-mvp")).run(
-        scenario)
+    result = MPCPlanner(samples=20, search_rounds=1, max_minutes=12.0, model=ModelConfig.flyable()).run(scenario)
     speed, flying = result.trajectory.speeds_kt[0].double(), result.trajectory.active[0]
     filed = torch.tensor([a.speed_kt for a in scenario.aircraft], dtype=torch.float64).unsqueeze(-1)
     assert bool((speed[flying] <= filed.expand_as(speed)[flying] + 1e-6).all())
@@ -50,23 +49,34 @@ def test_planned_aircraft_are_never_faster_than_filed_and_unconflicted_ones_hold
     assert bool(((speed[:, :60] - filed).abs() <= 0.01 * filed).all())
 
 
-def test_the_ceiling_and_gain_are_per_aircraft():
+def test_the_law_brings_a_speed_above_filed_down_and_holds_one_below():
+    from nftorch.physics.control import ControlOutput, hold_filed_speed
+    from nftorch.physics.dynamics import step_components
+
+    u = torch.tensor([[1.2, 0.9, 1.0]], dtype=torch.float64)
+    filed = torch.tensor([[1.0]], dtype=torch.float64)
+    control = hold_filed_speed(ControlOutput(torch.full_like(u, 50.0), torch.full_like(u, 6.1), u * 0),
+                               torch.tensor([[1.0]], dtype=torch.float64), filed)
+    out = step_components(u * 0, u * 0, u * 0, u, control, 0.1)
+    assert float(out.u[0, 0]) < 1.2 and float(out.u[0, 1]) > 0.9  # towards the filed speed from both sides
+    assert float(out.u[0, 2]) == pytest.approx(1.0)  # and held there
+    assert bool((out.u <= 1.2).all())
+
+
+def test_the_filed_speed_is_per_aircraft():
     sc = Scenario("two", 300.0, (Aircraft("A", -140.0, 0.0, 0.0, 400.0, 140.0, 0.0, 0.0),
                                  Aircraft("B", -140.0, 50.0, 0.0, 500.0, 140.0, 50.0, 0.0)))
     loop = build_closed_loop(sc, ModelConfig.flyable())
-    hi = loop.speed_range[1].flatten() * 300.0 * 60.0
-    assert hi.tolist() == pytest.approx([400.0, 500.0], abs=1e-2)
-    scale = loop.forcing_scale.flatten()
-    assert float(scale[1] / scale[0]) == pytest.approx(500.0 / 400.0)
-    assert build_closed_loop(sc, ModelConfig()).forcing_scale is None
+    assert (loop.filed_speed.flatten() * 300.0 * 60.0).tolist() == pytest.approx([400.0, 500.0])
+    assert build_closed_loop(sc, ModelConfig()).filed_speed is None
     assert adjoint.supported(loop) is not None
+    speeds = simulate(sc, minutes=20, model=ModelConfig.flyable()).trajectory.speeds_kt[0, :, -1]
+    assert speeds.tolist() == pytest.approx([400.0, 500.0], rel=0.01)
 
 
-def test_the_filed_speed_needs_a_bounded_law_and_a_held_envelope():
+def test_the_filed_speed_needs_a_bounded_law():
     with pytest.raises(ConfigError, match="cruise bound"):
         ModelConfig.flyable(law="dnf")
-    with pytest.raises(ConfigError, match="speed_envelope"):
-        ModelConfig(filed_speed=True, speed_envelope="off")
     assert MPCConfig().with_options(filed_speed=True).model.filed_speed
     assert ModelConfig.paper().filed_speed is False and ModelConfig.flyable().filed_speed is True
 

@@ -126,8 +126,8 @@ def supported(loop) -> str | None:
         return "speed-saturated vehicle (speed_range)"
     if loop.accel_max is not None:
         return "acceleration-limited vehicle (accel_max)"
-    if loop.forcing_scale is not None:
-        return "per-aircraft goal gain (forcing_scale, the filed speed)"
+    if loop.filed_speed is not None:
+        return "the filed speed (filed_speed)"
     return None
 
 

@@ -220,6 +220,22 @@ class SaturatedDipolarNFLaw(DipolarNFLaw):
         return self.gains.k_u / (self.gains.k_b + self.gains.m)
 
 
+#: with a filed speed, each aircraft's goal-seeking forcing is scaled so that its law's cruise bound
+#: is this many times the filed speed: the law's settled speed alone (85-91 % of the bound over the goal
+#: domain's 20-150 nm) then stays above the filed speed, where :func:`hold_filed_speed` caps it
+FILED_HEADROOM = 1.25
+
+
+def hold_filed_speed(control: ControlOutput, scale: torch.Tensor, filed: torch.Tensor) -> ControlOutput:
+    """The law's commands holding each aircraft's filed speed ``filed`` (broadcasting with them, e.g.
+    ``(A, 1)``): the forcing scaled by ``scale`` (``FILED_HEADROOM * filed / cruise bound``) and capped
+    at ``damping * filed``. With ``a = F - c u`` and the implicit update ``u+ = (u + dt F) / (1 + dt c)``,
+    ``F <= c u_f`` keeps a speed at or below ``u_f`` there (and brings one above it down); it equals
+    ``u_f`` wherever the scaled law alone would fly faster, which is everywhere but where the field's
+    damping brakes it (near other aircraft)."""
+    return control._replace(forcing=torch.minimum(control.forcing * scale, control.damping * filed))
+
+
 ControlLaw = Callable[[torch.Tensor, FieldEval, torch.Tensor], ControlOutput]
 
 CONTROL_LAWS: dict[str, type[DipolarNFLaw]] = {}

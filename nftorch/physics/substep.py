@@ -21,7 +21,7 @@ from typing import Callable, NamedTuple
 
 import torch
 
-from .control import ControlLaw, ControlOutput, DipolarNFLaw, LawScalars
+from .control import ControlLaw, ControlOutput, DipolarNFLaw, LawScalars, hold_filed_speed
 from .dynamics import step_components
 from .field import FieldConstants, FieldParams, field_components, navigation_field
 from .pairs import PairList
@@ -46,7 +46,7 @@ class Loop(NamedTuple):
     speed_range: tuple[float, float] | None = None
     terminal_range: float | None = None  # terminal pursuit (nftorch.physics.terminal), internal units
     accel_max: torch.Tensor | None = None  # (A, 1) longitudinal acceleration limit, internal units; None: none
-    forcing_scale: torch.Tensor | None = None  # (A, 1) factor on the law's forcing (filed speed); None: 1
+    filed_speed: tuple | None = None  # (scale, filed), each (A, 1): the law holds the filed speed; None: its own
     pair_reach: float | None = None  # near pairs (nftorch.physics.pairs): beyond it a pair's terms are 0; None: all pairs
     speed_max: float | None = None  # bound on every aircraft's speed over the rollout (internal units), with pair_reach
     pairs: PairList | None = None  # the near pairs of the current chunk (set by the rollout); None: all pairs
@@ -88,8 +88,8 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None) -> tup
         state = torch.stack((x, y, theta, u), -1).transpose(0, 1)
         field = navigation_field(state[..., :2], goal[..., :2], goal[..., 2], lp.radii, lp.field_params, active.t())
         control = ControlOutput(*(c.t() for c in lp.law(state, field, goal)))  # goal: (B, A, 3) with theta_id
-    if lp.forcing_scale is not None:  # a per-aircraft K_u (the filed speed)
-        control = control._replace(forcing=control.forcing * lp.forcing_scale)
+    if lp.filed_speed is not None:  # the law holds each aircraft's filed speed
+        control = hold_filed_speed(control, *lp.filed_speed)
     if lp.onboard is not None:  # e.g. the MVP backup (nftorch.physics.backup): aircraft in conflict escape
         control = lp.onboard(x, y, theta, u, cos_t, sin_t, active, control)
     new = step_components(x, y, theta, u, control, lp.dt, lp.lateral_accel_max, tape=tape,
