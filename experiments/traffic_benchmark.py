@@ -1,33 +1,64 @@
-"""The traffic benchmark (issue 13): seeded crossing traffic of 2-40 aircraft and rings, resolvers side by side.
+"""The traffic benchmark (issues 13 and 33): seeded crossing traffic and rings, resolvers side by side.
 
     python experiments/traffic_benchmark.py                        # the default run (see docs: hours on 2 cores)
     python experiments/traffic_benchmark.py --quick --out /tmp/t   # tiny budget (smoke test)
     python experiments/traffic_benchmark.py --sizes 2,8 --seeds-per-size 5 --planners straight,nftorch
+    python experiments/traffic_benchmark.py --family dense --out /tmp/d   # the density family alone
+    python experiments/traffic_benchmark.py --family dense --quick --planners nftorch,mvp-openap --out /tmp/d
 
-Encounters: ``traffic-N-sSEED`` (:func:`nftorch.scenario.traffic_encounter`) for every ``N`` of
-``--sizes`` and ``--seeds-per-size`` seeds from ``--first-seed`` on (seeds never used to tune the
-planner: tuning used seeds 1-8), plus ``ring-N`` for ``--rings``, plus the recorded snapshots of
-``--recorded`` (issue 16: every whole hour of ``traffic``'s Swiss sample by default, imported once into
-``OUT/recorded/`` and reused from there, so a report needs no extra) in two forms: one flight level at a
-time (``--recorded-levels``, encounters ``flL/NAME`` under ``OUT/recorded/flL/``: the traffic as it flew)
-and flattened (FL340-FL380 in one plane, the importer's default layer: a density stress test, since most
-of its planar conflicts were 1000 ft apart in the air; ``experiments/recorded_levels.py``). The first
-table (the benchmark) covers the synthetic encounters and the recorded traffic by level; the flattened
-snapshots get a table of their own. Resolvers (``--planners``):
+Two families of encounters, each with its own tables (``--family`` chooses which are flown: ``all``, the
+default, ``benchmark`` or ``dense``; the report covers every encounter of the options that has rows):
 
-    straight   the unresolved baseline: every aircraft straight to its destination at its initial speed
-    nftorch    ``MPCPlanner(MPCConfig(...))``: the default planner
-    paper      ``MPCPlanner(MPCConfig.paper(...))``: the paper's settings (issue 12's preset)
-    mvp        BlueSky's MVP (needs ``pip install -e ".[bluesky]"``; skipped with a note otherwise)
+* **The benchmark** (issue 13): ``traffic-N-sSEED`` (:func:`nftorch.scenario.traffic_encounter`) for every
+  ``N`` of ``--sizes`` and ``--seeds-per-size`` seeds from ``--first-seed`` on (seeds never used to tune the
+  planner: tuning used seeds 1-8), plus ``ring-N`` for ``--rings``, plus the recorded snapshots of
+  ``--recorded`` (issue 16: every whole hour of ``traffic``'s Swiss sample by default, imported once into
+  ``OUT/recorded/`` and reused from there, so a report needs no extra) in two forms: one flight level at a
+  time (``--recorded-levels``, encounters ``flL/NAME`` under ``OUT/recorded/flL/``: the traffic as it flew)
+  and flattened (FL340-FL380 in one plane, the importer's default layer: a density stress test, since most
+  of its planar conflicts were 1000 ft apart in the air; ``experiments/recorded_levels.py``). The first
+  table (the benchmark) covers the synthetic encounters and the recorded traffic by level; the flattened
+  snapshots get a table of their own.
+* **The density family** (issue 33, "Flyable everywhere"): ``traffic-N-sSEED`` for every ``N`` of
+  ``--dense-sizes`` (40-80) and ``--dense-seeds-per-size`` seeds from ``--dense-first-seed`` on, plus
+  ``ring-N`` for ``--dense-rings`` (32, 40, 48; ring-32 is also a benchmark encounter, flown once). The
+  seeds 7000-7009 are fresh: the benchmark uses 1000-1016, the campaign 0-1999, tuning 1-8 and
+  5001-5002 (docs/history.md's N = 40-80 probes). Its table gives per N and resolver the encounters with
+  a loss of separation, LoS pairs, closest approach (min / median), intrusion severity
+  ``max((5 nm - closest) / 5 nm, 0)`` (mean / max), extra path (mean / p95), extra fuel, plan time per
+  step (median), fallback steps and the flyability figures (largest acceleration, bank ratio, envelope
+  excess), then issue 33's targets (no more encounters with a loss than the flyable MVP, ``mvp-openap``,
+  on the same encounters at every N; none up to N = 60).
+
+Resolvers (``--planners``, the same for both families):
+
+    straight     the unresolved baseline: every aircraft straight to its destination at its initial speed
+    nftorch      ``MPCPlanner(MPCConfig(...))``: the default planner
+    paper        ``MPCPlanner(MPCConfig.paper(...))``: the paper's settings (issue 12's preset)
+    mvp          BlueSky's MVP with no performance model (``perf="ENVELOPE"``: speed clamped to the
+                 scenario's envelope, BlueSky's generic 2 m/s^2 acceleration): not flyable
+    mvp-openap   BlueSky's MVP with its OpenAP performance model (``perf="OPENAP"``, BlueSky's A321 at
+                 FL330: thrust-limited acceleration, OpenAP's speed limits): the flyable MVP
+
+The two MVP rows need ``pip install -e ".[bluesky]"`` and are skipped with a note otherwise. Every
+table says which row is flyable (the ``vehicle`` column and a note); nftorch's rows carry the vehicle
+limits of their configuration.
 
 Per encounter and resolver (:class:`nftorch.metrics.EncounterSummary`): LoS pairs, closest approach,
 arrivals, mean and max delay and extra path, envelope violations, largest turn rate and the bank it
-needs, plan time per MPC step, wall time. Rows are appended to ``results.jsonl`` as they finish, so
-an interrupted run resumes where it stopped (same command). At the end: ``table.md`` (per resolver
-and per size), ``summary.json`` and figures (``extra_path_delay.png``: extra path and delay
-against N; ``frontier.png``: closest approach against extra path; ``tracks_<planner>.png``: a
-typical and the worst encounter per N). Tracks (1-min samples) are kept in ``tracks/`` for the
-figures (not committed).
+needs, plan time per MPC step, wall time; from :class:`nftorch.metrics.Metrics` the flyability figures
+(``max_accel_kt_s``, ``max_bank_ratio``: over ``tan 30 deg``, ``max_envelope_excess_kt``; measured on the
+flown states, so on BlueSky's trajectories too, whose ``max_bank_deg`` reads 0 as they record no inputs);
+with OpenAP installed (``pip install -e ".[openap]"``, else None), extra fuel
+(:func:`nftorch.metrics.fuel_summary`: ``mean_extra_fuel_fraction``, ``total_extra_fuel_kg``), every
+aircraft of every resolver taken as the BlueSky mapping's type and level (an A321 at FL330,
+:class:`nftorch.bsky.mapping.BlueSkyMapping`), so that the rows compare. Rows are appended to
+``results.jsonl`` as they finish, so an interrupted run resumes where it stopped (same command); rows
+written before a field existed show a blank. At the end: ``table.md`` (per resolver and per size, the
+density family per N), ``summary.json`` and figures (``extra_path_delay.png``: extra path and delay
+against N; ``frontier.png``: closest approach against extra path; ``tracks_<planner>.png``: a typical
+and the worst encounter per N; ``dense.png``: the density family's LoS encounters and extra path against
+N). Tracks (1-min samples) are kept in ``tracks/`` for the figures (not committed).
 
 The file is not called ``traffic.py``: Python puts a script's folder first on ``sys.path``, so that
 name would shadow the ``traffic`` package for every script in ``experiments/`` (real_traffic.py).
@@ -51,15 +82,34 @@ from matplotlib.figure import Figure
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import fmt, level_name, level_of, markdown_table, parse_args  # noqa: E402
+from common import explicit_options, fmt, level_name, level_of, markdown_table, parse_args  # noqa: E402
 
-PLANNERS = ("straight", "nftorch", "paper", "mvp")
+PLANNERS = ("straight", "nftorch", "paper", "mvp", "mvp-openap")
+#: BlueSky's performance model of each MVP resolver (:func:`nftorch.bsky.runner.run_bluesky`'s ``perf``)
+MVP_PERF = {"mvp": "ENVELOPE", "mvp-openap": "OPENAP"}
+#: what the aircraft of a resolver can do, as the tables say; nftorch's rows carry their own (:func:`vehicle_of`)
+VEHICLE = {
+    "straight": "straight at the filed speed",
+    "mvp": "not flyable: no performance model",
+    "mvp-openap": "flyable: OpenAP A321",
+}
+#: what the MVP rows' performance models limit (the note under the tables)
+MVP_LIMITS = {
+    "mvp": "speed clamped to the scenario's envelope, BlueSky's generic 2 m/s^2 (3.9 kt/s) acceleration",
+    "mvp-openap": "BlueSky's A321 at FL330: thrust-limited acceleration (at least 0.5 m/s^2), OpenAP's speed limits",
+}
+#: what ``--family`` may choose
+FAMILIES = ("all", "benchmark", "dense")
+#: the separation intrusion severity is measured against (nm): ``(5 nm - closest) / 5 nm``
+SEPARATION_NM = 5.0
+#: issue 33: no loss of separation at all in the density family up to this N
+CLEAN_UP_TO_N = 60
 
 
 @dataclass
 class Args:
     """Seeded crossing traffic and rings flown by the unresolved baseline, nftorch (default and paper
-    settings) and BlueSky MVP."""
+    settings) and BlueSky MVP (without and with its OpenAP performance model)."""
 
     sizes: str = "2,3,4,6,8,10,12,16,20,25,30,40"
     """aircraft counts N of the traffic-N-sSEED encounters (comma-separated)"""
@@ -79,8 +129,21 @@ class Args:
     recorded_levels: str = "340,350,360,370,380"
     """flight levels at which --recorded is also imported one level at a time (import-adsb --layer L L, the
     importer's +-200 ft), each level's snapshot an encounter flL/NAME (comma-separated, empty for none)"""
-    planners: str = "straight,nftorch,paper,mvp"
-    """resolvers to run: straight, nftorch, paper, mvp"""
+    dense_sizes: str = "40,50,60,70,80"
+    """aircraft counts N of the density family's traffic-N-sSEED encounters (issue 33; comma-separated, empty
+    for none)"""
+    dense_seeds_per_size: int = 10
+    """density-family encounters per N"""
+    dense_first_seed: int = 7000
+    """seed of the first density-family encounter of every N (fresh: no run before used 7000-7009)"""
+    dense_rings: str = "32,40,48"
+    """ring-N encounters of the density family (comma-separated, empty for none)"""
+    family: str = "all"
+    """which encounters to fly: all, benchmark (sizes, rings, recorded) or dense (the density family); the
+    report covers every encounter of the options that has rows"""
+    planners: str = "straight,nftorch,paper,mvp,mvp-openap"
+    """resolvers to run: straight, nftorch, paper, mvp (BlueSky MVP, no performance model), mvp-openap
+    (BlueSky MVP with OpenAP: the flyable one)"""
     samples: int = 300
     """proposals per MPC step (nftorch and paper)"""
     max_minutes: float = 240.0
@@ -90,15 +153,37 @@ class Args:
     out: str = "experiments/results/traffic"
     """output directory"""
     quick: bool = False
-    """tiny budget for the smoke test"""
+    """tiny budget for the smoke test: N = 2, 3 (with --family dense: N = 40), one seed, no rings or recorded
+    traffic, 16 samples, a 90-min cap (dense: 30), no MVP; an option given explicitly keeps its value"""
     report_only: bool = False
     """write the table and figures from the rows in results.jsonl without running anything"""
 
 
+def _ints(text: str) -> list[int]:
+    return [int(v) for v in text.split(",") if v.strip()]
+
+
 def encounter_names(args: Args) -> list[str]:
-    sizes = [int(v) for v in args.sizes.split(",") if v.strip()]
-    names = [f"traffic-{n}-s{args.first_seed + k}" for n in sizes for k in range(args.seeds_per_size)]
-    return names + [f"ring-{int(v)}" for v in args.rings.split(",") if v.strip()]
+    """The benchmark's synthetic encounters: traffic-N of --sizes, ring-N of --rings."""
+    names = [f"traffic-{n}-s{args.first_seed + k}" for n in _ints(args.sizes) for k in range(args.seeds_per_size)]
+    return names + [f"ring-{n}" for n in _ints(args.rings)]
+
+
+def dense_names(args: Args) -> list[str]:
+    """The density family's encounters: traffic-N of --dense-sizes, ring-N of --dense-rings."""
+    names = [f"traffic-{n}-s{args.dense_first_seed + k}" for n in _ints(args.dense_sizes)
+             for k in range(args.dense_seeds_per_size)]
+    return names + [f"ring-{n}" for n in _ints(args.dense_rings)]
+
+
+def dense_group(name: str) -> tuple[int, int]:
+    """``(kind, N)`` of a density-family encounter, its group in the table: kind 0 for traffic-N, 1 for ring-N."""
+    kind, n = name.split("-")[:2]
+    return (1 if kind == "ring" else 0), int(n)
+
+
+def group_label(group: tuple[int, int]) -> str:
+    return f"{'ring' if group[0] else 'traffic'}-{group[1]}"
 
 
 def recorded_dir(out: str | Path) -> Path:
@@ -164,10 +249,10 @@ def _import(args: Args, folder: Path, key: dict, layer: tuple[int, int] | None) 
     return names
 
 
-def recorded_names(args: Args, out: Path) -> list[str]:
+def recorded_names(args: Args, out: Path, may_import: bool = True) -> list[str]:
     """The recorded snapshots of ``--recorded`` at ``--recorded-at``, flattened (``OUT/recorded/``) and at
     every level of ``--recorded-levels`` (``OUT/recorded/flL/``, named ``flL/NAME``): imported the first
-    time (needs the ``traffic`` extra), reused from the manifests afterwards."""
+    time (needs the ``traffic`` extra) unless not ``may_import``, reused from the manifests afterwards."""
     if not args.recorded:
         return []
     key = {"source": args.recorded, "at": args.recorded_at}
@@ -179,9 +264,9 @@ def recorded_names(args: Args, out: Path) -> list[str]:
         found = _manifest_names(folder, wanted)
         if found is None:
             what = f"{args.recorded} at {args.recorded_at}" + ("" if layer is None else f", FL{layer[0]}")
-            if args.report_only:
+            if not may_import:
                 print(f"traffic: no recorded snapshots of {what} in {folder}; the report covers the others "
-                      f"(a run without --report-only imports them)")
+                      f"(a run of the benchmark without --report-only imports them)")
                 continue
             from nftorch.adsb import _deps
 
@@ -218,6 +303,39 @@ def _mvp_runner():
     return (nbs, "") if ok else (None, why)
 
 
+def vehicle_of(model) -> str:
+    """The vehicle limits of an nftorch :class:`~nftorch.simulation.ModelConfig`, as a table cell."""
+    accel = "no acceleration limit" if model.accel_limit_kt_s is None else f"{model.accel_limit_kt_s:g} kt/s"
+    bank = "no bank limit" if model.bank_limit_deg is None else f"{model.bank_limit_deg:g} deg bank"
+    held = ", filed speed held" if model.filed_speed else ""
+    return f"nftorch: envelope {model.speed_envelope.value}, {accel}, {bank}{held}"
+
+
+def fuel_fields(traj, scenario) -> dict:
+    """A row's fuel (:func:`nftorch.metrics.fuel_summary`), every aircraft taken as the BlueSky mapping's
+    type at its flight level (an A321 at FL330, :class:`~nftorch.bsky.mapping.BlueSkyMapping`), whoever
+    flew it, so that the rows compare; None without OpenAP."""
+    import importlib.util
+
+    unmeasured = {"mean_extra_fuel_fraction": None, "total_extra_fuel_kg": None}
+    if importlib.util.find_spec("openap") is None:
+        return unmeasured
+    from nftorch.bsky.mapping import BlueSkyMapping
+    from nftorch.errors import ConfigError
+    from nftorch.metrics import fuel_summary
+
+    mapping = BlueSkyMapping()
+    typed = replace(scenario, aircraft=tuple(replace(a, type=mapping.actype) for a in scenario.aircraft))
+    try:
+        fuel = fuel_summary(traj, typed, altitude_ft=mapping.altitude_ft)
+    except ConfigError as e:  # OpenAP present but unusable: the row without fuel, not a lost run
+        return {**unmeasured, "fuel_error": str(e)}
+    return {"mean_extra_fuel_fraction": fuel.mean_extra_fuel_fraction,
+            "max_extra_fuel_fraction": fuel.max_extra_fuel_fraction,
+            "total_extra_fuel_kg": fuel.total_extra_fuel_kg,
+            "fuel_type": mapping.actype, "fuel_altitude_ft": mapping.altitude_ft}
+
+
 def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
     """Fly encounter ``name`` with ``planner``; the row of ``results.jsonl`` (tracks saved beside)."""
     import torch
@@ -230,7 +348,7 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
     scenario = resolve_scenario(scenario_source(name, args.out))
     seed = int(name.rsplit("-s", 1)[1]) if name.startswith(("traffic-", "random-")) else 0
     started = time.perf_counter()
-    extra: dict = {}
+    extra: dict = {"vehicle": VEHICLE.get(planner)}
     delta = 2.0
     if planner == "straight":
         traj = fly_straight(scenario, max_minutes=args.max_minutes)
@@ -239,18 +357,24 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
         delta = config.model.arrival_radius_nm
         result = MPCPlanner(config).run(scenario)
         traj = result.trajectory
-        extra = {"mpc_steps": result.mpc_steps, "fallback_steps": len(result.fallback_steps),
+        extra = {"vehicle": vehicle_of(config.model), "mpc_steps": result.mpc_steps,
+                 "fallback_steps": len(result.fallback_steps),
                  "unheld_steps": sum(not info.speed_hold for info in result.plan_infos),
                  "plan_time_per_step_s": result.plan_time_s / max(1, result.mpc_steps)}
-    elif planner == "mvp":
+    elif planner in MVP_PERF:
         nbs, why = _mvp_runner()
         if nbs is None:
             return {"encounter": name, "planner": planner, "skipped": why}
-        traj = nbs.run_bluesky(scenario, "MVP", max_minutes=args.max_minutes).trajectory
+        run = nbs.run_bluesky(scenario, "MVP", max_minutes=args.max_minutes, perf=MVP_PERF[planner])
+        traj = run.trajectory
+        extra["perf_model"] = run.report.get("perf_model")
     else:
         raise ValueError(f"unknown planner {planner!r}; known: {', '.join(PLANNERS)}")
     metrics = scenario_metrics(traj, scenario)
     summary = encounter_summary(traj, metrics, tuple(a.speed_kt for a in scenario.aircraft), delta)
+    # the flyability figures of the audit, from the flown states (BlueSky's trajectories record no inputs)
+    extra.update(max_accel_kt_s=metrics.max_accel_kt_s, max_bank_ratio=metrics.max_bank_ratio,
+                 max_envelope_excess_kt=metrics.max_envelope_excess_kt, **fuel_fields(traj, scenario))
     every = max(1, round(1.0 / traj.dt))
     pos = traj.positions_nm[0, :, ::every].double().numpy().astype(np.float32)
     act = traj.active[0, :, ::every].numpy()
@@ -319,17 +443,43 @@ def pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else math.nan
 
 
+def intrusion_severity(closest_nm: float) -> float:
+    """How deep the closest approach went into the 5 nm separation, ``max((5 nm - closest) / 5 nm, 0)``:
+    0 without a loss of separation, 1 at a collision."""
+    return max((SEPARATION_NM - closest_nm) / SEPARATION_NM, 0.0)
+
+
+def _values(rows: list[dict], key: str) -> list[float]:
+    """The finite values of ``key`` over ``rows`` (a row written before the field existed has none)."""
+    out = []
+    for r in rows:
+        v = r.get(key)
+        if v is not None and math.isfinite(v):
+            out.append(float(v))
+    return out
+
+
 def aggregate(rows: list[dict]) -> dict:
-    """Per-resolver statistics over encounters (means over aircraft first, then over encounters)."""
+    """Per-resolver statistics over encounters (means over aircraft first, then over encounters). Fields
+    that older rows lack (fuel, the flyability figures) are taken over the rows that have them, NaN if none
+    does (``fuel_encounters``, ``audit_encounters``: how many)."""
     extra = [r["mean_extra_path"] for r in rows if r["mean_extra_path"] is not None]
     delay = [r["mean_delay_min"] for r in rows if r["mean_delay_min"] is not None]
     plan = [r["plan_time_per_step_s"] for r in rows if "plan_time_per_step_s" in r]
     ratios = [r["max_time_ratio"] for r in rows if r.get("max_time_ratio") is not None]
+    closest = [r["closest_approach_nm"] for r in rows]
+    severity = [intrusion_severity(c) for c in closest]
+    fuel, fuel_kg = _values(rows, "mean_extra_fuel_fraction"), _values(rows, "total_extra_fuel_kg")
+    audited = [r for r in rows if "max_accel_kt_s" in r]
     return {
         "encounters": len(rows),
         "los_encounters": sum(r["los_pairs"] > 0 for r in rows),
         "los_pairs": sum(r["los_pairs"] for r in rows),
-        "closest_nm": min((r["closest_approach_nm"] for r in rows), default=math.nan),
+        "closest_nm": min(closest, default=math.nan),
+        "closest_median_nm": pct(closest, 50),
+        "severity_mean": statistics.fmean(severity) if severity else math.nan,
+        "severity_max": max(severity, default=math.nan),
+        "extra_mean": statistics.fmean(extra) if extra else math.nan,
         "all_arrived": sum(r["all_arrived"] for r in rows),
         "aircraft_not_arrived": sum(r["n_aircraft"] - r["n_arrived"] for r in rows),
         "extra_median": pct(extra, 50), "extra_p95": pct(extra, 95),
@@ -340,27 +490,140 @@ def aggregate(rows: list[dict]) -> dict:
         "envelope_encounters": sum(r["envelope_violation"] > 0 for r in rows),
         "max_bank_deg": max((r["max_bank_deg"] for r in rows), default=math.nan),
         "fallback_steps": sum(r.get("fallback_steps", 0) for r in rows),
+        "planned_encounters": sum("fallback_steps" in r for r in rows),
         "plan_time_per_step_s": statistics.fmean(plan) if plan else math.nan,
+        "plan_time_median_s": pct(plan, 50),
+        "fuel_encounters": len(fuel),
+        "extra_fuel_mean": statistics.fmean(fuel) if fuel else math.nan,
+        "extra_fuel_kg_total": sum(fuel_kg) if fuel_kg else math.nan,
+        "extra_fuel_kg_mean": statistics.fmean(fuel_kg) if fuel_kg else math.nan,
+        "audit_encounters": len(audited),
+        "max_accel_kt_s": max(_values(audited, "max_accel_kt_s"), default=math.nan),
+        "max_bank_ratio": max(_values(audited, "max_bank_ratio"), default=math.nan),
+        "max_envelope_excess_kt": max(_values(audited, "max_envelope_excess_kt"), default=math.nan),
         "wall_time_s": sum(r["wall_time_s"] for r in rows),
     }
 
 
+def vehicle(planner: str, rows: list[dict]) -> str:
+    """The vehicle cell of a resolver: what its rows say (nftorch's: their configuration's limits), else
+    :data:`VEHICLE`'s entry (rows written before the field), else blank."""
+    said = list(dict.fromkeys(r["vehicle"] for r in rows if r.get("vehicle")))
+    return "; ".join(said) if said else VEHICLE.get(planner, "")
+
+
+def fuel_cell(a: dict) -> str:
+    """Extra fuel: the mean over encounters of each one's mean fraction / the total over them (kg); blank
+    without fuel rows, the count when only some rows have fuel."""
+    if not a["fuel_encounters"]:
+        return ""
+    part = "" if a["fuel_encounters"] == a["encounters"] else f" ({a['fuel_encounters']} enc.)"
+    return f"{fmt(100 * a['extra_fuel_mean'], '.2f')}% / {fmt(a['extra_fuel_kg_total'], '.0f')} kg{part}"
+
+
+def notes(planners: list[str], rows: list[dict]) -> list[str]:
+    """The lines under a table: which MVP row is flyable, and the conditions of the fuel column."""
+    out = []
+    mvp = [p for p in planners if p in MVP_PERF]
+    if mvp:
+        out.append("Vehicle: " + "; ".join(f"`{p}` (BlueSky `PERF {MVP_PERF[p]}`: {MVP_LIMITS[p]}) is "
+                                           f"{VEHICLE[p].split(':')[0]}" for p in mvp)
+                   + "; BlueSky turns at a 25 deg bank." + (
+                       " MVP applies OpenAP's speed limits, held as CAS, to its TAS commands (an A321 at FL330: at "
+                       "most 323 kt TAS, experiments/results/bluesky/README.md), so the OpenAP row's speeds may leave "
+                       "the scenario's envelope (the envelope columns)." if "mvp-openap" in mvp else ""))
+    conditions = sorted({(r["fuel_type"], r["fuel_altitude_ft"]) for r in rows if r.get("fuel_type")})
+    if conditions:
+        said = ", ".join(f"{t} at FL{alt / 100:.0f}" for t, alt in conditions)
+        out.append(f"Extra fuel (OpenAP, `nftorch.metrics.fuel_summary`): every aircraft of every resolver "
+                   f"taken as {said} (the BlueSky mapping's type and level), level, at 0.8 MTOW, against its direct "
+                   f"route at the filed speed; mean over encounters of each one's mean fraction / total kg. "
+                   f"Blank: rows written before the field, or flown without OpenAP.")
+    return out
+
+
 def table(rows_by: dict[str, list[dict]]) -> str:
     headers = ["resolver", "encounters", "LoS (enc.)", "closest (nm)", "all home", "aircraft not home",
-               "extra path median / p95", "delay median / p95 (min)", "max delay (min)",
+               "extra path median / p95", "delay median / p95 (min)", "extra fuel mean / total", "max delay (min)",
                f"time / direct: max (enc. > {TIME_RATIO_LIMIT:g})", "envelope (enc.)",
-               "max bank (deg)", "fallback steps", "plan s/step", "wall (s)"]
+               "max bank (deg)", "fallback steps", "plan s/step", "wall (s)", "vehicle"]
     body = []
     for planner, rows in rows_by.items():
         a = aggregate(rows)
         body.append([planner, a["encounters"], a["los_encounters"], fmt(a["closest_nm"]),
                      f"{a['all_arrived']}/{a['encounters']}", a["aircraft_not_arrived"],
                      f"{fmt(100 * a['extra_median'], '.2f')}% / {fmt(100 * a['extra_p95'], '.2f')}%",
-                     f"{fmt(a['delay_median'], '.2f')} / {fmt(a['delay_p95'], '.2f')}", fmt(a["max_delay"]),
-                     f"{fmt(a['max_time_ratio'], '.2f')} ({a['late_encounters']})",
-                     a["envelope_encounters"], fmt(a["max_bank_deg"]), a["fallback_steps"],
-                     fmt(a["plan_time_per_step_s"], ".2f"), fmt(a["wall_time_s"], ".0f")])
+                     f"{fmt(a['delay_median'], '.2f')} / {fmt(a['delay_p95'], '.2f')}", fuel_cell(a),
+                     fmt(a["max_delay"]), f"{fmt(a['max_time_ratio'], '.2f')} ({a['late_encounters']})",
+                     a["envelope_encounters"], fmt(a["max_bank_deg"]),
+                     a["fallback_steps"] if a["planned_encounters"] else "",
+                     fmt(a["plan_time_per_step_s"], ".2f"), fmt(a["wall_time_s"], ".0f"), vehicle(planner, rows)])
     return markdown_table(headers, body)
+
+
+def dense_groups(rows_by: dict[str, list[dict]]) -> list[tuple[int, int]]:
+    """The density family's groups present in ``rows_by``: traffic-N by N, then ring-N by N."""
+    return sorted({dense_group(r["encounter"]) for rows in rows_by.values() for r in rows})
+
+
+def _percent(fraction: float) -> str:
+    """A fraction as a percentage cell; n/a where nothing was measured (no aircraft home)."""
+    return "n/a" if not math.isfinite(fraction) else f"{100 * fraction:.2f}%"
+
+
+def dense_table(rows_by: dict[str, list[dict]]) -> str:
+    """The density family, one line per group (traffic-N, ring-N) and resolver."""
+    headers = ["encounters", "resolver", "LoS (enc.)", "LoS pairs", "closest min / median (nm)",
+               "intrusion mean / max", "extra path mean / p95", "extra fuel mean (% / kg)", "plan s/step median",
+               "fallback steps", "max accel (kt/s)", "max bank ratio", "envelope excess max (kt)"]
+    body = []
+    for group in dense_groups(rows_by):
+        for planner, rows in rows_by.items():
+            sel = [r for r in rows if dense_group(r["encounter"]) == group]
+            if not sel:
+                continue
+            a = aggregate(sel)
+            fuel = (f"{_percent(a['extra_fuel_mean'])} / {fmt(a['extra_fuel_kg_mean'], '.0f')}"
+                    if a["fuel_encounters"] else "")
+            audit = a["audit_encounters"] > 0
+            body.append([group_label(group), planner, f"{a['los_encounters']} / {a['encounters']}", a["los_pairs"],
+                         f"{fmt(a['closest_nm'], '.2f')} / {fmt(a['closest_median_nm'], '.2f')}",
+                         f"{fmt(a['severity_mean'], '.3f')} / {fmt(a['severity_max'], '.3f')}",
+                         f"{_percent(a['extra_mean'])} / {_percent(a['extra_p95'])}", fuel,
+                         fmt(a["plan_time_median_s"], ".2f", none=""),
+                         a["fallback_steps"] if a["planned_encounters"] else "",
+                         fmt(a["max_accel_kt_s"], ".2f", none="") if audit else "",
+                         fmt(a["max_bank_ratio"], ".2f", none="") if audit else "",
+                         fmt(a["max_envelope_excess_kt"], ".1f", none="") if audit else ""])
+    return markdown_table(headers, body)
+
+
+def dense_targets(rows_by: dict[str, list[dict]], resolver: str = "nftorch",
+                  reference: str = "mvp-openap") -> list[str]:
+    """Issue 33's targets on the density family, per group: ``resolver`` loses separation in no more
+    encounters than the flyable MVP ``reference`` on the encounters both have flown, and in none up to
+    N = :data:`CLEAN_UP_TO_N`. One line per group ("met", "not met (why)", or "open" while ``reference``
+    has no rows there); empty without ``resolver``'s rows."""
+    mine = rows_by.get(resolver, [])
+    theirs = {r["encounter"]: r for r in rows_by.get(reference, [])}
+    out = []
+    for group in dense_groups({resolver: mine}):
+        sel = [r for r in mine if dense_group(r["encounter"]) == group]
+        lost = sum(r["los_pairs"] > 0 for r in sel)
+        reasons = [f"a loss at N <= {CLEAN_UP_TO_N}"] if lost and group[1] <= CLEAN_UP_TO_N else []
+        both = [r for r in sel if r["encounter"] in theirs]
+        line = f"- {group_label(group)}: {resolver} {lost} of {len(sel)}"
+        if both:
+            mine_both = sum(r["los_pairs"] > 0 for r in both)
+            ref = sum(theirs[r["encounter"]]["los_pairs"] > 0 for r in both)
+            line += f"; on the {len(both)} both flew, {resolver} {mine_both}, {reference} {ref}"
+            reasons += [f"more than {reference}"] if mine_both > ref else []
+            verdict = f"not met ({', '.join(reasons)})" if reasons else "met"
+        else:
+            verdict = (f"not met ({', '.join(reasons)})" if reasons else
+                       f"open (no {reference} rows to compare)")
+        out.append(f"{line}: {verdict}")
+    return out
 
 
 def by_size_table(rows_by: dict[str, list[dict]]) -> str:
@@ -385,7 +648,7 @@ def plot_against_n(rows_by: dict[str, list[dict]], path: Path) -> None:
     from nftorch.io import savefig_atomic
 
     fig = Figure(figsize=(11, 4), layout="constrained")
-    ax1, ax2 = fig.subplots(1, 2)
+    ax1, ax2 = fig.subplots(1, 2, sharex=True)
     for k, (planner, rows) in enumerate(rows_by.items()):
         crossing = [r for r in rows if r["encounter"].startswith("traffic-")]  # the seeded family: a band per N
         rings = [r for r in rows if r["encounter"].startswith("ring-")]  # one encounter per N: markers
@@ -445,6 +708,40 @@ def plot_frontier(rows_by: dict[str, list[dict]], path: Path) -> None:
     ax.set_ylabel("closest approach in the encounter (nm)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    savefig_atomic(fig, path)
+
+
+def plot_dense(rows_by: dict[str, list[dict]], path: Path) -> None:
+    """The density family against N: encounters with a loss of separation and mean extra path, per
+    resolver (traffic-N: a line over N; ring-N: markers)."""
+    from nftorch.io import savefig_atomic
+
+    from matplotlib.ticker import MaxNLocator
+
+    fig = Figure(figsize=(11, 4), layout="constrained")
+    ax1, ax2 = fig.subplots(1, 2, sharex=True)
+    for k, (planner, rows) in enumerate(rows_by.items()):
+        color = f"C{PLANNERS.index(planner) if planner in PLANNERS else 0}"
+        shift = 0.4 * (k - (len(rows_by) - 1) / 2)  # side by side, so that equal counts stay visible
+        for kind, style in ((0, dict(marker="o", ls="-")), (1, dict(marker="D", ls=":"))):
+            groups = [g for g in dense_groups({planner: rows}) if g[0] == kind]
+            if not groups:
+                continue
+            stats = [aggregate([r for r in rows if dense_group(r["encounter"]) == g]) for g in groups]
+            sizes = [g[1] for g in groups]
+            label = f"{planner}: {'ring' if kind else 'traffic'}-N"
+            ax1.plot([n + shift for n in sizes], [a["los_encounters"] for a in stats], color=color, label=label,
+                     **style)
+            ax2.plot(sizes, [100 * a["extra_mean"] for a in stats], color=color, label=label, **style)
+    ax1.set_ylabel("encounters with a loss of separation")
+    ax1.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax1.set_ylim(-0.5, max(1.0, ax1.get_ylim()[1]) + 0.5)
+    ax2.set_ylabel("mean extra path over encounters (%)")
+    for ax in (ax1, ax2):
+        ax.set_xlabel("aircraft N")
+        ax.grid(alpha=0.3)
+    if ax1.get_legend_handles_labels()[0]:
+        ax1.legend(fontsize=7, loc="upper left")
     savefig_atomic(fig, path)
 
 
@@ -508,29 +805,50 @@ def plot_tracks(rows: list[dict], planner: str, tracks_dir: Path, path: Path) ->
     savefig_atomic(fig, path)
 
 
+def quick_budget(args: Args, argv: list[str]) -> Args:
+    """``--quick``'s tiny budget; an option given explicitly in ``argv`` keeps its value."""
+    dense = args.family == "dense"
+    budget = {"sizes": "2,3", "seeds_per_size": 1, "rings": "", "recorded": "",
+              "dense_sizes": "40" if dense else "", "dense_seeds_per_size": 1, "dense_rings": "",
+              "samples": 16, "max_minutes": 30.0 if dense else 90.0,
+              "planners": ",".join(p for p in args.planners.split(",") if p.strip() not in MVP_PERF)}
+    given = explicit_options(Args, argv)
+    return replace(args, **{k: v for k, v in budget.items() if k not in given})
+
+
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(Args, argv)
+    if args.family not in FAMILIES:
+        print(f"traffic: unknown family {args.family!r}; known: {', '.join(FAMILIES)}", file=sys.stderr)
+        return 2
     if args.quick:
-        args = replace(args, sizes="2,3", seeds_per_size=1, rings="", recorded="", samples=16, max_minutes=90.0,
-                       planners=",".join(p for p in args.planners.split(",") if p != "mvp"))
+        args = quick_budget(args, argv)
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
     unknown = [p for p in planners if p not in PLANNERS]
     if unknown:
         print(f"traffic: unknown planner(s) {unknown}; known: {', '.join(PLANNERS)}", file=sys.stderr)
         return 2
-    if "mvp" in planners:
+    if any(p in MVP_PERF for p in planners):
         nbs, why = _mvp_runner()
         if nbs is None:
-            print(f"traffic: BlueSky MVP skipped ({why}); install it with pip install -e \".[bluesky]\"")
-            planners.remove("mvp")
+            skipped = [p for p in planners if p in MVP_PERF]
+            print(f"traffic: BlueSky MVP ({', '.join(skipped)}) skipped ({why}); install it with "
+                  f"pip install -e \".[bluesky]\"")
+            planners = [p for p in planners if p not in MVP_PERF]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tracks_dir = out / "tracks"
     results = out / "results.jsonl"
-    names = encounter_names(args) + recorded_names(args, out)
+    bench_names = list(dict.fromkeys(encounter_names(args) + recorded_names(
+        args, out, may_import=not args.report_only and args.family != "dense")))
+    dense = list(dict.fromkeys(dense_names(args)))
+    names = list(dict.fromkeys(bench_names + dense))
+    fly = {"all": names, "benchmark": bench_names, "dense": dense}[args.family]
     done = {(r["encounter"], r["planner"]) for r in load_rows(results)}
-    todo = [] if args.report_only else [(n, p) for n in names for p in planners if (n, p) not in done]
-    print(f"traffic: {len(names)} encounters x {len(planners)} resolvers, {len(todo)} runs to do -> {out}", flush=True)
+    todo = [] if args.report_only else [(n, p) for n in fly for p in planners if (n, p) not in done]
+    print(f"traffic: {len(fly)} encounters ({args.family}) x {len(planners)} resolvers, {len(todo)} runs to do "
+          f"-> {out}", flush=True)
     started = time.perf_counter()
     if todo:
         bar = tqdm(total=len(todo), desc="traffic runs", unit="run")
@@ -546,22 +864,28 @@ def main(argv=None) -> int:
         bar.close()
     from nftorch.io import atomic_write_text, write_result_json
 
-    wanted = set(names)
     every = load_rows(results)
     if sum(backfill_time_ratio(r, tracks_dir) for r in every if "skipped" not in r):
         # kept in the rows, so that the report no longer needs the (uncommitted) tracks for them
         atomic_write_text(results, "".join(json.dumps(r) + "\n" for r in every))
-    rows = [r for r in every if r["encounter"] in wanted and "skipped" not in r]
+    order = {n: k for k, n in enumerate(names)}
+    rows = sorted((r for r in every if r["encounter"] in order and "skipped" not in r),
+                  key=lambda r: order[r["encounter"]])
     # each resolver over the encounters it has flown (a resolver may be run on a subset, e.g. the
     # paper preset with --seeds-per-size 3); where the sets differ, a second table compares them all on
     # the encounters every resolver has flown
-    rows_by = {p: sorted((r for r in rows if r["planner"] == p), key=lambda r: names.index(r["encounter"]))
-               for p in planners}
+    in_bench, in_dense = set(bench_names), set(dense)
+    # a resolver with no rows in a family (not flown yet) is left out of its tables, and named
+    def flown_by(wanted: set[str]) -> dict[str, list[dict]]:
+        return {p: rs for p in planners if (rs := [r for r in rows if r["planner"] == p and r["encounter"] in wanted])}
+
+    rows_by, dense_by = flown_by(in_bench), flown_by(in_dense)
+    has_bench, has_dense = bool(rows_by), bool(dense_by)
 
     def family(keep) -> dict[str, list[dict]]:
         return {p: [r for r in rs if keep(r["encounter"])] for p, rs in rows_by.items()}
 
-    by_level = any(level_of(r["encounter"]) is not None for r in rows)
+    by_level = any(level_of(r["encounter"]) is not None for rs in rows_by.values() for r in rs)
     # the benchmark: the synthetic encounters and the recorded traffic as it flew (by level); the flattened
     # snapshots join it only when no level was flown
     headline_by = family(lambda n: not is_flattened(n)) if by_level else rows_by
@@ -573,7 +897,8 @@ def main(argv=None) -> int:
                 "recorded_by_level": family(lambda n: level_of(n) is not None),
                 "recorded_flattened": family(is_flattened)}
     summary = {p: aggregate(rs) for p, rs in headline_by.items()}
-    cmd = "python experiments/traffic_benchmark.py" + (" --quick" if args.quick else "")
+    cmd = ("python experiments/traffic_benchmark.py" + (" --quick" if args.quick else "")
+           + ("" if args.family == "all" else f" --family {args.family}"))
     n_enc = len({r["encounter"] for rs in headline_by.values() for r in rs})
     levels = ", ".join(f"FL{v}" for v in _levels(args))
     recorded = (f"recorded snapshots {args.recorded} {args.recorded_at}, flattened and by level ({levels})"
@@ -581,41 +906,73 @@ def main(argv=None) -> int:
                 f"recorded snapshots {args.recorded} {args.recorded_at}" if args.recorded else "no recorded snapshots")
     covered = ("synthetic encounters and recorded traffic by flight level; the flattened snapshots are apart, "
                "below" if by_level else "every encounter")
+    dense_what = (f"density family: sizes {args.dense_sizes or 'none'}, {args.dense_seeds_per_size} seeds per size "
+                  f"from seed {args.dense_first_seed}, rings {args.dense_rings or 'none'}")
     md = ["# Traffic benchmark", "",
           f"Command: `{cmd}` (sizes {args.sizes}, {args.seeds_per_size} seeds per size from seed {args.first_seed}; "
-          f"rings {args.rings or 'none'}; {recorded}; "
+          f"rings {args.rings or 'none'}; {recorded}; {dense_what}; "
           f"{args.samples} samples; cap {args.max_minutes:g} min). "
           f"Wall time of this invocation: {time.perf_counter() - started:.0f} s on {os.cpu_count()} cores "
-          f"with {args.workers} workers. Encounters in the first table ({covered}): {n_enc}"
-          + ("" if same else f"; flown by every resolver: {len(common)} (the second table)") + ".", "",
-          "Means over aircraft within an encounter, then median / 95th percentile over encounters. Delay: "
-          "arrival minus (direct distance - Delta) / initial speed; extra path: fraction of the direct route; "
-          "time / direct: the largest arrival time over that direct time of any aircraft (rows written before "
-          "the field existed: from the 1-min tracks, high by < 1 min over the direct time).", "",
-          table(headline_by), ""]
-    if not same:
-        md += [f"## On the {len(common)} encounters every resolver has flown", "", table(common_by), ""]
-    synthetic_by = families["synthetic"]
-    if any(is_recorded(r["encounter"]) for r in rows):
-        md += ["## Synthetic encounters (traffic-N, ring-N)", "", table(synthetic_by), ""]
-    if by_level:
-        md += [f"## Recorded traffic by flight level ({args.recorded}, {args.recorded_at}; {levels} one at a time; "
-               "scenarios in recorded/flL/)", "", table(families["recorded_by_level"]), ""]
-    if any(is_flattened(r["encounter"]) for r in rows):
-        title = (f"## Recorded snapshots, flattened ({args.recorded}, {args.recorded_at}; the importer's layer in one "
-                 "plane, a density stress test: most of its planar conflicts were vertically separated in the air; "
-                 "scenarios in recorded/)" if by_level else
-                 f"## Recorded snapshots ({args.recorded}, {args.recorded_at}; scenarios in recorded/)")
-        md += [title, "", table(families["recorded_flattened"]), ""]
-    md += ["## By aircraft count (synthetic encounters)", "", by_size_table(synthetic_by), ""]
+          f"with {args.workers} workers."
+          + (f" Encounters in the first table ({covered}): {n_enc}"
+             + ("" if same else f"; flown by every resolver: {len(common)} (the second table)") + "."
+             if has_bench else " No benchmark encounter has rows yet."), ""]
+    note = notes([p for p in planners if p in rows_by or p in dense_by], rows)
+
+    def unflown(by: dict) -> list[str]:
+        missing = [p for p in planners if p not in by]
+        return [f"Not flown on these encounters yet: {', '.join(missing)}.", ""] if missing else []
+
+    if has_bench:
+        md += unflown(rows_by) + [
+               "Means over aircraft within an encounter, then median / 95th percentile over encounters. Delay: "
+               "arrival minus (direct distance - Delta) / initial speed; extra path: fraction of the direct route; "
+               "time / direct: the largest arrival time over that direct time of any aircraft (rows written "
+               "before the field existed: from the 1-min tracks, high by < 1 min over the direct time).", "",
+               table(headline_by), ""] + [line + "\n" for line in note]
+        if not same:
+            md += [f"## On the {len(common)} encounters every resolver has flown", "", table(common_by), ""]
+        synthetic_by = families["synthetic"]
+        if any(is_recorded(r["encounter"]) for rs in rows_by.values() for r in rs):
+            md += ["## Synthetic encounters (traffic-N, ring-N)", "", table(synthetic_by), ""]
+        if by_level:
+            md += [f"## Recorded traffic by flight level ({args.recorded}, {args.recorded_at}; {levels} one at a "
+                   "time; scenarios in recorded/flL/)", "", table(families["recorded_by_level"]), ""]
+        if any(is_flattened(r["encounter"]) for rs in rows_by.values() for r in rs):
+            title = (f"## Recorded snapshots, flattened ({args.recorded}, {args.recorded_at}; the importer's layer in "
+                     "one plane, a density stress test: most of its planar conflicts were vertically separated in the "
+                     "air; scenarios in recorded/)" if by_level else
+                     f"## Recorded snapshots ({args.recorded}, {args.recorded_at}; scenarios in recorded/)")
+            md += [title, "", table(families["recorded_flattened"]), ""]
+        md += ["## By aircraft count (synthetic encounters)", "", by_size_table(synthetic_by), ""]
+    if has_dense:
+        md += [f"## Density family (issue 33; {dense_what.removeprefix('density family: ')})", "",
+               "Per N (traffic-N: the seeded crossings; ring-N: one ring each) and resolver. Intrusion: "
+               f"max(({SEPARATION_NM:g} nm - closest) / {SEPARATION_NM:g} nm, 0) per encounter; extra path: mean "
+               "and 95th percentile over encounters of each one's mean over aircraft; extra fuel: mean over "
+               "encounters of each one's mean fraction and total kg; max accel, bank ratio (over tan 30 deg) and "
+               "envelope excess: the largest over the encounters, from the flown states. Blank: not measured (no "
+               "plan steps for straight and MVP; rows written before the field).", "",
+               dense_table(dense_by), ""] + [line + "\n" for line in note] + unflown(dense_by)
+        targets = dense_targets(dense_by)
+        if targets:
+            md += [f"Issue 33's targets (encounters with a loss of separation: no more than the flyable MVP's, "
+                   f"mvp-openap, on the same encounters, at every N; none up to N = {CLEAN_UP_TO_N}):", ""]
+            md += targets + [""]
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
     write_result_json(out / "summary.json", {
         "args": vars(args), "summary": summary,
         "summary_common": {p: aggregate(rs) for p, rs in common_by.items()},
-        "summary_families": {f: {p: aggregate(rs) for p, rs in by.items() if rs} for f, by in families.items()}})
-    plot_against_n(rows_by, out / "extra_path_delay.png")
-    plot_frontier(rows_by, out / "frontier.png")
-    for p in planners:
+        "summary_families": {f: {p: aggregate(rs) for p, rs in by.items() if rs} for f, by in families.items()},
+        "summary_dense": {group_label(g): {p: aggregate(sel) for p, rs in dense_by.items()
+                                           if (sel := [r for r in rs if dense_group(r["encounter"]) == g])}
+                          for g in dense_groups(dense_by)}})
+    if has_bench:  # the benchmark's figures are left as they are when it has no rows (a --family dense run)
+        plot_against_n(rows_by, out / "extra_path_delay.png")
+        plot_frontier(rows_by, out / "frontier.png")
+    if has_dense:
+        plot_dense(dense_by, out / "dense.png")
+    for p in rows_by:
         if p == "straight":
             continue
         shown = sorted({r["encounter"] for _, typical, worst in featured(rows_by[p]) for r in (typical, worst)})

@@ -71,8 +71,11 @@ def _results_status() -> str:
                           capture_output=True, text=True, check=True).stdout
 
 
-QUICK_RUNS = {  # a cheap script, the one of issue 35 (ablation.py --quick overwrote its results) and the bench
+QUICK_RUNS = {  # a cheap script, the one of issue 35 (ablation.py --quick overwrote its results), the bench and
+    # the traffic benchmark's density family (issue 33), whose committed results sit beside the benchmark's
     "unassisted": ([sys.executable, "experiments/unassisted.py", "--quick"], "runs/unassisted", "table.md"),
+    "traffic-dense": ([sys.executable, "experiments/traffic_benchmark.py", "--quick", "--family", "dense"],
+                      "runs/traffic_benchmark", "dense.png"),
     "ablation": ([sys.executable, "experiments/ablation.py", "--quick"], "runs/ablation", "table.md"),
     "nftorch-bench": ([sys.executable, "-m", "nftorch", "bench", "--quick", "--only", "io"], "runs/bench", "bench.md"),
 }

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from experiment_scripts import load_experiment
 
 
@@ -168,3 +170,172 @@ def test_recorded_traffic_by_level_joins_the_benchmark_and_the_flattened_snapsho
     assert "| nftorch | 2 |" in first and "1.00 (0)" in first
     assert "| nftorch | 1 |" in md.split("## Recorded traffic by flight level")[1].split("##")[0]
     assert "1.41 (1)" in md.split("## Recorded snapshots, flattened")[1].split("##")[0]
+
+
+# ---------------------------------------------------------------- issue 33: fuel, flyable MVP, the density family
+def _dense_row(encounter: str, planner: str, closest: float, **fields) -> dict:
+    n = int(encounter.split("-")[1])
+    return {**_row(encounter, planner, 0.02), "n_aircraft": n, "n_arrived": n,
+            "los_pairs": 3 if closest < 5.0 else 0, "closest_approach_nm": closest, **fields}
+
+
+def _write(tmp_path, rows) -> None:
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def _dense_report(bench, tmp_path, planners: str) -> str:
+    assert bench.main(["--report-only", "--family", "dense", "--planners", planners, "--sizes", "", "--rings", "",
+                       "--recorded", "", "--dense-sizes", "40,50", "--dense-seeds-per-size", "2",
+                       "--dense-rings", "40", "--out", str(tmp_path)]) == 0
+    return (tmp_path / "table.md").read_text()
+
+
+def _line(md: str, *cells: str) -> str:
+    """The one table line of ``md`` that starts with ``cells``."""
+    start = "| " + " | ".join(cells) + " |"
+    found = [line for line in md.splitlines() if line.startswith(start)]
+    assert len(found) == 1, (start, found)
+    return found[0]
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def test_intrusion_severity_is_the_depth_into_5_nm_and_zero_outside():
+    bench = load_experiment("traffic_benchmark")
+    assert [bench.intrusion_severity(c) for c in (7.0, 5.0, 4.0, 0.0)] == [0.0, 0.0, 0.2, 1.0]
+    rows = [_dense_row(f"traffic-40-s700{k}", "nftorch", c) for k, c in enumerate((6.0, 4.0, 2.5))]
+    a = bench.aggregate(rows)
+    assert abs(a["severity_mean"] - (0.0 + 0.2 + 0.5) / 3) < 1e-12 and abs(a["severity_max"] - 0.5) < 1e-12
+    assert a["closest_median_nm"] == 4.0 and a["los_encounters"] == 2 and a["los_pairs"] == 6
+
+
+def test_the_density_family_gets_its_own_table_grouped_by_n_with_the_targets(tmp_path):
+    bench = load_experiment("traffic_benchmark")
+    audit = {"max_accel_kt_s": 0.97, "max_bank_ratio": 0.81, "max_envelope_excess_kt": 60.0}
+    rows = [_dense_row("traffic-40-s7000", "nftorch", 4.0, plan_time_per_step_s=2.0, fallback_steps=1),
+            _dense_row("traffic-40-s7001", "nftorch", 5.5, plan_time_per_step_s=4.0, fallback_steps=0),
+            _dense_row("traffic-50-s7000", "nftorch", 5.2, plan_time_per_step_s=3.0, fallback_steps=2),
+            _dense_row("ring-40", "nftorch", 5.1, plan_time_per_step_s=5.0, fallback_steps=0),
+            _dense_row("traffic-40-s7000", "mvp-openap", 5.0, **audit),
+            _dense_row("traffic-40-s7001", "mvp-openap", 5.0, **audit),
+            _dense_row("traffic-50-s7000", "mvp-openap", 3.0, **audit),
+            _dense_row("traffic-40-s1000", "nftorch", 1.0)]  # a benchmark encounter: not in the family
+    _write(tmp_path, rows)
+    md = _dense_report(bench, tmp_path, "nftorch,mvp-openap")
+    dense = md.split("## Density family")[1]
+    assert "## By aircraft count" not in md  # no benchmark rows: no benchmark tables
+    assert _line(dense, "traffic-40", "nftorch", "1 / 2", "3", "4.00 / 4.75", "0.100 / 0.200")
+    assert _line(dense, "traffic-50", "nftorch", "0 / 1")
+    assert _line(dense, "ring-40", "nftorch", "0 / 1")  # a ring is its own group, not traffic-40
+    assert _line(dense, "traffic-40", "mvp-openap", "0 / 2").endswith("| 0.97 | 0.81 | 60.0 |")
+    assert "| 3.00 | 1 |" in _line(dense, "traffic-40", "nftorch")  # plan time median, fallback steps
+    assert "- traffic-40: nftorch 1 of 2; on the 2 both flew, nftorch 1, mvp-openap 0: not met (a loss at N <= 60, " \
+           "more than mvp-openap)" in dense
+    assert "- traffic-50: nftorch 0 of 1; on the 1 both flew, nftorch 0, mvp-openap 1: met" in dense
+    assert "- ring-40: nftorch 0 of 1: open (no mvp-openap rows to compare)" in dense
+    summary = json.loads((tmp_path / "summary.json").read_text())["summary_dense"]
+    assert {g: {p: a["encounters"] for p, a in by.items()} for g, by in summary.items()} == {
+        "traffic-40": {"nftorch": 2, "mvp-openap": 2}, "traffic-50": {"nftorch": 1, "mvp-openap": 1},
+        "ring-40": {"nftorch": 1}}
+    assert (tmp_path / "dense.png").read_bytes()[:4] == b"\x89PNG"
+    assert not (tmp_path / "extra_path_delay.png").exists()  # the benchmark's figures are left alone
+
+
+def test_the_tables_say_which_mvp_row_is_flyable(tmp_path):
+    bench = load_experiment("traffic_benchmark")
+    rows = [_row("traffic-2-s1000", p, 0.01) for p in ("mvp", "mvp-openap")]  # rows without a vehicle field
+    _write(tmp_path, rows)
+    assert bench.main(["--report-only", "--planners", "mvp,mvp-openap", "--sizes", "2", "--seeds-per-size", "1",
+                       "--rings", "", "--recorded", "", "--dense-sizes", "", "--dense-rings", "",
+                       "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "table.md").read_text()
+    assert _line(md, "mvp", "1").endswith("| not flyable: no performance model |")
+    assert _line(md, "mvp-openap", "1").endswith("| flyable: OpenAP A321 |")
+    assert "`mvp` (BlueSky `PERF ENVELOPE`" in md and "`mvp-openap` (BlueSky `PERF OPENAP`" in md
+    assert bench.MVP_PERF == {"mvp": "ENVELOPE", "mvp-openap": "OPENAP"}
+
+
+def test_rows_from_before_the_fuel_and_audit_fields_show_blanks(tmp_path):
+    from pathlib import Path
+
+    bench = load_experiment("traffic_benchmark")
+    committed = Path(__file__).resolve().parents[1] / "experiments" / "results" / "traffic" / "results.jsonl"
+    old = [r for r in bench.load_rows(committed)
+           if r["encounter"] in ("traffic-2-s1000", "ring-32") and r["planner"] in ("nftorch", "mvp")]
+    assert len(old) == 4 and not any("mean_extra_fuel_fraction" in r or "max_accel_kt_s" in r for r in old)
+    fuelled = {**_row("traffic-2-s1001", "nftorch", 0.01), "mean_extra_fuel_fraction": 0.004,
+               "total_extra_fuel_kg": 12.0, "fuel_type": "A321", "fuel_altitude_ft": 33000.0}
+    _write(tmp_path, old + [fuelled])
+    assert bench.main(["--report-only", "--planners", "nftorch,mvp", "--sizes", "2", "--seeds-per-size", "2",
+                       "--rings", "32", "--recorded", "", "--dense-sizes", "", "--dense-rings", "32",
+                       "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "table.md").read_text()
+    first = md.split("##")[0]
+    column = _cells(_line(first, "resolver")).index("extra fuel mean / total")
+    assert _cells(_line(first, "mvp", "2"))[column] == ""  # old rows: blank
+    assert _cells(_line(first, "nftorch", "3"))[column] == "0.40% / 12 kg (1 enc.)"  # one of the three has fuel
+    assert "A321 at FL330" in md
+    dense = md.split("## Density family")[1]
+    assert _line(dense, "ring-32", "nftorch", "0 / 1").endswith("|  | 1.23 | 9 |  |  |  |")  # no fuel, no audit
+    summary = json.loads((tmp_path / "summary.json").read_text())["summary"]["mvp"]
+    assert summary["fuel_encounters"] == 0 and summary["audit_encounters"] == 0
+
+
+def test_fuel_is_taken_for_the_bluesky_mappings_type_and_level_whoever_flew():
+    import dataclasses
+
+    pytest.importorskip("openap")
+    from nftorch import resolve_scenario
+    from nftorch.baseline import fly_straight
+    from nftorch.metrics import fuel_summary
+
+    bench = load_experiment("traffic_benchmark")
+    scenario = resolve_scenario("paper3")
+    traj = fly_straight(scenario, max_minutes=30.0)  # nobody home yet: a total over no aircraft
+    home = fly_straight(scenario, max_minutes=120.0)
+    fields = bench.fuel_fields(home, scenario)
+    assert fields["fuel_type"] == "A321" and fields["fuel_altitude_ft"] == 33000.0
+    a321 = dataclasses.replace(scenario, aircraft=tuple(dataclasses.replace(a, type="A321") for a in scenario.aircraft))
+    want = fuel_summary(home, a321, altitude_ft=33000.0)
+    assert fields["total_extra_fuel_kg"] == want.total_extra_fuel_kg
+    assert fields["mean_extra_fuel_fraction"] == want.mean_extra_fuel_fraction
+    default = fuel_summary(home, scenario)  # the A320 at FL350 would give other numbers
+    assert abs(default.total_extra_fuel_kg - want.total_extra_fuel_kg) > 1e-9
+    assert bench.fuel_fields(traj, scenario)["total_extra_fuel_kg"] is None
+
+
+def test_quick_keeps_the_options_given_and_the_dense_family_flies_n_40():
+    bench = load_experiment("traffic_benchmark")
+    common = load_experiment("common")
+
+    def quick(*argv):
+        return bench.quick_budget(common.parse_args(bench.Args, list(argv)), list(argv))
+
+    plain = quick("--quick")
+    assert plain.dense_sizes == "" and plain.sizes == "2,3" and "mvp" not in plain.planners.split(",")
+    dense = quick("--quick", "--family", "dense")
+    assert (dense.dense_sizes, dense.dense_seeds_per_size, dense.dense_rings, dense.max_minutes) == ("40", 1, "", 30.0)
+    given = quick("--quick", "--family", "dense", "--planners", "nftorch,mvp-openap", "--max-minutes", "90")
+    assert given.planners == "nftorch,mvp-openap" and given.max_minutes == 90.0 and given.samples == 16
+
+
+@pytest.mark.slow
+def test_a_quick_run_of_the_density_family_writes_its_table(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "dense"
+    proc = subprocess.run([sys.executable, "experiments/traffic_benchmark.py", "--quick", "--family", "dense",
+                           "--planners", "nftorch", "--out", str(out)], cwd=repo, capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    md = (out / "table.md").read_text()
+    assert "## Density family" in md and "| traffic-40 | nftorch | " in md and "## By aircraft count" not in md
+    row = json.loads((out / "results.jsonl").read_text().splitlines()[0])
+    assert row["encounter"] == "traffic-40-s7000" and row["vehicle"].startswith("nftorch: envelope")
+    assert {"max_accel_kt_s", "max_bank_ratio", "max_envelope_excess_kt", "total_extra_fuel_kg"} <= set(row)
+    assert (out / "dense.png").read_bytes()[:4] == b"\x89PNG"
