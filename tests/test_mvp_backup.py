@@ -9,15 +9,139 @@ import pytest
 import torch
 
 from nftorch import ModelConfig, simulate
-from nftorch.physics.backup import MVPBackup, MVPBackupLaw
-from nftorch.physics.control import CONTROL_LAWS
-from nftorch.physics.mvp import HEAD_ON_FRACTION, mvp_resolution
+from nftorch.physics.backup import MVPBackup, MVPBackupLaw, MVPFilter
+from nftorch.physics.control import CONTROL_LAWS, ControlOutput
+from nftorch.physics.mvp import HEAD_ON_FRACTION, TCPA_FLOOR_FRACTION, MVPResolution, mvp_resolution
 from nftorch.scenario import Aircraft, Scenario, ring
 from nftorch.units import G_NM_PER_MIN2, kt_to_nm_per_min
 
 RADII = torch.tensor([2.5, 2.5], dtype=torch.float64)
 LOOK_AHEAD, MARGIN, RANGE = 5.0, 1.0, 40.0  # min, nm, nm
 ZONE = 5.0 + MARGIN
+
+
+# ---- the reference: the dense implementation the culled one must equal (also timed by
+# experiments/bench_backup.py, which loads this file by path)
+
+def reference_mvp_resolution(
+    pos: torch.Tensor,
+    vel: torch.Tensor,
+    active: torch.Tensor | None,
+    radii: torch.Tensor,
+    *,
+    look_ahead: float,
+    margin: float,
+    sensing_range: float,
+) -> MVPResolution:
+    """The dense transcription of the rule (nftorch.physics.mvp's docstring) on every ordered pair
+    ``(..., A, A)``, as mvp_resolution was written before its culled evaluation (commit 6cc19f6).
+
+    Arguments and result as :func:`nftorch.physics.mvp.mvp_resolution`.
+    """
+    d = pos.unsqueeze(-3) - pos.unsqueeze(-2)  # (..., A, A, 2): d[..., i, j] = q_j - q_i
+    v = vel.unsqueeze(-3) - vel.unsqueeze(-2)
+    dx, dy, vx, vy = d[..., 0], d[..., 1], v[..., 0], v[..., 1]
+    n = pos.shape[-2]
+    zone = (radii.unsqueeze(-1) + radii.unsqueeze(-2)) + margin  # (A, A)
+    dist2 = torch.addcmul(dx * dx, dy, dy)
+    v2 = torch.addcmul(vx * vx, vy, vy)
+    moving = v2 > 0
+    v2_safe = torch.where(moving, v2, torch.ones_like(v2))
+    tcpa = torch.where(moving, -torch.addcmul(dx * vx, dy, vy) / v2_safe, torch.zeros_like(v2))
+    cx, cy = torch.addcmul(dx, vx, tcpa), torch.addcmul(dy, vy, tcpa)  # dcpa
+    dcpa2 = torch.addcmul(cx * cx, cy, cy)
+    zone2 = zone * zone
+    inside_cpa = dcpa2 < zone2
+    chord = inside_cpa & moving
+    half = torch.where(chord, (torch.where(chord, zone2 - dcpa2, torch.ones_like(v2)) / v2_safe).sqrt(),
+                       torch.full_like(v2, float("inf")))  # half the time spent in the zone
+    t_in, t_out = tcpa - half, tcpa + half
+    eye = torch.eye(n, dtype=torch.bool, device=pos.device)
+    seen = (dist2 <= sensing_range * sensing_range) & ~eye
+    if active is not None:
+        seen = seen & active.unsqueeze(-1) & active.unsqueeze(-2)
+    pairs = seen & inside_cpa & (t_in < look_ahead) & (t_out > 0)
+
+    # the push s * dcpa / D, with the head-on CPA direction where D vanishes (double where: no
+    # root or division ever sees a zero, so gradients stay finite)
+    dist = torch.where(dist2 > 0, dist2, torch.ones_like(dist2)).sqrt()  # (the diagonal is never used)
+    floor = HEAD_ON_FRACTION * zone
+    head_on = dcpa2 <= floor * floor
+    dcpa = torch.where(head_on, floor * floor, dcpa2).sqrt()  # D, or the floor for a head-on pair
+    ux = torch.where(head_on, dy / dist, cx / dcpa)  # unit CPA direction
+    uy = torch.where(head_on, -dx / dist, cy / dcpa)
+    outside = (zone < dist) & (dcpa < dist)
+    ratio_zone = torch.where(outside, zone / dist, torch.zeros_like(dist))
+    ratio_cpa = torch.where(outside, dcpa / dist, torch.zeros_like(dist))
+    erratum = torch.cos(torch.asin(ratio_zone) - torch.asin(ratio_cpa))
+    push = torch.where(outside, zone / erratum - dcpa, zone - torch.where(head_on, torch.zeros_like(dcpa), dcpa))
+    scale = torch.where(pairs, push / tcpa.abs().clamp_min(TCPA_FLOOR_FRACTION * look_ahead), torch.zeros_like(push))
+    dv = -torch.stack(((scale * ux).sum(-1), (scale * uy).sum(-1)), -1)
+    return MVPResolution(dv, pairs.any(-1), pairs, scale.abs().sum(-1))
+
+
+def reference_reachable_target(along: torch.Tensor, lateral: torch.Tensor, lo, hi):
+    """backup.reachable_target as it was written before (commit 6cc19f6)."""
+    lo, hi = (torch.as_tensor(b, dtype=along.dtype, device=along.device) for b in (lo, hi))
+    speed = torch.hypot(along, lateral)
+    left = torch.where(lateral < 0, -torch.ones_like(lateral), torch.ones_like(lateral))
+    ahead = torch.where(along < 0, -torch.ones_like(along), torch.ones_like(along))
+    slow_along = torch.minimum(torch.maximum(along, -lo), lo)
+    slow_lateral = left * (lo * lo - slow_along * slow_along).clamp_min(0.0).sqrt()
+    fast_lateral = torch.minimum(torch.maximum(lateral, -hi), hi)
+    fast_along = ahead * (hi * hi - fast_lateral * fast_lateral).clamp_min(0.0).sqrt()
+    slow, fast = speed < lo, speed > hi
+    along = torch.where(slow, slow_along, torch.where(fast, fast_along, along))
+    lateral = torch.where(slow, slow_lateral, torch.where(fast, fast_lateral, lateral))
+    return along, lateral, torch.minimum(torch.maximum(speed, lo), hi)
+
+
+class ReferenceMVPFilter(MVPFilter):
+    """MVPFilter as written before the culled evaluation (commit 6cc19f6): the dense resolution on
+    ``(B, A, A)`` and the escape computed for every aircraft, kept where it is in conflict."""
+
+    def __call__(self, x, y, theta, u, cos_t, sin_t, active, control):
+        g = self.gains
+        vx, vy = u * cos_t, u * sin_t  # (A, B)
+        res = reference_mvp_resolution(torch.stack((x, y), -1).transpose(0, 1),
+                                       torch.stack((vx, vy), -1).transpose(0, 1), active.t(), self.radii,
+                                       look_ahead=self.look_ahead, margin=self.margin,
+                                       sensing_range=self.sensing_range)
+        conflict = res.conflict.t()  # (A, B)
+        dvx, dvy = res.dv[..., 0].t(), res.dv[..., 1].t()
+        if self.cancel_ratio > 0:
+            total, net = res.push_total.t(), torch.hypot(dvx, dvy)
+            cancelled = torch.where(net < self.cancel_ratio * total, total - net, torch.zeros_like(net))
+            dvx, dvy = dvx - cancelled * sin_t, dvy + cancelled * cos_t
+        if self.speed_range is None:
+            tx, ty = vx + dvx, vy + dvy
+            target = torch.atan2(ty, tx)
+            speed = torch.hypot(tx, ty)
+        else:
+            lo, hi = self.speed_range
+            if self.speed_reach is not None:
+                lo, hi = (u - self.speed_reach).clamp_min(lo), (u + self.speed_reach).clamp_max(hi)
+            along, lateral, speed = reference_reachable_target(u + dvx * cos_t + dvy * sin_t, dvy * cos_t - dvx * sin_t,
+                                                               lo, hi)
+            target = theta + torch.atan2(lateral, along)
+        turn = torch.remainder(theta - target + math.pi, 2.0 * math.pi)
+        omega = g.k_theta * math.pi - g.k_theta * turn
+        rate = g.k_b + g.m
+        forcing = rate * speed
+        return ControlOutput(torch.where(conflict, forcing, control.forcing),
+                             torch.where(conflict, torch.full_like(control.damping, rate), control.damping),
+                             torch.where(conflict, omega, control.omega))
+
+
+class ReferenceMVPLaw(MVPBackupLaw):
+    """``dnf-mvp`` with :class:`ReferenceMVPFilter` (the same parameters)."""
+
+    name = "dnf-mvp-reference"
+
+    def onboard_filter(self, *args, **kwargs):
+        f = super().onboard_filter(*args, **kwargs)
+        return ReferenceMVPFilter(f.gains, f.radii, f.look_ahead, f.margin, f.sensing_range, f.speed_range,
+                                  f.speed_reach, f.cancel_ratio)
 
 
 def _bluesky_dv(p1, v1, p2, v2, rpz):
@@ -116,6 +240,115 @@ def test_batched_over_leading_dimensions():
         assert torch.equal(res.dv[b], one.dv) and torch.equal(res.conflict[b], one.conflict)
 
 
+def _random_traffic(batch: int, n: int, seed: int, dtype=torch.float64, spread_nm: float | None = None):
+    """Random ``(B, A, 2)`` positions (nm) and velocities (nm/min): uniform in a 100 nm square (some
+    pairs beyond the 40 nm range, some within), or with ``spread_nm`` each aircraft's candidates
+    scattered that much around its own point of a 300 nm square (as a rollout's candidates are: the
+    batch's bounding boxes of some pairs are then beyond the range); with planted conflicts: per
+    candidate, pairs on collision courses (a few head-on), a pair at the same velocity inside its zone
+    (``v = 0``), a pair already within its zone. ``active`` drops random aircraft and aircraft 1 everywhere."""
+    g = torch.Generator().manual_seed(seed)
+    if spread_nm is None:
+        pos = torch.rand(batch, n, 2, generator=g, dtype=torch.float64) * 100.0
+    else:
+        pos = (torch.rand(n, 2, generator=g, dtype=torch.float64) * 300.0
+               + spread_nm * torch.randn(batch, n, 2, generator=g, dtype=torch.float64))
+    heading = torch.rand(batch, n, generator=g, dtype=torch.float64) * 2 * math.pi
+    speed = 6.0 + 3.0 * torch.rand(batch, n, generator=g, dtype=torch.float64)
+    vel = torch.stack((speed * heading.cos(), speed * heading.sin()), -1)
+    for k in range(0, n - 1, 2):  # aircraft k + 1 flies at a point 1-4 min ahead of k, nearly (the same
+        # time in every candidate with a spread, so that the pair's boxes stay apart)
+        t = 1.0 + 3.0 * torch.rand(batch if spread_nm is None else 1, generator=g, dtype=torch.float64)
+        miss = (torch.rand(batch, 2, generator=g, dtype=torch.float64) - 0.5) * (0.0 if k % 6 == 0 else 10.0)
+        meet = pos[:, k] + vel[:, k] * t.unsqueeze(-1) + miss
+        pos[:, k + 1] = meet - vel[:, k + 1] * t.unsqueeze(-1)
+    pos[:, n - 2] = pos[:, n - 3] + 3.0  # same velocity, inside the zone
+    vel[:, n - 2] = vel[:, n - 3]
+    pos[:, n - 1] = pos[:, 0] + torch.tensor([2.0, -1.5], dtype=torch.float64)  # a loss of separation
+    active = torch.rand(batch, n, generator=g) > 0.1
+    active[:, 1] = False
+    radii = 2.0 + torch.rand(n, generator=g, dtype=torch.float64)
+    return pos.to(dtype), vel.to(dtype), active, radii.to(dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("spread_nm", [None, 2.0])
+def test_the_culled_resolution_equals_the_dense_reference_on_random_traffic(dtype, spread_nm):
+    pos, vel, active, radii = _random_traffic(40, 24, seed=3, dtype=dtype, spread_nm=spread_nm)
+    kw = dict(look_ahead=LOOK_AHEAD, margin=MARGIN, sensing_range=RANGE)
+    for act in (active, None):
+        res, ref = mvp_resolution(pos, vel, act, radii, **kw), reference_mvp_resolution(pos, vel, act, radii, **kw)
+        assert torch.equal(res.pairs, ref.pairs) and torch.equal(res.conflict, ref.conflict)
+        # the test discriminates: conflicts, pairs beyond the range, aircraft not flying
+        assert 0.05 < float(ref.conflict.double().mean()) < 0.95
+        assert bool((((pos.unsqueeze(-3) - pos.unsqueeze(-2)) ** 2).sum(-1) > RANGE**2).any())
+        assert torch.isfinite(ref.dv).all() and bool((ref.dv != 0).any())
+        # the same per-pair arithmetic; an aircraft's pair pushes summed in another order (a rounding)
+        tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(res.dv, ref.dv, **tol)
+        torch.testing.assert_close(res.push_total, ref.push_total, **tol)
+        few = ref.pairs.sum(-1) <= 2  # one or two pushes: no order to differ
+        assert bool(few.any()) and torch.equal(res.dv[few], ref.dv[few])
+        # aircraft 1, never flying, neither sees nor is seen (but is in conflict when it flies)
+        assert bool(res.pairs[:, 1].any()) == (act is None) and bool(res.pairs[:, :, 1].any()) == (act is None)
+
+
+def test_the_culled_filter_equals_the_dense_reference_filter():
+    batch, n = 30, 20
+    pos, vel, active, radii = _random_traffic(batch, n, seed=5)
+    scale = 100.0  # internal units: lengths / 100 nm
+    x, y = (pos[..., k].t().contiguous() / scale for k in (0, 1))  # (A, B)
+    theta = torch.atan2(vel[..., 1], vel[..., 0]).t().contiguous()
+    u = vel.norm(dim=-1).t().contiguous() / scale
+    g = torch.Generator().manual_seed(9)
+    control = ControlOutput(*(torch.rand(n, batch, generator=g, dtype=torch.float64) for _ in range(3)))
+    law = MVPBackupLaw()
+    lo, hi = 6.1 / scale, 9.0 / scale
+    per_aircraft = (torch.full((n, 1), lo, dtype=torch.float64), torch.full((n, 1), hi, dtype=torch.float64))
+    per_aircraft[0][3], per_aircraft[1][3] = -math.inf, math.inf  # an aircraft not held
+    accel = torch.full((n, 1), 0.5 / scale, dtype=torch.float64)
+    cases = [dict(), dict(speed_range=(lo, hi)), dict(speed_range=(lo, hi), accel_max=accel),
+             dict(speed_range=per_aircraft, accel_max=accel)]
+    for case in cases:
+        f = law.onboard_filter(radii / scale, scale, **case)
+        ref = ReferenceMVPFilter(f.gains, f.radii, f.look_ahead, f.margin, f.sensing_range, f.speed_range,
+                                 f.speed_reach, f.cancel_ratio)
+        args = (x, y, theta, u, theta.cos(), theta.sin(), active.t().contiguous(), control)
+        out, want = f(*args), ref(*args)
+        changed = want.omega != control.omega
+        assert 0.05 < float(changed.double().mean()) < 0.95  # some aircraft escape, some do not
+        for a, b in zip(out, want):
+            assert torch.isfinite(b).all()
+            torch.testing.assert_close(a, b, rtol=0.0, atol=1e-12)
+
+
+def test_the_culled_filter_has_the_reference_gradients():
+    pos, vel, active, radii = _random_traffic(8, 12, seed=7)
+    pos.requires_grad_(True)
+    vel.requires_grad_(True)
+    kw = dict(look_ahead=LOOK_AHEAD, margin=MARGIN, sensing_range=RANGE)
+    grads = []
+    for fn in (mvp_resolution, reference_mvp_resolution):
+        res = fn(pos, vel, active, radii, **kw)
+        grads.append(torch.autograd.grad((res.dv * torch.tensor([1.0, -2.0], dtype=torch.float64)).sum()
+                                         + res.push_total.sum(), (pos, vel)))
+    assert all(bool(g.abs().sum() > 0) and torch.isfinite(g).all() for g in grads[1])
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_the_culled_backup_flies_the_reference_trajectories(monkeypatch):
+    # float64, the backup alone: the two implementations fly the same trajectories up to rounding
+    monkeypatch.setitem(CONTROL_LAWS, ReferenceMVPLaw.name, ReferenceMVPLaw)
+    sc = ring(12, radius_nm=60.0)
+    runs = [simulate(sc, minutes=20, model=ModelConfig.flyable(law=name)) for name in ("dnf-mvp", ReferenceMVPLaw.name)]
+    plain = simulate(sc, minutes=20, model=ModelConfig.flyable(law="dnf-saturated"))
+    a, b = (r.trajectory for r in runs)
+    assert not torch.equal(a.states, plain.trajectory.states)  # the backup acted
+    assert a.states.shape == b.states.shape and torch.equal(a.active, b.active)
+    assert float((a.positions_nm - b.positions_nm).abs().max()) < 1e-9
+
+
 def _head_on(gap_nm: float) -> Scenario:
     return Scenario("head-on", 300.0, (Aircraft("AC1", -gap_nm / 2, 0.0, 0.0, 450.0, 200.0, 0.0, 0.0),
                                        Aircraft("AC2", gap_nm / 2, 0.0, 180.0, 450.0, -200.0, 0.0, 180.0)))
@@ -131,7 +364,7 @@ def test_without_conflict_the_backup_flies_the_default_law_bit_for_bit():
     # three aircraft on parallel tracks 30 nm apart, never within a zone of one another
     sc = Scenario("parallel", 300.0, tuple(
         Aircraft(f"AC{k}", -150.0, 30.0 * k, 0.0, 430.0 + 10 * k, 150.0, 30.0 * k, 0.0) for k in range(3)))
-    plain = simulate(sc, minutes=50, model=ModelConfig.flyable())
+    plain = simulate(sc, minutes=50, model=ModelConfig.flyable(law="dnf-saturated"))
     backup = simulate(sc, minutes=50, model=ModelConfig.flyable(law="dnf-mvp"))
     assert plain.metrics.all_arrived
     assert torch.equal(plain.trajectory.states, backup.trajectory.states)
@@ -141,7 +374,7 @@ def test_without_conflict_the_backup_flies_the_default_law_bit_for_bit():
 
 def test_the_backup_keeps_a_head_on_pair_apart_within_the_vehicle_limits():
     sc = _head_on(60.0)
-    plain = simulate(sc, minutes=12, model=ModelConfig.flyable())
+    plain = simulate(sc, minutes=12, model=ModelConfig.flyable(law="dnf-saturated"))
     assert plain.metrics.los_count == 1 and plain.metrics.min_separation_nm < 3.0  # measured 2.77 nm
     backup = simulate(sc, minutes=12, model=ModelConfig.flyable(law="dnf-mvp"))
     m = backup.metrics
@@ -199,3 +432,18 @@ def test_a_target_below_the_reachable_speeds_is_flown_as_a_turn():
     assert l[3].item() == 6.0 and math.hypot(a[3], l[3]) == pytest.approx(hi, abs=1e-12)
     assert (a[4].item(), l[4].item()) == (pytest.approx(0.0), 9.0)
     assert speed.tolist() == pytest.approx([lo, lo, math.hypot(7.0, 1.0), hi, hi])
+
+
+def test_the_reachable_target_is_the_reference_bit_for_bit():
+    from nftorch.physics.backup import reachable_target
+
+    g = torch.Generator().manual_seed(11)
+    along, lateral = (12.0 * torch.rand(4000, generator=g, dtype=torch.float64) - 6.0 for _ in range(2))
+    along[:10], lateral[10:20] = 0.0, 0.0
+    lo, hi = torch.full((4000,), 3.0, dtype=torch.float64), torch.full((4000,), 5.0, dtype=torch.float64)
+    lo[:200], hi[:200] = -math.inf, math.inf  # not held
+    for bounds in ((3.0, 5.0), (lo, hi)):
+        got, want = reachable_target(along, lateral, *bounds), reference_reachable_target(along, lateral, *bounds)
+        assert all(torch.equal(a, b) for a, b in zip(got, want))
+        assert bool((got[2] == 3.0).any()) and bool((got[2] == 5.0).any())  # both ends reached
+

@@ -44,7 +44,7 @@ import torch
 
 from ..errors import ConfigError
 from .control import ControlGains, ControlOutput, SaturatedDipolarNFLaw, register_control_law
-from .mvp import mvp_resolution
+from .mvp import mvp_components
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,10 @@ class MVPFilter:
     the MVP escape for the aircraft in conflict (module docstring). Internal units: ``radii`` ``(A,)``
     normalised, ``look_ahead`` minutes, ``margin`` and ``sensing_range`` normalised lengths;
     ``speed_range`` the envelope ``(lo, hi)`` and ``speed_reach`` ``(A, 1)`` the speed change possible
-    within the turn window (None: the envelope only), or ``speed_range`` None: no speed escape."""
+    within the turn window (None: the envelope only), or ``speed_range`` None: no speed escape. The
+    bounds may be floats or tensors broadcasting with ``(A, B)``. The escape is computed for the
+    aircraft in conflict only (gathered, then put back into the law's commands); without any conflict
+    in the batch the law's output is returned as it is."""
 
     def __init__(self, gains: ControlGains, radii: torch.Tensor, look_ahead: float, margin: float,
                  sensing_range: float, speed_range: tuple[float, float] | None = None,
@@ -97,14 +100,22 @@ class MVPFilter:
                  cos_t: torch.Tensor, sin_t: torch.Tensor, active: torch.Tensor,
                  control: ControlOutput) -> ControlOutput:
         g = self.gains
+        n, batch = x.shape
         vx, vy = u * cos_t, u * sin_t  # (A, B)
-        res = mvp_resolution(torch.stack((x, y), -1).transpose(0, 1), torch.stack((vx, vy), -1).transpose(0, 1),
-                             active.t(), self.radii, look_ahead=self.look_ahead, margin=self.margin,
+        res = mvp_components(x, y, vx, vy, active, self.radii, look_ahead=self.look_ahead, margin=self.margin,
                              sensing_range=self.sensing_range)
-        conflict = res.conflict.t()  # (A, B)
-        dvx, dvy = res.dv[..., 0].t(), res.dv[..., 1].t()
+        if res.pair_i.numel() == 0:  # no conflict anywhere in the batch: the law's commands as they are
+            return control
+        # the escape, on the aircraft in conflict only: (C,) each, C indices into the flattened (A, B)
+        c = res.conflict.view(-1).nonzero().squeeze(1)
+        theta, u, cos_t, sin_t, vx, vy, dvx, dvy, total = torch.stack(
+            (theta, u, cos_t, sin_t, vx, vy, res.dvx, res.dvy, res.push_total)).view(9, -1).index_select(1, c)
+
+        def own(bound):  # a float, or a tensor broadcasting with (A, B): its value for each of the C
+            return bound if not torch.is_tensor(bound) else bound.expand(n, batch).reshape(-1).index_select(0, c)
+
         if self.cancel_ratio > 0:  # the cancelled part of the pair pushes, as a push to the left
-            total, net = res.push_total.t(), torch.hypot(dvx, dvy)
+            net = torch.hypot(dvx, dvy)
             cancelled = torch.where(net < self.cancel_ratio * total, total - net, torch.zeros_like(net))
             dvx, dvy = dvx - cancelled * sin_t, dvy + cancelled * cos_t
         if self.speed_range is None:
@@ -112,18 +123,20 @@ class MVPFilter:
             target = torch.atan2(ty, tx)
             speed = torch.hypot(tx, ty)
         else:  # the target in the ownship's frame, moved onto the reachable speeds
-            lo, hi = self.speed_range
+            lo, hi = (own(bound) for bound in self.speed_range)
             if self.speed_reach is not None:
-                lo, hi = (u - self.speed_reach).clamp_min(lo), (u + self.speed_reach).clamp_max(hi)
+                reach = own(self.speed_reach)
+                lo, hi = (u - reach).clamp_min(lo), (u + reach).clamp_max(hi)
             along, lateral, speed = reachable_target(u + dvx * cos_t + dvy * sin_t, dvy * cos_t - dvx * sin_t, lo, hi)
             target = theta + torch.atan2(lateral, along)
         turn = torch.remainder(theta - target + math.pi, 2.0 * math.pi)  # wrap(theta - target) + pi
         omega = g.k_theta * math.pi - g.k_theta * turn
         rate = g.k_b + g.m
         forcing = rate * speed
-        return ControlOutput(torch.where(conflict, forcing, control.forcing),
-                             torch.where(conflict, torch.full_like(control.damping, rate), control.damping),
-                             torch.where(conflict, omega, control.omega))
+        # the law's commands, the escape's for the C
+        commands = torch.stack([t.expand(n, batch) for t in control]).view(3, -1)
+        escape = torch.stack((forcing, torch.full_like(forcing, rate), omega))
+        return ControlOutput(*commands.index_copy(1, c, escape).view(3, n, batch).unbind(0))
 
 
 def reachable_target(along: torch.Tensor, lateral: torch.Tensor, lo, hi):
@@ -134,17 +147,16 @@ def reachable_target(along: torch.Tensor, lateral: torch.Tensor, lo, hi):
     along-track speed; one in between is unchanged. Returns ``(along, lateral, speed)``."""
     lo, hi = (torch.as_tensor(b, dtype=along.dtype, device=along.device) for b in (lo, hi))
     speed = torch.hypot(along, lateral)
-    left = torch.where(lateral < 0, -torch.ones_like(lateral), torch.ones_like(lateral))
-    ahead = torch.where(along < 0, -torch.ones_like(along), torch.ones_like(along))
-    slow_along = torch.minimum(torch.maximum(along, -lo), lo)
-    slow_lateral = left * (lo * lo - slow_along * slow_along).clamp_min(0.0).sqrt()
-    fast_lateral = torch.minimum(torch.maximum(lateral, -hi), hi)
-    fast_along = ahead * (hi * hi - fast_lateral * fast_lateral).clamp_min(0.0).sqrt()
+    slow_along = torch.clamp(along, -lo, lo)
+    root = (lo * lo - slow_along * slow_along).clamp_min(0.0).sqrt()
+    slow_lateral = torch.where(lateral < 0, -root, root)  # to its lateral side, left if none
+    fast_lateral = torch.clamp(lateral, -hi, hi)
+    root = (hi * hi - fast_lateral * fast_lateral).clamp_min(0.0).sqrt()
+    fast_along = torch.where(along < 0, -root, root)
     slow, fast = speed < lo, speed > hi
     along = torch.where(slow, slow_along, torch.where(fast, fast_along, along))
     lateral = torch.where(slow, slow_lateral, torch.where(fast, fast_lateral, lateral))
-    return along, lateral, torch.minimum(torch.maximum(speed, lo), hi)
-
+    return along, lateral, torch.clamp(speed, lo, hi)
 
 @register_control_law
 class MVPBackupLaw(SaturatedDipolarNFLaw):
