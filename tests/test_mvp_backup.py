@@ -447,3 +447,27 @@ def test_the_reachable_target_is_the_reference_bit_for_bit():
         assert all(torch.equal(a, b) for a, b in zip(got, want))
         assert bool((got[2] == 3.0).any()) and bool((got[2] == 5.0).any())  # both ends reached
 
+
+def test_gradients_through_a_backup_rollout_are_finite():
+    # the unselected branches of the reachable target once gave 0 * inf = NaN (seen failing with a
+    # plain sqrt in reachable_target)
+    from dataclasses import replace
+
+    from nftorch import MPCPlanner
+    from nftorch.goals import ParamGoals
+    from nftorch.physics.control import SaturatedDipolarNFLaw
+    from nftorch.rollout import rollout
+
+    sc = ring(8, radius_nm=60.0)
+    planner = MPCPlanner(model=ModelConfig.flyable(law="dnf-mvp"))
+    ctx = planner.context(sc)
+    loop = planner.closed_loop(sc, torch.float64)
+    z = torch.rand(4, 8, 1, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64).requires_grad_(True)
+    x0, active = ctx.state.unsqueeze(0).expand(4, -1, -1), ctx.active.unsqueeze(0).expand(4, -1)
+    traj = rollout(loop, x0, ParamGoals(z, loop, planner.config.domain), 1, 30, active, backward="autograd")
+    plain_loop = replace(loop, law=SaturatedDipolarNFLaw(loop.law.gains))
+    with torch.no_grad():
+        plain = rollout(plain_loop, x0, ParamGoals(z, plain_loop, planner.config.domain), 1, 30, active)
+    assert not torch.equal(traj.states.detach(), plain.states)  # the backup acted
+    (traj.states[..., :2] ** 2).sum().backward()
+    assert torch.isfinite(z.grad).all() and bool(z.grad.abs().sum() > 0)

@@ -148,15 +148,23 @@ def reachable_target(along: torch.Tensor, lateral: torch.Tensor, lo, hi):
     lo, hi = (torch.as_tensor(b, dtype=along.dtype, device=along.device) for b in (lo, hi))
     speed = torch.hypot(along, lateral)
     slow_along = torch.clamp(along, -lo, lo)
-    root = (lo * lo - slow_along * slow_along).clamp_min(0.0).sqrt()
+    root = _root(lo * lo - slow_along * slow_along)
     slow_lateral = torch.where(lateral < 0, -root, root)  # to its lateral side, left if none
     fast_lateral = torch.clamp(lateral, -hi, hi)
-    root = (hi * hi - fast_lateral * fast_lateral).clamp_min(0.0).sqrt()
+    root = _root(hi * hi - fast_lateral * fast_lateral)
     fast_along = torch.where(along < 0, -root, root)
     slow, fast = speed < lo, speed > hi
     along = torch.where(slow, slow_along, torch.where(fast, fast_along, along))
     lateral = torch.where(slow, slow_lateral, torch.where(fast, fast_lateral, lateral))
     return along, lateral, torch.clamp(speed, lo, hi)
+
+
+def _root(v: torch.Tensor) -> torch.Tensor:
+    """``sqrt(max(v, 0))``, with a zero gradient where it is 0 (double where): a target's unselected
+    branch then adds 0 to the gradient, not ``0 * inf``."""
+    pos = v > 0
+    return torch.where(pos, torch.where(pos, v, 1.0).sqrt(), 0.0)
+
 
 @register_control_law
 class MVPBackupLaw(SaturatedDipolarNFLaw):
