@@ -38,13 +38,15 @@ def test_the_heading_goal_is_the_destination_when_a_turn_reaches_it():
     assert radius == pytest.approx(5.11, abs=0.01)  # nm at 450 kt and a 30 deg bank
     assert _goal(10.0, 60.0) == (True, pytest.approx(10.0), pytest.approx(0.0))  # 10 > 2 R sin 60 = 8.85
     assert _goal(8.0, 150.0) == (True, pytest.approx(8.0), pytest.approx(0.0))  # behind: 8^2 > 2 R 8 sin 150
-    assert _goal(4.0, 150.0)[1] < 0.0  # 4 nm behind is inside a circle: straight on
+    _, gx, gy = _goal(4.0, 150.0)  # 4 nm behind is inside a circle: its mirror image, 150 deg the other way
+    assert math.degrees(math.atan2(gy, gx)) == pytest.approx(-60.0) and math.hypot(gx, gy) == pytest.approx(4.0)
 
 
-def test_the_heading_goal_is_straight_ahead_while_the_destination_is_inside_a_turning_circle():
+def test_the_heading_goal_is_the_mirror_image_while_the_destination_is_inside_a_turning_circle():
     inside, gx, gy = _goal(8.0, 80.0)  # 8 < 2 R sin 80 = 10.07
     assert inside and math.hypot(gx, gy) == pytest.approx(8.0)
-    assert math.degrees(math.atan2(gy, gx)) == pytest.approx(80.0)  # on the heading
+    # the destination is 80 deg to the right of the heading: the goal 80 deg to its left (turn away)
+    assert math.degrees(math.atan2(gy, gx)) == pytest.approx(160.0)
 
 
 def test_only_aircraft_within_the_range_pursue():
@@ -78,7 +80,7 @@ def _near_destination(dist_nm: float, off_deg: float) -> Scenario:
 @pytest.mark.parametrize("dist_nm, off_deg, max_path_nm", [
     (10.0, 60.0, 12.0),  # a turn reaches it: the segment's goal alone flies 142 nm
     (14.0, 90.0, 20.0),  # 92 nm without
-    (4.0, 30.0, 50.0),   # inside the turning circle: fly on, turn back (62 nm without)
+    (4.0, 30.0, 100.0),  # inside the turning circle: turn away, then back (94 nm; 62 nm without, at 484 kt)
     (8.0, 150.0, 40.0),  # behind (72 nm without)
 ])
 def test_an_aircraft_near_its_destination_gets_there_by_a_turn_not_a_loop(dist_nm, off_deg, max_path_nm):
@@ -86,6 +88,18 @@ def test_an_aircraft_near_its_destination_gets_there_by_a_turn_not_a_loop(dist_n
     result = MPCPlanner(samples=20, seed=0, max_minutes=20.0).run(sc)
     assert result.metrics.arrival_time_min["AC1"] is not None
     assert result.metrics.path_length_nm["AC1"] < max_path_nm
+
+
+@pytest.mark.parametrize("dist_nm, off_deg", [(3.0, 60.0), (6.0, 120.0), (2.5, 100.0), (12.0, 170.0), (7.0, 45.0)])
+@pytest.mark.parametrize("speed_kt", [380.0, 520.0])
+def test_at_its_filed_speed_an_aircraft_inside_its_turning_circle_does_not_orbit_its_destination(dist_nm, off_deg,
+                                                                                                   speed_kt):
+    # at a constant speed, steering straight ahead while the destination is inside a turning circle
+    # orbits it at about two turn radii; the teardrop (turn away, then back) gets there
+    sc = Scenario("terminal", R, (Aircraft("AC1", 0.0, 0.0, off_deg, speed_kt, dist_nm, 0.0, 0.0),))
+    result = MPCPlanner(samples=20, seed=0, max_minutes=20.0).run(sc)
+    assert result.metrics.arrival_time_min["AC1"] is not None
+    assert result.metrics.path_length_nm["AC1"] < 80.0
 
 
 def test_the_paper_presets_and_none_keep_the_segment_goal():
