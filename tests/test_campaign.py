@@ -145,6 +145,22 @@ def test_a_rows_flyability_figures_are_its_metrics(short_pair):
     assert row["min_speed_kt"] <= 450.0 <= row["max_speed_kt"] and row["max_accel_kt_s"] > 0
 
 
+def test_a_rows_fuel_is_the_fuel_summary_of_its_run(short_pair):
+    pytest.importorskip("openap")
+    from nftorch.campaign.outcome import FUEL_FIELDS, ROW_FIELDS, result_row
+    from nftorch.campaign.spec import Encounter
+    from nftorch.metrics import fuel_summary
+
+    sc, result = short_pair
+    row = result_row(Encounter(sc.name, sc.name, 0), result, 0.0)
+    fuel = fuel_summary(result.trajectory, sc)
+    assert set(FUEL_FIELDS) <= set(ROW_FIELDS)
+    for key in FUEL_FIELDS:
+        assert row[key] == getattr(fuel, key), key
+    if result.metrics.all_arrived:
+        assert row["total_extra_fuel_kg"] is not None
+
+
 # ---------------------------------------------------------------------- Clopper-Pearson
 def test_clopper_pearson_known_values():
     # one-sided, k = 0: closed form 1 - 0.05^(1/n); the bisection agrees with it
@@ -224,7 +240,7 @@ def test_the_committed_campaign_report_only_gains_the_flyability_block():
     block = md[md.index("## Flyability"):md.index("## Worst encounters")]
     assert md[:md.index("## Flyability")] + md[md.index("## Worst encounters"):] == without
     assert "- leaving the speed envelope (some sample outside it): 99 in 2000 (4.95 %)" in block
-    assert sum("n/a (not measured)" in line for line in block) == 6  # every line but the envelope count
+    assert sum("n/a (not measured)" in line for line in block) == 7  # every line but the envelope count
     # and report.md as committed, but for lines the report has reworded since, is today's without the block
     committed = (directory / "report.md").read_text().splitlines()
     assert len(committed) == len(without) and sum(a != b for a, b in zip(committed, without)) <= 2
@@ -426,15 +442,23 @@ def test_cli_stop_after_zero_runs_nothing_and_says_how_to_go_on(tmp_path, capsys
     assert read_rows(tmp_path) == {}
 
 
-def test_the_committed_campaign_resumes_under_todays_default_planner():
-    # experiments/results/campaign/traffic-2-30 is issue 17's campaign of the default planner. A change of
-    # MPCConfig() (or a new planner field) makes the directory refuse to resume and its report describe
-    # another planner: restart it, or, for a field without effect on it, record the field in campaign.json
+def test_the_committed_campaign_resumes_under_the_planner_that_flew_it():
+    # experiments/results/campaign/traffic-2-30 is issue 17's campaign of the default planner on the vehicle
+    # before issue 33 (ModelConfig.legacy()). A change of the planner (or a new planner field) makes the
+    # directory refuse to resume and its report describe another planner: restart it, or, for a field
+    # without effect on it, record the field in campaign.json. Today's default differs in its vehicle only:
+    # the campaign is to be flown again under it (issue 33).
     from nftorch.campaign.store import read_config
+    from nftorch.simulation import ModelConfig
 
     directory = Path(__file__).resolve().parents[1] / "experiments/results/campaign/traffic-2-30"
     stored = read_config(directory)
     assert stored is not None and not stored.faults
-    today = CampaignConfig(spec=stored.spec, seed=stored.seed, planner=planner_to_dict(MPCConfig()),
-                           encounter_count=stored.encounter_count, digest=stored.digest)
-    assert stored.differences(today) == []
+
+    def under(config):
+        return CampaignConfig(spec=stored.spec, seed=stored.seed, planner=planner_to_dict(config),
+                              encounter_count=stored.encounter_count, digest=stored.digest)
+
+    assert stored.differences(under(MPCConfig(model=ModelConfig.legacy()))) == []
+    changed = stored.differences(under(MPCConfig()))
+    assert changed and all(d.startswith("planner.model.") for d in changed)

@@ -20,6 +20,10 @@ Row fields (interface units; None where undefined):
   ``max_accel_kt_s``, the largest speed change per second; ``max_turn_rate_deg_min``; ``max_bank_ratio``,
   the tangent of the bank the sharpest turn needs at its flown speed over ``tan 30 deg`` (above 1:
   beyond the bank limit);
+* fuel (:func:`nftorch.metrics.fuel_summary`: OpenAP, each aircraft's type, default A320, level at
+  FL350; None without the optional ``openap`` package, or where nothing arrived):
+  ``mean_extra_fuel_fraction``, the mean over the arrived aircraft of fuel burnt over the direct route
+  at the filed speed's, minus 1; ``total_extra_fuel_kg``, their extra fuel summed;
 * ``mpc_steps``, ``fallback_steps`` (how many steps had no feasible candidate and flew their fallback choice);
 * ``plan_time_per_step_s``, ``wall_time_s`` (the encounter in its worker: build, plan, fly, metrics);
 * ``error``: None, or ``"ErrorType: message"`` if the encounter failed (then most fields are None);
@@ -42,9 +46,12 @@ VOLATILE_FIELDS = ("plan_time_per_step_s", "wall_time_s", "session", "finished_u
 #: the flyability fields of a row, each the ``Metrics`` field of the same name
 FLYABILITY_FIELDS = ("min_speed_kt", "max_speed_kt", "max_envelope_excess_kt", "max_accel_kt_s",
                      "max_turn_rate_deg_min", "max_bank_ratio")
+#: the fuel fields of a row (:func:`nftorch.metrics.fuel_summary`'s of the same names)
+FUEL_FIELDS = ("mean_extra_fuel_fraction", "total_extra_fuel_kg")
 ROW_FIELDS = ("id", "scenario", "source", "seed", "n_aircraft", "los_pairs", "los_pair_ids",
               "closest_approach_nm", "all_arrived", "arrived", "mean_delay_min", "max_delay_min",
-              "mean_extra_path", "max_extra_path", "envelope_violation_fraction", *FLYABILITY_FIELDS, "mpc_steps",
+              "mean_extra_path", "max_extra_path", "envelope_violation_fraction", *FLYABILITY_FIELDS,
+              *FUEL_FIELDS, "mpc_steps",
               "fallback_steps", "plan_time_per_step_s", "wall_time_s", "error", "trajectory")
 
 
@@ -85,7 +92,20 @@ def result_row(encounter: Encounter, result, wall_time_s: float) -> dict[str, An
         plan_time_per_step_s=result.plan_time_s / steps if steps else None,
         wall_time_s=wall_time_s, error=result.error)
     row.update({k: _finite(getattr(m, k)) for k in FLYABILITY_FIELDS})
+    row.update(fuel_fields(result))
     return row
+
+
+def fuel_fields(result) -> dict[str, float | None]:
+    """The row's :data:`FUEL_FIELDS` of a finished run; None each without OpenAP."""
+    import importlib.util
+
+    if importlib.util.find_spec("openap") is None:
+        return {k: None for k in FUEL_FIELDS}
+    from ..metrics import fuel_summary
+
+    fuel = fuel_summary(result.trajectory, result.scenario)
+    return {"mean_extra_fuel_fraction": fuel.mean_extra_fuel_fraction, "total_extra_fuel_kg": fuel.total_extra_fuel_kg}
 
 
 def needs_trajectory(row: dict[str, Any]) -> bool:

@@ -97,6 +97,17 @@ def _extreme(rows: Sequence[Mapping[str, Any]], key: str, largest: bool = True) 
     return {"value": pick[key], "id": pick["id"]}
 
 
+def _percent(e: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """An :func:`_extreme` of a fraction, in percent."""
+    return None if e is None else {**e, "value": 100 * e["value"]}
+
+
+def _mean(rows: Sequence[Mapping[str, Any]], key: str) -> dict[str, Any] | None:
+    """The mean of ``key`` over the rows that have it, with how many do."""
+    have = [r[key] for r in rows if r.get(key) is not None]
+    return {"value": sum(have) / len(have), "encounters": len(have)} if have else None
+
+
 def flyability(rows: Sequence[Mapping[str, Any]], limits: AuditLimits = AuditLimits()) -> dict[str, Any]:
     """The flyability block of the report from completed rows (see the module docstring)."""
     return {
@@ -109,6 +120,8 @@ def flyability(rows: Sequence[Mapping[str, Any]], limits: AuditLimits = AuditLim
         "max_accel_kt_s": _extreme(rows, "max_accel_kt_s"),
         "max_turn_rate_deg_min": _extreme(rows, "max_turn_rate_deg_min"),
         "max_bank_ratio": _extreme(rows, "max_bank_ratio"),
+        "mean_extra_fuel_fraction": _mean(rows, "mean_extra_fuel_fraction"),
+        "max_extra_fuel_fraction": _extreme(rows, "mean_extra_fuel_fraction"),
         "limits": {"envelope_tolerance_kt": limits.envelope_tolerance_kt,
                    "accel_limit_kt_s": limits.accel_limit_kt_s, "bank_deg": limits.bank_deg},
     }
@@ -229,6 +242,12 @@ def _flyability_lines(f: Mapping[str, Any] | None, completed: int) -> list[str]:
     def extreme(e: Mapping[str, Any] | None, spec: str, unit: str) -> str:
         return "n/a (not measured)" if e is None else f"{fmt(e['value'], spec)}{unit} ({e['id']})"
 
+    def fuel(m: Mapping[str, Any] | None) -> str:
+        if m is None:
+            return "n/a (not measured)"
+        tail = "" if m["encounters"] == completed else f" (measured in {m['encounters']} of {completed})"
+        return f"{fmt(100 * m['value'], '.2f')} %{tail}"
+
     lim = f["limits"]
     return ["## Flyability", "",
             "Per encounter, over its flown samples (`nftorch.metrics`; `nftorch audit DIR` checks one run's "
@@ -243,6 +262,9 @@ def _flyability_lines(f: Mapping[str, Any] | None, completed: int) -> list[str]:
             f"- largest acceleration: {extreme(f['max_accel_kt_s'], '.2f', ' kt/s')}",
             f"- largest heading rate: {extreme(f['max_turn_rate_deg_min'], '.1f', ' deg/min')}; largest bank ratio "
             f"(tan of the bank needed over tan {lim['bank_deg']:g} deg): {extreme(f['max_bank_ratio'], '.3f', '')}",
+            f"- extra fuel (OpenAP, A320 unless a scenario names a type, FL350; against the direct route at the filed "
+            f"speed): {fuel(f.get('mean_extra_fuel_fraction'))} mean over encounters; largest encounter mean "
+            f"{extreme(_percent(f.get('max_extra_fuel_fraction')), '.2f', ' %')}",
             ""]
 
 
