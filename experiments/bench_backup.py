@@ -22,7 +22,7 @@ tables and written to ``DIR/bench_backup.md`` and ``DIR/bench_backup.json``:
   escape, and the top operations (``torch.profiler``, self CPU time) of both implementations.
 * ``float64``: the backup alone (``simulate``, float64, ``B = 1``) on ``traffic-A-s5001`` for
   ``simulate_min`` minutes, optimised against reference: largest position difference, separation.
-* ``plan`` (with ``--plan``): one MPC plan step (``MPCPlanner(model=ModelConfig.flyable(law=...)).plan``)
+* ``plan`` (with ``--plan``): one MPC plan step (``MPCPlanner(model=ModelConfig(law=...)).plan``)
   on ``traffic-{plan_aircraft}-s5001``'s initial state with each law.
 """
 
@@ -126,7 +126,7 @@ def problem(n_aircraft: int, crossing_min: float, batch: int, seed: int, order: 
     the candidates' goal parameters ``z`` ``(B, A, 6, 2)`` for ``traffic-{A}-s5001``; with ``order``
     (a permutation of the aircraft), the same problem with the aircraft in that order."""
     scenario = resolve_scenario(f"traffic-{n_aircraft}-s5001")
-    model = ModelConfig.flyable(law="dnf-mvp")
+    model = ModelConfig(law="dnf-mvp")
     alone = simulate(scenario, minutes=crossing_min, model=model).trajectory
     order = torch.arange(n_aircraft) if order is None else order
     scenario = replace(scenario, aircraft=tuple(scenario.aircraft[k] for k in order.tolist()))
@@ -268,7 +268,7 @@ def bench_float64(args: Args, reference) -> dict[str, Any] | None:
     scenario = resolve_scenario(f"traffic-{args.simulate_aircraft}-s5001")
     law = reference.ReferenceMVPLaw
     CONTROL_LAWS.setdefault(law.name, law)
-    runs = {name: simulate(scenario, minutes=args.simulate_min, model=ModelConfig.flyable(law=name))
+    runs = {name: simulate(scenario, minutes=args.simulate_min, model=ModelConfig(law=name))
             for name in ("dnf-mvp", law.name)}
     a, b = (runs[k].trajectory for k in ("dnf-mvp", law.name))
     same_shape = a.states.shape == b.states.shape
@@ -292,7 +292,7 @@ def bench_plan(args: Args, reference) -> dict[str, Any]:
         names.append(reference.ReferenceMVPLaw.name)
     seconds, plans = {}, {}
     for name in names:
-        planner = MPCPlanner(model=ModelConfig.flyable(law=name))
+        planner = MPCPlanner(model=ModelConfig(law=name))
         started = time.perf_counter()
         plans[name], _ = planner.plan(scenario)
         seconds[name] = time.perf_counter() - started
@@ -303,7 +303,7 @@ def bench_plan(args: Args, reference) -> dict[str, Any]:
     if reference is not None:
         out["same_plan_as_reference"] = bool(torch.equal(plans["dnf-mvp"].z, plans[names[-1]].z))
     profiler = cProfile.Profile()
-    planner = MPCPlanner(model=ModelConfig.flyable(law="dnf-mvp"))
+    planner = MPCPlanner(model=ModelConfig(law="dnf-mvp"))
     profiler.enable()
     planner.plan(scenario)
     profiler.disable()

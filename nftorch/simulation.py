@@ -33,10 +33,15 @@ HOLD_INSET_KT = 1e-3
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """The on-board closed loop.
+    """The on-board closed loop: the vehicle, its limits and its law. The default is an airliner in
+    every mode (issue 33): the 30 deg bank limit, the speed envelope always held, 1 kt/s, the filed
+    speed and the on-board MVP backup. :meth:`paper` is the paper's unconstrained vehicle and
+    :meth:`legacy` the default before issue 33.
 
     Attributes:
-        law: registered control-law name (``"dnf-saturated"`` default, ``"dnf"``).
+        law: registered control-law name: ``"dnf-mvp"`` (default: the saturated law with the on-board
+            MVP escape of :mod:`nftorch.physics.backup`), ``"dnf-saturated"`` (the saturated law
+            alone), ``"dnf"``.
         gains: control gains (internal units, see :class:`ControlGains`).
         field: navigation-function parameters (internal units).
         dt_min: integration step in minutes.
@@ -51,13 +56,14 @@ class ModelConfig:
             plan the MPC cleared (no predicted loss of separation over the horizon); without one
             (pure navigation function, a lost or late uplink, a fallback step) the law's speed is
             flown as commanded, down to 0, so the field's braking keeps its avoidance, at speeds no
-            airliner flies. ``always``: in every mode (a flyable vehicle; separation must then be
-            won with flyable manoeuvres). ``off``: never (the paper's vehicle).
+            airliner flies (the default before issue 33). ``always`` (default): in every mode (a
+            flyable vehicle; separation must then be won with flyable manoeuvres). ``off``: never (the
+            paper's vehicle).
         accel_limit_kt_s: the vehicle's longitudinal acceleration limit in kt per second, in every
             mode (about 1 kt/s for an airliner in cruise: thrust minus drag over mass), so that a
             speed change takes its real time; a scenario or an aircraft may set its own
-            (``accel_limit_kt_s`` in the scenario file). None: the speed changes as fast as the law
-            commands (the paper's vehicle, and today's default).
+            (``accel_limit_kt_s`` in the scenario file). Default 1 kt/s. None: the speed changes as
+            fast as the law commands (the paper's vehicle, and the default before issue 33).
         fallback_heading_goal_range: on a fallback step (no candidate the MPC could clear: every
             aircraft flies the step's plan without the speed hold), the law steers its heading by the
             field of a goal at most this far ahead (units of the workspace radius; the field's
@@ -87,17 +93,17 @@ class ModelConfig:
             settles at its peak (454-483 kt over the goal domain, above most filed speeds).
     """
 
-    law: str = "dnf-saturated"
+    law: str = "dnf-mvp"
     gains: ControlGains = field(default_factory=ControlGains)
     field: FieldParams = field(default_factory=FieldParams)
     dt_min: float = 0.1
     arrival_radius_nm: float = 2.0
     bank_limit_deg: float | None = 30.0
-    speed_envelope: SpeedEnvelope = SpeedEnvelope.CLEARED_PLANS
-    accel_limit_kt_s: float | None = None
+    speed_envelope: SpeedEnvelope = SpeedEnvelope.ALWAYS
+    accel_limit_kt_s: float | None = 1.0
     fallback_heading_goal_range: float | None = 0.1
     terminal_range_nm: float | None = 20.0
-    filed_speed: bool = False
+    filed_speed: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.dt_min, (int, float)) and math.isfinite(self.dt_min) and 0 < self.dt_min <= 1.0):
@@ -145,7 +151,7 @@ class ModelConfig:
         unconstrained vehicle)."""
         base = cls(gains=ControlGains(k_theta=1.0), field=FieldParams(sensing_range=1.0 / 3.0, boundary_range=None),
                    bank_limit_deg=None, speed_envelope=SpeedEnvelope.OFF, fallback_heading_goal_range=None,
-                   terminal_range_nm=None)
+                   terminal_range_nm=None, law="dnf-saturated", accel_limit_kt_s=None, filed_speed=False)
         return replace(base, **overrides)
 
     @classmethod
@@ -157,15 +163,18 @@ class ModelConfig:
         cannot serve the MPC, whose goals must hold [366, 540] kt: that is :meth:`paper`."""
         base = cls(law="dnf", gains=ControlGains(k_u=0.015, k_b=1.0, k_theta=1.0),
                    field=FieldParams(coupling="product", boundary_range=None), bank_limit_deg=None,
-                   speed_envelope=SpeedEnvelope.OFF, fallback_heading_goal_range=None, terminal_range_nm=None)
+                   speed_envelope=SpeedEnvelope.OFF, fallback_heading_goal_range=None, terminal_range_nm=None,
+                   accel_limit_kt_s=None, filed_speed=False)
         return replace(base, **overrides)
 
     @classmethod
-    def flyable(cls, **overrides) -> "ModelConfig":
-        """The default loop on an aircraft's limits in every mode: the speed envelope always held,
-        a 1 kt/s acceleration limit, the 30 deg bank limit, and the law holding the filed speed
-        (issue 33's vehicle)."""
-        return replace(cls(speed_envelope=SpeedEnvelope.ALWAYS, accel_limit_kt_s=1.0, filed_speed=True), **overrides)
+    def legacy(cls, **overrides) -> "ModelConfig":
+        """The default vehicle before issue 33 (the committed results made before 2026-12-24): the
+        saturated law without the on-board backup, flying its own speed; the speed envelope held only
+        in cleared plans (outside them the field brakes down to 0), no acceleration limit."""
+        base = cls(law="dnf-saturated", speed_envelope=SpeedEnvelope.CLEARED_PLANS, accel_limit_kt_s=None,
+                   filed_speed=False)
+        return replace(base, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -24,7 +24,7 @@ F64 = torch.float64
 
 
 #: the model the hand-written backward covers: the default without the vehicle's bank limit and speed hold
-MANUAL = ModelConfig(bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None)
+MANUAL = ModelConfig.legacy(bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None)
 
 
 def _problem(scenario, batch, n_segments, seed, dtype=F64, model=MANUAL):
@@ -74,12 +74,12 @@ def _assert_same(manual, auto, rtol=1e-9, atol=1e-11):
 MODELS = {
     # the hand-written backward covers the vehicle without a bank limit or speed hold (the default
     # model's limits fall back to autograd: see test_unsupported_models_fall_back)
-    "default": ModelConfig(bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None),
-    "dnf-linear": ModelConfig(law="dnf", bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None),
-    "dnf-reversing": ModelConfig(law="dnf", gains=ControlGains(forward_only=False), bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None),
-    "saturated-reversing": ModelConfig(gains=ControlGains(forward_only=False), bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None),
+    "default": ModelConfig.legacy(bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None),
+    "dnf-linear": ModelConfig.legacy(law="dnf", bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None),
+    "dnf-reversing": ModelConfig.legacy(law="dnf", gains=ControlGains(forward_only=False), bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None),
+    "saturated-reversing": ModelConfig.legacy(gains=ControlGains(forward_only=False), bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None),
     # eq. (11) with p_i on the desired orientation theta_id (issue 15)
-    "saturated-desired-axis": ModelConfig(gains=ControlGains(forward_only=False, p_axis="desired"),
+    "saturated-desired-axis": ModelConfig.legacy(gains=ControlGains(forward_only=False, p_axis="desired"),
                                           bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None),
 }
 
@@ -96,7 +96,7 @@ def test_manual_backward_with_p_on_the_desired_axis():
     """``p_axis="desired"`` (eq. (11)'s p_i on theta_id) on aircraft turned away from their goals, so
     that sgn(p) on theta_id and on theta_i differ: the manual path must take theta_id too."""
     sc = random_encounter(4, seed=5)
-    models = {axis: ModelConfig(gains=ControlGains(forward_only=False, p_axis=axis), bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None)
+    models = {axis: ModelConfig.legacy(gains=ControlGains(forward_only=False, p_axis=axis), bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None)
               for axis in ("desired", "heading")}
     runs = {}
     for axis, model in models.items():
@@ -174,12 +174,12 @@ def test_gradcheck_through_the_manual_backward():
 def test_unsupported_models_fall_back_to_autograd():
     sc = random_encounter(3, seed=1)
     cases = {
-        "product": ModelConfig(field=FieldParams(coupling="product")),
-        "f-term": ModelConfig(field=FieldParams(f_level=0.05), fallback_heading_goal_range=None, terminal_range_nm=None),
-        "wide sensing": ModelConfig(field=FieldParams(sensing_range=1.5), bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None),
-        "bank limit": ModelConfig(speed_envelope="off"),
-        "speed hold": ModelConfig(bank_limit_deg=None),
-        "terminal pursuit": ModelConfig(bank_limit_deg=None, speed_envelope="off"),
+        "product": ModelConfig.legacy(field=FieldParams(coupling="product")),
+        "f-term": ModelConfig.legacy(field=FieldParams(f_level=0.05), fallback_heading_goal_range=None, terminal_range_nm=None),
+        "wide sensing": ModelConfig.legacy(field=FieldParams(sensing_range=1.5), bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None),
+        "bank limit": ModelConfig.legacy(speed_envelope="off"),
+        "speed hold": ModelConfig.legacy(bank_limit_deg=None),
+        "terminal pursuit": ModelConfig.legacy(bank_limit_deg=None, speed_envelope="off"),
     }
     for name, model in cases.items():
         loop, x0, z = _problem(sc, 2, 1, 1, model=model)

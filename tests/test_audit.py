@@ -236,14 +236,15 @@ def test_metrics_of_a_hand_made_trajectory():
 
 
 def test_metrics_of_a_real_run_match_its_audit_and_its_inputs(tmp_path):
-    # the navigation field alone (nftorch.simulate, the default model), written and audited
+    # the navigation field alone (nftorch.simulate) on the vehicle before issue 33, which leaves the
+    # envelope (so every figure is nonzero), written and audited
     from nftorch import simulate
     from nftorch.io import write_run
     from nftorch.scenario import paper3
     from nftorch.simulation import ModelConfig
 
     sc = paper3()
-    result = simulate(sc, model=ModelConfig(), progress=False)
+    result = simulate(sc, model=ModelConfig.legacy(), progress=False)
     m, traj = result.metrics, result.trajectory
     write_run(tmp_path, result.to_dict(), traj, sc, plots=False)
     audit = audit_run(tmp_path)

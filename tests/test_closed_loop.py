@@ -274,7 +274,7 @@ def test_hold_speed_keeps_only_the_held_aircraft_inside_the_envelope(held):
     # two aircraft 120 nm apart flying straight at goals 20 nm ahead: the law brakes them towards ~140 kt
     sc = Scenario("two", 300.0, (Aircraft("AC1", -100.0, 60.0, 0.0, 450.0, -80.0, 60.0, 0.0),
                                   Aircraft("AC2", -100.0, -60.0, 0.0, 450.0, -80.0, -60.0, 0.0)))
-    loop = build_closed_loop(sc, ModelConfig(), torch.float64)
+    loop = build_closed_loop(sc, ModelConfig.legacy(), torch.float64)
     x0, goals = initial_state(sc, torch.float64), loop.destinations[None, :, None, :]
 
     def min_speed(h):
@@ -293,12 +293,12 @@ def test_a_fallback_step_flies_without_the_hold_in_the_fallback_field():
     from nftorch.rollout import fallback_flight
 
     sc = paper3()
-    loop = build_closed_loop(sc, ModelConfig(), torch.float64)
+    loop = build_closed_loop(sc, ModelConfig.legacy(), torch.float64)
     assert loop.speed_range is not None and loop.field.heading_goal_range is None
     flown = fallback_flight(loop)
     assert flown.speed_range is None and flown.field.heading_goal_range == 0.1 and flown.fallback_field is None
     assert flown.field.sensing_range == loop.field.sensing_range  # only the heading's goal range changes
-    plain = build_closed_loop(sc, ModelConfig(fallback_heading_goal_range=None), torch.float64)
+    plain = build_closed_loop(sc, ModelConfig.legacy(fallback_heading_goal_range=None), torch.float64)
     assert fallback_flight(plain).field == plain.field and fallback_flight(plain).speed_range is None
     paper = build_closed_loop(sc, ModelConfig.paper(), torch.float64)
     assert fallback_flight(paper) is paper  # the paper's vehicle: no hold, one field
@@ -311,7 +311,7 @@ def test_a_fallback_step_flies_without_the_hold_in_the_fallback_field():
 
 def test_pure_navigation_function_flies_the_laws_speed_below_the_envelope():
     # no ground plan, no speed hold: near its destination the law slows the aircraft below 366 kt
-    result = simulate(paper3(), 80.0)
+    result = simulate(paper3(), 80.0, ModelConfig.legacy())
     speed = result.trajectory.speeds_kt[0][result.trajectory.active[0]]
     assert float(speed.min()) < 300.0
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from nftorch import MPCConfig, MPCPlanner
+from nftorch import MPCConfig, MPCPlanner, ModelConfig
 from nftorch.config_args import STRUCTURED, add_config_arguments, field_doc, given_options, settings
 from nftorch.errors import ConfigError
 from nftorch.modes import Repair, Select
@@ -74,7 +74,10 @@ def test_a_config_survives_its_json(config):
 def test_a_campaign_file_written_before_the_grouping_reads_as_todays_config():
     old = json.loads(CAMPAIGN.read_text())["planner"]  # the committed 2,000-encounter campaign: flat
     assert "samples" in old and "search" not in old
-    assert MPCConfig.from_dict({**old, "seed": 0}) == MPCConfig()
+    # the vehicle it was flown on: the default before issue 33 (fields added since take their old values)
+    assert MPCConfig.from_dict({**old, "seed": 0}) == MPCConfig(model=ModelConfig.legacy())
+    assert MPCConfig.from_dict({"model": {"bank_limit_deg": 25.0}}).model == ModelConfig(bank_limit_deg=25.0)
+    assert MPCConfig.from_dict(MPCConfig().to_dict()) == MPCConfig()  # today's files read as written
     # a knob that no longer exists is accepted only at the value it always had
     with pytest.raises(ConfigError, match="repair_polish no longer exists"):
         MPCConfig.from_dict({**old, "repair_polish": 2})
@@ -112,7 +115,7 @@ def _other_value(setting, current):
         return None, ("--no-" if current else "--") + setting.name.replace("_", "-")
     if hasattr(kind, "choices"):
         return next(c for c in kind.choices() if c != current), None
-    overrides = {"cost": "distance", "dtype": "float64", "law": "dnf", "proposal": "uniform",
+    overrides = {"cost": "distance", "dtype": "float64", "law": "dnf-saturated", "proposal": "uniform",
                  "sampling_time_min": "1.5", "dt_min": "0.05", "wind_quantile": "0.5", "turn_rate_limit_bank_deg": "25"}
     if setting.name in overrides:
         return overrides[setting.name], None

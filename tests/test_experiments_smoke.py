@@ -58,6 +58,7 @@ CASES = [
     Case("experiments/train_proposal.py", ("--quick", "--out", "{out}"), ("proposal.pt", "proposal.json")),
     Case("experiments/eval_proposal.py", ("--quick", "--checkpoint", "checkpoints/proposal.pt", "--out", "{out}"),
          ("table.md", "results.json", "samples_to_quality.png"), contains=(("table.md", "| learned |"),), slow=True),
+    Case("experiments/bench_backup.py", ("--quick", "--out", "{out}"), ("bench_backup.md", "bench_backup.json"), slow=True),
     Case("experiments/bench.py", ("--quick", "--out", "{out}"), ("bench.md", "bench.json", "performance_scaling.png"),
          contains=(("bench.md", "## "),), slow=True),
     Case("experiments/compare_bluesky.py", ("--scenario", "paper3", "--quick", "--out", "{out}"),

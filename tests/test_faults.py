@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from broken_planners import breakable, direct_planner  # noqa: F401  (fixtures)
-from nftorch import MPCConfig, MPCPlanner, paper3, random_encounter, simulate
+from nftorch import MPCConfig, MPCPlanner, ModelConfig, paper3, random_encounter, simulate
 from nftorch.errors import ConfigError
 from nftorch.faults import Fault, GroundLink, parse_fault
 
@@ -114,9 +114,10 @@ def test_link_loss_sweep_keeps_separation(fault, seed):
 def test_link_loss_sweep_needs_the_plan(direct_planner):
     """The sweep's encounter tells a planner from none: the field alone loses separation there, and
     so does a planner that flies the direct plan at every step (tests/broken_planners.py)."""
-    assert simulate(_cluster(), 6.0).metrics.los_count > 0
-    result = MPCPlanner(samples=16, horizon=3, max_minutes=6.0).run(_cluster(), progress=False,
-                                                                    faults=["link-loss:3-30"])
+    # on the vehicle before issue 33, whose field brakes: the default's on-board backup keeps 5 nm here
+    assert simulate(_cluster(), 6.0, ModelConfig.legacy()).metrics.los_count > 0
+    result = MPCPlanner(samples=16, horizon=3, max_minutes=6.0, model=ModelConfig.legacy()).run(
+        _cluster(), progress=False, faults=["link-loss:3-30"])
     assert result.metrics.los_count > 0
 
 
@@ -173,11 +174,12 @@ def test_expected_value_mode_evaluates_k_realisations_in_one_batch():
 
 
 def test_only_aircraft_flying_a_cleared_plan_hold_the_envelope():
-    # AC1 never receives a plan: it flies the law's speed (which slows it below 366 kt towards its
-    # destination); the others fly cleared plans and hold [366, 540] kt in every non-fallback step
+    # on the vehicle before issue 33 (the envelope held on cleared plans only): AC1 never receives a
+    # plan: it flies the law's speed (which slows it below 366 kt towards its destination); the others
+    # fly cleared plans and hold [366, 540] kt in every non-fallback step
     sc = random_encounter(3, seed=302)
-    result = MPCPlanner(samples=16, horizon=3, max_minutes=60.0, seed=0).run(sc, progress=False,
-                                                                            faults=["no-plan:AC1"])
+    result = MPCPlanner(samples=16, horizon=3, max_minutes=60.0, seed=0, model=ModelConfig.legacy()).run(
+        sc, progress=False, faults=["no-plan:AC1"])
     traj, s = result.trajectory, result.config.steps_per_segment
     speed, flying = traj.speeds_kt[0, :, 1:], traj.active[0, :, :-1]
     assert float(speed[0][flying[0]].min()) < 366.0 - 1.0
@@ -240,16 +242,20 @@ def test_a_link_aware_ground_clears_the_others_against_an_aircraft_it_cannot_rea
     # BAW2591 never receives a plan and flies its field to its destination. Planned as if it flew the
     # plan, the others pass within 5 nm of it; predicted as it flies, they are cleared against it.
     sc = _cluster()
-    blind = MPCPlanner(link_aware=False).run(sc, progress=False, faults=["no-plan:BAW2591"])
-    aware = MPCPlanner().run(sc, progress=False, faults=["no-plan:BAW2591"])
+    # (on the vehicle before issue 33: the default's on-board backup keeps the blind plan apart too)
+    blind = MPCPlanner(link_aware=False, model=ModelConfig.legacy()).run(sc, progress=False, faults=["no-plan:BAW2591"])
+    aware = MPCPlanner(model=ModelConfig.legacy()).run(sc, progress=False, faults=["no-plan:BAW2591"])
     assert blind.metrics.los_count > 0
     assert aware.metrics.los_count == 0 and aware.metrics.all_arrived
     assert len(aware.fallback_steps) == 0
 
 
 def test_a_link_aware_plan_predicts_the_unreached_aircraft_as_it_flies():
+    # on the vehicle before issue 33, whose law speed differs from a plan's (at the filed speed the
+    # unreached aircraft's field and the plan fly paper3's first segment within 1 nm of each other)
     sc = paper3()
-    planner = MPCPlanner(**SMALL)
+    small = {**SMALL, "model": ModelConfig.legacy()}
+    planner = MPCPlanner(**small)
     result = planner.run(sc, progress=False, faults=["no-plan:AC2"])
     flown = result.trajectory.positions_nm[0, 1]  # AC2, as flown
     s = result.config.steps_per_segment
@@ -260,11 +266,11 @@ def test_a_link_aware_plan_predicts_the_unreached_aircraft_as_it_flies():
 
     link = Link((parse_fault("no-plan:AC2"),), sc.ids, result.config.horizon)
     loop = planner.closed_loop(sc, torch.float64)
-    plan, _ = MPCPlanner(**SMALL).plan(sc, initial_state(sc, torch.float64)[0], internal=True,
+    plan, _ = MPCPlanner(**small).plan(sc, initial_state(sc, torch.float64)[0], internal=True,
                                        unplanned=Unplanned(*link.unplanned(0, 0.0, loop.destinations)))
     predicted = plan.predicted.positions_nm[0, 1, : s + 1].double()
     assert float((predicted - flown[: s + 1]).norm(dim=-1).max()) < 0.05
-    blind, _ = MPCPlanner(**SMALL).plan(sc)
+    blind, _ = MPCPlanner(**small).plan(sc)
     assert float((blind.predicted.positions_nm[0, 1, : s + 1].double() - flown[: s + 1]).norm(dim=-1).max()) > 1.0
 
 

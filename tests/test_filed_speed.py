@@ -28,20 +28,20 @@ def _flying_speeds(traj) -> torch.Tensor:
 
 @pytest.mark.parametrize("filed_kt", [380.0, 420.0, 520.0])
 def test_an_aircraft_alone_flies_its_filed_speed_within_one_percent(filed_kt):
-    speeds = _flying_speeds(simulate(_alone(filed_kt), minutes=30, model=ModelConfig.flyable()).trajectory)
+    speeds = _flying_speeds(simulate(_alone(filed_kt), minutes=30, model=ModelConfig()).trajectory)
     assert float(speeds.max()) <= filed_kt + 1e-6
     assert float(speeds.min()) >= 0.99 * filed_kt  # 520 kt too: above the law's own settled speed
 
 
 def test_without_the_filed_speed_the_law_settles_at_its_own_speed():
-    slow = _flying_speeds(simulate(_alone(380.0), minutes=30, model=ModelConfig.flyable(filed_speed=False)).trajectory)
-    fast = _flying_speeds(simulate(_alone(520.0), minutes=30, model=ModelConfig.flyable(filed_speed=False)).trajectory)
+    slow = _flying_speeds(simulate(_alone(380.0), minutes=30, model=ModelConfig(filed_speed=False)).trajectory)
+    fast = _flying_speeds(simulate(_alone(520.0), minutes=30, model=ModelConfig(filed_speed=False)).trajectory)
     assert float(slow[-1]) > 1.1 * 380.0 and float(fast[-1]) < 0.97 * 520.0
 
 
 def test_planned_aircraft_are_never_faster_than_filed_and_unconflicted_ones_hold_it():
     scenario = resolve_scenario("paper3")
-    result = MPCPlanner(samples=20, search_rounds=1, max_minutes=12.0, model=ModelConfig.flyable()).run(scenario)
+    result = MPCPlanner(samples=20, search_rounds=1, max_minutes=12.0, model=ModelConfig()).run(scenario)
     speed, flying = result.trajectory.speeds_kt[0].double(), result.trajectory.active[0]
     filed = torch.tensor([a.speed_kt for a in scenario.aircraft], dtype=torch.float64).unsqueeze(-1)
     assert bool((speed[flying] <= filed.expand_as(speed)[flying] + 1e-6).all())
@@ -66,19 +66,19 @@ def test_the_law_brings_a_speed_above_filed_down_and_holds_one_below():
 def test_the_filed_speed_is_per_aircraft():
     sc = Scenario("two", 300.0, (Aircraft("A", -140.0, 0.0, 0.0, 400.0, 140.0, 0.0, 0.0),
                                  Aircraft("B", -140.0, 50.0, 0.0, 500.0, 140.0, 50.0, 0.0)))
-    loop = build_closed_loop(sc, ModelConfig.flyable())
+    loop = build_closed_loop(sc, ModelConfig())
     assert (loop.filed_speed.flatten() * 300.0 * 60.0).tolist() == pytest.approx([400.0, 500.0])
-    assert build_closed_loop(sc, ModelConfig()).filed_speed is None
+    assert build_closed_loop(sc, ModelConfig.legacy()).filed_speed is None
     assert adjoint.supported(loop) is not None
-    speeds = simulate(sc, minutes=20, model=ModelConfig.flyable()).trajectory.speeds_kt[0, :, -1]
+    speeds = simulate(sc, minutes=20, model=ModelConfig()).trajectory.speeds_kt[0, :, -1]
     assert speeds.tolist() == pytest.approx([400.0, 500.0], rel=0.01)
 
 
 def test_the_filed_speed_needs_a_bounded_law():
     with pytest.raises(ConfigError, match="cruise bound"):
-        ModelConfig.flyable(law="dnf")
+        ModelConfig(law="dnf")
     assert MPCConfig().with_options(filed_speed=True).model.filed_speed
-    assert ModelConfig.paper().filed_speed is False and ModelConfig.flyable().filed_speed is True
+    assert ModelConfig.paper().filed_speed is False and ModelConfig().filed_speed is True
 
 
 def _straight(speeds_kt: list[float], minutes: float = 3.0, dt: float = 0.1) -> Trajectory:

@@ -341,8 +341,8 @@ def test_the_culled_backup_flies_the_reference_trajectories(monkeypatch):
     # float64, the backup alone: the two implementations fly the same trajectories up to rounding
     monkeypatch.setitem(CONTROL_LAWS, ReferenceMVPLaw.name, ReferenceMVPLaw)
     sc = ring(12, radius_nm=60.0)
-    runs = [simulate(sc, minutes=20, model=ModelConfig.flyable(law=name)) for name in ("dnf-mvp", ReferenceMVPLaw.name)]
-    plain = simulate(sc, minutes=20, model=ModelConfig.flyable(law="dnf-saturated"))
+    runs = [simulate(sc, minutes=20, model=ModelConfig(law=name)) for name in ("dnf-mvp", ReferenceMVPLaw.name)]
+    plain = simulate(sc, minutes=20, model=ModelConfig(law="dnf-saturated"))
     a, b = (r.trajectory for r in runs)
     assert not torch.equal(a.states, plain.trajectory.states)  # the backup acted
     assert a.states.shape == b.states.shape and torch.equal(a.active, b.active)
@@ -364,8 +364,8 @@ def test_without_conflict_the_backup_flies_the_default_law_bit_for_bit():
     # three aircraft on parallel tracks 30 nm apart, never within a zone of one another
     sc = Scenario("parallel", 300.0, tuple(
         Aircraft(f"AC{k}", -150.0, 30.0 * k, 0.0, 430.0 + 10 * k, 150.0, 30.0 * k, 0.0) for k in range(3)))
-    plain = simulate(sc, minutes=50, model=ModelConfig.flyable(law="dnf-saturated"))
-    backup = simulate(sc, minutes=50, model=ModelConfig.flyable(law="dnf-mvp"))
+    plain = simulate(sc, minutes=50, model=ModelConfig(law="dnf-saturated"))
+    backup = simulate(sc, minutes=50, model=ModelConfig(law="dnf-mvp"))
     assert plain.metrics.all_arrived
     assert torch.equal(plain.trajectory.states, backup.trajectory.states)
     assert torch.equal(plain.trajectory.inputs, backup.trajectory.inputs)
@@ -374,9 +374,9 @@ def test_without_conflict_the_backup_flies_the_default_law_bit_for_bit():
 
 def test_the_backup_keeps_a_head_on_pair_apart_within_the_vehicle_limits():
     sc = _head_on(60.0)
-    plain = simulate(sc, minutes=12, model=ModelConfig.flyable(law="dnf-saturated"))
+    plain = simulate(sc, minutes=12, model=ModelConfig(law="dnf-saturated"))
     assert plain.metrics.los_count == 1 and plain.metrics.min_separation_nm < 3.0  # measured 2.77 nm
-    backup = simulate(sc, minutes=12, model=ModelConfig.flyable(law="dnf-mvp"))
+    backup = simulate(sc, minutes=12, model=ModelConfig(law="dnf-mvp"))
     m = backup.metrics
     assert m.los_count == 0 and m.min_separation_nm > ZONE - 0.01  # measured 6.0012 nm (6.0006 before the escapes)
     # the limits hold: speed envelope, 1 kt/s, turn rate at most g tan 30 deg / V
@@ -408,9 +408,9 @@ def test_a_converging_ring_keeps_separation_by_turning_the_cancelled_push(monkey
     # cancelled part flown as a turn to the left the ring rotates (measured 6.000 nm, all home)
     monkeypatch.setitem(CONTROL_LAWS, _PlainMVPLaw.name, _PlainMVPLaw)
     sc = ring(28, radius_nm=80.0)
-    plain = simulate(sc, minutes=25, model=ModelConfig.flyable(law=_PlainMVPLaw.name)).metrics
+    plain = simulate(sc, minutes=25, model=ModelConfig(law=_PlainMVPLaw.name)).metrics
     assert plain.los_count > 0 and plain.min_separation_nm < 4.6
-    m = simulate(sc, minutes=25, model=ModelConfig.flyable(law="dnf-mvp")).metrics
+    m = simulate(sc, minutes=25, model=ModelConfig(law="dnf-mvp")).metrics
     assert m.los_count == 0 and m.min_separation_nm > ZONE - 0.01 and m.all_arrived
     assert m.max_accel_kt_s <= 1.0 + 1e-9 and m.max_bank_ratio <= 1.0 + 1e-9
     assert m.min_speed_kt >= 366.0 - 1e-6 and m.max_speed_kt <= 540.0 + 1e-6
@@ -459,7 +459,7 @@ def test_gradients_through_a_backup_rollout_are_finite():
     from nftorch.rollout import rollout
 
     sc = ring(8, radius_nm=60.0)
-    planner = MPCPlanner(model=ModelConfig.flyable(law="dnf-mvp"))
+    planner = MPCPlanner(model=ModelConfig(law="dnf-mvp"))
     ctx = planner.context(sc)
     loop = planner.closed_loop(sc, torch.float64)
     z = torch.rand(4, 8, 1, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64).requires_grad_(True)

@@ -49,7 +49,7 @@ def test_the_near_pair_rollout_flies_the_dense_one(dtype, monkeypatch):
     used = []
     real = rollout_module._near_pairs
     monkeypatch.setattr(rollout_module, "_near_pairs", lambda *a: used.append(real(*a)) or used[-1])
-    near, dense = _rollouts(resolve_scenario("traffic-24-s3"), ModelConfig.flyable(law="dnf-mvp"), dtype)
+    near, dense = _rollouts(resolve_scenario("traffic-24-s3"), ModelConfig(), dtype)
     assert used and all(p.i.numel() < 24 * 23 for p in used)  # a strict subset of the pairs each chunk
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     assert torch.allclose(near.states, dense.states, rtol=0, atol=tol)

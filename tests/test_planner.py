@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from broken_planners import breakable  # noqa: F401  (a fixture)
-from nftorch import GoalDomain, MPCConfig, MPCPlanner, paper3, paper6, random_encounter
+from nftorch import GoalDomain, MPCConfig, MPCPlanner, ModelConfig, paper3, paper6, random_encounter
 from nftorch.errors import ConfigError
 from nftorch.goals import goals_from_params
 from nftorch.scenario import Scenario
@@ -94,16 +94,17 @@ def test_warm_start_puts_the_shifted_previous_plan_first():
     That plan is feasible there (finite cost), so the comparison tells a warm start from none.
     """
     sc = paper3()
-    first = MPCPlanner(**{**SMALL, "max_minutes": 6.0}).run(sc, progress=False)
+    small = {**SMALL, "model": ModelConfig.legacy()}  # at the filed speed both first candidates fly straight: equal costs
+    first = MPCPlanner(**{**small, "max_minutes": 6.0}).run(sc, progress=False)
     state, active, previous = first.step_states()[1], first.step_active()[1], first.applied_z[0]
     shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1)
-    planner = MPCPlanner(**SMALL)
+    planner = MPCPlanner(**small)
     _, ev = planner.evaluate(sc, state, shifted.unsqueeze(0), active)
     expected = float(ev.value[0])
     assert math.isfinite(expected)
     _, info = planner.plan(sc, state, active, previous, internal=True)
     assert info.cost_history[0] == pytest.approx(expected, rel=1e-9)
-    _, cold = MPCPlanner(**{**SMALL, "warm_start": False}).plan(sc, state, active, previous, internal=True)
+    _, cold = MPCPlanner(**{**small, "warm_start": False}).plan(sc, state, active, previous, internal=True)
     assert cold.cost_history[0] != pytest.approx(expected, rel=1e-6)
 
 
@@ -181,10 +182,13 @@ def test_paper6_straightness_cost_reproduces_section_vc():
 
 
 def test_float64_planning_agrees_with_float32_on_the_outcome():
-    """Same decisions, costs and flown tracks up to float32 rounding; the same candidates score alike."""
+    """Same decisions, costs and flown tracks up to float32 rounding; the same candidates score alike.
+    On the vehicle before issue 33: at the filed speed paper3's candidates tie (all fly the same while
+    nothing is in conflict), and rounding breaks the ties differently."""
     sc = paper3()
-    r32 = MPCPlanner(dtype="float32", **SMALL).run(sc, progress=False)
-    r64 = MPCPlanner(dtype="float64", **SMALL).run(sc, progress=False)
+    small = {**SMALL, "model": ModelConfig.legacy()}
+    r32 = MPCPlanner(dtype="float32", **small).run(sc, progress=False)
+    r64 = MPCPlanner(dtype="float64", **small).run(sc, progress=False)
     assert r32.mpc_steps == r64.mpc_steps == 5
     assert r64.metrics.los_count == 0 and r32.metrics.los_count == 0
     assert [i.best_index for i in r32.plan_infos] == [i.best_index for i in r64.plan_infos]
@@ -194,8 +198,8 @@ def test_float64_planning_agrees_with_float32_on_the_outcome():
     # identical candidates (uniform draws, float64, cast by each planner) from one state
     z = torch.rand(64, 3, SMALL["horizon"], 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     state = initial_state(sc)[0]
-    _, e32 = MPCPlanner(dtype="float32", **SMALL).evaluate(sc, state, z.float())
-    _, e64 = MPCPlanner(dtype="float64", **SMALL).evaluate(sc, state, z)
+    _, e32 = MPCPlanner(dtype="float32", **small).evaluate(sc, state, z.float())
+    _, e64 = MPCPlanner(dtype="float64", **small).evaluate(sc, state, z)
     both = e32.feasible & e64.feasible
     assert both.sum() >= 10 and (e32.feasible == e64.feasible).float().mean() >= 0.9
     torch.testing.assert_close(e32.value[both].double(), e64.value[both], rtol=1e-6, atol=0)

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from nftorch import MPCPlanner, paper3
+from nftorch import MPCPlanner, ModelConfig, paper3
 
 from nftorch.errors import ConfigError
 from nftorch.refine import RefineConfig, SoftCostTemps, hinge, huber_abs, refine, soft_cost
@@ -126,8 +126,14 @@ def test_refine_config_validation():
         soft_cost("nope", None, None)
 
 
+# Refinement on paper3 is measured on the vehicle before issue 33 (ModelConfig.legacy()): at the filed
+# speed an aircraft with nothing in conflict flies the same whatever its goals, so paper3's cost is flat
+# in them (every candidate ties) and has no gradient to descend: refinement on the default is issue 34's.
+LEGACY = ModelConfig.legacy()
+
+
 def test_lbfgs_lowers_the_softened_cost_and_improves_planned_steps():
-    planner = MPCPlanner(samples=32, cost="distance", dtype="float64")
+    planner = MPCPlanner(samples=32, cost="distance", dtype="float64", model=LEGACY)
     sc = paper3()
     state = initial_state(sc)[0]
     ctx = planner.cost_context(sc)
@@ -144,7 +150,7 @@ def test_lbfgs_lowers_the_softened_cost_and_improves_planned_steps():
     assert float(objective(refined)) < start - 1.0
     assert ((refined > 0) & (refined < 1)).all()
     for seed in range(2):
-        cfg = dict(samples=8, horizon=2, seed=seed)
+        cfg = dict(samples=8, horizon=2, seed=seed, model=LEGACY)
         lbfgs = MPCPlanner(**cfg, refine=RefineConfig(steps=3, optimizer="lbfgs", lr=0.5, top_k=2))
         plan, info = lbfgs.plan(sc)
         assert info.refined and info.best_cost < info.sampled_cost == MPCPlanner(**cfg).plan(sc)[1].best_cost
@@ -192,8 +198,9 @@ def test_the_refiner_returns_its_best_iterate_and_never_a_plan_worse_than_its_st
     sc = paper3()
     # the paper's uniform proposal: 16 drawn candidates (the default's local proposal flies only its
     # anchors here, paper3 having no encounter within a 3-segment horizon)
-    cfg = MPCConfig().with_options(samples=16, horizon=3, cost="distance", dtype="float64", proposal="uniform",
-                    refine=RefineConfig(steps=6, top_k=3, lr=lr, optimizer=optimizer))
+    cfg = MPCConfig(model=LEGACY).with_options(samples=16, horizon=3, cost="distance", dtype="float64",
+                                               proposal="uniform",
+                                               refine=RefineConfig(steps=6, top_k=3, lr=lr, optimizer=optimizer))
     predictor = Predictor(cfg, make_cost(cfg.cost), LoopCache(cfg))
     ctx = predictor.context(sc, initial_state(sc)[0])
     sampled = PlanStep(cfg, make_proposal(cfg.search.proposal), predictor).sample(ctx, None,

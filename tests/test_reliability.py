@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from broken_planners import breakable, direct_planner  # noqa: F401  (fixtures)
-from nftorch import MPCPlanner, Scenario, paper3, random_encounter, simulate
+from nftorch import MPCPlanner, ModelConfig, Scenario, paper3, random_encounter, simulate
 from nftorch.cli import main
 from nftorch.errors import NumericalError
 from nftorch.scenario import load_scenario
@@ -64,7 +64,10 @@ def _thirty_aircraft():
     return sc
 
 
-THIRTY = dict(samples=8, horizon=2, max_minutes=9.0)
+#: the vehicle before issue 33 (ModelConfig.legacy()): its pairs lose separation within 2-3 min, which the
+#: field's braking can avoid and a flyable vehicle cannot without the on-board backup, with which the
+#: direct plan keeps 5 nm too (the encounter would not tell a planner from none)
+THIRTY = dict(samples=8, horizon=2, max_minutes=9.0, model=ModelConfig.legacy())
 
 
 @pytest.mark.usefixtures("breakable")
@@ -73,7 +76,7 @@ def test_thirty_aircraft():
     planner keeps 5 nm (measured 5.30 nm; planner seeds 0-4 in float32 and float64: 5.05-5.30), a
     planner flying the direct plan does not (4.86 nm: the test below)."""
     sc = _thirty_aircraft()
-    nf = simulate(sc, 9.0)
+    nf = simulate(sc, 9.0, THIRTY["model"])
     assert torch.isfinite(nf.trajectory.states).all() and nf.metrics.los_count > 0
     mpc = MPCPlanner(**THIRTY).run(sc, progress=False)
     assert torch.isfinite(mpc.trajectory.states).all()

@@ -311,8 +311,9 @@ def test_a_fallback_step_is_flown_in_the_field_its_candidates_were_scored_in(fal
     # head-on 10 nm apart: no held plan keeps 5 nm, so the step re-scores its candidates without the
     # hold (in the fallback field) and every aircraft flies the chosen one that way
     sc = _head_on(10.0)
+    # (on the vehicle before issue 33: fallback steps fly without the hold; the default's backup clears a plan)
     cfg = MPCConfig().with_options(samples=24, search_rounds=2, repair_rounds=0, max_minutes=3.0, seed=0,
-                    model=ModelConfig(fallback_heading_goal_range=fallback_range))
+                    model=ModelConfig.legacy(fallback_heading_goal_range=fallback_range))
     result = MPCPlanner(cfg).run(sc)
     plan, info = MPCPlanner(cfg).plan(sc, initial_state(sc)[0], None, None, internal=True)
     assert not info.speed_hold and not result.plan_infos[0].speed_hold
@@ -321,7 +322,7 @@ def test_a_fallback_step_is_flown_in_the_field_its_candidates_were_scored_in(fal
     torch.testing.assert_close(flown, plan.predicted.positions_nm[0, :, : flown.shape[1]].double(), rtol=0, atol=1e-3)
     assert result.metrics.los_count == 0
     # the heading steered by a goal 30 nm ahead, not 150: the pair turns less and gets on further
-    plain = MPCPlanner(replace(cfg, model=ModelConfig(fallback_heading_goal_range=None))).run(sc).trajectory
+    plain = MPCPlanner(replace(cfg, model=ModelConfig.legacy(fallback_heading_goal_range=None))).run(sc).trajectory
     progress = float(flown[0, -1, 0] - flown[0, 0, 0])
     plain_progress = float(plain.positions_nm[0, 0, -1, 0] - plain.positions_nm[0, 0, 0, 0])
     if fallback_range is None:
@@ -356,7 +357,8 @@ def test_the_closed_loop_flies_a_fallback_step_in_the_field_its_plan_names(plain
 @pytest.mark.parametrize("repair", ["min-conflict", "min-conflict-merge"])
 def test_min_conflict_repair_redraws_one_conflicting_aircraft_of_the_least_violating_candidate(repair):
     sc, state = _no_feasible_plan()
-    planner = MPCPlanner(MPCConfig().with_options(samples=60, search_rounds=3, repair_rounds=2, repair_mode=repair))
+    planner = MPCPlanner(MPCConfig(model=ModelConfig.legacy()).with_options(samples=60, search_rounds=3, repair_rounds=2,
+                                                                          repair_mode=repair))
     ctx, start, candidates = _stages(planner, sc, state)
     assert not candidates.any_feasible
     planner._step.repair(ctx, start, candidates, planner.generator)
@@ -430,7 +432,8 @@ def test_destination_near_the_workspace_edge_is_captured_on_the_first_approach()
     # the paper's workspace term, felt everywhere, turns the final approach 2 nm aside: it misses
     # the 2 nm arrival disc and circles (what traffic-25-s1001 did for 90 minutes)
     # (without the terminal pursuit, which steers the last 20 nm at the destination itself)
-    paper_boundary = ModelConfig(field=replace(ModelConfig().field, boundary_range=None), terminal_range_nm=None)
+    # (on the vehicle before issue 33, whose law speed varies)
+    paper_boundary = ModelConfig.legacy(field=replace(ModelConfig().field, boundary_range=None), terminal_range_nm=None)
     assert not MPCPlanner(MPCConfig(max_minutes=10.0, model=paper_boundary)).run(_near_edge_approach()).metrics.all_arrived
     pursued = replace(paper_boundary, terminal_range_nm=20.0)
     assert MPCPlanner(MPCConfig(max_minutes=10.0, model=pursued)).run(_near_edge_approach()).metrics.all_arrived
@@ -478,7 +481,8 @@ def test_a_fallback_step_flies_the_fallback_choice_of_its_unheld_candidates(tole
 
     monkeypatch.setattr(step_module, "fallback_choice", choice)
     sc, state = _no_feasible_plan()
-    planner = MPCPlanner(MPCConfig().with_options(samples=60, search_rounds=3, fallback_tolerance=tolerance))
+    planner = MPCPlanner(MPCConfig(model=ModelConfig.legacy()).with_options(samples=60, search_rounds=3,
+                                                                          fallback_tolerance=tolerance))
     sampled = _sample(planner, sc, state)
     assert sampled.fallback and not sampled.held  # re-scored without the speed hold, as flown
     # AC1 and AC2 start 3 nm apart: in the fallback field the plan intrudes within the first segment,

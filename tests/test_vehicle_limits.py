@@ -54,27 +54,29 @@ def test_the_limit_comes_from_the_aircraft_the_scenario_or_the_model():
     no_scenario_limit = Scenario("t", 300.0, sc.aircraft)
     assert build_closed_loop(no_scenario_limit, ModelConfig(accel_limit_kt_s=1.0)).accel_max[1, 0] == pytest.approx(
         accel_internal(1.0, 300.0))
-    assert build_closed_loop(no_scenario_limit, ModelConfig()).accel_max[1, 0] == math.inf  # only A has one
-    assert build_closed_loop(resolve_scenario("paper3"), ModelConfig()).accel_max is None
+    assert build_closed_loop(no_scenario_limit, ModelConfig(accel_limit_kt_s=None)).accel_max[1, 0] == math.inf  # only A has one
+    assert build_closed_loop(resolve_scenario("paper3"), ModelConfig(accel_limit_kt_s=None)).accel_max is None
+    assert build_closed_loop(resolve_scenario("paper3"), ModelConfig()).accel_max.flatten().tolist() == pytest.approx(
+        [accel_internal(1.0, 300.0)] * 3)  # the default vehicle: 1 kt/s
     assert Scenario.from_dict(sc.to_dict()) == sc and "accel_limit_kt_s" not in no_scenario_limit.to_dict()
     with pytest.raises(ScenarioError, match="accel_limit_kt_s"):
         Aircraft("A", 0.0, 0.0, 0.0, 450.0, 50.0, 0.0, 0.0, accel_limit_kt_s=0.0)
     with pytest.raises(ConfigError, match="accel_limit_kt_s"):
         ModelConfig(accel_limit_kt_s=-1.0)
-    assert "acceleration" in adjoint.supported(build_closed_loop(sc, ModelConfig(
-        bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None)))
+    assert "acceleration" in adjoint.supported(build_closed_loop(sc, ModelConfig.legacy(
+        bank_limit_deg=None, speed_envelope="off", terminal_range_nm=None, accel_limit_kt_s=1.0)))
 
 
 def test_the_field_alone_brakes_below_the_envelope_unless_the_vehicle_holds_it():
     sc = _head_on(60.0)
     lo, hi = sc.speed_limits_kt
-    free = simulate(sc, minutes=6.0).trajectory
+    free = simulate(sc, minutes=6.0, model=ModelConfig.legacy()).trajectory
     assert float(free.speeds_kt[0].min()) < lo - 50.0  # the field brakes hard, at tens of kt/s
     assert float(_speed_changes_kt_s(free).max()) > 5.0
-    held = simulate(sc, minutes=6.0, model=ModelConfig(speed_envelope="always")).trajectory
+    held = simulate(sc, minutes=6.0, model=ModelConfig.legacy(speed_envelope="always")).trajectory
     speed = held.speeds_kt[0][held.active[0]]
     assert float(speed.min()) >= lo - 0.5 and float(speed.max()) <= hi + 0.5  # the envelope, at any rate
-    flyable = simulate(sc, minutes=6.0, model=ModelConfig.flyable()).trajectory
+    flyable = simulate(sc, minutes=6.0).trajectory  # the default vehicle
     speed = flyable.speeds_kt[0][flyable.active[0]]
     assert float(speed.min()) >= lo - 0.5 and float(speed.max()) <= hi + 0.5
     assert float(_speed_changes_kt_s(flyable).max()) <= 1.0 + 1e-6
@@ -85,7 +87,7 @@ def test_a_fallback_step_is_flown_on_the_vehicles_limits_too():
     # the envelope and the acceleration limit there as everywhere
     sc = _head_on(10.0)
     result = MPCPlanner(samples=24, search_rounds=2, repair_rounds=0, max_minutes=6.0,
-                        model=ModelConfig.flyable()).run(sc)
+                        model=ModelConfig(law="dnf-saturated")).run(sc)
     assert result.fallback_steps
     traj = result.trajectory
     speed = traj.speeds_kt[0][traj.active[0]]
@@ -103,4 +105,9 @@ def test_the_paper_preset_keeps_the_unconstrained_vehicle():
 
     paper = MPCConfig.paper().model
     assert paper.speed_envelope == "off" and paper.accel_limit_kt_s is None and paper.bank_limit_deg is None
-    assert ModelConfig().accel_limit_kt_s is None and ModelConfig().speed_envelope == "cleared-plans"
+    assert paper.filed_speed is False and paper.law == "dnf-saturated"
+    default = ModelConfig()
+    assert default.accel_limit_kt_s == 1.0 and default.speed_envelope == "always" and default.bank_limit_deg == 30.0
+    assert default.filed_speed and default.law == "dnf-mvp"
+    legacy = ModelConfig.legacy()
+    assert legacy.accel_limit_kt_s is None and legacy.speed_envelope == "cleared-plans" and not legacy.filed_speed

@@ -403,6 +403,13 @@ OPTIONS: dict[str, str] = {
     "filed_speed": "model.filed_speed",
 }
 
+#: the keys every vehicle nftorch has written has (``ModelConfig.to_dict``): a model object with all of
+#: them is a whole vehicle as a run wrote it, not a partial one a user wrote
+WRITTEN_MODEL_KEYS = ("law", "gains", "field", "dt_min", "arrival_radius_nm", "bank_limit_deg")
+#: vehicle fields added since the first files were written, with the value a whole vehicle written
+#: before them had (issue 33): such a file reads as the vehicle that flew it, not as today's default
+MODEL_FIELDS_SINCE = {"accel_limit_kt_s": None, "filed_speed": False}
+
 #: flat options of grouped-away settings that no longer exist, with the only value they may hold in
 #: an old campaign file (the value they had whenever a committed result was made)
 RETIRED = {"repair_min_gain": None, "repair_polish": 0, "clear_segments": None, "direct_ranges": [1.0, 0.85, 0.7]}
@@ -427,6 +434,9 @@ def build_config(data: Mapping[str, Any], where: str = "planner config") -> MPCC
         model = dict(model)
         data["model"] = {**model, "speed_envelope": "cleared-plans" if model.pop("speed_saturation") else "off"}
         del data["model"]["speed_saturation"]
+    model = data.get("model")
+    if isinstance(model, Mapping) and all(k in model for k in WRITTEN_MODEL_KEYS):  # a whole vehicle, as written
+        data["model"] = {**MODEL_FIELDS_SINCE, **model}
     top = {f.name for f in fields(MPCConfig)}
     grouped = {k: v for k, v in data.items() if k in top}
     flat = {k: v for k, v in data.items() if k not in top}
