@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from nftorch import MPCPlanner, ModelConfig, paper3
+from nftorch import MPCConfig, MPCPlanner, ModelConfig, paper3
 
 from nftorch.errors import ConfigError
 from nftorch.refine import RefineConfig, SoftCostTemps, hinge, huber_abs, refine, soft_cost
@@ -189,7 +189,6 @@ def test_the_refiner_returns_its_best_iterate_and_never_a_plan_worse_than_its_st
     points at the iterate it returns, and that iterate is the best under the hard cost of all it
     saw, never worse than the sampled plan. With lr 1 Adam's best iterate is an early one; with lr 3
     refinement only makes things worse and the sampled plan is kept."""
-    from nftorch import MPCConfig
     from nftorch.costs import make_cost
     from nftorch.costs import ranking
     from nftorch.planner import LoopCache, PlanStep, Predictor, RefinementResult, Refiner
@@ -230,3 +229,27 @@ def test_the_refiner_returns_its_best_iterate_and_never_a_plan_worse_than_its_st
         assert 0 <= result.best_iteration < evaluations  # an earlier iterate beats the last ones
     if (optimizer, lr) == ("adam", 3.0):
         assert not result.refined
+
+
+def test_a_fallback_step_is_refined_on_the_loop_it_is_flown_in():
+    """A fallback step is flown without the speed hold (the vehicle before issue 33): its refined
+    plans must be predicted and scored that way too, not with the hold of a cleared plan."""
+    from nftorch.costs import make_cost
+    from nftorch.planner import LoopCache, PlanStep, Predictor, Refiner
+    from nftorch.proposals import make_proposal
+    from nftorch.scenario import Aircraft, Scenario
+
+    sc = Scenario("head-on", 300.0, (Aircraft("AC1", -5.0, 0.0, 0.0, 450.0, 200.0, 0.0, 0.0),
+                                     Aircraft("AC2", 5.0, 0.0, 180.0, 450.0, -200.0, 0.0, 180.0)))
+    cfg = MPCConfig(model=LEGACY).with_options(samples=24, search_rounds=2, repair_rounds=0, horizon=3, seed=0,
+                                               dtype="float64", refine=RefineConfig(steps=2, top_k=2, lr=0.5))
+    predictor = Predictor(cfg, make_cost(cfg.cost), LoopCache(cfg))
+    ctx = predictor.context(sc, initial_state(sc)[0])
+    sampled = PlanStep(cfg, make_proposal(cfg.search.proposal), predictor).sample(ctx, None,
+                                                                                  torch.Generator().manual_seed(0))
+    assert sampled.fallback and not sampled.held  # no held plan keeps 5 nm 10 nm head-on
+    result = Refiner(cfg.cost, cfg.refine, predictor).refine(sampled)
+    flown = predictor.predict(ctx, result.z.unsqueeze(0), held=sampled.held, plain_field=sampled.plain_field)
+    torch.testing.assert_close(result.trajectory.states, flown.states, rtol=0, atol=1e-9)
+    _, check = predictor.evaluate(ctx, result.z.unsqueeze(0), held=sampled.held, plain_field=sampled.plain_field)
+    assert float(check.violation[0]) == pytest.approx(result.violation, rel=1e-9, abs=1e-9)

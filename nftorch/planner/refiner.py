@@ -1,7 +1,8 @@
 """Safeguarded gradient refinement of one MPC step's best sampled candidates.
 
 :meth:`Refiner.refine` refines the ``top_k`` best sampled candidates by :func:`nftorch.refine.refine`
-on the softened cost. Its objective returns the surrogate and the hard cost of each iterate, so
+on the softened cost, each iterate rolled out as the step is flown (on a fallback step without the
+speed hold, in its field: ``SampledStep.held``, ``SampledStep.plain_field``). Its objective returns the surrogate and the hard cost of each iterate, so
 ``refine`` keeps, per candidate, the best iterate under the hard cost. The plans considered are the
 last iterates and those best earlier iterates that beat their start; each is re-scored with the hard
 cost and may replace the step's plan only if it is not worse than its sampled origin and than the
@@ -68,9 +69,11 @@ class Refiner:
         ctx = step.costs
         top = ranking(ev)[: cfg.top_k]
         n = len(top)
+        # predicted as the step is flown: without the speed hold on a fallback step, in its field
+        flown = dict(held=sampled.held, plain_field=sampled.plain_field)
 
         def objective(z: torch.Tensor) -> tuple[torch.Tensor, CostEval]:
-            traj = predictor.predict(step, z)
+            traj = predictor.predict(step, z, **flown)
             with torch.no_grad():
                 hard = predictor.hard_cost(traj, ctx)
             return predictor.cost_over_winds(soft_cost(self.cost_name, traj, ctx, cfg.temps)), hard
@@ -84,7 +87,7 @@ class Refiner:
         origin = list(range(n)) + improved.nonzero().flatten().tolist()
         iteration = [len(info.history)] * n + tracked.evaluation[improved].tolist()
         with torch.no_grad():
-            r_traj, r_ev = predictor.evaluate(step, plans)
+            r_traj, r_ev = predictor.evaluate(step, plans, **flown)
         hard_history = torch.cat((tracked.values, r_ev.value[:n].detach().unsqueeze(0).to(tracked.values)))
         common = dict(start_cost=float(ev.value[best]), start_violation=float(ev.violation[best]),
                       candidates=list(top), cost_history=info.history, hard_history=hard_history,
