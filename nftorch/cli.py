@@ -93,12 +93,14 @@ def _configure_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--minutes", type=float, default=300.0, metavar="M",
                    help="simulated time limit in minutes (default 300; stops early once all have arrived)")
-    p.add_argument("--preset", choices=("default", "paper", "paper-nf"), default="default",
-                   help="on-board loop: 'default' (d_s = 3.5 nm, boundary sensed within ~30 nm, K_theta = 3/min, 30 deg bank limit), 'paper' "
-                        "(the paper MPC's loop: d_s = 100 nm, K_theta = 1/min, no bank limit) or 'paper-nf' "
+    p.add_argument("--preset", choices=("default", "legacy", "paper", "paper-nf"), default="default",
+                   help="on-board loop: 'default' (the flyable vehicle: 30 deg bank, speed envelope held, 1 kt/s, "
+                        "the filed speed, the on-board MVP backup dnf-mvp; d_s = 3.5 nm, K_theta = 3/min), 'legacy' "
+                        "(the default before issue 33: the field brakes freely, no acceleration limit, law dnf-saturated), "
+                        "'paper' (the paper MPC's loop: d_s = 100 nm, K_theta = 1/min, no bank limit) or 'paper-nf' "
                         "(the pure-NF figures 3, 4, 11: law dnf, K_u = 0.015, K_b = 1, product coupling)")
     p.add_argument("--law", default=None, metavar="NAME",
-                   help="control law (default: the model's default, dnf-saturated)")
+                   help="control law (default: the preset's; the default preset's is dnf-mvp)")
     p.add_argument("--no-plots", action="store_true", help="write result.json and trajectory.csv only")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float64",
                    help="floating-point precision of the rollout (default float64)")
@@ -112,7 +114,8 @@ def _run_simulate(args: argparse.Namespace) -> int:
     from .simulation import ModelConfig, simulate
 
     scenario = resolve_scenario(args.scenario)
-    model = {"paper": ModelConfig.paper, "paper-nf": ModelConfig.paper_nf}.get(args.preset, ModelConfig)()
+    model = {"paper": ModelConfig.paper, "paper-nf": ModelConfig.paper_nf,
+             "legacy": ModelConfig.legacy}.get(args.preset, ModelConfig)()
     if args.law is not None:
         model = replace(model, law=args.law)
     out = _out_dir(args.out)
@@ -352,7 +355,7 @@ def _run_bench(args: argparse.Namespace) -> int:
 
 #: subcommand name -> Command; add entries here
 COMMANDS: dict[str, Command] = {
-    "simulate": Command("fly a scenario with the navigation-function law alone (no ground planner)",
+    "simulate": Command("fly a scenario with the on-board loop alone (no ground planner): the navigation-function law, and the default vehicle's MVP backup",
                         _configure_simulate, _run_simulate),
     "field": Command("plot a single aircraft's dipolar navigation function (paper Fig. 1)",
                      _configure_field, _run_field),

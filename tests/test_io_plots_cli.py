@@ -251,6 +251,18 @@ def test_cli_simulate_paper_nf_preset(tmp_path, capsys):
     assert (model["law"], model["field"]["coupling"], model["gains"]["k_u"]) == ("dnf", "product", 0.015)
 
 
+@pytest.mark.parametrize("preset, vehicle", [
+    ("default", ("dnf-mvp", "always", 1.0, True)),
+    ("legacy", ("dnf-saturated", "cleared-plans", None, False)),
+])
+def test_cli_simulate_flies_the_presets_vehicle(tmp_path, capsys, preset, vehicle):
+    out = tmp_path / preset
+    assert main(["simulate", "--scenario", "paper3", "--out", str(out), "--minutes", "2", "--preset", preset,
+                 "--no-plots"]) == 0
+    model = json.loads((out / "result.json").read_text())["model"]
+    assert (model["law"], model["speed_envelope"], model["accel_limit_kt_s"], model["filed_speed"]) == vehicle
+
+
 def test_cli_simulate_scenario_file_single_aircraft(tmp_path, capsys):
     path = _write_json(tmp_path / "solo.json", _scenario_doc())
     out = tmp_path / "run"
