@@ -76,14 +76,50 @@ def test_tas_cas_at_fl330():
     assert nbs.tas_to_cas_kt(300.0, 0.0) == pytest.approx(300.0, abs=1e-6)  # CAS = TAS at sea level
 
 
+A321_CAS_LIMITS_KT = (70.0 / nbs.KTS_MS, 166.0 / nbs.KTS_MS)  # OpenAP 2.6.2's A321 vminer/vmaxer (m/s)
+
+
+def test_openap_tas_limits_of_the_a321_at_fl330():
+    """OpenAP's A321 CAS limits and MMO 0.79 as TAS at FL330 (231.9-459.5 kt), within the envelope."""
+    assert nbs.mach_to_tas_kt(0.79, 33000.0) == pytest.approx(459.4759, abs=1e-3)
+    assert nbs.tas_to_mach(nbs.mach_to_tas_kt(0.79, 33000.0), 33000.0) == pytest.approx(0.79, abs=1e-12)
+    own = nbs.performance_tas_limits_kt(A321_CAS_LIMITS_KT, 0.79, 33000.0, (0.0, math.inf))
+    assert own == pytest.approx((231.917, 459.476), abs=1e-3)  # not the CAS 136.1-322.7 kt
+    assert nbs.performance_tas_limits_kt(A321_CAS_LIMITS_KT, 0.79, 33000.0, (366.0, 540.0)) \
+        == pytest.approx((366.0, 459.476), abs=1e-3)
+    # at FL100 the CAS limit binds (322.7 kt CAS = 370.9 kt TAS), not the MMO (M0.79 = 504.3 kt)
+    lo, hi = nbs.performance_tas_limits_kt(A321_CAS_LIMITS_KT, 0.79, 10000.0, (366.0, 540.0))
+    assert lo == 366.0 and hi == pytest.approx(nbs.cas_to_tas_kt(A321_CAS_LIMITS_KT[1], 10000.0), abs=1e-9)
+    assert hi == pytest.approx(370.923, abs=1e-3)
+    assert nbs.mach_to_tas_kt(0.79, 10000.0) == pytest.approx(504.28, abs=0.01)
+
+
+def test_an_openap_run_whose_limits_are_cas_is_refused():
+    """The run's check of the speed limits in force (no BlueSky: a report as the worker writes it)."""
+    from nftorch.bsky.runner import _check_openap_limits
+
+    tas = [366.0, 366.0], [459.4759, 459.4759]
+    report = {"openap": {"cas_limits_kt": [[A321_CAS_LIMITS_KT[0]] * 2, [A321_CAS_LIMITS_KT[1]] * 2],
+                         "mmo": [0.79, 0.79]},
+              "alt_readback_ft": [33000.0, 33000.0], "vmin_vmax_kt": [list(v) for v in tas], "vmin_vmax_as": "TAS"}
+    _check_openap_limits(report, (366.0, 540.0))
+    stock = dict(report, vmin_vmax_kt=[list(v) for v in report["openap"]["cas_limits_kt"]])  # BlueSky as shipped
+    with pytest.raises(ConfigError, match="not the TAS limits"):
+        _check_openap_limits(stock, (366.0, 540.0))
+    with pytest.raises(ConfigError, match="not the TAS limits"):
+        _check_openap_limits(dict(report, vmin_vmax_as="CAS"), (366.0, 540.0))
+
+
 @needs_bluesky
 def test_isa_matches_bluesky_aero():
     code = ("from bluesky.tools import aero; import json;"
             "print(json.dumps([float(aero.vtas2cas(v * aero.kts, h * aero.ft) / aero.kts) "
-            "for v in (366, 454, 540) for h in (0, 33000, 41000)]))")
+            "for v in (366, 454, 540) for h in (0, 33000, 41000)]"
+            "+ [float(aero.vmach2tas(m, h * aero.ft) / aero.kts) for m in (0.79, 0.87) for h in (0, 33000, 41000)]))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd="/")
     theirs = json.loads(out.stdout.strip().splitlines()[-1])
-    ours = [nbs.tas_to_cas_kt(v, h) for v in (366, 454, 540) for h in (0, 33000, 41000)]
+    ours = ([nbs.tas_to_cas_kt(v, h) for v in (366, 454, 540) for h in (0, 33000, 41000)]
+            + [nbs.mach_to_tas_kt(m, h) for m in (0.79, 0.87) for h in (0, 33000, 41000)])
     assert np.allclose(ours, theirs, rtol=0, atol=1e-9)
 
 
@@ -324,3 +360,47 @@ def test_bearing_trap_and_fair_settings_on_ring8(tmp_path):
     assert run.report["rpz_nm"] == [5.0, 8.0] and run.report["dtlookahead_s"] == [600.0, 600.0]
     with pytest.raises(ConfigError, match="bearing bug"):
         nbs.run_bluesky("paper3", "MVP", settings={"prefer_compiled": True}, max_minutes=1.0)
+
+
+#: two A321s crossing at FL330, in conflict from the start of the look-ahead; B is filed above M0.79
+CROSSING = Scenario("crossing", 300.0, (Aircraft("A", 0, -60, 90, 454, 0, 60, 90, 2.5),
+                                        Aircraft("B", -60, 0, 0, 480, 60, 0, 0, 2.5)))
+
+
+def _flying_tas_kt(run) -> list[np.ndarray]:
+    from nftorch.units import nm_per_min_to_kt
+
+    v = run.trajectory.states[0, ..., 3].numpy() * nm_per_min_to_kt(run.scenario.workspace_radius_nm)
+    act = run.trajectory.active[0].numpy()
+    return [v[i][act[i]] for i in range(v.shape[0])]
+
+
+@needs_bluesky
+def test_openap_mvp_flies_true_airspeeds_within_the_envelope_and_the_a321s():
+    """perf="OPENAP": MVP's speed commands stay in the scenario's TAS envelope and the A321's OpenAP
+    envelope at FL330 ([366, 459.5] kt TAS; BlueSky as shipped caps them at 322.7 kt, its CAS limit).
+    B, filed at 480 kt, slows to M0.79 (459.5 kt) at OpenAP's acceleration and stays there."""
+    run = nbs.run_bluesky(CROSSING, "MVP", perf="OPENAP", max_minutes=8.0)
+    rep = run.report
+    assert rep["perf_model"] == "OpenAPTAS" and rep["vmin_vmax_as"] == "TAS"
+    assert rep["openap"]["actype"] == ["A321", "A321"] and rep["openap"]["mmo"] == [0.79, 0.79]
+    assert np.allclose(rep["vmin_vmax_kt"], [[366.0] * 2, [459.4759] * 2], atol=1e-3)
+    assert rep["filed_outside_limits"] == ["B"]
+    assert rep["bluesky_conflict_pairs"], "no conflict: the test would not exercise MVP's speed cap"
+    a, b = _flying_tas_kt(run)
+    tol = 1e-6
+    for v, filed in ((a, 454.0), (b, 480.0)):
+        assert v.min() >= 366.0 - tol and v.max() <= max(filed, 459.4759) + tol
+        assert v[120:].max() <= 459.4759 + 1e-3  # after the first minute (2 samples a second)
+    assert a.min() < 454.0 - 5.0  # MVP did command a speed (A slows)
+    assert b[0] == pytest.approx(480.0, abs=1e-3) and b[120:].min() == pytest.approx(459.4759, abs=1e-3)
+
+
+@needs_bluesky
+@pytest.mark.slow
+def test_openap_as_shipped_caps_mvp_at_its_cas_limit():
+    """With allow_traps BlueSky's OpenAP flies as shipped: MVP caps its TAS with the CAS limit 322.7 kt."""
+    run = nbs.run_bluesky(CROSSING, "MVP", perf="OPENAP", max_minutes=8.0, allow_traps=True)
+    assert run.report["perf_model"] == "OpenAP" and run.report["vmin_vmax_as"] == "CAS"
+    a, b = _flying_tas_kt(run)
+    assert min(a.min(), b.min()) == pytest.approx(322.68, abs=0.01)

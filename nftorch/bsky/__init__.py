@@ -26,6 +26,8 @@ The mapping (:class:`BlueSkyMapping`), used both by the run and by the export:
 * altitude and speed: every aircraft at one flight level (FL330), with the scenario's speed as
   true airspeed: ``CRE`` takes a calibrated airspeed, computed with BlueSky's own ISA formulas
   (:func:`tas_to_cas_kt`); the run reads BlueSky's TAS back and refuses to go on if it differs.
+  The type is ``BlueSkyMapping.actype`` (the A321) for every aircraft; only a performance model
+  (``perf="OPENAP"``) reads it.
 * route: each aircraft to its destination by one waypoint at the same flight level
   (``ADDWPT acid lat lon FL330``; ``DEST`` is not used: it adds a waypoint at altitude 0, which
   makes VNAV descend).
@@ -46,15 +48,31 @@ Traps of bluesky-simulator 1.1.1 and what :func:`run_bluesky` does about them
   ``prefer_compiled = False`` (the Python geo functions are right), selects ``ASAS STATEBASED``,
   and checks the bearings of the functions in use before flying. (The compiled detector
   ``CSTATEBASED`` is right even with the compiled geo functions: the ``.scn`` export uses it.)
-* the OpenAP performance model: MVP caps the ground speed it commands with the model's
-  ``vmin``/``vmax``, which OpenAP holds as CAS (A321 in cruise: 136-323 kt), so every MVP speed
-  command at FL330 is at most 323 kt TAS, below the [366, 540] kt envelope (ring-8: 13 % of the
-  samples outside). ``PERF OFF`` breaks: before any aircraft exists it selects the bare
-  ``PerfBase``, and the next ``CRE`` recurses without end (RecursionError); with aircraft it
-  fails on an AttributeError. The run selects a performance model of its own, ``ENVELOPE``: a
-  ``PerfBase`` whose ``vmin``/``vmax`` are the scenario's TAS envelope, enforced by MVP's cap and
-  by the commanded-speed limiter (nothing else is limited; BlueSky's default acceleration 2 m/s^2
-  and bank 25 deg).
+* the OpenAP performance model: OpenAP holds its speed limits ``vmin``/``vmax`` as CAS (A321 in
+  cruise: 136.1-322.7 kt) and converts them in its own commanded-speed limiter, but MVP caps the
+  ground speed it commands with them as they are, i.e. as TAS: every MVP speed command is at most
+  322.7 kt TAS, below the [366, 540] kt envelope at FL330 (ring-8: 12.9 % of the samples outside,
+  down to 319 kt; traffic-40-s7000: 24.5 %, down to 256 kt). ``PERF OFF`` breaks: before any
+  aircraft exists it selects the bare ``PerfBase``, and the next ``CRE`` recurses without end
+  (RecursionError); with aircraft it fails on an AttributeError. The run selects a performance
+  model of its own. ``perf="ENVELOPE"``: a ``PerfBase`` whose ``vmin``/``vmax`` are the scenario's
+  TAS envelope, enforced by MVP's cap and by the commanded-speed limiter (nothing else is limited;
+  BlueSky's default acceleration 2 m/s^2 and bank 25 deg). ``perf="OPENAP"``: ``OpenAPTAS``, BlueSky's
+  OpenAP with ``vmin``/``vmax`` as TAS, its CAS limits and MMO at the aircraft's altitude within
+  the scenario's envelope (:func:`~nftorch.bsky.mapping.performance_tas_limits_kt`; the run checks
+  BlueSky's limits against it), for MVP's cap and the limiter alike; thrust-limited acceleration (at
+  least 0.5 m/s^2), drag and vertical limits stay OpenAP's, the bank BlueSky's 25 deg. With
+  ``allow_traps`` it is BlueSky's OpenAP as shipped. (``LEGACY`` is BlueSky's as shipped: its
+  ``vmin`` is CAS too.)
+* what OpenAP lets the A321 fly: at FL330, 231.9-459.5 kt TAS (its MMO 0.79 is 459.5 kt there;
+  540 kt would be M0.93, beyond every OpenAP type: those with MMO 0.87 reach 506 kt). So an
+  ``OPENAP`` run's aircraft fly [366, 459.5] kt, the part of the envelope both allow, and one filed
+  faster than M0.79 slows to 459.5 kt at OpenAP's acceleration (~40 s from 500 kt) and flies it
+  from there on: it does not fly its filed speed (the report's ``filed_outside_limits``; the
+  traffic generator files 400-500 kt, so 19 of traffic-40-s7000's 40 aircraft). A type with MMO
+  0.87 (``BlueSkyMapping(actype="B789")``: [366, 506] kt at FL330) flies every speed the generators
+  file; the default stays the A321, the paper's type and the one the traffic benchmark's fuel
+  figures assume.
 * ``ZONER``, ``DTLOOK`` and ``RFACH`` set values of the *selected* detection/resolution
   implementation: selecting one afterwards (``ASAS STATEBASED``) silently brings back the
   settings-file defaults. The commands select the methods first, and the run checks the zone and
@@ -67,7 +85,8 @@ comments explain the performance-model trap, which a ``.scn`` cannot avoid.
 
 
 from .mapping import (FT_M, KTS_MS, NM_M, R_EARTH_M, BlueSkyMapping, cas_to_tas_kt, compass_to_math_deg,
-                      mapping_error_bounds, math_to_compass_deg, tas_to_cas_kt, tas_to_mach)
+                      mach_to_tas_kt, mapping_error_bounds, math_to_compass_deg, performance_tas_limits_kt,
+                      tas_to_cas_kt, tas_to_mach)
 from .runner import BLUESKY_VERSION, FAIR_SETTINGS, BlueSkyRun, bluesky_available, default_workdir, run_bluesky
 from .scn import (add_export_arguments, aircraft_commands, bluesky_callsign, build_export_parser, conflict_commands,
                   export_scn, export_scn_main, run_export_scn, scn_text, trajectory_waypoints)
@@ -94,8 +113,10 @@ __all__ = [
     "default_workdir",
     "export_scn",
     "export_scn_main",
+    "mach_to_tas_kt",
     "mapping_error_bounds",
     "math_to_compass_deg",
+    "performance_tas_limits_kt",
     "run_bluesky",
     "run_export_scn",
     "scn_text",

@@ -1,5 +1,6 @@
-"""The planar -> BlueSky mapping (:class:`BlueSkyMapping`, headings, the mapping's error bounds)
-and BlueSky's ISA speed conversions, repeated so that neither needs BlueSky (see :mod:`nftorch.bsky`)."""
+"""The planar -> BlueSky mapping (:class:`BlueSkyMapping`, headings, the mapping's error bounds),
+BlueSky's ISA speed conversions and the TAS speed limits of the ``OPENAP`` run
+(:func:`performance_tas_limits_kt`), repeated so that none of them needs BlueSky (see :mod:`nftorch.bsky`)."""
 
 from __future__ import annotations
 
@@ -115,3 +116,24 @@ def cas_to_tas_kt(cas_kt: float, altitude_ft: float) -> float:
 def tas_to_mach(tas_kt: float, altitude_ft: float) -> float:
     _, _, T = _atmos(altitude_ft * FT_M)
     return tas_kt * KTS_MS / math.sqrt(1.4 * _R_AIR * T)
+
+
+def mach_to_tas_kt(mach: float, altitude_ft: float) -> float:
+    """Mach -> true airspeed (kt) in ISA, as BlueSky's ``vmach2tas``."""
+    _, _, T = _atmos(altitude_ft * FT_M)
+    return mach * math.sqrt(1.4 * _R_AIR * T) / KTS_MS
+
+
+def performance_tas_limits_kt(cas_limits_kt: tuple[float, float], mmo: float, altitude_ft: float,
+                              envelope_kt: tuple[float, float]) -> tuple[float, float]:
+    """The TAS speed limits ``(lo, hi)`` (kt) that an ``OPENAP`` run of :func:`~nftorch.bsky.run_bluesky`
+    gives an aircraft: the performance model's CAS limits ``cas_limits_kt`` and its maximum Mach ``mmo``
+    at ``altitude_ft`` as true airspeeds, intersected with the scenario's TAS ``envelope_kt``.
+
+    BlueSky's OpenAP A321 (CAS 136.1-322.7 kt, MMO 0.79) at FL330 flies 231.9-459.5 kt TAS, so in
+    the envelope [366, 540] it gets (366, 459.5): M0.79 is 459.5 kt there, 540 kt would be M0.93.
+    The run's worker computes the same with BlueSky's own ``aero`` and the run checks that they agree.
+    An empty intersection gives ``lo > hi``."""
+    lo = max(cas_to_tas_kt(cas_limits_kt[0], altitude_ft), envelope_kt[0])
+    hi = min(cas_to_tas_kt(cas_limits_kt[1], altitude_ft), mach_to_tas_kt(mmo, altitude_ft), envelope_kt[1])
+    return lo, hi

@@ -13,7 +13,7 @@ from typing import Any
 
 from ..units import nm_per_min_to_kt
 from . import worker
-from .mapping import BlueSkyMapping, compass_to_math_deg
+from .mapping import BlueSkyMapping, compass_to_math_deg, performance_tas_limits_kt
 from .scn import aircraft_commands, bluesky_callsign, conflict_commands
 from .worker import BLUESKY_DIST, BLUESKY_VERSION
 
@@ -21,7 +21,7 @@ from .worker import BLUESKY_DIST, BLUESKY_VERSION
 #: BlueSky settings of a fair run (written to the run's own settings.cfg) and why
 FAIR_SETTINGS: dict[str, Any] = {
     "prefer_compiled": False,  # the compiled kwikqdrdist_matrix has the bearing bug
-    "performance_model": "openap",  # loaded, then replaced by ENVELOPE before any aircraft exists
+    "performance_model": "openap",  # loaded, then replaced by the run's perf before any aircraft exists
     "simdt": 0.5,  # s (shipped 0.05: 10x slower; tracks within 0.6 nm, min separation within 0.4 nm)
     "asas_dt": 1.0,  # s, conflict detection/resolution interval (shipped default)
     "asas_dtlookahead": 300.0,  # s, look-ahead (shipped default; DTLOOK)
@@ -33,6 +33,20 @@ FAIR_SETTINGS: dict[str, Any] = {
     "enabled_plugins": [],  # no AREA/DATAFEED: a bare simulator
 }
 
+
+
+def _check_openap_limits(report: dict, envelope_kt: tuple[float, float]) -> None:
+    """Refuse an ``OPENAP`` run whose TAS limits in force are not OpenAP's CAS limits and MMO at the
+    aircraft's altitude, within the envelope (:func:`~nftorch.bsky.mapping.performance_tas_limits_kt`)."""
+    from ..errors import ConfigError
+
+    oap = report["openap"]
+    want = [performance_tas_limits_kt((a, b), m, h, envelope_kt)
+            for a, b, m, h in zip(*oap["cas_limits_kt"], oap["mmo"], report["alt_readback_ft"])]
+    got = list(zip(*report["vmin_vmax_kt"]))
+    if report["vmin_vmax_as"] != "TAS" or not all(abs(g - w) < 0.01 for gw, ww in zip(got, want)
+                                                  for g, w in zip(gw, ww)):
+        raise ConfigError(f"BlueSky's OpenAP speed limits {got} kt are not the TAS limits {want} kt")
 
 
 def bluesky_available(python: str | None = None) -> tuple[bool, str]:
@@ -105,9 +119,13 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
     ``OFF`` (the unresolved baseline) under :data:`FAIR_SETTINGS` (``settings`` overrides them),
     until every aircraft has arrived or ``max_minutes`` have passed.
 
-    ``detection`` (``STATEBASED`` or the compiled ``CSTATEBASED``) and ``perf`` (``ENVELOPE``, or
-    BlueSky's ``OPENAP``/``LEGACY``) choose BlueSky's implementations; the run refuses geo
-    functions with the bearing bug unless ``allow_traps`` (used to show what the traps do).
+    ``detection`` (``STATEBASED`` or the compiled ``CSTATEBASED``) and ``perf`` choose BlueSky's
+    implementations. ``perf``: ``ENVELOPE`` (no performance model: the scenario's TAS envelope),
+    ``OPENAP`` (BlueSky's OpenAP for ``mapping.actype``, its speed limits as TAS and within the
+    envelope: :func:`~nftorch.bsky.mapping.performance_tas_limits_kt`, checked after the run) or
+    BlueSky's ``LEGACY`` as shipped. The run refuses geo functions with the bearing bug unless
+    ``allow_traps`` (used to show what the traps do); with ``allow_traps``, ``OPENAP`` is BlueSky's
+    as shipped too (its CAS limits capping MVP's TAS).
     With ``scn`` (a file from :func:`export_scn` of this scenario), BlueSky flies that file's
     commands instead of the mapping's (its settings lines then come from the file)."""
     import subprocess
@@ -138,7 +156,7 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
         "settings": cfg,
         "workdir": str(Path(workdir) if workdir else default_workdir()),
         "commands": commands,
-        "perf": perf.upper(),
+        "perf": "OPENAPTAS" if perf.upper() == "OPENAP" and not allow_traps else perf.upper(),
         "allow_traps": bool(allow_traps),
         "envelope_kt": list(scenario.speed_limits_kt),
         "callsigns": [bluesky_callsign(a.id) for a in scenario.aircraft],
@@ -168,6 +186,8 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
         with np.load(opath, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     report = json.loads(str(data.pop("report")))
+    if job["perf"] == "OPENAPTAS":
+        _check_openap_limits(report, scenario.speed_limits_kt)
 
     # logged lat/lon/TAS/heading -> planar Trajectory (internal units), frozen after arrival
     R = scenario.workspace_radius_nm

@@ -138,8 +138,8 @@ def scn_text(scenario: Any, mapping: BlueSkyMapping | None = None, *, resolution
         "#   kwikqdrdist_matrix, given the same arrays twice, gives pair (j, i) the bearing of (i, j).",
         f"# Speed envelope [{lo_kt:g}, {hi_kt:g}] kt TAS: BlueSky's OpenAP model caps MVP's speeds with "
         "CAS limits (and the A321's MMO),",
-        "#   which leaves it; PERF OFF recurses at the next CRE in 1.1.1. nftorch's runs use their own",
-        "#   ENVELOPE performance model (see nftorch/bsky).",
+        "#   which leaves it; PERF OFF recurses at the next CRE in 1.1.1. nftorch's runs use performance",
+        "#   models of their own (ENVELOPE, or OpenAP with its limits as TAS: see nftorch/bsky).",
     ]
     setup = conflict_commands(scenario, resolution, dtlook_s, rfach, detection)
     if trajectory_csv is None:

@@ -66,6 +66,29 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
         def limits(self, intent_v, intent_vs, intent_h, ax):
             return np.clip(intent_v, self.vmin, self.vmax), intent_vs, intent_h
 
+    if job["perf"] == "OPENAPTAS":
+        from bluesky.traffic.performance.openap.perfoap import OpenAP
+
+        class OpenAPTAS(OpenAP):
+            """BlueSky's OpenAP with its speed limits as TAS, within the scenario's TAS envelope.
+
+            OpenAP holds ``vmin``/``vmax`` as CAS and converts in its own ``limits``, but MVP caps the
+            ground speed it commands with them as they are (a TAS cap of 323 kt for the A321). Here they
+            are TAS: the CAS limits and the MMO at the aircraft's altitude, intersected with the
+            envelope, so MVP's cap and the commanded-speed limiter agree. Thrust, drag, the
+            thrust-limited acceleration and the vertical limits are OpenAP's."""
+
+            def _construct_v_limits(self, mask=True):
+                vmin, vmax = super()._construct_v_limits(mask)  # CAS, m/s
+                sel = slice(None) if isinstance(mask, bool) else mask
+                alt, mmo = bs.traf.alt[sel], self.mmo[sel]
+                vmax = np.minimum(aero.vcas2tas(vmax, alt), aero.vmach2tas(mmo, alt))
+                return np.maximum(aero.vcas2tas(vmin, alt), lo), np.minimum(vmax, hi)
+
+            def limits(self, intent_v, intent_vs, intent_h, ax):
+                _, allow_vs, allow_h = super().limits(intent_v, intent_vs, intent_h, ax)
+                return np.clip(intent_v, self.vmin, self.vmax), allow_vs, allow_h
+
     def run(cmds):
         n0 = len(echoes)
         for c in cmds:
@@ -123,8 +146,23 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
         "envelope_tas_kt": job["envelope_kt"],
         "vmin_vmax_kt": [(np.asarray(traf.perf.vmin) / aero.kts).tolist(),
                          (np.asarray(traf.perf.vmax) / aero.kts).tolist()],
+        "vmin_vmax_as": {"ENVELOPE": "TAS", "OPENAPTAS": "TAS", "OPENAP": "CAS"}.get(job["perf"], "unknown"),
         "commands": job["commands"],
     }
+    if job["perf"] in ("OPENAP", "OPENAPTAS"):  # OpenAP's own limits, for the run to check ours against
+        from bluesky.traffic.performance.openap.perfoap import OpenAP
+
+        cas_lo, cas_hi = OpenAP._construct_v_limits(traf.perf)
+        report["openap"] = {"actype": list(traf.perf.actype),
+                            "cas_limits_kt": [(cas_lo / aero.kts).tolist(), (cas_hi / aero.kts).tolist()],
+                            "mmo": np.asarray(traf.perf.mmo).tolist()}
+    if report["vmin_vmax_as"] == "TAS":
+        vlo, vhi = report["vmin_vmax_kt"]
+        if any(a > b for a, b in zip(vlo, vhi)):
+            raise RuntimeError(f"the performance model's TAS limits {list(zip(vlo, vhi))} kt are empty at "
+                               f"{alt_back[0]:g} ft (the type cannot fly the envelope {job['envelope_kt']} kt)")
+        report["filed_outside_limits"] = [cs for cs, v, a, b in zip(ids, job["speeds_kt"], vlo, vhi)
+                                          if not a - 1e-6 <= v <= b + 1e-6]
     want_rpz = np.asarray(job["expect_rpz_nm"])
     if not np.allclose(report["rpz_nm"], want_rpz, atol=1e-9):
         raise RuntimeError(f"protected zones {report['rpz_nm']} nm are not the requested {want_rpz.tolist()}")
