@@ -302,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.traps:
         bluesky("traps_compiled_geo", "MVP", settings={"simdt": args.simdt, "prefer_compiled": True},
                 allow_traps=True)
-        bluesky("traps_openap", "MVP", perf="OPENAP")
+        bluesky("traps_openap", "MVP", perf="OPENAP", allow_traps=True)  # BlueSky's OpenAP as shipped: CAS limits read as TAS
 
     report = rows[1]["bluesky"]
     main_runs = [r for r in rows if not r["run"].startswith("traps_")]
