@@ -96,7 +96,8 @@ VEHICLE = {
 #: what the MVP rows' performance models limit (the note under the tables)
 MVP_LIMITS = {
     "mvp": "speed clamped to the scenario's envelope, BlueSky's generic 2 m/s^2 (3.9 kt/s) acceleration",
-    "mvp-openap": "BlueSky's A321 at FL330: thrust-limited acceleration (at least 0.5 m/s^2), OpenAP's speed limits",
+    "mvp-openap": "BlueSky's A321 at FL330: thrust-limited acceleration (at least 0.5 m/s^2), OpenAP's speed limits "
+                  "as TAS within the envelope (Mach 0.79 = 459.5 kt on top)",
 }
 #: what ``--family`` may choose
 FAMILIES = ("all", "benchmark", "dense")
@@ -529,9 +530,9 @@ def notes(planners: list[str], rows: list[dict]) -> list[str]:
         out.append("Vehicle: " + "; ".join(f"`{p}` (BlueSky `PERF {MVP_PERF[p]}`: {MVP_LIMITS[p]}) is "
                                            f"{VEHICLE[p].split(':')[0]}" for p in mvp)
                    + "; BlueSky turns at a 25 deg bank." + (
-                       " MVP applies OpenAP's speed limits, held as CAS, to its TAS commands (an A321 at FL330: at "
-                       "most 323 kt TAS, experiments/results/bluesky/README.md), so the OpenAP row's speeds may leave "
-                       "the scenario's envelope (the envelope columns)." if "mvp-openap" in mvp else ""))
+                       " The OpenAP row flies OpenAP's A321 limits converted to TAS at FL330 (nftorch.bsky: BlueSky's "
+                       "MVP reads them as TAS while OpenAP holds them as CAS), inside the envelope: at most 459.5 kt "
+                       "(Mach 0.79), so aircraft filed faster slow down to it." if "mvp-openap" in mvp else ""))
     conditions = sorted({(r["fuel_type"], r["fuel_altitude_ft"]) for r in rows if r.get("fuel_type")})
     if conditions:
         said = ", ".join(f"{t} at FL{alt / 100:.0f}" for t, alt in conditions)
