@@ -4,11 +4,12 @@
 
 Every timing is a ratio measured in this one run: the variants are called in turn, round after
 round, and each keeps its best round (the machine may be shared). Sections, printed as markdown
-tables and written to ``DIR/bench_backup.md`` and ``DIR/bench_backup.json``:
+tables and written to ``DIR/bench_backup.md`` and ``DIR/bench_backup.json`` (with the plan section, also
+``DIR/plan_time_vs_n.png``):
 
 * ``rollout``: time per substep of :func:`nftorch.rollout.rollout` (``B`` candidates of the MPC's
-  goal parameterisation, float32 as the planner rolls out, no autograd) with the default law
-  ``dnf-saturated``, with ``dnf-mvp`` and with the frozen dense implementation of ``dnf-mvp``
+  goal parameterisation, float32 as the planner rolls out, no autograd) on the default vehicle with the
+  saturated law alone (``dnf-saturated``), with ``dnf-mvp`` and with the frozen dense implementation of ``dnf-mvp``
   (``ReferenceMVPLaw`` of ``tests/test_mvp_backup.py``, loaded by path; skipped without that file),
   for ``A`` aircraft of ``traffic-A-s5001`` from two states: ``start`` (the scenario's initial state)
   and ``crossing`` (after ``crossing_min`` minutes of the backup alone, the traffic in the crossing
@@ -22,14 +23,41 @@ tables and written to ``DIR/bench_backup.md`` and ``DIR/bench_backup.json``:
   escape, and the top operations (``torch.profiler``, self CPU time) of both implementations.
 * ``float64``: the backup alone (``simulate``, float64, ``B = 1``) on ``traffic-A-s5001`` for
   ``simulate_min`` minutes, optimised against reference: largest position difference, separation.
-* ``plan`` (with ``--plan``): one MPC plan step (``MPCPlanner(model=ModelConfig(law=...)).plan``)
-  on ``traffic-{plan_aircraft}-s5001``'s initial state with each law.
+* ``plan`` (with ``--plan``; ``--quick`` runs it at its tiny budget): one MPC plan step
+  (``MPCPlanner(model=ModelConfig(law=...)).plan``) on ``traffic-{plan_aircraft}-s5001``'s initial state
+  with each law, and:
+
+  * ``plan_vs_n``: seconds per plan step ``MPCPlanner(MPCConfig(model=M)).plan`` against ``N`` (``plan_sizes``,
+    ``traffic-N-s5001``) for the vehicles of :data:`VEHICLES` (the default, the flyable vehicle without the
+    backup, the legacy one), from two states: ``start`` (the initial state) and ``flown`` (the state,
+    active aircraft and last plan, as warm start, after ``plan_flown_min`` minutes of the default
+    ``MPCPlanner(max_minutes=...).run``: converging traffic, more conflicts; every vehicle plans from that
+    same state). The vehicles are called in turn, ``plan_rounds`` times, a fresh planner each call (the
+    same draws), its closed loop built before the clock starts; best kept, every time in the JSON. Beside
+    it the ratio to the legacy vehicle, :class:`~nftorch.planner.step.PlanInfo`'s breakdown of the best
+    call (``rollout_time_s``: the search and repair rounds with their costs; ``chain_time_s``: the chain,
+    the choice, a fallback's re-scoring), the candidates drawn and the feasible ones, and the aircraft
+    pairs within 40 nm of each other in the state. Plotted as ``plan_time_vs_n.png``.
+  * ``rollout_vs_b``: the candidates' rollout (``MPCPlanner.predict``) per substep against ``B``
+    (``plan_batches``) at ``plan_aircraft`` from the initial state, per vehicle: what a substep costs
+    whatever ``B`` (the per-operation overhead) against what grows with it.
+  * ``plan_profile``: the default vehicle's plan step at ``plan_aircraft`` from both states under
+    cProfile, its time put in exclusive parts (:data:`PROFILE_PARTS`: the filter, the field, the rest of
+    the substep, the costs, ``torch.cat`` of the rounds' trajectories, ...) and the torch functions of
+    largest own time; from the initial state its torch operations counted (``TorchDispatchMode``), the
+    most dispatched of them, and their number priced at the time of one operation on a tiny tensor
+    measured in the same run (a floor for the per-operation overhead).
+  * ``search_variants``: the default vehicle's plan step at ``plan_aircraft`` with fewer search rounds or
+    samples (:data:`SEARCH_VARIANTS`): what fewer, larger rollouts would save (the plans differ).
 """
 
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
+import statistics
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -37,16 +65,19 @@ from pathlib import Path
 from typing import Any, Callable
 
 import torch
+from matplotlib.figure import Figure
+from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import explicit_options, fmt, markdown_table, parse_args  # noqa: E402
-from nftorch import MPCPlanner, ModelConfig, resolve_scenario, simulate  # noqa: E402
+from nftorch import MPCConfig, MPCPlanner, ModelConfig, resolve_scenario, simulate  # noqa: E402
 from nftorch.goals import ParamGoals  # noqa: E402
-from nftorch.io import atomic_write_text, write_result_json  # noqa: E402
+from nftorch.io import atomic_write_text, savefig_atomic, write_result_json  # noqa: E402
 from nftorch.physics.backup import MVPBackupLaw  # noqa: E402
 from nftorch.physics.control import CONTROL_LAWS, SaturatedDipolarNFLaw  # noqa: E402
 from nftorch.physics.mvp import mvp_components  # noqa: E402
 from nftorch.rollout import rollout  # noqa: E402
+from nftorch.simulation import initial_state  # noqa: E402
 
 REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "test_mvp_backup.py"  # the dense implementation
 
@@ -56,7 +87,8 @@ class Args:
     """The MVP backup's cost in the batched rollout (docs/performance.md)."""
 
     quick: bool = False
-    """tiny budget (smoke test): A = 20, 40, one round, profile at A = 40, 30 min at A = 20, plan at A = 20"""
+    """tiny budget (smoke test): A = 20, 40, one round, profile at A = 40, 30 min at A = 20, and the plan
+    section (without --plan too) at A = 20, N = 20, 40, one repetition, 3 min flown, B = 4, 50"""
     aircraft: str = "20,40,60,80"
     """comma-separated aircraft counts A (traffic-A-s5001)"""
     batch: int = 300
@@ -74,13 +106,36 @@ class Args:
     simulate_min: float = 120.0
     """minutes of the float64 section"""
     plan: bool = False
-    """also time one MPC plan step per law (slow: tens of seconds each)"""
+    """also the plan section: one MPC plan step per law, the plan time against N for each vehicle, the rollout
+    against B, the plan step's profile and search settings (slow: about 15 min; --quick runs it at its budget)"""
     plan_aircraft: int = 60
-    """A of the plan section"""
+    """A of the plan section (its one step per law, its rollout against B and its profile)"""
+    plan_sizes: str = "20,30,40,50,60,70,80"
+    """comma-separated N of the plan time against N (traffic-N-s5001)"""
+    plan_rounds: int = 3
+    """repetitions of each plan step against N (the vehicles in turn, best kept)"""
+    plan_flown_min: float = 15.0
+    """the 'flown' state of the plan time against N: minutes of a default MPC run from the initial state"""
+    plan_batches: str = "4,50,100,300"
+    """comma-separated candidate counts B of the rollout against B at plan_aircraft"""
     seed: int = 0
     """seed of the candidates' goal parameters"""
     out: str = "experiments/results/bench_backup"
     """output directory"""
+
+
+def git_commit() -> str | None:
+    """The checkout's commit (with ``+dirty`` for uncommitted changes to nftorch/ or experiments/), or None
+    outside a git checkout."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "nftorch",
+                                "experiments"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head + ("+dirty" if dirty else "")
 
 
 def load_reference():
@@ -316,6 +371,296 @@ def bench_plan(args: Args, reference) -> dict[str, Any]:
     return out
 
 
+#: the vehicles of the plan time against N: the default (``ModelConfig()``: the flyable vehicle with the on-board
+#: MVP backup, "dnf-mvp"), the flyable vehicle without the backup, and the default before issue 33
+VEHICLES = {"default": ModelConfig(), "dnf-saturated": ModelConfig(law="dnf-saturated"),
+            "legacy": ModelConfig.legacy()}
+
+#: the parts of a substep (nothing nested between them): ``part: [(file, function, caller file or None)]``
+SUBSTEP_PARTS = {
+    "on-board filter (MVPFilter)": [("physics/backup.py", "__call__", None)],
+    "field (field_components)": [("physics/field.py", "field_components", None)],
+    "law and filed-speed hold": [("physics/control.py", "components", None),
+                                 ("physics/control.py", "hold_filed_speed", None)],
+    "terminal pursuit": [("physics/terminal.py", "terminal_heading_goal", None)],
+    "vehicle step": [("physics/dynamics.py", "step_components", None)],
+}
+SUBSTEP_REST = "substep, the rest (freeze, arrival test)"
+ROLLOUT_REST = "rollout outside the substeps (near pairs, goals, stacking the trajectory)"
+
+#: the exclusive parts a plan step's cProfile time is put in: ``(part, [(file, function, caller file or None)],
+#: minus)``: the cumulative time of those functions (of the calls from that caller's file only, where one is
+#: named), less the parts named in ``minus`` (nested inside them); "the rest of the step" is what is left
+PROFILE_PARTS = (
+    *((part, functions, ()) for part, functions in SUBSTEP_PARTS.items()),
+    (SUBSTEP_REST, [("physics/substep.py", "substep", None)], tuple(SUBSTEP_PARTS)),
+    (ROLLOUT_REST, [("nftorch/rollout.py", "rollout", None)], (*SUBSTEP_PARTS, SUBSTEP_REST)),
+    ("hard costs (separation, envelope, cost)", [("planner/prediction.py", "hard_cost", None)], ()),
+    ("torch.cat of the rounds' candidates (trajectories, costs, z)",
+     [("planner/step.py", "_cat_trajectories", None), ("planner/step.py", "_cat_evals", None),
+      ("planner/step.py", "_cat", None)], ()),
+    ("involved: pair distances of the anchors' rollout", [("planner/step.py", "involved", None)], ()),
+    ("proposals (sample, log_prob)", [("nftorch/proposals.py", "sample", "planner/step.py"),
+                                      ("nftorch/proposals.py", "log_prob", "planner/step.py")], ()),
+    ("chain and ranking", [("nftorch/sampler.py", "annealing_sampler", None),
+                           ("nftorch/costs.py", "ranking", None)], ()),
+)
+
+
+def _cumulative(stats: dict, file: str, name: str, caller: str | None = None) -> float:
+    """Cumulative seconds of the profiled function ``name`` in a file ending in ``file`` (only the calls from a
+    file ending in ``caller`` if given)."""
+    total = 0.0
+    for (path, _, fn), (_, _, _, cum, callers) in stats.items():
+        if fn != name or not path.replace("\\", "/").endswith(file):
+            continue
+        if caller is None:
+            total += cum
+        else:
+            total += sum(v[3] for (cpath, _, _), v in callers.items() if cpath.replace("\\", "/").endswith(caller))
+    return total
+
+
+def profile_parts(stats: dict, total: float) -> list[dict[str, Any]]:
+    """A plan step's cProfile ``stats`` put in the exclusive :data:`PROFILE_PARTS`, with their shares of ``total``."""
+    seconds: dict[str, float] = {}
+    for part, functions, minus in PROFILE_PARTS:
+        seconds[part] = sum(_cumulative(stats, *f) for f in functions) - sum(seconds[m] for m in minus)
+    # involved() rolls its anchors out: that rollout is in the rollout parts already
+    rolled = _cumulative(stats, "planner/prediction.py", "predict", "planner/step.py")
+    seconds["involved: pair distances of the anchors' rollout"] -= rolled
+    seconds["the rest of the step"] = total - sum(seconds.values())
+    return [{"part": k, "seconds": v, "share": v / total} for k, v in seconds.items()]
+
+
+class OpCounter(TorchDispatchMode):
+    """Counts the torch operations dispatched (every kernel call, views included)."""
+
+    def __init__(self):
+        super().__init__()
+        self.count = 0
+        self.by_op: dict[str, int] = {}
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.count += 1
+        self.by_op[func.overloadpacket.__name__] = self.by_op.get(func.overloadpacket.__name__, 0) + 1
+        return func(*args, **(kwargs or {}))
+
+    def top(self, k: int) -> list[dict[str, Any]]:
+        """The ``k`` most dispatched operations: ``[{"op", "calls"}]``."""
+        return [{"op": op, "calls": c} for op, c in sorted(self.by_op.items(), key=lambda kv: kv[1], reverse=True)[:k]]
+
+
+def tiny_op_seconds(repeats: int = 20000) -> float:
+    """Median seconds of one eager operation on 8-element tensors (``add``, ``mul``, ``where``, ``index_select``,
+    ``sum``): the fixed cost each operation pays whatever its size."""
+    a, b = torch.rand(8), torch.rand(8)
+    mask, index = a > 0.5, torch.tensor([1, 3])
+    ops = (lambda: a + b, lambda: a * b, lambda: torch.where(mask, a, b), lambda: a.index_select(0, index),
+           lambda: a.sum())
+    times = []
+    with torch.inference_mode():
+        for op in ops:
+            started = time.perf_counter()
+            for _ in range(repeats):
+                op()
+            times.append((time.perf_counter() - started) / repeats)
+    return sorted(times)[len(times) // 2]
+
+
+def pairs_within(scenario, state: torch.Tensor | None, active: torch.Tensor | None, range_nm: float = 40.0) -> int:
+    """Pairs of flying aircraft within ``range_nm`` of each other in internal ``state`` ``(A, 4)`` (None: the
+    scenario's initial state)."""
+    if state is None:
+        state, active = initial_state(scenario)[0], torch.ones(scenario.n_aircraft, dtype=torch.bool)
+    pos = state[:, :2].double() * scenario.workspace_radius_nm
+    d = torch.cdist(pos[active], pos[active])
+    return int((d < range_nm).triu(1).sum())
+
+
+def plan_states(scenario, minutes: float) -> dict[str, tuple]:
+    """``{state: (state (A, 4) internal or None, active (A,) or None, previous plan (A, N, 2) or None)}``:
+    ``start`` (the initial state) and ``flown`` (after ``minutes`` of the default MPC run)."""
+    flown = MPCPlanner(max_minutes=minutes).run(scenario)
+    traj = flown.trajectory
+    return {"start": (None, None, None),
+            "flown": (traj.states[0, :, -1], traj.active[0, :, -1], flown.applied_z[-1])}
+
+
+def plan_setup(args: Args, setups: dict[int, tuple], n: int) -> tuple:
+    """``(scenario, plan_states)`` of ``traffic-{n}-s5001``, from ``setups`` (built and added there if missing)."""
+    if n not in setups:
+        scenario = resolve_scenario(f"traffic-{n}-s5001")
+        setups[n] = (scenario, plan_states(scenario, args.plan_flown_min))
+    return setups[n]
+
+
+def timed_plan(model: ModelConfig, scenario, state, active, previous):
+    """One plan step of a fresh ``MPCPlanner(MPCConfig(model=model))`` (its closed loop built before the clock
+    starts): ``(wall seconds, Plan, PlanInfo)``."""
+    planner = MPCPlanner(MPCConfig(model=model))
+    planner.context(scenario)  # builds the closed loop (cached): the first step's cost, not the step's
+    started = time.perf_counter()
+    plan, info = planner.plan(scenario, state, active, previous, internal=True)
+    return time.perf_counter() - started, plan, info
+
+
+def bench_plan_vs_n(args: Args) -> tuple[list[dict[str, Any]], dict[int, tuple]]:
+    """Seconds per plan step against N for each vehicle from both states (the module docstring), and the
+    scenarios and states per N (for the profile)."""
+    rows, setups = [], {}
+    for n in [int(v) for v in args.plan_sizes.split(",")]:
+        scenario, states = plan_setup(args, setups, n)
+        times: dict[tuple[str, str], list[float]] = {(st, v): [] for st in states for v in VEHICLES}
+        best_info: dict[tuple[str, str], Any] = {}
+        for _ in range(args.plan_rounds):
+            for st, (state, active, previous) in states.items():
+                for vehicle, model in VEHICLES.items():
+                    wall, _, info = timed_plan(model, scenario, state, active, previous)
+                    if wall < min(times[st, vehicle], default=math.inf):
+                        best_info[st, vehicle] = info
+                    times[st, vehicle].append(wall)
+        for st, (state, active, _) in states.items():
+            pairs = pairs_within(scenario, state, active)
+            legacy = min(times[st, "legacy"])
+            for vehicle in VEHICLES:
+                t, info = times[st, vehicle], best_info[st, vehicle]
+                rows.append({"N": n, "state": st, "vehicle": vehicle, "seconds": min(t), "all_seconds": t,
+                             "median_seconds": statistics.median(t), "over_legacy": min(t) / legacy,
+                             "rollout_time_s": info.rollout_time_s, "chain_time_s": info.chain_time_s,
+                             "refine_time_s": info.refine_time_s, "plan_time_s": info.plan_time_s,
+                             "outside_s": min(t) - info.plan_time_s, "candidates": len(info.cost_history),
+                             "feasible": info.feasible_count, "fallback": info.fallback, "pairs_40nm": pairs,
+                             "flying": int(scenario.n_aircraft if active is None else active.sum())})
+            for r in rows[-len(VEHICLES):]:
+                r["load_1min"] = os.getloadavg()[0]
+            print(f"plan N={n} {st}: " + ", ".join(f"{v} {min(times[st, v]):.2f} s" for v in VEHICLES), flush=True)
+    return rows, setups
+
+
+def bench_rollout_vs_b(args: Args) -> list[dict[str, Any]]:
+    """The candidates' rollout per substep against B at ``plan_aircraft`` from the initial state, per vehicle
+    (uniform random ``z``; the vehicles in turn, best of ``plan_rounds``)."""
+    scenario = resolve_scenario(f"traffic-{args.plan_aircraft}-s5001")
+    planners = {v: MPCPlanner(MPCConfig(model=m)) for v, m in VEHICLES.items()}
+    cfg = planners["default"].config
+    state = planners["default"].context(scenario).state
+    gen = torch.Generator().manual_seed(args.seed)
+    rows = []
+    for batch in [int(b) for b in args.plan_batches.split(",")]:
+        z = torch.rand(batch, scenario.n_aircraft, cfg.horizon, 2, generator=gen, dtype=planners["default"].dtype)
+        best = {v: math.inf for v in planners}
+        for _ in range(args.plan_rounds):
+            for v, planner in planners.items():
+                with torch.inference_mode():
+                    started = time.perf_counter()
+                    planner.predict(scenario, state, z)
+                    best[v] = min(best[v], time.perf_counter() - started)
+        per = cfg.horizon * cfg.steps_per_segment
+        rows.append({"A": args.plan_aircraft, "B": batch, "substeps": per,
+                     **{f"{v}_ms": 1e3 * t / per for v, t in best.items()}})
+        print(f"rollout A={args.plan_aircraft} B={batch}: "
+              + ", ".join(f"{v} {1e3 * t / per:.2f} ms/substep" for v, t in best.items()), flush=True)
+    return rows
+
+
+def bench_plan_profile(args: Args, setups: dict[int, tuple], rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The default vehicle's plan step at ``plan_aircraft`` from both states under cProfile (its exclusive
+    parts, and the torch functions of largest own time), with its torch operations counted from the initial
+    state (the module docstring). The unprofiled time is the plan time against N's where it has this N."""
+    import cProfile
+    import pstats
+
+    n = args.plan_aircraft
+    scenario, states = plan_setup(args, setups, n)
+    tiny = tiny_op_seconds()
+    out = []
+    for st, (state, active, previous) in states.items():
+        measured = [r["seconds"] for r in rows if (r["N"], r["state"], r["vehicle"]) == (n, st, "default")]
+        plain = measured[0] if measured else min(timed_plan(ModelConfig(), scenario, state, active, previous)[0]
+                                                 for _ in range(args.plan_rounds))
+        planner = MPCPlanner(MPCConfig(model=ModelConfig()))
+        planner.context(scenario)
+        profiler = cProfile.Profile()
+        profiler.enable()
+        planner.plan(scenario, state, active, previous, internal=True)
+        profiler.disable()
+        stats = pstats.Stats(profiler).stats  # {(file, line, name): (calls, primitive, tottime, cumtime, callers)}
+        total = _cumulative(stats, "planner/mpc.py", "plan")
+        rollouts, substeps = (sum(v[0] for (path, _, fn), v in stats.items() if fn == name and path.endswith(file))
+                              for file, name in (("nftorch/rollout.py", "rollout"), ("physics/substep.py", "substep")))
+        builtins = sorted(((fn, v[0], v[2]) for (path, _, fn), v in stats.items() if path == "~" and "torch" in fn),
+                          key=lambda r: r[2], reverse=True)
+        row = {"A": n, "state": st, "plain_s": plain, "profiled_s": total, "rollouts": rollouts, "substeps": substeps,
+               "parts": profile_parts(stats, total), "tiny_op_us": 1e6 * tiny,
+               "torch_functions": [{"function": f, "calls": c, "own_s": t, "share": t / total}
+                                   for f, c, t in builtins[:12]]}
+        if st == "start":  # the count is deterministic, and about the same from either state
+            counter = OpCounter()
+            with counter:
+                MPCPlanner(MPCConfig(model=ModelConfig())).plan(scenario, state, active, previous, internal=True)
+            row |= {"ops": counter.count, "ops_floor_s": counter.count * tiny, "top_ops": counter.top(12)}
+        out.append(row)
+        print(f"profile N={n} {st}: {plain:.2f} s", flush=True)
+    return out
+
+
+#: the search settings timed against the default's at ``plan_aircraft`` (flat ``MPCConfig`` options): fewer
+#: and larger rollouts, or fewer candidates; the plans they find differ (not evaluated here)
+SEARCH_VARIANTS = {"default (6 rounds of 50)": {}, "3 rounds of 100": {"search_rounds": 3},
+                   "1 round of 300": {"search_rounds": 1}, "150 samples (6 rounds of 25)": {"samples": 150}}
+
+
+def bench_search_variants(args: Args, setups: dict[int, tuple]) -> list[dict[str, Any]]:
+    """The default vehicle's plan step at ``plan_aircraft`` under :data:`SEARCH_VARIANTS` (in turn, best of
+    ``plan_rounds``), from both states (with ``--quick`` the initial state only)."""
+    n = args.plan_aircraft
+    scenario, states = plan_setup(args, setups, n)
+    rows = []
+    for st, (state, active, previous) in states.items():
+        if args.quick and st != "start":
+            continue
+        best: dict[str, tuple[float, Any]] = {}
+        for _ in range(args.plan_rounds):
+            for name, options in SEARCH_VARIANTS.items():
+                planner = MPCPlanner(MPCConfig(model=ModelConfig()).with_options(**options))
+                planner.context(scenario)
+                started = time.perf_counter()
+                _, info = planner.plan(scenario, state, active, previous, internal=True)
+                wall = time.perf_counter() - started
+                if wall < best.get(name, (math.inf,))[0]:
+                    best[name] = (wall, info)
+        base = best[next(iter(SEARCH_VARIANTS))][0]
+        for name, (wall, info) in best.items():
+            rows.append({"A": n, "state": st, "variant": name, "seconds": wall, "over_default": wall / base,
+                         "candidates": len(info.cost_history), "feasible": info.feasible_count,
+                         "fallback": info.fallback, "best_cost": info.best_cost})
+        print(f"search variants N={n} {st}: " + ", ".join(f"{k} {v[0]:.2f} s" for k, v in best.items()), flush=True)
+    return rows
+
+
+def plot_plan_vs_n(rows: list[dict[str, Any]], path: Path, minutes: float) -> None:
+    """Seconds per plan step against N, log y: one colour per vehicle, solid from the initial state, dashed from
+    the flown one; the 1 s target dotted."""
+    fig = Figure(figsize=(7.0, 4.6), layout="constrained")
+    ax = fig.add_subplot()
+    colours = dict(zip(VEHICLES, ("C0", "C1", "C2")))
+    for vehicle in VEHICLES:
+        for st, style in (("start", "-"), ("flown", "--")):
+            pts = sorted((r["N"], r["seconds"]) for r in rows if r["vehicle"] == vehicle and r["state"] == st)
+            if pts:
+                label = f"{vehicle}, {'initial state' if st == 'start' else f'after {minutes:g} min'}"
+                ax.plot(*zip(*pts), style, marker="o", color=colours[vehicle], label=label)
+    ax.axhline(1.0, color="0.4", linestyle=":", linewidth=1.0, label="1 s")
+    ax.set_yscale("log")
+    ax.set_xlabel("aircraft N (traffic-N-s5001)")
+    ax.set_ylabel("seconds per plan step (best of the repetitions)")
+    ax.set_title("One MPC plan step, 300 candidates, one thread")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    savefig_atomic(fig, path)
+
+
 def report_md(report: dict[str, Any]) -> str:
     rows = report["rollout"]
     ref = any("reference_ms" in r for r in rows)
@@ -364,11 +709,75 @@ def report_md(report: dict[str, Any]) -> str:
                markdown_table(["function", "calls", "s", "share"],
                               [[r["function"], r["calls"], fmt(r["cumulative_s"], ".2f"), f"{100 * r['share']:.0f} %"]
                                for r in plan["profile"]])]
+    if report.get("plan_vs_n"):
+        md += plan_vs_n_md(report)
     return "\n".join(md) + "\n"
 
 
+def plan_vs_n_md(report: dict[str, Any]) -> list[str]:
+    """The plan time against N, the rollout against B and the plan step's profile, as markdown."""
+    args, rows = report["args"], report["plan_vs_n"]
+    by = {(r["N"], r["state"], r["vehicle"]): r for r in rows}
+    keys = sorted({(r["N"], r["state"]) for r in rows}, key=lambda k: (k[1] != "start", k[0]))
+    flown = f"flown {args['plan_flown_min']:g} min"
+    md = ["", f"## Plan step against N (traffic-N-s5001, best of {args['plan_rounds']}, the vehicles in turn)", "",
+          f"'start': the initial state; '{flown}': after {args['plan_flown_min']:g} min of the default "
+          "MPCPlanner's run (its last plan as warm start), the same state for every vehicle. Seconds per "
+          "MPCPlanner(MPCConfig(model=M)).plan, and the ratio to the legacy vehicle in this run.", "",
+          markdown_table(["N", "state", "flying", "pairs < 40 nm", *(f"{v} s" for v in VEHICLES),
+                          *(f"{v} / legacy" for v in VEHICLES if v != "legacy")],
+                         [[n, st if st == "start" else flown, by[n, st, "legacy"]["flying"],
+                           by[n, st, "legacy"]["pairs_40nm"], *(fmt(by[n, st, v]["seconds"], ".2f") for v in VEHICLES),
+                           *(fmt(by[n, st, v]["over_legacy"], ".2f") for v in VEHICLES if v != "legacy")]
+                          for n, st in keys])]
+    md += ["", "PlanInfo of the best call: rollout_time_s (search and repair rounds: rollouts, costs, "
+           "proposals), chain_time_s (chain, choice, a fallback's re-scoring), outside (context and assembly: "
+           "wall - plan_time_s); candidates drawn, feasible ones, fallback; every repetition's seconds", "",
+           markdown_table(["N", "state", "vehicle", "s", "median s", "rollout_time_s", "chain_time_s", "outside s",
+                           "candidates", "feasible", "fallback", "all s"],
+                          [[n, st if st == "start" else flown, v, fmt(r["seconds"], ".2f"),
+                            fmt(r["median_seconds"], ".2f"), fmt(r["rollout_time_s"], ".2f"),
+                            fmt(r["chain_time_s"], ".3f"), fmt(r["outside_s"], ".3f"), r["candidates"], r["feasible"],
+                            "yes" if r["fallback"] else "no", " / ".join(f"{t:.2f}" for t in r["all_seconds"])]
+                           for n, st in keys for v in VEHICLES for r in [by[n, st, v]]])]
+    rb = report.get("rollout_vs_b") or []
+    if rb:
+        md += ["", f"## Candidates' rollout against B (A = {rb[0]['A']}, initial state, {rb[0]['substeps']} "
+               "substeps, MPCPlanner.predict, best of 3): ms per substep", "",
+               markdown_table(["B", *VEHICLES, *(f"{v} per candidate" for v in VEHICLES)],
+                              [[r["B"], *(fmt(r[f"{v}_ms"], ".2f") for v in VEHICLES),
+                                *(fmt(r[f"{v}_ms"] / r["B"], ".4f") for v in VEHICLES)] for r in rb])]
+    sv = report.get("search_variants") or []
+    if sv:
+        md += ["", f"## Search settings, default vehicle, N = {sv[0]['A']} (best of {args['plan_rounds']}, in turn): "
+               "plan time only, the plans differ", "",
+               markdown_table(["state", "search", "s", "/ default", "candidates", "feasible", "fallback", "best cost"],
+                              [[r["state"] if r["state"] == "start" else flown, r["variant"], fmt(r["seconds"], ".2f"),
+                                fmt(r["over_default"], ".2f"), r["candidates"], r["feasible"],
+                                "yes" if r["fallback"] else "no", fmt(r["best_cost"], ".1f")] for r in sv])]
+    for p in report.get("plan_profile") or []:
+        st = p["state"] if p["state"] == "start" else flown
+        md += ["", f"## Default vehicle's plan step, N = {p['A']}, {st}: where the time goes", "",
+               f"{p['plain_s']:.2f} s unprofiled, {p['profiled_s']:.2f} s under cProfile; {p['rollouts']} rollouts, "
+               f"{p['substeps']} substeps"
+               + (f"; {p['ops']} torch operations dispatched x {p['tiny_op_us']:.2f} us (one operation on 8-element "
+                  f"tensors, median of 5 kinds, this run) = {p['ops_floor_s']:.2f} s, "
+                  f"{100 * p['ops_floor_s'] / p['plain_s']:.0f} % of the unprofiled step" if "ops" in p else ""), "",
+               markdown_table(["part (cProfile, exclusive)", "s", "share"],
+                              [[r["part"], fmt(r["seconds"], ".3f"), f"{100 * r['share']:.1f} %"] for r in p["parts"]]),
+               "", "torch functions called by name, by own time (cProfile; operators such as * are in their callers)",
+               "", markdown_table(["function", "calls", "own s", "share"],
+                                  [[f["function"], f["calls"], fmt(f["own_s"], ".3f"), f"{100 * f['share']:.1f} %"]
+                                   for f in p["torch_functions"]])]
+        if "top_ops" in p:
+            md += ["", "most dispatched operations", "",
+                   markdown_table(["op", "calls"], [[o["op"], o["calls"]] for o in p["top_ops"]])]
+    return md
+
+
 QUICK = dict(aircraft="20,40", rounds=1, segments=1, profile_aircraft=40, simulate_aircraft=20, simulate_min=30.0,
-             plan_aircraft=20)  # the --quick budget
+             plan=True, plan_aircraft=20, plan_sizes="20,40", plan_rounds=1, plan_flown_min=3.0,
+             plan_batches="4,50")  # the --quick budget
 
 
 def main(argv=None) -> dict[str, Any]:
@@ -379,18 +788,27 @@ def main(argv=None) -> dict[str, Any]:
         args = replace(args, **{k: v for k, v in QUICK.items() if k not in given})
     torch.set_num_threads(1)
     reference = load_reference()
-    report: dict[str, Any] = {"args": vars(args), "rounds": args.rounds, "load": list(os.getloadavg()),
+    report: dict[str, Any] = {"args": vars(args), "commit": git_commit(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+                              "rounds": args.rounds, "load": list(os.getloadavg()),
                               "torch": torch.__version__, "reference": reference is not None}
     report["rollout"] = bench_rollouts(args, reference)
     report["profile"] = bench_profile(args, reference)
     report["float64"] = bench_float64(args, reference)
     if args.plan:
         report["plan"] = bench_plan(args, reference)
+        report["load_plan"] = list(os.getloadavg())
+        report["plan_vs_n"], setups = bench_plan_vs_n(args)
+        report["rollout_vs_b"] = bench_rollout_vs_b(args)
+        report["plan_profile"] = bench_plan_profile(args, setups, report["plan_vs_n"])
+        report["search_variants"] = bench_search_variants(args, setups)
     report["load_after"] = list(os.getloadavg())
+    report["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
     md = report_md(report)
     print(md)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.plan:
+        plot_plan_vs_n(report["plan_vs_n"], out / "plan_time_vs_n.png", args.plan_flown_min)
     atomic_write_text(out / "bench_backup.md", md)
     write_result_json(out / "bench_backup.json", report)
     return report
