@@ -641,25 +641,36 @@ def bench_search_variants(args: Args, setups: dict[int, tuple]) -> list[dict[str
 
 def plot_plan_vs_n(rows: list[dict[str, Any]], path: Path, minutes: float) -> None:
     """Seconds per plan step against N, log y: one colour per vehicle, solid from the initial state, dashed from
-    the flown one; the 1 s target dotted."""
+    the flown one, a hollow marker where the step found no feasible plan (a fallback step); the 1 s target dotted."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
     fig = Figure(figsize=(7.0, 4.6), layout="constrained")
     ax = fig.add_subplot()
     colours = dict(zip(VEHICLES, ("C0", "C1", "C2")))
     for vehicle in VEHICLES:
         for st, style in (("start", "-"), ("flown", "--")):
-            pts = sorted((r["N"], r["seconds"]) for r in rows if r["vehicle"] == vehicle and r["state"] == st)
-            if pts:
-                label = f"{vehicle}, {'initial state' if st == 'start' else f'after {minutes:g} min'}"
-                ax.plot(*zip(*pts), style, marker="o", color=colours[vehicle], label=label)
+            pts = sorted((r["N"], r["seconds"], r["fallback"]) for r in rows
+                         if r["vehicle"] == vehicle and r["state"] == st)
+            if not pts:
+                continue
+            label = f"{vehicle}, {'initial state' if st == 'start' else f'after {minutes:g} min'}"
+            ax.plot([n for n, _, _ in pts], [t for _, t, _ in pts], style, color=colours[vehicle], label=label)
+            for fell_back in (False, True):
+                sel = [(n, t) for n, t, f in pts if f == fell_back]
+                if sel:
+                    ax.plot(*zip(*sel), "o", color=colours[vehicle], markerfacecolor="white" if fell_back else None)
+    ax.plot([], [], "o", color="0.3", markerfacecolor="white", label="no feasible plan (fallback)")
     ax.axhline(1.0, color="0.4", linestyle=":", linewidth=1.0, label="1 s")
     ax.set_yscale("log")
+    ax.yaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("aircraft N (traffic-N-s5001)")
     ax.set_ylabel("seconds per plan step (best of the repetitions)")
     ax.set_title("One MPC plan step, 300 candidates, one thread")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     savefig_atomic(fig, path)
-
 
 def report_md(report: dict[str, Any]) -> str:
     rows = report["rollout"]
@@ -723,12 +734,16 @@ def plan_vs_n_md(report: dict[str, Any]) -> list[str]:
     md = ["", f"## Plan step against N (traffic-N-s5001, best of {args['plan_rounds']}, the vehicles in turn)", "",
           f"'start': the initial state; '{flown}': after {args['plan_flown_min']:g} min of the default "
           "MPCPlanner's run (its last plan as warm start), the same state for every vehicle. Seconds per "
-          "MPCPlanner(MPCConfig(model=M)).plan, and the ratio to the legacy vehicle in this run.", "",
+          "MPCPlanner(MPCConfig(model=M)).plan, and the ratio to the legacy vehicle in this run; (fallback): "
+          "the step found no feasible plan; load after N: the 1-min load average when that N was done.", "",
           markdown_table(["N", "state", "flying", "pairs < 40 nm", *(f"{v} s" for v in VEHICLES),
-                          *(f"{v} / legacy" for v in VEHICLES if v != "legacy")],
+                          *(f"{v} / legacy" for v in VEHICLES if v != "legacy"), "load after N"],
                          [[n, st if st == "start" else flown, by[n, st, "legacy"]["flying"],
-                           by[n, st, "legacy"]["pairs_40nm"], *(fmt(by[n, st, v]["seconds"], ".2f") for v in VEHICLES),
-                           *(fmt(by[n, st, v]["over_legacy"], ".2f") for v in VEHICLES if v != "legacy")]
+                           by[n, st, "legacy"]["pairs_40nm"],
+                           *(fmt(by[n, st, v]["seconds"], ".2f") + (" (fallback)" if by[n, st, v]["fallback"] else "")
+                             for v in VEHICLES),
+                           *(fmt(by[n, st, v]["over_legacy"], ".2f") for v in VEHICLES if v != "legacy"),
+                           fmt(by[n, st, "legacy"].get("load_1min", math.nan), ".1f")]
                           for n, st in keys])]
     md += ["", "PlanInfo of the best call: rollout_time_s (search and repair rounds: rollouts, costs, "
            "proposals), chain_time_s (chain, choice, a fallback's re-scoring), outside (context and assembly: "
