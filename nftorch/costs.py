@@ -364,9 +364,7 @@ class DetourCost(DistanceCost):
     detour_weight = 4.0
 
     def performance(self, traj: Trajectory, ctx: CostContext) -> torch.Tensor:
-        manoeuvres = detours_nm(traj, ctx)
-        if ctx.filed_speeds_kt is not None:
-            manoeuvres = manoeuvres + speed_changes_nm(traj, ctx)
+        manoeuvres = detours_nm(traj, ctx) + speed_changes_nm(traj, ctx)  # the latter 0 without filed speeds
         return final_distances_nm(traj, ctx).sum(-1) + self.detour_weight * manoeuvres.sum(-1)
 
     def soft_performance(self, traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> torch.Tensor:
