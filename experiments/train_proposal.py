@@ -42,6 +42,8 @@ import io
 import json
 import math
 import platform
+import re
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -56,40 +58,55 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import explicit_options, parse_args  # noqa: E402
 
 import nftorch  # noqa: E402
-from nftorch import MPCConfig, MPCPlanner, random_encounter  # noqa: E402
+from nftorch import MPCConfig, MPCPlanner, random_encounter, resolve_scenario  # noqa: E402
 from nftorch.errors import ConfigError  # noqa: E402
 from nftorch.io import atomic_write_bytes, atomic_write_text, dumps_strict  # noqa: E402
 from nftorch.learned_proposal import (  # noqa: E402
-    ProposalNet, ProposalNetConfig, count_parameters, mixture_log_prob, save_checkpoint, EPS,
+    DEFAULT_LOCAL_WEIGHT, ProposalNet, ProposalNetConfig, count_parameters, mixture_log_prob, planner_digest,
+    planner_meta, save_checkpoint, EPS,
 )
+from nftorch.proposals import LocalProposal  # noqa: E402
 
 DATA_FORMAT = "nftorch-proposal-data"
-DATA_VERSION = 1
+DATA_VERSION = 1  # the paper preset's records
+DEFAULT_DATA_VERSION = 1  # the default preset's records (bump when what a record holds changes)
+PRESETS = ("default", "paper")
 STATE_FORMAT = "nftorch-proposal-train-state"
 
 
 @dataclass
 class Args:
-    """Train the learned proposal (issue 5) on MPC runs of random encounters."""
+    """Train the learned proposal on the default resolver's runs (or, --preset paper, issue 5's)."""
 
+    preset: str = "default"
+    """the planner it is trained for: default (the redraw kernel of MPCConfig()'s local search, on
+    --encounters) or paper (issue 5: the density of all of z on the uniform paper planner, random
+    encounters)"""
+    encounters: str = ""
+    """default preset: encounters flown for the data, e.g. traffic-2..20:1-3 (N = 2..20, seeds 1..3),
+    groups joined by + (plain names too); empty: traffic-2..20:1-3"""
+    val_fraction: float = 0.15
+    """default preset: share of the encounters held out for validation (by encounter)"""
+    local_weight: float = DEFAULT_LOCAL_WEIGHT
+    """default preset: share of the local proposal's own kernel in a redraw, stored in the checkpoint"""
     out: str = "checkpoints"
     """where proposal.pt and proposal.json are written"""
     data: str = "experiments/data"
     """dataset directory (the dataset file and the training state live here)"""
     n_train: int = 104
-    """training scenarios (random encounters, seeds from 0)"""
+    """paper preset: training scenarios (random encounters, seeds from 0)"""
     n_val: int = 16
-    """validation scenarios, drawn from the same seed range (split by scenario)"""
+    """paper preset: validation scenarios, drawn from the same seed range (split by scenario)"""
     n_test: int = 8
-    """held-out test scenarios (seeds from test_seed_start, never used for training)"""
+    """paper preset: held-out test scenarios (seeds from test_seed_start, never used for training)"""
     test_seed_start: int = 100000
-    """first seed of the held-out test scenarios"""
+    """paper preset: first seed of the held-out test scenarios"""
     samples: int = 300
-    """proposals per MPC step of the data-generating (uniform) planner"""
+    """proposals per MPC step of the data-generating planner"""
     horizon: int = 6
     """MPC horizon N the proposal is trained for"""
-    cost: str = "distance"
-    """MPC cost of the data-generating planner"""
+    cost: str = ""
+    """MPC cost of the data-generating planner (empty: the preset's, detour / distance)"""
     max_minutes: float = 240.0
     """time cap of each data-generating MPC run"""
     epochs: int = 200
@@ -109,8 +126,8 @@ class Args:
     heads: int = 4
     """attention heads of the neighbour pooling"""
     uniform_weight: float = 0.05
-    """weight of the uniform proposal in the defensive mixture stored with the checkpoint (0.05 beat
-    0.2 on the validation scenarios, for the chain and for best-of-K)"""
+    """paper preset: weight of the uniform proposal in the defensive mixture stored with the checkpoint
+    (0.05 beat 0.2 on the validation scenarios, for the chain and for best-of-K)"""
     mirror: bool = True
     """mirror augmentation (--no-mirror to disable)"""
     seed: int = 0
@@ -125,12 +142,62 @@ class Args:
     fresh: bool = False
     """ignore a saved training state and train from scratch (the dataset is still reused)"""
     quick: bool = False
-    """smoke test: 3+1+1 tiny scenarios (2-3 aircraft), samples 16, horizon 2, 15 min, 2 epochs, 1 worker;
-    writes to --out (default runs/train_proposal) and keeps its data there too"""
+    """smoke test: default preset random-3-s1 and random-4-s2, 24 samples, horizon 3; paper preset 3+1+1
+    tiny scenarios (2-3 aircraft), samples 16, horizon 2; both 15 min, 2 epochs, 1 worker; writes to
+    --out (default runs/train_proposal) and keeps its data there too"""
 
 
 QUICK = {"n_train": 3, "n_val": 1, "n_test": 1, "samples": 16, "horizon": 2, "max_minutes": 15.0,
          "epochs": 2, "hidden": 16, "components": 2, "heads": 2, "batch": 16, "workers": 1}
+QUICK_DEFAULT = {**QUICK, "samples": 24, "horizon": 3, "encounters": "random-3-s1+random-4-s2", "val_fraction": 0.5}
+PRESET_COST = {"default": "detour", "paper": "distance"}
+
+
+def parse_encounters(spec: str) -> list[str]:
+    """Scenario names of ``spec``: groups joined by ``+``, each ``PREFIX-A..B:SEEDS`` (``SEEDS`` as
+    ``S1-S2`` or ``S1,S2,...``; ``PREFIX-N-sS`` for N = A..B and every seed) or a plain name."""
+    names: list[str] = []
+    for group in (g.strip() for g in spec.split("+")):
+        if not group:
+            continue
+        m = re.fullmatch(r"([a-z][a-z0-9]*)-(\d+)\.\.(\d+):([\d,\-]+)", group)
+        if m is None:
+            if ".." in group or ":" in group:
+                raise ConfigError(f"encounters: cannot read {group!r} (expected e.g. traffic-2..20:1-3)")
+            names.append(group)
+            continue
+        prefix, lo, hi, seeds = m.group(1), int(m.group(2)), int(m.group(3)), m.group(4)
+        if "-" in seeds:
+            a, _, b = seeds.partition("-")
+            if not a or not b or "," in seeds:
+                raise ConfigError(f"encounters: bad seed range {seeds!r} in {group!r}")
+            seed_list = list(range(int(a), int(b) + 1))
+        else:
+            seed_list = [int(x) for x in seeds.split(",") if x]
+        if lo > hi or not seed_list:
+            raise ConfigError(f"encounters: empty group {group!r}")
+        names += [f"{prefix}-{n}-s{sd}" for sd in seed_list for n in range(lo, hi + 1)]  # seed-major
+    if len(set(names)) != len(names):
+        raise ConfigError(f"encounters: {spec!r} names an encounter twice")
+    return names
+
+
+def seed_of(name: str) -> int:
+    """The seed in a ``...-sSEED`` name (the planner seed of its run), else 0."""
+    m = re.search(r"-s(\d+)$", name)
+    return int(m.group(1)) if m else 0
+
+
+def planner_config(args: Args, seed: int = 0) -> MPCConfig:
+    """The data-generating planner of ``args.preset`` (planner seed ``seed``)."""
+    if args.preset == "paper":
+        # no warm start: every chosen z is then the best of `samples` fresh uniform proposals (with it,
+        # about half the steps keep the shifted previous plan, whose repeated last segment, and the
+        # nominal z = 0.5 plan of the first step, are point masses a density would chase)
+        return MPCConfig.paper(samples=args.samples, horizon=args.horizon, cost=args.cost,
+                               max_minutes=args.max_minutes, seed=seed, warm_start=False)
+    return MPCConfig(cost=args.cost, horizon=args.horizon, max_minutes=args.max_minutes,
+                     seed=seed).with_options(samples=args.samples)
 
 
 def n_aircraft_of(seed: int, quick: bool = False) -> int:
@@ -138,8 +205,17 @@ def n_aircraft_of(seed: int, quick: bool = False) -> int:
     return 2 + seed % (2 if quick else 7)
 
 
-def split_seeds(args: Args) -> dict[str, list[int]]:
-    """Scenario seeds of the train / val / test sets (val drawn by a seeded permutation)."""
+def split_seeds(args: Args) -> dict[str, list]:
+    """Scenario keys of the train / val / test sets: the paper preset's seeds (val drawn by a seeded
+    permutation, test from ``test_seed_start``), the default preset's encounter names (val a seeded
+    ``val_fraction`` of them, no test set: evaluate on fresh encounters, experiments/eval_proposal.py)."""
+    if args.preset == "default":
+        names = parse_encounters(args.encounters)
+        perm = np.random.default_rng(12345 + args.seed).permutation(len(names))
+        n_val = min(len(names) - 1, max(1, round(args.val_fraction * len(names)))) if len(names) > 1 else 0
+        val = sorted((names[i] for i in perm[:n_val]), key=names.index)
+        train = [n for n in names if n not in val]
+        return {"train": train, "val": val, "test": []}
     pool = np.arange(args.n_train + args.n_val)
     perm = np.random.default_rng(12345 + args.seed).permutation(pool)
     val = sorted(int(s) for s in perm[: args.n_val])
@@ -150,13 +226,25 @@ def split_seeds(args: Args) -> dict[str, list[int]]:
 
 # ------------------------------------------------------------------------------------- data
 def data_config(args: Args) -> dict[str, Any]:
-    """What determines the dataset (a stored file must match it)."""
-    return {"samples": args.samples, "horizon": args.horizon, "cost": args.cost, "max_minutes": args.max_minutes,
-            "proposal": "uniform", "warm_start": 0, "planner_seed": "scenario seed", "quick": int(args.quick)}
+    """What determines the dataset (a stored file must match it): the data-generating planner's
+    whole config (its seed aside, which is each encounter's) and digest, and the record version."""
+    planner = planner_config(args).to_dict()
+    planner.pop("seed")
+    if args.preset == "paper":
+        return {"samples": args.samples, "horizon": args.horizon, "cost": args.cost, "max_minutes": args.max_minutes,
+                "proposal": "uniform", "warm_start": 0, "planner_seed": "scenario seed", "quick": int(args.quick),
+                "planner": planner, "planner_digest": planner_digest(planner_config(args))}
+    return {"preset": "default", "version": DEFAULT_DATA_VERSION, "planner": planner,
+            "planner_digest": planner_digest(planner_config(args)), "planner_seed": "encounter seed",
+            "quick": int(args.quick)}
 
 
 def data_path(args: Args) -> Path:
-    return Path(args.data) / f"proposal_N{args.horizon}_K{args.samples}_{args.cost}{'_quick' if args.quick else ''}.pt"
+    key = hashlib.sha256(json.dumps(data_config(args), sort_keys=True).encode()).hexdigest()[:10]
+    quick = "_quick" if args.quick else ""
+    if args.preset == "paper":
+        return Path(args.data) / f"proposal_paper_N{args.horizon}_K{args.samples}_{args.cost}{quick}_{key}.pt"
+    return Path(args.data) / f"proposal_default_N{args.horizon}{quick}_{key}.pt"
 
 
 def load_dataset(path: Path, config: dict[str, Any]) -> dict[str, Any]:
@@ -176,13 +264,10 @@ def load_dataset(path: Path, config: dict[str, Any]) -> dict[str, Any]:
 
 
 def run_scenario(seed: int, args: Args) -> dict[str, Any]:
-    """One data-generating MPC run: the per-step examples of scenario ``seed`` (internal units)."""
+    """One data-generating MPC run of the paper preset: the per-step examples of scenario ``seed``
+    (internal units)."""
     scenario = random_encounter(n_aircraft_of(seed, args.quick), seed)
-    # no warm start: every chosen z is then the best of `samples` fresh uniform proposals (with it,
-    # about half the steps keep the shifted previous plan, whose repeated last segment, and the
-    # nominal z = 0.5 plan of the first step, are point masses a density would chase)
-    planner = MPCPlanner(MPCConfig.paper(samples=args.samples, horizon=args.horizon, cost=args.cost,
-                                         max_minutes=args.max_minutes, seed=seed, warm_start=False))
+    planner = MPCPlanner(planner_config(args, seed))
     started = time.perf_counter()
     result = planner.run(scenario, progress=False)
     if not result.complete:  # run() returns a partial result on Ctrl-C: never store it as finished
@@ -210,19 +295,104 @@ def run_scenario(seed: int, args: Args) -> dict[str, Any]:
     }
 
 
+class RecordingLocal(LocalProposal):
+    """The local proposal, drawing exactly as it does, that keeps the context of each step's first
+    call (round 0: the anchors, the involved aircraft)."""
+
+    name = "local"
+
+    def __init__(self):
+        super().__init__()
+        self.first = None
+
+    def sample(self, context, n, generator):
+        if self.first is None:
+            self.first = context
+        return super().sample(context, n, generator)
+
+
+def run_encounter(name: str, args: Args) -> dict[str, Any]:
+    """One run of the default resolver on encounter ``name`` (planner seed: its seed): per step the
+    state planned from, the flying, involved and redrawn aircraft, the warm start and the chosen ``z``."""
+    scenario = resolve_scenario(name)
+    recorder = RecordingLocal()
+    planner = MPCPlanner(planner_config(args, seed_of(name)).with_options(proposal=recorder))
+    steps: list[dict[str, Any]] = []
+    plan = planner.plan
+
+    def recording_plan(*a, **kw):
+        recorder.first = None
+        out = plan(*a, **kw)
+        ctx = recorder.first
+        steps.append({"searched": ctx is not None, "ctx": ctx, "z": out[0].z, "fallback": out[1].fallback,
+                      "plan_time_s": out[1].plan_time_s})
+        return out
+
+    planner.plan = recording_plan  # run() calls self.plan each step
+    started = time.perf_counter()
+    result = planner.run(scenario, progress=False)
+    if not result.complete:
+        raise KeyboardInterrupt
+    a, n_seg = scenario.n_aircraft, args.horizon
+    states, active = result.step_states().float(), result.step_active()
+    warm = torch.zeros(len(steps), a, n_seg, 2)
+    involved = torch.zeros(len(steps), a, dtype=torch.bool)
+    redrawn = torch.zeros(len(steps), a, dtype=torch.bool)
+    for k, st in enumerate(steps):
+        ctx = st["ctx"]
+        if ctx is None:
+            continue
+        anchors = ctx.anchors.to(st["z"].dtype)
+        warm[k] = anchors[0].float()
+        involved[k] = ctx.involved.cpu()
+        redrawn[k] = (st["z"].unsqueeze(0) != anchors).flatten(2).any(-1).all(0) & ctx.active.cpu()
+        states[k] = ctx.state.float().cpu()  # the state the planner saw
+    loop = planner.closed_loop(scenario, torch.float64)
+    return {
+        "name": name,
+        "seed": seed_of(name),
+        "n_aircraft": a,
+        "length_scale_nm": float(scenario.workspace_radius_nm),
+        "states": states.clone(),  # (S, A, 4)
+        "active": active.clone(),  # (S, A)
+        "z": result.applied_z.float().clone(),  # (S, A, N, 2)
+        "warm": warm,  # (S, A, N, 2), the first anchor (zeros on steps that drew nothing)
+        "involved": involved,  # (S, A)
+        "redrawn": redrawn,  # (S, A): chosen plan is none of the anchors
+        "searched": torch.tensor([st["searched"] for st in steps]),  # (S,) the step drew candidates
+        "destinations": loop.destinations.float().clone(),
+        "radii": loop.radii.float().clone(),
+        "fallback": torch.tensor([bool(st["fallback"]) for st in steps]),
+        "plan_time_s": torch.tensor([st["plan_time_s"] for st in steps], dtype=torch.float64),
+        "steps": result.mpc_steps,
+        "all_arrived": int(result.metrics.all_arrived),
+        "los_count": int(result.metrics.los_count),
+        "gen_time_s": time.perf_counter() - started,
+    }
+
+
 def save_torch(path: Path, obj: Any) -> None:
     buf = io.BytesIO()
     torch.save(obj, buf)
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _run_in_worker(seed: int, args: Args) -> dict[str, Any]:
+def _run_one(key, args: Args) -> dict[str, Any]:
+    return run_encounter(key, args) if args.preset == "default" else run_scenario(key, args)
+
+
+def _run_in_worker(key, args: Args) -> dict[str, Any]:
     torch.set_num_threads(1)
-    return run_scenario(seed, args)
+    return _run_one(key, args)
 
 
-def generate(args: Args, seeds: list[int]) -> dict[str, Any]:
-    """The dataset with every scenario of ``seeds`` (finished ones are reused; resumable)."""
+def _key(rec: dict[str, Any]) -> str:
+    return str(rec.get("name", rec["seed"]))
+
+
+def generate(args: Args, seeds: list) -> dict[str, Any]:
+    """The dataset with every scenario of ``seeds`` (seeds of the paper preset, encounter names of
+    the default; finished ones are reused; resumable)."""
     path = data_path(args)
     data = load_dataset(path, data_config(args))
     todo = [s for s in seeds if str(s) not in data["scenarios"]]
@@ -231,14 +401,14 @@ def generate(args: Args, seeds: list[int]) -> dict[str, Any]:
     bar = tqdm(total=len(todo), desc="scenarios", unit="scen")
 
     def store(rec: dict[str, Any]) -> None:
-        data["scenarios"][str(rec["seed"])] = rec
+        data["scenarios"][_key(rec)] = rec
         save_torch(path, data)  # atomic: an interruption keeps every finished scenario
         bar.update(1)
-        bar.set_postfix(seed=rec["seed"], steps=rec["steps"])
+        bar.set_postfix(scenario=_key(rec), steps=rec["steps"])
 
     if args.workers <= 1:
         for seed in todo:
-            store(run_scenario(seed, args))
+            store(_run_one(seed, args))
     else:
         from concurrent.futures import ProcessPoolExecutor, as_completed
         from multiprocessing import get_context
@@ -250,17 +420,23 @@ def generate(args: Args, seeds: list[int]) -> dict[str, Any]:
     return data
 
 
-def stack_examples(data: dict[str, Any], seeds: list[int], horizon: int) -> dict[str, torch.Tensor]:
-    """Every non-fallback MPC step of ``seeds``, padded to the largest aircraft count.
+def stack_examples(data: dict[str, Any], seeds: list, horizon: int) -> dict[str, torch.Tensor]:
+    """The training examples of scenarios ``seeds``, padded to the largest aircraft count: every MPC
+    step that did not fall back and has a target aircraft. The targets are the flying aircraft
+    (paper preset records) or the redrawn ones (default preset records, which have ``redrawn``).
 
-    Returns ``state`` ``(M, A, 4)``, ``active`` ``(M, A)`` (False on padding), ``dest`` ``(M, A, 3)``,
-    ``radii`` ``(M, A)``, ``R`` ``(M,)``, ``z`` ``(M, A, 2N)``, ``scenario`` ``(M,)``.
+    Returns ``state`` ``(M, A, 4)``, ``active`` ``(M, A)`` (False on padding), ``target`` ``(M, A)``,
+    ``dest`` ``(M, A, 3)``, ``radii`` ``(M, A)``, ``R`` ``(M,)``, ``z`` ``(M, A, 2N)``, ``scenario`` ``(M,)``.
     """
     recs = [data["scenarios"][str(s)] for s in seeds]
+    keys = ("state", "active", "target", "dest", "radii", "R", "z", "scenario")
+    if not recs:
+        return {k: torch.zeros(0) for k in keys}
     a_max = max(r["n_aircraft"] for r in recs)
-    out: dict[str, list[torch.Tensor]] = {k: [] for k in ("state", "active", "dest", "radii", "R", "z", "scenario")}
-    for r in recs:
-        keep = ~r["fallback"]
+    out: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
+    for index, r in enumerate(recs):
+        target = r["redrawn"] if "redrawn" in r else r["active"]
+        keep = ~r["fallback"] & target.any(-1)
         s, a = int(keep.sum()), r["n_aircraft"]
         pad = a_max - a
 
@@ -269,11 +445,12 @@ def stack_examples(data: dict[str, Any], seeds: list[int], horizon: int) -> dict
 
         out["state"].append(padded(r["states"][keep]))
         out["active"].append(padded(r["active"][keep], False))
+        out["target"].append(padded(target[keep], False))
         out["dest"].append(padded(r["destinations"].expand(s, -1, -1)))
         out["radii"].append(padded(r["radii"].expand(s, -1)))
         out["R"].append(torch.full((s,), r["length_scale_nm"]))
         out["z"].append(padded(r["z"][keep].flatten(-2)))
-        out["scenario"].append(torch.full((s,), r["seed"]))
+        out["scenario"].append(torch.full((s,), int(r["seed"]) if "name" not in r else index))
     return {k: torch.cat(v) for k, v in out.items()}
 
 
@@ -303,15 +480,18 @@ def take(ex: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.Tens
 
 @torch.no_grad()
 def evaluate(net: ProposalNet, ex: dict[str, torch.Tensor], uniform_weight: float) -> dict[str, float]:
-    """Mean log-density per flying aircraft-step (net alone), and per step of the joint density
-    (net alone, and in the defensive mixture with ``uniform_weight``); uniform scores 0."""
+    """Mean log-density per target aircraft-step (net alone), and per step of the joint density of
+    the targets (net alone, and in the defensive mixture with ``uniform_weight``); uniform scores 0."""
     net.eval()
     lp = []
     for idx in torch.arange(len(ex["R"])).split(256):
         b = take(ex, idx)
-        lp.append(torch.where(b["active"], per_aircraft_log_prob(net, b), 0.0))
+        lp.append(torch.where(b["target"], per_aircraft_log_prob(net, b), 0.0))
+    if not lp:
+        return {"loglik_per_aircraft_step": math.nan, "loglik_per_step": math.nan,
+                "mixture_loglik_per_step": math.nan, "steps": 0, "aircraft_steps": 0}
     lp = torch.cat(lp).double()
-    n_act = ex["active"].sum()
+    n_act = ex["target"].sum()
     joint = lp.sum(-1)
     w = uniform_weight
     mixed = torch.logaddexp(math.log1p(-w) + joint, torch.full_like(joint, math.log(w))) if 0 < w < 1 else joint
@@ -323,9 +503,10 @@ def evaluate(net: ProposalNet, ex: dict[str, torch.Tensor], uniform_weight: floa
 # ------------------------------------------------------------------------------------- training
 def train_key(args: Args) -> dict[str, Any]:
     """What determines the training run (a saved state must match it to be resumed)."""
-    keys = ("n_train", "n_val", "samples", "horizon", "cost", "max_minutes", "epochs", "batch", "lr",
-            "weight_decay", "hidden", "components", "heads", "mirror", "seed", "patience", "quick")
-    return {k: getattr(args, k) for k in keys}
+    keys = ("preset", "encounters", "val_fraction", "n_train", "n_val", "samples", "horizon", "cost", "max_minutes",
+            "epochs", "batch", "lr", "weight_decay", "hidden", "components", "heads", "mirror", "seed", "patience",
+            "quick")
+    return {**{k: getattr(args, k) for k in keys}, "data": data_path(args).name}
 
 
 def lr_at(args: Args, epoch: int) -> float:
@@ -367,8 +548,10 @@ def train(args: Args, net: ProposalNet, train_ex, val_ex, state_path: Path) -> d
             b = take(train_ex, idx)
             if args.mirror:
                 b = mirror_batch(b, torch.rand(len(idx), generator=gen) < 0.5)
+            act = b["target"]
+            if not bool(act.any()):
+                continue
             lp = per_aircraft_log_prob(net, b)
-            act = b["active"]
             loss = -(torch.where(act, lp, 0.0).sum() / act.sum())
             opt.zero_grad()
             loss.backward()
@@ -378,7 +561,7 @@ def train(args: Args, net: ProposalNet, train_ex, val_ex, state_path: Path) -> d
             count += int(act.sum())
         val = evaluate(net, val_ex, args.uniform_weight)["loglik_per_aircraft_step"]
         st["train_time_s"] += time.perf_counter() - started
-        st["history"].append({"epoch": epoch, "train": total / count, "val": val, "lr": lr_at(args, epoch)})
+        st["history"].append({"epoch": epoch, "train": total / max(count, 1), "val": val, "lr": lr_at(args, epoch)})
         if val > st["best_val"]:
             st["best_val"], st["best_epoch"] = val, epoch
             st["best_state"] = {k: v.detach().clone() for k, v in net.state_dict().items()}
@@ -386,7 +569,7 @@ def train(args: Args, net: ProposalNet, train_ex, val_ex, state_path: Path) -> d
         if st["epoch"] >= args.epochs or epoch - st["best_epoch"] >= args.patience:
             st["done"] = 1
         save_torch(state_path, {**st, "model": net.state_dict(), "optim": opt.state_dict(), "gen": gen.get_state()})
-        bar.set_postfix(train=f"{total / count:.2f}", val=f"{val:.2f}", best=f"{st['best_val']:.2f}@{st['best_epoch']}")
+        bar.set_postfix(train=f"{total / max(count, 1):.2f}", val=f"{val:.2f}", best=f"{st['best_val']:.2f}@{st['best_epoch']}")
     bar.close()
     if st["best_state"] is not None:
         net.load_state_dict(st["best_state"])
@@ -406,18 +589,36 @@ def curve_summary(history: list[dict]) -> list[dict]:
     return [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in history[i].items()} for i in picks]
 
 
+def git_commit() -> str:
+    """The repository's commit (``git describe --always --dirty``), or ``unknown``."""
+    try:
+        return subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=Path(__file__).parent,
+                              capture_output=True, text=True, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     args = parse_args(Args, argv)
     given = explicit_options(Args, argv)
+    if args.preset not in PRESETS:
+        raise ConfigError(f"preset must be one of {', '.join(PRESETS)}, got {args.preset!r}")
     if args.quick:
-        args = dataclasses.replace(args, **{k: v for k, v in QUICK.items() if k not in given})
+        quick = QUICK_DEFAULT if args.preset == "default" else QUICK
+        args = dataclasses.replace(args, **{k: v for k, v in quick.items() if k not in given})
         if "data" not in given:
             args.data = str(Path(args.out) / "data")
+    if not args.cost:
+        args.cost = PRESET_COST[args.preset]
+    if args.preset == "default" and not args.encounters:
+        args.encounters = DEFAULT_ENCOUNTERS
     if args.threads:
         torch.set_num_threads(args.threads)
     if not 0.0 <= args.uniform_weight <= 1.0:
         raise ConfigError(f"uniform_weight must be in [0, 1], got {args.uniform_weight}")
+    if not 0.0 <= args.local_weight <= 1.0:
+        raise ConfigError(f"local_weight must be in [0, 1], got {args.local_weight}")
     out, data_dir = Path(args.out), Path(args.data)
     seeds = split_seeds(args)
 
@@ -437,29 +638,50 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     key = hashlib.sha256(json.dumps(train_key(args), sort_keys=True).encode()).hexdigest()[:10]
     st = train(args, net, ex["train"], ex["val"], data_dir / f"proposal_train_state_{key}.pt")
     train_wall = time.perf_counter() - t1
-    metrics = {k: evaluate(net, ex[k], args.uniform_weight) for k in ("train", "val", "test")}
+    metrics = {k: evaluate(net, ex[k], args.uniform_weight) for k in seeds if len(ex[k]["R"])}
 
-    meta = {"uniform_weight": args.uniform_weight, "horizon": args.horizon, "cost": args.cost,
-            "samples": args.samples, "domain": MPCConfig.paper().to_dict()["domain"],
-            "trained_epochs": st["epoch"], "best_epoch": st["best_epoch"],
-            "test_loglik_per_aircraft_step": metrics["test"]["loglik_per_aircraft_step"],
-            "nftorch": str(nftorch.__version__), "torch": str(torch.__version__)}
+    planner = planner_config(args)
+    default = args.preset == "default"
+    data_summary = {
+        "file": str(data_path(args)), "digest": data_path(args).stem.rsplit("_", 1)[-1],
+        "config": data_config(args), "seeds": seeds,
+        "scenarios": len(recs), "mpc_steps": int(sum(r["steps"] for r in recs)),
+        "fallback_steps": int(sum(int(r["fallback"].sum()) for r in recs)),
+        "examples": {k: int(ex[k]["target"].sum()) if len(ex[k]["R"]) else 0 for k in seeds},
+        "generation_time_s": float(sum(r["gen_time_s"] for r in recs)),
+        "generation_wall_this_run_s": gen_wall,
+        "all_arrived_fraction": float(np.mean([r["all_arrived"] for r in recs])) if recs else math.nan,
+        "los_scenarios": int(sum(r["los_count"] > 0 for r in recs)),
+    }
+    if default:
+        data_summary["encounters"] = args.encounters
+        data_summary["searched_steps"] = int(sum(int(r["searched"].sum()) for r in recs))
+    else:
+        data_summary["n_aircraft_rule"] = "2 + seed % 7" if not args.quick else "2 + seed % 2"
+        data_summary["test_scenarios"] = [f"random-{n_aircraft_of(s, args.quick)}-s{s}" for s in seeds["test"]]
+    meta = {"kernel": "local" if default else "full", "planner": planner_meta(planner, args.preset),
+            "domain": planner.to_dict()["domain"], "horizon": args.horizon, "cost": args.cost,
+            "samples": args.samples, "trained_epochs": st["epoch"], "best_epoch": st["best_epoch"],
+            "data": {k: data_summary[k] for k in ("file", "digest", "scenarios", "mpc_steps", "examples")}
+            | ({"encounters": args.encounters} if default else {}),
+            "commit": git_commit(), "nftorch": str(nftorch.__version__), "torch": str(torch.__version__)}
+    if default:
+        meta |= {"local_weight": args.local_weight, "p_involved": LocalProposal().p_involved,
+                 "p_other": LocalProposal().p_other,
+                 "val_loglik_per_aircraft_step": metrics.get("val", {}).get("loglik_per_aircraft_step", math.nan)}
+    else:
+        meta |= {"uniform_weight": args.uniform_weight,
+                 "test_loglik_per_aircraft_step": metrics.get("test", {}).get("loglik_per_aircraft_step", math.nan)}
     ckpt = save_checkpoint(out / "proposal.pt", net, meta)
     sidecar = {
         "checkpoint": str(ckpt), "sha256": hashlib.sha256(ckpt.read_bytes()).hexdigest(),
         "size_bytes": ckpt.stat().st_size, "parameters": count_parameters(net),
         "net_config": dataclasses.asdict(net.config), "training_args": dataclasses.asdict(args),
-        "uniform_weight": args.uniform_weight, "domain": meta["domain"],
-        "data": {"file": str(data_path(args)), "config": data_config(args), "seeds": seeds,
-                 "n_aircraft_rule": "2 + seed % 7" if not args.quick else "2 + seed % 2",
-                 "test_scenarios": [f"random-{n_aircraft_of(s, args.quick)}-s{s}" for s in seeds["test"]],
-                 "scenarios": len(recs), "mpc_steps": int(sum(r["steps"] for r in recs)),
-                 "fallback_steps": int(sum(int(r["fallback"].sum()) for r in recs)),
-                 "generation_time_s": float(sum(r["gen_time_s"] for r in recs)),
-                 "generation_wall_this_run_s": gen_wall,
-                 "all_arrived_fraction": float(np.mean([r["all_arrived"] for r in recs])),
-                 "los_scenarios": int(sum(r["los_count"] > 0 for r in recs))},
-        "metrics": metrics, "metric_unit": "nats per aircraft-step (or per step) over the unit cube; uniform = 0",
+        "kernel": meta["kernel"], "planner": meta["planner"], "domain": meta["domain"], "commit": meta["commit"],
+        **({"local_weight": args.local_weight} if default else {"uniform_weight": args.uniform_weight}),
+        "data": data_summary,
+        "metrics": metrics, "metric_unit": "nats per target aircraft-step (or per step) over the unit cube; "
+                                           "uniform = 0; targets: the redrawn aircraft (default), the flying (paper)",
         "best_epoch": st["best_epoch"], "epochs_run": st["epoch"], "train_time_s": st["train_time_s"],
         "train_wall_this_run_s": train_wall, "curve": curve_summary(st["history"]),
         "versions": versions(), "threads": torch.get_num_threads(),
@@ -467,11 +689,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     atomic_write_text(out / "proposal.json", dumps_strict(sidecar))
 
     d = sidecar["data"]
-    print(f"\nlearned proposal: {sidecar['parameters']} parameters, horizon {args.horizon}, "
-          f"{args.components} components, checkpoint {ckpt} ({sidecar['size_bytes'] / 1024:.0f} KiB)")
+    print(f"\nlearned proposal ({args.preset} planner {meta['planner']['digest']}, kernel {meta['kernel']}): "
+          f"{sidecar['parameters']} parameters, horizon {args.horizon}, {args.components} components, "
+          f"checkpoint {ckpt} ({sidecar['size_bytes'] / 1024:.0f} KiB)")
     print(f"data: {d['scenarios']} scenarios ({len(seeds['train'])} train / {len(seeds['val'])} val / "
           f"{len(seeds['test'])} test), {d['mpc_steps']} MPC steps ({d['fallback_steps']} fallback steps left out), "
-          f"generation {d['generation_time_s']:.0f} s in all ({gen_wall:.0f} s this run)")
+          f"examples {d['examples']}, generation {d['generation_time_s']:.0f} s in all ({gen_wall:.0f} s this run)")
     print(f"training: {st['epoch']} epochs, best {st['best_epoch']}, {st['train_time_s']:.0f} s")
     for row in sidecar["curve"]:
         print(f"  epoch {row['epoch']:4d}  train {row['train']:7.3f}  val {row['val']:7.3f}")

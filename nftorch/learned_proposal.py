@@ -32,7 +32,9 @@ with the uniform proposal (:class:`~nftorch.proposals.DefensiveMixture`), which 
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
 import math
 import os
 from dataclasses import asdict, dataclass, fields
@@ -44,7 +46,7 @@ from torch import nn
 
 from .atomic import atomic_write_bytes
 from .errors import CheckpointError, ConfigError
-from .proposals import DefensiveMixture, PlanContext, register_proposal_loader
+from .proposals import DefensiveMixture, LocalProposal, PlanContext, register_proposal_loader
 from .units import kt_to_nm_per_min, nm_per_min_to_kt
 
 #: sampled z are clipped to [EPS, 1 - EPS] (representable in float32 away from 0 and 1)
@@ -59,6 +61,19 @@ PAIR_FEATURES = 17
 CHECKPOINT_FORMAT = "nftorch-proposal"
 CHECKPOINT_VERSION = 1
 DEFAULT_UNIFORM_WEIGHT = 0.2
+#: the share of the local proposal's own kernel in a learned redraw kernel (``meta["local_weight"]``
+#: overrides it)
+DEFAULT_LOCAL_WEIGHT = 0.5
+#: ``meta["kernel"]``: what the network models. ``full``: the density of the whole ``z``, used in a
+#: :class:`DefensiveMixture` with the uniform proposal (the paper planner's; checkpoints without the
+#: key). ``local``: the redraw kernel of the local proposal (:class:`LearnedLocalProposal`, the
+#: default planner's).
+KERNELS = ("full", "local")
+#: settings a checkpoint's planner may differ in and still be the same planner (budget, seed,
+#: precision; the goal domain is checked on its own); everything else of ``MPCConfig.to_dict()``
+#: is the planner's signature
+PLANNER_FREE = ("seed", "max_minutes", "dtype", "domain")
+SEARCH_FREE = ("samples", "proposal", "rounds")
 _LOG_S_RANGE = (-6.0, 1.5)
 _MU_MAX = 8.0
 
@@ -335,6 +350,173 @@ class LearnedProposal:
             return torch.where(context.active.unsqueeze(0), per, torch.zeros_like(per))
 
 
+class LearnedLocalProposal(LocalProposal):
+    """The local proposal with a learned redraw kernel: the default planner's search, unchanged but
+    for where a redrawn aircraft's plan comes from.
+
+    Each candidate starts from the anchors and redraws the same aircraft as
+    :class:`~nftorch.proposals.LocalProposal` (``p_involved``, ``p_other``, at least one involved
+    aircraft); a redrawn plan of a flying aircraft is, with probability ``1 - local_weight``, a draw
+    from the network's mixture for that aircraft conditioned on the step's state, and else the local
+    proposal's own kernel around its anchor (a Gaussian step of 0.05 or 0.15, or uniform), so every
+    plan the local proposal can draw it draws too (with at least ``local_weight`` of its
+    probability). The network is evaluated once per state: the later search rounds (anchored at the
+    best candidates so far) reuse the mixture of the step's first round. :meth:`single_redraw` is the
+    same kernel for the min-conflict repair's draw (one conflicting aircraft redrawn per candidate).
+    Like the local proposal it has no density (``log g = 0``): it is for ``select="candidate"``.
+
+    Args:
+        net: the trained :class:`ProposalNet`.
+        local_weight: share of the local kernel in a redraw, in ``[0, 1]`` (1: the local proposal).
+        p_involved, p_other: as :class:`~nftorch.proposals.LocalProposal`.
+        source: the checkpoint path (for names and messages); meta: the checkpoint's metadata
+            (:meth:`check_config` reads its planner and goal domain).
+    """
+
+    needs_anchors = True
+
+    def __init__(self, net: ProposalNet, local_weight: float = DEFAULT_LOCAL_WEIGHT, p_involved: float = 0.2,
+                 p_other: float = 0.02, source: str | None = None, meta: dict[str, Any] | None = None,
+                 _learned: "LearnedProposal | None" = None):
+        super().__init__(p_involved, p_other)
+        if isinstance(local_weight, bool) or not isinstance(local_weight, (int, float)) \
+                or not 0.0 <= local_weight <= 1.0:
+            raise ConfigError(f"local_weight must be in [0, 1], got {local_weight!r}")
+        self.learned = _learned or LearnedProposal(net, source=source)
+        self.local_weight = float(local_weight)
+        self.source, self.meta = source, dict(meta or {})
+        self.name = f"local+learned:{source}" if source else "local+learned"
+
+    def single_redraw(self) -> "LearnedLocalProposal":
+        """This kernel with only the forced redraw (``p_involved = p_other = 0``): the min-conflict
+        repair's draw, one of the context's involved aircraft redrawn per candidate."""
+        return LearnedLocalProposal(self.learned.net, self.local_weight, 0.0, 0.0, self.source, self.meta,
+                                    _learned=self.learned)
+
+    def check_config(self, config) -> None:
+        """ConfigError (one line) unless ``config`` is the planner and goal domain it was trained for."""
+        check_planner(self.meta, config, self.source)
+
+    def mixture(self, context: PlanContext) -> Mixture:
+        """The network's per-aircraft mixtures for ``context``'s state (cached for the last state)."""
+        cache = getattr(self.learned, "_last", None)
+        key = (context.state, context.active, context.destinations, context.radii)
+        if cache is not None and all(a.shape == b.shape and torch.equal(a, b) for a, b in zip(cache[0], key)) \
+                and cache[1] == context.length_scale_nm:
+            return cache[2]
+        mix = self.learned.mixture(context)
+        self.learned._last = (tuple(t.clone() for t in key), context.length_scale_nm, mix)
+        return mix
+
+    def redraw_kernel(self, context: PlanContext, z: torch.Tensor, redraw: torch.Tensor,
+                      generator: torch.Generator) -> torch.Tensor:
+        local = super().redraw_kernel(context, z, redraw, generator)
+        if self.local_weight >= 1.0:
+            return local
+        n, a = z.shape[:2]
+        use = torch.rand(n, a, generator=generator, dtype=torch.float64) >= self.local_weight
+        use &= redraw.cpu() & context.active.cpu().unsqueeze(0)
+        rows = use.nonzero()  # (R, 2): candidate, aircraft
+        if rows.shape[0] == 0:
+            return local
+        mix = self.mixture(context)
+        drawn = _sample_rows(mix, rows[:, 1], generator).to(z.dtype).to(z.device)  # (R, 2N)
+        out = local.clone()
+        out[rows[:, 0].to(z.device), rows[:, 1].to(z.device)] = drawn.reshape(-1, *z.shape[2:])
+        return out
+
+
+def _sample_rows(mix: Mixture, aircraft: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """One draw ``z`` ``(R, D)`` in ``[EPS, 1 - EPS]`` from the mixture of each of ``aircraft`` ``(R,)``."""
+    probs = torch.softmax(mix.logits.double()[aircraft], -1)  # (R, K)
+    comp = torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+    mu = mix.mu.double()[aircraft, comp]  # (R, D)
+    log_s = mix.log_s.double()[aircraft, comp]
+    uni = torch.rand(mu.shape, generator=generator, dtype=torch.float64).clamp(1e-12, 1.0 - 1e-12)
+    return torch.sigmoid(mu + torch.exp(log_s) * torch.logit(uni)).clamp(EPS, 1.0 - EPS)
+
+
+class LearnedMixture(DefensiveMixture):
+    """A ``full`` checkpoint's :class:`LearnedProposal` in the defensive mixture with the uniform
+    proposal, knowing the planner it was trained for (:meth:`check_config`)."""
+
+    def __init__(self, base: "LearnedProposal", uniform_weight: float, meta: dict[str, Any] | None = None):
+        super().__init__(base, uniform_weight)
+        self.source, self.meta = base.source, dict(meta or {})
+
+    def check_config(self, config) -> None:
+        """ConfigError (one line) unless ``config`` is the planner and goal domain it was trained for."""
+        check_planner(self.meta, config, self.source)
+
+
+# ------------------------------------------------------------------------------- planner identity
+def planner_signature(config) -> dict[str, Any]:
+    """What makes ``config`` (an :class:`~nftorch.planner.MPCConfig`) the planner a proposal was
+    trained on: its ``to_dict()`` without :data:`PLANNER_FREE` and the search's
+    :data:`SEARCH_FREE` (budget, seed, precision; the goal domain is checked apart)."""
+    d = config.to_dict()
+    for k in PLANNER_FREE:
+        d.pop(k, None)
+    d["search"] = {k: v for k, v in d["search"].items() if k not in SEARCH_FREE}
+    return d
+
+
+def planner_digest(config) -> str:
+    """12 hex digits naming :func:`planner_signature` (sha256 of its sorted JSON)."""
+    return _digest(planner_signature(config))
+
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def planner_meta(config, preset: str) -> dict[str, Any]:
+    """A checkpoint's ``meta["planner"]``: the preset's name, the digest and the signature itself."""
+    return {"preset": str(preset), "digest": planner_digest(config), "signature": planner_signature(config)}
+
+
+def legacy_planner(meta: dict[str, Any]) -> dict[str, Any]:
+    """The planner of a checkpoint written before ``meta["planner"]`` existed: the paper planner
+    (uniform proposal, Table 2's chain) with its cost and horizon (``meta["cost"]``, ``meta["horizon"]``)."""
+    from .planner.config import MPCConfig
+
+    cfg = MPCConfig.paper(cost=str(meta.get("cost", "distance")), horizon=int(meta.get("horizon", 6)))
+    return planner_meta(cfg, "paper")
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def check_planner(meta: dict[str, Any], config, source: str | None = None) -> None:
+    """ConfigError, one line, unless ``config`` has the planner signature and the goal domain of the
+    checkpoint metadata ``meta`` (a checkpoint without ``meta["planner"]`` is the paper planner's,
+    :func:`legacy_planner`)."""
+    where = f"{source}: " if source else ""
+    planner = meta.get("planner") if isinstance(meta.get("planner"), dict) else legacy_planner(meta)
+    preset = planner.get("preset", "?")
+    if planner.get("digest") != planner_digest(config):
+        theirs, ours = _flat(planner.get("signature", {})), _flat(planner_signature(config))
+        diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k, "<absent>") != ours.get(k, "<absent>"))
+        shown = ", ".join(f"{k} {theirs.get(k, '<absent>')!r} vs {ours.get(k, '<absent>')!r}" for k in diff[:3])
+        more = f" and {len(diff) - 3} more" if len(diff) > 3 else ""
+        raise ConfigError(f"{where}proposal trained for the {preset} planner ({planner.get('digest')}), not this "
+                          f"one ({planner_digest(config)}; differs in {shown or 'its version'}{more}): retrain with "
+                          f"experiments/train_proposal.py for this planner or plan with the {preset} planner")
+    domain = config.to_dict()["domain"]
+    trained = meta.get("domain")
+    if isinstance(trained, dict) and "extend" not in trained and "planner" not in meta:
+        trained = {**trained, "extend": False}  # written before the extend rule: the domain without it
+    if trained != domain:
+        raise ConfigError(f"{where}proposal trained on the goal domain {trained}, this planner's is {domain}: "
+                          f"retrain with experiments/train_proposal.py for this domain")
+
+
 # ---------------------------------------------------------------------------------- checkpoints
 def checkpoint_dict(net: ProposalNet, meta: dict[str, Any] | None = None) -> dict[str, Any]:
     """What :func:`save_checkpoint` writes (plain containers and tensors only)."""
@@ -408,20 +590,39 @@ def load_net(path: str | os.PathLike, horizon: int | None = None) -> tuple[Propo
 
 
 def load_proposal(
-    path: str | os.PathLike, uniform_weight: float | None = None, horizon: int | None = None
-) -> DefensiveMixture:
-    """The checkpoint's :class:`LearnedProposal` mixed with the uniform proposal.
+    path: str | os.PathLike, uniform_weight: float | None = None, horizon: int | None = None,
+    local_weight: float | None = None,
+) -> "LearnedMixture | LearnedLocalProposal":
+    """The checkpoint's proposal, by ``meta["kernel"]`` (:data:`KERNELS`):
 
-    ``uniform_weight`` ``w`` in ``[0, 1]``: ``g = (1 - w) g_net + w``; default the checkpoint's
-    ``meta["uniform_weight"]``, else :data:`DEFAULT_UNIFORM_WEIGHT`.
+    * ``local``: :class:`LearnedLocalProposal`, the default planner's search with the learned redraw
+      kernel; ``local_weight`` (default ``meta["local_weight"]``, else :data:`DEFAULT_LOCAL_WEIGHT`)
+      is the local kernel's share of a redraw;
+    * ``full`` (and checkpoints without the key): :class:`LearnedMixture`, the net's density of all
+      of ``z`` mixed with the uniform proposal, ``g = (1 - w) g_net + w`` with ``w = uniform_weight``
+      (default ``meta["uniform_weight"]``, else :data:`DEFAULT_UNIFORM_WEIGHT`).
+
+    Either has ``check_config(config)``, which refuses a planner or goal domain the checkpoint was
+    not trained for (:func:`check_planner`).
     """
     net, meta = load_net(path, horizon)
-    if uniform_weight is None:
-        uniform_weight = meta.get("uniform_weight", DEFAULT_UNIFORM_WEIGHT)
-        if isinstance(uniform_weight, bool) or not isinstance(uniform_weight, (int, float)) \
-                or not 0.0 <= uniform_weight <= 1.0:
-            raise CheckpointError(f"{path}: meta uniform_weight must be in [0, 1], got {uniform_weight!r:.40}")
-    return DefensiveMixture(LearnedProposal(net, source=str(path)), float(uniform_weight))
+    kernel = meta.get("kernel", "full")
+    if kernel not in KERNELS:
+        raise CheckpointError(f"{path}: meta kernel {kernel!r:.40} is not one of {list(KERNELS)}")
+
+    def weight(given, key, default):
+        value = meta.get(key, default) if given is None else given
+        if given is None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                              or not 0.0 <= value <= 1.0):
+            raise CheckpointError(f"{path}: meta {key} must be in [0, 1], got {value!r:.40}")
+        return value
+
+    if kernel == "local":
+        p = meta.get("p_involved", 0.2), meta.get("p_other", 0.02)
+        return LearnedLocalProposal(net, weight(local_weight, "local_weight", DEFAULT_LOCAL_WEIGHT), *p,
+                                    source=str(path), meta=meta)
+    return LearnedMixture(LearnedProposal(net, source=str(path)),
+                          float(weight(uniform_weight, "uniform_weight", DEFAULT_UNIFORM_WEIGHT)), meta)
 
 
 register_proposal_loader(".pt", load_proposal)

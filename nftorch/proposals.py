@@ -138,6 +138,14 @@ class LocalProposal:
         self.p_involved, self.p_other = float(p_involved), float(p_other)
 
     def sample(self, context: PlanContext, n: int, generator: torch.Generator):
+        z, redraw = self.start(context, n, generator)
+        fresh = self.redraw_kernel(context, z, redraw, generator)
+        z = torch.where(redraw[..., None, None], fresh, z)
+        return z, torch.zeros(n, dtype=z.dtype, device=z.device)
+
+    def start(self, context: PlanContext, n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """The candidates before any redraw, ``z`` ``(n, A, N, 2)`` (each aircraft an anchor's plan),
+        and which aircraft each redraws, ``(n, A)`` bool."""
         if context.anchors is None or context.involved is None:
             raise ConfigError("the local proposal needs the planner's anchors (PlanContext.anchors/involved)")
         anchors = context.anchors  # (M, A, N, 2)
@@ -152,14 +160,20 @@ class LocalProposal:
             idx = involved.nonzero().flatten()
             forced = idx[torch.randint(len(idx), (n,), generator=generator, device=device)]
             redraw[torch.arange(n, device=device), forced] = True
-        # a redrawn plan: uniform on the cube, or the anchor moved by a Gaussian step of a random scale
+        return z, redraw
+
+    def redraw_kernel(self, context: PlanContext, z: torch.Tensor, redraw: torch.Tensor,
+                      generator: torch.Generator) -> torch.Tensor:
+        """A redrawn plan for every aircraft of every candidate ``z`` ``(n, A, N, 2)`` (the caller
+        keeps those of ``redraw``): uniform on the cube, or the anchor moved by a Gaussian step of a
+        random scale (0.05 or 0.15), with equal probability."""
+        dtype, device = z.dtype, z.device
+        n, a = z.shape[:2]
         scale = torch.tensor((0.05, 0.15, math.inf), dtype=dtype, device=device)
         scale = scale[torch.randint(3, (n, a, 1, 1), generator=generator, device=device)]
         step = torch.randn(z.shape, generator=generator, dtype=dtype, device=device) * scale
         uniform = torch.rand(z.shape, generator=generator, dtype=dtype, device=device)
-        fresh = torch.where(torch.isinf(scale), uniform, (z + step.nan_to_num(0.0)).clamp(0.0, 1.0))
-        z = torch.where(redraw[..., None, None], fresh, z)
-        return z, torch.zeros(n, dtype=dtype, device=device)
+        return torch.where(torch.isinf(scale), uniform, (z + step.nan_to_num(0.0)).clamp(0.0, 1.0))
 
     def log_prob(self, context: PlanContext, z: torch.Tensor) -> torch.Tensor:
         return torch.zeros(z.shape[0], dtype=z.dtype, device=z.device)
