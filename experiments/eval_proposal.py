@@ -1,9 +1,21 @@
-"""Samples-to-quality: the learned proposal against the uniform one on held-out scenarios.
+"""The learned proposal against the planner it was trained for, on encounters it never saw.
 
     python experiments/eval_proposal.py                         # checkpoints/proposal.pt
     python experiments/eval_proposal.py --quick                 # after train_proposal.py --quick
 
-The held-out scenarios are the test scenarios of the checkpoint's sidecar (``proposal.json``:
+**A default-planner checkpoint** (``meta["kernel"] == "local"``, train_proposal.py ``--preset
+default``): closed loops of the default resolver on the fresh ``--encounters`` (never flown for the
+data; the checkpoint's sidecar lists the training encounters and the script refuses an overlap),
+for every budget ``K`` of ``--budgets`` with the local proposal (``local-K``) and with the learned
+redraw kernel (``learned-K``), planner seeds ``0 .. --seeds - 1``. Per encounter and seed the
+variants fly in turn, so each ratio of plan time compares runs of the same minutes of the shared
+machine. Reported per variant: mean extra path (percentage points, mean over the encounters of the
+per-aircraft mean), fallback steps, losses of separation, aircraft arrived, plan time per step,
+and the paired ratios of each variant's plan time per step and extra path to ``local-<largest K>``.
+The issue-34 target row: learned-30 within 0.1 point of local-300's extra path, no more fallback
+steps, 0 LoS, at no more than 0.4x its plan time per step.
+
+**A paper-planner checkpoint** (``kernel == "full"``, issue 5). The held-out scenarios are the test scenarios of the checkpoint's sidecar (``proposal.json``:
 seeds never used for training or validation). Two comparisons, for every budget ``K`` of
 ``--budgets`` proposals per MPC step:
 
@@ -22,7 +34,8 @@ seeds never used for training or validation). Two comparisons, for every budget 
 2. **Closed loop**: full MPC runs (``MPCConfig().with_options(samples=K, proposal=...)``, warm start on) on every
    held-out scenario: mean per-step cost, arrival, separation and fallback steps.
 
-Writes ``<out>/table.md``, ``<out>/results.json`` and ``<out>/samples_to_quality.png``.
+Writes ``<out>/table.md``, ``<out>/results.json`` and ``<out>/samples_to_quality.png`` (for a
+default-planner checkpoint the plot is extra path and plan time per step against ``K``).
 """
 
 from __future__ import annotations
@@ -43,11 +56,12 @@ from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import default_out, explicit_options, fmt, markdown_table, parse_args  # noqa: E402
+from train_proposal import parse_encounters  # noqa: E402
 
 from nftorch import MPCConfig, MPCPlanner, resolve_scenario  # noqa: E402
 from nftorch.errors import CheckpointError, ConfigError  # noqa: E402
 from nftorch.io import atomic_write_text, dumps_strict, savefig_atomic  # noqa: E402
-from nftorch.learned_proposal import load_proposal  # noqa: E402
+from nftorch.learned_proposal import LearnedLocalProposal, load_proposal  # noqa: E402
 from nftorch.proposals import PlanContext, UniformProposal  # noqa: E402
 from nftorch.simulation import build_closed_loop  # noqa: E402
 
@@ -57,13 +71,20 @@ class Args:
     """Compare the learned and the uniform proposal on held-out scenarios (issue 5)."""
 
     checkpoint: str = "checkpoints/proposal.pt"
-    """the learned proposal (its .json sidecar names the held-out scenarios)"""
-    out: str = "experiments/results/proposal"
-    """output directory"""
-    budgets: str = "10,30,100,300"
-    """proposals per MPC step to compare (comma separated)"""
-    seeds: int = 3
-    """planner seeds per start state in the per-step comparison"""
+    """the learned proposal (its .json sidecar names the training or held-out scenarios)"""
+    out: str = ""
+    """output directory (empty: experiments/results/proposal_default for a default-planner checkpoint,
+    experiments/results/proposal for a paper-planner one)"""
+    encounters: str = "traffic-12..30/6:101-102"
+    """default-planner checkpoint: the fresh encounters flown (train_proposal.py's syntax)"""
+    budgets: str = ""
+    """proposals per MPC step to compare (comma separated; empty: 30,300 for a default-planner
+    checkpoint, 10,30,100,300 for a paper-planner one)"""
+    seeds: int = 0
+    """planner seeds: per encounter (default-planner checkpoint; 0: 1) or per start state in the
+    per-step comparison (paper-planner; 0: 3)"""
+    local_weight: float = -1.0
+    """default-planner checkpoint: share of the local kernel in a redraw (negative: the checkpoint's)"""
     state_every: int = 4
     """take every k-th MPC step of the reference closed loops as a start state"""
     n_scenarios: int = 0
@@ -78,11 +99,13 @@ class Args:
     """torch intra-op threads (0: torch's default; 1 is fastest for these small tensors, and far faster
     than 2 when the cores are shared)"""
     quick: bool = False
-    """smoke test: budgets 4,8, 1 seed, 2 scenarios, every 2nd step, max_minutes 9; default checkpoint
-    runs/train_proposal/proposal.pt (what train_proposal.py --quick writes)"""
+    """smoke test: budgets 4,8, 1 seed, 2 scenarios (default-planner checkpoint: traffic-3-s901 and
+    random-3-s901), every 2nd step, max_minutes 9; default checkpoint runs/train_proposal/proposal.pt
+    (what train_proposal.py --quick writes)"""
 
 
-QUICK = {"budgets": "4,8", "seeds": 1, "n_scenarios": 2, "state_every": 2, "max_minutes": 9.0}
+QUICK = {"budgets": "4,8", "seeds": 1, "n_scenarios": 2, "state_every": 2, "max_minutes": 9.0,
+         "encounters": "traffic-3-s901+random-3-s901"}
 
 
 def held_out(checkpoint: Path) -> tuple[list[str], dict[str, Any]]:
@@ -213,13 +236,27 @@ def mean_of(rows: list[dict], key: str) -> float | None:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else argv
     args = parse_args(Args, argv)
+    given = explicit_options(Args, argv)
     if args.quick:
-        given = explicit_options(Args, argv)
         args = dataclasses.replace(args, **{k: v for k, v in QUICK.items() if k not in given})
         if "checkpoint" not in given:  # what train_proposal.py --quick writes
             args.checkpoint = str(Path(default_out("train_proposal", "", quick=True)) / "proposal.pt")
     if args.threads:
         torch.set_num_threads(args.threads)
+    probe = load_proposal(args.checkpoint)
+    default = isinstance(probe, LearnedLocalProposal)
+    if not args.out:
+        args.out = default_out("eval_proposal", "experiments/results/proposal_default" if default
+                               else "experiments/results/proposal", args.quick)
+    if not args.budgets:
+        args.budgets = "30,300" if default else "10,30,100,300"
+    if not args.seeds:
+        args.seeds = 1 if default else 3
+    return main_default(args, probe) if default else main_paper(args)
+
+
+def main_paper(args: Args) -> dict[str, Any]:
+    """Issue 5's comparison of a paper-planner checkpoint (the module docstring)."""
     try:
         budgets = sorted({int(b) for b in args.budgets.split(",") if b.strip()})
     except ValueError:
@@ -236,6 +273,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     learned = load_proposal(ckpt, uniform_weight=weight, horizon=horizon)
     proposals = {"uniform": "uniform", "learned": learned}
     base = MPCConfig.paper(horizon=horizon, cost=cost, max_minutes=args.max_minutes)  # the checkpoint's planner
+    learned.check_config(base)
     scenarios = [resolve_scenario(n) for n in names]
     started = time.perf_counter()
 
@@ -382,6 +420,177 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     atomic_write_text(out / "results.json", dumps_strict(results))
     print(text)
     return results
+
+
+# ------------------------------------------------------------------------- default-planner checkpoint
+def training_encounters(checkpoint: Path) -> list[str]:
+    """The encounters a default-planner checkpoint's data flew (its sidecar), [] if it has none."""
+    try:
+        info = json.loads(checkpoint.with_suffix(".json").read_text())
+        seeds = info["data"]["seeds"]
+        return [str(n) for split in seeds.values() for n in split]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return []
+
+
+def run_row(result) -> dict[str, Any]:
+    """One closed loop's figures: extra path (mean over the arrived aircraft, %), fallback steps,
+    LoS pairs, arrivals, steps, plan time in all and per step."""
+    m = result.metrics
+    extra = [e for e in m.extra_path_fraction.values() if e is not None]
+    arrived = sum(t is not None for t in m.arrival_time_min.values())
+    return {"extra_path_pct": 100.0 * float(np.mean(extra)) if extra else None,
+            "fallback_steps": len(result.fallback_steps), "los_count": int(m.los_count),
+            "min_separation_nm": m.min_separation_nm, "arrived": arrived, "aircraft": len(m.arrival_time_min),
+            "all_arrived": bool(m.all_arrived), "steps": result.mpc_steps, "plan_time_s": result.plan_time_s,
+            "plan_s_per_step": result.plan_time_s / max(1, result.mpc_steps)}
+
+
+def summarise(rows: list[dict], ref_rows: list[dict]) -> dict[str, Any]:
+    """A variant over its runs, paired with the reference variant's runs of the same (encounter, seed)."""
+    extra = [r["extra_path_pct"] for r in rows if r["extra_path_pct"] is not None]
+    ratios = [r["plan_s_per_step"] / q["plan_s_per_step"] for r, q in zip(rows, ref_rows) if q["plan_s_per_step"] > 0]
+    d_extra = [r["extra_path_pct"] - q["extra_path_pct"] for r, q in zip(rows, ref_rows)
+               if r["extra_path_pct"] is not None and q["extra_path_pct"] is not None]
+    return {"runs": len(rows), "mean_extra_path_pct": float(np.mean(extra)) if extra else None,
+            "median_extra_path_pct": float(np.median(extra)) if extra else None,
+            "fallback_steps": sum(r["fallback_steps"] for r in rows), "los_count": sum(r["los_count"] for r in rows),
+            "arrived": sum(r["arrived"] for r in rows), "aircraft": sum(r["aircraft"] for r in rows),
+            "steps": sum(r["steps"] for r in rows), "plan_time_s": sum(r["plan_time_s"] for r in rows),
+            "plan_s_per_step": sum(r["plan_time_s"] for r in rows) / max(1, sum(r["steps"] for r in rows)),
+            "plan_time_ratio_geomean": float(np.exp(np.mean(np.log(ratios)))) if ratios else None,
+            "plan_time_ratio_total": (sum(r["plan_time_s"] for r in rows) / max(1, sum(r["steps"] for r in rows)))
+            / max(1e-12, sum(q["plan_time_s"] for q in ref_rows) / max(1, sum(q["steps"] for q in ref_rows))),
+            "extra_path_diff_pct_points": float(np.mean(d_extra)) if d_extra else None,
+            "min_separation_nm": min((r["min_separation_nm"] for r in rows), default=None)}
+
+
+def main_default(args: Args, probe: LearnedLocalProposal) -> dict[str, Any]:
+    """Closed loops of the default resolver, local-K against learned-K (the module docstring)."""
+    ckpt, out = Path(args.checkpoint), Path(args.out)
+    try:
+        budgets = sorted({int(b) for b in args.budgets.split(",") if b.strip()})
+    except ValueError:
+        raise ConfigError(f"budgets must be comma-separated integers, got {args.budgets!r}") from None
+    if not budgets or budgets[0] < 1:
+        raise ConfigError(f"budgets must be positive, got {args.budgets!r}")
+    names = parse_encounters(args.encounters)
+    if args.n_scenarios > 0:
+        names = names[: args.n_scenarios]
+    seen = sorted(set(names) & set(training_encounters(ckpt)))
+    if seen:
+        raise ConfigError(f"{ckpt}: encounters {', '.join(seen[:4])} were flown for its training data; "
+                          "evaluate on fresh ones")
+    horizon = probe.learned.config.horizon
+    base = MPCConfig(horizon=horizon, max_minutes=args.max_minutes)
+    weight = None if args.local_weight < 0 else args.local_weight
+    learned = load_proposal(ckpt, horizon=horizon, local_weight=weight)
+    learned.check_config(base)  # the planner and goal domain it was trained for, or one clear line
+    variants = {f"{kind}-{k}": (kind, k) for k in budgets for kind in ("local", "learned")}
+    ref = f"local-{budgets[-1]}"
+    runs: dict[str, list[dict]] = {v: [] for v in variants}
+    load_before = _load()
+    started = time.perf_counter()
+    jobs = [(name, seed) for name in names for seed in range(args.seeds)]
+    for name, seed in tqdm(jobs, desc="encounters", unit="enc"):
+        sc = resolve_scenario(name)
+        for v, (kind, k) in variants.items():  # in turn: each ratio compares the same minutes of the machine
+            proposal = "local" if kind == "local" else learned
+            res = MPCPlanner(base.with_options(samples=k, seed=seed, proposal=proposal)).run(sc, progress=False)
+            runs[v].append({"encounter": name, "seed": seed, "variant": v, **run_row(res)})
+    elapsed = time.perf_counter() - started
+    load_after = _load()
+    summary = {v: summarise(runs[v], runs[ref]) for v in variants}
+
+    rows = []
+    for v, (kind, k) in variants.items():
+        s = summary[v]
+        rows.append([k, kind, fmt(s["mean_extra_path_pct"], ".2f"), fmt(s["extra_path_diff_pct_points"], "+.2f"),
+                     s["fallback_steps"], s["los_count"], f"{s['arrived']}/{s['aircraft']}", s["steps"],
+                     fmt(s["plan_s_per_step"], ".2f"), fmt(s["plan_time_ratio_geomean"], ".2f"),
+                     fmt(s["plan_time_ratio_total"], ".2f")])
+    table = markdown_table(["K", "proposal", "mean extra path (%)", f"vs {ref} (points)", "fallback steps",
+                            "LoS pairs", "arrived", "MPC steps", "plan s/step", f"plan time / {ref} (geomean)",
+                            f"plan time / {ref} (pooled)"], rows)
+    per_run = markdown_table(["encounter", "seed"] + list(variants),
+                             [[runs[ref][i]["encounter"], runs[ref][i]["seed"]]
+                              + [f"{fmt(runs[v][i]['extra_path_pct'], '.2f')} % / {runs[v][i]['fallback_steps']} fb / "
+                                 f"{runs[v][i]['los_count']} LoS / {runs[v][i]['plan_s_per_step']:.2f} s"
+                                 for v in variants] for i in range(len(jobs))])
+    small = f"learned-{budgets[0]}"
+    target = None
+    if small in summary and ref != f"local-{budgets[0]}":
+        s, r = summary[small], summary[ref]
+        ok_path = s["extra_path_diff_pct_points"] is not None and s["extra_path_diff_pct_points"] <= 0.1
+        target = {"extra_path_within_0.1": ok_path, "no_more_fallback": s["fallback_steps"] <= r["fallback_steps"],
+                  "no_los": s["los_count"] == 0,
+                  "plan_time_at_most_0.4": s["plan_time_ratio_total"] is not None and s["plan_time_ratio_total"] <= 0.4}
+        target["met"] = all(target.values())
+    meta = probe.meta
+    text = "\n".join([
+        "# Learned redraw kernel on the default resolver: fresh encounters",
+        "",
+        f"Checkpoint `{ckpt}` (planner {meta.get('planner', {}).get('preset')} "
+        f"{meta.get('planner', {}).get('digest')}, local kernel weight {learned.local_weight:g}, commit "
+        f"{meta.get('commit')}, data {meta.get('data', {}).get('encounters')}). Fresh encounters ({len(names)}, "
+        f"none flown for the data): {', '.join(names)}; planner seeds 0..{args.seeds - 1}; horizon N={horizon}, "
+        f"max {args.max_minutes:g} min. The variants of an (encounter, seed) fly in turn; load average "
+        f"{load_before} before, {load_after} after; {elapsed:.0f} s in all.",
+        "",
+        "Extra path: mean over the runs of the per-run mean over the arrived aircraft (%); "
+        f"\"vs {ref}\": the mean paired difference in percentage points. Plan time per step: each run's plan "
+        f"time over its MPC steps; ratios to {ref} paired by run (geometric mean) and pooled (total time per "
+        "step over total time per step). Fallback steps and LoS pairs are sums over the runs.",
+        "",
+        table,
+        "",
+    ] + ([f"Issue 34's target (learned-{budgets[0]} against {ref}): "
+          + ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in target.items()), ""] if target else []) + [
+        "## Per run (extra path / fallback steps / LoS pairs / plan s per step)",
+        "",
+        per_run,
+        "",
+    ])
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "table.md", text)
+    _plot_default(summary, variants, budgets, out / "samples_to_quality.png")
+    results = {"checkpoint": str(ckpt), "meta": meta, "encounters": names, "budgets": budgets,
+               "args": dataclasses.asdict(args), "summary": summary, "target": target, "runs": runs,
+               "load_average": {"before": load_before, "after": load_after}, "time_s": elapsed}
+    atomic_write_text(out / "results.json", dumps_strict(results))
+    print(text)
+    return results
+
+
+def _load() -> str:
+    try:
+        import os
+        return "/".join(f"{x:.2f}" for x in os.getloadavg())
+    except (OSError, AttributeError):
+        return "unknown"
+
+
+def _plot_default(summary: dict, variants: dict, budgets: list[int], path: Path) -> None:
+    from matplotlib.ticker import NullLocator
+
+    fig = Figure(figsize=(10, 4))
+    ax1, ax2 = fig.subplots(1, 2)
+    for kind, color in (("local", "tab:blue"), ("learned", "tab:orange")):
+        ks = [k for k in budgets if f"{kind}-{k}" in summary]
+        ax1.plot(ks, [summary[f"{kind}-{k}"]["mean_extra_path_pct"] or math.nan for k in ks], "-o", color=color,
+                 label=kind)
+        ax2.plot(ks, [summary[f"{kind}-{k}"]["plan_s_per_step"] for k in ks], "-o", color=color, label=kind)
+    for ax in (ax1, ax2):
+        ax.set_xscale("log")
+        ax.xaxis.set_minor_locator(NullLocator())
+        ax.set_xticks(budgets, [str(k) for k in budgets])
+        ax.set_xlabel("samples per MPC step K")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    ax1.set_ylabel("mean extra path (%)")
+    ax2.set_ylabel("plan time per step (s)")
+    ax1.set_title("default resolver, fresh encounters")
+    savefig_atomic(fig, path)
 
 
 if __name__ == "__main__":

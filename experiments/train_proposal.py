@@ -154,19 +154,20 @@ PRESET_COST = {"default": "detour", "paper": "distance"}
 
 
 def parse_encounters(spec: str) -> list[str]:
-    """Scenario names of ``spec``: groups joined by ``+``, each ``PREFIX-A..B:SEEDS`` (``SEEDS`` as
-    ``S1-S2`` or ``S1,S2,...``; ``PREFIX-N-sS`` for N = A..B and every seed) or a plain name."""
+    """Scenario names of ``spec``: groups joined by ``+``, each ``PREFIX-A..B[/STEP]:SEEDS`` (``SEEDS``
+    as ``S1-S2`` or ``S1,S2,...``; ``PREFIX-N-sS`` for N = A, A + STEP, .. <= B and every seed, seed
+    by seed) or a plain name."""
     names: list[str] = []
     for group in (g.strip() for g in spec.split("+")):
         if not group:
             continue
-        m = re.fullmatch(r"([a-z][a-z0-9]*)-(\d+)\.\.(\d+):([\d,\-]+)", group)
+        m = re.fullmatch(r"([a-z][a-z0-9]*)-(\d+)\.\.(\d+)(?:/(\d+))?:([\d,\-]+)", group)
         if m is None:
             if ".." in group or ":" in group:
                 raise ConfigError(f"encounters: cannot read {group!r} (expected e.g. traffic-2..20:1-3)")
             names.append(group)
             continue
-        prefix, lo, hi, seeds = m.group(1), int(m.group(2)), int(m.group(3)), m.group(4)
+        prefix, lo, hi, step, seeds = m.group(1), int(m.group(2)), int(m.group(3)), int(m.group(4) or 1), m.group(5)
         if "-" in seeds:
             a, _, b = seeds.partition("-")
             if not a or not b or "," in seeds:
@@ -174,9 +175,9 @@ def parse_encounters(spec: str) -> list[str]:
             seed_list = list(range(int(a), int(b) + 1))
         else:
             seed_list = [int(x) for x in seeds.split(",") if x]
-        if lo > hi or not seed_list:
+        if lo > hi or not seed_list or step < 1:
             raise ConfigError(f"encounters: empty group {group!r}")
-        names += [f"{prefix}-{n}-s{sd}" for sd in seed_list for n in range(lo, hi + 1)]  # seed-major
+        names += [f"{prefix}-{n}-s{sd}" for sd in seed_list for n in range(lo, hi + 1, step)]  # seed-major
     if len(set(names)) != len(names):
         raise ConfigError(f"encounters: {spec!r} names an encounter twice")
     return names
@@ -190,13 +191,14 @@ def seed_of(name: str) -> int:
 
 def planner_config(args: Args, seed: int = 0) -> MPCConfig:
     """The data-generating planner of ``args.preset`` (planner seed ``seed``)."""
+    cost = args.cost or PRESET_COST[args.preset]
     if args.preset == "paper":
         # no warm start: every chosen z is then the best of `samples` fresh uniform proposals (with it,
         # about half the steps keep the shifted previous plan, whose repeated last segment, and the
         # nominal z = 0.5 plan of the first step, are point masses a density would chase)
-        return MPCConfig.paper(samples=args.samples, horizon=args.horizon, cost=args.cost,
+        return MPCConfig.paper(samples=args.samples, horizon=args.horizon, cost=cost,
                                max_minutes=args.max_minutes, seed=seed, warm_start=False)
-    return MPCConfig(cost=args.cost, horizon=args.horizon, max_minutes=args.max_minutes,
+    return MPCConfig(cost=cost, horizon=args.horizon, max_minutes=args.max_minutes,
                      seed=seed).with_options(samples=args.samples)
 
 
@@ -640,8 +642,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     train_wall = time.perf_counter() - t1
     metrics = {k: evaluate(net, ex[k], args.uniform_weight) for k in seeds if len(ex[k]["R"])}
 
-    planner = planner_config(args)
     default = args.preset == "default"
+    # the planner the proposal is for: the default's; for the paper preset the paper planner with its
+    # warm start (the data were generated without it, see planner_config)
+    planner = planner_config(args) if default else MPCConfig.paper(cost=args.cost, horizon=args.horizon)
     data_summary = {
         "file": str(data_path(args)), "digest": data_path(args).stem.rsplit("_", 1)[-1],
         "config": data_config(args), "seeds": seeds,

@@ -458,7 +458,12 @@ def planner_signature(config) -> dict[str, Any]:
     for k in PLANNER_FREE:
         d.pop(k, None)
     d["search"] = {k: v for k, v in d["search"].items() if k not in SEARCH_FREE}
-    return d
+    return _json(d)
+
+
+def _json(obj: Any) -> Any:
+    """``obj`` as JSON reads it back (tuples as lists), so stored and computed values compare."""
+    return json.loads(json.dumps(obj, sort_keys=True, default=str))
 
 
 def planner_digest(config) -> str:
@@ -508,10 +513,16 @@ def check_planner(meta: dict[str, Any], config, source: str | None = None) -> No
         raise ConfigError(f"{where}proposal trained for the {preset} planner ({planner.get('digest')}), not this "
                           f"one ({planner_digest(config)}; differs in {shown or 'its version'}{more}): retrain with "
                           f"experiments/train_proposal.py for this planner or plan with the {preset} planner")
-    domain = config.to_dict()["domain"]
+    domain = _json(config.to_dict()["domain"])
     trained = meta.get("domain")
-    if isinstance(trained, dict) and "extend" not in trained and "planner" not in meta:
-        trained = {**trained, "extend": False}  # written before the extend rule: the domain without it
+    if "planner" not in meta:  # written before the planner was named: the paper planner's domain
+        if not isinstance(trained, dict):
+            from .planner.config import MPCConfig
+
+            trained = MPCConfig.paper().to_dict()["domain"]
+        elif "extend" not in trained:
+            trained = {**trained, "extend": False}  # written before the extend rule: the domain without it
+    trained = _json(trained)
     if trained != domain:
         raise ConfigError(f"{where}proposal trained on the goal domain {trained}, this planner's is {domain}: "
                           f"retrain with experiments/train_proposal.py for this domain")

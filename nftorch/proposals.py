@@ -7,7 +7,10 @@ The registry ``PROPOSALS`` maps a name to a class; a new proposal is a class plu
 ``g = (1 - w) g_base + w``, so ``g >= w`` everywhere on the cube (the chain can still reach every
 point, and importance ratios stay bounded). A file path is loaded by the loader registered for its
 suffix (:func:`register_proposal_loader`): :mod:`nftorch.learned_proposal` registers ``.pt``, a
-learned proposal mixed that way.
+learned proposal: the local proposal with a learned redraw kernel (the default planner's) or a
+learned density mixed that way (the paper planner's). :class:`LocalProposal` is written as
+:meth:`~LocalProposal.start` (anchors, which aircraft redraw) and :meth:`~LocalProposal.redraw_kernel`
+(where a redrawn plan goes), so a subclass can replace the kernel alone.
 """
 
 from __future__ import annotations
@@ -199,15 +202,28 @@ register_proposal(UniformProposal)
 register_proposal(LocalProposal)
 
 
-def make_proposal(spec) -> Proposal:
+def make_proposal(spec, config=None) -> Proposal:
     """A proposal from a registered name, an object with ``sample``/``log_prob``, or a file path.
 
+    With ``config`` (an :class:`~nftorch.planner.MPCConfig`), a proposal that knows the planner it
+    was trained for (``check_config``, a learned checkpoint's) refuses another planner or goal
+    domain with a one-line :class:`~nftorch.errors.ConfigError`.
+
     A ``str`` or ``os.PathLike`` ending in a registered suffix is loaded by its loader: ``.pt`` by
-    :func:`nftorch.learned_proposal.load_proposal` (the learned proposal in a
-    :class:`DefensiveMixture` with the uniform weight stored in the checkpoint, 0.2 if it has none;
-    for another weight pass ``load_proposal(path, uniform_weight=w)`` as the spec); a missing, corrupt
-    or mismatched file raises :class:`~nftorch.errors.CheckpointError` naming it.
+    :func:`nftorch.learned_proposal.load_proposal` (by the checkpoint's kind: the default planner's
+    local search with the learned redraw kernel, or the paper planner's learned density in a
+    :class:`DefensiveMixture` with the uniform proposal; for other weights pass
+    ``load_proposal(path, ...)`` as the spec); a missing, corrupt or mismatched file raises
+    :class:`~nftorch.errors.CheckpointError` naming it.
     """
+    proposal = _build_proposal(spec)
+    check = getattr(proposal, "check_config", None)
+    if config is not None and callable(check):
+        check(config)
+    return proposal
+
+
+def _build_proposal(spec) -> Proposal:
     if hasattr(spec, "sample") and hasattr(spec, "log_prob"):
         return spec
     if isinstance(spec, str) and spec in PROPOSALS:

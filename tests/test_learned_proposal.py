@@ -232,10 +232,10 @@ def test_bad_checkpoints_raise_checkpoint_error_naming_the_file(tmp_path):
 def test_planner_runs_with_a_checkpoint(tmp_path):
     path = save_checkpoint(tmp_path / "p.pt", make_net(horizon=2))
     sc = random_encounter(3, seed=2)
-    planner = MPCPlanner(MPCConfig().with_options(samples=12, horizon=2, max_minutes=9.0, proposal=str(path), seed=1))
+    planner = MPCPlanner(MPCConfig.paper(samples=12, horizon=2, max_minutes=9.0, proposal=str(path), seed=1))
     res = planner.run(sc, progress=False)
     assert res.mpc_steps == 3 and res.applied_z.shape == (3, 3, 2, 2)
-    again = MPCPlanner(MPCConfig().with_options(samples=12, horizon=2, max_minutes=9.0, proposal=path, seed=1)).run(sc, progress=False)
+    again = MPCPlanner(MPCConfig.paper(samples=12, horizon=2, max_minutes=9.0, proposal=path, seed=1)).run(sc, progress=False)
     assert torch.equal(res.applied_z, again.applied_z)
     assert str(path) in planner.config.to_dict()["search"]["proposal"]
 
@@ -266,14 +266,14 @@ def test_mh_chain_with_learned_g_targets_pi():
 # ----------------------------------------------------------------------------- experiment scripts
 def test_train_and_eval_in_process(tmp_path):
     train = load_experiment("train_proposal")
-    info = train.main(["--quick", "--out", str(tmp_path), "--n-train", "2", "--n-val", "1", "--n-test", "1",
-                       "--samples", "8", "--max-minutes", "6"])
+    info = train.main(["--preset", "paper", "--quick", "--out", str(tmp_path), "--n-train", "2", "--n-val", "1",
+                       "--n-test", "1", "--samples", "8", "--max-minutes", "6"])
     ckpt = tmp_path / "proposal.pt"
     assert ckpt.exists() and (tmp_path / "proposal.json").exists() and info["epochs_run"] == 2
     assert torch.load(ckpt, weights_only=True)["config"]["horizon"] == 2
     # reused data, resumed (finished) training: same result without regenerating
-    again = train.main(["--quick", "--out", str(tmp_path), "--n-train", "2", "--n-val", "1", "--n-test", "1",
-                        "--samples", "8", "--max-minutes", "6"])
+    again = train.main(["--preset", "paper", "--quick", "--out", str(tmp_path), "--n-train", "2", "--n-val", "1",
+                        "--n-test", "1", "--samples", "8", "--max-minutes", "6"])
     assert again["data"]["generation_wall_this_run_s"] < 5 and again["metrics"] == info["metrics"]
     ev = load_experiment("eval_proposal")
     res = ev.main(["--quick", "--checkpoint", str(ckpt), "--out", str(tmp_path / "eval"), "--n-scenarios", "1",
@@ -292,7 +292,7 @@ def test_train_and_eval_scripts_quick_subprocess(tmp_path):
     r = run("experiments/eval_proposal.py", "--quick", "--checkpoint", str(tmp_path / "proposal.pt"),
             "--out", str(tmp_path / "eval"))
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "samples to quality" in r.stdout
+    assert "Learned redraw kernel on the default resolver" in r.stdout and "| learned |" in r.stdout
 
 
 def test_zero_and_all_uniform_draws():
@@ -311,7 +311,8 @@ def _fake_examples(m=40, a=3, horizon=2, seed=0):
     state = torch.cat((torch.rand(m, a, 2, generator=g) - 0.5, torch.rand(m, a, 1, generator=g) * 6,
                        torch.full((m, a, 1), 454.0 / 18000.0)), -1)
     dest = torch.cat((torch.rand(m, a, 2, generator=g) - 0.5, torch.zeros(m, a, 1)), -1)
-    return {"state": state, "active": torch.rand(m, a, generator=g) < 0.8, "dest": dest,
+    active = torch.rand(m, a, generator=g) < 0.8
+    return {"state": state, "active": active, "target": active, "dest": dest,
             "radii": torch.full((m, a), 2.5 / 300), "R": torch.full((m,), 300.0),
             "z": torch.rand(m, a, 2 * horizon, generator=g), "scenario": torch.zeros(m)}
 
@@ -348,7 +349,7 @@ def test_training_resumes_exactly_after_an_interruption(tmp_path, monkeypatch):
 
 def test_data_generation_keeps_finished_scenarios(tmp_path, monkeypatch):
     tp = load_experiment("train_proposal")
-    args = tp.Args(data=str(tmp_path), quick=True, samples=4, horizon=2, workers=1)
+    args = tp.Args(preset="paper", data=str(tmp_path), quick=True, samples=4, horizon=2, workers=1)
     calls = []
 
     def fake_run(seed, a):
@@ -363,8 +364,11 @@ def test_data_generation_keeps_finished_scenarios(tmp_path, monkeypatch):
     assert list(torch.load(tp.data_path(args), weights_only=True)["scenarios"]) == ["5"]
     data = tp.generate(args, [5, 6, 7])
     assert calls == [5, 6, 6, 7] and sorted(data["scenarios"]) == ["5", "6", "7"]
+    other = dataclasses.replace(args, max_minutes=9.0)  # another planner: another dataset file
+    assert tp.data_path(other) != tp.data_path(args)
+    tp.save_torch(tp.data_path(other), {**data, "config": tp.data_config(args)})  # a file under the wrong name
     with pytest.raises(ConfigError, match="dataset made with"):
-        tp.generate(dataclasses.replace(args, max_minutes=9.0), [5])
+        tp.generate(other, [5])
 
 
 def test_committed_checkpoint_loads_and_plans():
