@@ -253,3 +253,23 @@ def test_a_fallback_step_is_refined_on_the_loop_it_is_flown_in():
     torch.testing.assert_close(result.trajectory.states, flown.states, rtol=0, atol=1e-9)
     _, check = predictor.evaluate(ctx, result.z.unsqueeze(0), held=sampled.held, plain_field=sampled.plain_field)
     assert float(check.violation[0]) == pytest.approx(result.violation, rel=1e-9, abs=1e-9)
+
+
+def test_the_softened_cost_has_finite_gradients_through_an_arrival_on_the_default_vehicle():
+    """An aircraft that arrives within the horizon is frozen: its remaining steps have zero length,
+    where ``torch.hypot``'s gradient is NaN (``0 * NaN`` survives any mask). The default vehicle's
+    gradient must be finite there (``nftorch.physics.geometry.hypot``)."""
+    from nftorch import Aircraft, Scenario
+
+    sc = Scenario("arrives", 300.0, (Aircraft("A", -20.0, 0.0, 0.0, 450.0, 0.0, 0.0, 0.0),
+                                     Aircraft("B", -140.0, 40.0, 0.0, 450.0, 140.0, 40.0, 0.0)))
+    planner = MPCPlanner(MPCConfig(dtype="float64", horizon=2))
+    state = initial_state(sc)[0]
+    z = torch.full((2, 2, 2, 2), 0.5, dtype=torch.float64) + 0.1 * torch.rand(
+        2, 2, 2, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    z.requires_grad_(True)
+    traj = planner.predict(sc, state, z)
+    assert not bool(traj.active[:, 0, -1].any())  # A has arrived before the end of the horizon
+    soft_cost("detour", traj, planner.cost_context(sc)).sum().backward()
+    assert torch.isfinite(z.grad).all()
+    assert bool((z.grad[:, 1] != 0).any())  # B's goals still steer the cost

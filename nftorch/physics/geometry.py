@@ -12,14 +12,55 @@ import math
 import torch
 
 
+class _Hypot(torch.autograd.Function):
+    """``hypot`` whose gradient at ``(0, 0)`` is 0 instead of NaN (see :func:`hypot`)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        r = torch.hypot(x, y)
+        ctx.save_for_backward(x, y, r)
+        return r
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, y, r = ctx.saved_tensors
+        scale = torch.where(r > 0, grad / torch.where(r > 0, r, torch.ones_like(r)), torch.zeros_like(r))
+        return _unbroadcast(scale * x, x.shape), _unbroadcast(scale * y, y.shape)
+
+
+def _unbroadcast(g: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    """Sum ``g`` over the dimensions broadcast to reach it from ``shape``."""
+    while g.dim() > len(shape):
+        g = g.sum(0)
+    for d, n in enumerate(shape):
+        if n == 1 and g.shape[d] != 1:
+            g = g.sum(d, keepdim=True)
+    return g
+
+
+def hypot(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``torch.hypot(x, y)``, the same values, with a finite gradient everywhere.
+
+    ``torch.hypot``'s gradient ``(x, y) / r`` is NaN at ``x = y = 0``: a frozen (arrived) aircraft's
+    zero-length steps, or a pair of pushes that cancel exactly. Masking the value afterwards does not
+    remove it (``0 * NaN``). Here the gradient there is 0, the minimum-norm subgradient of the cone;
+    everywhere else it is ``hypot``'s. Without autograd (the planner's candidate rollouts, the hard
+    costs) it is ``torch.hypot`` itself, with no overhead.
+    """
+    if torch.is_grad_enabled() and (x.requires_grad or y.requires_grad):
+        return _Hypot.apply(x, y)
+    return torch.hypot(x, y)
+
+
 def planar_norm(v: torch.Tensor) -> torch.Tensor:
-    """``(..., 2)`` -> ``(...)`` Euclidean length, ``hypot(v[..., 0], v[..., 1])``."""
-    return torch.hypot(v[..., 0], v[..., 1])
+    """``(..., 2)`` -> ``(...)`` Euclidean length, ``hypot(v[..., 0], v[..., 1])`` (:func:`hypot`)."""
+    return hypot(v[..., 0], v[..., 1])
 
 
 def step_lengths(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """``(..., K + 1)`` coordinates -> ``(..., K)`` lengths of the successive steps of the polyline."""
-    return torch.hypot(x[..., 1:] - x[..., :-1], y[..., 1:] - y[..., :-1])
+    """``(..., K + 1)`` coordinates -> ``(..., K)`` lengths of the successive steps of the polyline
+    (:func:`hypot`: a zero-length step, e.g. of an arrived aircraft, has a zero gradient)."""
+    return hypot(x[..., 1:] - x[..., :-1], y[..., 1:] - y[..., :-1])
 
 
 def pairwise_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
