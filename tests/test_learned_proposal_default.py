@@ -2,6 +2,7 @@
 kernel, the checkpoint's planner and goal domain, and train_proposal.py --preset default's data."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -16,6 +17,8 @@ from nftorch.learned_proposal import (
 )
 from nftorch.proposals import LocalProposal, PlanContext, make_proposal
 from nftorch.simulation import build_closed_loop, initial_state
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -226,3 +229,12 @@ def test_recorded_steps_are_the_default_resolvers_own(tmp_path):
         assert torch.equal(rec["redrawn"][k], ~same & rec["active"][k])
     ex = tp.stack_examples({"scenarios": {"random-3-s1": rec}}, ["random-3-s1"], 3)
     assert int(ex["target"].sum()) == int(rec["redrawn"][~rec["fallback"]].sum())
+
+
+def test_issue_5s_checkpoint_is_the_paper_planners():
+    path = ROOT / "checkpoints" / "proposal_paper.pt"
+    prop = load_proposal(path)
+    assert isinstance(prop, LearnedMixture) and prop.meta["planner"]["preset"] == "paper"
+    prop.check_config(MPCConfig.paper(cost="distance", samples=30))
+    with pytest.raises(ConfigError, match="proposal_paper.pt: proposal trained for the paper planner"):
+        prop.check_config(MPCConfig())
