@@ -278,25 +278,40 @@ def _with_near_pairs(lp: _Loop, n_steps: int, carry: tuple) -> _Loop:
 
 
 def _near_pair_bounds(lp: _Loop, loop: ClosedLoop, x0: torch.Tensor) -> _Loop:
-    """``lp`` with what :func:`_with_near_pairs` needs, where it applies: the "sensing" coupling and a
-    bound on every speed, which a vehicle holding its speed range for everyone gives (the range's top,
-    or a faster initial speed, which the vehicle only keeps from rising)."""
+    """``lp`` with what :func:`_with_near_pairs` and the on-board filter's candidate pairs
+    (:func:`_run_chunk`) need, where it applies: a bound on every speed, which a vehicle holding its
+    speed range for everyone gives (the range's top, or a faster initial speed, which the vehicle only
+    keeps from rising), and for the field's near pairs the "sensing" coupling."""
     p = loop.field
-    if lp.speed_range is None or p.coupling != "sensing" or p.f_level > 0 or loop.n_aircraft < 2:
+    if lp.speed_range is None or loop.n_aircraft < 2:
         return lp
     hi = lp.speed_range[1]
     top = float(hi.max()) if isinstance(hi, torch.Tensor) else float(hi)
     speed_max = max(top, float(x0[..., 3].max()))
     if not math.isfinite(speed_max):
         return lp
-    return lp._replace(pair_reach=_pair_reach(loop.radii, p.sensing_range, x0.dtype), speed_max=speed_max)
+    lp = lp._replace(speed_max=speed_max)
+    if p.coupling != "sensing" or p.f_level > 0:
+        return lp
+    return lp._replace(pair_reach=_pair_reach(loop.radii, p.sensing_range, x0.dtype))
+
+
+#: with a speed bound, an on-board filter that can list its candidate pairs for a run of substeps
+#: (``for_substeps``, :meth:`~nftorch.physics.backup.MVPFilter.for_substeps`) lists them every this
+#: many substeps of a chunk
+_ONBOARD_PAIR_STEPS = 10
 
 
 def _run_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple) -> tuple[tuple, list[tuple]]:
     """``n_steps`` substeps; the carry and, per substep, ``(x, y, theta, u, accel, omega, active)``."""
     lp = _with_near_pairs(lp, n_steps, carry)
+    listing = getattr(lp.onboard, "for_substeps", None) if lp.speed_max is not None else None
     out = []
-    for _ in range(n_steps):
+    for k in range(n_steps):
+        if listing is not None and k % _ONBOARD_PAIR_STEPS == 0:
+            # each aircraft moves at most speed_max dt a substep (q+ = q + dt u+)
+            travel = min(_ONBOARD_PAIR_STEPS, n_steps - k) * lp.dt * lp.speed_max * (1.0 + 1e-6)
+            lp = lp._replace(onboard=listing(carry[0], carry[1], carry[6], travel))
         carry, accel, omega = substep(lp, carry, seg)
         out.append(carry[:4] + (accel, omega, carry[6]))
     return carry, out

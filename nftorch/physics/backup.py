@@ -37,6 +37,7 @@ acceleration limits (:func:`nftorch.rollout.rollout`), which the substep applies
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -44,7 +45,7 @@ import torch
 
 from ..errors import ConfigError
 from .control import ControlGains, ControlOutput, SaturatedDipolarNFLaw, register_control_law
-from .mvp import mvp_components
+from .mvp import MVPPairs, _consts, candidate_pairs, mvp_components
 
 
 @dataclass(frozen=True)
@@ -91,32 +92,55 @@ class MVPFilter:
 
     def __init__(self, gains: ControlGains, radii: torch.Tensor, look_ahead: float, margin: float,
                  sensing_range: float, speed_range: tuple[float, float] | None = None,
-                 speed_reach: torch.Tensor | None = None, cancel_ratio: float = 0.0):
+                 speed_reach: torch.Tensor | None = None, cancel_ratio: float = 0.0,
+                 pairs: MVPPairs | None = None):
         self.gains, self.radii = gains, radii
         self.look_ahead, self.margin, self.sensing_range = look_ahead, margin, sensing_range
         self.speed_range, self.speed_reach, self.cancel_ratio = speed_range, speed_reach, cancel_ratio
+        self.pairs = pairs
+
+    def for_substeps(self, x: torch.Tensor, y: torch.Tensor, active: torch.Tensor, travel: float) -> "MVPFilter":
+        """This filter for the substeps that start from the ``(A, B)`` positions ``x, y`` and ``active``
+        while every aircraft moves at most ``travel`` (internal units) and none starts flying again:
+        with their candidate pairs (:func:`~nftorch.physics.mvp.candidate_pairs`), listed once here
+        instead of culled on every call. The same commands."""
+        pairs = candidate_pairs(x, y, active, self.radii, margin=self.margin, sensing_range=self.sensing_range,
+                                travel=travel)
+        new = copy.copy(self)
+        new.pairs = pairs
+        return new
 
     def __call__(self, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, u: torch.Tensor,
                  cos_t: torch.Tensor, sin_t: torch.Tensor, active: torch.Tensor,
                  control: ControlOutput) -> ControlOutput:
+        if self.pairs is not None and self.pairs.zone.numel() == 0:  # no pair within reach: no conflict
+            return control
         g = self.gains
         n, batch = x.shape
         vx, vy = u * cos_t, u * sin_t  # (A, B)
         res = mvp_components(x, y, vx, vy, active, self.radii, look_ahead=self.look_ahead, margin=self.margin,
-                             sensing_range=self.sensing_range)
+                             sensing_range=self.sensing_range, pairs=self.pairs)
         if res.pair_i.numel() == 0:  # no conflict anywhere in the batch: the law's commands as they are
             return control
         # the escape, on the aircraft in conflict only: (C,) each, C indices into the flattened (A, B)
         c = res.conflict.view(-1).nonzero().squeeze(1)
         theta, u, cos_t, sin_t, vx, vy, dvx, dvy, total = torch.stack(
             (theta, u, cos_t, sin_t, vx, vy, res.dvx, res.dvy, res.push_total)).view(9, -1).index_select(1, c)
+        aircraft = None
 
         def own(bound):  # a float, or a tensor broadcasting with (A, B): its value for each of the C
-            return bound if not torch.is_tensor(bound) else bound.expand(n, batch).reshape(-1).index_select(0, c)
+            nonlocal aircraft
+            if not torch.is_tensor(bound):
+                return bound
+            if bound.dim() == 2 and bound.shape == (n, 1):  # per aircraft
+                if aircraft is None:
+                    aircraft = torch.div(c, batch, rounding_mode="floor")
+                return bound.view(-1).index_select(0, aircraft)
+            return bound.expand(n, batch).reshape(-1).index_select(0, c)
 
         if self.cancel_ratio > 0:  # the cancelled part of the pair pushes, as a push to the left
             net = torch.hypot(dvx, dvy)
-            cancelled = torch.where(net < self.cancel_ratio * total, total - net, torch.zeros_like(net))
+            cancelled = torch.where(net < self.cancel_ratio * total, total - net, _zero(net))
             dvx, dvy = dvx - cancelled * sin_t, dvy + cancelled * cos_t
         if self.speed_range is None:
             tx, ty = vx + dvx, vy + dvy  # target velocity
@@ -163,7 +187,13 @@ def _root(v: torch.Tensor) -> torch.Tensor:
     """``sqrt(max(v, 0))``, with a zero gradient where it is 0 (double where): a target's unselected
     branch then adds 0 to the gradient, not ``0 * inf``."""
     pos = v > 0
-    return torch.where(pos, torch.where(pos, v, 1.0).sqrt(), 0.0)
+    c = _consts(v)
+    return torch.where(pos, torch.where(pos, v, c.one).sqrt(), c.zero)
+
+
+def _zero(like: torch.Tensor) -> torch.Tensor:
+    """A 0-d zero of ``like``'s dtype and device."""
+    return _consts(like).zero
 
 
 @register_control_law

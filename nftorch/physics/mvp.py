@@ -137,6 +137,51 @@ def mvp_resolution(
                          pairs.reshape(*lead, n, n), back(res.push_total))
 
 
+class MVPPairs(NamedTuple):
+    """The candidate entries of :func:`mvp_components` for a run of substeps (:func:`candidate_pairs`):
+    the unordered pairs ``i < j`` of candidate ``b`` that can come within the sensing range of each
+    other in it, ``K`` of them ordered by ``(i, j, b)``.
+
+    index: ``(5, K)`` int64 rows ``[j B + b, i B + b, i, j, b]`` (the first two index the flattened
+        ``(A, B)`` components).
+    zone: ``(K,)`` the pairs' zone radii ``r_i + r_j + margin``; zone2: ``(K,)`` their squares.
+    """
+
+    index: torch.Tensor
+    zone: torch.Tensor
+    zone2: torch.Tensor
+
+
+def candidate_pairs(x: torch.Tensor, y: torch.Tensor, active: torch.Tensor | None, radii: torch.Tensor, *,
+                    margin: float, sensing_range: float, travel: float) -> MVPPairs:
+    """The entries ``(i < j, b)`` of the ``(A, B)`` positions ``x, y`` (``active`` ``(A, B)`` bool or None,
+    ``radii`` ``(A,)``) that can pass :func:`mvp_components`' range test while every aircraft moves at
+    most ``travel`` from here (and none starts flying again): those both flying now and closer than
+    the test's range (with its slack, and a relative ``1e-4`` more for this distance's own rounding)
+    plus ``2 travel``. Handed to :func:`mvp_components` as ``pairs`` for each of those substeps, they
+    give the same result as its own culls (the test it runs on them is the same)."""
+    n, batch = x.shape
+    slack = _slack(x.dtype)
+    reach = sensing_range * math.sqrt(1.0 + slack) * (1.0 + 1e-4) + 2.0 * travel
+    if active is not None and bool(active.all()):
+        active = None
+    pi, pj = _near_aircraft_pairs(torch.stack((x, y)), active, reach)  # (P,) a superset, by boxes
+    if pi.numel():
+        dx = x.index_select(0, pj) - x.index_select(0, pi)  # (P, B)
+        dy = y.index_select(0, pj) - y.index_select(0, pi)
+        near = torch.addcmul(dx * dx, dy, dy) <= reach * reach
+        if active is not None:
+            near &= active.index_select(0, pi)
+            near &= active.index_select(0, pj)
+        p, b = near.nonzero().t()  # ordered by (p, b), p by (i, j)
+        i, j = pi.index_select(0, p), pj.index_select(0, p)
+    else:
+        i = j = b = pi
+    zone = (radii.index_select(0, i) + radii.index_select(0, j)) + margin
+    index = torch.stack((j * batch + b, i * batch + b, i, j, b))
+    return MVPPairs(index, zone, zone * zone)
+
+
 def mvp_components(
     x: torch.Tensor,
     y: torch.Tensor,
@@ -148,86 +193,145 @@ def mvp_components(
     look_ahead: float,
     margin: float,
     sensing_range: float,
+    pairs: MVPPairs | None = None,
 ) -> MVPComponents:
     """:func:`mvp_resolution` on aircraft-first components: ``x, y, vx, vy`` and ``active`` (or None)
     each ``(A, B)``, ``radii`` ``(A,)``; evaluated on culled pair lists (module docstring).
+
+    ``pairs``: the candidate entries of :func:`candidate_pairs` for a run of substeps this one is in
+    (the aircraft-pair cull by boxes is then skipped and the range test runs on those entries only);
+    None: culled here. The result is the same.
 
     Differentiable in the positions and velocities (the culls only choose the pairs). The culls are
     data-dependent (``nonzero``, and an early return when no pair is left): free on the CPU, a
     synchronisation each on a GPU."""
     n, batch = x.shape
     if active is not None and bool(active.all()):
-        active = None  # everyone flying: no (P, B) flying test
-    comps = torch.stack((x, y, vx, vy))  # (4, A, B)
-    pi, pj = _near_aircraft_pairs(comps[:2], active, sensing_range)  # (P,) aircraft pairs i < j
-    if pi.numel() == 0:
-        return _no_conflict(x, pi)
-    zone_p = (radii.index_select(0, pi) + radii.index_select(0, pj)) + margin  # (P,)
-    rel = comps.index_select(1, pj) - comps.index_select(1, pi)  # (4, P, B): j relative to i
+        active = None  # everyone flying: no flying test
+    slack = _slack(x.dtype)
+    if pairs is not None:
+        if pairs.zone.numel() == 0:
+            return _no_conflict(x, pairs.index[0])
+        comps = torch.stack((x, y, vx, vy)).view(4, -1)  # (4, A B)
+        rel = comps.index_select(1, pairs.index[0]) - comps.index_select(1, pairs.index[1])  # (4, K'): j relative to i
+        zone2_p, flying = pairs.zone2, None
+        if active is not None:
+            flat = active.view(-1)
+            flying = flat.index_select(0, pairs.index[0]) & flat.index_select(0, pairs.index[1])
+    else:
+        comps = torch.stack((x, y, vx, vy))  # (4, A, B)
+        pi, pj = _near_aircraft_pairs(comps[:2], active, sensing_range)  # (P,) aircraft pairs i < j
+        if pi.numel() == 0:
+            return _no_conflict(x, pi)
+        zone_p = (radii.index_select(0, pi) + radii.index_select(0, pj)) + margin  # (P,)
+        rel = comps.index_select(1, pj) - comps.index_select(1, pi)  # (4, P, B): j relative to i
+        zone2_p, flying = (zone_p * zone_p).unsqueeze(1), None
+        if active is not None:
+            flying = active.index_select(0, pi) & active.index_select(0, pj)
     with torch.no_grad():  # candidates: maybe in range, both flying, CPA maybe inside the zone (a superset)
-        slack = max(_CULL_SLACK, 1e4 * torch.finfo(x.dtype).eps)
-        sq = (rel * rel).view(2, 2, *rel.shape[1:]).sum(1)  # |d|^2, |v|^2
-        dist2, v2 = sq.unbind(0)
-        dot = (rel[:2] * rel[2:]).sum(0)
+        sq = rel * rel
+        dist2, v2 = (sq[0::2] + sq[1::2]).unbind(0)  # |d|^2, |v|^2
+        prod = rel[:2] * rel[2:]
+        dot = prod[0] + prod[1]
         # |dcpa|^2 |v|^2 = |d|^2 |v|^2 - (d . v)^2 < R^2 |v|^2, loosened by far more than its rounding
         # (a relative velocity exactly 0 passes as 0 <= 0; a nonzero one is never small enough for
         # these products to leave the normal range); non-finite pairs drop out, as in the rule
         cpa2_v2 = torch.mul(dist2, v2).mul_(1.0 - slack).addcmul_(dot, dot, value=-1.0)
-        maybe = cpa2_v2 <= v2.mul_((zone_p * zone_p).unsqueeze(1))
+        maybe = cpa2_v2 <= v2.mul_(zone2_p)
         maybe &= dist2 <= sensing_range * sensing_range * (1.0 + slack)
-        if active is not None:
-            maybe &= active.index_select(0, pi)
-            maybe &= active.index_select(0, pj)
-    p, b = maybe.nonzero().t()  # (K,) each
-    if p.numel() == 0:
-        return _no_conflict(x, p)
-    cand = rel.view(4, -1).index_select(1, p * batch + b)  # (4, K): d, v
+        if flying is not None:
+            maybe &= flying
+    if pairs is not None:
+        k = maybe.nonzero().squeeze(1)  # (K,) into the entries
+        if k.numel() == 0:
+            return _no_conflict(x, k)
+        cand = rel.index_select(1, k)  # (4, K): d, v
+        zone = pairs.zone.index_select(0, k)
+    else:
+        p, b = maybe.nonzero().t()  # (K,) each
+        if p.numel() == 0:
+            return _no_conflict(x, p)
+        cand = rel.view(4, -1).index_select(1, p * batch + b)  # (4, K): d, v
+        zone = zone_p.index_select(0, p)
     dx, dy, vrx, vry = cand.unbind(0)
-    zone = zone_p.index_select(0, p)
+    c = _consts(x)
 
     # the rule's test (module docstring), on the candidates; x and y stacked where they take the same
     # operations
     dist2, v2 = torch.addcmul(cand[0::2] * cand[0::2], cand[1::2], cand[1::2]).unbind(0)  # |d|^2, |v|^2
     moving = v2 > 0
-    v2_safe = torch.where(moving, v2, 1.0)
-    tcpa = torch.where(moving, -torch.addcmul(dx * vrx, dy, vry) / v2_safe, 0.0)
+    v2_safe = torch.where(moving, v2, c.one)
+    tcpa = torch.where(moving, -torch.addcmul(dx * vrx, dy, vry) / v2_safe, c.zero)
     cx, cy = torch.addcmul(cand[:2], cand[2:], tcpa).unbind(0)  # dcpa
     dcpa2 = torch.addcmul(cx * cx, cy, cy)
     zone2 = zone * zone
     inside_cpa = dcpa2 < zone2
     chord = inside_cpa & moving
-    half = torch.where(chord, (torch.where(chord, zone2 - dcpa2, 1.0) / v2_safe).sqrt(), math.inf)  # (t_out - t_in) / 2
+    half = torch.where(chord, (torch.where(chord, zone2 - dcpa2, c.one) / v2_safe).sqrt(), c.inf)  # (t_out - t_in) / 2
     hit = ((dist2 <= sensing_range * sensing_range) & inside_cpa & (tcpa - half < look_ahead)
            & (tcpa + half > 0)).nonzero().squeeze(1)
     if hit.numel() == 0:
         return _no_conflict(x, hit)
     dx, dy, dist2, cx, cy, dcpa2, zone, tcpa = torch.stack(
         (dx, dy, dist2, cx, cy, dcpa2, zone, tcpa)).index_select(1, hit)  # the conflicts
-    p, b = p.index_select(0, hit), b.index_select(0, hit)
-    i, j = pi.index_select(0, p), pj.index_select(0, p)
+    if pairs is not None:
+        own_j, own_i, i, j, b = pairs.index.index_select(1, k.index_select(0, hit))
+    else:
+        p, b = p.index_select(0, hit), b.index_select(0, hit)
+        i, j = pi.index_select(0, p), pj.index_select(0, p)
+        own_j, own_i = j * batch + b, i * batch + b
 
     # the push s * dcpa / D of the conflicts, with the head-on CPA direction where D vanishes (double
     # where: no root or division ever sees a zero, so gradients stay finite)
-    dist = torch.where(dist2 > 0, dist2, 1.0).sqrt()
+    dist = torch.where(dist2 > 0, dist2, c.one).sqrt()
     floor = HEAD_ON_FRACTION * zone
     head_on = dcpa2 <= floor * floor
     dcpa = torch.where(head_on, floor * floor, dcpa2).sqrt()  # D, or the floor for a head-on pair
     ux = torch.where(head_on, dy / dist, cx / dcpa)  # unit CPA direction of j from i
     uy = torch.where(head_on, -dx / dist, cy / dcpa)
     outside = (zone < dist) & (dcpa < dist)
-    ratio_zone = torch.where(outside, zone / dist, 0.0)
-    ratio_cpa = torch.where(outside, dcpa / dist, 0.0)
+    ratio_zone = torch.where(outside, zone / dist, c.zero)
+    ratio_cpa = torch.where(outside, dcpa / dist, c.zero)
     erratum = torch.cos(torch.asin(ratio_zone) - torch.asin(ratio_cpa))
-    push = torch.where(outside, zone / erratum - dcpa, zone - torch.where(head_on, 0.0, dcpa))
+    push = torch.where(outside, zone / erratum - dcpa, zone - torch.where(head_on, c.zero, dcpa))
     scale = push / tcpa.abs().clamp_min(TCPA_FLOOR_FRACTION * look_ahead)
     # i is pushed along -u, j (whose CPA direction of i is exactly -u) along +u; each aircraft's
     # pushes are summed in the order of its partners' indices
-    own = torch.cat((j * batch + b, i * batch + b))
+    own = torch.cat((own_j, own_i))
     pushes = torch.stack((scale * ux, scale * uy, scale.abs()))  # (3, K)
-    signed = torch.cat((pushes, pushes * pushes.new_tensor([-1.0, -1.0, 1.0]).unsqueeze(1)), 1)
+    signed = torch.cat((pushes, pushes * c.sign), 1)
     dvx, dvy, push_total = scale.new_zeros(3, n * batch).index_add_(1, own, signed).view(3, n, batch).unbind(0)
     conflict = torch.zeros(n * batch, dtype=torch.bool, device=x.device).index_fill_(0, own, True).view(n, batch)
     return MVPComponents(dvx, dvy, conflict, push_total, i, j, b)
+
+
+class _Consts(NamedTuple):
+    """0-d constants of one dtype and device (``where`` with a tensor, not a Python number, skips
+    wrapping and converting the number on every call)."""
+
+    zero: torch.Tensor
+    one: torch.Tensor
+    inf: torch.Tensor
+    sign: torch.Tensor  # (3, 1) [-1, -1, 1]: the push of i on j from that of j on i
+
+
+_CONSTS: dict = {}
+
+
+def _consts(x: torch.Tensor) -> _Consts:
+    key = (x.dtype, x.device)
+    found = _CONSTS.get(key)
+    if found is None:
+        with torch.inference_mode(False), torch.no_grad():  # plain tensors, usable in any mode
+            found = _Consts(*(torch.tensor(v, dtype=x.dtype, device=x.device) for v in (0.0, 1.0, math.inf)),
+                            torch.tensor([[-1.0], [-1.0], [1.0]], dtype=x.dtype, device=x.device))
+        _CONSTS[key] = found
+    return found
+
+
+def _slack(dtype: torch.dtype) -> float:
+    """The relative slack of the range and CPA culls in ``dtype``."""
+    return max(_CULL_SLACK, 1e4 * torch.finfo(dtype).eps)
 
 
 def _no_conflict(x: torch.Tensor, empty: torch.Tensor) -> MVPComponents:

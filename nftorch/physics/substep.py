@@ -48,7 +48,7 @@ class Loop(NamedTuple):
     accel_max: torch.Tensor | None = None  # (A, 1) longitudinal acceleration limit, internal units; None: none
     filed_speed: tuple | None = None  # (scale, filed), each (A, 1): the law holds the filed speed; None: its own
     pair_reach: float | None = None  # near pairs (nftorch.physics.pairs): beyond it a pair's terms are 0; None: all pairs
-    speed_max: float | None = None  # bound on every aircraft's speed over the rollout (internal units), with pair_reach
+    speed_max: float | None = None  # bound on every aircraft's speed over the rollout (internal units); None: none known
     pairs: PairList | None = None  # the near pairs of the current chunk (set by the rollout); None: all pairs
     onboard: Callable | None = None  # the law's on-board filter of its output (a law's ``onboard_filter``); None: none
 
