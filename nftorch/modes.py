@@ -91,6 +91,17 @@ class Optimizer(Mode):
     LBFGS = "lbfgs"
 
 
+class RefineWhen(Mode):
+    """On which MPC steps gradient refinement runs (:class:`~nftorch.refine.RefineConfig`):
+    ``always``; ``manoeuvre``, steps whose sampled plan manoeuvres (a detour or speed change of at
+    least ``min_manoeuvre_nm`` summed over the aircraft) or that fall back; ``fallback``, only steps
+    whose sampling cleared no plan."""
+
+    ALWAYS = "always"
+    MANOEUVRE = "manoeuvre"
+    FALLBACK = "fallback"
+
+
 class Coupling(Mode):
     """How the navigation field couples the obstacle terms (:class:`~nftorch.physics.field.FieldParams`):
     ``sensing``, each switched on smoothly within the sensing range (``tanh(beta / d_s^2)``);

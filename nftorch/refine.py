@@ -22,7 +22,7 @@ import torch
 from .costs import better as ranks_better
 from .costs import CostEval, SoftCostTemps, hinge, huber_abs, soft_barrier, soft_cost  # noqa: F401 - re-exported
 from .errors import ConfigError
-from .modes import Optimizer, coerce_modes
+from .modes import Optimizer, RefineWhen, coerce_modes
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,14 @@ class RefineConfig:
             at a proportional cost.
         optimizer: ``adam`` or ``lbfgs`` (:class:`~nftorch.modes.Optimizer`).
         temps: the softened cost's temperatures and weights.
+        when: on which steps it runs (:class:`~nftorch.modes.RefineWhen`): ``always``;
+            ``manoeuvre``, where the sampled plan turns or changes speed (at least
+            ``min_manoeuvre_nm`` of detour plus speed change over the horizon, summed over the
+            aircraft: :func:`~nftorch.costs.detours_nm`, :func:`~nftorch.costs.speed_changes_nm`) or
+            the step falls back; ``fallback``, only where sampling cleared no plan. A step with no
+            manoeuvre flies its anchors, which refinement rarely improves, at a forward and backward
+            rollout per optimiser step.
+        min_manoeuvre_nm: the ``manoeuvre`` threshold.
     """
 
     steps: int = 0
@@ -45,6 +53,8 @@ class RefineConfig:
     top_k: int = 4
     optimizer: Optimizer = Optimizer.ADAM
     temps: SoftCostTemps = field(default_factory=SoftCostTemps)
+    when: RefineWhen = RefineWhen.ALWAYS
+    min_manoeuvre_nm: float = 0.5
 
     def __post_init__(self) -> None:
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or not (0 <= self.steps <= 10_000):
@@ -53,7 +63,10 @@ class RefineConfig:
             raise ConfigError(f"refine top_k must be a positive integer, got {self.top_k!r}")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and 0 < self.lr <= 100):
             raise ConfigError(f"refine lr must be in (0, 100], got {self.lr!r}")
-        coerce_modes(self, "refine ", optimizer=Optimizer)
+        if not (isinstance(self.min_manoeuvre_nm, (int, float)) and not isinstance(self.min_manoeuvre_nm, bool)
+                and math.isfinite(self.min_manoeuvre_nm) and self.min_manoeuvre_nm >= 0):
+            raise ConfigError(f"refine min_manoeuvre_nm must be a non-negative number, got {self.min_manoeuvre_nm!r}")
+        coerce_modes(self, "refine ", optimizer=Optimizer, when=RefineWhen)
 
 
 @dataclass

@@ -273,3 +273,38 @@ def test_the_softened_cost_has_finite_gradients_through_an_arrival_on_the_defaul
     soft_cost("detour", traj, planner.cost_context(sc)).sum().backward()
     assert torch.isfinite(z.grad).all()
     assert bool((z.grad[:, 1] != 0).any())  # B's goals still steer the cost
+
+
+def _two_aircraft(crossing: bool):
+    from nftorch import Aircraft, Scenario
+
+    b = (Aircraft("B", 0.0, -40.0, 90.0, 450.0, 0.0, 100.0, 90.0) if crossing
+         else Aircraft("B", -40.0, 150.0, 0.0, 450.0, 100.0, 150.0, 0.0))
+    return Scenario("two", 300.0, (Aircraft("A", -40.0, 0.0, 0.0, 450.0, 100.0, 0.0, 0.0), b))
+
+
+@pytest.mark.parametrize("when, crossing, expected", [
+    ("always", False, True),
+    ("manoeuvre", False, False),  # nothing in conflict: the anchors fly, no manoeuvre to polish
+    ("manoeuvre", True, True),
+    ("fallback", True, False),  # the crossing is cleared by sampling
+])
+def test_refine_when_selects_the_steps_refined(when, crossing, expected):
+    planner = MPCPlanner(MPCConfig(seed=0, horizon=3).with_options(
+        samples=40, refine=RefineConfig(steps=1, top_k=1, when=when)))
+    calls = []
+    inner = planner._refiner.refine
+    planner._refiner.refine = lambda sampled: calls.append(sampled) or inner(sampled)
+    _, info = planner.plan(_two_aircraft(crossing))
+    assert not info.fallback
+    assert bool(calls) == expected
+
+
+def test_refine_when_is_validated_and_read_from_options():
+    assert MPCConfig().with_options(refine_when="manoeuvre").refine.when == "manoeuvre"
+    with pytest.raises(ConfigError, match="when"):
+        RefineConfig(when="sometimes")
+    with pytest.raises(ConfigError, match="min_manoeuvre_nm"):
+        RefineConfig(min_manoeuvre_nm=-1.0)
+    cfg = MPCConfig(refine=RefineConfig(steps=2, when="manoeuvre", min_manoeuvre_nm=1.5))
+    assert MPCConfig.from_dict(cfg.to_dict()).refine == cfg.refine

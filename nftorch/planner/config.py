@@ -389,6 +389,8 @@ OPTIONS: dict[str, str] = {
     "refine_top_k": "refine.top_k",
     "refine_optimizer": "refine.optimizer",
     "refine_temps": "refine.temps",
+    "refine_when": "refine.when",
+    "refine_min_manoeuvre_nm": "refine.min_manoeuvre_nm",
     # the vehicle and its on-board loop
     "law": "model.law",
     "gains": "model.gains",

@@ -89,8 +89,8 @@ class MPCPlanner:
         unplanned: Unplanned | None = None,
         margin_nm: torch.Tensor | None = None,
     ) -> tuple[Plan, PlanInfo]:
-        """Plan one MPC step: sample (:class:`~nftorch.planner.step.PlanStep`), refine if
-        ``config.refine.steps > 0`` (:class:`~nftorch.planner.refiner.Refiner`), assemble.
+        """Plan one MPC step: sample (:class:`~nftorch.planner.step.PlanStep`), refine where
+        ``config.refine`` says (:meth:`~nftorch.planner.refiner.Refiner.wants`), assemble.
 
         Args:
             scenario: the scenario (destinations, radii, envelope, workspace).
@@ -108,7 +108,7 @@ class MPCPlanner:
         """
         ctx = self.context(scenario, state, active, internal=internal, unplanned=unplanned, margin_nm=margin_nm)
         sampled = self._step.sample(ctx, previous, self.generator)
-        refinement = self._refiner.refine(sampled) if self.config.refine.steps > 0 else None
+        refinement = self._refiner.refine(sampled) if self._refiner.wants(sampled) else None
         return assemble_plan(sampled, refinement)
 
     def run(

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ..costs import CostEval, better, ranking
+from ..costs import CostEval, better, detours_nm, ranking, speed_changes_nm
+from ..modes import RefineWhen
 from ..refine import RefineConfig, refine, soft_cost
 from ..rollout import Trajectory
 from .prediction import Predictor, select_candidate
@@ -62,6 +63,17 @@ class Refiner:
         self.config = config
         self.predictor = predictor
 
+    def wants(self, sampled: SampledStep) -> bool:
+        """Does ``sampled`` get refined (``config.steps > 0`` and ``config.when``)?"""
+        cfg = self.config
+        if cfg.steps == 0:
+            return False
+        if cfg.when == RefineWhen.ALWAYS or sampled.fallback:
+            return True
+        if cfg.when == RefineWhen.FALLBACK:
+            return False
+        return manoeuvre_nm(sampled) >= cfg.min_manoeuvre_nm
+
     def refine(self, sampled: SampledStep) -> RefinementResult:
         cfg = self.config
         predictor = self.predictor
@@ -103,6 +115,12 @@ class Refiner:
                                         origin=int(top[origin[k]]), best_iteration=iteration[k], **common)
         return RefinementResult(sampled.z[best], sampled.candidate(best), float(ev.value[best]),
                                 float(ev.violation[best]), refined=False, origin=best, best_iteration=-1, **common)
+
+
+def manoeuvre_nm(sampled: SampledStep) -> float:
+    """The sampled plan's detour plus speed change over the horizon, summed over the aircraft (nm)."""
+    traj, ctx = sampled.candidate(sampled.best), sampled.context.costs
+    return float((detours_nm(traj, ctx) + speed_changes_nm(traj, ctx)).sum())
 
 
 def _not_worse(ev_a: CostEval, i: int, ev_b: CostEval, j: int) -> bool:
