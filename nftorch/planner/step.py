@@ -105,42 +105,43 @@ class SearchStart:
 class Candidates:
     """The step's candidates so far, in the order drawn (search rounds, then repair rounds):
     ``z`` ``(n, A, N, 2)``, ``log_g`` ``(n,)``, their rollouts (``n * K`` rows, candidate-major)
-    and hard costs ``(n,)``; each part joined on first use after an :meth:`add`."""
+    and hard costs ``(n,)``; kept per :meth:`add`, each of the four joined on its own first use
+    after an :meth:`add` (ranking between rounds joins the costs, not the rollouts)."""
 
     def __init__(self, k_wind: int):
         self.k_wind = k_wind
         self._parts: list[tuple[torch.Tensor, torch.Tensor, Trajectory, CostEval]] = []
-        self._joined = None
+        self._joined: dict[int, Any] = {}
 
     def __len__(self) -> int:
         return sum(z.shape[0] for z, *_ in self._parts)
 
     def add(self, z: torch.Tensor, log_g: torch.Tensor, traj: Trajectory, ev: CostEval) -> CostEval:
         self._parts.append((z, log_g, traj, ev))
-        self._joined = None
+        self._joined = {}
         return ev
 
-    def _join(self):
-        if self._joined is None:
-            z, log_g, traj, ev = zip(*self._parts)
-            self._joined = (_cat(list(z)), _cat(list(log_g)), _cat_trajectories(list(traj)), _cat_evals(list(ev)))
-        return self._joined
+    def _join(self, k: int):
+        """Part ``k`` (z, log_g, trajectory, evaluation) of every :meth:`add`, joined."""
+        if k not in self._joined:
+            self._joined[k] = (_cat, _cat, _cat_trajectories, _cat_evals)[k]([part[k] for part in self._parts])
+        return self._joined[k]
 
     @property
     def z(self) -> torch.Tensor:
-        return self._join()[0]
+        return self._join(0)
 
     @property
     def log_g(self) -> torch.Tensor:
-        return self._join()[1]
+        return self._join(1)
 
     @property
     def trajectory(self) -> Trajectory:
-        return self._join()[2]
+        return self._join(2)
 
     @property
     def evaluation(self) -> CostEval:
-        return self._join()[3]
+        return self._join(3)
 
     @property
     def rounds(self) -> list[slice]:
