@@ -45,7 +45,7 @@ import torch
 
 from ..errors import ConfigError
 from .control import ControlGains, ControlOutput, SaturatedDipolarNFLaw, register_control_law
-from .mvp import MVPPairs, _consts, candidate_pairs, mvp_components
+from .mvp import MVPPairs, _consts, _scalars, candidate_pairs, mvp_components
 
 
 @dataclass(frozen=True)
@@ -138,9 +138,12 @@ class MVPFilter:
                 return bound.view(-1).index_select(0, aircraft)
             return bound.expand(n, batch).reshape(-1).index_select(0, c)
 
+        c0 = _consts(x)
+        pi, two_pi, k_theta, k_theta_pi, rate, cancel_ratio = _scalars(
+            x, math.pi, 2.0 * math.pi, g.k_theta, g.k_theta * math.pi, g.k_b + g.m, self.cancel_ratio)
         if self.cancel_ratio > 0:  # the cancelled part of the pair pushes, as a push to the left
             net = torch.hypot(dvx, dvy)
-            cancelled = torch.where(net < self.cancel_ratio * total, total - net, _zero(net))
+            cancelled = torch.where(net < cancel_ratio * total, total - net, c0.zero)
             dvx, dvy = dvx - cancelled * sin_t, dvy + cancelled * cos_t
         if self.speed_range is None:
             tx, ty = vx + dvx, vy + dvy  # target velocity
@@ -153,13 +156,12 @@ class MVPFilter:
                 lo, hi = (u - reach).clamp_min(lo), (u + reach).clamp_max(hi)
             along, lateral, speed = reachable_target(u + dvx * cos_t + dvy * sin_t, dvy * cos_t - dvx * sin_t, lo, hi)
             target = theta + torch.atan2(lateral, along)
-        turn = torch.remainder(theta - target + math.pi, 2.0 * math.pi)  # wrap(theta - target) + pi
-        omega = g.k_theta * math.pi - g.k_theta * turn
-        rate = g.k_b + g.m
+        turn = torch.remainder(theta - target + pi, two_pi)  # wrap(theta - target) + pi
+        omega = k_theta_pi - k_theta * turn
         forcing = rate * speed
         # the law's commands, the escape's for the C
         commands = torch.stack([t.expand(n, batch) for t in control]).view(3, -1)
-        escape = torch.stack((forcing, torch.full_like(forcing, rate), omega))
+        escape = torch.stack((forcing, rate.expand_as(forcing), omega))
         return ControlOutput(*commands.index_copy(1, c, escape).view(3, n, batch).unbind(0))
 
 
@@ -169,14 +171,16 @@ def reachable_target(along: torch.Tensor, lateral: torch.Tensor, lo, hi):
     along-track component (within ``+-lo``) and turns to its lateral side (left if none) to reach
     ``lo``; one faster than ``hi`` keeps its lateral component (within ``+-hi``) and gives up
     along-track speed; one in between is unchanged. Returns ``(along, lateral, speed)``."""
-    lo, hi = (torch.as_tensor(b, dtype=along.dtype, device=along.device) for b in (lo, hi))
+    lo, hi = (b if torch.is_tensor(b) and b.dtype == along.dtype and b.device == along.device
+              else torch.as_tensor(b, dtype=along.dtype, device=along.device) for b in (lo, hi))
+    zero = _consts(along).zero
     speed = torch.hypot(along, lateral)
     slow_along = torch.clamp(along, -lo, lo)
     root = _root(lo * lo - slow_along * slow_along)
-    slow_lateral = torch.where(lateral < 0, -root, root)  # to its lateral side, left if none
+    slow_lateral = torch.where(lateral < zero, -root, root)  # to its lateral side, left if none
     fast_lateral = torch.clamp(lateral, -hi, hi)
     root = _root(hi * hi - fast_lateral * fast_lateral)
-    fast_along = torch.where(along < 0, -root, root)
+    fast_along = torch.where(along < zero, -root, root)
     slow, fast = speed < lo, speed > hi
     along = torch.where(slow, slow_along, torch.where(fast, fast_along, along))
     lateral = torch.where(slow, slow_lateral, torch.where(fast, fast_lateral, lateral))
@@ -186,14 +190,9 @@ def reachable_target(along: torch.Tensor, lateral: torch.Tensor, lo, hi):
 def _root(v: torch.Tensor) -> torch.Tensor:
     """``sqrt(max(v, 0))``, with a zero gradient where it is 0 (double where): a target's unselected
     branch then adds 0 to the gradient, not ``0 * inf``."""
-    pos = v > 0
     c = _consts(v)
+    pos = v > c.zero
     return torch.where(pos, torch.where(pos, v, c.one).sqrt(), c.zero)
-
-
-def _zero(like: torch.Tensor) -> torch.Tensor:
-    """A 0-d zero of ``like``'s dtype and device."""
-    return _consts(like).zero
 
 
 @register_control_law

@@ -236,9 +236,10 @@ def mvp_components(
         # |dcpa|^2 |v|^2 = |d|^2 |v|^2 - (d . v)^2 < R^2 |v|^2, loosened by far more than its rounding
         # (a relative velocity exactly 0 passes as 0 <= 0; a nonzero one is never small enough for
         # these products to leave the normal range); non-finite pairs drop out, as in the rule
-        cpa2_v2 = torch.mul(dist2, v2).mul_(1.0 - slack).addcmul_(dot, dot, value=-1.0)
+        loose, in_range = _scalars(x, 1.0 - slack, sensing_range * sensing_range * (1.0 + slack))
+        cpa2_v2 = torch.mul(dist2, v2).mul_(loose).addcmul_(dot, dot, value=-1.0)
         maybe = cpa2_v2 <= v2.mul_(zone2_p)
-        maybe &= dist2 <= sensing_range * sensing_range * (1.0 + slack)
+        maybe &= dist2 <= in_range
         if flying is not None:
             maybe &= flying
     if pairs is not None:
@@ -255,11 +256,12 @@ def mvp_components(
         zone = zone_p.index_select(0, p)
     dx, dy, vrx, vry = cand.unbind(0)
     c = _consts(x)
+    range2, ahead, head_on_fraction = _scalars(x, sensing_range * sensing_range, look_ahead, HEAD_ON_FRACTION)
 
     # the rule's test (module docstring), on the candidates; x and y stacked where they take the same
     # operations
     dist2, v2 = torch.addcmul(cand[0::2] * cand[0::2], cand[1::2], cand[1::2]).unbind(0)  # |d|^2, |v|^2
-    moving = v2 > 0
+    moving = v2 > c.zero
     v2_safe = torch.where(moving, v2, c.one)
     tcpa = torch.where(moving, -torch.addcmul(dx * vrx, dy, vry) / v2_safe, c.zero)
     cx, cy = torch.addcmul(cand[:2], cand[2:], tcpa).unbind(0)  # dcpa
@@ -268,8 +270,7 @@ def mvp_components(
     inside_cpa = dcpa2 < zone2
     chord = inside_cpa & moving
     half = torch.where(chord, (torch.where(chord, zone2 - dcpa2, c.one) / v2_safe).sqrt(), c.inf)  # (t_out - t_in) / 2
-    hit = ((dist2 <= sensing_range * sensing_range) & inside_cpa & (tcpa - half < look_ahead)
-           & (tcpa + half > 0)).nonzero().squeeze(1)
+    hit = ((dist2 <= range2) & inside_cpa & (tcpa - half < ahead) & (tcpa + half > c.zero)).nonzero().squeeze(1)
     if hit.numel() == 0:
         return _no_conflict(x, hit)
     dx, dy, dist2, cx, cy, dcpa2, zone, tcpa = torch.stack(
@@ -283,8 +284,8 @@ def mvp_components(
 
     # the push s * dcpa / D of the conflicts, with the head-on CPA direction where D vanishes (double
     # where: no root or division ever sees a zero, so gradients stay finite)
-    dist = torch.where(dist2 > 0, dist2, c.one).sqrt()
-    floor = HEAD_ON_FRACTION * zone
+    dist = torch.where(dist2 > c.zero, dist2, c.one).sqrt()
+    floor = head_on_fraction * zone
     head_on = dcpa2 <= floor * floor
     dcpa = torch.where(head_on, floor * floor, dcpa2).sqrt()  # D, or the floor for a head-on pair
     ux = torch.where(head_on, dy / dist, cx / dcpa)  # unit CPA direction of j from i
@@ -326,6 +327,24 @@ def _consts(x: torch.Tensor) -> _Consts:
             found = _Consts(*(torch.tensor(v, dtype=x.dtype, device=x.device) for v in (0.0, 1.0, math.inf)),
                             torch.tensor([[-1.0], [-1.0], [1.0]], dtype=x.dtype, device=x.device))
         _CONSTS[key] = found
+    return found
+
+
+_SCALARS: dict = {}
+
+
+def _scalars(x: torch.Tensor, *values: float) -> tuple[torch.Tensor, ...]:
+    """``values`` as 0-d tensors of ``x``'s dtype and device (cached): an operation with a Python number
+    wraps and converts it on every call, one with a 0-d tensor does not (the same result: the number
+    is rounded to the dtype either way)."""
+    key = (x.dtype, x.device, values)
+    found = _SCALARS.get(key)
+    if found is None:
+        if len(_SCALARS) > 1024:
+            _SCALARS.clear()
+        with torch.inference_mode(False), torch.no_grad():  # plain tensors, usable in any mode
+            found = tuple(torch.tensor(v, dtype=x.dtype, device=x.device) for v in values)
+        _SCALARS[key] = found
     return found
 
 
