@@ -1,6 +1,7 @@
 """What the on-board MVP backup ("dnf-mvp", nftorch/physics/backup.py) costs inside the batched rollout.
 
     python experiments/bench_backup.py [--quick] [--plan] [--out DIR]
+    python experiments/bench_backup.py --plan-step [--plan-sizes 60] [--trees WT_A,WT_B] [--out DIR]
 
 Every timing is a ratio measured in this one run: the variants are called in turn, round after
 round, and each keeps its best round (the machine may be shared). Sections, printed as markdown
@@ -49,11 +50,21 @@ tables and written to ``DIR/bench_backup.md`` and ``DIR/bench_backup.json`` (wit
     measured in the same run (a floor for the per-operation overhead).
   * ``search_variants``: the default vehicle's plan step at ``plan_aircraft`` with fewer search rounds or
     samples (:data:`SEARCH_VARIANTS`): what fewer, larger rollouts would save (the plans differ).
+
+* ``plan_step`` (``--plan-step``, instead of every other section): the default vehicle's plan step
+  alone at ``plan_sizes`` from both states, ``plan_rounds`` times, best kept, with PlanInfo's split and
+  a digest of the plan (its ``z``, predicted trajectory and cost history). With ``--trees A,B,...``
+  (git worktrees at the commits to compare) the section runs in a subprocess per tree
+  (``PYTHONPATH=tree``, this script), the trees in turn, ``tree_rounds`` times; each tree keeps its
+  best, beside its ratio to the first tree and whether its digests are the first tree's (the same
+  plans and, from the 15-min state, the same flown state).
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
+import json
 import math
 import os
 import statistics
@@ -120,6 +131,14 @@ class Args:
     """comma-separated candidate counts B of the rollout against B at plan_aircraft"""
     seed: int = 0
     """seed of the candidates' goal parameters"""
+    plan_step: bool = False
+    """only the default vehicle's plan step at plan_sizes from both states, plan_rounds times (no other
+    section), with a digest of each plan; see --trees"""
+    trees: str = ""
+    """with --plan-step: comma-separated git worktrees, the section run in each in turn (PYTHONPATH=tree),
+    tree_rounds times, best per tree kept and compared with the first tree's"""
+    tree_rounds: int = 2
+    """with --trees: the trees in turn this many times"""
     out: str = "experiments/results/bench_backup"
     """output directory"""
 
@@ -795,6 +814,81 @@ QUICK = dict(aircraft="20,40", rounds=1, segments=1, profile_aircraft=40, simula
              plan_batches="4,50")  # the --quick budget
 
 
+def plan_digest(plan, info) -> str:
+    """A digest of a plan step's result: its ``z``, predicted trajectory, cost history and choice."""
+    h = hashlib.sha256()
+    for t in (plan.z, plan.predicted.states, plan.predicted.inputs, plan.predicted.active):
+        h.update(t.detach().contiguous().cpu().numpy().tobytes())
+    h.update(repr((info.cost_history, info.best_index, info.feasible_count, info.fallback)).encode())
+    return h.hexdigest()[:16]
+
+
+def bench_plan_step(args: Args) -> list[dict[str, Any]]:
+    """The default vehicle's plan step at ``plan_sizes`` from both states, best of ``plan_rounds``, with the
+    plan's digest (the module docstring)."""
+    rows, setups = [], {}
+    model = VEHICLES["default"]
+    for n in [int(v) for v in args.plan_sizes.split(",")]:
+        scenario, states = plan_setup(args, setups, n)
+        for st, (state, active, previous) in states.items():
+            times, digests, best = [], set(), None
+            for _ in range(args.plan_rounds):
+                wall, plan, info = timed_plan(model, scenario, state, active, previous)
+                if wall < min(times, default=math.inf):
+                    best = info
+                times.append(wall)
+                digests.add(plan_digest(plan, info))
+            rows.append({"N": n, "state": st, "seconds": min(times), "all_seconds": times,
+                         "rollout_time_s": best.rollout_time_s, "chain_time_s": best.chain_time_s,
+                         "feasible": best.feasible_count, "fallback": best.fallback,
+                         "digest": ",".join(sorted(digests)), "load_1min": os.getloadavg()[0]})
+            print(f"plan step N={n} {st}: {min(times):.3f} s (digest {rows[-1]['digest']})", flush=True)
+    return rows
+
+
+def bench_trees(args: Args) -> dict[str, Any]:
+    """``--plan-step`` in a subprocess per tree of ``--trees``, the trees in turn (the module docstring)."""
+    trees = [str(Path(t).resolve()) for t in args.trees.split(",") if t]
+    passed = ["--plan-step", "--plan-sizes", args.plan_sizes, "--plan-rounds", str(args.plan_rounds),
+              "--plan-flown-min", str(args.plan_flown_min)]
+    runs: dict[str, list[list[dict[str, Any]]]] = {t: [] for t in trees}
+    for r in range(args.tree_rounds):
+        for k, tree in enumerate(trees):
+            out = Path(args.out) / f"tree{k}_round{r}"
+            env = dict(os.environ, PYTHONPATH=tree, OMP_NUM_THREADS="1")
+            subprocess.run([sys.executable, str(Path(__file__).resolve()), *passed, "--out", str(out)], env=env,
+                           check=True)
+            run = json.loads((out / "bench_backup.json").read_text())
+            if run["nftorch"] != tree:
+                raise RuntimeError(f"the run for {tree} imported nftorch from {run['nftorch']}")
+            runs[tree].append(run["plan_step"])
+    commits = {t: subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=t, capture_output=True, text=True)
+               .stdout.strip() for t in trees}
+    rows = []
+    for key in [(row["N"], row["state"]) for row in runs[trees[0]][0]]:
+        first = None
+        for tree in trees:
+            mine = [row for run in runs[tree] for row in run if (row["N"], row["state"]) == key]
+            best = min(mine, key=lambda row: row["seconds"])
+            digests = {row["digest"] for row in mine}
+            first = first or (best["seconds"], digests)
+            rows.append({"N": key[0], "state": key[1], "tree": tree, "commit": commits[tree],
+                         "seconds": best["seconds"], "all_seconds": [t for row in mine for t in row["all_seconds"]],
+                         "over_first": best["seconds"] / first[0], "same_plan": digests == first[1],
+                         "digest": ",".join(sorted(digests)), "load_1min": [row["load_1min"] for row in mine]})
+    return {"trees": trees, "commits": commits, "rows": rows}
+
+
+def trees_md(report: dict[str, Any]) -> list[str]:
+    t = report["trees"]
+    rows = [[r["N"], r["state"], r["commit"], fmt(r["seconds"], ".3f"), fmt(r["over_first"], ".2f"),
+             "yes" if r["same_plan"] else "**no**", " ".join(fmt(v, ".2f") for v in r["all_seconds"]),
+             " ".join(fmt(v, ".1f") for v in r["load_1min"])] for r in t["rows"]]
+    return ["", f"## Plan step per tree (default vehicle, best of {report['args']['plan_rounds']} x "
+            f"{report['args']['tree_rounds']}, trees in turn)", "",
+            markdown_table(["N", "state", "commit", "s", "/ first", "same plan", "every s", "1-min load"], rows)]
+
+
 def main(argv=None) -> dict[str, Any]:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(Args, argv)
@@ -802,6 +896,27 @@ def main(argv=None) -> dict[str, Any]:
         given = explicit_options(Args, argv)
         args = replace(args, **{k: v for k, v in QUICK.items() if k not in given})
     torch.set_num_threads(1)
+    if args.plan_step:
+        report: dict[str, Any] = {"args": vars(args), "commit": git_commit(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+                                  "load": list(os.getloadavg()), "torch": torch.__version__,
+                                  "nftorch": str(Path(sys.modules["nftorch"].__file__).resolve().parents[1])}
+        if args.trees:
+            report["trees"] = bench_trees(args)
+            md = "\n".join(["# Plan step per tree", *trees_md(report)]) + "\n"
+        else:
+            report["plan_step"] = bench_plan_step(args)
+            md = "\n".join(["# Plan step", "", markdown_table(
+                ["N", "state", "s", "rollout s", "chain s", "feasible", "digest", "1-min load"],
+                [[r["N"], r["state"], fmt(r["seconds"], ".3f"), fmt(r["rollout_time_s"], ".3f"), fmt(r["chain_time_s"], ".3f"),
+                  r["feasible"], r["digest"], fmt(r["load_1min"], ".1f")] for r in report["plan_step"]])]) + "\n"
+        report["load_after"] = list(os.getloadavg())
+        report["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
+        print(md)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "bench_backup.md", md)
+        write_result_json(out / "bench_backup.json", report)
+        return report
     reference = load_reference()
     report: dict[str, Any] = {"args": vars(args), "commit": git_commit(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
                               "rounds": args.rounds, "load": list(os.getloadavg()),
