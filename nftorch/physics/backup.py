@@ -162,7 +162,7 @@ class MVPFilter:
         # the law's commands, the escape's for the C
         commands = torch.stack([t.expand(n, batch) for t in control]).view(3, -1)
         escape = torch.stack((forcing, rate.expand_as(forcing), omega))
-        return ControlOutput(*commands.index_copy(1, c, escape).view(3, n, batch).unbind(0))
+        return ControlOutput(*commands.index_copy_(1, c, escape).view(3, n, batch).unbind(0))
 
 
 def reachable_target(along: torch.Tensor, lateral: torch.Tensor, lo, hi):

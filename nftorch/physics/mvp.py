@@ -212,12 +212,14 @@ def mvp_components(
     if pairs is not None:
         if pairs.zone.numel() == 0:
             return _no_conflict(x, pairs.index[0])
-        comps = torch.stack((x, y, vx, vy)).view(4, -1)  # (4, A B)
-        rel = comps.index_select(1, pairs.index[0]) - comps.index_select(1, pairs.index[1])  # (4, K'): j relative to i
+        m = pairs.zone.numel()
+        both = pairs.index[:2].view(-1)  # (2 K',) [j B + b, i B + b]
+        ends = torch.stack((x, y, vx, vy)).view(4, -1).index_select(1, both)  # (4, 2 K')
+        rel = ends[:, :m] - ends[:, m:]  # (4, K'): j relative to i
         zone2_p, flying = pairs.zone2, None
         if active is not None:
-            flat = active.view(-1)
-            flying = flat.index_select(0, pairs.index[0]) & flat.index_select(0, pairs.index[1])
+            ends = active.view(-1).index_select(0, both)
+            flying = ends[:m] & ends[m:]
     else:
         comps = torch.stack((x, y, vx, vy))  # (4, A, B)
         pi, pj = _near_aircraft_pairs(comps[:2], active, sensing_range)  # (P,) aircraft pairs i < j
