@@ -57,7 +57,8 @@ tables and written to ``DIR/bench_backup.md`` and ``DIR/bench_backup.json`` (wit
   (git worktrees at the commits to compare) the section runs in a subprocess per tree
   (``PYTHONPATH=tree``, this script), the trees in turn, ``tree_rounds`` times; each tree keeps its
   best, beside its ratio to the first tree and whether its digests are the first tree's (the same
-  plans and, from the 15-min state, the same flown state).
+  plans and, from the 15-min state, the same flown state). The process CPU seconds of each step are
+  kept beside the wall seconds (less sensitive to other processes on a shared machine).
 """
 
 from __future__ import annotations
@@ -139,6 +140,10 @@ class Args:
     tree_rounds times, best per tree kept and compared with the first tree's"""
     tree_rounds: int = 2
     """with --trees: the trees in turn this many times"""
+    states_cache: str = ""
+    """a folder for the plan states (the 15-min run): read from there if an earlier run wrote them, else
+    computed and written; with --trees, every tree then plans from the states of the first run (the first
+    tree's, computed once)"""
     out: str = "experiments/results/bench_backup"
     """output directory"""
 
@@ -507,20 +512,31 @@ def plan_states(scenario, minutes: float) -> dict[str, tuple]:
 
 
 def plan_setup(args: Args, setups: dict[int, tuple], n: int) -> tuple:
-    """``(scenario, plan_states)`` of ``traffic-{n}-s5001``, from ``setups`` (built and added there if missing)."""
+    """``(scenario, plan_states)`` of ``traffic-{n}-s5001``, from ``setups`` (built and added there if missing;
+    with ``states_cache``, read from that folder where an earlier run wrote them)."""
     if n not in setups:
         scenario = resolve_scenario(f"traffic-{n}-s5001")
-        setups[n] = (scenario, plan_states(scenario, args.plan_flown_min))
+        cache = Path(args.states_cache) / f"states_{n}_{args.plan_flown_min:g}.pt" if args.states_cache else None
+        if cache is not None and cache.exists():
+            states = torch.load(cache, weights_only=False)
+        else:
+            states = plan_states(scenario, args.plan_flown_min)
+            if cache is not None:
+                cache.parent.mkdir(parents=True, exist_ok=True)
+                torch.save(states, cache)
+        setups[n] = (scenario, states)
     return setups[n]
 
 
-def timed_plan(model: ModelConfig, scenario, state, active, previous):
+def timed_plan(model: ModelConfig, scenario, state, active, previous, cpu: list | None = None):
     """One plan step of a fresh ``MPCPlanner(MPCConfig(model=model))`` (its closed loop built before the clock
-    starts): ``(wall seconds, Plan, PlanInfo)``."""
+    starts): ``(wall seconds, Plan, PlanInfo)``; its process CPU seconds appended to ``cpu`` if given."""
     planner = MPCPlanner(MPCConfig(model=model))
     planner.context(scenario)  # builds the closed loop (cached): the first step's cost, not the step's
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     plan, info = planner.plan(scenario, state, active, previous, internal=True)
+    if cpu is not None:
+        cpu.append(time.process_time() - cpu_started)
     return time.perf_counter() - started, plan, info
 
 
@@ -831,18 +847,20 @@ def bench_plan_step(args: Args) -> list[dict[str, Any]]:
     for n in [int(v) for v in args.plan_sizes.split(",")]:
         scenario, states = plan_setup(args, setups, n)
         for st, (state, active, previous) in states.items():
-            times, digests, best = [], set(), None
+            times, cpu, digests, best = [], [], set(), None
             for _ in range(args.plan_rounds):
-                wall, plan, info = timed_plan(model, scenario, state, active, previous)
+                wall, plan, info = timed_plan(model, scenario, state, active, previous, cpu)
                 if wall < min(times, default=math.inf):
                     best = info
                 times.append(wall)
                 digests.add(plan_digest(plan, info))
             rows.append({"N": n, "state": st, "seconds": min(times), "all_seconds": times,
+                         "cpu_seconds": min(cpu), "all_cpu_seconds": cpu,
                          "rollout_time_s": best.rollout_time_s, "chain_time_s": best.chain_time_s,
                          "feasible": best.feasible_count, "fallback": best.fallback,
                          "digest": ",".join(sorted(digests)), "load_1min": os.getloadavg()[0]})
-            print(f"plan step N={n} {st}: {min(times):.3f} s (digest {rows[-1]['digest']})", flush=True)
+            print(f"plan step N={n} {st}: {min(times):.3f} s, {min(cpu):.3f} CPU s (digest {rows[-1]['digest']})",
+                  flush=True)
     return rows
 
 
@@ -850,7 +868,7 @@ def bench_trees(args: Args) -> dict[str, Any]:
     """``--plan-step`` in a subprocess per tree of ``--trees``, the trees in turn (the module docstring)."""
     trees = [str(Path(t).resolve()) for t in args.trees.split(",") if t]
     passed = ["--plan-step", "--plan-sizes", args.plan_sizes, "--plan-rounds", str(args.plan_rounds),
-              "--plan-flown-min", str(args.plan_flown_min)]
+              "--plan-flown-min", str(args.plan_flown_min), "--states-cache", args.states_cache]
     runs: dict[str, list[list[dict[str, Any]]]] = {t: [] for t in trees}
     for r in range(args.tree_rounds):
         for k, tree in enumerate(trees):
@@ -871,10 +889,13 @@ def bench_trees(args: Args) -> dict[str, Any]:
             mine = [row for run in runs[tree] for row in run if (row["N"], row["state"]) == key]
             best = min(mine, key=lambda row: row["seconds"])
             digests = {row["digest"] for row in mine}
-            first = first or (best["seconds"], digests)
+            cpu = min(t for row in mine for t in row["all_cpu_seconds"])
+            first = first or (best["seconds"], digests, cpu)
             rows.append({"N": key[0], "state": key[1], "tree": tree, "commit": commits[tree],
                          "seconds": best["seconds"], "all_seconds": [t for row in mine for t in row["all_seconds"]],
-                         "over_first": best["seconds"] / first[0], "same_plan": digests == first[1],
+                         "cpu_seconds": cpu, "all_cpu_seconds": [t for row in mine for t in row["all_cpu_seconds"]],
+                         "over_first": best["seconds"] / first[0], "cpu_over_first": cpu / first[2],
+                         "same_plan": digests == first[1],
                          "digest": ",".join(sorted(digests)), "load_1min": [row["load_1min"] for row in mine]})
     return {"trees": trees, "commits": commits, "rows": rows}
 
@@ -882,11 +903,13 @@ def bench_trees(args: Args) -> dict[str, Any]:
 def trees_md(report: dict[str, Any]) -> list[str]:
     t = report["trees"]
     rows = [[r["N"], r["state"], r["commit"], fmt(r["seconds"], ".3f"), fmt(r["over_first"], ".2f"),
+             fmt(r["cpu_seconds"], ".3f"), fmt(r["cpu_over_first"], ".2f"),
              "yes" if r["same_plan"] else "**no**", " ".join(fmt(v, ".2f") for v in r["all_seconds"]),
              " ".join(fmt(v, ".1f") for v in r["load_1min"])] for r in t["rows"]]
     return ["", f"## Plan step per tree (default vehicle, best of {report['args']['plan_rounds']} x "
             f"{report['args']['tree_rounds']}, trees in turn)", "",
-            markdown_table(["N", "state", "commit", "s", "/ first", "same plan", "every s", "1-min load"], rows)]
+            markdown_table(["N", "state", "commit", "s", "/ first", "CPU s", "CPU / first", "same plan", "every s",
+                            "1-min load"], rows)]
 
 
 def main(argv=None) -> dict[str, Any]:
