@@ -46,12 +46,20 @@ CASES = [
                    ("table.md", "| reproduced |")) + tuple(("table.md", f"| {r} |") for r in REPRODUCE_RUNS),
          slow=True),
     Case("experiments/ablation.py", ("--quick", "--out", "{out}"),
+         ("table.md", "results.json", "same_state_costs.png", "extra_path_vs_plan_time.png", "trajectories_*.png"),
+         contains=tuple(("table.md", f"| {m}") for m in ("(a) sampler", "(b) sampler+refine", "(c) sampler, same time",
+                                                        "(d) fewer + refine")), slow=True),
+    Case("experiments/ablation.py", ("--quick", "--preset", "paper", "--proposal", "checkpoints/proposal_paper.pt",
+                                     "--out", "{out}"),
          ("table.md", "results.json", "same_state_costs.png", "trajectories_*.png"),
          contains=tuple(("table.md", f"| {m}") for m in ("(a) sampler", "(b) sampler+refine", "(c) sampler, same time",
                                                         "(d) refine only", "(e) learned-30")), slow=True),
     Case("experiments/refine_sweep.py", ("--quick", "--out", "{out}"), ("table.md", "results.json", "pareto.png"),
          contains=tuple(("table.md", f"| {c} |") for c in ("sampler 16", "sampler 64", "refine 1x top-1",
                                                           "refine 2x top-2")), slow=True),
+    Case("experiments/refine_sweep.py", ("--quick", "--preset", "paper", "--out", "{out}"),
+         ("table.md", "results.json", "pareto.png"),
+         contains=tuple(("table.md", f"| {c} |") for c in ("sampler 16", "refine 1x top-1")), slow=True),
     Case("experiments/faults.py", ("--quick", "--out", "{out}"), ("table.md", "results.json", "faults.png"),
          contains=tuple(("table.md", f"| {c} |") for c in ("nominal", "link-loss", "stale", "no-plan", "noise",
                                                           "wind-30-nominal", "wind-30-expected")), slow=True),
@@ -86,7 +94,8 @@ def _param(case: Case):
     marks = [pytest.mark.slow] if case.slow else []
     if case.needs and importlib.util.find_spec(case.needs) is None:
         marks.append(pytest.mark.skip(reason=f"{case.needs} is not installed"))
-    return pytest.param(case, marks=marks, id=Path(case.script).stem)
+    preset = case.args[case.args.index("--preset") + 1] if "--preset" in case.args else None
+    return pytest.param(case, marks=marks, id=Path(case.script).stem + (f"-{preset}" if preset else ""))
 
 
 @pytest.mark.parametrize("case", [_param(c) for c in CASES])
