@@ -18,6 +18,11 @@ Sections (``--only`` selects some), each printed as a markdown table and gathere
   ring-12, ring-24 with MPC goals), forward alone (inference), forward with autograd and forward
   plus backward; the same for the frozen pre-optimisation rollout (``reference.rollout_v0``) at
   ``B = 300``. Plot ``performance_scaling.png`` (time per substep against B and A).
+* ``refine``: what one refinement step costs on the planner's own rollout, per vehicle (the default
+  ``ModelConfig()``, ``legacy``, ``paper``): forward without autograd, forward + backward of the
+  softened detour cost by autograd and, where it covers the vehicle (the paper's only), by the
+  hand-written backward (``physics/adjoint.py``), on traffic-20 and traffic-60 at B = 1 and 4 over
+  the planner's horizon (180 substeps).
 * ``reference``: the per-candidate NumPy loop (``reference.numpy_rollout``) against the batched
   rollout at ``B = 300``, ``A = 6``, 180 substeps: the loop is timed on a few candidates and
   extrapolated linearly to 300; the trajectories of those candidates are compared (float64).
@@ -59,7 +64,7 @@ from nftorch.tables import markdown_table  # noqa: E402
 OUT = "experiments/results/bench"  # a full run's output directory (committed)
 REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "reference.py"  # frozen implementations
 SCENARIOS = {3: "paper3", 6: "paper6", 12: "ring-12", 24: "ring-24"}
-SECTIONS = ("throughput", "reference", "e2e", "memory", "accuracy", "compile", "io")
+SECTIONS = ("throughput", "refine", "reference", "e2e", "memory", "accuracy", "compile", "io")
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -221,6 +226,46 @@ def bench_throughput(quick: bool, reference=None) -> dict[str, Any]:
         torch.set_num_threads(base)
         threads.append(row)
     return {"rows": rows, "before_after": before, "threads": threads, "substeps": k}
+
+
+def bench_refine(quick: bool) -> dict[str, Any]:
+    """Forward / forward + backward (autograd, hand-written where supported) of the softened cost on
+    the planner's candidate rollout, per vehicle: what a refinement step pays (see the module docstring)."""
+    from nftorch import MPCConfig, MPCPlanner, ModelConfig
+    from nftorch.costs import soft_cost
+    from nftorch.physics.adjoint import supported
+    from nftorch.scenario import resolve_scenario
+
+    vehicles = {"default": ModelConfig(), "legacy": ModelConfig.legacy(), "paper": ModelConfig.paper()}
+    sizes = (4,) if quick else (20, 60)
+    batches = (1, 4) if not quick else (2,)
+    rows = []
+    for n in sizes:
+        sc = resolve_scenario(f"traffic-{n}-s5001")
+        for name, model in vehicles.items():
+            planner = MPCPlanner(MPCConfig(model=model, horizon=2 if quick else MPCConfig().horizon))
+            ctx = planner.context(sc)
+            why_not = supported(planner.closed_loop(sc, planner.dtype))
+            for b in batches:
+                z = torch.rand(b, n, planner.config.horizon, 2, generator=torch.Generator().manual_seed(0),
+                               dtype=planner.dtype)
+
+                def fwd():
+                    with torch.no_grad():
+                        planner._predictor.predict(ctx, z)
+
+                def fwd_bwd():
+                    zz = z.clone().requires_grad_(True)
+                    traj = planner._predictor.predict(ctx, zz)
+                    soft_cost(planner.config.cost, traj, ctx.costs).sum().backward()
+
+                fns = {"f": fwd, "ba": fwd_bwd}
+                best = timeit_interleaved(fns, rounds=3, budget_s=1.0 if quick else 6.0)
+                rows.append({"scenario": sc.name, "vehicle": name, "B": b, "forward_s": best["f"],
+                             "forward_backward_s": best["ba"], "fb_over_forward": best["ba"] / best["f"],
+                             "backward": "autograd" if why_not else "hand-written",
+                             "hand_written_covers": why_not is None, "why_not": why_not})
+    return {"rows": rows}
 
 
 def bench_reference(quick: bool, n_loop: int, reference) -> dict[str, Any]:
@@ -507,6 +552,13 @@ def render(report: dict[str, Any]) -> str:
            f"Python {m['python']}; load average {m['load_average']} (start) -> {report.get('load_average_end')} (end)\n"]
     if report.get("note"):
         out.append(f"Note: {report['note']}.\n")
+    if "refine" in report:
+        out += ["## One refinement step on the planner's rollout (softened detour cost, float32, the planner's horizon)\n",
+                md_table(report["refine"]["rows"], [("scenario", "scenario", ""), ("vehicle", "vehicle", ""),
+                                                    ("B", "B", "d"), ("forward_s", "forward s", ".3f"),
+                                                    ("forward_backward_s", "forward + backward s", ".3f"),
+                                                    ("fb_over_forward", "ratio", ".2f"), ("backward", "backward", ""),
+                                                    ("why_not", "hand-written backward does not cover", "")]), ""]
     if "throughput" in report:
         th = report["throughput"]
         rows = [dict(r, rf=_fmt_rate(r["rate_forward"]), rb=_fmt_rate(r["rate_forward_backward"])) for r in th["rows"]]
@@ -618,6 +670,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "python experiments/benc
         sections.discard("reference")
     started = time.perf_counter()
     steps = [("throughput", lambda: bench_throughput(args.quick, reference)),
+             ("refine", lambda: bench_refine(args.quick)),
              ("reference", lambda: bench_reference(args.quick, args.loop_candidates, reference)),
              ("e2e", lambda: bench_e2e(args.quick)),
              ("memory", lambda: bench_memory(args.quick, torch.get_num_threads(), args.full_memory, reference_path)),
