@@ -142,14 +142,15 @@ class Args:
     fresh: bool = False
     """ignore a saved training state and train from scratch (the dataset is still reused)"""
     quick: bool = False
-    """smoke test: default preset random-3-s1 and random-4-s2, 24 samples, horizon 3; paper preset 3+1+1
-    tiny scenarios (2-3 aircraft), samples 16, horizon 2; both 15 min, 2 epochs, 1 worker; writes to
-    --out (default runs/train_proposal) and keeps its data there too"""
+    """smoke test: default preset random-3-s1 and random-4-s2, 24 samples, horizon 3, 45 min; paper
+    preset 3+1+1 tiny scenarios (2-3 aircraft), samples 16, horizon 2, 15 min; both 2 epochs, 1 worker;
+    writes to --out (default runs/train_proposal) and keeps its data there too"""
 
 
 QUICK = {"n_train": 3, "n_val": 1, "n_test": 1, "samples": 16, "horizon": 2, "max_minutes": 15.0,
          "epochs": 2, "hidden": 16, "components": 2, "heads": 2, "batch": 16, "workers": 1}
-QUICK_DEFAULT = {**QUICK, "samples": 24, "horizon": 3, "encounters": "random-3-s1+random-4-s2", "val_fraction": 0.5}
+QUICK_DEFAULT = {**QUICK, "samples": 24, "horizon": 3, "max_minutes": 45.0, "encounters": "random-3-s1+random-4-s2",
+                 "val_fraction": 0.5}
 PRESET_COST = {"default": "detour", "paper": "distance"}
 
 

@@ -21,10 +21,24 @@ This module defines a proper density over it, conditioned on the planning contex
   stays a proper density on ``[0, 1]^(A N 2)``. Sampled ``z`` is clipped to ``[EPS, 1 - EPS]``
   and its ``log g`` is evaluated at the returned point, so ``sample`` and ``log_prob`` agree exactly.
 
-:class:`LearnedProposal` wraps a trained net in the :class:`~nftorch.proposals.Proposal` protocol;
-:func:`load_proposal` reads a checkpoint (``torch.load(weights_only=True)``) and returns it mixed
-with the uniform proposal (:class:`~nftorch.proposals.DefensiveMixture`), which is what
-``MPCConfig(proposal="checkpoints/proposal.pt")`` uses. Checkpoint layout (:func:`save_checkpoint`)::
+:class:`LearnedProposal` wraps a trained net in the :class:`~nftorch.proposals.Proposal` protocol.
+A checkpoint is one of two kinds (``meta["kernel"]``), and :func:`load_proposal` (the ``.pt`` loader
+of ``MPCConfig(search=SearchConfig(proposal="checkpoints/proposal.pt"))``) builds it:
+
+* ``local`` (the default planner's, ``train_proposal.py --preset default``):
+  :class:`LearnedLocalProposal`, the default's local search (anchors, which aircraft are redrawn,
+  rounds, repair) with the *redraw kernel* learned: a redrawn aircraft's plan is drawn from the
+  net's mixture for it, or with probability ``local_weight`` from the local proposal's own kernel.
+  The net is trained on the plans the default resolver chose for the aircraft it redrew.
+* ``full`` (issue 5's, the paper planner's): the net's density of all of ``z`` mixed with the
+  uniform proposal (:class:`LearnedMixture`, a :class:`~nftorch.proposals.DefensiveMixture`).
+
+A checkpoint names the planner it was trained for (``meta["planner"]``: preset, the digest of
+:func:`planner_signature`, the signature) and its goal domain (``meta["domain"]``); the proposal's
+``check_config(config)`` (:func:`check_planner`, called by ``make_proposal(spec, config)``) refuses
+any other planner or domain with one :class:`~nftorch.errors.ConfigError` line. A checkpoint without
+``meta["planner"]`` (written before issue 34) is the paper planner's. Checkpoint layout
+(:func:`save_checkpoint`)::
 
     {"format": "nftorch-proposal", "version": 1, "config": {ProposalNetConfig fields},
      "state_dict": {name: tensor}, "meta": {free-form: str/int/float/list/dict only}}
@@ -489,6 +503,20 @@ def legacy_planner(meta: dict[str, Any]) -> dict[str, Any]:
     return planner_meta(cfg, "paper")
 
 
+def _as_today(signature: Any) -> dict[str, Any] | None:
+    """A stored planner signature read by today's :meth:`MPCConfig.from_dict` (settings added since
+    take the value a file written before them reads as), as a signature again; None if it does not
+    read (a retired setting)."""
+    from .planner.config import MPCConfig
+
+    if not isinstance(signature, dict):
+        return None
+    try:
+        return planner_signature(MPCConfig.from_dict(signature))
+    except (ConfigError, TypeError, ValueError):
+        return None
+
+
 def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
     if isinstance(d, dict):
         out: dict[str, Any] = {}
@@ -501,12 +529,17 @@ def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
 def check_planner(meta: dict[str, Any], config, source: str | None = None) -> None:
     """ConfigError, one line, unless ``config`` has the planner signature and the goal domain of the
     checkpoint metadata ``meta`` (a checkpoint without ``meta["planner"]`` is the paper planner's,
-    :func:`legacy_planner`)."""
+    :func:`legacy_planner`). The stored signature is read as today's config (:func:`_as_today`), so a
+    setting added since the training, at the value the planner had before it, is the same planner;
+    the digest decides when the signature does not read."""
     where = f"{source}: " if source else ""
     planner = meta.get("planner") if isinstance(meta.get("planner"), dict) else legacy_planner(meta)
     preset = planner.get("preset", "?")
-    if planner.get("digest") != planner_digest(config):
-        theirs, ours = _flat(planner.get("signature", {})), _flat(planner_signature(config))
+    theirs_sig = _as_today(planner.get("signature"))
+    same = theirs_sig == planner_signature(config) if theirs_sig is not None \
+        else planner.get("digest") == planner_digest(config)
+    if not same:
+        theirs, ours = _flat(theirs_sig or planner.get("signature", {})), _flat(planner_signature(config))
         diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k, "<absent>") != ours.get(k, "<absent>"))
         shown = ", ".join(f"{k} {theirs.get(k, '<absent>')!r} vs {ours.get(k, '<absent>')!r}" for k in diff[:3])
         more = f" and {len(diff) - 3} more" if len(diff) > 3 else ""

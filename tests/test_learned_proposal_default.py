@@ -238,3 +238,14 @@ def test_issue_5s_checkpoint_is_the_paper_planners():
     prop.check_config(MPCConfig.paper(cost="distance", samples=30))
     with pytest.raises(ConfigError, match="proposal_paper.pt: proposal trained for the paper planner"):
         prop.check_config(MPCConfig())
+
+
+def test_a_setting_added_since_the_training_at_its_old_value_is_the_same_planner(tmp_path):
+    sig = planner_meta(MPCConfig(), "default")
+    del sig["signature"]["refine"]["when"]  # as a checkpoint written before RefineConfig.when existed
+    sig["digest"] = "000000000000"
+    path = save_checkpoint(tmp_path / "d.pt", peaked_net(horizon=6),
+                           {"kernel": "local", "planner": sig, "domain": MPCConfig().to_dict()["domain"]})
+    make_proposal(path, MPCConfig())
+    with pytest.raises(ConfigError, match="repair.rounds 6 vs 2"):
+        make_proposal(path, MPCConfig().with_options(repair_rounds=2))
