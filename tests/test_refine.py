@@ -308,3 +308,32 @@ def test_refine_when_is_validated_and_read_from_options():
         RefineConfig(min_manoeuvre_nm=-1.0)
     cfg = MPCConfig(refine=RefineConfig(steps=2, when="manoeuvre", min_manoeuvre_nm=1.5))
     assert MPCConfig.from_dict(cfg.to_dict()).refine == cfg.refine
+
+
+def test_default_vehicle_gradients_are_finite_through_the_backup_and_match_finite_differences():
+    """A symmetric crossing the on-board backup resolves (the default vehicle, float64): the
+    softened cost's gradient is finite everywhere (``torch.hypot`` of an aircraft's zero net push
+    gave NaN) and matches central differences on the second segment's goals, where the cost is
+    smooth (the first segment's goals move the backup's conflict test, a discontinuity)."""
+    from nftorch import Aircraft, Scenario
+
+    sc = Scenario("cross", 300.0, (Aircraft("A", -30.0, 0.0, 0.0, 450.0, 100.0, 0.0, 0.0),
+                                   Aircraft("B", 0.0, -30.0, 90.0, 450.0, 0.0, 100.0, 90.0)))
+    planner = MPCPlanner(MPCConfig(dtype="float64", horizon=2))
+    state, ctx = initial_state(sc)[0], planner.cost_context(sc)
+    z = torch.full((1, 2, 2, 2), 0.5, dtype=torch.float64, requires_grad=True)
+    traj = planner.predict(sc, state, z)
+    plain = MPCPlanner(MPCConfig(dtype="float64", horizon=2, model=ModelConfig(law="dnf-saturated")))
+    assert not torch.allclose(traj.states, plain.predict(sc, state, z.detach()).states)  # the backup acted
+    soft_cost("detour", traj, ctx)[0].backward()
+    assert torch.isfinite(z.grad).all()
+    h = 1e-6
+    for a in range(2):
+        for c in range(2):
+            zp, zm = z.detach().clone(), z.detach().clone()
+            zp[0, a, 1, c] += h
+            zm[0, a, 1, c] -= h
+            with torch.no_grad():
+                fd = (soft_cost("detour", planner.predict(sc, state, zp), ctx)
+                      - soft_cost("detour", planner.predict(sc, state, zm), ctx))[0] / (2 * h)
+            torch.testing.assert_close(z.grad[0, a, 1, c], fd, rtol=1e-4, atol=1e-6)

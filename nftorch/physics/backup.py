@@ -45,6 +45,7 @@ import torch
 
 from ..errors import ConfigError
 from .control import ControlGains, ControlOutput, SaturatedDipolarNFLaw, register_control_law
+from .geometry import hypot
 from .mvp import MVPPairs, _consts, _scalars, candidate_pairs, mvp_components
 
 
@@ -142,13 +143,13 @@ class MVPFilter:
         pi, two_pi, k_theta, k_theta_pi, rate, cancel_ratio = _scalars(
             x, math.pi, 2.0 * math.pi, g.k_theta, g.k_theta * math.pi, g.k_b + g.m, self.cancel_ratio)
         if self.cancel_ratio > 0:  # the cancelled part of the pair pushes, as a push to the left
-            net = torch.hypot(dvx, dvy)
+            net = hypot(dvx, dvy)
             cancelled = torch.where(net < cancel_ratio * total, total - net, c0.zero)
             dvx, dvy = dvx - cancelled * sin_t, dvy + cancelled * cos_t
         if self.speed_range is None:
             tx, ty = vx + dvx, vy + dvy  # target velocity
             target = torch.atan2(ty, tx)
-            speed = torch.hypot(tx, ty)
+            speed = hypot(tx, ty)
         else:  # the target in the ownship's frame, moved onto the reachable speeds
             lo, hi = (own(bound) for bound in self.speed_range)
             if self.speed_reach is not None:
@@ -174,7 +175,7 @@ def reachable_target(along: torch.Tensor, lateral: torch.Tensor, lo, hi):
     lo, hi = (b if torch.is_tensor(b) and b.dtype == along.dtype and b.device == along.device
               else torch.as_tensor(b, dtype=along.dtype, device=along.device) for b in (lo, hi))
     zero = _consts(along).zero
-    speed = torch.hypot(along, lateral)
+    speed = hypot(along, lateral)
     slow_along = torch.clamp(along, -lo, lo)
     root = _root(lo * lo - slow_along * slow_along)
     slow_lateral = torch.where(lateral < zero, -root, root)  # to its lateral side, left if none
