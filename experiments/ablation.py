@@ -72,7 +72,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_ENCOUNTERS = "traffic-20-s7000,traffic-25-s7000,traffic-30-s7000,traffic-40-s7000,traffic-60-s7000,ring-32"
 PRESETS = ("default", "paper")
 #: the default preset's refinement, chosen on tuning encounters traffic-20..30 at seeds 7100-7113 (docs/history.md)
-DEFAULT_REFINE = dict(top_k=1, lr=0.1)
+DEFAULT_REFINE = dict(top_k=4, lr=0.1)
 PAPER_REFINE = dict(top_k=4, lr=0.3)
 
 
@@ -92,7 +92,7 @@ class Args:
     refine_steps: int = 3
     """Adam steps of the refinement rows"""
     refine_top_k: int = 0
-    """best sampled plans refined per step (0: the preset's, default 1, paper 4)"""
+    """best sampled plans refined per step (0: the preset's, 4)"""
     refine_lr: float = 0.0
     """refinement learning rate in logit space (0: the preset's, default 0.1, paper 0.3)"""
     refine_when: str = "manoeuvre"
