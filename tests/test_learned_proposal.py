@@ -1,4 +1,5 @@
-"""The learned proposal (issue 5): a proper, exact, equivariant density; safe checkpoints; MH chain."""
+"""The learned proposal (issue 5): a proper, exact, equivariant density; safe checkpoints; MH chain.
+The default resolver's learned redraw kernel (issue 34): tests/test_learned_proposal_default.py."""
 
 import dataclasses
 import math
@@ -13,7 +14,8 @@ from experiment_scripts import load_experiment
 from nftorch import MPCConfig, MPCPlanner, random_encounter
 from nftorch.errors import CheckpointError, ConfigError
 from nftorch.learned_proposal import (
-    LearnedProposal, ProposalNet, ProposalNetConfig, count_parameters, load_net, load_proposal, save_checkpoint,
+    LearnedLocalProposal, LearnedProposal, ProposalNet, ProposalNetConfig, count_parameters, load_net, load_proposal,
+    save_checkpoint,
 )
 from nftorch.proposals import DefensiveMixture, PlanContext, UniformProposal, make_proposal
 from nftorch.sampler import annealing_sampler
@@ -379,7 +381,11 @@ def test_committed_checkpoint_loads_and_plans():
     raw = torch.load(path, weights_only=True)
     net, meta = load_net(path, horizon=6)
     assert count_parameters(net) <= 100_000 and raw["config"]["horizon"] == 6
-    assert 0.0 <= meta["uniform_weight"] <= 1.0
+    # the default resolver's redraw kernel, naming its planner, goal domain, data and commit
+    assert meta["kernel"] == "local" and meta["planner"]["preset"] == "default" and 0.0 <= meta["local_weight"] <= 1.0
+    assert meta["data"]["examples"]["train"] > 0 and meta["commit"] and meta["domain"]["extend"] is True
+    prop = make_proposal(path, MPCConfig().with_options(samples=30))  # refused once the default changes: retrain
+    assert isinstance(prop, LearnedLocalProposal)
     plan, info = MPCPlanner(MPCConfig().with_options(samples=16, proposal=str(path), seed=0)).plan(random_encounter(4, seed=3))
     assert plan.z.shape == (4, 6, 2) and math.isfinite(info.best_cost)
 
