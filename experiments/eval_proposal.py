@@ -85,6 +85,12 @@ class Args:
     per-step comparison (paper-planner; 0: 3)"""
     local_weight: float = -1.0
     """default-planner checkpoint: share of the local kernel in a redraw (negative: the checkpoint's)"""
+    small_rounds: int = 0
+    """default-planner checkpoint: search rounds of the variants below the largest budget (0: the
+    default's 6; rounds are budget, not planner: the checkpoint accepts any)"""
+    variants: str = ""
+    """default-planner checkpoint: only these variants (comma separated, e.g. local-30,learned-30,local-300;
+    empty: local and learned at every budget; local at the largest budget is always flown, the reference)"""
     state_every: int = 4
     """take every k-th MPC step of the reference closed loops as a start state"""
     n_scenarios: int = 0
@@ -488,6 +494,12 @@ def main_default(args: Args, probe: LearnedLocalProposal) -> dict[str, Any]:
     learned.check_config(base)  # the planner and goal domain it was trained for, or one clear line
     variants = {f"{kind}-{k}": (kind, k) for k in budgets for kind in ("local", "learned")}
     ref = f"local-{budgets[-1]}"
+    if args.variants:
+        wanted = {v.strip() for v in args.variants.split(",") if v.strip()} | {ref}
+        unknown = sorted(wanted - set(variants))
+        if unknown:
+            raise ConfigError(f"variants: unknown {', '.join(unknown)} (known: {', '.join(variants)})")
+        variants = {v: kv for v, kv in variants.items() if v in wanted}
     runs: dict[str, list[dict]] = {v: [] for v in variants}
     load_before = _load()
     started = time.perf_counter()
@@ -496,7 +508,10 @@ def main_default(args: Args, probe: LearnedLocalProposal) -> dict[str, Any]:
         sc = resolve_scenario(name)
         for v, (kind, k) in variants.items():  # in turn: each ratio compares the same minutes of the machine
             proposal = "local" if kind == "local" else learned
-            res = MPCPlanner(base.with_options(samples=k, seed=seed, proposal=proposal)).run(sc, progress=False)
+            cfg = base.with_options(samples=k, seed=seed, proposal=proposal)
+            if args.small_rounds and k < budgets[-1]:
+                cfg = cfg.with_options(search_rounds=args.small_rounds)
+            res = MPCPlanner(cfg).run(sc, progress=False)
             runs[v].append({"encounter": name, "seed": seed, "variant": v, **run_row(res)})
     elapsed = time.perf_counter() - started
     load_after = _load()
@@ -533,7 +548,8 @@ def main_default(args: Args, probe: LearnedLocalProposal) -> dict[str, Any]:
         f"Checkpoint `{ckpt}` (planner {meta.get('planner', {}).get('preset')} "
         f"{meta.get('planner', {}).get('digest')}, local kernel weight {learned.local_weight:g}, commit "
         f"{meta.get('commit')}, data {meta.get('data', {}).get('encounters')}). Fresh encounters ({len(names)}, "
-        f"none flown for the data): {', '.join(names)}; planner seeds 0..{args.seeds - 1}; horizon N={horizon}, "
+        f"none flown for the data): {', '.join(names)}; planner seeds 0..{args.seeds - 1}; horizon N={horizon}; "
+        f"search rounds {args.small_rounds or base.search.rounds} below K={budgets[-1]}, {base.search.rounds} at it; "
         f"max {args.max_minutes:g} min. The variants of an (encounter, seed) fly in turn; load average "
         f"{load_before} before, {load_after} after; {elapsed:.0f} s in all.",
         "",
