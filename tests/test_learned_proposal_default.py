@@ -249,3 +249,17 @@ def test_a_setting_added_since_the_training_at_its_old_value_is_the_same_planner
     make_proposal(path, MPCConfig())
     with pytest.raises(ConfigError, match="repair.rounds 6 vs 2"):
         make_proposal(path, MPCConfig().with_options(repair_rounds=2))
+
+
+def test_eval_flies_the_chosen_variants_on_fresh_encounters_only(tmp_path):
+    cfg = MPCConfig(horizon=3)
+    path = default_checkpoint(tmp_path / "p.pt", config=cfg, horizon=3)
+    (tmp_path / "p.json").write_text('{"data": {"seeds": {"train": ["random-3-s1"], "val": [], "test": []}}}')
+    ev = load_experiment("eval_proposal")
+    common = ["--checkpoint", str(path), "--budgets", "4,8", "--max-minutes", "6"]
+    with pytest.raises(ConfigError, match="random-3-s1 were flown for its training data"):
+        ev.main(common + ["--encounters", "random-3-s1", "--out", str(tmp_path / "a")])
+    res = ev.main(common + ["--encounters", "random-3-s7", "--variants", "learned-4", "--small-rounds", "2",
+                            "--out", str(tmp_path / "b")])
+    assert set(res["summary"]) == {"learned-4", "local-8"}  # the reference always flies
+    assert "search rounds 2 below K=8" in (tmp_path / "b" / "table.md").read_text()
