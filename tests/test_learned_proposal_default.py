@@ -242,7 +242,7 @@ def test_issue_5s_checkpoint_is_the_paper_planners():
 
 def test_a_setting_added_since_the_training_at_its_old_value_is_the_same_planner(tmp_path):
     sig = planner_meta(MPCConfig(), "default")
-    del sig["signature"]["refine"]["when"]  # as a checkpoint written before RefineConfig.when existed
+    del sig["signature"]["repair"]["max_violation"]  # as a checkpoint written before the setting existed
     sig["digest"] = "000000000000"
     path = save_checkpoint(tmp_path / "d.pt", peaked_net(horizon=6),
                            {"kernel": "local", "planner": sig, "domain": MPCConfig().to_dict()["domain"]})

@@ -279,3 +279,30 @@ def test_cost_12_arrives_under_the_paper_chain_rule_in_ten_seeds():
     runs = {s: _cost12_arrivals(s, 75.0) for s in range(10)}
     late = {s: a for s, a in runs.items() if any(t is None for t in a.values())}
     assert not late, late
+
+
+def test_the_planner_refuses_a_learned_proposal_trained_for_another_planner():
+    """MPCPlanner checks a learned checkpoint against its own config (one ConfigError line, issue 34)."""
+    from pathlib import Path
+
+    from nftorch.errors import ConfigError
+
+    root = Path(__file__).resolve().parents[1] / "checkpoints"
+    with pytest.raises(ConfigError, match="proposal trained for the paper planner"):
+        MPCPlanner(samples=30, proposal=str(root / "proposal_paper.pt"))
+    MPCPlanner(MPCConfig.paper(cost="distance", samples=30, proposal=str(root / "proposal_paper.pt")))
+    with pytest.raises(ConfigError, match="proposal trained for the default planner") as err:
+        MPCPlanner(MPCConfig.paper(samples=30, proposal=str(root / "proposal.pt")))
+    assert "\n" not in str(err.value)
+
+
+def test_the_min_conflict_repair_draws_with_the_learned_kernel_when_the_proposal_has_one():
+    from pathlib import Path
+
+    from nftorch.learned_proposal import LearnedLocalProposal
+    from nftorch.planner.step import _SINGLE_REDRAW
+
+    assert MPCPlanner()._step.single_redraw is _SINGLE_REDRAW
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / "proposal.pt"
+    single = MPCPlanner(samples=30, proposal=str(path))._step.single_redraw
+    assert isinstance(single, LearnedLocalProposal) and single.p_involved == 0.0 and single.p_other == 0.0

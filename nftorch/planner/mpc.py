@@ -36,7 +36,7 @@ class MPCPlanner:
         if options:  # fields or flat options (MPCConfig.with_options): MPCPlanner(samples=30)
             config = config.with_options(**options)
         self.config = config
-        self.proposal = make_proposal(config.search.proposal)
+        self.proposal = make_proposal(config.search.proposal, config)  # a learned one refuses another planner
         if getattr(self.proposal, "needs_anchors", False) and config.search.select == Select.CHAIN:
             raise ConfigError(f"proposal {getattr(self.proposal, 'name', 'custom')!r} has no density for Table 2's "
                               "chain: use select='candidate'")

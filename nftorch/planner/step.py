@@ -239,6 +239,10 @@ class PlanStep:
     def __init__(self, config: MPCConfig, proposal, predictor: Predictor):
         self.config = config
         self.proposal = proposal
+        # the min-conflict repair's draw: the proposal's own single-aircraft kernel if it has one (a
+        # learned redraw kernel), else the local proposal's with only the forced redraw
+        single = getattr(proposal, "single_redraw", None)
+        self.single_redraw = single() if callable(single) else _SINGLE_REDRAW
         self.predictor = predictor
         self.dtype = predictor.dtype
 
@@ -324,7 +328,7 @@ class PlanStep:
             if min_conflict:
                 conflicting = self.conflicting(ctx, candidates, top[0]) & ctx.active
                 if bool(conflicting.any()):  # else (a non-finite rollout): a plain repair round
-                    proposal, anchor = _SINGLE_REDRAW, (z_all[top[0]], violation[top[0]])
+                    proposal, anchor = self.single_redraw, (z_all[top[0]], violation[top[0]])
                     context = replace(context, anchors=z_all[top[:1]], involved=conflicting)
             z, log_g = proposal.sample(context, start.sizes[-1], generator)
             ev = candidates.add(z, log_g, *self.predictor.evaluate(ctx, z))
