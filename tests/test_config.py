@@ -116,7 +116,8 @@ def _other_value(setting, current):
     if hasattr(kind, "choices"):
         return next(c for c in kind.choices() if c != current), None
     overrides = {"cost": "distance", "dtype": "float64", "law": "dnf-saturated", "proposal": "uniform",
-                 "sampling_time_min": "1.5", "dt_min": "0.05", "wind_quantile": "0.5", "turn_rate_limit_bank_deg": "25"}
+                 "sampling_time_min": "1.5", "dt_min": "0.05", "wind_quantile": "0.5", "turn_rate_limit_bank_deg": "25",
+                 "clearance_margin_nm": "0.2"}
     if setting.name in overrides:
         return overrides[setting.name], None
     if current is None:

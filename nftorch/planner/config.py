@@ -91,6 +91,25 @@ class SearchConfig:
         chain_best: with ``select="chain"``, which chain state is its best
             (:class:`~nftorch.modes.ChainBest`). They differ when costs tie: under (12) every
             feasible candidate costs 1, and with ``first`` a feasible warm start always wins.
+        verify: a cleared plan whose candidates are rolled out in float32 is rolled out again in
+            float64, the plant's precision, before it is applied; if it loses separation (or leaves
+            the envelope) there, the next cleared candidates are checked, best first, a search
+            round's size at a time, up to this many in all
+            (:meth:`~nftorch.planner.step.PlanStep.verify`). The float32 prediction and the float64
+            flight of one plan can part by nm within a segment (the on-board backup's conflict test
+            switches aircraft between two commands on rounding). The check costs one float64
+            rollout of one candidate on most steps, and up to a float64 search round per 50
+            candidates set aside on the dense steps where the best float32 plans do not hold in
+            float64. 0: off (plans are flown as cleared in float32). No effect with
+            ``dtype="float64"`` or with refinement.
+        clearance_margin_nm: a candidate is feasible only if every pair keeps
+            ``r_i + r_j + clearance_margin_nm`` apart in its prediction (each protected radius
+            widened by half of it in the constraint check, as the survey margin widens them; the
+            metrics and the vehicle's own backup keep ``r_i + r_j``). It covers the gap between a
+            prediction and the flight: candidates are rolled out in ``dtype`` (float32 by default)
+            and the plant in float64, and the on-board backup turns last-bit differences into nm.
+            Larger clears fewer plans (more repair and fallback steps, longer routes); 0 clears at
+            the separation itself.
     """
 
     samples: int = 300
@@ -103,6 +122,8 @@ class SearchConfig:
     acceptance: Acceptance = Acceptance.CORRECT
     annealing: AnnealingSchedule = field(default_factory=AnnealingSchedule)
     chain_best: ChainBest = ChainBest.FIRST
+    verify: int = 300
+    clearance_margin_nm: float = 0.0
 
     def __post_init__(self) -> None:
         coerce_modes(self, select=Select, acceptance=Acceptance, chain_best=ChainBest)
@@ -112,6 +133,8 @@ class SearchConfig:
         _positive("search rounds", self.rounds, int)
         _positive("search anchors", self.anchors, int)
         _positive("encounter_nm", self.encounter_nm)
+        _nonnegative("search verify", self.verify, int)
+        _nonnegative("clearance_margin_nm", self.clearance_margin_nm)
         if not isinstance(self.warm_start, bool):
             raise ConfigError(f"warm_start must be True or False, got {self.warm_start!r}")
 
@@ -370,6 +393,8 @@ OPTIONS: dict[str, str] = {
     "acceptance": "search.acceptance",
     "annealing": "search.annealing",
     "chain_best": "search.chain_best",
+    "verify": "search.verify",
+    "clearance_margin_nm": "search.clearance_margin_nm",
     # repair
     "repair_rounds": "repair.rounds",
     "repair_mode": "repair.mode",

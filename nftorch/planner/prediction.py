@@ -143,7 +143,8 @@ class Predictor:
     def context(self, scenario: Scenario, state: torch.Tensor, active: torch.Tensor | None = None,
                 unplanned: Unplanned | None = None, margin_nm: torch.Tensor | None = None) -> StepContext:
         """The :class:`StepContext` of a step planned from internal ``state`` ``(A, 4)``: ``unplanned``
-        aircraft flown to their own goals, each protected radius widened by ``margin_nm`` ``(A,)``."""
+        aircraft flown to their own goals, each protected radius widened by ``margin_nm`` ``(A,)``
+        and by half of ``search.clearance_margin_nm``."""
         if state.shape != (scenario.n_aircraft, 4):
             raise ConfigError(f"state must be ({scenario.n_aircraft}, 4), got {tuple(state.shape)}")
         if active is None:
@@ -155,16 +156,24 @@ class Predictor:
         radii = scenario.radii(dtype=self.dtype)
         if margin_nm is not None:
             radii = radii + margin_nm.to(radii)
+        if self.config.search.clearance_margin_nm > 0:  # each pair cleared at r_i + r_j + the margin
+            radii = radii + 0.5 * self.config.search.clearance_margin_nm
         filed = filed_speeds_kt(scenario, dtype=self.dtype) if self.config.model.filed_speed else None
         costs = CostContext(dest, radii, scenario.speed_limits_kt, turn_rate_limit=limit,
                             unplanned=None if unplanned is None else unplanned.unheld, filed_speeds_kt=filed)
         return StepContext(scenario, state, active, self.loops.calm(scenario, self.dtype), costs, unplanned)
 
-    def loop(self, ctx: StepContext, held: bool = True, plain_field: bool = False) -> ClosedLoop:
+    def loop(self, ctx: StepContext, held: bool = True, plain_field: bool = False,
+             dtype: torch.dtype | None = None) -> ClosedLoop:
         """The loop candidates are rolled out in: the planner's wind model, if any; with
         ``held=False`` as a fallback step flies them (:func:`~nftorch.rollout.fallback_flight`: no
-        speed hold, the model's fallback field unless ``plain_field``)."""
-        loop = self.loops.with_wind_model(ctx.scenario, self.dtype) if self.windy else ctx.loop
+        speed hold, the model's fallback field unless ``plain_field``); in ``dtype`` (default the
+        planner's)."""
+        dtype = dtype or self.dtype
+        if self.windy:
+            loop = self.loops.with_wind_model(ctx.scenario, dtype)
+        else:
+            loop = ctx.loop if dtype == self.dtype else self.loops.calm(ctx.scenario, dtype)
         return loop if held else fallback_flight(loop, plain_field)
 
     def has_fallback_field(self, ctx: StepContext) -> bool:
@@ -175,25 +184,27 @@ class Predictor:
         """True if the aircraft hold the speed envelope while they fly a cleared plan."""
         return ctx.loop.speed_range is not None
 
-    def predict(self, ctx: StepContext, z: torch.Tensor, held: bool = True, plain_field: bool = False) -> Trajectory:
+    def predict(self, ctx: StepContext, z: torch.Tensor, held: bool = True, plain_field: bool = False,
+                dtype: torch.dtype | None = None) -> Trajectory:
         """Roll out candidates ``z`` ``(B, A, N, 2)`` from the step's state over the horizon
-        (``held``, ``plain_field``: as :meth:`loop`)."""
-        loop = self.loop(ctx, held, plain_field)
+        (``held``, ``plain_field``, ``dtype``: as :meth:`loop`)."""
+        dtype = dtype or self.dtype
+        loop = self.loop(ctx, held, plain_field, dtype)
         cfg = self.config
         k = self.k_wind
-        z = z.to(self.dtype) if k == 1 else z.to(self.dtype).repeat_interleave(k, 0)  # candidate-major
-        x0 = ctx.state.to(self.dtype).unsqueeze(0).expand(z.shape[0], -1, -1)
+        z = z.to(dtype) if k == 1 else z.to(dtype).repeat_interleave(k, 0)  # candidate-major
+        x0 = ctx.state.to(dtype).unsqueeze(0).expand(z.shape[0], -1, -1)
         act = ctx.active.unsqueeze(0).expand(z.shape[0], -1)
         goals = ParamGoals(z, loop, cfg.domain)
         if ctx.unplanned is not None:  # flown as on board: their own goals, the law's speed
             loop, goals = hold_speed(loop, ~ctx.unplanned.unheld), PinnedGoals(goals, ctx.unplanned)
         return rollout(loop, x0, goals, cfg.horizon, cfg.steps_per_segment, act)
 
-    def evaluate(self, ctx: StepContext, z: torch.Tensor, held: bool = True,
-                 plain_field: bool = False) -> tuple[Trajectory, CostEval]:
+    def evaluate(self, ctx: StepContext, z: torch.Tensor, held: bool = True, plain_field: bool = False,
+                 dtype: torch.dtype | None = None) -> tuple[Trajectory, CostEval]:
         """Candidates' trajectories (``B * K``, candidate-major) and hard costs over the
-        realisations (``B``)."""
-        traj = self.predict(ctx, z, held, plain_field)
+        realisations (``B``), rolled out in ``dtype`` (default the planner's)."""
+        traj = self.predict(ctx, z, held, plain_field, dtype)
         return traj, self.hard_cost(traj, ctx.costs)
 
     def hard_cost(self, traj: Trajectory, costs: CostContext) -> CostEval:

@@ -15,7 +15,10 @@
    candidate, the chain's best or the lowest-cost one;
 5. :meth:`~PlanStep.fall_back`: if no candidate is feasible, the step *falls back*: the
    candidates are re-scored as flown without the speed hold, and the step flies the cheapest of
-   those within ``fallback.tolerance`` of the least violation (:func:`fallback_choice`).
+   those within ``fallback.tolerance`` of the least violation (:func:`fallback_choice`);
+6. :meth:`~PlanStep.verify`: a cleared plan rolled out in float32 is re-predicted in float64, the
+   plant's precision, and replaced by the next feasible candidate if it loses separation there
+   (``search.verify``).
 
 The result, a :class:`SampledStep`, goes to the refiner (if refinement is on) and then to
 :func:`assemble_plan`, which builds the :class:`Plan` and its :class:`PlanInfo`.
@@ -61,6 +64,9 @@ class PlanInfo:
     ``best_index``: the candidate the applied plan is (or, when ``refined``, was refined from);
     ``sampled_cost``: the cost of the best sampled candidate before refinement; ``nonfinite_grads``:
     gradient entries refinement found NaN or infinite and zeroed (it warns when there are any);
+    ``verified``: the applied plan's prediction (and its uplinked goals) is its float64 re-prediction
+    (``search.verify``); ``verify_rejected``: cleared candidates set aside before it because their
+    float64 re-prediction was infeasible (all of those checked when none passed);
     ``speed_hold``: the plan is flown with the vehicle's speed hold (False on a fallback step of a
     model whose speed envelope is held on cleared plans only: the candidates were re-scored without it, see :class:`PlanStep`,
     and the aircraft fly the law's speed); ``plain_field``: a fallback step flown in the plain field instead of the model's fallback field
@@ -82,6 +88,8 @@ class PlanInfo:
     nonfinite_grads: int = 0
     speed_hold: bool = True
     plain_field: bool = False
+    verified: bool = False
+    verify_rejected: int = 0
 
     def to_dict(self, history: bool = False) -> dict[str, Any]:
         d = asdict(self)
@@ -180,7 +188,9 @@ class Choice:
     (``best`` is the fallback choice); ``feasible_count``; ``trajectory`` and ``evaluation``, the
     candidates' rollouts and hard costs as the choice was made on them; ``held``, flown with the
     vehicle's speed hold; ``plain_field``, a fallback step flown in the plain field, not the model's
-    fallback field (its plan there lost separation within the first segment)."""
+    fallback field (its plan there lost separation within the first segment); ``verified``, the
+    chosen candidate's float64 rollout (:meth:`PlanStep.verify`), else None; ``rejected``, the
+    cleared candidates its float64 check set aside."""
 
     best: int
     fallback: bool
@@ -189,6 +199,8 @@ class Choice:
     evaluation: CostEval
     held: bool = True
     plain_field: bool = False
+    verified: Trajectory | None = None
+    rejected: int = 0
 
 
 @dataclass
@@ -200,7 +212,9 @@ class SampledStep:
     and hard costs ``(B,)`` as the step's choice was made on them (re-scored unheld, or in the plain
     field, on a fallback step); chain: the annealing chain over the search's costs; best: the chosen
     candidate; fallback: no candidate was feasible, ``best`` is the fallback choice; held: flown with
-    the vehicle's speed hold; plain_field: a fallback step flown in the plain field. ``*_at``:
+    the vehicle's speed hold; plain_field: a fallback step flown in the plain field; verified: the
+    chosen candidate's float64 rollout (wind realisation 0) when :meth:`PlanStep.verify`
+    checked it, else None; rejected: the cleared candidates that check set aside. ``*_at``:
     ``time.perf_counter()`` marks.
     """
 
@@ -218,6 +232,8 @@ class SampledStep:
     chained_at: float
     held: bool = True
     plain_field: bool = False
+    verified: Trajectory | None = None
+    rejected: int = 0
 
     @property
     def state(self) -> torch.Tensor:
@@ -234,7 +250,8 @@ class SampledStep:
 
 class PlanStep:
     """One MPC step without refinement, in stages (see the module docstring):
-    :meth:`start` -> :meth:`search` -> :meth:`repair` -> :meth:`choose` -> :meth:`fall_back`."""
+    :meth:`start` -> :meth:`search` -> :meth:`repair` -> :meth:`choose` -> :meth:`fall_back` ->
+    :meth:`verify`."""
 
     def __init__(self, config: MPCConfig, proposal, predictor: Predictor):
         self.config = config
@@ -256,10 +273,12 @@ class PlanStep:
             chain, choice = self.choose(candidates, generator)
             if choice.fallback:
                 choice = self.fall_back(ctx, candidates, choice)
+            if not choice.fallback:
+                choice = self.verify(ctx, candidates, choice)
             chained = time.perf_counter()
         return SampledStep(ctx, candidates.z, choice.trajectory, choice.evaluation, self.predictor.k_wind, chain,
                            choice.best, choice.feasible_count, choice.fallback, started, rolled_out, chained,
-                           choice.held, choice.plain_field)
+                           choice.held, choice.plain_field, choice.verified, choice.rejected)
 
     def start(self, ctx: StepContext, previous: torch.Tensor | None) -> SearchStart:
         """The warm start, the proposal's context (with its anchors and involved aircraft, for an
@@ -366,6 +385,47 @@ class PlanStep:
         best, _ = self.fallback_choice(ctx, traj, ev)
         return Choice(best, True, choice.feasible_count, traj, ev, held=False, plain_field=True)
 
+    def verify(self, ctx: StepContext, candidates: Candidates, choice: Choice) -> Choice:
+        """A cleared step's plan checked in float64, the precision the plant flies it in
+        (``search.verify``; nothing to do when candidates are rolled out in float64 or refinement is
+        on). With the on-board backup in the loop, a float32 prediction and the float64 flight of the
+        same plan can part by nm within one segment (the backup's conflict test switches an aircraft
+        between its law's and its escape's commands on rounding), so a plan cleared in float32 may be
+        flown through a loss of separation. The chosen candidate is rolled out again in float64, as
+        the step flies it (held or not, in its field); if that prediction loses separation or leaves
+        the envelope, the next cleared candidates (best first, a search round's size at a time, at
+        most ``search.verify`` in all) are checked, and the step applies the first feasible one in
+        float64; if none is, the first whose
+        float64 prediction keeps separation over the first segment (the part flown before the next
+        plan); if none does, the choice as it was. The applied candidate's float64 rollout is its
+        prediction and gives the uplinked goals, so the first segment is flown as checked."""
+        limit = self.config.search.verify
+        if limit == 0 or self.dtype == torch.float64 or self.config.refine.steps > 0:
+            return choice
+        feasible = choice.evaluation.feasible
+        order = [choice.best] + [i for i in ranking(choice.evaluation) if i != choice.best and bool(feasible[i])]
+        order = order[:limit]
+        k = self.predictor.k_wind
+        first_segment = None  # (index, rows) of the first candidate clear over the first segment
+        checked = 0
+        size = -(-self.config.search.samples // self.config.search.rounds)  # a search round's size
+        # the choice alone (it usually passes), then the others best first, a search round's size at once
+        batches = [order[:1]] + [order[i : i + size] for i in range(1, len(order), size)]
+        for batch in batches:
+            traj, ev = self.predictor.evaluate(ctx, candidates.z[batch], held=choice.held,
+                                               plain_field=choice.plain_field, dtype=torch.float64)
+            lead = self.predictor.leading_separation(traj, ctx.costs, 1)
+            for r, index in enumerate(batch):
+                rows = _rows(traj, r, k)
+                if bool(ev.feasible[r]):
+                    return replace(choice, best=index, verified=rows, rejected=checked)
+                checked += 1
+                if first_segment is None and float(lead[r]) <= 0:
+                    first_segment = (index, rows)
+        if first_segment is not None:
+            return replace(choice, best=first_segment[0], verified=first_segment[1], rejected=checked)
+        return replace(choice, rejected=checked)
+
     def fallback_choice(self, ctx: StepContext, traj: Trajectory, ev: CostEval) -> tuple[int, float]:
         """The candidate a fallback step flies (:func:`fallback_choice`, or the least-violating one),
         and the intrusion it predicts over the first segment, the part flown before the next plan."""
@@ -404,7 +464,8 @@ def assemble_plan(sampled: SampledStep, refinement=None) -> tuple[Plan, PlanInfo
     :class:`~nftorch.planner.refiner.RefinementResult` when refinement ran."""
     values = sampled.evaluation.value.double().cpu().numpy()
     if refinement is None:
-        z, chosen, cost = sampled.z[sampled.best], sampled.candidate(sampled.best), float(values[sampled.best])
+        chosen = sampled.candidate(sampled.best) if sampled.verified is None else sampled.verified
+        z, cost = sampled.z[sampled.best], float(values[sampled.best])
         index, refined, nonfinite = sampled.best, False, 0
     else:
         z, chosen, cost = refinement.z, refinement.trajectory, refinement.cost
@@ -426,6 +487,8 @@ def assemble_plan(sampled: SampledStep, refinement=None) -> tuple[Plan, PlanInfo
         nonfinite_grads=nonfinite,
         speed_hold=sampled.held,
         plain_field=sampled.plain_field,
+        verified=sampled.verified is not None and refinement is None,
+        verify_rejected=sampled.rejected,
     )
     plan = Plan(
         z=z.detach().clone(),
@@ -484,6 +547,12 @@ def _direct_plan(shape: tuple[int, int, int], z_range: float, dtype: torch.dtype
     z = torch.full(shape, 0.5, dtype=dtype)
     z[..., 0] = z_range
     return z
+
+
+def _rows(traj: Trajectory, candidate: int, k_wind: int) -> Trajectory:
+    """Candidate ``candidate``'s realisation 0 of ``traj`` (``k_wind`` rows a candidate) as a
+    one-candidate trajectory: the one whose goals are uplinked."""
+    return select_candidate(traj, candidate * k_wind)
 
 
 def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
