@@ -50,6 +50,7 @@ def test_the_paper_preset_is_the_default_with_the_papers_settings():
         "uniform", "chain", 1, 0)
     assert (paper.fallback.tolerance, paper.faults.link_aware, paper.faults.survey_margin_sigmas) == (0.0, False, 0.0)
     assert paper.search.samples == 50 and MPCConfig.paper().search.samples == MPCConfig().search.samples
+    assert (paper.search.verify, MPCConfig().search.verify) == (0, 300)  # the float64 check is not the paper's
 
 
 def test_modes_take_their_strings_and_are_written_as_strings():
@@ -75,9 +76,16 @@ def test_a_campaign_file_written_before_the_grouping_reads_as_todays_config():
     old = json.loads(CAMPAIGN.read_text())["planner"]  # the committed 2,000-encounter campaign: flat
     assert "samples" in old and "search" not in old
     # the vehicle it was flown on: the default before issue 33 (fields added since take their old values)
-    assert MPCConfig.from_dict({**old, "seed": 0}) == MPCConfig(model=ModelConfig.legacy())
+    # and the search it was flown with: no float64 check of the cleared plan (fields added since take
+    # their old values)
+    assert MPCConfig.from_dict({**old, "seed": 0}) == MPCConfig(model=ModelConfig.legacy(),
+                                                                search=SearchConfig(verify=0))
     assert MPCConfig.from_dict({"model": {"bank_limit_deg": 25.0}}).model == ModelConfig(bank_limit_deg=25.0)
     assert MPCConfig.from_dict(MPCConfig().to_dict()) == MPCConfig()  # today's files read as written
+    written = MPCConfig().to_dict()  # a grouped file written before search.verify: the planner that flew it
+    del written["search"]["verify"]
+    assert MPCConfig.from_dict(written) == MPCConfig(search=SearchConfig(verify=0))
+    assert MPCConfig.from_dict({"search": {"samples": 30}}).search.verify == 300  # a partial one: today's
     # a knob that no longer exists is accepted only at the value it always had
     with pytest.raises(ConfigError, match="repair_polish no longer exists"):
         MPCConfig.from_dict({**old, "repair_polish": 2})
@@ -116,8 +124,7 @@ def _other_value(setting, current):
     if hasattr(kind, "choices"):
         return next(c for c in kind.choices() if c != current), None
     overrides = {"cost": "distance", "dtype": "float64", "law": "dnf-saturated", "proposal": "uniform",
-                 "sampling_time_min": "1.5", "dt_min": "0.05", "wind_quantile": "0.5", "turn_rate_limit_bank_deg": "25",
-                 "clearance_margin_nm": "0.2"}
+                 "sampling_time_min": "1.5", "dt_min": "0.05", "wind_quantile": "0.5", "turn_rate_limit_bank_deg": "25"}
     if setting.name in overrides:
         return overrides[setting.name], None
     if current is None:

@@ -279,3 +279,65 @@ def test_cost_12_arrives_under_the_paper_chain_rule_in_ten_seeds():
     runs = {s: _cost12_arrivals(s, 75.0) for s in range(10)}
     late = {s: a for s, a in runs.items() if any(t is None for t in a.values())}
     assert not late, late
+
+
+def _fly_first_segment(planner, sc, state, plan):
+    """The plant's flight of ``plan``'s first segment from internal ``state``, as the closed loop flies
+    a cleared plan (float64, the speed hold, the plan's uplinked goals)."""
+    from nftorch.rollout import hold_speed, rollout
+
+    plant = hold_speed(planner.closed_loop(sc, torch.float64), True)
+    goals = plan.predicted.goals[0].to(torch.float64)[None, :, None, :1].squeeze(-2)  # (1, A, 1, 3)
+    with torch.inference_mode():
+        return rollout(plant, state.unsqueeze(0), goals, 1, planner.config.steps_per_segment)
+
+
+def test_a_cleared_plan_is_flown_as_checked_in_float64():
+    """search.verify: the applied plan's prediction is its float64 rollout, so the plant flies its
+    first segment exactly as it was checked (a float32 prediction parts from the flight in its last
+    bits, and the on-board backup can grow those to nm, docs/model.md); off, it is the float32 one."""
+    sc = paper3()
+    state = state_to_internal(sc.initial_state(), sc.workspace_radius_nm)
+    state[:, :2] *= 0.3  # 60 nm from the centre, heading for it: the search has work to do
+    for verify, dtype in ((300, torch.float64), (0, torch.float32)):
+        planner = MPCPlanner(**SMALL, verify=verify)
+        plan, info = planner.plan(sc, state, internal=True)
+        assert not info.fallback and info.verified == (verify > 0) and info.verify_rejected == 0
+        assert plan.predicted.states.dtype == dtype
+        s = planner.config.steps_per_segment
+        flown = _fly_first_segment(planner, sc, state, plan).states[0]
+        predicted = plan.predicted.states[0, :, : s + 1].double()
+        if verify:
+            assert torch.equal(flown, predicted)
+        else:
+            assert 0 < float((flown - predicted).abs().max()) < 1e-5
+
+
+def test_a_plan_that_fails_its_float64_check_is_replaced_by_the_next_cleared_one(monkeypatch):
+    """search.verify: when the chosen candidate's float64 prediction is infeasible (forced here), the
+    step applies the next cleared candidate that holds in float64, and says so."""
+    from nftorch.planner.prediction import Predictor
+
+    sc = paper3()
+    state = state_to_internal(sc.initial_state(), sc.workspace_radius_nm)
+    state[:, :2] *= 0.3
+    plain, info = MPCPlanner(**SMALL).plan(sc, state, internal=True)
+    assert info.verified and info.verify_rejected == 0 and info.feasible_count >= 2
+    evaluate = Predictor.evaluate
+    checked = []
+
+    def failing_first(self, ctx, z, held=True, plain_field=False, dtype=None):
+        traj, ev = evaluate(self, ctx, z, held, plain_field, dtype)
+        if dtype == torch.float64:
+            checked.append(z.shape[0])
+            if len(checked) == 1:  # the choice, checked alone: infeasible in float64
+                ev = type(ev)(ev.value, torch.zeros_like(ev.feasible), ev.violation + 1.0)
+        return traj, ev
+
+    monkeypatch.setattr(Predictor, "evaluate", failing_first)
+    replaced, info = MPCPlanner(**SMALL).plan(sc, state, internal=True)
+    assert checked[0] == 1 and len(checked) == 2 and checked[1] >= 1
+    assert info.verified and info.verify_rejected == 1 and not info.fallback
+    assert info.best_index != MPCPlanner(**SMALL, verify=0).plan(sc, state, internal=True)[1].best_index
+    assert not torch.equal(replaced.z, plain.z)
+    assert replaced.predicted.states.dtype == torch.float64

@@ -102,14 +102,6 @@ class SearchConfig:
             candidates set aside on the dense steps where the best float32 plans do not hold in
             float64. 0: off (plans are flown as cleared in float32). No effect with
             ``dtype="float64"`` or with refinement.
-        clearance_margin_nm: a candidate is feasible only if every pair keeps
-            ``r_i + r_j + clearance_margin_nm`` apart in its prediction (each protected radius
-            widened by half of it in the constraint check, as the survey margin widens them; the
-            metrics and the vehicle's own backup keep ``r_i + r_j``). It covers the gap between a
-            prediction and the flight: candidates are rolled out in ``dtype`` (float32 by default)
-            and the plant in float64, and the on-board backup turns last-bit differences into nm.
-            Larger clears fewer plans (more repair and fallback steps, longer routes); 0 clears at
-            the separation itself.
     """
 
     samples: int = 300
@@ -123,7 +115,6 @@ class SearchConfig:
     annealing: AnnealingSchedule = field(default_factory=AnnealingSchedule)
     chain_best: ChainBest = ChainBest.FIRST
     verify: int = 300
-    clearance_margin_nm: float = 0.0
 
     def __post_init__(self) -> None:
         coerce_modes(self, select=Select, acceptance=Acceptance, chain_best=ChainBest)
@@ -134,7 +125,6 @@ class SearchConfig:
         _positive("search anchors", self.anchors, int)
         _positive("encounter_nm", self.encounter_nm)
         _nonnegative("search verify", self.verify, int)
-        _nonnegative("clearance_margin_nm", self.clearance_margin_nm)
         if not isinstance(self.warm_start, bool):
             raise ConfigError(f"warm_start must be True or False, got {self.warm_start!r}")
 
@@ -311,11 +301,13 @@ class MPCConfig:
     @classmethod
     def paper(cls, **options) -> "MPCConfig":
         """The paper's planner (``--preset paper``): cost (13), the uniform proposal ``g`` drawn in
-        one round and Table 2's chain with its index range and the latest state on ties, no repair,
+        one round and Table 2's chain with its index range and the latest state on ties, no float64
+        check of the cleared plan, no repair,
         the least-violating fallback, no fault handling, the goal domain without the extend rule,
         and :meth:`ModelConfig.paper`. ``options`` as :meth:`with_options`."""
         base = cls(cost="distance", domain=GoalDomain(extend=False), model=ModelConfig.paper(),
-                   search=SearchConfig(proposal="uniform", rounds=1, select=Select.CHAIN, chain_best=ChainBest.PAPER),
+                   search=SearchConfig(proposal="uniform", rounds=1, select=Select.CHAIN, chain_best=ChainBest.PAPER,
+                                       verify=0),
                    repair=RepairConfig(rounds=0), fallback=FallbackConfig(tolerance=0.0),
                    faults=FaultsConfig(link_aware=False, survey_margin_sigmas=0.0))
         return base.with_options(**options)
@@ -394,7 +386,6 @@ OPTIONS: dict[str, str] = {
     "annealing": "search.annealing",
     "chain_best": "search.chain_best",
     "verify": "search.verify",
-    "clearance_margin_nm": "search.clearance_margin_nm",
     # repair
     "repair_rounds": "repair.rounds",
     "repair_mode": "repair.mode",
@@ -437,6 +428,17 @@ WRITTEN_MODEL_KEYS = ("law", "gains", "field", "dt_min", "arrival_radius_nm", "b
 #: before them had (issue 33): such a file reads as the vehicle that flew it, not as today's default
 MODEL_FIELDS_SINCE = {"accel_limit_kt_s": None, "filed_speed": False}
 
+#: the search fields every planner nftorch has written has, grouped (``search``) and as the flat
+#: options of the files written before the grouping: a search with all of them is a whole one as a run
+#: wrote it
+WRITTEN_SEARCH_KEYS = ("samples", "proposal", "rounds", "anchors", "encounter_nm", "warm_start", "select",
+                       "acceptance", "annealing", "chain_best")
+WRITTEN_FLAT_SEARCH_KEYS = ("samples", "proposal", "search_rounds", "round_anchors", "encounter_distance_nm",
+                            "warm_start", "select", "acceptance", "annealing", "chain_best")
+#: search fields added since, with the value a whole search written before them had (issue 33): such a
+#: file reads as the planner that flew it (no float64 check of the cleared plan)
+SEARCH_FIELDS_SINCE = {"verify": 0}
+
 #: flat options of grouped-away settings that no longer exist, with the only value they may hold in
 #: an old campaign file (the value they had whenever a committed result was made)
 RETIRED = {"repair_min_gain": None, "repair_polish": 0, "clear_segments": None, "direct_ranges": [1.0, 0.85, 0.7]}
@@ -464,6 +466,11 @@ def build_config(data: Mapping[str, Any], where: str = "planner config") -> MPCC
     model = data.get("model")
     if isinstance(model, Mapping) and all(k in model for k in WRITTEN_MODEL_KEYS):  # a whole vehicle, as written
         data["model"] = {**MODEL_FIELDS_SINCE, **model}
+    search = data.get("search")
+    if isinstance(search, Mapping) and all(k in search for k in WRITTEN_SEARCH_KEYS):  # a whole search, as written
+        data["search"] = {**SEARCH_FIELDS_SINCE, **search}
+    elif search is None and all(k in data for k in WRITTEN_FLAT_SEARCH_KEYS):  # the same, before the grouping
+        data = {**SEARCH_FIELDS_SINCE, **data}
     top = {f.name for f in fields(MPCConfig)}
     grouped = {k: v for k, v in data.items() if k in top}
     flat = {k: v for k, v in data.items() if k not in top}

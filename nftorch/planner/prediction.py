@@ -143,8 +143,7 @@ class Predictor:
     def context(self, scenario: Scenario, state: torch.Tensor, active: torch.Tensor | None = None,
                 unplanned: Unplanned | None = None, margin_nm: torch.Tensor | None = None) -> StepContext:
         """The :class:`StepContext` of a step planned from internal ``state`` ``(A, 4)``: ``unplanned``
-        aircraft flown to their own goals, each protected radius widened by ``margin_nm`` ``(A,)``
-        and by half of ``search.clearance_margin_nm``."""
+        aircraft flown to their own goals, each protected radius widened by ``margin_nm`` ``(A,)``."""
         if state.shape != (scenario.n_aircraft, 4):
             raise ConfigError(f"state must be ({scenario.n_aircraft}, 4), got {tuple(state.shape)}")
         if active is None:
@@ -156,8 +155,6 @@ class Predictor:
         radii = scenario.radii(dtype=self.dtype)
         if margin_nm is not None:
             radii = radii + margin_nm.to(radii)
-        if self.config.search.clearance_margin_nm > 0:  # each pair cleared at r_i + r_j + the margin
-            radii = radii + 0.5 * self.config.search.clearance_margin_nm
         filed = filed_speeds_kt(scenario, dtype=self.dtype) if self.config.model.filed_speed else None
         costs = CostContext(dest, radii, scenario.speed_limits_kt, turn_rate_limit=limit,
                             unplanned=None if unplanned is None else unplanned.unheld, filed_speeds_kt=filed)
