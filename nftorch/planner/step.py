@@ -395,10 +395,10 @@ class PlanStep:
         the step flies it (held or not, in its field); if that prediction loses separation or leaves
         the envelope, the next cleared candidates (best first, a search round's size at a time, at
         most ``search.verify`` in all) are checked, and the step applies the first feasible one in
-        float64; if none is, the first whose
-        float64 prediction keeps separation over the first segment (the part flown before the next
-        plan); if none does, the choice as it was. The applied candidate's float64 rollout is its
-        prediction and gives the uplinked goals, so the first segment is flown as checked."""
+        float64; if none is, the first whose float64 prediction keeps separation over the first
+        segment (the part flown before the next plan); if none does, the choice as it was. The
+        applied candidate's float64 rollout is its prediction and gives the uplinked goals, so the
+        first segment is flown as checked."""
         limit = self.config.search.verify
         if limit == 0 or self.dtype == torch.float64 or self.config.refine.steps > 0:
             return choice
@@ -416,12 +416,11 @@ class PlanStep:
                                                plain_field=choice.plain_field, dtype=torch.float64)
             lead = self.predictor.leading_separation(traj, ctx.costs, 1)
             for r, index in enumerate(batch):
-                rows = _rows(traj, r, k)
                 if bool(ev.feasible[r]):
-                    return replace(choice, best=index, verified=rows, rejected=checked)
+                    return replace(choice, best=index, verified=_rows(traj, r, k), rejected=checked)
                 checked += 1
                 if first_segment is None and float(lead[r]) <= 0:
-                    first_segment = (index, rows)
+                    first_segment = (index, _rows(traj, r, k))
         if first_segment is not None:
             return replace(choice, best=first_segment[0], verified=first_segment[1], rejected=checked)
         return replace(choice, rejected=checked)
