@@ -446,9 +446,11 @@ def test_the_committed_campaign_resumes_under_the_planner_that_flew_it():
     # experiments/results/campaign/traffic-2-30 is issue 17's campaign of the default planner on the vehicle
     # before issue 33 (ModelConfig.legacy()). A change of the planner (or a new planner field) makes the
     # directory refuse to resume and its report describe another planner: restart it, or, for a field
-    # without effect on it, record the field in campaign.json. Today's default differs in its vehicle only:
-    # the campaign is to be flown again under it (issue 33).
+    # without effect on it, record the field in campaign.json. Today's default differs in its vehicle and in
+    # its float64 check of cleared plans (search.verify, which a file written before it reads as off): the
+    # campaign is to be flown again under it (issue 33).
     from nftorch.campaign.store import read_config
+    from nftorch.planner import SearchConfig
     from nftorch.simulation import ModelConfig
 
     directory = Path(__file__).resolve().parents[1] / "experiments/results/campaign/traffic-2-30"
@@ -459,6 +461,7 @@ def test_the_committed_campaign_resumes_under_the_planner_that_flew_it():
         return CampaignConfig(spec=stored.spec, seed=stored.seed, planner=planner_to_dict(config),
                               encounter_count=stored.encounter_count, digest=stored.digest)
 
-    assert stored.differences(under(MPCConfig(model=ModelConfig.legacy()))) == []
+    assert stored.differences(under(MPCConfig(model=ModelConfig.legacy(), search=SearchConfig(verify=0)))) == []
     changed = stored.differences(under(MPCConfig()))
-    assert changed and all(d.startswith("planner.model.") for d in changed)
+    assert "planner.search.verify" in changed
+    assert all(d.startswith("planner.model.") for d in changed if d != "planner.search.verify")
