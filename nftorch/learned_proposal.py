@@ -84,10 +84,10 @@ DEFAULT_LOCAL_WEIGHT = 0.5
 #: default planner's).
 KERNELS = ("full", "local")
 #: settings a checkpoint's planner may differ in and still be the same planner (budget, seed,
-#: precision; the goal domain is checked on its own); everything else of ``MPCConfig.to_dict()``
-#: is the planner's signature
+#: precision, among them the float64 check of cleared plans; the goal domain is checked on its own);
+#: everything else of ``MPCConfig.to_dict()`` is the planner's signature
 PLANNER_FREE = ("seed", "max_minutes", "dtype", "domain")
-SEARCH_FREE = ("samples", "proposal", "rounds")
+SEARCH_FREE = ("samples", "proposal", "rounds", "verify")
 _LOG_S_RANGE = (-6.0, 1.5)
 _MU_MAX = 8.0
 
