@@ -57,7 +57,7 @@ from matplotlib.figure import Figure
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import fmt, init_worker, markdown_table, parse_args, run_jobs  # noqa: E402
+from common import fmt, git_commit, init_worker, markdown_table, parse_args, run_jobs  # noqa: E402
 
 from nftorch import MPCConfig, MPCPlanner, paper3, paper6, random_encounter  # noqa: E402
 from nftorch import plots  # noqa: E402
@@ -367,7 +367,7 @@ def main(argv=None) -> int:
               fmt(s["min_separation_nm"], ".2f"), s["los"], _pct(s["speed_violation_mean"], ".2f"),
               s["fallback_steps"], s["fallback_steps_dense"], s["refined_steps"], fmt(s["plan_time_per_step_s"], ".3f")]
              for name, s in summary.items()]
-    commit = _commit()
+    commit = git_commit() or "unknown"
     refined = (f"refinement {args.refine_steps} Adam steps on the top {args.refine_top_k}, lr {args.refine_lr}, "
                f"on {args.refine_when} steps")
     md = [
@@ -447,16 +447,6 @@ def plot_extra_vs_time(summary: dict, results: dict, path: Path) -> None:
 def _pct(v: float, spec: str) -> str:
     """A fraction as a percentage, ``n/a`` when undefined."""
     return fmt(100 * v, spec) + "%" if math.isfinite(v) else "n/a"
-
-
-def _commit() -> str:
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def _load() -> str:

@@ -81,7 +81,7 @@ from matplotlib.figure import Figure
 from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import explicit_options, fmt, markdown_table, parse_args  # noqa: E402
+from common import explicit_options, fmt, git_commit, markdown_table, parse_args  # noqa: E402
 from nftorch import MPCConfig, MPCPlanner, ModelConfig, resolve_scenario, simulate  # noqa: E402
 from nftorch.goals import ParamGoals  # noqa: E402
 from nftorch.io import atomic_write_text, savefig_atomic, write_result_json  # noqa: E402
@@ -146,20 +146,6 @@ class Args:
     tree's, computed once)"""
     out: str = "experiments/results/bench_backup"
     """output directory"""
-
-
-def git_commit() -> str | None:
-    """The checkout's commit (with ``+dirty`` for uncommitted changes to nftorch/ or experiments/), or None
-    outside a git checkout."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
-                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "nftorch",
-                                "experiments"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return head + ("+dirty" if dirty else "")
 
 
 def load_reference():

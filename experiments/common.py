@@ -31,6 +31,7 @@ import ast
 import dataclasses
 import inspect
 import re
+import subprocess
 import sys
 import textwrap
 import typing
@@ -179,3 +180,17 @@ def run_jobs(fn, jobs: list[tuple], workers: int, desc: str, unit: str) -> list:
             bar.update(1)
     bar.close()
     return out
+
+
+def git_commit() -> str | None:
+    """The checkout's commit (with ``+dirty`` for uncommitted changes to nftorch/ or experiments/), or None
+    outside a git checkout."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "nftorch",
+                                "experiments"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head + ("+dirty" if dirty else "")

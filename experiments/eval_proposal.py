@@ -261,14 +261,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     return main_default(args, probe) if default else main_paper(args)
 
 
+def parse_budgets(text: str) -> list[int]:
+    """``--budgets``: comma-separated positive sample counts, sorted, without repeats."""
+    try:
+        budgets = sorted({int(b) for b in text.split(",") if b.strip()})
+    except ValueError:
+        raise ConfigError(f"budgets must be comma-separated integers, got {text!r}") from None
+    if not budgets or budgets[0] < 1:
+        raise ConfigError(f"budgets must be positive, got {text!r}")
+    return budgets
+
+
 def main_paper(args: Args) -> dict[str, Any]:
     """Issue 5's comparison of a paper-planner checkpoint (the module docstring)."""
-    try:
-        budgets = sorted({int(b) for b in args.budgets.split(",") if b.strip()})
-    except ValueError:
-        raise ConfigError(f"budgets must be comma-separated integers, got {args.budgets!r}") from None
-    if not budgets or budgets[0] < 1:
-        raise ConfigError(f"budgets must be positive, got {args.budgets!r}")
+    budgets = parse_budgets(args.budgets)
     ckpt, out = Path(args.checkpoint), Path(args.out)
     names, info = held_out(ckpt)
     if args.n_scenarios > 0:
@@ -474,12 +480,7 @@ def summarise(rows: list[dict], ref_rows: list[dict]) -> dict[str, Any]:
 def main_default(args: Args, probe: LearnedLocalProposal) -> dict[str, Any]:
     """Closed loops of the default resolver, local-K against learned-K (the module docstring)."""
     ckpt, out = Path(args.checkpoint), Path(args.out)
-    try:
-        budgets = sorted({int(b) for b in args.budgets.split(",") if b.strip()})
-    except ValueError:
-        raise ConfigError(f"budgets must be comma-separated integers, got {args.budgets!r}") from None
-    if not budgets or budgets[0] < 1:
-        raise ConfigError(f"budgets must be positive, got {args.budgets!r}")
+    budgets = parse_budgets(args.budgets)
     names = parse_encounters(args.encounters)
     if args.n_scenarios > 0:
         names = names[: args.n_scenarios]

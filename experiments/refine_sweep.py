@@ -37,8 +37,8 @@ import torch
 from matplotlib.figure import Figure
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ablation import _commit, _rounds, _run, probes_from_runs, same_state_costs, scenarios  # noqa: E402
-from common import fmt, init_worker, markdown_table, parse_args, run_jobs  # noqa: E402
+from ablation import _rounds, _run, probes_from_runs, same_state_costs, scenarios  # noqa: E402
+from common import fmt, git_commit, init_worker, markdown_table, parse_args, run_jobs  # noqa: E402
 
 from nftorch import MPCConfig, MPCPlanner  # noqa: E402
 from nftorch.io import atomic_write_text, savefig_atomic, write_result_json  # noqa: E402
@@ -156,7 +156,7 @@ def main(argv=None) -> int:
     md = [
         f"# Refinement sweep ({args.preset} preset): cost against plan time, same states", "",
         f"Command: `python experiments/refine_sweep.py{' --quick' if args.quick else ''} --preset {args.preset}` at "
-        f"{_commit()}; cost `{args.cost}`, horizon {base.horizon}, refinement lr {args.refine_lr} on {args.refine_when} "
+        f"{git_commit() or 'unknown'}; cost `{args.cost}`, horizon {base.horizon}, refinement lr {args.refine_lr} on {args.refine_when} "
         f"steps. {len(probes)} probes: one MPC step in {args.state_stride} "
         f"of the {samples[0]}-sample sampler's closed-loop runs on {len(scs)} scenarios "
         f"({', '.join(sc.name for sc in scs)}). Ratios are to the "

@@ -21,14 +21,6 @@ from nftorch.simulation import build_closed_loop, initial_state
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def peaked_net(horizon=2, at=0.9) -> ProposalNet:
     """A net whose every aircraft's mixture is a narrow peak at ``z = at`` (whatever the state)."""
     net = ProposalNet(ProposalNetConfig(horizon=horizon, hidden=16, heads=2, components=2))
