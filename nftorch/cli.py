@@ -372,6 +372,8 @@ COMMANDS: dict[str, Command] = {
                           lambda p: _bluesky().add_export_arguments(p), lambda a: _bluesky().run_export_scn(a)),
     "import-scn": Command("turn a BlueSky .scn file's traffic (CRE, ADDWPT, DEST, HDG, SPD, ALT, time stamps) into a "
                           "scenario", lambda p: _scn_import().configure(p), lambda a: _scn_import().run(a)),
+    "bluesky-plugin": Command("install nftorch as a BlueSky plugin (then RESO NFTORCH in BlueSky; docs/bluesky.md)",
+                              lambda p: _bsky_plugin().configure(p), lambda a: _bsky_plugin().run(a)),
     "campaign": Command("run or resume a safety campaign over many encounters (results.jsonl, report.md)",
                         lambda p: _campaign().configure(p), lambda a: _campaign().run(a)),
     "campaign-report": Command("write the report (report.md, report.json, figures) of a campaign directory",
@@ -397,6 +399,12 @@ def _scn_import():
     from .bsky import scn_import  # imports without BlueSky installed
 
     return scn_import
+
+
+def _bsky_plugin():
+    from .bsky import plugin  # imports without BlueSky installed
+
+    return plugin
 
 
 def _campaign():

@@ -14,6 +14,7 @@ from typing import Any
 from ..units import nm_per_min_to_kt
 from . import worker
 from .mapping import BlueSkyMapping, compass_to_math_deg, performance_tas_limits_kt
+from .plugin import PLUGIN_FILE, PLUGIN_NAME, PLUGIN_SOURCE
 from .scn import aircraft_commands, bluesky_callsign, conflict_commands
 from .worker import BLUESKY_DIST, BLUESKY_VERSION
 
@@ -115,8 +116,9 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
                 workdir: str | os.PathLike | None = None, timeout_s: float = 1800.0,
                 detection: str = "STATEBASED", perf: str = "ENVELOPE",
                 allow_traps: bool = False, scn: str | os.PathLike | None = None) -> BlueSkyRun:
-    """Fly ``scenario`` in BlueSky headless (a child process) with ``resolution`` ``MVP`` or
-    ``OFF`` (the unresolved baseline) under :data:`FAIR_SETTINGS` (``settings`` overrides them),
+    """Fly ``scenario`` in BlueSky headless (a child process) with ``resolution`` ``MVP``, ``OFF`` (the
+    unresolved baseline) or ``NFTORCH`` (nftorch's plugin, :mod:`nftorch.bsky.reso`, loaded through BlueSky's
+    plugin mechanism; its plan log is the report's ``nftorch``) under :data:`FAIR_SETTINGS` (``settings`` overrides them),
     until every aircraft has arrived or ``max_minutes`` have passed.
 
     ``detection`` (``STATEBASED`` or the compiled ``CSTATEBASED``) and ``perf`` choose BlueSky's
@@ -150,8 +152,17 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
         raise ConfigError(f"perf must be ENVELOPE, OPENAP or LEGACY, got {perf!r}")
     if detection.upper() not in ("STATEBASED", "CSTATEBASED"):
         raise ConfigError(f"detection must be STATEBASED or CSTATEBASED, got {detection!r}")
-    commands = (conflict_commands(scenario, resolution, dtlook_s, cfg["asas_marh"], detection.upper())
+    nftorch_reso = resolution.upper() == "NFTORCH"
+    commands = (conflict_commands(scenario, "OFF" if nftorch_reso else resolution, dtlook_s, cfg["asas_marh"],
+                                  detection.upper())
                 + aircraft_commands(scenario, mapping))
+    if nftorch_reso:  # BlueSky's plugin mechanism: the plugin file, PLUGIN LOAD, then RESO (before ZONER & co.)
+        at = commands.index("RESO OFF")
+        commands[at:at + 1] = [f"PLUGIN LOAD {PLUGIN_NAME}", f"RESO {PLUGIN_NAME}"]
+        # an aircraft that is not cooperative has no destination nftorch knows: no route in BlueSky (it
+        # flies straight on, as nftorch's non-cooperative aircraft fly straight at their destination)
+        own = {f"ADDWPT {bluesky_callsign(a.id)} " for a in scenario.aircraft if not a.cooperative}
+        commands = [c for c in commands if not any(c.startswith(o) for o in own)]
     job = {
         "settings": cfg,
         "workdir": str(Path(workdir) if workdir else default_workdir()),
@@ -171,10 +182,15 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
         else [2.0 * scenario.aircraft[0].radius_nm] * scenario.n_aircraft,
         "expect_dtlook_s": float(dtlook_s),
     }
+    if nftorch_reso:
+        job.update(plugin_file=PLUGIN_FILE, plugin_source=PLUGIN_SOURCE)
     with tempfile.TemporaryDirectory(prefix="nftorch-bluesky-") as tmp:
         jpath, opath = Path(tmp) / "job.json", Path(tmp) / "out.npz"
         jpath.write_text(json.dumps(job))
         env = dict(os.environ, MPLBACKEND="Agg")
+        if nftorch_reso:  # the plugin imports this nftorch, with one torch thread
+            root = str(Path(__file__).resolve().parents[2])
+            env.update(OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p))
         cmd = [python or sys.executable, str(Path(worker.__file__).resolve()), "--worker", str(jpath), str(opath)]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)

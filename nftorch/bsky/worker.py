@@ -3,8 +3,10 @@
     python path/to/nftorch/bsky/worker.py --worker JOB.json OUT.npz
 
 Run as a file, by an interpreter that has BlueSky (and NumPy) but perhaps not torch or nftorch: it
-imports neither, only the standard library, NumPy and ``bluesky``. No module of this directory is
-named like a package BlueSky imports, so running it from here shadows nothing."""
+imports neither, only the standard library, NumPy and ``bluesky``, except for ``RESO NFTORCH``, whose
+plugin file (written into the work directory's ``plugins/`` before BlueSky starts) imports nftorch and
+torch. No module of this directory is named like a package BlueSky imports, so running it from here
+shadows nothing."""
 
 from __future__ import annotations
 
@@ -40,6 +42,9 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
     workdir.mkdir(parents=True, exist_ok=True)
     cfg = Path(job_path).with_name("settings.cfg")  # per run: runs may share the work directory
     _write_settings(cfg, job["settings"], workdir)
+    if job.get("plugin_source"):  # RESO NFTORCH: BlueSky finds plugins in <workdir>/plugins/ at init
+        (workdir / "plugins").mkdir(parents=True, exist_ok=True)
+        (workdir / "plugins" / job["plugin_file"]).write_text(job["plugin_source"])
     t0 = time.perf_counter()
     log = io.StringIO()
     with contextlib.redirect_stdout(log):
@@ -110,6 +115,9 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
         if any(t != 0.0 for t, _ in lines):
             raise RuntimeError("only .scn files with every command at 00:00:00 are supported")
         job["commands"] = [c for _, c in lines if c.strip().upper() != "OP"]
+        if job.get("plugin_source"):  # RESO NFTORCH flies the file's traffic: its RESO line selects nftorch
+            job["commands"] = [x for c in job["commands"] for x in
+                               (["PLUGIN LOAD NFTORCH", "RESO NFTORCH"] if c.strip().upper().startswith("RESO ") else [c])]
     run(job["commands"])
     # bearing check of the geo functions in use, called as StateBased.detect calls them (ownship
     # and intruder are the same arrays): the bearing of (j, i) must be that of (i, j) + 180
@@ -222,6 +230,11 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
         "bluesky_los_pairs": sorted(sorted(p) for p in {frozenset(p) for p in cd.lospairs_all}),
         "echo": [t for t, _ in echoes][-50:],
     })
+    if job.get("plugin_source"):  # what nftorch did inside BlueSky (RESO NFTORCH)
+        controller = getattr(cr, "controller", None)
+        report["nftorch"] = {"plans": controller.plans if controller else 0,
+                             "refused": controller.refused if controller else [],
+                             "log": controller.log if controller else []}
     arrays = {key: np.asarray(v) for key, v in rows.items()}
     np.savez(out_path, arrival_index=arrival, report=np.array(json.dumps(report)), **arrays)
     return 0

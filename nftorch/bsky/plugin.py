@@ -1,0 +1,353 @@
+"""nftorch as a BlueSky conflict-resolution method (``RESO NFTORCH``): the controller and its installation.
+
+Two halves, so that installing needs no BlueSky:
+
+* :class:`NftorchController` (this module; torch and nftorch, no BlueSky): given BlueSky's traffic as
+  arrays (:class:`TrafficPicture`), it plans with nftorch's ground MPC every ``T`` minutes
+  (:class:`~nftorch.planner.MPCPlanner`, default ``MPCConfig()``) and, between plans, evaluates the
+  on-board closed loop from BlueSky's current state: the track and speed to command now.
+* :mod:`nftorch.bsky.reso` (imports BlueSky): the ``ConflictResolution`` subclass ``NFTORCH`` that
+  reads BlueSky's traffic, calls the controller every ASAS interval and hands its commands to BlueSky's
+  autopilot-or-ASAS switch; and BlueSky's ``init_plugin``.
+
+Discovery follows BlueSky's own plugin mechanism. :func:`install_plugin` (``nftorch bluesky-plugin
+install [--workdir DIR]``) writes :data:`PLUGIN_FILE` into the work directory's ``plugins/``: a
+BlueSky plugin file (``init_plugin`` returning ``{'plugin_name': 'NFTORCH', 'plugin_type': 'sim'}``)
+that imports :mod:`nftorch.bsky.reso`; ``PLUGIN LOAD NFTORCH`` (or ``enabled_plugins`` in the
+settings file) loads it and ``RESO NFTORCH`` selects it. In detached Python, importing
+:mod:`nftorch.bsky.reso` after ``bs.init(...)`` registers the method without any file.
+
+What is sent each BlueSky step, and why (docs/bluesky.md has the whole story): nftorch's executed
+flight is the on-board law flying the uplinked goal from the aircraft's *true* state, re-planned every
+``T``. So every ASAS interval ``h`` (``asas_dt``, 1 s in the fair settings) the controller maps
+BlueSky's state of every aircraft it knows into nftorch's plane (:class:`~nftorch.bsky.mapping.BlueSkyMapping`),
+rolls the step's closed loop (the plan's current segment goal, the speed hold or fallback flight of the
+plan, the on-board MVP backup, the other aircraft as ADS-B gives them) out for one substep ``dt`` and
+commands ``theta + (theta_1 - theta) h / dt`` and ``u + (u_1 - u) h / dt``: the law's turn rate and
+acceleration held for ``h``. BlueSky turns at its bank limit and accelerates at its ``axmax`` towards
+a commanded value, so a command that asks for no more than the vehicle's limits (the model's bank
+limit is lowered to BlueSky's ``bankdef`` and its acceleration limit to ``axmax``) is reached within
+``h`` and BlueSky flies the law's rates. (Commanding the planned trajectory's heading instead would be
+open loop between plans: BlueSky's flight drifts from the prediction and nothing corrects it.)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .mapping import BlueSkyMapping, compass_to_math_deg, math_to_compass_deg
+
+#: the plugin file written into BlueSky's ``plugins/`` directory (BlueSky parses its ``init_plugin``)
+PLUGIN_FILE = "nftorch_reso.py"
+#: BlueSky's name of the plugin and of the resolution method
+PLUGIN_NAME = "NFTORCH"
+
+PLUGIN_SOURCE = '''"""nftorch's ground MPC as BlueSky conflict resolution: PLUGIN LOAD NFTORCH, then RESO NFTORCH.
+
+Written by `nftorch bluesky-plugin install`; the code lives in the installed nftorch package
+(nftorch/bsky/reso.py and plugin.py), so this file does not change when nftorch does."""
+from nftorch.bsky.reso import NFTORCH, init_plugin as _init  # importing registers RESO NFTORCH
+
+
+def init_plugin():
+    _init()
+    config = {"plugin_name": "NFTORCH", "plugin_type": "sim"}
+    return config
+'''
+
+
+def bluesky_workdir(workdir: str | os.PathLike | None = None) -> Path:
+    """BlueSky's work directory as BlueSky 1.1.1 chooses it (``bluesky.pathfinder``): ``workdir`` if
+    given, else ``~/bluesky`` (BlueSky's default for an installed package)."""
+    return Path(workdir).expanduser() if workdir else Path.home() / "bluesky"
+
+
+def install_plugin(workdir: str | os.PathLike | None = None) -> Path:
+    """Write :data:`PLUGIN_FILE` into ``<workdir>/plugins/`` (created if needed); returns its path."""
+    plugins = bluesky_workdir(workdir) / "plugins"
+    plugins.mkdir(parents=True, exist_ok=True)
+    path = plugins / PLUGIN_FILE
+    path.write_text(PLUGIN_SOURCE)
+    return path
+
+
+def configure(parser) -> None:
+    """``nftorch bluesky-plugin install [--workdir DIR]``."""
+    parser.add_argument("action", choices=("install",),
+                        help="install: write the plugin file into BlueSky's work directory's plugins/")
+    parser.add_argument("--workdir", metavar="DIR", default=None,
+                        help="BlueSky's work directory (BlueSky's --workdir; default ~/bluesky, BlueSky's own default)")
+
+
+def run(args) -> int:
+    """Install the plugin file and say how to select it."""
+    path = install_plugin(args.workdir)
+    print(f"wrote {path}\nin BlueSky: PLUGIN LOAD {PLUGIN_NAME}, then RESO {PLUGIN_NAME} "
+          f"(or add '{PLUGIN_NAME.lower()}' to enabled_plugins in BlueSky's settings.cfg)")
+    return 0
+
+
+# --------------------------------------------------------------------------- the controller
+@dataclass
+class TrafficPicture:
+    """BlueSky's traffic in nftorch's plane, one entry per BlueSky aircraft.
+
+    ids; x_nm, y_nm (``BlueSkyMapping.to_planar``); heading_deg (mathematical, from BlueSky's compass
+    heading); tas_kt; filed_kt (the autopilot's target TAS: the speed the aircraft would fly without
+    nftorch); dest_x_nm, dest_y_nm (NaN: no destination nftorch knows, a non-cooperative aircraft);
+    radius_nm (BlueSky's ``rpz / 2``); cooperative (False also for BlueSky's ``RESOOFF`` aircraft);
+    lo_kt, hi_kt (BlueSky's performance limits on TAS at the aircraft's altitude); bank_deg (BlueSky's
+    ``bankdef``); accel_kt_s (BlueSky's ``axmax``)."""
+
+    ids: list[str]
+    x_nm: np.ndarray
+    y_nm: np.ndarray
+    heading_deg: np.ndarray
+    tas_kt: np.ndarray
+    filed_kt: np.ndarray
+    dest_x_nm: np.ndarray
+    dest_y_nm: np.ndarray
+    radius_nm: np.ndarray
+    cooperative: np.ndarray
+    lo_kt: np.ndarray
+    hi_kt: np.ndarray
+    bank_deg: np.ndarray
+    accel_kt_s: np.ndarray
+
+    @classmethod
+    def from_latlon(cls, ids: Sequence[str], lat, lon, hdg_compass, tas_kt, filed_kt, dest_lat, dest_lon,
+                    radius_nm, cooperative, lo_kt, hi_kt, bank_deg, accel_kt_s,
+                    mapping: BlueSkyMapping | None = None) -> "TrafficPicture":
+        m = mapping or BlueSkyMapping()
+        f = lambda v: np.asarray(v, dtype=float).copy()  # noqa: E731
+        x, y = m.to_planar(f(lat), f(lon))
+        dx, dy = m.to_planar(f(dest_lat), f(dest_lon))
+        return cls(list(ids), x, y, compass_to_math_deg(f(hdg_compass)), f(tas_kt), f(filed_kt), dx, dy, f(radius_nm),
+                   np.asarray(cooperative, dtype=bool) & np.isfinite(dx) & np.isfinite(dy), f(lo_kt), f(hi_kt),
+                   f(bank_deg), f(accel_kt_s))
+
+
+@dataclass
+class Commands:
+    """What the controller asks of BlueSky for each aircraft of the picture: ``controlled`` (bool),
+    and, where controlled, the track ``trk_deg`` (compass) and true airspeed ``tas_kt`` to fly now."""
+
+    controlled: np.ndarray
+    trk_deg: np.ndarray
+    tas_kt: np.ndarray
+
+
+@dataclass
+class _Step:
+    """One plan in force: the scenario it was made for, its goals per segment and the loop flown."""
+
+    t_s: float
+    scenario: Any
+    goals: Any  # (A, N, 3) internal, float64
+    flown: Any  # the ClosedLoop the aircraft fly (speed hold or fallback flight, as the plan says)
+    z: Any
+    info: Any
+    ids: list[str]
+
+
+class NftorchController:
+    """nftorch's ground MPC and on-board loop flying BlueSky's traffic (see the module docstring).
+
+    Args:
+        config: the planner (default ``MPCConfig()``: T = 3 min, N = 6, the default vehicle); its
+            vehicle's bank limit and acceleration limit are lowered to BlueSky's where BlueSky's are
+            smaller (:meth:`vehicle`).
+        workspace_radius_nm: nftorch's workspace, a disc around BlueSky's (0, 0) in the mapping's
+            plane; an aircraft whose protected disc is not inside it is not seen by nftorch (BlueSky
+            flies it) and a destination outside it is unknown to nftorch.
+        mapping: the planar -> BlueSky mapping (:class:`~nftorch.bsky.mapping.BlueSkyMapping`).
+
+    Attributes ``plans`` (the number of MPC steps so far), ``refused`` (plan steps nftorch could not make,
+    with the reason: see :meth:`update`) and ``log`` (one dict per plan step).
+    """
+
+    def __init__(self, config: Any = None, *, workspace_radius_nm: float = 300.0,
+                 mapping: BlueSkyMapping | None = None):
+        from ..planner import MPCConfig
+
+        self.config = config or MPCConfig()
+        self.workspace_radius_nm = float(workspace_radius_nm)
+        self.mapping = mapping or BlueSkyMapping()
+        self._planner = None
+        self._planner_model = None
+        self._step: _Step | None = None
+        self._dest_heading: dict[str, float] = {}
+        self._filed: dict[str, float] = {}
+        self._arrived: set[str] = set()
+        self.plans = 0
+        self.refused: list[str] = []
+        self.log: list[dict] = []
+
+    # ------------------------------------------------------------------ vehicle and scenario
+    def vehicle(self, picture: TrafficPicture, coop: np.ndarray):
+        """The planner's vehicle within BlueSky's: bank limit ``min(model, BlueSky bankdef)``, acceleration
+        limit ``min(model, BlueSky axmax)`` over the cooperative aircraft."""
+        model = self.config.model
+        bank = model.bank_limit_deg
+        acc = model.accel_limit_kt_s
+        if coop.any():
+            b = float(np.min(picture.bank_deg[coop]))
+            a = float(np.min(picture.accel_kt_s[coop]))
+            bank = b if bank is None else min(bank, b)
+            acc = a if acc is None else min(acc, a)
+        return replace(model, bank_limit_deg=bank, accel_limit_kt_s=acc)
+
+    def _inside(self, x, y, r) -> bool:
+        return math.hypot(x, y) + r < self.workspace_radius_nm
+
+    def scenario(self, picture: TrafficPicture, seen: np.ndarray, coop: np.ndarray):
+        """The nftorch :class:`~nftorch.scenario.Scenario` of the ``seen`` aircraft: cooperative ones fly to
+        their BlueSky destination at their filed speed; the others are ``cooperative: false``, with a
+        destination 100 nm ahead (pulled inside the workspace; nftorch predicts them at constant velocity
+        and never commands them). The speed envelope is the intersection of BlueSky's performance limits of
+        the cooperative aircraft (all seen aircraft if none is)."""
+        from ..scenario import Aircraft, Scenario
+
+        R = self.workspace_radius_nm
+        sel = coop if coop.any() else seen
+        lo, hi = float(np.max(picture.lo_kt[sel])), float(np.min(picture.hi_kt[sel]))
+        acs = []
+        for i in np.flatnonzero(seen):
+            cs = picture.ids[i]
+            x, y, h, r = picture.x_nm[i], picture.y_nm[i], picture.heading_deg[i], picture.radius_nm[i]
+            if coop[i]:
+                dx, dy = picture.dest_x_nm[i], picture.dest_y_nm[i]
+                dh = self._dest_heading.setdefault(cs, math.degrees(math.atan2(dy - y, dx - x)) if (dx - x or dy - y) else h)
+                filed = self._filed.setdefault(cs, float(np.clip(picture.filed_kt[i], lo, hi)))
+            else:
+                dx, dy = x + 100.0 * math.cos(math.radians(h)), y + 100.0 * math.sin(math.radians(h))
+                d = math.hypot(dx, dy)
+                if d + r >= 0.99 * R:
+                    dx, dy = dx * 0.95 * (R - r) / d, dy * 0.95 * (R - r) / d
+                dh, filed = h, float(np.clip(picture.tas_kt[i], 1.0, None))
+            acs.append(Aircraft(id=cs, x_nm=float(x), y_nm=float(y), heading_deg=float(h), speed_kt=filed,
+                                dest_x_nm=float(dx), dest_y_nm=float(dy), dest_heading_deg=float(dh),
+                                radius_nm=float(r), cooperative=bool(coop[i])))
+        return Scenario(name="bluesky", workspace_radius_nm=R, speed_limits_kt=(lo, min(hi, 1e4) if hi > lo else lo + 1.0),
+                        aircraft=acs)
+
+    def _planner_for(self, model):
+        from ..planner import MPCPlanner
+
+        if self._planner is None:
+            self._planner = MPCPlanner(replace(self.config, model=model))
+            self._planner_model = model
+        elif model != self._planner_model:  # BlueSky's limits changed: same generator, new vehicle
+            gen = self._planner.generator
+            self._planner = MPCPlanner(replace(self.config, model=model), generator=gen)
+            self._planner_model = model
+        return self._planner
+
+    # ------------------------------------------------------------------------------- update
+    def update(self, t_s: float, picture: TrafficPicture, h_s: float) -> Commands:
+        """The commands at simulation time ``t_s`` for the next ``h_s`` seconds.
+
+        An aircraft is *seen* if its protected disc is inside the workspace, and *cooperative* if it is
+        seen, cooperative in the picture (a destination inside the workspace, not ``RESOOFF``) and has not
+        arrived (within ``Delta`` of its destination once: it then leaves nftorch's plan, as in nftorch,
+        and flies on as a non-cooperative aircraft if BlueSky keeps it). A plan step runs at the first
+        update, every ``T`` after it, and at once when a cooperative aircraft nftorch has not planned for
+        appears. A plan step nftorch refuses (``ScenarioError``, e.g. protected discs overlapping at the
+        moment of planning, which nftorch's scenarios do not allow) is recorded in ``refused``; the plan
+        in force goes on (its next segments, as after a lost uplink) and planning is retried at every
+        update. Without any plan the aircraft are not controlled (BlueSky's autopilot flies them)."""
+        import torch
+
+        from ..errors import ScenarioError
+        from ..rollout import rollout
+        from ..units import state_to_internal
+
+        n = len(picture.ids)
+        out = Commands(np.zeros(n, dtype=bool), np.zeros(n), np.zeros(n))
+        if n == 0:
+            return out
+        seen = np.array([self._inside(picture.x_nm[i], picture.y_nm[i], picture.radius_nm[i]) for i in range(n)])
+        coop = picture.cooperative & seen
+        for i in np.flatnonzero(coop):
+            if not self._inside(picture.dest_x_nm[i], picture.dest_y_nm[i], picture.radius_nm[i]):
+                coop[i] = False
+        delta = self.config.model.arrival_radius_nm
+        for i in np.flatnonzero(coop):
+            cs = picture.ids[i]
+            if cs in self._arrived or math.hypot(picture.x_nm[i] - picture.dest_x_nm[i],
+                                                 picture.y_nm[i] - picture.dest_y_nm[i]) < delta:
+                self._arrived.add(cs)
+                coop[i] = False
+        T_s = self.config.sampling_time_min * 60.0
+        step = self._step
+        planned_for = set() if step is None else {a.id for a in step.scenario.aircraft if a.cooperative}
+        new = any(picture.ids[i] not in planned_for for i in np.flatnonzero(coop))
+        if coop.any() and (step is None or t_s >= step.t_s + T_s - 1e-6 or new):
+            try:
+                self._plan(t_s, picture, seen, coop)
+            except ScenarioError as exc:
+                self.refused.append(f"t = {t_s:.1f} s: {exc}")
+        step = self._step
+        if step is None:
+            return out
+        # the on-board loop, one substep from BlueSky's state, with the goals of the segment in force
+        R = self.workspace_radius_nm
+        index = {cs: i for i, cs in enumerate(picture.ids)}
+        A = len(step.ids)
+        phys = torch.zeros(A, 4, dtype=torch.float64)
+        active = torch.zeros(A, dtype=torch.bool)
+        for k, cs in enumerate(step.ids):
+            i = index.get(cs)
+            if i is None:
+                continue
+            phys[k] = torch.tensor([picture.x_nm[i], picture.y_nm[i], math.radians(picture.heading_deg[i]),
+                                    picture.tas_kt[i]], dtype=torch.float64)
+            ac = step.scenario.aircraft[k]
+            active[k] = bool(coop[i]) if ac.cooperative else bool(seen[i])
+        x0 = state_to_internal(phys, R)
+        seg = min(int((t_s - step.t_s + 1e-6) // T_s), step.goals.shape[1] - 1)
+        goals = step.goals[:, seg]
+        with torch.inference_mode():
+            part = rollout(step.flown, x0.unsqueeze(0), goals[None, :, None, :], 1, 1, active.unsqueeze(0))
+        s0, s1 = part.states[0, :, 0], part.states[0, :, 1]
+        frac = min(1.0, h_s / (step.flown.dt * 60.0))
+        theta = s0[:, 2] + (s1[:, 2] - s0[:, 2]) * frac
+        u_kt = (s0[:, 3] + (s1[:, 3] - s0[:, 3]) * frac) * 60.0 * R
+        for k, cs in enumerate(step.ids):
+            i = index.get(cs)
+            if i is None or not coop[i] or not step.scenario.aircraft[k].cooperative or not bool(active[k]):
+                continue
+            out.controlled[i] = True
+            out.trk_deg[i] = math_to_compass_deg(math.degrees(float(theta[k])))
+            out.tas_kt[i] = float(np.clip(float(u_kt[k]), picture.lo_kt[i], picture.hi_kt[i]))
+        return out
+
+    def _plan(self, t_s: float, picture: TrafficPicture, seen: np.ndarray, coop: np.ndarray) -> None:
+        import torch
+
+        from ..rollout import fallback_flight, hold_speed
+
+        model = self.vehicle(picture, coop)
+        scenario = self.scenario(picture, seen, coop)
+        planner = self._planner_for(model)
+        ids = [a.id for a in scenario.aircraft]
+        state = torch.tensor([[a.x_nm, a.y_nm, math.radians(a.heading_deg), float(picture.tas_kt[picture.ids.index(a.id)])]
+                              for a in scenario.aircraft], dtype=torch.float64)
+        active = torch.ones(len(ids), dtype=torch.bool)
+        previous = None
+        if self._step is not None and self._step.ids == ids:
+            previous = self._step.z  # the warm start: same aircraft, same order
+        plan, info = planner.plan(scenario, state, active, previous)
+        plant = planner.closed_loop(scenario, torch.float64)
+        flown = hold_speed(plant, True) if info.speed_hold else fallback_flight(plant, info.plain_field)
+        self._step = _Step(t_s, scenario, plan.predicted.goals[0].to(torch.float64), flown, plan.z, info, ids)
+        self.plans += 1
+        self.log.append({"t_s": t_s, "aircraft": ids, "cooperative": [a.cooperative for a in scenario.aircraft],
+                         "fallback": bool(info.fallback), "feasible": int(info.feasible_count),
+                         "plan_time_s": float(info.plan_time_s)})
