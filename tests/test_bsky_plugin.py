@@ -135,3 +135,23 @@ print(ConflictResolution.selected().__name__, cr.controller.plans, list(map(bool
                          cwd=tmp_path, env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().splitlines()[-1] == "NFTORCH 1 [True, False]"
+
+
+@pytest.mark.slow
+def test_compare_bluesky_flies_mvp_and_nftorch_on_the_same_scn(tmp_path):
+    """experiments/compare_bluesky.py's in-BlueSky rows: the exported scenario.scn flown in the same
+    simulator with RESO MVP and with RESO NFTORCH (small budget, ~60 s; --quick skips these rows)."""
+    import json
+
+    out = subprocess.run([sys.executable, str(REPO / "experiments" / "compare_bluesky.py"), "--scenario", "paper3",
+                          "--samples", "16", "--horizon", "2", "--max-minutes", "15", "--no-replay",
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=900, cwd=REPO)
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = {r["run"]: r for r in json.loads((tmp_path / "results.json").read_text())["rows"]}
+    mvp, nft = rows["bluesky_scn_mvp"]["bluesky"], rows["bluesky_scn_nftorch"]["bluesky"]
+    assert (mvp["cr_method"], nft["cr_method"]) == ("MVP", "NFTORCH")
+    # the same .scn: the same commands but for the RESO line
+    strip = lambda cmds: [c for c in cmds if not c.upper().startswith(("RESO ", "PLUGIN "))]  # noqa: E731
+    assert strip(mvp["commands"]) == strip(nft["commands"]) and "RESO MVP" in mvp["commands"]
+    assert rows["bluesky_scn_nftorch"]["mpc_steps"] == 5  # every 3 min over the 15 min
+    assert "## In BlueSky: RESO MVP and RESO NFTORCH on the same .scn" in (tmp_path / "table.md").read_text()
