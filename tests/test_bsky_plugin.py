@@ -26,8 +26,10 @@ from nftorch.io import read_trajectory_csv, write_trajectory_csv  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: tolerances of BlueSky + RESO NFTORCH against nftorch alone (measured: 0.003 nm and 0.05 min, docs/bluesky.md)
-SEPARATION_TOL_NM = 0.1
+#: tolerances of BlueSky + RESO NFTORCH against nftorch alone on CROSSING. The two differ where the MPC,
+#: planning from BlueSky's state (1 s later, on a sphere, after BlueSky's flight of the last segment),
+#: draws other candidates than it draws alone; measured 0.07 nm and 0.09 min at eb26a55 (docs/bluesky.md)
+SEPARATION_TOL_NM = 0.25
 ARRIVAL_TOL_MIN = 0.25
 
 D = 40.0 / math.sqrt(2.0)
