@@ -157,3 +157,38 @@ def test_compare_bluesky_flies_mvp_and_nftorch_on_the_same_scn(tmp_path):
     assert strip(mvp["commands"]) == strip(nft["commands"]) and "RESO MVP" in mvp["commands"]
     assert rows["bluesky_scn_nftorch"]["mpc_steps"] == 5  # every 3 min over the 15 min
     assert "## In BlueSky: RESO MVP and RESO NFTORCH on the same .scn" in (tmp_path / "table.md").read_text()
+
+
+def _picture(ids, xy, hdg, dest, coop=None):
+    n = len(ids)
+    f = lambda v: np.full(n, v, dtype=float)  # noqa: E731
+    xy, dest = np.asarray(xy, dtype=float), np.asarray(dest, dtype=float)
+    return plugin.TrafficPicture(list(ids), xy[:, 0], xy[:, 1], np.asarray(hdg, dtype=float), f(450.0), f(450.0),
+                                 dest[:, 0], dest[:, 1], f(2.5), np.ones(n, bool) if coop is None else np.asarray(coop),
+                                 f(366.0), f(540.0), f(25.0), f(3.9))
+
+
+def test_the_controller_replans_for_newcomers_keeps_its_plan_when_refused_and_releases_arrivals():
+    """NftorchController without BlueSky: a plan at the first update and every T; an aircraft appearing
+    is planned for at once; a plan step nftorch's scenario refuses (discs overlapping) is recorded and the
+    plan in force keeps flying; an aircraft within Delta of its destination is released."""
+    c = plugin.NftorchController()
+    two = dict(ids=["A", "B"], hdg=[0.0, 90.0], dest=[[60.0, 0.0], [0.0, 60.0]])
+    cmd = c.update(0.0, _picture(xy=[[-60.0, 0.0], [0.0, -60.0]], **two), 1.0)
+    assert c.plans == 1 and cmd.controlled.all()
+    c.update(60.0, _picture(xy=[[-52.5, 0.0], [0.0, -52.5]], **two), 1.0)
+    assert c.plans == 1  # within T: the law flies the plan in force
+    three = _picture(["A", "B", "C"], [[-52.0, 0.0], [0.0, -52.0], [50.0, 50.0]], [0.0, 90.0, 225.0],
+                     [[60.0, 0.0], [0.0, 60.0], [-50.0, -50.0]])
+    c.update(61.0, three, 1.0)
+    assert c.plans == 2 and c.log[-1]["aircraft"] == ["A", "B", "C"]  # the newcomer, at once
+    # T later, A and B 4 nm apart (a loss of separation): nftorch refuses to plan; the plan in force goes on
+    lost = _picture(["A", "B", "C"], [[-2.0, 0.0], [0.0, -4.0], [10.0, 10.0]], [0.0, 90.0, 225.0],
+                    [[60.0, 0.0], [0.0, 60.0], [-50.0, -50.0]])
+    cmd = c.update(61.0 + 180.0, lost, 1.0)
+    assert c.plans == 2 and len(c.refused) == 1 and "overlap" in c.refused[0] and cmd.controlled.all()
+    arrived = _picture(["A", "B", "C"], [[59.0, 0.0], [0.0, 30.0], [-10.0, -10.0]], [0.0, 90.0, 225.0],
+                       [[60.0, 0.0], [0.0, 60.0], [-50.0, -50.0]])
+    cmd = c.update(62.0 + 180.0, arrived, 1.0)
+    assert list(cmd.controlled) == [False, True, True]  # A within 2 nm of its destination: released
+    assert c.log[-1]["cooperative"] == [False, True, True]  # and planned for as a non-cooperative aircraft
