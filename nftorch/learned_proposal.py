@@ -85,9 +85,10 @@ DEFAULT_LOCAL_WEIGHT = 0.5
 KERNELS = ("full", "local")
 #: settings a checkpoint's planner may differ in and still be the same planner (budget, seed,
 #: precision, among them the float64 check of cleared plans, the warm start, refinement of the
-#: sampled plans; the goal domain is checked on its own, the horizon by the network's shape);
+#: sampled plans, the notice of entries, which says whom a step plans for and not how; the goal domain
+#: is checked on its own, the horizon by the network's shape);
 #: everything else of ``MPCConfig.to_dict()`` is the planner's signature
-PLANNER_FREE = ("seed", "max_minutes", "dtype", "domain", "refine", "horizon")
+PLANNER_FREE = ("seed", "max_minutes", "dtype", "domain", "refine", "horizon", "announce_min")
 SEARCH_FREE = ("samples", "proposal", "rounds", "warm_start", "verify")
 _LOG_S_RANGE = (-6.0, 1.5)
 _MU_MAX = 8.0

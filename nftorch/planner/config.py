@@ -252,6 +252,12 @@ class MPCConfig:
         turn_rate_limit_bank_deg: None, or candidates turning faster than a bank of this many
             degrees allows at the nominal 454 kt (``omega <= g tan(phi) / V``) are infeasible.
         max_minutes: time cap of :meth:`MPCPlanner.run`.
+        announce_min: in a scenario with entries, how long before its entry the ground knows an
+            aircraft's entry (minutes, its flight plan's notice): a step at time ``t`` plans for the
+            aircraft in the air and those entering in ``(t, t + announce_min]``. Longer lets plans
+            make room for an entering aircraft sooner, at the cost of more aircraft in each step's
+            rollouts; 0 plans for an aircraft only once it is in the air. None: the horizon ``N T``,
+            the furthest a plan can use it. No effect on a closed encounter.
         seed: seed of the planner's own ``torch.Generator``.
         dtype: ``float32`` or ``float64`` for the candidate rollouts (execution is float64);
             float32 is about twice as fast.
@@ -264,6 +270,7 @@ class MPCConfig:
     domain: GoalDomain = field(default_factory=GoalDomain)
     turn_rate_limit_bank_deg: float | None = None
     max_minutes: float = 240.0
+    announce_min: float | None = None
     seed: int = 0
     dtype: str = "float32"
     search: SearchConfig = field(default_factory=SearchConfig)
@@ -281,6 +288,9 @@ class MPCConfig:
         _positive("sampling_time_min", self.sampling_time_min)
         _positive("horizon", self.horizon, int)
         _positive("max_minutes", self.max_minutes)
+        if self.announce_min is not None:
+            _check("announce_min", self.announce_min, float, lambda v: math.isfinite(v) and v >= 0,
+                   "None or a finite number of minutes >= 0")
         if self.horizon > 50:
             raise ConfigError(f"horizon must be at most 50 segments, got {self.horizon}")
         steps = self.sampling_time_min / self.model.dt_min
@@ -335,6 +345,12 @@ class MPCConfig:
     @property
     def steps_per_segment(self) -> int:
         return round(self.sampling_time_min / self.model.dt_min)
+
+    @property
+    def announce_steps(self) -> int:
+        """Substeps of notice of an entry (``announce_min``, default the horizon ``N T``)."""
+        notice = self.horizon * self.sampling_time_min if self.announce_min is None else self.announce_min
+        return round(notice / self.model.dt_min)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON values; the proposal by name (a path, or an object's ``name``)."""

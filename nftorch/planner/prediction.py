@@ -7,6 +7,11 @@ aircraft a step plans for are those in the air and those announced to enter with
 look-ahead (:class:`Announced`): an announced aircraft enters the candidates' rollouts at its entry.
 A non-cooperative aircraft (``cooperative: false``) is predicted from its state at constant velocity,
 whatever its candidate plan (it flies none), and only its separation from the others is checked.
+
+In a scenario with entries, a step plans on the aircraft it plans for alone (:class:`PlannedSubset`):
+their sub-scenario is planned as a scenario of its own and the plan scattered back, so a step's
+rollouts carry the traffic in the air and announced, not every aircraft of the flow. A closed
+encounter is planned on all its aircraft, arrived ones masked.
 """
 
 from __future__ import annotations
@@ -72,6 +77,82 @@ class Unplanned:
     pinned: torch.Tensor
     goals: torch.Tensor
     unheld: torch.Tensor
+
+
+@dataclass(frozen=True)
+class PlannedSubset:
+    """The aircraft a step of a scenario with entries plans for, as a scenario of their own.
+
+    index: ``(P,)`` long, the planned aircraft (in the air or announced) in the scenario's order;
+    scenario: the sub-scenario of those aircraft (everything per aircraft is theirs: start,
+    destination, radius, speed, acceleration limit, cooperation, entry; the workspace, the envelope
+    and the scenario's acceleration limit are the scenario's); n_aircraft: ``A``, the scenario's.
+    :meth:`gather` takes a step's per-aircraft inputs to the sub-scenario, :meth:`scatter` the plan
+    made on it back to the scenario: an aircraft not planned for has no plan (the nominal ``z``, the
+    one its first plan is warm-started from; its destination as its goals; predicted frozen at its
+    state and not flying)."""
+
+    index: torch.Tensor
+    scenario: Scenario
+    n_aircraft: int
+
+    def gather(self, state: torch.Tensor, active: "torch.Tensor | Announced", previous: torch.Tensor | None,
+               unplanned: "Unplanned | None", margin_nm: torch.Tensor | None) -> tuple:
+        """``(state, active, previous, unplanned, margin_nm)`` of the planned aircraft."""
+        i = self.index
+        if isinstance(active, Announced):
+            active = Announced(active.flying[i], active.entry_step[i])
+        else:
+            active = active[i]
+        if unplanned is not None:
+            unplanned = Unplanned(unplanned.pinned[i], unplanned.goals[i], unplanned.unheld[i])
+        return (state[i], active, None if previous is None else previous[i], unplanned,
+                None if margin_nm is None else margin_nm[i])
+
+    def scatter(self, z: torch.Tensor, predicted: Trajectory, state: torch.Tensor,
+                destinations: torch.Tensor) -> tuple[torch.Tensor, Trajectory]:
+        """The sub-scenario's plan ``z`` ``(P, N, 2)`` and ``predicted`` trajectory (one candidate) as the
+        scenario's ``(A, N, 2)`` and ``(1, A, ...)``: the planned aircraft's rows theirs, the others'
+        without a plan, at ``state`` ``(A, 4)`` (internal) with ``destinations`` ``(A, 3)`` (internal) as goals."""
+        i, n = self.index, self.n_aircraft
+        full_z = torch.full((n, *z.shape[1:]), NOMINAL_Z, dtype=z.dtype, device=z.device)
+        full_z[i] = z
+        dtype = predicted.states.dtype
+        samples, segments = predicted.states.shape[2], predicted.goals.shape[2]
+        states = state.to(dtype).unsqueeze(1).expand(-1, samples, -1).clone().unsqueeze(0)  # frozen
+        states[0, i] = predicted.states[0]
+        inputs = predicted.inputs.new_zeros((1, n, *predicted.inputs.shape[2:]))
+        inputs[0, i] = predicted.inputs[0]
+        active = torch.zeros((1, n, samples), dtype=torch.bool, device=predicted.active.device)
+        active[0, i] = predicted.active[0]
+        goals = destinations.to(predicted.goals).unsqueeze(1).expand(-1, segments, -1).clone().unsqueeze(0)
+        goals[0, i] = predicted.goals[0]
+        return full_z, Trajectory(states, inputs, active, goals, predicted.dt, predicted.steps_per_segment,
+                                  predicted.length_scale_nm)
+
+
+#: the ``z`` of every goal of the nominal plan (mid range, on the bearing to the destination): the first
+#: step's warm start, and the ``z`` of an aircraft a step does not plan for
+NOMINAL_Z = 0.5
+
+
+def planned_subset(scenario: Scenario, active: "torch.Tensor | Announced | None") -> PlannedSubset | None:
+    """The :class:`PlannedSubset` of a step of ``scenario`` told ``active`` (as
+    :meth:`Predictor.context`), or None when the step plans on every aircraft: a closed encounter (no
+    entries: its steps are planned as before, arrived aircraft masked), or every aircraft planned for."""
+    if not scenario.has_entries or active is None:
+        return None
+    planned = active.planned if isinstance(active, Announced) else active
+    if planned.shape != (scenario.n_aircraft,):
+        raise ConfigError(f"active must be ({scenario.n_aircraft},), got {tuple(planned.shape)}")
+    planned = planned.to(torch.bool)
+    if bool(planned.all()):
+        return None
+    index = planned.nonzero().squeeze(-1)
+    acs = scenario.aircraft
+    sub = Scenario(scenario.name, scenario.workspace_radius_nm, tuple(acs[k] for k in index.tolist()),
+                   scenario.speed_limits_kt, scenario.accel_limit_kt_s) if index.numel() else None
+    return PlannedSubset(index, sub, scenario.n_aircraft)
 
 
 class PinnedGoals:

@@ -4,7 +4,9 @@
 float64 from the true state, in the plant's wind if one is given), until every aircraft has entered
 (``enter_min``) and is within ``Delta`` of its destination, or ``max_minutes`` have passed. Each step
 plans for the aircraft in the air and those whose entry its flight plan announces within the look-ahead
-(:class:`~nftorch.planner.prediction.Announced`; default the horizon ``N T``). The planner sees the state through
+(:class:`~nftorch.planner.prediction.Announced`; ``config.announce_min``, default the horizon ``N T``), and
+in a scenario with entries it plans and rolls out those aircraft alone
+(:class:`~nftorch.planner.prediction.PlannedSubset`). The planner sees the state through
 the ground link's surveillance (faults, noise) and its goals reach the aircraft through the uplink;
 with ``config.faults.link_aware`` each plan predicts the aircraft it will not reach (yet) as they fly
 (:meth:`~nftorch.faults.GroundLink.unplanned`), and with ``config.faults.survey_margin_sigmas`` it clears
@@ -24,7 +26,7 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from ..errors import ConfigError, NumericalError
+from ..errors import NumericalError
 from ..faults import Fault, GroundLink, parse_fault
 from ..metrics import Metrics, scenario_metrics
 from ..rollout import ClosedLoop, Trajectory, check_finite, fallback_flight, hold_speed, rollout
@@ -135,17 +137,12 @@ def run_closed_loop(
         plan: the MPC step (:meth:`MPCPlanner.plan`).
         plant: the float64 calm-air closed loop of ``scenario`` the aircraft fly.
         faults, fault_seed, wind, wind_seed: as :meth:`MPCPlanner.run`.
-        announce_min: how long before its entry the ground knows an aircraft's entry (minutes, its
-            flight plan's notice): a step at time ``t`` plans for the aircraft entering in
-            ``(t, t + announce_min]``. None: the horizon ``N T``, the furthest a plan can use it.
+        announce_min: overrides ``config.announce_min`` (how long before its entry the ground knows
+            an aircraft's entry, minutes: a step at time ``t`` plans for the aircraft entering in
+            ``(t, t + announce_min]``); None: the config's (whose None is the horizon ``N T``).
     """
-    cfg = config
-    if announce_min is None:
-        announce_min = cfg.horizon * cfg.sampling_time_min
-    elif not (isinstance(announce_min, (int, float)) and not isinstance(announce_min, bool) and announce_min >= 0
-              and math.isfinite(announce_min)):
-        raise ConfigError(f"announce_min must be a finite number of minutes >= 0, got {announce_min!r}")
-    announce_steps = round(announce_min / cfg.model.dt_min)
+    cfg = config if announce_min is None else replace(config, announce_min=announce_min)  # (checked there)
+    announce_steps = cfg.announce_steps
     scenario.check_entries_before(cfg.max_minutes, "the run (max_minutes)")
     started = time.perf_counter()
     faults = tuple(parse_fault(f) if isinstance(f, str) else f for f in faults)

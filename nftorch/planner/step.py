@@ -40,7 +40,7 @@ from ..proposals import LocalProposal, PlanContext
 from ..rollout import Trajectory
 from ..sampler import ChainResult, annealing_sampler
 from .config import MPCConfig
-from .prediction import Predictor, StepContext, select_candidate
+from .prediction import NOMINAL_Z, Predictor, StepContext, select_candidate
 
 
 @dataclass
@@ -291,7 +291,7 @@ class PlanStep:
         search = self.config.search
         shape = (ctx.scenario.n_aircraft, self.config.horizon, 2)
         if previous is None:  # first step: the nominal plan, straight at the destination at mid range
-            shifted = torch.full(shape, 0.5, dtype=self.dtype)
+            shifted = torch.full(shape, NOMINAL_Z, dtype=self.dtype)
         else:
             shifted = torch.cat((previous[:, 1:], previous[:, -1:]), 1).to(self.dtype)
         context = PlanContext(ctx.state.to(self.dtype), ctx.active, ctx.loop.destinations, ctx.loop.radii,
