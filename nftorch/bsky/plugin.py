@@ -212,11 +212,12 @@ class NftorchController:
         destination 100 nm ahead (pulled inside the workspace; nftorch predicts them at constant velocity
         and never commands them). The speed envelope is the intersection of BlueSky's performance limits of
         the cooperative aircraft (all seen aircraft if none is)."""
-        from ..scenario import Aircraft, Scenario
+        from ..scenario import MAX_SPEED_KT, Aircraft, Scenario
 
         R = self.workspace_radius_nm
         sel = coop if coop.any() else seen
-        lo, hi = float(np.max(picture.lo_kt[sel])), float(np.min(picture.hi_kt[sel]))
+        lo = float(np.max(picture.lo_kt[sel]))
+        hi = min(float(np.min(picture.hi_kt[sel])), MAX_SPEED_KT)  # MAX_SPEED_KT: a model without a speed limit
         acs = []
         for i in np.flatnonzero(seen):
             cs = picture.ids[i]
@@ -234,7 +235,7 @@ class NftorchController:
             acs.append(Aircraft(id=cs, x_nm=float(x), y_nm=float(y), heading_deg=float(h), speed_kt=filed,
                                 dest_x_nm=float(dx), dest_y_nm=float(dy), dest_heading_deg=float(dh),
                                 radius_nm=float(r), cooperative=bool(coop[i])))
-        return Scenario(name="bluesky", workspace_radius_nm=R, speed_limits_kt=(lo, min(hi, 1e4) if hi > lo else lo + 1.0),
+        return Scenario(name="bluesky", workspace_radius_nm=R, speed_limits_kt=(lo, hi if hi > lo else lo + 1.0),
                         aircraft=acs)
 
     def _planner_for(self, model):
@@ -257,8 +258,8 @@ class NftorchController:
         seen, cooperative in the picture (a destination inside the workspace, not ``RESOOFF``) and has not
         arrived (within ``Delta`` of its destination once: it then leaves nftorch's plan, as in nftorch,
         and flies on as a non-cooperative aircraft if BlueSky keeps it). A plan step runs at the first
-        update, every ``T`` after it, and at once when a cooperative aircraft nftorch has not planned for
-        appears. A plan step nftorch refuses (``ScenarioError``, e.g. protected discs overlapping at the
+        update with a cooperative aircraft, every ``T`` after it, and at once when a seen aircraft appears
+        that the plan in force does not have (the on-board loop of a plan senses only its aircraft). A plan step nftorch refuses (``ScenarioError``, e.g. protected discs overlapping at the
         moment of planning, which nftorch's scenarios do not allow) is recorded in ``refused``; the plan
         in force goes on (its next segments, as after a lost uplink) and planning is retried at every
         update. Without any plan the aircraft are not controlled (BlueSky's autopilot flies them)."""
@@ -286,8 +287,8 @@ class NftorchController:
                 coop[i] = False
         T_s = self.config.sampling_time_min * 60.0
         step = self._step
-        planned_for = set() if step is None else {a.id for a in step.scenario.aircraft if a.cooperative}
-        new = any(picture.ids[i] not in planned_for for i in np.flatnonzero(coop))
+        planned_for = set() if step is None else {a.id for a in step.scenario.aircraft}
+        new = any(picture.ids[i] not in planned_for for i in np.flatnonzero(seen))  # the loop must sense it
         if coop.any() and (step is None or t_s >= step.t_s + T_s - 1e-6 or new):
             try:
                 self._plan(t_s, picture, seen, coop)
