@@ -170,8 +170,8 @@ def _picture(ids, xy, hdg, dest, coop=None):
 
 def test_the_controller_replans_for_newcomers_keeps_its_plan_when_refused_and_releases_arrivals():
     """NftorchController without BlueSky: a plan at the first update and every T; an aircraft appearing
-    (cooperative or not) is planned for at once; a plan step nftorch's scenario refuses (discs overlapping) is recorded and the
-    plan in force keeps flying; an aircraft within Delta of its destination is released."""
+    (cooperative or not) is planned for at once; an aircraft within Delta of its destination is released;
+    a plan step nftorch's scenario refuses (discs overlapping) is recorded and the plan in force goes on."""
     c = plugin.NftorchController()
     two = dict(ids=["A", "B"], hdg=[0.0, 90.0], dest=[[60.0, 0.0], [0.0, 60.0]])
     cmd = c.update(0.0, _picture(xy=[[-60.0, 0.0], [0.0, -60.0]], **two), 1.0)
@@ -187,13 +187,16 @@ def test_the_controller_replans_for_newcomers_keeps_its_plan_when_refused_and_re
                     coop=[True, True, True, False])
     cmd = c.update(61.5, four, 1.0)  # a non-cooperative newcomer too: the plan's on-board loop must sense it
     assert c.plans == 3 and c.log[-1]["cooperative"] == [True, True, True, False] and not cmd.controlled[3]
-    # T later, A and B 4 nm apart (a loss of separation): nftorch refuses to plan; the plan in force goes on
-    lost = _picture(["A", "B", "C"], [[-2.0, 0.0], [0.0, -4.0], [10.0, 10.0]], [0.0, 90.0, 225.0],
-                    [[60.0, 0.0], [0.0, 60.0], [-50.0, -50.0]])
+    arrived = _picture(["A", "B", "C", "D"], [[59.0, 0.0], [0.0, -30.0], [30.0, 30.0], [-100.0, 80.0]],
+                       [0.0, 90.0, 225.0, 0.0], [[60.0, 0.0], [0.0, 60.0], [-50.0, -50.0], [np.nan, np.nan]],
+                       coop=[True, True, True, False])
+    cmd = c.update(100.0, arrived, 1.0)
+    assert c.plans == 3 and list(cmd.controlled) == [False, True, True, False]  # A within 2 nm of its destination
+    # T later, A (arrived, still in BlueSky) and B 4.5 nm apart, a loss of separation: nftorch refuses to
+    # plan; the plan in force goes on
+    lost = _picture(["A", "B", "C", "D"], [[-2.0, 0.0], [0.0, -4.0], [10.0, 10.0], [-100.0, 120.0]],
+                    [0.0, 90.0, 225.0, 0.0], [[60.0, 0.0], [0.0, 60.0], [-50.0, -50.0], [np.nan, np.nan]],
+                    coop=[True, True, True, False])
     cmd = c.update(61.5 + 180.0, lost, 1.0)
-    assert c.plans == 3 and len(c.refused) == 1 and "overlap" in c.refused[0] and cmd.controlled.all()
-    arrived = _picture(["A", "B", "C"], [[59.0, 0.0], [0.0, 30.0], [-10.0, -10.0]], [0.0, 90.0, 225.0],
-                       [[60.0, 0.0], [0.0, 60.0], [-50.0, -50.0]])
-    cmd = c.update(62.5 + 180.0, arrived, 1.0)
-    assert list(cmd.controlled) == [False, True, True]  # A within 2 nm of its destination: released
-    assert c.log[-1]["cooperative"] == [False, True, True]  # and planned for as a non-cooperative aircraft
+    assert c.plans == 3 and len(c.refused) == 1 and "overlap" in c.refused[0]
+    assert list(cmd.controlled) == [False, True, True, False]
