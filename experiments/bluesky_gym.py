@@ -21,7 +21,6 @@ import os
 import platform
 import subprocess
 import sys
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -60,6 +59,9 @@ QUICK = {"episodes": 2}
 LABELS = {"nftorch": "nftorch (MPC + on-board loop)", "mvp": "BlueSky MVP", "straight": "straight (zero action)"}
 
 
+STANDARD = ("seed", "reward", "intrusions", "drift_rad", "steps", "reached", "closest_nm")
+
+
 def summarize(eps: list[dict]) -> dict:
     r = np.array([e["reward"] for e in eps])
     n = np.array([e["intrusions"] for e in eps])
@@ -69,7 +71,9 @@ def summarize(eps: list[dict]) -> dict:
             "intrusions_mean": float(n.mean()), "episodes_with_intrusion": int((n > 0).sum()),
             "drift_mean_rad": float(d.mean()), "closest_min_nm": float(c.min()), "closest_median_nm": float(np.median(c)),
             "steps_mean": float(np.mean([e["steps"] for e in eps])),
-            "reached": int(sum(e["reached"] for e in eps))}
+            "reached": int(sum(e["reached"] for e in eps)),
+            # the policy's own counters, summed over the episodes (nftorch: plans, refused, fallback, ...)
+            "policy_totals": {k: int(sum(e[k] for e in eps)) for k in eps[0] if k not in STANDARD}}
 
 
 def paired(a: list[dict], b: list[dict]) -> dict:
@@ -120,7 +124,6 @@ def main() -> int:
     pols = [p for p in args.policies.split(",") if p]
     results: dict[str, dict[str, list[dict]]] = {}
     load = [os.getloadavg()[0]]
-    t0 = time.time()
     for env_id in envs:
         env = ngym.make_env(env_id)
         results[env_id] = {}
@@ -134,7 +137,15 @@ def main() -> int:
             results[env_id][name] = eps
             load.append(os.getloadavg()[0])
         env.close()
-    wall = time.time() - t0
+        text = write(out, results, seeds, load)  # after each environment: a long run keeps what it has done
+    print(text)
+    print(json.dumps({"out": str(out)}))
+    return 0
+
+
+def write(out: Path, results: dict, seeds: list[int], load: list[float]) -> str:
+    """table.md, results.json and bluesky_gym.png of the environments done so far; returns the table."""
+    from nftorch.bsky import gym as ngym
 
     summary = {env: {p: summarize(eps) for p, eps in res.items()} for env, res in results.items()}
     vs = {env: {p: paired(res["nftorch"], res[p]) for p in res if p != "nftorch"}
@@ -147,11 +158,11 @@ def main() -> int:
     from importlib.metadata import version
 
     meta = {"command": "python experiments/bluesky_gym.py " + " ".join(sys.argv[1:]), "commit": commit,
-            "seeds": [seeds[0], seeds[-1]], "episodes": args.episodes,
+            "seeds": [seeds[0], seeds[-1]], "episodes": len(seeds),
             "versions": {k: version(k) for k in ("bluesky-gym", "bluesky-simulator", "gymnasium", "numpy", "torch")},
             "python": platform.python_version(), "load_1min": [round(x, 2) for x in load],
             "windfield_patch": "nftorch.bsky.gym.patch_windfield (BlueSky 1.1.1 under numpy >= 2.3)",
-            "other_radius_nm": ngym.OTHER_RADIUS_NM, "wall_s_all_runs": round(wall, 1)}
+            "other_radius_nm": ngym.OTHER_RADIUS_NM}
     write_result_json(out / "results.json", {"meta": meta, "summary": summary, "nftorch_vs": vs, "episodes": results})
 
     headers = ["environment", "policy", "episodes", "reward mean (sd)", "intrusions / episode",
@@ -172,7 +183,7 @@ def main() -> int:
             f"Load (1 min) {min(load):.1f}-{max(load):.1f}.\n\n"
             + markdown_table(headers, rows, ["", "", "right", "right", "right", "right", "right", "right", "right", "right"])
             + "\n\nIntrusions: the environments' count, intruder-steps within 5 nm of the agent. Drift: heading minus the "
-              "bearing to the waypoint. Closest: the agent's closest approach at the action instants.\n\n"
+              "bearing to the waypoint. Closest: the agent's closest approach at the ends of the actions (where the environments count intrusions).\n\n"
               "## nftorch against the others, episode by episode (same seeds)\n\n"
             + markdown_table(["environment", "against", "nftorch fewer intrusions", "nftorch more intrusions",
                               "nftorch reward higher", "reward difference mean"], prow,
@@ -181,9 +192,7 @@ def main() -> int:
               "none is compared.\n")
     atomic_write_text(out / "table.md", text)
     plot(results, out / "bluesky_gym.png")
-    print(text)
-    print(json.dumps({"out": str(out)}))
-    return 0
+    return text
 
 
 if __name__ == "__main__":

@@ -70,7 +70,7 @@ to return the element (the same value); :func:`make_env` applies it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -87,6 +87,9 @@ AGENT = "KL001"
 INTRUSION_NM = 5.0
 #: the protected radius given to the other aircraft (the agent's is ``INTRUSION_NM`` minus it)
 OTHER_RADIUS_NM = 0.05
+#: while the agent's zone is reduced (:func:`agent_radius_nm`), nftorch plans again this often (s), and at
+#: once when the full zone fits again
+REDUCED_REPLAN_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -254,7 +257,7 @@ def picture(state: AgentState, plane: ScnPlane, *, speed_hold: bool = False) -> 
     dest_y = np.full(m, np.nan)
     dest_x[0], dest_y[0] = dx, dy
     radius = np.full(m, OTHER_RADIUS_NM)
-    radius[0] = INTRUSION_NM - OTHER_RADIUS_NM
+    radius[0] = agent_radius_nm(np.hypot(x[k[1:]] - x[0], y[k[1:]] - y[0]))
     coop = np.zeros(m, dtype=bool)
     coop[0] = True
     filed = state.tas_kt[k].copy()
@@ -262,6 +265,19 @@ def picture(state: AgentState, plane: ScnPlane, *, speed_hold: bool = False) -> 
     return TrafficPicture([state.ids[i] for i in k], x[k], y[k], h[k], state.tas_kt[k].copy(), filed, dest_x, dest_y,
                           radius, coop, np.full(m, lo), np.full(m, hi), np.full(m, state.bank_deg),
                           np.full(m, state.accel_kt_s))
+
+
+def agent_radius_nm(distances_nm) -> float:
+    """The agent's protected radius: ``INTRUSION_NM - OTHER_RADIUS_NM``, or, inside an intrusion (another
+    aircraft nearer than that), what fits: the nearest distance minus ``OTHER_RADIUS_NM`` and a 0.05 nm
+    margin (at least 0.05 nm). nftorch refuses a scenario with overlapping protected discs, and the
+    environments start aircraft anywhere, 5 nm apart or not: the reduced zone lets nftorch plan out of the
+    intrusion (its field repels most strongly at the edge of the zone) instead of not planning at all."""
+    full = INTRUSION_NM - OTHER_RADIUS_NM
+    d = np.asarray(distances_nm, dtype=float)
+    if d.size == 0:
+        return full
+    return float(min(full, max(0.05, float(d.min()) - OTHER_RADIUS_NM - 0.05)))
 
 
 # ------------------------------------------------------------------------------ command -> action
@@ -332,8 +348,6 @@ class NftorchPolicy(_TargetPolicy):
         self.config = config
 
     def reset(self, env, seed: int) -> None:
-        from dataclasses import replace
-
         from ..planner import MPCConfig
 
         super().reset(env, seed)
@@ -341,11 +355,30 @@ class NftorchPolicy(_TargetPolicy):
         self.controller = NftorchController(replace(self.config or MPCConfig(), seed=int(seed)),
                                             workspace_radius_nm=300.0, mapping=self.plane.mapping)
         self.uncontrolled = 0
+        self.reduced_plans = 0
+        self._reduced = False
+        self._replan_at = 0.0
 
     def command(self, state: AgentState, h_s: float) -> tuple[float, float] | None:
         """(true track deg, TAS kt) for the agent over the next ``h_s`` seconds, or None (no plan)."""
         pic = picture(state, self.plane, speed_hold=self.spec.d_cas_ms is None)
-        cmd = self.controller.update(self.t_s, pic, h_s)
+        reduced = pic.radius_nm[0] < INTRUSION_NM - OTHER_RADIUS_NM - 1e-9
+        ctrl = self.controller
+        step = ctrl._step
+        forced = None
+        if step is not None and ((self._reduced and not reduced) or (reduced and self.t_s >= self._replan_at)):
+            # the full zone fits again after a plan with it reduced, or the agent is inside an intrusion:
+            # plan now (the plan in force made due)
+            forced = ctrl._step = replace(step, t_s=self.t_s - ctrl.config.sampling_time_min * 60.0)
+        cmd = ctrl.update(self.t_s, pic, h_s)
+        if forced is not None and ctrl._step is forced:  # refused: the plan in force goes on as it was
+            ctrl._step = step
+            cmd = ctrl.update(self.t_s, pic, h_s)
+        if ctrl._step is not step and ctrl._step is not forced:  # a new plan
+            self._reduced = reduced
+            self.reduced_plans += int(reduced)
+            if reduced:
+                self._replan_at = self.t_s + REDUCED_REPLAN_S
         step = self.controller._step
         if step is None or not cmd.controlled[0]:
             return None
@@ -410,7 +443,7 @@ class NftorchPolicy(_TargetPolicy):
     def stats(self) -> dict:
         c = self.controller
         return {"plans": c.plans, "refused": len(c.refused), "fallback": sum(e["fallback"] for e in c.log),
-                "uncontrolled_steps": self.uncontrolled}
+                "uncontrolled_steps": self.uncontrolled, "reduced_zone_plans": self.reduced_plans}
 
 
 @dataclass
