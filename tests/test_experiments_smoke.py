@@ -71,6 +71,9 @@ CASES = [
          contains=(("bench.md", "## "),), slow=True),
     Case("experiments/compare_bluesky.py", ("--scenario", "paper3", "--quick", "--out", "{out}"),
          ("table.md",), slow=True, needs="bluesky"),
+    Case("experiments/bluesky_gym.py", ("--quick", "--out", "{out}"), ("table.md", "results.json", "bluesky_gym.png"),
+         contains=tuple(("table.md", f"| {e} | {p}") for e in ("SectorCREnv-v0", "HorizontalCREnv-v0")
+                        for p in ("nftorch", "BlueSky MVP", "straight")), slow=True, needs="bluesky_gym"),
     Case("experiments/traffic_benchmark.py", ("--quick", "--out", "{out}"),
          ("table.md", "summary.json", "results.jsonl", "extra_path_delay.png", "frontier.png", "tracks_nftorch.png"),
          contains=tuple(("table.md", f"| {p} |") for p in ("straight", "nftorch", "paper")), slow=True),

@@ -281,6 +281,12 @@ def agent_radius_nm(distances_nm) -> float:
 
 
 # ------------------------------------------------------------------------------ command -> action
+def true_compass_deg(plane: ScnPlane, lat: float, lon: float, plane_compass_deg: float) -> float:
+    """A compass direction in the plane (``math_to_compass_deg`` of an nftorch heading) -> true compass at
+    ``(lat, lon)``: the inverse of ``ScnPlane.heading_deg``, which adds the plane's north turn there."""
+    return (float(plane_compass_deg) - plane.north_turn_deg(lat, lon)) % 360.0
+
+
 def wrap180(a: float) -> float:
     return (float(a) + 180.0) % 360.0 - 180.0
 
@@ -386,9 +392,7 @@ class NftorchPolicy(_TargetPolicy):
         dt_s = step.flown.dt * 60.0
         if h_s > dt_s + 1e-9:
             trk_plane, tas = self._rolled(pic, h_s, dt_s)
-        # the plane's compass -> true compass at the agent's position
-        turn = self.plane.north_turn_deg(float(state.lat[0]), float(state.lon[0]))
-        return (trk_plane - turn) % 360.0, tas
+        return true_compass_deg(self.plane, float(state.lat[0]), float(state.lon[0]), trk_plane), tas
 
     def _rolled(self, pic: TrafficPicture, h_s: float, dt_s: float) -> tuple[float, float]:
         """The on-board loop of the plan in force rolled ``ceil(h / dt)`` substeps from the picture (as

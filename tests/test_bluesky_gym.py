@@ -1,0 +1,144 @@
+"""nftorch.bsky.gym, the BlueSky-Gym adapter: BlueSky's state -> nftorch's picture and scenario, and a
+commanded track and speed -> the environment's action (docs/bluesky.md, "BlueSky-Gym")."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("bluesky_gym")
+
+from nftorch.bsky import gym as ngym  # noqa: E402
+from nftorch.bsky.mapping import math_to_compass_deg  # noqa: E402
+from nftorch.bsky.plugin import NftorchController  # noqa: E402
+from nftorch.bsky.scn_import import ScnPlane  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+CENTRE = (51.990426702297746, 4.376124857109851)  # SectorCREnv's CENTER (TU Delft)
+
+
+def great_circle_nm(a, b):
+    """Distance on BlueSky's sphere (6371 km), nm."""
+    p1, l1, p2, l2 = (math.radians(v) for v in (*a, *b))
+    c = math.sin(p1) * math.sin(p2) + math.cos(p1) * math.cos(p2) * math.cos(l2 - l1)
+    return 6371000.0 * math.acos(min(1.0, c)) / 1852.0
+
+
+def state(others, *, hdg_agent=90.0, target=(52.0, 4.8)):
+    """An AgentState: the agent at the centre, ``others`` as (lat, lon, compass heading) at 290 kt."""
+    n = 1 + len(others)
+    lat = np.array([CENTRE[0]] + [o[0] for o in others])
+    lon = np.array([CENTRE[1]] + [o[1] for o in others])
+    hdg = np.array([hdg_agent] + [o[2] for o in others])
+    return ngym.AgentState(["KL001"] + [str(i + 1) for i in range(len(others))], lat, lon, hdg, np.full(n, 296.0),
+                           150.0, 480.0, 25.0, 3.9, target, 296.0)
+
+
+def test_the_picture_is_the_agent_cooperative_to_its_waypoint_and_the_others_not_in_a_centred_plane():
+    plane = ScnPlane(*CENTRE)
+    east = (CENTRE[0], CENTRE[1] + 0.2)  # 7.4 nm east at 52 N (12 nm with a plain lon / 60)
+    north = (CENTRE[0] + 0.1, CENTRE[1])
+    pic = ngym.picture(state([(*east, 270.0), (*north, 180.0)]), plane)
+    assert pic.ids == ["KL001", "1", "2"]
+    assert pic.cooperative.tolist() == [True, False, False]
+    assert np.isnan(pic.dest_x_nm[1:]).all() and np.isnan(pic.dest_y_nm[1:]).all()
+    assert (pic.dest_x_nm[0], pic.dest_y_nm[0]) == pytest.approx(plane.xy_nm(52.0, 4.8))
+    # the environments' 5 nm between the agent and any other aircraft is the pair's r_i + r_j
+    assert pic.radius_nm[0] + pic.radius_nm[1:] == pytest.approx([ngym.INTRUSION_NM] * 2)
+    # distances in the plane are BlueSky's (the sphere's) to well under 1 %, east-west as north-south
+    for j, where in ((1, east), (2, north)):
+        d = math.hypot(pic.x_nm[j] - pic.x_nm[0], pic.y_nm[j] - pic.y_nm[0])
+        assert d == pytest.approx(great_circle_nm(CENTRE, where), rel=5e-3)
+    # compass headings become nftorch's (counter-clockwise from east): east 0, west 180, south 270
+    assert pic.heading_deg == pytest.approx([0.0, 180.0, 270.0], abs=0.5)
+    assert (pic.lo_kt[0], pic.hi_kt[0]) == (150.0, 480.0)
+    held = ngym.picture(state([(*east, 270.0)]), plane, speed_hold=True)
+    assert (held.lo_kt[0], held.hi_kt[0]) == (295.5, 296.5)
+
+
+def test_other_aircraft_close_to_each_other_still_make_a_scenario_and_one_of_two_on_top_is_left_out():
+    """Intruders 1 nm apart (common at the sector's density) must not make nftorch refuse the plan step;
+    two within 2 OTHER_RADIUS_NM: the one farther from the agent is left out."""
+    plane = ScnPlane(*CENTRE)
+    a = (CENTRE[0] + 0.2, CENTRE[1])
+    b = (CENTRE[0] + 0.2 + 1.0 / 60.0, CENTRE[1])  # 1 nm north of a
+    c = (CENTRE[0] + 0.2 + 1.0 / 60.0 + 0.02 / 60.0, CENTRE[1])  # 0.02 nm north of b, farther from the agent
+    pic = ngym.picture(state([(*a, 180.0), (*b, 180.0), (*c, 90.0)]), plane)
+    assert pic.ids == ["KL001", "1", "2"]
+    ctrl = NftorchController()
+    seen = np.ones(3, dtype=bool)
+    sc = ctrl.scenario(pic, seen, pic.cooperative & seen)  # raises ScenarioError if discs overlap
+    assert [x.cooperative for x in sc.aircraft] == [True, False, False]
+    assert sc.aircraft[0].dest_x_nm == pytest.approx(pic.dest_x_nm[0])
+
+
+def test_a_track_and_speed_become_the_action_the_environment_turns_back_into_them():
+    sector, horizontal = ngym.SPECS["SectorCREnv-v0"], ngym.SPECS["HorizontalCREnv-v0"]
+    cas, tas = 150.0, 152.4
+    a = ngym.action_for(sector, 350.0, cas, tas, 1.25, tas * 1.02)  # 11.25 deg right, across north
+    assert a.shape == (2,)
+    assert a[0] == pytest.approx(0.5)
+    # the environment commands SPD (cas + a * 20/3) * 1.94384 kt: the target's CAS at the same CAS/TAS ratio
+    assert (cas + a[1] * 20.0 / 3.0) == pytest.approx(tas * 1.02 * cas / tas)
+    big = ngym.action_for(sector, 90.0, cas, tas, 200.0, tas * 2.0)  # beyond one action: clipped
+    assert big.tolist() == [1.0, 1.0]
+    assert ngym.action_for(sector, 90.0, cas, tas, 90.0, None).tolist() == [0.0, 0.0]
+    h = ngym.action_for(horizontal, 10.0, cas, tas, 340.0, tas * 1.5)  # no speed action; 30 deg left
+    assert h.shape == (1,) and h[0] == pytest.approx(-30.0 / 45.0)
+
+
+def test_the_planes_compass_goes_back_to_true_north_away_from_the_centre():
+    plane = ScnPlane(*CENTRE)
+    where = (CENTRE[0] + 0.3, CENTRE[1] + 0.8)  # ~30 nm east: the plane's north is turned ~0.6 deg there
+    turn = plane.north_turn_deg(*where)
+    assert abs(turn) > 0.3
+    for compass in (0.0, 45.0, 200.0):
+        back = ngym.true_compass_deg(plane, *where, math_to_compass_deg(plane.heading_deg(*where, compass)))
+        assert back == pytest.approx(compass, abs=1e-9)
+
+
+def test_in_bluesky_the_horizontal_env_resets_under_the_patch_and_reads_as_a_picture():
+    """In a child process (BlueSky is one simulation per process): HorizontalCREnv-v0 resets (BlueSky's wind
+    field patched), its state reads as the agent plus 5 non-cooperative intruders, BlueSky's MVP finds the
+    agent in conflict once it flies straight (the environment makes every intruder a conflict) and
+    resolves it by turning, and nftorch plans for the agent and commands it."""
+    code = r"""
+import json, numpy as np, torch
+torch.set_num_threads(1)
+import bluesky as bs
+from nftorch.bsky import gym as g
+env = g.make_env("HorizontalCREnv-v0")
+g.reset(env, 1)
+target = g.target_latlon(env)
+st = g.AgentState.from_traf(bs.traf, target, 291.6)
+plane = g.plane_for(env)
+pic = g.picture(st, plane, speed_hold=True)
+nf = g.NftorchPolicy(); nf.reset(env, 1)
+cmd = nf.command(st, 50.0)
+mvp = g.MvpPolicy(); mvp.reset(env, 1)
+res = None
+for _ in range(20):  # every intruder loses separation within 1000 s flying straight
+    res = mvp.resolution(bs.traf)
+    if res is not None:
+        break
+    env.step(np.zeros(1))
+i = bs.traf.id2idx("KL001")
+print(json.dumps({"ids": pic.ids, "coop": pic.cooperative.tolist(), "dest": [pic.dest_x_nm[0], pic.dest_y_nm[0]],
+                  "start": [pic.x_nm[0], pic.y_nm[0]], "hdg": float(bs.traf.hdg[i]), "mvp": res, "nf": cmd,
+                  "plans": nf.controller.plans}))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240, cwd=REPO)
+    assert out.returncode == 0, out.stderr[-3000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["ids"][0] == "KL001" and len(r["ids"]) == 6
+    assert r["coop"] == [True] + [False] * 5
+    assert r["start"] == pytest.approx([0.0, 0.0], abs=1e-9)  # the plane is centred on the agent's start
+    assert r["dest"][0] == pytest.approx(0.0, abs=0.01) and 100 / 1.852 - 1 < r["dest"][1] < 150 / 1.852 + 1  # due north
+    assert r["mvp"] is not None and abs(ngym.wrap180(r["mvp"][0] - r["hdg"])) > 1.0
+    assert r["plans"] == 1 and r["nf"] is not None
