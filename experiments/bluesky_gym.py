@@ -5,8 +5,8 @@ Every policy flies the same seeded episodes (seed ``s`` seeds numpy's global gen
 environments draw from, and ``reset(seed=s)``; nftorch's planner is seeded with ``s`` too). Per episode:
 the environment's own ``total_reward``, ``total_intrusions`` (intruder-steps within 5 nm of the agent)
 and ``average_drift`` (rad), the steps, whether the waypoint was reached (the horizontal one) and the
-agent's closest approach at the action instants. Writes table.md, results.json (every episode) and
-bluesky_gym.png into ``--out`` (a ``--quick`` run into runs/bluesky_gym).
+agent's closest approach at the action instants. Writes table.md, results.json (every episode), episodes.jsonl
+(appended as the run goes) and bluesky_gym.png into ``--out`` (a ``--quick`` run into runs/bluesky_gym).
 
     python experiments/bluesky_gym.py                      # 100 episodes (seeds 0-99) per env and policy
     python experiments/bluesky_gym.py --quick              # 2 episodes, runs/bluesky_gym
@@ -47,7 +47,7 @@ class Args:
     """the first seed: episodes use seeds seed0 .. seed0 + episodes - 1"""
     envs: str = "SectorCREnv-v0,HorizontalCREnv-v0"
     """comma-separated environment ids"""
-    policies: str = "nftorch,mvp,straight"
+    policies: str = "straight,mvp,nftorch"
     """comma-separated policies (nftorch, mvp, straight)"""
     out: str = "experiments/results/bluesky_gym"
     """output directory"""
@@ -119,6 +119,7 @@ def main() -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "episodes.jsonl").unlink(missing_ok=True)
     seeds = list(range(args.seed0, args.seed0 + args.episodes))
     envs = [e for e in args.envs.split(",") if e]
     pols = [p for p in args.policies.split(",") if p]
@@ -130,14 +131,16 @@ def main() -> int:
         for name in pols:
             policy = ngym.POLICIES[name]()
             eps = []
+            results[env_id][name] = eps
             for s in seeds:
                 eps.append(ngym.run_episode(env, policy, s))
                 print(f"{env_id} {name} seed {s}: reward {eps[-1]['reward']:.3f} intrusions {eps[-1]['intrusions']} "
                       f"drift {eps[-1]['drift_rad']:.3f}", flush=True)
-            results[env_id][name] = eps
+                with open(out / "episodes.jsonl", "a", encoding="utf-8") as f:  # the run so far, episode by episode
+                    f.write(json.dumps({"env": env_id, "policy": name, **eps[-1]}) + "\n")
             load.append(os.getloadavg()[0])
+            text = write(out, results, seeds, load)  # after each policy: a long run keeps what it has done
         env.close()
-        text = write(out, results, seeds, load)  # after each environment: a long run keeps what it has done
     print(text)
     print(json.dumps({"out": str(out)}))
     return 0
