@@ -16,11 +16,16 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="CSV or Parquet of state vectors (timestamp, icao24, callsign, latitude, longitude, "
                         "altitude, groundspeed, track[, vertical_rate]), a file traffic reads, "
                         "or a traffic sample name (e.g. switzerland)")
-    p.add_argument("--at", required=True, metavar="TIME",
+    p.add_argument("--at", metavar="TIME",
                    help="snapshot time (ISO 8601, UTC unless an offset is given, e.g. 2018-08-01T10:00; a bare "
                         "10:00 is on the recording's day), "
                         "a range START/END/STEP (e.g. 2018-08-01T06:00/2018-08-01T21:00/1h), "
-                        "'all' (every whole hour of the recording) or 'all/STEP'")
+                        "'all' (every whole hour of the recording) or 'all/STEP'; or give --from and --to")
+    p.add_argument("--from", dest="start", metavar="T1",
+                   help="with --to, instead of --at: one scenario of every flight in the layer and workspace between "
+                        "T1 and T2 (times as --at takes one), each entering where and when it entered in level "
+                        "flight, its destination where it left or where it was at T2 (--horizon is not used)")
+    p.add_argument("--to", dest="end", metavar="T2", help="the end of the --from window")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--layer", nargs=2, type=int, default=[340, 380], metavar=("FL_LO", "FL_HI"),
                    help="altitude layer in flight levels, both included (default 340 380)")
@@ -50,15 +55,25 @@ def run(args: argparse.Namespace) -> int:
     from .importer import import_adsb, import_adsb_by_level
     from .snapshot import ADSBWarning
 
-    options = dict(layer=tuple(args.layer), radius_nm=args.radius, center=args.center, horizon_min=args.horizon,
-                   min_lead_min=args.min_lead)
+    from ..errors import ConfigError
+    from .importer import import_adsb_window, import_adsb_window_by_level
+
+    windowed = args.start is not None or args.end is not None
+    if windowed == (args.at is not None) or (windowed and (args.start is None or args.end is None)):
+        raise ConfigError("import-adsb: give either --at TIME or both --from T1 and --to T2")
+    options = dict(layer=tuple(args.layer), radius_nm=args.radius, center=args.center, min_lead_min=args.min_lead)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ADSBWarning)
-        if args.by_level:
-            by_level = import_adsb_by_level(args.source, args.at, args.out, **options)
+        if windowed and args.by_level:
+            by_level = import_adsb_window_by_level(args.source, args.start, args.end, args.out, **options)
+            snaps = [by_level[level] for level in sorted(by_level)]
+        elif windowed:
+            snaps = [import_adsb_window(args.source, args.start, args.end, args.out, **options)]
+        elif args.by_level:
+            by_level = import_adsb_by_level(args.source, args.at, args.out, horizon_min=args.horizon, **options)
             snaps = [s for level in sorted(by_level) for s in by_level[level]]
         else:
-            snaps = import_adsb(args.source, args.at, args.out, **options)
+            snaps = import_adsb(args.source, args.at, args.out, horizon_min=args.horizon, **options)
     for w in caught:
         if issubclass(w.category, ADSBWarning):
             print(f"nftorch: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
@@ -67,7 +82,9 @@ def run(args: argparse.Namespace) -> int:
     for s in snaps:
         sc = s.scenario
         lo, hi = sc.speed_limits_kt
-        print(f"{s.paths['scenario']}: {sc.n_aircraft} aircraft at {s.time:%Y-%m-%dT%H:%M:%SZ}"
+        when = (f"entering between {s.time:%Y-%m-%dT%H:%M:%SZ} and {s.end:%Y-%m-%dT%H:%M:%SZ} (at most "
+                f"{s.most_in_the_air()} in the air at once)" if windowed else f"at {s.time:%Y-%m-%dT%H:%M:%SZ}")
+        print(f"{s.paths['scenario']}: {sc.n_aircraft} aircraft {when}"
               + (f", {len(s.dropped)} dropped" if s.dropped else "")
               + (f", envelope widened to [{lo:g}, {hi:g}] kt" if s.envelope_widened else "")
               + f"; recorded: {s.paths['recorded'].name}")

@@ -1,5 +1,10 @@
 """``import_adsb``: recorded state vectors in, nftorch scenarios (and what was really flown) out.
 
+Snapshots (:func:`import_adsb`, ``--at``) take the aircraft in the air at an instant; a window
+(:func:`import_adsb_window`, ``--from T1 --to T2``) takes every flight of the layer and workspace
+between two times as one scenario with entries (:mod:`nftorch.adsb.day`), named
+``<source name>-<T1>-<T2>`` (``switzerland-20180801T0500Z-2200Z``), its files as below.
+
 For each snapshot time, into ``out``:
 
     NAME.json            the scenario (:func:`nftorch.load_scenario`, ``nftorch run --scenario``)
@@ -24,12 +29,15 @@ from ..io import dumps_strict
 from .project import SectorPlane
 from .read import StateVectors, load_state_vectors
 from .recorded import write_recorded_csv
+from .day import Window, take_window
 from .snapshot import MIN_LEAD_MIN, ADSBWarning, NoAircraftError, Recording, Sector, Snapshot, take_snapshot
 from .times import snapshot_times
 
 DEFAULT_LAYER_FL = (340, 380)
 DEFAULT_RADIUS_NM = 300.0
 DEFAULT_HORIZON_MIN = 30.0
+#: flight levels between adjacent cruise levels (1000 ft, RVSM)
+LEVEL_STEP_FL = 10
 
 
 def default_center(vectors: StateVectors) -> tuple[float, float]:
@@ -61,13 +69,7 @@ def snapshots(source: str | os.PathLike | StateVectors, at, *, layer: Sequence[i
               min_lead_min: float = MIN_LEAD_MIN) -> list[Snapshot]:
     """The snapshots of ``source`` at ``at`` (see :func:`import_adsb`), not written."""
     vectors = source if isinstance(source, StateVectors) else load_state_vectors(source)
-    if center is None:
-        center = default_center(vectors)
-    if len(center) != 2 or len(layer) != 2:
-        raise ConfigError(f"center must be (lat, lon) and layer (FL_LO, FL_HI), got {center!r}, {layer!r}")
-    sector = Sector(SectorPlane(float(center[0]), float(center[1])), float(radius_nm),
-                    (int(layer[0]), int(layer[1])), float(horizon_min), float(protected_radius_nm),
-                    min_lead_min=float(min_lead_min))
+    sector = _sector(vectors, layer, radius_nm, center, horizon_min, protected_radius_nm, min_lead_min)
     times = _times(at, vectors)
     recording = Recording(vectors, sector.plane)
     found, empty = [], []
@@ -84,6 +86,86 @@ def snapshots(source: str | os.PathLike | StateVectors, at, *, layer: Sequence[i
         warnings.warn(f"{vectors.source}: no aircraft in {sector.describe()} at {len(empty)} of {len(times)} "
                       f"times, no scenario written for them: {', '.join(empty)}", ADSBWarning, stacklevel=2)
     return found
+
+
+def _sector(vectors: StateVectors, layer, radius_nm, center, horizon_min, protected_radius_nm,
+            min_lead_min) -> Sector:
+    if center is None:
+        center = default_center(vectors)
+    if len(center) != 2 or len(layer) != 2:
+        raise ConfigError(f"center must be (lat, lon) and layer (FL_LO, FL_HI), got {center!r}, {layer!r}")
+    return Sector(SectorPlane(float(center[0]), float(center[1])), float(radius_nm), (int(layer[0]), int(layer[1])),
+                  float(horizon_min), float(protected_radius_nm), min_lead_min=float(min_lead_min))
+
+
+def window(source: str | os.PathLike | StateVectors, start, end, *, layer: Sequence[int] = DEFAULT_LAYER_FL,
+           radius_nm: float = DEFAULT_RADIUS_NM, center: Sequence[float] | None = None,
+           protected_radius_nm: float = 2.5, min_lead_min: float = MIN_LEAD_MIN) -> Window:
+    """The window of ``source`` from ``start`` to ``end`` (see :func:`import_adsb_window`), not written."""
+    vectors = source if isinstance(source, StateVectors) else load_state_vectors(source)
+    sector = _sector(vectors, layer, radius_nm, center, DEFAULT_HORIZON_MIN, protected_radius_nm, min_lead_min)
+    t1, t2 = (_one_time(value, vectors, option) for value, option in ((start, "--from"), (end, "--to")))
+    return take_window(Recording(vectors, sector.plane), t1, t2, sector)
+
+
+def import_adsb_window(source: str | os.PathLike, start, end, out: str | os.PathLike, *,
+                       write_recorded: bool = True, **kwargs) -> Window:
+    """Every flight of ``source`` in the layer and workspace between ``start`` and ``end`` (times as
+    ``--at`` takes one, or pandas Timestamps) as one scenario with entries, written into ``out``
+    (:mod:`nftorch.adsb.day`): each flight enters where and when it entered in level flight, its
+    destination is where it left, its recording ended or the window closed. ``layer``,
+    ``radius_nm``, ``center``, ``protected_radius_nm`` and ``min_lead_min`` as for :func:`import_adsb`
+    (the lead is counted from each entry). Returns the written window (``.scenario``, ``.recorded``,
+    ``.paths``); the aircraft left out are listed in an :class:`ADSBWarning`."""
+    found = window(source, start, end, **kwargs)
+    write_snapshot(found, out, recorded=write_recorded)
+    return found
+
+
+def import_adsb_window_by_level(source: str | os.PathLike, start, end, out: str | os.PathLike, *,
+                                layer: Sequence[int] = DEFAULT_LAYER_FL, step_fl: int = LEVEL_STEP_FL,
+                                write_recorded: bool = True, **kwargs) -> dict[int, Window]:
+    """:func:`import_adsb_window` one flight level at a time into ``out/flL/`` (the levels as
+    :func:`import_adsb_by_level` takes them; a level with no flight is skipped with a warning)."""
+    lo, hi = _levels(layer, step_fl)
+    vectors = load_state_vectors(source)
+    if kwargs.get("center") is None:
+        kwargs["center"] = default_center(vectors)
+    found: dict[int, Window] = {}
+    for level in range(lo, hi + 1, step_fl):
+        try:
+            win = window(vectors, start, end, layer=(level, level), **kwargs)
+        except NoAircraftError as e:
+            warnings.warn(f"FL{level:03d} skipped: {e}", ADSBWarning, stacklevel=2)
+            continue
+        write_snapshot(win, Path(out) / f"fl{level}", recorded=write_recorded)
+        found[level] = win
+    if not found:
+        raise NoAircraftError(f"{vectors.source}: no flight on any flight level of FL{lo:03d}-FL{hi:03d} "
+                              f"between {start!s:.40} and {end!s:.40}")
+    return found
+
+
+def _one_time(value, vectors: StateVectors, option: str):
+    import pandas as pd
+
+    if isinstance(value, str):
+        if "/" in value or value.strip().lower().startswith("all"):
+            raise ConfigError(f"{option} {value!r}: expected one time (ISO 8601, e.g. 2018-08-01T05:00)")
+        return snapshot_times(value, vectors.span)[0]
+    try:
+        ts = pd.Timestamp(value)
+    except (ValueError, TypeError):
+        raise ConfigError(f"{option}: {value!r:.60} is not a time") from None
+    return ts.tz_localize("UTC") if ts.tzinfo is None else ts.tz_convert("UTC")
+
+
+def _levels(layer: Sequence[int], step_fl: int) -> tuple[int, int]:
+    lo, hi = (int(v) for v in layer)
+    if not (step_fl > 0 and lo <= hi):
+        raise ConfigError(f"layer must be (FL_LO, FL_HI) with FL_LO <= FL_HI and step_fl > 0, "
+                          f"got {layer!r}, {step_fl!r}")
+    return lo, hi
 
 
 def _times(at, vectors: StateVectors) -> list:
@@ -130,10 +212,6 @@ def import_adsb(source: str | os.PathLike, at, out: str | os.PathLike, *,
     return found
 
 
-#: flight levels between adjacent cruise levels (1000 ft, RVSM)
-LEVEL_STEP_FL = 10
-
-
 def import_adsb_by_level(source: str | os.PathLike, at, out: str | os.PathLike, *,
                          layer: Sequence[int] = DEFAULT_LAYER_FL, step_fl: int = LEVEL_STEP_FL,
                          write_recorded: bool = True, **kwargs) -> dict[int, list[Snapshot]]:
@@ -146,10 +224,7 @@ def import_adsb_by_level(source: str | os.PathLike, at, out: str | os.PathLike, 
     200 ft off every level are in no snapshot. A level with no aircraft at any time is skipped with
     an :class:`ADSBWarning`; ``write_recorded`` and ``kwargs`` as for :func:`import_adsb`. Returns the snapshots by level.
     """
-    lo, hi = (int(v) for v in layer)
-    if not (step_fl > 0 and lo <= hi):
-        raise ConfigError(f"layer must be (FL_LO, FL_HI) with FL_LO <= FL_HI and step_fl > 0, "
-                          f"got {layer!r}, {step_fl!r}")
+    lo, hi = _levels(layer, step_fl)
     vectors = load_state_vectors(source)
     if kwargs.get("center") is None:
         kwargs["center"] = default_center(vectors)

@@ -1,0 +1,291 @@
+"""One continuous scenario from a recording: every flight in a layer and workspace over a window.
+
+``nftorch import-adsb SOURCE --from T1 --to T2`` (:func:`take_window`). Where a snapshot
+(:mod:`nftorch.adsb.snapshot`) takes the aircraft in the air at one instant, a window takes every
+flight that is in the layer and the workspace at some time between ``T1`` and ``T2``, each entering
+the scenario where and when it really entered (``enter_min``, minutes after ``T1``; docs/model.md,
+"Entries over time").
+
+Each flight (a run of one icao24's samples with no gap over :data:`~nftorch.adsb.snapshot.MAX_GAP_S`)
+is interpolated on the grid ``T1 + k dt`` (``dt`` = :data:`GRID_MIN`, the default integration step,
+so that an entry falls on a sample of the simulation). At a grid time it is *present* when it is
+inside the layer's altitude band and its protected disc is strictly inside the workspace, as in a
+snapshot. A maximal run of present grid times is one *stay*:
+
+* it **enters** at the first grid time of the stay at which it is in level flight
+  (``|vertical_rate| <= max_vertical_rate_fpm``), at its interpolated position, heading and speed
+  (ground speed as airspeed); a flight already present at ``T1`` enters at 0;
+* its **destination** is where the stay ends: its last present grid time before it left the layer
+  or the workspace, or where it was when its recording ended or the window closed at ``T2``
+  (:attr:`FlightStay.reason`); the destination heading is its recorded track there.
+
+A stay shorter than :data:`MIN_STAY_MIN` after its entry is left out (a flight crossing a corner of
+the workspace); a flight that leaves and comes back has one aircraft per stay (ids ``NAME``,
+``NAME-2``, ...). Entries are then checked in time order, as a snapshot checks its start: an
+aircraft whose recorded positions disagree with its ground speed is dropped, and so is one whose
+protected disc overlaps that of an aircraft already in the air at its entry (recorded positions),
+or whose recorded track comes within the protected distance of one in the first ``min_lead_min``
+minutes after it: flattened into one plane, a loss of separation no turn avoids (in the air they
+are vertically separated). Each drop is listed in one :class:`~nftorch.adsb.snapshot.ADSBWarning`.
+
+The recorded tracks (``recorded``: ``{id: (n, 5) [t_min, x, y, heading, speed]}``, ``t_min`` from
+``T1``, from the entry to the destination) are written beside the scenario, as for a snapshot; the
+envelope is widened to hold every recorded speed, as for a snapshot.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..scenario import DEFAULT_SPEED_LIMITS_KT, Aircraft, Scenario
+from .snapshot import ADSBWarning, NoAircraftError, Recording, Sector, Snapshot, _speed_mismatch
+
+#: the grid entries and destinations are taken on, minutes (the default ``ModelConfig.dt_min``)
+GRID_MIN = 0.1
+#: a stay shorter than this after its entry is left out (min)
+MIN_STAY_MIN = 1.0
+
+
+@dataclass(frozen=True)
+class FlightStay:
+    """Where an aircraft of a window comes from in the recording (the metadata's ``aircraft``)."""
+
+    id: str
+    icao24: str
+    callsign: str
+    altitude_ft: float  # at its entry
+    enter_min: float  # minutes after T1
+    destination_min: float  # minutes after T1
+    reason: str  # "left layer", "left workspace", "recording ends", "window ends"
+    destination_reason: str = ""  # the same, under the snapshot metadata's name
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "destination_reason", self.reason)
+
+
+@dataclass
+class Window(Snapshot):
+    """A scenario with entries taken from a recording between ``time`` (``T1``) and ``end`` (``T2``);
+    ``recorded`` and the files as for :class:`~nftorch.adsb.snapshot.Snapshot`, times from ``T1``."""
+
+    end: object = None  # pandas Timestamp (UTC)
+
+    def most_in_the_air(self) -> int:
+        """The most aircraft in the air at once (from their entries and destinations' recorded times)."""
+        events = sorted([(f.enter_min, 1) for f in self.flights] + [(f.destination_min, -1) for f in self.flights])
+        count = most = 0
+        for _, step in events:  # a departure at the time of an entry is counted first
+            count += step
+            most = max(most, count)
+        return most
+
+    def metadata(self) -> dict:
+        meta = super().metadata()
+        meta.update({"time_end_utc": self.end.isoformat(), "grid_min": GRID_MIN, "min_stay_min": MIN_STAY_MIN,
+                     "entries": "each flight enters where and when it entered the layer and workspace in level "
+                                "flight; its destination is where it left them, its recording ended or the window "
+                                "closed (nftorch.adsb.day)"})
+        meta.pop("horizon_min", None)
+        return meta
+
+
+def window_name(source_name: str, t1, t2) -> str:
+    """``<source>-<T1>-<T2>``, ``T2`` without its date when on ``T1``'s day (``switzerland-20180801T0500Z-2200Z``)."""
+    def stamp(ts, date: bool) -> str:
+        return ts.strftime(("%Y%m%dT" if date else "") + "%H%M" + ("%S" if ts.second else "") + "Z")
+
+    return f"{source_name}-{stamp(t1, True)}-{stamp(t2, t2.date() != t1.date())}"
+
+
+def _stays(f, t1: float, t2: float, sector: Sector) -> tuple[tuple, list[tuple[int, int, str]]]:
+    """Flight ``f`` on the grid from ``t1`` (s) to ``t2``: the grid ``(k, x, y, heading, speed, alt)``
+    and its stays ``(grid index of the entry, of the destination, reason)``."""
+    dt = 60.0 * GRID_MIN
+    k0 = max(0, math.ceil((f.t[0] - t1) / dt - 1e-9))
+    k1 = math.floor((min(t2, f.t[-1]) - t1) / dt + 1e-9)
+    if k1 < k0:
+        return (), []
+    k = np.arange(k0, k1 + 1)
+    t = t1 + dt * k
+    x, y, alt = (np.interp(t, f.t, v) for v in (f.x, f.y, f.alt))
+    heading = np.interp(t, f.t, np.unwrap(f.heading, period=360.0)) % 360.0
+    speed = np.interp(t, f.t, f.speed)
+    finite = np.isfinite(f.vrate)
+    if finite.all():
+        vrate = np.interp(t, f.t, f.vrate)
+    else:  # from the altitudes where the column has no value
+        span = np.maximum(np.diff(f.t), 1e-9) / 60.0
+        slope = np.diff(f.alt) / span
+        derived = np.interp(f.t, 0.5 * (f.t[1:] + f.t[:-1]), slope) if len(f.t) > 1 else np.zeros(1)
+        vrate = np.interp(t, f.t, np.where(finite, f.vrate, derived))
+    lo, hi = sector.altitude_band_ft
+    inside = np.hypot(x, y) < sector.radius_nm - sector.protected_radius_nm
+    in_band = (alt >= lo) & (alt <= hi)
+    present = inside & in_band
+    level = np.abs(vrate) <= sector.max_vertical_rate_fpm
+    grid = (k, x, y, heading, speed, alt)
+    stays = []
+    n = len(k)
+    i = 0
+    while i < n:
+        if not present[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and present[j + 1]:
+            j += 1
+        entry = next((e for e in range(i, j + 1) if level[e]), None)
+        if j + 1 < n:
+            reason = "left workspace" if not inside[j + 1] else "left layer"
+        else:
+            reason = "window ends" if f.t[-1] >= t2 else "recording ends"
+        if entry is not None and (j - entry) * GRID_MIN >= MIN_STAY_MIN - 1e-9:
+            stays.append((entry, j, reason))
+        i = j + 1
+    return grid, stays
+
+
+def _route(f, grid: tuple, entry: int, end: int, t1: float) -> np.ndarray:
+    """The recorded track of a stay: the entry's grid state, the recorded samples strictly between, the
+    destination's grid state; rows ``[t_min from t1, x, y, heading, speed]``."""
+    k, x, y, heading, speed, _ = grid
+    ta, tb = t1 + 60.0 * GRID_MIN * k[entry], t1 + 60.0 * GRID_MIN * k[end]
+    rows = [((ta - t1) / 60.0, x[entry], y[entry], heading[entry], speed[entry])]
+    between = (f.t > ta) & (f.t < tb)
+    rows += [((tt - t1) / 60.0, xx, yy, hh, vv) for tt, xx, yy, hh, vv in
+             zip(f.t[between], f.x[between], f.y[between], f.heading[between], f.speed[between])]
+    rows.append(((tb - t1) / 60.0, x[end], y[end], heading[end], speed[end]))
+    return np.array(rows, dtype=float)
+
+
+def _position_at(route: np.ndarray, t_min: float) -> tuple[float, float] | None:
+    if not route[0, 0] - 1e-9 <= t_min <= route[-1, 0] + 1e-9:
+        return None
+    return float(np.interp(t_min, route[:, 0], route[:, 1])), float(np.interp(t_min, route[:, 0], route[:, 2]))
+
+
+def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None = None) -> Window:
+    """The scenario of ``recording`` from ``t1`` to ``t2`` (pandas Timestamps, UTC) in ``sector``
+    (module docstring). ConfigError if the window is empty or outside the recording;
+    :class:`~nftorch.adsb.snapshot.NoAircraftError` if no flight qualifies."""
+    vectors = recording.vectors
+    first, last = vectors.span
+    fmt = "%Y-%m-%dT%H:%M:%SZ"
+    if not t2 > t1:
+        raise ConfigError(f"--to {t2:{fmt}} must be after --from {t1:{fmt}}")
+    if t2 < first or t1 > last:
+        raise ConfigError(f"{vectors.source}: the window {t1:{fmt}} to {t2:{fmt}} is outside the recording "
+                          f"({first:{fmt}} to {last:{fmt}})")
+    s1, s2 = t1.value / 1e9, t2.value / 1e9
+    label = name or window_name(vectors.name, t1, t2)
+    found = []  # (flight, its grid, entry, destination, reason) for every stay
+    for i in np.flatnonzero((recording.last >= s1) & (recording.first <= s2)):
+        f = recording.flights[i]
+        grid, stays = _stays(f, s1, s2, sector)
+        found += [(f, grid, entry, end, reason) for entry, end, reason in stays]
+    if not found:
+        raise NoAircraftError(f"{vectors.source}: no flight in {sector.describe()} between {t1:{fmt}} and {t2:{fmt}}")
+    ids = _stay_ids([f for f, *_ in found])
+    order = sorted(range(len(found)), key=lambda n: (found[n][1][0][found[n][2]], ids[n]))  # by entry, then id
+    contact = 2.0 * sector.protected_radius_nm
+    kept: list[tuple[int, np.ndarray]] = []
+    mismatched, overlaps, imminent = [], [], []
+    for n in order:
+        f, grid, entry, end, reason = found[n]
+        route = _route(f, grid, entry, end, s1)
+        bad = _speed_mismatch(route)
+        if bad:
+            mismatched.append(f"{ids[n]} (positions move at {bad[0]:.0f} kt, ground speed {bad[1]:.0f} kt)")
+            continue
+        t_in = route[0, 0]
+        clash = None
+        for m, other in kept:
+            if other[-1, 0] < t_in - 1e-9:
+                continue
+            here = _position_at(other, t_in)
+            if here is not None and math.hypot(here[0] - route[0, 1], here[1] - route[0, 2]) <= contact:
+                clash = ("overlap", m, math.hypot(here[0] - route[0, 1], here[1] - route[0, 2]), t_in)
+                break
+            if sector.min_lead_min > 0 and other[0, 0] <= t_in + sector.min_lead_min:
+                d, t = _closest_after(route, other, t_in, sector.min_lead_min)
+                if d <= contact:
+                    clash = ("imminent", m, d, t)
+                    break
+        if clash is None:
+            kept.append((n, route))
+        elif clash[0] == "overlap":
+            overlaps.append(f"{ids[n]} ({clash[2]:.2f} nm from {ids[clash[1]]} at its entry, {t_in:.1f} min)")
+        else:
+            imminent.append(f"{ids[n]} ({clash[2]:.2f} nm from {ids[clash[1]]} {clash[3] - t_in:.2f} min after "
+                            f"its entry at {t_in:.1f} min)")
+    for items, what in ((mismatched, "whose recorded positions disagree with their ground speed"),
+                        (overlaps, "whose protected zones overlap another's in the air at their entry (vertically "
+                                   "separated in the recording)"),
+                        (imminent, f"whose recorded positions come within {contact:g} nm of another's in the first "
+                                   f"{sector.min_lead_min:g} min after their entry (vertically separated in the "
+                                   f"recording; flattened, a loss of separation no turn avoids)")):
+        if items:
+            warnings.warn(f"{label}: dropped {len(items)} aircraft {what}: {', '.join(items)}", ADSBWarning,
+                          stacklevel=2)
+    if not kept:
+        raise NoAircraftError(f"{vectors.source}: no aircraft left between {t1:{fmt}} and {t2:{fmt}} in "
+                              f"{sector.describe()}")
+    recorded, flights, aircraft, speeds = {}, [], [], []
+    for n, route in kept:
+        f, grid, entry, end, reason = found[n]
+        alt = float(grid[5][entry])
+        start, stop = route[0], route[-1]
+        recorded[ids[n]] = route
+        speeds.append(route[:, 4])
+        aircraft.append(Aircraft(ids[n], float(start[1]), float(start[2]), float(start[3]), float(start[4]),
+                                 float(stop[1]), float(stop[2]), float(stop[3]), sector.protected_radius_nm,
+                                 enter_min=round(float(start[0]), 6)))
+        flights.append(FlightStay(ids[n], f.icao24, f.callsign, round(alt, 1), round(float(start[0]), 4),
+                                  round(float(stop[0]), 4), reason))
+    allspeeds = np.concatenate(speeds)
+    d_lo, d_hi = DEFAULT_SPEED_LIMITS_KT
+    limits = (min(d_lo, math.floor(allspeeds.min())), max(d_hi, math.ceil(allspeeds.max())))
+    scenario = Scenario(label, sector.radius_nm, tuple(aircraft), speed_limits_kt=limits)
+    dropped = tuple(mismatched + overlaps + imminent)
+    return Window(scenario, t1, sector, recorded, tuple(flights), dropped, limits != DEFAULT_SPEED_LIMITS_KT,
+                  vectors.source, end=t2)
+
+
+def _closest_after(route: np.ndarray, other: np.ndarray, t_in: float, minutes: float) -> tuple[float, float]:
+    """Closest approach of two recorded routes (rows ``[t_min, x, y, ...]``, times from T1) while both are
+    in the air within ``[t_in, t_in + minutes]``, both interpolated every second: ``(distance_nm,
+    t_min)``, ``(inf, t_in)`` when they share no such time."""
+    lo = max(t_in, route[0, 0], other[0, 0])
+    hi = min(t_in + minutes, route[-1, 0], other[-1, 0])
+    if hi < lo:
+        return math.inf, t_in
+    t = np.linspace(lo, hi, max(2, int(round((hi - lo) * 60.0)) + 1))
+    d = np.hypot(np.interp(t, route[:, 0], route[:, 1]) - np.interp(t, other[:, 0], other[:, 1]),
+                 np.interp(t, route[:, 0], route[:, 2]) - np.interp(t, other[:, 0], other[:, 2]))
+    k = int(np.argmin(d))
+    return float(d[k]), float(t[k])
+
+
+def _stay_ids(flights: list) -> list[str]:
+    """Ids of the stays: the callsign when one flight alone has it, else the icao24; a flight's
+    second stay and later get ``-2``, ``-3``, ... (so do stays of two flights with one name)."""
+    calls = {}
+    for f in flights:
+        calls.setdefault(f.callsign, set()).add(f.icao24)
+    ids, seen = [], set()
+    for f in flights:
+        base = f.callsign if f.callsign and len(calls[f.callsign]) == 1 else f.icao24
+        name, n = base, 2
+        while name in seen:
+            name, n = f"{base}-{n}", n + 1
+        seen.add(name)
+        ids.append(name)
+    return ids
+
+
+__all__ = ["FlightStay", "GRID_MIN", "MIN_STAY_MIN", "Window", "take_window", "window_name"]
