@@ -90,6 +90,38 @@ class Metrics:
         return t - (0.0 if self.entry_time_min is None else self.entry_time_min[name])
 
 
+#: pair-samples of :func:`closest_approaches` evaluated at once (each of its float64 temporaries is 8x this in bytes)
+PAIR_SAMPLES_PER_CHUNK = 1 << 22
+#: samples per chunk of :func:`closest_approaches` at most
+SAMPLES_PER_CHUNK = 256
+
+
+def closest_approaches(pos: torch.Tensor, flying: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each pair's closest approach while both fly: ``pos`` ``(A, K, 2)``, ``flying`` ``(A, K)`` bool.
+    Returns ``(A, A)`` distances (``inf`` for a pair never flying together and on the diagonal) and the
+    ``(A, A)`` sample of each (the first at that distance). Evaluated in chunks of samples, each on the
+    aircraft flying anywhere in it, so memory stays bounded however long the trajectory is and however
+    many aircraft enter over it (a day of traffic); the same values as the dense
+    :func:`~nftorch.physics.geometry.masked_pairwise_distances` minimum."""
+    n, k_total = flying.shape
+    best = torch.full((n, n), math.inf, dtype=pos.dtype)
+    best_k = torch.zeros(n, n, dtype=torch.long)
+    k0 = 0
+    while k0 < k_total:
+        idx = flying[:, k0:k0 + SAMPLES_PER_CHUNK].any(1).nonzero().squeeze(1)
+        step = max(1, min(SAMPLES_PER_CHUNK, PAIR_SAMPLES_PER_CHUNK // max(1, idx.numel() ** 2)))
+        if idx.numel() > 1:
+            sl = slice(k0, k0 + step)
+            d = masked_pairwise_distances(pos[idx, sl, 0], pos[idx, sl, 1], flying[idx, sl])  # (a, a, t)
+            m, k = d.min(-1)  # the first sample at the minimum
+            rows, cols = idx.unsqueeze(1), idx.unsqueeze(0)
+            better = m < best[rows, cols]  # strictly: an earlier chunk's sample wins a tie
+            best[rows, cols] = torch.where(better, m, best[rows, cols])
+            best_k[rows, cols] = torch.where(better, k + k0, best_k[rows, cols])
+        k0 += step
+    return best, best_k
+
+
 def compute_metrics(
     traj: Trajectory,
     ids: tuple[str, ...],
@@ -111,18 +143,12 @@ def compute_metrics(
     # separation between aircraft both flying; an aircraft's arrival sample still counts
     flying = active.clone()
     flying[:, 1:] |= active[:, :-1]
-    masked = masked_pairwise_distances(pos[..., 0], pos[..., 1], flying)  # (A, A, K+1), inf unless both fly
-    min_sep = float(masked.min()) if n > 1 else float("inf")
-    limit = (radii_nm.double().unsqueeze(1) + radii_nm.double().unsqueeze(0)).unsqueeze(-1)
-    events = []
-    for i in range(n):
-        for j in range(i + 1, n):
-            close = masked[i, j] < limit[i, j, 0]
-            if close.any():
-                k = int(masked[i, j].argmin())
-                events.append(
-                    {"pair": [ids[i], ids[j]], "t_min": float(times[k]), "distance_nm": float(masked[i, j, k])}
-                )
+    closest, when = closest_approaches(pos, flying)  # (A, A) each
+    min_sep = float(closest.min()) if n > 1 else float("inf")
+    limit = radii_nm.double().unsqueeze(1) + radii_nm.double().unsqueeze(0)
+    pi, pj = (closest < limit).triu(1).nonzero().t()  # by (i, j)
+    events = [{"pair": [ids[i], ids[j]], "t_min": float(times[when[i, j]]), "distance_nm": float(closest[i, j])}
+              for i, j in zip(pi.tolist(), pj.tolist())]
 
     lo, hi = speed_limits_kt
     flown_speed = speed[active]
