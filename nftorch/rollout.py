@@ -236,6 +236,22 @@ class Trajectory:
         return Trajectory(self.states[:, :, : n_steps + 1], self.inputs[:, :, :n_steps], self.active[:, :, : n_steps + 1],
                           self.goals[:, :, :n_seg], self.dt, self.steps_per_segment, self.length_scale_nm)
 
+    def scatter(self, index: torch.Tensor, n_aircraft: int, state: torch.Tensor, goals: torch.Tensor) -> "Trajectory":
+        """This trajectory of the aircraft ``index`` (``(P,)`` long) of an ``n_aircraft`` scenario, as the
+        scenario's: the others frozen at ``state`` (``(A, 4)`` internal), not flying, without inputs, with
+        ``goals`` (``(A, 3)``) in every segment; the batch is this one's."""
+        batch, _, samples, _ = self.states.shape
+        segments = self.goals.shape[2]
+        states = state.to(self.states).expand(batch, -1, -1).unsqueeze(2).expand(-1, -1, samples, -1).clone()
+        states[:, index] = self.states
+        inputs = self.inputs.new_zeros((batch, n_aircraft, *self.inputs.shape[2:]))
+        inputs[:, index] = self.inputs
+        active = self.active.new_zeros((batch, n_aircraft, samples))
+        active[:, index] = self.active
+        full_goals = goals.to(self.goals).expand(batch, -1, -1).unsqueeze(2).expand(-1, -1, segments, -1).clone()
+        full_goals[:, index] = self.goals
+        return Trajectory(states, inputs, active, full_goals, self.dt, self.steps_per_segment, self.length_scale_nm)
+
     def arrival_step(self, entry_step: torch.Tensor | None = None) -> torch.Tensor:
         """``(B, A)`` index of the first inactive sample, ``K + 1`` for aircraft never arriving; with
         ``entry_step`` (``(A,)`` or ``(B, A)``, the sample each aircraft enters at), the first inactive

@@ -49,7 +49,7 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -343,6 +343,14 @@ class Scenario:
     def cooperative_mask(self, device: Any = None) -> torch.Tensor:
         """``(A,)`` bool: True for aircraft that fly the ground's plans."""
         return torch.tensor([a.cooperative for a in self.aircraft], dtype=torch.bool, device=device)
+
+    def subset(self, index: Sequence[int] | torch.Tensor) -> "Scenario":
+        """The scenario of the aircraft ``index`` (in that order) alone: their own start, destination,
+        radius, speed, limits, type, entry and cooperation; the name, workspace, envelope and the
+        scenario's acceleration limit are this one's."""
+        idx = index.tolist() if isinstance(index, torch.Tensor) else list(index)
+        return Scenario(self.name, self.workspace_radius_nm, tuple(self.aircraft[k] for k in idx),
+                        self.speed_limits_kt, self.accel_limit_kt_s)
 
     @property
     def has_entries(self) -> bool:

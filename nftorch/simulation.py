@@ -236,6 +236,15 @@ def initial_state(scenario: Scenario, dtype: torch.dtype = torch.float64, device
     return state_to_internal(scenario.initial_state(dtype=dtype, device=device), scenario.workspace_radius_nm)[None]
 
 
+def flying_in_chunk(active: torch.Tensor | None, entry_step: torch.Tensor, n_steps: int) -> torch.Tensor:
+    """``(A,)`` bool: the aircraft a rollout of ``n_steps`` substeps from ``active`` (``(1, A)``, or None:
+    everyone not entering later is in the air) with ``entry_step`` (``(A,)``, counted from its start)
+    moves: those in the air at its start and those entering within it. The others stay where they are,
+    out of every field and filter, so a rollout of these alone flies them the same."""
+    now = (entry_step <= 0) if active is None else (active[0] & (entry_step <= 0))
+    return now | ((entry_step > 0) & (entry_step <= n_steps))
+
+
 def concat_trajectories(parts: list[Trajectory]) -> Trajectory:
     """Join consecutive trajectories (each starting where the previous ended) into one."""
     first = parts[0]
@@ -283,7 +292,9 @@ def simulate(
     Each aircraft enters the air at its ``enter_min`` (at its start state; before it, it is frozen
     there and neither flies nor is sensed); an entry at or after ``minutes`` is refused
     (:class:`~nftorch.errors.ScenarioError`). Stops at ``minutes`` or when every aircraft has entered
-    and arrived, whichever is first.
+    and arrived, whichever is first. With entries, each chunk is rolled out on the aircraft in the air
+    or entering in it alone (:func:`flying_in_chunk`; the others are frozen, out of every field), so a
+    day of traffic costs what the traffic in the air costs; the flight is the same up to summation order.
     """
     if not (isinstance(minutes, (int, float)) and math.isfinite(minutes) and minutes > 0):
         raise ConfigError(f"minutes must be a positive number, got {minutes!r}")
@@ -307,8 +318,17 @@ def simulate(
         for c in chunks:
             n_steps = min(steps_per_chunk, total_steps - c * steps_per_chunk)
             k0 = c * steps_per_chunk
-            part = rollout(loop, state, goals, 1, n_steps, active0=active,
-                           entry_step=None if entries is None else entries - k0)
+            fly = None if entries is None else flying_in_chunk(active, entries - k0, n_steps)
+            if fly is None or bool(fly.all()):
+                part = rollout(loop, state, goals, 1, n_steps, active0=active,
+                               entry_step=None if entries is None else entries - k0)
+            else:  # only the aircraft in the air or entering in this chunk: the others are frozen, out of every field
+                idx = fly.nonzero().squeeze(1)
+                sub = hold_speed(build_closed_loop(scenario.subset(idx), model, dtype), False)
+                part = rollout(sub, state[:, idx], goals[:, idx], 1, n_steps,
+                               active0=None if active is None else active[:, idx],
+                               entry_step=(entries - k0)[idx]).scatter(idx, scenario.n_aircraft, state[0],
+                                                                        loop.destinations)
             check_finite(part, scenario.ids, where="simulate", start_time_min=k0 * model.dt_min)
             parts.append(part)
             state, active = part.states[:, :, -1], part.active[:, :, -1]
