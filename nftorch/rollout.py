@@ -173,6 +173,20 @@ class ClosedLoop:
     def n_aircraft(self) -> int:
         return int(self.radii.shape[0])
 
+    def select(self, index: torch.Tensor) -> "ClosedLoop":
+        """This loop for the aircraft ``index`` (``(P,)`` long, in that order) alone: every per-aircraft
+        tensor (radii, destinations, per-aircraft speed bounds, acceleration limits, filed speeds, own
+        routes) sliced, the rest shared."""
+        n = self.n_aircraft
+
+        def pick(v):
+            return v[index] if isinstance(v, torch.Tensor) and v.dim() >= 1 and v.shape[0] == n else v
+
+        return replace(self, radii=self.radii[index], destinations=self.destinations[index],
+                       speed_range=None if self.speed_range is None else tuple(pick(v) for v in self.speed_range),
+                       accel_max=pick(self.accel_max), filed_speed=pick(self.filed_speed),
+                       own_route=pick(self.own_route))
+
     def to(self, device=None, dtype=None) -> "ClosedLoop":
         return replace(
             self, radii=self.radii.to(device=device, dtype=dtype), destinations=self.destinations.to(device, dtype)

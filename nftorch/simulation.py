@@ -293,8 +293,10 @@ def simulate(
     there and neither flies nor is sensed); an entry at or after ``minutes`` is refused
     (:class:`~nftorch.errors.ScenarioError`). Stops at ``minutes`` or when every aircraft has entered
     and arrived, whichever is first. With entries, each chunk is rolled out on the aircraft in the air
-    or entering in it alone (:func:`flying_in_chunk`; the others are frozen, out of every field), so a
-    day of traffic costs what the traffic in the air costs; the flight is the same up to summation order.
+    or entering in it alone (:func:`flying_in_chunk`, :meth:`~nftorch.rollout.ClosedLoop.select`; the
+    others are frozen, out of every field), so a day of traffic costs what the traffic in the air costs.
+    The flight is the same up to floating-point summation order, which the on-board layer's thresholds
+    can amplify over hours (docs/model.md, "Entries over time").
     """
     if not (isinstance(minutes, (int, float)) and math.isfinite(minutes) and minutes > 0):
         raise ConfigError(f"minutes must be a positive number, got {minutes!r}")
@@ -324,8 +326,7 @@ def simulate(
                                entry_step=None if entries is None else entries - k0)
             else:  # only the aircraft in the air or entering in this chunk: the others are frozen, out of every field
                 idx = fly.nonzero().squeeze(1)
-                sub = hold_speed(build_closed_loop(scenario.subset(idx), model, dtype), False)
-                part = rollout(sub, state[:, idx], goals[:, idx], 1, n_steps,
+                part = rollout(loop.select(idx), state[:, idx], goals[:, idx], 1, n_steps,
                                active0=None if active is None else active[:, idx],
                                entry_step=(entries - k0)[idx]).scatter(idx, scenario.n_aircraft, state[0],
                                                                         loop.destinations)

@@ -43,3 +43,27 @@ def test_flying_in_chunk() -> None:
     assert simulation.flying_in_chunk(None, entry, 10).tolist() == [True, True, True, True, False]
     active = torch.tensor([[True, False, False, False, False]])  # the second has arrived
     assert simulation.flying_in_chunk(active, entry, 10).tolist() == [True, False, True, True, False]
+
+
+def test_the_mpc_plant_flies_each_segment_on_the_aircraft_flying_in_it(monkeypatch) -> None:
+    import nftorch.planner.runner as runner
+    from nftorch import MPCConfig, MPCPlanner
+
+    sc = flow(20.0)
+    cfg = MPCConfig(seed=0, max_minutes=18.0, horizon=3).with_options(samples=8)
+    sizes = []
+    real_rollout = runner.rollout
+
+    def spy(loop, *args, **kwargs):
+        sizes.append(loop.n_aircraft)
+        return real_rollout(loop, *args, **kwargs)
+
+    monkeypatch.setattr(runner, "rollout", spy)
+    part = MPCPlanner(cfg).run(sc, progress=False)
+    assert sizes[0] < sc.n_aircraft  # the first segment flies those in the air and entering in it
+    monkeypatch.setattr(runner, "flying_in_chunk", lambda active, entry, n: None)
+    whole = MPCPlanner(cfg).run(sc, progress=False)
+    torch.testing.assert_close(part.trajectory.states, whole.trajectory.states, rtol=0, atol=1e-12)
+    assert torch.equal(part.trajectory.active, whole.trajectory.active)
+    assert torch.equal(part.trajectory.goals, whole.trajectory.goals)
+    assert part.metrics.arrival_time_min == whole.metrics.arrival_time_min

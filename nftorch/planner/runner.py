@@ -31,7 +31,7 @@ from ..faults import Fault, GroundLink, parse_fault
 from ..metrics import Metrics, scenario_metrics
 from ..rollout import ClosedLoop, Trajectory, check_finite, fallback_flight, hold_speed, rollout
 from ..scenario import Scenario
-from ..simulation import concat_trajectories, entry_steps, initial_state
+from ..simulation import concat_trajectories, entry_steps, flying_in_chunk, initial_state
 from ..units import NOMINAL_SPEED_KT
 from ..wind import WindConfig, WindField
 from .config import MPCConfig
@@ -185,9 +185,16 @@ def run_closed_loop(
             fresh = link.age == 0
             flown = (hold_speed(plant, fresh) if info.speed_hold
                      else fallback_flight(plant, info.plain_field or not bool(fresh.all())))
+            fly = None if entering is None else flying_in_chunk(active.unsqueeze(0), entering, cfg.steps_per_segment)
             with torch.inference_mode():
-                part = rollout(flown, state.unsqueeze(0), goals_now[None, :, None, :], 1,
-                               cfg.steps_per_segment, active.unsqueeze(0), entry_step=entering)
+                if fly is None or bool(fly.all()):
+                    part = rollout(flown, state.unsqueeze(0), goals_now[None, :, None, :], 1,
+                                   cfg.steps_per_segment, active.unsqueeze(0), entry_step=entering)
+                else:  # the aircraft in the air or entering in this segment alone, as simulate flies them
+                    idx = fly.nonzero().squeeze(1)
+                    part = rollout(flown.select(idx), state[idx].unsqueeze(0), goals_now[idx][None, :, None, :], 1,
+                                   cfg.steps_per_segment, active[idx].unsqueeze(0),
+                                   entry_step=entering[idx]).scatter(idx, scenario.n_aircraft, state, goals_now)
             try:
                 check_finite(part, scenario.ids, where=f"MPC step {step}", start_time_min=t_min)
             except NumericalError as exc:
