@@ -90,6 +90,10 @@ CASES = [
          contains=(("table.md", "## Census of the flattened snapshots"),)
          + tuple(("table.md", f"| {w} | 3 |") for w in ("straight", "nftorch", "field alone")), slow=True,
          needs="traffic"),
+    Case("experiments/recorded_day.py", ("--quick", "--out", "{out}"),
+         ("table.md", "results.json", "day_tracks.png", "day_in_air.png", "scenarios/fl380/*.json"),
+         contains=tuple(("table.md", f"| {s} | {w} |") for s in ("flat", "fl380") for w in ("recorded", "onboard", "nftorch")),
+         slow=True, needs="traffic"),
 ]
 
 
