@@ -168,3 +168,19 @@ def test_cli_window(tmp_path, capsys) -> None:
     for bad in (["--at", FROM, "--from", FROM, "--to", TO], ["--from", FROM], ["--to", TO], []):
         assert cli.main(["import-adsb", str(path), "--out", str(out)] + bad) == 2
         one_error_line(capsys.readouterr().err, "--at TIME", "--from T1", "--to T2")
+
+
+def test_a_seeded_fraction_is_non_cooperative(tmp_path) -> None:
+    flights = [flight(f"a{k:05d}", -60.0 + 12.0 * k, -40.0 + 8.0 * k, 90.0, minutes=(-5.0, 60.0)) for k in range(10)]
+    path = recording(tmp_path, *flights)
+    win = window(tmp_path, path, non_cooperative=0.2, seed=3)
+    free = [a.id for a in win.scenario.aircraft if not a.cooperative]
+    assert len(free) == 2 and win.scenario.name == NAME + "-nc20"
+    assert free == [f.id for f in win.flights if not f.cooperative]
+    again = window(tmp_path, path, non_cooperative=0.2, seed=3)
+    other = window(tmp_path, path, non_cooperative=0.2, seed=4)
+    assert [a.id for a in again.scenario.aircraft if not a.cooperative] == free
+    assert [a.id for a in other.scenario.aircraft if not a.cooperative] != free
+    assert json.loads(win.paths["metadata"].read_text())["non_cooperative"] == 0.2
+    with pytest.raises(ConfigError, match="in \\[0, 1\\]"):
+        window(tmp_path, path, non_cooperative=1.5)

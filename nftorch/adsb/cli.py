@@ -26,6 +26,10 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "T1 and T2 (times as --at takes one), each entering where and when it entered in level "
                         "flight, its destination where it left or where it was at T2 (--horizon is not used)")
     p.add_argument("--to", dest="end", metavar="T2", help="the end of the --from window")
+    p.add_argument("--non-cooperative", type=float, default=0.0, metavar="FRACTION",
+                   help="with --from/--to: this fraction of the aircraft are cooperative: false (they fly straight at "
+                        "their destination whatever the others do), chosen by --seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the --non-cooperative choice (default 0)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--layer", nargs=2, type=int, default=[340, 380], metavar=("FL_LO", "FL_HI"),
                    help="altitude layer in flight levels, both included (default 340 380)")
@@ -61,14 +65,17 @@ def run(args: argparse.Namespace) -> int:
     windowed = args.start is not None or args.end is not None
     if windowed == (args.at is not None) or (windowed and (args.start is None or args.end is None)):
         raise ConfigError("import-adsb: give either --at TIME or both --from T1 and --to T2")
+    if args.non_cooperative and not windowed:
+        raise ConfigError("import-adsb: --non-cooperative needs --from and --to")
     options = dict(layer=tuple(args.layer), radius_nm=args.radius, center=args.center, min_lead_min=args.min_lead)
+    window_options = dict(options, non_cooperative=args.non_cooperative, seed=args.seed)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ADSBWarning)
         if windowed and args.by_level:
-            by_level = import_adsb_window_by_level(args.source, args.start, args.end, args.out, **options)
+            by_level = import_adsb_window_by_level(args.source, args.start, args.end, args.out, **window_options)
             snaps = [by_level[level] for level in sorted(by_level)]
         elif windowed:
-            snaps = [import_adsb_window(args.source, args.start, args.end, args.out, **options)]
+            snaps = [import_adsb_window(args.source, args.start, args.end, args.out, **window_options)]
         elif args.by_level:
             by_level = import_adsb_by_level(args.source, args.at, args.out, horizon_min=args.horizon, **options)
             snaps = [s for level in sorted(by_level) for s in by_level[level]]

@@ -62,6 +62,7 @@ class FlightStay:
     enter_min: float  # minutes after T1
     destination_min: float  # minutes after T1
     reason: str  # "left layer", "left workspace", "recording ends", "window ends"
+    cooperative: bool = True
     destination_reason: str = ""  # the same, under the snapshot metadata's name
 
     def __post_init__(self) -> None:
@@ -74,6 +75,8 @@ class Window(Snapshot):
     ``recorded`` and the files as for :class:`~nftorch.adsb.snapshot.Snapshot`, times from ``T1``."""
 
     end: object = None  # pandas Timestamp (UTC)
+    non_cooperative: float = 0.0  # the fraction made cooperative: false, chosen by seed
+    seed: int = 0
 
     def most_in_the_air(self) -> int:
         """The most aircraft in the air at once (from their entries and destinations' recorded times)."""
@@ -87,6 +90,7 @@ class Window(Snapshot):
     def metadata(self) -> dict:
         meta = super().metadata()
         meta.update({"time_end_utc": self.end.isoformat(), "grid_min": GRID_MIN, "min_stay_min": MIN_STAY_MIN,
+                     "non_cooperative": self.non_cooperative, "non_cooperative_seed": self.seed,
                      "entries": "each flight enters where and when it entered the layer and workspace in level "
                                 "flight; its destination is where it left them, its recording ended or the window "
                                 "closed (nftorch.adsb.day)"})
@@ -169,10 +173,17 @@ def _position_at(route: np.ndarray, t_min: float) -> tuple[float, float] | None:
     return float(np.interp(t_min, route[:, 0], route[:, 1])), float(np.interp(t_min, route[:, 0], route[:, 2]))
 
 
-def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None = None) -> Window:
+def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None = None,
+                non_cooperative: float = 0.0, seed: int = 0) -> Window:
     """The scenario of ``recording`` from ``t1`` to ``t2`` (pandas Timestamps, UTC) in ``sector``
-    (module docstring). ConfigError if the window is empty or outside the recording;
-    :class:`~nftorch.adsb.snapshot.NoAircraftError` if no flight qualifies."""
+    (module docstring). ``non_cooperative``: the fraction of its aircraft made ``cooperative: false``
+    (``round(fraction N)`` of them, a permutation seeded by ``seed``; they fly straight at their
+    destination at their filed speed, docs/model.md). ConfigError if the window is empty or outside
+    the recording or the fraction is not in [0, 1]; :class:`~nftorch.adsb.snapshot.NoAircraftError` if
+    no flight qualifies."""
+    if isinstance(non_cooperative, bool) or not (isinstance(non_cooperative, (int, float))
+                                                  and 0.0 <= non_cooperative <= 1.0):
+        raise ConfigError(f"non-cooperative fraction must be in [0, 1], got {non_cooperative!r:.60}")
     vectors = recording.vectors
     first, last = vectors.span
     fmt = "%Y-%m-%dT%H:%M:%SZ"
@@ -182,7 +193,7 @@ def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None =
         raise ConfigError(f"{vectors.source}: the window {t1:{fmt}} to {t2:{fmt}} is outside the recording "
                           f"({first:{fmt}} to {last:{fmt}})")
     s1, s2 = t1.value / 1e9, t2.value / 1e9
-    label = name or window_name(vectors.name, t1, t2)
+    label = name or window_name(vectors.name, t1, t2) + (f"-nc{100.0 * non_cooperative:g}" if non_cooperative else "")
     found = []  # (flight, its grid, entry, destination, reason) for every stay
     for i in np.flatnonzero((recording.last >= s1) & (recording.first <= s2)):
         f = recording.flights[i]
@@ -236,7 +247,9 @@ def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None =
         raise NoAircraftError(f"{vectors.source}: no aircraft left between {t1:{fmt}} and {t2:{fmt}} in "
                               f"{sector.describe()}")
     recorded, flights, aircraft, speeds = {}, [], [], []
-    for n, route in kept:
+    free = np.zeros(len(kept), dtype=bool)
+    free[np.random.default_rng([int(seed), 36, 2]).permutation(len(kept))[:round(non_cooperative * len(kept))]] = True
+    for (n, route), own in zip(kept, free):
         f, grid, entry, end, reason = found[n]
         alt = float(grid[5][entry])
         start, stop = route[0], route[-1]
@@ -244,16 +257,16 @@ def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None =
         speeds.append(route[:, 4])
         aircraft.append(Aircraft(ids[n], float(start[1]), float(start[2]), float(start[3]), float(start[4]),
                                  float(stop[1]), float(stop[2]), float(stop[3]), sector.protected_radius_nm,
-                                 enter_min=round(float(start[0]), 6)))
+                                 enter_min=round(float(start[0]), 6), cooperative=not bool(own)))
         flights.append(FlightStay(ids[n], f.icao24, f.callsign, round(alt, 1), round(float(start[0]), 4),
-                                  round(float(stop[0]), 4), reason))
+                                  round(float(stop[0]), 4), reason, not bool(own)))
     allspeeds = np.concatenate(speeds)
     d_lo, d_hi = DEFAULT_SPEED_LIMITS_KT
     limits = (min(d_lo, math.floor(allspeeds.min())), max(d_hi, math.ceil(allspeeds.max())))
     scenario = Scenario(label, sector.radius_nm, tuple(aircraft), speed_limits_kt=limits)
     dropped = tuple(mismatched + overlaps + imminent)
     return Window(scenario, t1, sector, recorded, tuple(flights), dropped, limits != DEFAULT_SPEED_LIMITS_KT,
-                  vectors.source, end=t2)
+                  vectors.source, end=t2, non_cooperative=float(non_cooperative), seed=int(seed))
 
 
 def _closest_after(route: np.ndarray, other: np.ndarray, t_in: float, minutes: float) -> tuple[float, float]:

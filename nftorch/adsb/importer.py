@@ -100,12 +100,13 @@ def _sector(vectors: StateVectors, layer, radius_nm, center, horizon_min, protec
 
 def window(source: str | os.PathLike | StateVectors, start, end, *, layer: Sequence[int] = DEFAULT_LAYER_FL,
            radius_nm: float = DEFAULT_RADIUS_NM, center: Sequence[float] | None = None,
-           protected_radius_nm: float = 2.5, min_lead_min: float = MIN_LEAD_MIN) -> Window:
+           protected_radius_nm: float = 2.5, min_lead_min: float = MIN_LEAD_MIN, non_cooperative: float = 0.0,
+           seed: int = 0) -> Window:
     """The window of ``source`` from ``start`` to ``end`` (see :func:`import_adsb_window`), not written."""
     vectors = source if isinstance(source, StateVectors) else load_state_vectors(source)
     sector = _sector(vectors, layer, radius_nm, center, DEFAULT_HORIZON_MIN, protected_radius_nm, min_lead_min)
     t1, t2 = (_one_time(value, vectors, option) for value, option in ((start, "--from"), (end, "--to")))
-    return take_window(Recording(vectors, sector.plane), t1, t2, sector)
+    return take_window(Recording(vectors, sector.plane), t1, t2, sector, non_cooperative=non_cooperative, seed=seed)
 
 
 def import_adsb_window(source: str | os.PathLike, start, end, out: str | os.PathLike, *,
@@ -115,7 +116,8 @@ def import_adsb_window(source: str | os.PathLike, start, end, out: str | os.Path
     (:mod:`nftorch.adsb.day`): each flight enters where and when it entered in level flight, its
     destination is where it left, its recording ended or the window closed. ``layer``,
     ``radius_nm``, ``center``, ``protected_radius_nm`` and ``min_lead_min`` as for :func:`import_adsb`
-    (the lead is counted from each entry). Returns the written window (``.scenario``, ``.recorded``,
+    (the lead is counted from each entry); ``non_cooperative`` the fraction of aircraft made
+    ``cooperative: false``, chosen by ``seed`` (:func:`~nftorch.adsb.day.take_window`). Returns the written window (``.scenario``, ``.recorded``,
     ``.paths``); the aircraft left out are listed in an :class:`ADSBWarning`."""
     found = window(source, start, end, **kwargs)
     write_snapshot(found, out, recorded=write_recorded)
