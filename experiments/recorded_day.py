@@ -68,6 +68,11 @@ class Args:
     """also fly each flight level apart (as flown: aircraft on different levels are vertically separated)"""
     ways: str = ",".join(WAYS)
     """ways to fly each scenario (comma-separated: recorded, onboard, nftorch)"""
+    non_cooperative: float = 0.0
+    """fraction of the aircraft made cooperative: false (import-adsb --non-cooperative; chosen by --nc-seed):
+    they fly straight at their destination whatever the others do, and the others must keep clear"""
+    nc_seed: int = 0
+    """seed of the non-cooperative choice"""
     seed: int = 0
     """planner seed"""
     samples: int = 0
@@ -250,11 +255,13 @@ def main(argv=None) -> int:
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ADSBWarning)
+        nc = dict(non_cooperative=args.non_cooperative, seed=args.nc_seed)
         windows = {"flat": import_adsb_window(args.source, args.start, args.end, out / "scenarios",
-                                              layer=(args.layer_lo, args.layer_hi))}
+                                              layer=(args.layer_lo, args.layer_hi), **nc)}
         if args.levels:  # --quick: the top level only
             by_level = import_adsb_window_by_level(args.source, args.start, args.end, out / "scenarios",
-                                                   layer=(args.layer_hi if args.quick else args.layer_lo, args.layer_hi))
+                                                   layer=(args.layer_hi if args.quick else args.layer_lo, args.layer_hi),
+                                                   **nc)
             windows.update({f"fl{level}": w for level, w in sorted(by_level.items())})
     notes = [" ".join(str(w.message).split()) for w in caught if issubclass(w.category, ADSBWarning)]
 
@@ -287,7 +294,9 @@ def main(argv=None) -> int:
     commit = git_commit()
     table = [table_row(name, way, r) for name, res in results.items() for way, r in res["runs"].items()]
     lines = [f"# A recorded day: {args.source} {args.start} to {args.end}", "",
-             f"FL{args.layer_lo}-FL{args.layer_hi} flattened (`flat`) and by flight level, 300 nm workspace; planner "
+             f"FL{args.layer_lo}-FL{args.layer_hi} flattened (`flat`) and by flight level, 300 nm workspace"
+             + (f", {100 * args.non_cooperative:g} % of the aircraft non-cooperative (seed {args.nc_seed}: they fly "
+                "straight at their destination)" if args.non_cooperative else "") + "; planner "
              f"`MPCConfig` (samples {cfg.search.samples}, seed {cfg.seed}); nftorch commit {commit}"
              + (" (quick budget)" if args.quick else "") + ".", "",
              markdown_table(HEAD, table), "",
