@@ -117,18 +117,7 @@ class PlannedSubset:
         i, n = self.index, self.n_aircraft
         full_z = torch.full((n, *z.shape[1:]), NOMINAL_Z, dtype=z.dtype, device=z.device)
         full_z[i] = z
-        dtype = predicted.states.dtype
-        samples, segments = predicted.states.shape[2], predicted.goals.shape[2]
-        states = state.to(dtype).unsqueeze(1).expand(-1, samples, -1).clone().unsqueeze(0)  # frozen
-        states[0, i] = predicted.states[0]
-        inputs = predicted.inputs.new_zeros((1, n, *predicted.inputs.shape[2:]))
-        inputs[0, i] = predicted.inputs[0]
-        active = torch.zeros((1, n, samples), dtype=torch.bool, device=predicted.active.device)
-        active[0, i] = predicted.active[0]
-        goals = destinations.to(predicted.goals).unsqueeze(1).expand(-1, segments, -1).clone().unsqueeze(0)
-        goals[0, i] = predicted.goals[0]
-        return full_z, Trajectory(states, inputs, active, goals, predicted.dt, predicted.steps_per_segment,
-                                  predicted.length_scale_nm)
+        return full_z, predicted.scatter(i, n, state, destinations)
 
 
 #: the ``z`` of every goal of the nominal plan (mid range, on the bearing to the destination): the first
@@ -149,9 +138,7 @@ def planned_subset(scenario: Scenario, active: "torch.Tensor | Announced | None"
     if bool(planned.all()):
         return None
     index = planned.nonzero().squeeze(-1)
-    acs = scenario.aircraft
-    sub = Scenario(scenario.name, scenario.workspace_radius_nm, tuple(acs[k] for k in index.tolist()),
-                   scenario.speed_limits_kt, scenario.accel_limit_kt_s) if index.numel() else None
+    sub = scenario.subset(index) if index.numel() else None
     return PlannedSubset(index, sub, scenario.n_aircraft)
 
 
