@@ -2,9 +2,13 @@
 a headless BlueSky run of a scenario in a subprocess.
 
 One job per module: :mod:`~nftorch.bsky.mapping` (mapping and ISA formulas), :mod:`~nftorch.bsky.scn`
-(stack commands, ``.scn`` text and the ``export-scn`` command), :mod:`~nftorch.bsky.runner` (the run in a
-child process, read back as a trajectory) and :mod:`~nftorch.bsky.worker` (the child process itself).
-The names below are re-exported here.
+(stack commands, ``.scn`` text and the ``export-scn`` command), :mod:`~nftorch.bsky.scn_import` (BlueSky
+``.scn`` files in: ``import-scn``), :mod:`~nftorch.bsky.super` (BlueSky's ``SYN SUPER`` geometry, the
+built-in ``super-N``), :mod:`~nftorch.bsky.runner` (the run in a child process, read back as a
+trajectory), :mod:`~nftorch.bsky.worker` (the child process itself), :mod:`~nftorch.bsky.plugin` and
+:mod:`~nftorch.bsky.reso` (nftorch as BlueSky's ``RESO NFTORCH``: the controller and installer, and the
+``ConflictResolution`` subclass) and :mod:`~nftorch.bsky.gym` (nftorch as the policy of BlueSky-Gym's
+conflict-resolution environments). The names below are re-exported here.
 
 Importing this module needs neither BlueSky nor its dependencies; only :func:`run_bluesky` does,
 and it runs BlueSky in a child process (BlueSky keeps global state, and may live in another
