@@ -129,22 +129,33 @@ def import_adsb_window_by_level(source: str | os.PathLike, start, end, out: str 
                                 write_recorded: bool = True, **kwargs) -> dict[int, Window]:
     """:func:`import_adsb_window` one flight level at a time into ``out/flL/`` (the levels as
     :func:`import_adsb_by_level` takes them; a level with no flight is skipped with a warning)."""
+    return _by_level(source, layer, step_fl, lambda vectors, level: window(vectors, start, end, layer=(level, level),
+                                                                       **kwargs),
+                     out, write_recorded, kwargs, f"between {start!s:.40} and {end!s:.40}")
+
+
+def _by_level(source, layer: Sequence[int], step_fl: int, take, out, write_recorded: bool, kwargs: dict,
+              when: str) -> dict:
+    """``take(vectors, level)`` (a snapshot, a list of them or a window) for every flight level of
+    ``layer``, each written into ``out/flL/``; the levels share the workspace centre (``kwargs["center"]``,
+    set to the recording's middle if absent); a level with no aircraft is skipped with an
+    :class:`ADSBWarning`, none at all is a :class:`NoAircraftError` naming ``when``."""
     lo, hi = _levels(layer, step_fl)
     vectors = load_state_vectors(source)
     if kwargs.get("center") is None:
         kwargs["center"] = default_center(vectors)
-    found: dict[int, Window] = {}
+    found: dict = {}
     for level in range(lo, hi + 1, step_fl):
         try:
-            win = window(vectors, start, end, layer=(level, level), **kwargs)
+            taken = take(vectors, level)
         except NoAircraftError as e:
-            warnings.warn(f"FL{level:03d} skipped: {e}", ADSBWarning, stacklevel=2)
+            warnings.warn(f"FL{level:03d} skipped: {e}", ADSBWarning, stacklevel=3)
             continue
-        write_snapshot(win, Path(out) / f"fl{level}", recorded=write_recorded)
-        found[level] = win
+        for item in taken if isinstance(taken, list) else [taken]:
+            write_snapshot(item, Path(out) / f"fl{level}", recorded=write_recorded)
+        found[level] = taken
     if not found:
-        raise NoAircraftError(f"{vectors.source}: no flight on any flight level of FL{lo:03d}-FL{hi:03d} "
-                              f"between {start!s:.40} and {end!s:.40}")
+        raise NoAircraftError(f"{vectors.source}: no aircraft on any flight level of FL{lo:03d}-FL{hi:03d} {when}")
     return found
 
 
@@ -226,21 +237,6 @@ def import_adsb_by_level(source: str | os.PathLike, at, out: str | os.PathLike, 
     200 ft off every level are in no snapshot. A level with no aircraft at any time is skipped with
     an :class:`ADSBWarning`; ``write_recorded`` and ``kwargs`` as for :func:`import_adsb`. Returns the snapshots by level.
     """
-    lo, hi = _levels(layer, step_fl)
-    vectors = load_state_vectors(source)
-    if kwargs.get("center") is None:
-        kwargs["center"] = default_center(vectors)
-    found: dict[int, list[Snapshot]] = {}
-    for level in range(lo, hi + 1, step_fl):
-        try:
-            snaps = snapshots(vectors, at, layer=(level, level), **kwargs)
-        except NoAircraftError as e:
-            warnings.warn(f"FL{level:03d} skipped: {e}", ADSBWarning, stacklevel=2)
-            continue
-        for snap in snaps:
-            write_snapshot(snap, Path(out) / f"fl{level}", recorded=write_recorded)
-        found[level] = snaps
-    if not found:
-        raise NoAircraftError(f"{vectors.source}: no aircraft on any flight level of FL{lo:03d}-FL{hi:03d} "
-                              f"at {at!r:.80}")
-    return found
+    return _by_level(source, layer, step_fl, lambda vectors, level: snapshots(vectors, at, layer=(level, level),
+                                                                          **kwargs),
+                     out, write_recorded, kwargs, f"at {at!r:.80}")
