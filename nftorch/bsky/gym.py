@@ -400,23 +400,13 @@ class NftorchPolicy(_TargetPolicy):
         import torch
 
         from ..rollout import rollout
-        from ..units import state_to_internal
 
         ctrl = self.controller
         step = ctrl._step
         R = ctrl.workspace_radius_nm
-        index = {cs: i for i, cs in enumerate(pic.ids)}
-        A = len(step.ids)
-        phys = torch.zeros(A, 4, dtype=torch.float64)
-        active = torch.zeros(A, dtype=torch.bool)
-        for k, cs in enumerate(step.ids):
-            i = index.get(cs)
-            if i is None:
-                continue
-            phys[k] = torch.tensor([pic.x_nm[i], pic.y_nm[i], math.radians(pic.heading_deg[i]), pic.tas_kt[i]],
-                                   dtype=torch.float64)
-            active[k] = cs not in ctrl._arrived
-        x0 = state_to_internal(phys, R)
+        x0, where = ctrl.step_state(pic)
+        active = torch.tensor([i is not None and cs not in ctrl._arrived for cs, i in zip(step.ids, where)],
+                              dtype=torch.bool)
         T_s = ctrl.config.sampling_time_min * 60.0
         seg = min(int((self.t_s - step.t_s + 1e-6) // T_s), step.goals.shape[1] - 1)
         K = int(math.ceil(h_s / dt_s - 1e-9))

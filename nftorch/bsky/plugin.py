@@ -251,6 +251,22 @@ class NftorchController:
         return self._planner
 
     # ------------------------------------------------------------------------------- update
+    def step_state(self, picture: "TrafficPicture") -> tuple:
+        """The internal ``(A, 4)`` state of the plan in force's aircraft read from ``picture`` (zeros for one
+        not in it) and, for each, its index in the picture (None if absent)."""
+        import torch
+
+        from ..units import state_to_internal
+
+        index = {cs: i for i, cs in enumerate(picture.ids)}
+        where = [index.get(cs) for cs in self._step.ids]
+        phys = torch.zeros(len(where), 4, dtype=torch.float64)
+        for k, i in enumerate(where):
+            if i is not None:
+                phys[k] = torch.tensor([picture.x_nm[i], picture.y_nm[i], math.radians(picture.heading_deg[i]),
+                                        picture.tas_kt[i]], dtype=torch.float64)
+        return state_to_internal(phys, self.workspace_radius_nm), where
+
     def update(self, t_s: float, picture: TrafficPicture, h_s: float) -> Commands:
         """The commands at simulation time ``t_s`` for the next ``h_s`` seconds.
 
@@ -267,7 +283,6 @@ class NftorchController:
 
         from ..errors import ScenarioError
         from ..rollout import rollout
-        from ..units import state_to_internal
 
         n = len(picture.ids)
         out = Commands(np.zeros(n, dtype=bool), np.zeros(n), np.zeros(n))
@@ -299,19 +314,11 @@ class NftorchController:
             return out
         # the on-board loop, one substep from BlueSky's state, with the goals of the segment in force
         R = self.workspace_radius_nm
-        index = {cs: i for i, cs in enumerate(picture.ids)}
-        A = len(step.ids)
-        phys = torch.zeros(A, 4, dtype=torch.float64)
-        active = torch.zeros(A, dtype=torch.bool)
-        for k, cs in enumerate(step.ids):
-            i = index.get(cs)
-            if i is None:
-                continue
-            phys[k] = torch.tensor([picture.x_nm[i], picture.y_nm[i], math.radians(picture.heading_deg[i]),
-                                    picture.tas_kt[i]], dtype=torch.float64)
-            ac = step.scenario.aircraft[k]
-            active[k] = bool(coop[i]) if ac.cooperative else bool(seen[i])
-        x0 = state_to_internal(phys, R)
+        x0, where = self.step_state(picture)
+        active = torch.zeros(len(step.ids), dtype=torch.bool)
+        for k, i in enumerate(where):
+            if i is not None:
+                active[k] = bool(coop[i]) if step.scenario.aircraft[k].cooperative else bool(seen[i])
         seg = min(int((t_s - step.t_s + 1e-6) // T_s), step.goals.shape[1] - 1)
         goals = step.goals[:, seg]
         with torch.inference_mode():
@@ -320,8 +327,7 @@ class NftorchController:
         frac = min(1.0, h_s / (step.flown.dt * 60.0))
         theta = s0[:, 2] + (s1[:, 2] - s0[:, 2]) * frac
         u_kt = (s0[:, 3] + (s1[:, 3] - s0[:, 3]) * frac) * 60.0 * R
-        for k, cs in enumerate(step.ids):
-            i = index.get(cs)
+        for k, i in enumerate(where):
             if i is None or not coop[i] or not step.scenario.aircraft[k].cooperative or not bool(active[k]):
                 continue
             out.controlled[i] = True
