@@ -12,8 +12,9 @@ import math
 
 import torch
 
-from .rollout import Trajectory
+
 from .scenario import Scenario
+from .rollout import Trajectory, entry_samples
 from .units import kt_to_nm_per_min
 
 
@@ -21,7 +22,9 @@ def fly_straight(scenario: Scenario, dt_min: float = 0.1, arrival_radius_nm: flo
                  max_minutes: float = 240.0) -> Trajectory:
     """Each aircraft turned onto the bearing of its destination and flown there at its initial
     speed; it has arrived (and leaves the sector) when within ``arrival_radius_nm``, as in the
-    closed loop. Returns a one-candidate :class:`Trajectory` ``(1, A, K + 1, ...)``."""
+    closed loop. An aircraft with an entry time waits at its start, not in the air, until the sample
+    it enters at (``round(enter_min / dt_min)``, as in the closed loop) and flies from there. Returns a
+    one-candidate :class:`Trajectory` ``(1, A, K + 1, ...)``."""
     r = scenario.workspace_radius_nm
     start = torch.tensor([[a.x_nm, a.y_nm] for a in scenario.aircraft], dtype=torch.float64)  # (A, 2)
     dest = torch.tensor([[a.dest_x_nm, a.dest_y_nm] for a in scenario.aircraft], dtype=torch.float64)
@@ -32,12 +35,15 @@ def fly_straight(scenario: Scenario, dt_min: float = 0.1, arrival_radius_nm: flo
                           torch.tensor([math.radians(a.heading_deg) for a in scenario.aircraft], dtype=torch.float64))
     unit = torch.stack((torch.cos(heading), torch.sin(heading)), -1)
     v = kt_to_nm_per_min(speed)  # nm/min
-    arrive_min = ((dist - arrival_radius_nm).clamp_min(0.0) / v)  # (A,)
-    n_steps = max(1, min(math.ceil(float(arrive_min.max()) / dt_min) + 1, round(max_minutes / dt_min)))
-    t = torch.arange(n_steps + 1, dtype=torch.float64) * dt_min  # (K+1,)
-    travelled = torch.minimum(v[:, None] * t, (dist - arrival_radius_nm).clamp_min(0.0)[:, None])  # (A, K+1)
+    arrive_min = ((dist - arrival_radius_nm).clamp_min(0.0) / v)  # (A,) time in the air
+    enter = entry_samples([a.enter_min for a in scenario.aircraft], dt_min)  # (A,) samples
+    n_steps = max(1, min(math.ceil(float((enter * dt_min + arrive_min).max()) / dt_min) + 1,
+                         round(max_minutes / dt_min)))
+    k = torch.arange(n_steps + 1, dtype=torch.float64)  # (K+1,)
+    flown = (k[None] - enter[:, None]) * dt_min  # (A, K+1) minutes since entry
+    travelled = torch.minimum(v[:, None] * flown.clamp_min(0.0), (dist - arrival_radius_nm).clamp_min(0.0)[:, None])
     pos = start[:, None] + travelled[..., None] * unit[:, None]  # (A, K+1, 2)
-    active = t[None] < arrive_min[:, None] - 1e-12
+    active = (flown >= 0.0) & (flown < arrive_min[:, None] - 1e-12)
     states = torch.cat((pos / r, heading[:, None, None].expand(-1, n_steps + 1, 1),
                         (v / r)[:, None, None].expand(-1, n_steps + 1, 1)), -1)
     goals = torch.cat((dest / r, heading[:, None]), -1)[:, None]  # (A, 1, 3)
