@@ -5,9 +5,11 @@
     python experiments/traffic_benchmark.py --sizes 2,8 --seeds-per-size 5 --planners straight,nftorch
     python experiments/traffic_benchmark.py --family dense --out /tmp/d   # the density family alone
     python experiments/traffic_benchmark.py --family dense --quick --planners nftorch,mvp-openap --out /tmp/d
+    python experiments/traffic_benchmark.py --family flows --planners straight,nftorch,mvp-openap \
+        --out experiments/results/flows                              # the flows block alone (issue 36)
 
-Two families of encounters, each with its own tables (``--family`` chooses which are flown: ``all``, the
-default, ``benchmark`` or ``dense``; the report covers every encounter of the options that has rows):
+Three families, each with its own tables (``--family`` chooses which are flown: ``all``, the default,
+``benchmark``, ``dense`` or ``flows``; the report covers every encounter of the options that has rows):
 
 * **The benchmark** (issue 13): ``traffic-N-sSEED`` (:func:`nftorch.scenario.traffic_encounter`) for every
   ``N`` of ``--sizes`` and ``--seeds-per-size`` seeds from ``--first-seed`` on (seeds never used to tune the
@@ -30,7 +32,17 @@ default, ``benchmark`` or ``dense``; the report covers every encounter of the op
   excess), then issue 33's targets (no more encounters with a loss than the flyable MVP, ``mvp-openap``,
   on the same encounters at every N; none up to N = 60).
 
-Resolvers (``--planners``, the same for both families):
+* **The flows block** (issue 36, "A sector in operation"; ``experiments/flows_block.py``): ``flow-D-sSEED``
+  (:mod:`nftorch.flow`: a 100 nm sector held at ``D`` aircraft per 10,000 nm^2 for 3 hours after a 30-min
+  warm-up) for every ``D`` of ``--flow-densities`` (5-30), ``--flow-seeds-per-density`` seeds from
+  ``--flow-first-seed`` (100 on: fresh) and every fraction of ``--flow-non-cooperative`` (0 and 20 %). Its
+  table gives per density the TU Delft metrics over the measurement window (conflicts and LoS per flight
+  hour, IPR, intrusion severity, DEP against the ``straight`` rows of the same flows), extra path and fuel,
+  plan time and the flyability figures, then issue 36's targets against ``mvp-openap``; ``flows.png`` plots
+  each against D, ``flows_plan_time.png`` plan time per step against the aircraft in the air. The
+  ``paper`` preset is not flown on flows.
+
+Resolvers (``--planners``, the same for every family):
 
     straight     the unresolved baseline: every aircraft straight to its destination at its initial speed
     nftorch      ``MPCPlanner(MPCConfig(...))``: the default planner
@@ -82,6 +94,7 @@ from matplotlib.figure import Figure
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import flows_block  # noqa: E402
 from common import explicit_options, fmt, level_name, level_of, markdown_table, parse_args  # noqa: E402
 
 PLANNERS = ("straight", "nftorch", "paper", "mvp", "mvp-openap")
@@ -100,7 +113,7 @@ MVP_LIMITS = {
                   "as TAS within the envelope (Mach 0.79 = 459.5 kt on top)",
 }
 #: what ``--family`` may choose
-FAMILIES = ("all", "benchmark", "dense")
+FAMILIES = ("all", "benchmark", "dense", "flows")
 #: the separation intrusion severity is measured against (nm): ``(5 nm - closest) / 5 nm``
 SEPARATION_NM = 5.0
 #: issue 33: no loss of separation at all in the density family up to this N
@@ -139,9 +152,19 @@ class Args:
     """seed of the first density-family encounter of every N (fresh: no run before used 7000-7009)"""
     dense_rings: str = "32,40,48"
     """ring-N encounters of the density family (comma-separated, empty for none)"""
+    flow_densities: str = "5,10,15,20,30"
+    """densities D (aircraft per 10,000 nm^2) of the flows block's flow-D-sSEED (issue 36; comma-separated,
+    empty for none)"""
+    flow_seeds_per_density: int = 5
+    """flows per density"""
+    flow_first_seed: int = 100
+    """seed of the first flow of every density (fresh: no flow seed was tuned on; flow-5-s1 was flown while
+    the flow planner was built)"""
+    flow_non_cooperative: str = "0,0.2"
+    """fractions of non-cooperative aircraft, each a set of the same flows (flow-D-sSEED-ncP; comma-separated)"""
     family: str = "all"
-    """which encounters to fly: all, benchmark (sizes, rings, recorded) or dense (the density family); the
-    report covers every encounter of the options that has rows"""
+    """which encounters to fly: all, benchmark (sizes, rings, recorded), dense (the density family) or flows
+    (the flows block); the report covers every encounter of the options that has rows"""
     planners: str = "straight,nftorch,paper,mvp,mvp-openap"
     """resolvers to run: straight, nftorch, paper, mvp (BlueSky MVP, no performance model), mvp-openap
     (BlueSky MVP with OpenAP: the flyable one)"""
@@ -175,6 +198,14 @@ def dense_names(args: Args) -> list[str]:
     names = [f"traffic-{n}-s{args.dense_first_seed + k}" for n in _ints(args.dense_sizes)
              for k in range(args.dense_seeds_per_size)]
     return names + [f"ring-{n}" for n in _ints(args.dense_rings)]
+
+
+def flow_names_of(args: Args) -> list[str]:
+    """The flows block's flows: flow-D-sSEED[-ncP] of --flow-densities, --flow-seeds-per-density and
+    --flow-non-cooperative."""
+    return flows_block.flow_names([float(v) for v in args.flow_densities.split(",") if v.strip()],
+                                  args.flow_seeds_per_density, args.flow_first_seed,
+                                  [float(v) for v in args.flow_non_cooperative.split(",") if v.strip()])
 
 
 def dense_group(name: str) -> tuple[int, int]:
@@ -351,10 +382,13 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
     started = time.perf_counter()
     extra: dict = {"vehicle": VEHICLE.get(planner)}
     delta = 2.0
+    flow = flows_block.is_flow(name)
+    minutes = flows_block.run_minutes(scenario, args.max_minutes) if flow else args.max_minutes
+    result = None
     if planner == "straight":
-        traj = fly_straight(scenario, max_minutes=args.max_minutes)
+        traj = fly_straight(scenario, max_minutes=minutes)
     elif planner in ("nftorch", "paper"):
-        config = planner_config(planner, args, seed)
+        config = planner_config(planner, replace(args, max_minutes=minutes), seed)
         delta = config.model.arrival_radius_nm
         result = MPCPlanner(config).run(scenario)
         traj = result.trajectory
@@ -366,7 +400,7 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
         nbs, why = _mvp_runner()
         if nbs is None:
             return {"encounter": name, "planner": planner, "skipped": why}
-        run = nbs.run_bluesky(scenario, "MVP", max_minutes=args.max_minutes, perf=MVP_PERF[planner])
+        run = nbs.run_bluesky(scenario, "MVP", max_minutes=minutes, perf=MVP_PERF[planner])
         traj = run.trajectory
         extra["perf_model"] = run.report.get("perf_model")
     else:
@@ -376,6 +410,8 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
     # the flyability figures of the audit, from the flown states (BlueSky's trajectories record no inputs)
     extra.update(max_accel_kt_s=metrics.max_accel_kt_s, max_bank_ratio=metrics.max_bank_ratio,
                  max_envelope_excess_kt=metrics.max_envelope_excess_kt, **fuel_fields(traj, scenario))
+    if flow:  # the sector metrics over the measurement window, and plan time against the aircraft in the air
+        extra.update(flows_block.flow_fields(traj, scenario, result))
     every = max(1, round(1.0 / traj.dt))
     pos = traj.positions_nm[0, :, ::every].double().numpy().astype(np.float32)
     act = traj.active[0, :, ::every].numpy()
@@ -808,9 +844,10 @@ def plot_tracks(rows: list[dict], planner: str, tracks_dir: Path, path: Path) ->
 
 def quick_budget(args: Args, argv: list[str]) -> Args:
     """``--quick``'s tiny budget; an option given explicitly in ``argv`` keeps its value."""
-    dense = args.family == "dense"
+    dense, flows = args.family == "dense", args.family == "flows"
     budget = {"sizes": "2,3", "seeds_per_size": 1, "rings": "", "recorded": "",
               "dense_sizes": "40" if dense else "", "dense_seeds_per_size": 1, "dense_rings": "",
+              "flow_densities": "1" if flows else "", "flow_seeds_per_density": 1, "flow_non_cooperative": "0",
               "samples": 16, "max_minutes": 30.0 if dense else 90.0,
               "planners": ",".join(p for p in args.planners.split(",") if p.strip() not in MVP_PERF)}
     given = explicit_options(Args, argv)
@@ -844,10 +881,13 @@ def main(argv=None) -> int:
     bench_names = list(dict.fromkeys(encounter_names(args) + recorded_names(
         args, out, may_import=not args.report_only and args.family != "dense")))
     dense = list(dict.fromkeys(dense_names(args)))
-    names = list(dict.fromkeys(bench_names + dense))
-    fly = {"all": names, "benchmark": bench_names, "dense": dense}[args.family]
+    flows = list(dict.fromkeys(flow_names_of(args)))
+    names = list(dict.fromkeys(bench_names + dense + flows))
+    fly = {"all": names, "benchmark": bench_names, "dense": dense, "flows": flows}[args.family]
     done = {(r["encounter"], r["planner"]) for r in load_rows(results)}
-    todo = [] if args.report_only else [(n, p) for n in fly for p in planners if (n, p) not in done]
+    # the paper preset is not flown on flows (it gets nobody home from N = 20 up in the benchmark)
+    todo = [] if args.report_only else [(n, p) for n in fly for p in planners if (n, p) not in done
+                                        and not (p == "paper" and flows_block.is_flow(n))]
     print(f"traffic: {len(fly)} encounters ({args.family}) x {len(planners)} resolvers, {len(todo)} runs to do "
           f"-> {out}", flush=True)
     started = time.perf_counter()
@@ -875,13 +915,13 @@ def main(argv=None) -> int:
     # each resolver over the encounters it has flown (a resolver may be run on a subset, e.g. the
     # paper preset with --seeds-per-size 3); where the sets differ, a second table compares them all on
     # the encounters every resolver has flown
-    in_bench, in_dense = set(bench_names), set(dense)
+    in_bench, in_dense, in_flows = set(bench_names), set(dense), set(flows)
     # a resolver with no rows in a family (not flown yet) is left out of its tables, and named
     def flown_by(wanted: set[str]) -> dict[str, list[dict]]:
         return {p: rs for p in planners if (rs := [r for r in rows if r["planner"] == p and r["encounter"] in wanted])}
 
-    rows_by, dense_by = flown_by(in_bench), flown_by(in_dense)
-    has_bench, has_dense = bool(rows_by), bool(dense_by)
+    rows_by, dense_by, flows_by = flown_by(in_bench), flown_by(in_dense), flown_by(in_flows)
+    has_bench, has_dense, has_flows = bool(rows_by), bool(dense_by), bool(flows_by)
 
     def family(keep) -> dict[str, list[dict]]:
         return {p: [r for r in rs if keep(r["encounter"])] for p, rs in rows_by.items()}
@@ -909,9 +949,11 @@ def main(argv=None) -> int:
                "below" if by_level else "every encounter")
     dense_what = (f"density family: sizes {args.dense_sizes or 'none'}, {args.dense_seeds_per_size} seeds per size "
                   f"from seed {args.dense_first_seed}, rings {args.dense_rings or 'none'}")
+    flows_what = (f"flows: densities {args.flow_densities or 'none'}, {args.flow_seeds_per_density} seeds per density "
+                  f"from seed {args.flow_first_seed}, non-cooperative fractions {args.flow_non_cooperative}")
     md = ["# Traffic benchmark", "",
           f"Command: `{cmd}` (sizes {args.sizes}, {args.seeds_per_size} seeds per size from seed {args.first_seed}; "
-          f"rings {args.rings or 'none'}; {recorded}; {dense_what}; "
+          f"rings {args.rings or 'none'}; {recorded}; {dense_what}; {flows_what}; "
           f"{args.samples} samples; cap {args.max_minutes:g} min). "
           f"Wall time of this invocation: {time.perf_counter() - started:.0f} s on {os.cpu_count()} cores "
           f"with {args.workers} workers."
@@ -960,6 +1002,25 @@ def main(argv=None) -> int:
             md += [f"Issue 33's targets (encounters with a loss of separation: no more than the flyable MVP's, "
                    f"mvp-openap, on the same encounters, at every N; none up to N = {CLEAN_UP_TO_N}):", ""]
             md += targets + [""]
+    if has_flows:
+        from nftorch.flow import measurement_window
+
+        t0, t1 = measurement_window()
+        md += [f"## Flows (issue 36; {flows_what.removeprefix('flows: ')})", "",
+               f"Each flow: the 100 nm sector of `flow-D-sSEED` (nftorch.flow; docs/sector.md) held at D aircraft per "
+               f"10,000 nm^2, counted from {t0:g} to {t1:g} min (the warm-up before is flown, not counted). Per "
+               f"density and resolver, summed over its flows: conflicts (state-based, 5 nm, 5 min look-ahead, each "
+               f"pair once per conflict, every resolver detected every {flows_block.DETECTION_INTERVAL_MIN:g} min) and "
+               "LoS per flight hour, IPR (pooled), intrusion severity over the LoS, DEP = conflicts / conflicts of "
+               "the same flows flown unresolved (straight) - 1 (pooled); closest approach and extra path (mean over "
+               "flows of each one's mean over its arrived aircraft) over the whole flight; mean in the air over "
+               "the window, most in the air at once. Non-cooperative aircraft fly straight to their exit; a LoS "
+               "between two of them is no resolver's and is shown apart.", "",
+               flows_block.table(flows_by), ""] + [line + "\n" for line in notes(list(flows_by), rows)] + unflown(flows_by)
+        flow_targets = flows_block.targets(flows_by)
+        if flow_targets:
+            md += ["Issue 36's targets (0 LoS and IPR 1.0 up to D = 20, fewer LoS than the flyable MVP at 30; DEP at "
+                   "most MVP's; extra path at most MVP's + 0.2 point):", ""] + flow_targets + [""]
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
     write_result_json(out / "summary.json", {
         "args": vars(args), "summary": summary,
@@ -967,12 +1028,16 @@ def main(argv=None) -> int:
         "summary_families": {f: {p: aggregate(rs) for p, rs in by.items() if rs} for f, by in families.items()},
         "summary_dense": {group_label(g): {p: aggregate(sel) for p, rs in dense_by.items()
                                            if (sel := [r for r in rs if dense_group(r["encounter"]) == g])}
-                          for g in dense_groups(dense_by)}})
+                          for g in dense_groups(dense_by)},
+        "summary_flows": flows_block.summaries(flows_by)})
     if has_bench:  # the benchmark's figures are left as they are when it has no rows (a --family dense run)
         plot_against_n(rows_by, out / "extra_path_delay.png")
         plot_frontier(rows_by, out / "frontier.png")
     if has_dense:
         plot_dense(dense_by, out / "dense.png")
+    if has_flows:
+        flows_block.plot_against_density(flows_by, out / "flows.png")
+        flows_block.plot_plan_time(flows_by, out / "flows_plan_time.png")
     for p in rows_by:
         if p == "straight":
             continue

@@ -77,6 +77,10 @@ CASES = [
     Case("experiments/traffic_benchmark.py", ("--quick", "--out", "{out}"),
          ("table.md", "summary.json", "results.jsonl", "extra_path_delay.png", "frontier.png", "tracks_nftorch.png"),
          contains=tuple(("table.md", f"| {p} |") for p in ("straight", "nftorch", "paper")), slow=True),
+    Case("experiments/traffic_benchmark.py", ("--quick", "--family", "flows", "--planners", "straight,nftorch",
+                                              "--out", "{out}"),
+         ("table.md", "summary.json", "results.jsonl", "flows.png", "flows_plan_time.png"),
+         contains=tuple(("table.md", f"| D = 1 | {p} |") for p in ("straight", "nftorch")), slow=True),
     Case("experiments/unassisted.py", ("--quick", "--out", "{out}"),
          ("table.md", "results.jsonl", "summary.json", "closest.png"),
          contains=tuple(("table.md", f"| {s} | 3.5 | {b} |") for s in ("random", "traffic", "rings", "recorded")
@@ -101,8 +105,8 @@ def _param(case: Case):
     marks = [pytest.mark.slow] if case.slow else []
     if case.needs and importlib.util.find_spec(case.needs) is None:
         marks.append(pytest.mark.skip(reason=f"{case.needs} is not installed"))
-    preset = case.args[case.args.index("--preset") + 1] if "--preset" in case.args else None
-    return pytest.param(case, marks=marks, id=Path(case.script).stem + (f"-{preset}" if preset else ""))
+    variant = next((case.args[case.args.index(opt) + 1] for opt in ("--preset", "--family") if opt in case.args), None)
+    return pytest.param(case, marks=marks, id=Path(case.script).stem + (f"-{variant}" if variant else ""))
 
 
 @pytest.mark.parametrize("case", [_param(c) for c in CASES])

@@ -339,3 +339,56 @@ def test_a_quick_run_of_the_density_family_writes_its_table(tmp_path):
     assert row["encounter"] == "traffic-40-s7000" and row["vehicle"].startswith("nftorch: envelope")
     assert {"max_accel_kt_s", "max_bank_ratio", "max_envelope_excess_kt", "total_extra_fuel_kg"} <= set(row)
     assert (out / "dense.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def _flow_row(encounter: str, planner: str, conflicts: int, losses: int, extra: float, events=()) -> dict:
+    row = _row(encounter, planner, extra)
+    row["sector"] = {"conflicts": conflicts, "losses": losses, "flight_hours": 10.0,
+                     "conflicts_per_hour": conflicts / 10.0, "losses_per_hour": losses / 10.0,
+                     "ipr": (conflicts - losses) / conflicts if conflicts else None, "severity_mean": None,
+                     "severity_max": None, "window_min": [30.0, 210.0], "interval_min": 0.1, "lookahead_min": 5.0,
+                     "losses_non_cooperative": sum(e["both_non_cooperative"] for e in events),
+                     "los_events": list(events)}
+    return row
+
+
+def test_the_flows_block_pools_rates_over_flight_hours_and_takes_dep_against_the_unresolved_flows(tmp_path):
+    bench = load_experiment("traffic_benchmark")
+    f1, f2 = "flow-5-s100", "flow-5-s101"
+    loss = {"pair": ["F1", "F2"], "severity": 0.2, "both_non_cooperative": False}
+    rows = [_flow_row(f1, "straight", 10, 8, 0.0), _flow_row(f2, "straight", 30, 20, 0.0),
+            _flow_row(f1, "nftorch", 12, 0, 0.010), _flow_row(f2, "nftorch", 28, 1, 0.012, [loss]),
+            _flow_row(f1, "mvp-openap", 20, 1, 0.004, [loss]), _flow_row(f2, "mvp-openap", 40, 2, 0.006, [loss, loss])]
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert bench.main(["--report-only", "--family", "flows", "--planners", "straight,nftorch,mvp-openap",
+                       "--flow-densities", "5", "--flow-seeds-per-density", "2", "--flow-non-cooperative", "0",
+                       "--sizes", "", "--rings", "", "--recorded", "", "--dense-sizes", "", "--dense-rings", "",
+                       "--out", str(tmp_path)]) == 0
+    flows = json.loads((tmp_path / "summary.json").read_text())["summary_flows"]["D = 5"]
+    assert flows["nftorch"]["conflicts_per_hour"] == pytest.approx(40 / 20.0)  # over the flows' 20 flight hours
+    assert flows["nftorch"]["ipr"] == pytest.approx(39 / 40)  # pooled, not the mean of 1.0 and 27/28
+    assert flows["nftorch"]["dep"] == pytest.approx(40 / 40 - 1.0)
+    assert flows["mvp-openap"]["dep"] == pytest.approx(60 / 40 - 1.0)
+    assert flows["nftorch"]["los_flows"] == 1 and flows["mvp-openap"]["los_flows"] == 2
+    md = (tmp_path / "table.md").read_text()
+    assert "## Flows (issue 36" in md
+    target = next(line for line in md.splitlines() if line.startswith("- D = 5"))
+    assert "0 LoS: not met (1 LoS)" in target
+    assert "DEP <= mvp-openap's: met" in target
+    assert "extra path <= mvp-openap's + 0.2 pt: not met (1.10 vs 0.50 %)" in target
+    assert (tmp_path / "flows.png").exists()
+
+
+def test_a_loss_between_two_non_cooperative_aircraft_is_shown_apart(tmp_path):
+    bench = load_experiment("traffic_benchmark")
+    name = "flow-5-s100-nc20"
+    free = {"pair": ["F1", "F2"], "severity": 0.1, "both_non_cooperative": True}
+    rows = [_flow_row(name, "straight", 5, 5, 0.0), _flow_row(name, "nftorch", 4, 1, 0.01, [free])]
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert bench.main(["--report-only", "--family", "flows", "--planners", "straight,nftorch",
+                       "--flow-densities", "5", "--flow-seeds-per-density", "1", "--flow-non-cooperative", "0.2",
+                       "--sizes", "", "--rings", "", "--recorded", "", "--dense-sizes", "", "--dense-rings", "",
+                       "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "table.md").read_text()
+    assert "| D = 5, 20 % non-coop. | nftorch |" in md
+    assert "(1 between two non-coop.)" in md
