@@ -879,7 +879,7 @@ def main(argv=None) -> int:
     tracks_dir = out / "tracks"
     results = out / "results.jsonl"
     bench_names = list(dict.fromkeys(encounter_names(args) + recorded_names(
-        args, out, may_import=not args.report_only and args.family != "dense")))
+        args, out, may_import=not args.report_only and args.family in ("all", "benchmark"))))
     dense = list(dict.fromkeys(dense_names(args)))
     flows = list(dict.fromkeys(flow_names_of(args)))
     names = list(dict.fromkeys(bench_names + dense + flows))
