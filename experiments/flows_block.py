@@ -72,10 +72,10 @@ def flow_fields(traj, scenario, result=None) -> dict:
     (``sector``; its LoS events with ``both_non_cooperative``), the LoS between two non-cooperative
     aircraft (no resolver commands either), and, for an MPC run (``result`` a ``RunResult``), each plan
     step's plan time against the aircraft in the air at its start (``steps``: ``[[in_air, plan_s], ...]``)."""
-    from nftorch.flow import measurement_window
+    from nftorch.flow import window_of
     from nftorch.sector_metrics import flown_sector_metrics
 
-    m = flown_sector_metrics(traj, scenario, window_min=measurement_window(), interval_min=DETECTION_INTERVAL_MIN)
+    m = flown_sector_metrics(traj, scenario, window_min=window_of(scenario.name), interval_min=DETECTION_INTERVAL_MIN)
     free = {a.id for a in scenario.aircraft if not a.cooperative}
     events = [{**e, "both_non_cooperative": all(p in free for p in e["pair"])} for e in m.los_events]
     d = m.to_dict()

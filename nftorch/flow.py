@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,6 +116,16 @@ class FlowSample:
 def measurement_window(hours: float = HOURS, warmup_min: float = WARMUP_MIN) -> tuple[float, float]:
     """The window a flow is measured over, ``(warm-up end, end)`` in minutes from its start."""
     return float(warmup_min), float(warmup_min) + 60.0 * float(hours)
+
+
+#: the built-in flows' names, ``flow-D-sSEED[-ncPERCENT]`` (:func:`nftorch.resolve_scenario` builds them)
+FLOW_NAME = re.compile(r"flow-(\d{1,4}(?:\.\d{1,3})?)-s(\d{1,18})(?:-nc(\d{1,3}))?")
+
+
+def window_of(name: str) -> tuple[float, float] | None:
+    """The measurement window of the scenario named ``name``: a built-in flow's (the default hours and
+    warm-up, :func:`measurement_window`), else None (the whole run is counted)."""
+    return measurement_window() if isinstance(name, str) and FLOW_NAME.fullmatch(name) else None
 
 
 def _on_grid(t):

@@ -24,7 +24,13 @@ Row fields (interface units; None where undefined):
   FL350; None without the optional ``openap`` package, or where nothing arrived):
   ``mean_extra_fuel_fraction``, the mean over the arrived aircraft of fuel burnt over the direct route
   at the filed speed's, minus 1; ``total_extra_fuel_kg``, their extra fuel summed;
-* ``mpc_steps``, ``fallback_steps`` (how many steps had no feasible candidate and flew their fallback choice);
+* ``sector`` (a scenario with entries: a flow, a recorded day; None for a closed encounter): the TU Delft
+  metrics of :mod:`nftorch.sector_metrics` over the scenario's measurement window
+  (:func:`nftorch.flow.window_of`: a built-in flow's warm-up end to end, else the whole run):
+  ``conflicts``, ``losses``, ``flight_hours``, ``conflicts_per_hour``, ``losses_per_hour``, ``ipr``,
+  ``severity_mean`` / ``severity_max``, ``window_min``; ``unresolved_conflicts``, the same flow flown
+  straight (:func:`nftorch.baseline.fly_straight`) over the same window, and ``dep`` against it;
+* ``mpc_steps``, ``fallback_steps`' (how many steps had no feasible candidate and flew their fallback choice);
 * ``plan_time_per_step_s``, ``wall_time_s`` (the encounter in its worker: build, plan, fly, metrics);
 * ``error``: None, or ``"ErrorType: message"`` if the encounter failed (then most fields are None);
 * ``trajectory``: the run directory written for it, relative to the campaign directory, or None.
@@ -51,7 +57,7 @@ FUEL_FIELDS = ("mean_extra_fuel_fraction", "total_extra_fuel_kg")
 ROW_FIELDS = ("id", "scenario", "source", "seed", "n_aircraft", "los_pairs", "los_pair_ids",
               "closest_approach_nm", "all_arrived", "arrived", "mean_delay_min", "max_delay_min",
               "mean_extra_path", "max_extra_path", "envelope_violation_fraction", *FLYABILITY_FIELDS,
-              *FUEL_FIELDS, "mpc_steps",
+              *FUEL_FIELDS, "sector", "mpc_steps",
               "fallback_steps", "plan_time_per_step_s", "wall_time_s", "error", "trajectory")
 
 
@@ -93,7 +99,34 @@ def result_row(encounter: Encounter, result, wall_time_s: float) -> dict[str, An
         wall_time_s=wall_time_s, error=result.error)
     row.update({k: _finite(getattr(m, k)) for k in FLYABILITY_FIELDS})
     row.update(fuel_fields(result))
+    row["sector"] = sector_fields(result)
     return row
+
+
+#: the :class:`~nftorch.sector_metrics.SectorMetrics` fields a row's ``sector`` keeps
+SECTOR_FIELDS = ("conflicts", "losses", "flight_hours", "conflicts_per_hour", "losses_per_hour", "ipr",
+                 "severity_mean", "severity_max")
+
+
+def sector_fields(result) -> dict[str, Any] | None:
+    """The row's ``sector`` of a finished run: None for a closed encounter (everyone in the air from t = 0)."""
+    sc = result.scenario
+    if not sc.has_entries:
+        return None
+    from ..baseline import fly_straight
+    from ..flow import window_of
+    from ..sector_metrics import domino_effect_parameter, flown_sector_metrics
+
+    window = window_of(sc.name)
+    m = flown_sector_metrics(result.trajectory, sc, window_min=window)
+    unresolved = flown_sector_metrics(fly_straight(sc, dt_min=result.trajectory.dt,
+                                                   arrival_radius_nm=result.config.model.arrival_radius_nm,
+                                                   max_minutes=1e6), sc,
+                                      window_min=window)
+    d = m.to_dict()
+    return {**{k: d[k] for k in SECTOR_FIELDS}, "window_min": d["window_min"],
+            "unresolved_conflicts": unresolved.conflicts,
+            "dep": _finite(domino_effect_parameter(m, unresolved))}
 
 
 def fuel_fields(result) -> dict[str, float | None]:

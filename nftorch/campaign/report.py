@@ -127,6 +127,45 @@ def flyability(rows: Sequence[Mapping[str, Any]], limits: AuditLimits = AuditLim
     }
 
 
+def sector_summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+    """The sector metrics of the rows that have them (scenarios with entries: flows, recorded days), pooled:
+    counts and flight hours summed, so the rates are per flight hour of them all; None without such rows."""
+    rows = [r for r in rows if r.get("sector")]
+    if not rows:
+        return None
+    sec = [r["sector"] for r in rows]
+    hours = sum(s["flight_hours"] for s in sec)
+    conflicts, losses = sum(s["conflicts"] for s in sec), sum(s["losses"] for s in sec)
+    unresolved = sum(s["unresolved_conflicts"] for s in sec)
+    return {"scenarios": len(rows), "with_loss": sum(s["losses"] > 0 for s in sec), "conflicts": conflicts,
+            "losses": losses, "flight_hours": hours,
+            "conflicts_per_hour": conflicts / hours if hours else None,
+            "losses_per_hour": losses / hours if hours else None,
+            "ipr": (conflicts - losses) / conflicts if conflicts else None,
+            "unresolved_conflicts": unresolved, "dep": conflicts / unresolved - 1.0 if unresolved else None,
+            "rows": [{"id": r["id"], "n_aircraft": r["n_aircraft"], **r["sector"]} for r in rows]}
+
+
+def _sector_lines(s: Mapping[str, Any] | None) -> list[str]:
+    if not s:
+        return []
+    body = [(r["id"], r["n_aircraft"], fmt(r["flight_hours"], ".1f"), r["conflicts"], r["losses"],
+             fmt(r["conflicts_per_hour"], ".3f"), fmt(r["losses_per_hour"], ".3f"), fmt(r["ipr"], ".3f"),
+             fmt(r["severity_max"], ".3f"), r["unresolved_conflicts"], fmt(r["dep"], ".3f"),
+             "whole run" if r["window_min"] is None else f"{r['window_min'][0]:g}-{r['window_min'][1]:g}")
+            for r in s["rows"]]
+    return ["## Sector metrics (scenarios with entries)", "",
+            "The TU Delft studies' metrics (nftorch.sector_metrics; docs/sector.md) of each flow or recorded day: "
+            "state-based conflicts (5 nm, 5 min look-ahead, each pair once per conflict) and losses of separation "
+            "per flight hour over the measurement window (a built-in flow's warm-up end to end), IPR = (conflicts "
+            "- LoS) / conflicts, intrusion severity (R - d_min) / R, DEP = conflicts / conflicts of the same "
+            f"traffic flown straight - 1. Pooled over the {s['scenarios']}: {fmt(s['conflicts_per_hour'], '.3f')} "
+            f"conflicts and {fmt(s['losses_per_hour'], '.3f')} LoS per flight hour, IPR {fmt(s['ipr'], '.3f')}, "
+            f"DEP {fmt(s['dep'], '.3f')}; {s['with_loss']} with a loss of separation.", "",
+            markdown_table(("id", "aircraft", "flight h", "conflicts", "LoS", "conflicts / h", "LoS / h", "IPR",
+                            "severity max", "unresolved conflicts", "DEP", "window (min)"), body), ""]
+
+
 def summarize(rows: Sequence[Mapping[str, Any]], sessions: Sequence[Mapping[str, Any]] = (),
               config: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The report's numbers (the content of ``report.json``) from a campaign's rows."""
@@ -171,6 +210,7 @@ def summarize(rows: Sequence[Mapping[str, Any]], sessions: Sequence[Mapping[str,
         "fallback_steps": sum(r.get("fallback_steps") or 0 for r in ok),
         "by_aircraft": by_aircraft,
         "flyability": flyability(ok),
+        "sector": sector_summary(ok),
         "worst": {
             "los": worst(los, lambda r: (r["los_pairs"], -(r.get("closest_approach_nm") or 0.0))),
             "not_arrived": worst(not_arrived, lambda r: r["n_aircraft"] - (r.get("arrived") or 0)),
@@ -305,6 +345,7 @@ def format_markdown(doc: Mapping[str, Any], directory: str | os.PathLike = "DIR"
           pct(g, "max_delay_min", "p95"), pct(g, "mean_extra_path", "p50", 100.0),
           pct(g, "max_extra_path", "p95", 100.0)) for n, g in doc["by_aircraft"].items()]))
     lines += ["", *_flyability_lines(doc.get("flyability"), doc["completed"])]
+    lines += _sector_lines(doc.get("sector"))
     lines += ["## Worst encounters", "",
               f"Rerun one alone (same seed, same row): `nftorch campaign --rerun ID --out {directory}`.", ""]
     titles = {"los": "Loss of separation", "not_arrived": "Not arrived", "closest_approach": "Closest approach",
