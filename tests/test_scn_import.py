@@ -53,17 +53,34 @@ def _mixed_scenario() -> Scenario:
     return Scenario("mixed", base.workspace_radius_nm, tuple(acs))
 
 
-@pytest.mark.parametrize("spec, level", [("traffic-8-s3", 330), ("mixed", 350), ("super-12", 200)])
+def _entries_scenario() -> Scenario:
+    """traffic-8-s3 with aircraft entering over time (on nftorch's 0.1 min grid and off it) and two
+    non-cooperative ones, one of them entering late."""
+    base = resolve_scenario("traffic-8-s3")
+    acs = list(base.aircraft)
+    acs[1] = dataclasses.replace(acs[1], enter_min=2.0)
+    acs[3] = dataclasses.replace(acs[3], enter_min=75.3567, cooperative=False)
+    acs[5] = dataclasses.replace(acs[5], cooperative=False)
+    acs[6] = dataclasses.replace(acs[6], enter_min=2.0)
+    return Scenario("entries", base.workspace_radius_nm, tuple(acs))
+
+
+_BUILT = {"mixed": _mixed_scenario, "entries": _entries_scenario}
+
+
+@pytest.mark.parametrize("spec, level", [("traffic-8-s3", 330), ("mixed", 350), ("super-12", 200), ("entries", 330)])
 def test_export_then_import_gives_back_the_scenario(tmp_path, spec, level):
-    original = _mixed_scenario() if spec == "mixed" else resolve_scenario(spec)
+    original = _BUILT[spec]() if spec in _BUILT else resolve_scenario(spec)
     scn = export_scn(original, tmp_path / "x.scn", mapping=BlueSkyMapping(flight_level=level))
     assert cli.main(["import-scn", str(scn), "--out", str(tmp_path / "in")]) == 0
     back = load_scenario(tmp_path / "in" / f"{original.name}.json")
     lo, hi = mapping_error_bounds(original.workspace_radius_nm)
     assert back.name == original.name and back.speed_limits_kt == original.speed_limits_kt
     assert back.workspace_radius_nm == original.workspace_radius_nm
-    assert [a.id.upper() for a in original.aircraft] == list(back.ids)
-    for a, b in zip(original.aircraft, back.aircraft):
+    # in creation order: the file's time stamps sort the late ones after those at t = 0, as BlueSky does
+    in_order = sorted(original.aircraft, key=lambda a: a.enter_min)
+    assert [a.id.upper() for a in in_order] == list(back.ids)
+    for a, b in zip(in_order, back.aircraft):
         for (x, y), (bx, by) in (((a.x_nm, a.y_nm), (b.x_nm, b.y_nm)),
                                  ((a.dest_x_nm, a.dest_y_nm), (b.dest_x_nm, b.dest_y_nm))):
             assert math.hypot(bx - x, by - y) <= (hi - lo) * math.hypot(x, y) + 1e-6
@@ -71,7 +88,12 @@ def test_export_then_import_gives_back_the_scenario(tmp_path, spec, level):
         assert abs((b.dest_heading_deg - a.dest_heading_deg + 180.0) % 360.0 - 180.0) < 1e-5
         assert b.speed_kt == pytest.approx(a.speed_kt, abs=1e-3)
         assert b.radius_nm == a.radius_nm
-        assert b.enter_min == 0.0
+        assert b.enter_min == pytest.approx(a.enter_min, abs=0.005 / 60.0)  # time stamps to 0.01 s
+        assert b.cooperative == a.cooperative
+    if spec == "entries":  # the entries are under their time stamps, RESOOFF with the aircraft it names
+        lines = scn.read_text().splitlines()
+        assert "00:02:00.00>CRE" in "\n".join(lines) and "01:15:21.40>RESOOFF" in "\n".join(lines)
+        assert sum(line.endswith(">RESOOFF " + original.aircraft[5].id.upper()) for line in lines) == 1
 
 
 def test_super_n_is_bluesky_syn_super(tmp_path):

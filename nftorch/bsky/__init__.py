@@ -40,6 +40,39 @@ The mapping (:class:`BlueSkyMapping`), used both by the run and by the export:
   conservative (larger) zone otherwise.
 * arrival: as in nftorch, an aircraft within ``Delta = 2 nm`` (planar) of its destination has
   arrived and leaves: the run deletes it from BlueSky at that step.
+* entries (``enter_min > 0``, a flow or a recorded day): the aircraft is created (its ``CRE``,
+  ``ADDWPT``, ... commands) at the first simulator step whose time reaches its nftorch entry time,
+  ``round(enter_min / 0.1 min)`` substeps of nftorch's 0.1 min vehicle substep
+  (:func:`~nftorch.bsky.scn.entry_steps`; on ``flow-D-sSEED``'s 0.1 min grid that is ``enter_min``
+  itself, on a recorded day it is what ``simulate`` and the MPC loop fly), and read back then (id,
+  TAS, zone, look-ahead, limits). Before it, the run's trajectory holds it at its start state, not
+  ``active``; so :func:`~nftorch.metrics.compute_metrics` (with each aircraft's entry sample, which is
+  :func:`~nftorch.metrics.scenario_entry_samples`'s on that grid) and
+  :func:`~nftorch.sector_metrics.flown_sector_metrics` count it between its entry and its arrival only,
+  as they count nftorch's runs. A ``.scn`` file (``export-scn``) writes it under the time stamp
+  ``enter_min * 60`` s; flown from the file (``run_bluesky(..., scn=...)``) it is created at the first
+  step that reaches the stamp, as BlueSky's own scenario stack does (the same step on the 0.1 min grid).
+* non-cooperative aircraft (``cooperative: false``): ``RESOOFF acid``. In BlueSky 1.1.1's MVP
+  (``bluesky/traffic/asas/mvp.py``, ``MVP.resolve``) each aircraft of a conflict pair, as ownship,
+  subtracts the *full* horizontal resolution ``dv_mvp`` of the pair (the one that alone brings the
+  predicted miss distance to ``RFACH x`` the zone; only the vertical component is halved "since
+  cooperative"), so a cooperative pair manoeuvres about twice what is needed. ``RESOOFF`` (its
+  ``resooffac``) zeroes the non-cooperative aircraft's own resolution and leaves the others' unchanged:
+  they resolve against it as against anyone, each taking its full ``dv_mvp``, which by itself resolves
+  the conflict if the intruder holds its velocity; nothing is doubled or added for an intruder that
+  does not resolve (``NORESO``, ``noresoac``, is the opposite flag: nobody avoids that aircraft; not
+  used). While in conflict, BlueSky's ``resumenav`` still switches the non-cooperative aircraft to its
+  resolution's track and speed, which for it are its own current ground velocity: it holds its track
+  until past the closest point of approach instead of following LNAV, the same on a straight route to
+  its destination (nftorch's non-cooperative aircraft fly straight at theirs). Under ``RESO NFTORCH`` a
+  non-cooperative aircraft has no route and no ``RESOOFF`` (the plugin knows it by its missing route).
+* long runs: ``run_bluesky(..., log_every_s=6.0)`` logs every 12th step (nftorch's 0.1 min sample)
+  instead of every 0.5 s ``simdt``; the flight is the same (arrivals are checked and entries created
+  every step). Sector metrics of such a log detect every 0.1 min (``interval_min`` 0.1), not at
+  BlueSky's 1 s instants: :data:`~nftorch.sector_metrics.BLUESKY_DETECTION` needs the default
+  0.5 s log (on a 6 s log it is refused, 1 s not being a multiple of 0.1 min). The report's
+  ``bluesky_conflicts`` / ``bluesky_losses`` are BlueSky's own counts (``len(cd.confpairs_all)``,
+  new pairs per detection) over the whole run, whatever the log.
 
 Traps of bluesky-simulator 1.1.1 and what :func:`run_bluesky` does about them
 (:data:`FAIR_SETTINGS`):
@@ -83,7 +116,7 @@ Traps of bluesky-simulator 1.1.1 and what :func:`run_bluesky` does about them
   look-ahead in force.
 
 The ``.scn`` export (:func:`export_scn`) writes the same commands with timestamps (``ASAS
-CSTATEBASED``), plus, optionally, nftorch's executed trajectory as waypoints with speeds; its
+CSTATEBASED``; late entries under their own), plus, optionally, nftorch's executed trajectory as waypoints with speeds; its
 comments explain the performance-model trap, which a ``.scn`` cannot avoid.
 """
 
@@ -92,8 +125,9 @@ from .mapping import (FT_M, KTS_MS, NM_M, R_EARTH_M, BlueSkyMapping, cas_to_tas_
                       mach_to_tas_kt, mapping_error_bounds, math_to_compass_deg, performance_tas_limits_kt,
                       tas_to_cas_kt, tas_to_mach)
 from .runner import BLUESKY_VERSION, FAIR_SETTINGS, BlueSkyRun, bluesky_available, default_workdir, run_bluesky
-from .scn import (add_export_arguments, aircraft_commands, bluesky_callsign, build_export_parser, conflict_commands,
-                  export_scn, export_scn_main, run_export_scn, scn_text, trajectory_waypoints)
+from .scn import (ENTRY_DT_MIN, add_export_arguments, aircraft_command_groups, aircraft_commands, bluesky_callsign,
+                  build_export_parser, conflict_commands, entry_steps, entry_time_s, export_scn, export_scn_main,
+                  run_export_scn, scn_text, trajectory_waypoints)
 from .worker import BLUESKY_DIST
 
 __all__ = [
@@ -101,12 +135,14 @@ __all__ = [
     "BLUESKY_VERSION",
     "BlueSkyMapping",
     "BlueSkyRun",
+    "ENTRY_DT_MIN",
     "FAIR_SETTINGS",
     "FT_M",
     "KTS_MS",
     "NM_M",
     "R_EARTH_M",
     "add_export_arguments",
+    "aircraft_command_groups",
     "aircraft_commands",
     "bluesky_available",
     "bluesky_callsign",
@@ -115,6 +151,8 @@ __all__ = [
     "compass_to_math_deg",
     "conflict_commands",
     "default_workdir",
+    "entry_steps",
+    "entry_time_s",
     "export_scn",
     "export_scn_main",
     "mach_to_tas_kt",

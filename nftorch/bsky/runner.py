@@ -5,6 +5,7 @@ nftorch :class:`~nftorch.rollout.Trajectory` with metrics (see :mod:`nftorch.bsk
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 from dataclasses import dataclass
@@ -13,9 +14,9 @@ from typing import Any
 
 from ..units import nm_per_min_to_kt
 from . import worker
-from .mapping import BlueSkyMapping, compass_to_math_deg, performance_tas_limits_kt
+from .mapping import BlueSkyMapping, compass_to_math_deg, math_to_compass_deg, performance_tas_limits_kt
 from .plugin import PLUGIN_FILE, PLUGIN_NAME, PLUGIN_SOURCE
-from .scn import aircraft_commands, bluesky_callsign, conflict_commands
+from .scn import ENTRY_DT_MIN, aircraft_command_groups, bluesky_callsign, conflict_commands, entry_steps
 from .worker import BLUESKY_DIST, BLUESKY_VERSION
 
 
@@ -42,9 +43,10 @@ def _check_openap_limits(report: dict, envelope_kt: tuple[float, float]) -> None
     from ..errors import ConfigError
 
     oap = report["openap"]
+    flown = [h is not None for h in report["alt_readback_ft"]]  # aircraft never created have no limits
     want = [performance_tas_limits_kt((a, b), m, h, envelope_kt)
-            for a, b, m, h in zip(*oap["cas_limits_kt"], oap["mmo"], report["alt_readback_ft"])]
-    got = list(zip(*report["vmin_vmax_kt"]))
+            for a, b, m, h, f in zip(*oap["cas_limits_kt"], oap["mmo"], report["alt_readback_ft"], flown) if f]
+    got = [g for g, f in zip(zip(*report["vmin_vmax_kt"]), flown) if f]
     if report["vmin_vmax_as"] != "TAS" or not all(abs(g - w) < 0.01 for gw, ww in zip(got, want)
                                                   for g, w in zip(gw, ww)):
         raise ConfigError(f"BlueSky's OpenAP speed limits {got} kt are not the TAS limits {want} kt")
@@ -115,7 +117,8 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
                 dtlook_s: float | None = None, python: str | None = None,
                 workdir: str | os.PathLike | None = None, timeout_s: float = 1800.0,
                 detection: str = "STATEBASED", perf: str = "ENVELOPE",
-                allow_traps: bool = False, scn: str | os.PathLike | None = None) -> BlueSkyRun:
+                allow_traps: bool = False, scn: str | os.PathLike | None = None,
+                log_every_s: float | None = None, entry_dt_min: float = ENTRY_DT_MIN) -> BlueSkyRun:
     """Fly ``scenario`` in BlueSky headless (a child process) with ``resolution`` ``MVP``, ``OFF`` (the
     unresolved baseline) or ``NFTORCH`` (nftorch's plugin, :mod:`nftorch.bsky.reso`, loaded through BlueSky's
     plugin mechanism; its plan log is the report's ``nftorch``) under :data:`FAIR_SETTINGS` (``settings`` overrides them),
@@ -129,7 +132,23 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
     ``allow_traps`` (used to show what the traps do); with ``allow_traps``, ``OPENAP`` is BlueSky's
     as shipped too (its CAS limits capping MVP's TAS).
     With ``scn`` (a file from :func:`export_scn` of this scenario), BlueSky flies that file's
-    commands instead of the mapping's (its settings lines then come from the file)."""
+    commands instead of the mapping's (its settings lines then come from the file; a command stamped
+    ``t`` is stacked at the first simulator step whose time reaches ``t``).
+
+    Entries: an aircraft with ``enter_min > 0`` is created (its ``CRE``/``ADDWPT``/... commands) at the
+    first simulator step whose time reaches its nftorch entry time, substep ``round(enter_min /
+    entry_dt_min)`` of nftorch's 0.1 min substep (:func:`~nftorch.bsky.scn.entry_steps`); its id, TAS,
+    zone, look-ahead and limits are read back then. Before it the trajectory holds it at its start state,
+    not ``active``; from its arrival on (deleted from BlueSky) frozen, not ``active``. The run ends when
+    every aircraft has entered and arrived, or after ``max_minutes``. A non-cooperative aircraft
+    (``cooperative: false``) gets ``RESOOFF``: it flies its route and does not resolve, the others do
+    resolve against it (:mod:`nftorch.bsky`, "Non-cooperative aircraft").
+
+    ``log_every_s``: the trajectory's sample interval, a whole number of ``simdt`` steps (None: every
+    step, as :data:`~nftorch.sector_metrics.BLUESKY_DETECTION` assumes). The flight does not depend on
+    it: arrivals are checked and entries created every simulator step; an aircraft arriving between two
+    samples is logged at the next one, where it was deleted. ``log_every_s=6`` samples at nftorch's
+    0.1 min."""
     import subprocess
     import tempfile
 
@@ -137,7 +156,7 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
     import torch
 
     from ..errors import ConfigError
-    from ..metrics import scenario_metrics
+    from ..metrics import compute_metrics
     from ..rollout import Trajectory
     from ..scenario import resolve_scenario
 
@@ -152,21 +171,41 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
         raise ConfigError(f"perf must be ENVELOPE, OPENAP or LEGACY, got {perf!r}")
     if detection.upper() not in ("STATEBASED", "CSTATEBASED"):
         raise ConfigError(f"detection must be STATEBASED or CSTATEBASED, got {detection!r}")
+    simdt = float(cfg["simdt"])
+    stride = 1 if log_every_s is None else round(float(log_every_s) / simdt)
+    if log_every_s is not None and not (stride >= 1 and abs(stride * simdt - float(log_every_s)) < 1e-9):
+        raise ConfigError(f"log_every_s must be a whole number of simdt = {simdt:g} s steps, got {log_every_s!r}")
+    if not (entry_dt_min > 0 and math.isfinite(entry_dt_min)):
+        raise ConfigError(f"entry_dt_min must be a positive number of minutes, got {entry_dt_min!r}")
+    scenario.check_entries_before(float(max_minutes), "the BlueSky run (max_minutes)")
     nftorch_reso = resolution.upper() == "NFTORCH"
-    commands = (conflict_commands(scenario, "OFF" if nftorch_reso else resolution, dtlook_s, cfg["asas_marh"],
-                                  detection.upper())
-                + aircraft_commands(scenario, mapping))
+    setup = conflict_commands(scenario, "OFF" if nftorch_reso else resolution, dtlook_s, cfg["asas_marh"],
+                              detection.upper())
+    groups = aircraft_command_groups(scenario, mapping)
     if nftorch_reso:  # BlueSky's plugin mechanism: the plugin file, PLUGIN LOAD, then RESO (before ZONER & co.)
-        at = commands.index("RESO OFF")
-        commands[at:at + 1] = [f"PLUGIN LOAD {PLUGIN_NAME}", f"RESO {PLUGIN_NAME}"]
+        at = setup.index("RESO OFF")
+        setup[at:at + 1] = [f"PLUGIN LOAD {PLUGIN_NAME}", f"RESO {PLUGIN_NAME}"]
         # an aircraft that is not cooperative has no destination nftorch knows: no route in BlueSky (it
         # flies straight on, as nftorch's non-cooperative aircraft fly straight at their destination)
-        own = {f"ADDWPT {bluesky_callsign(a.id)} " for a in scenario.aircraft if not a.cooperative}
-        commands = [c for c in commands if not any(c.startswith(o) for o in own)]
+        for g, a in zip(groups, scenario.aircraft):
+            if not a.cooperative:
+                g[:] = [c for c in g if not c.startswith(("ADDWPT ", "RESOOFF "))]
+    steps = entry_steps(scenario, simdt, entry_dt_min)
+    timed: dict[int, list[str]] = {}
+    for k, g in zip(steps, groups):
+        timed.setdefault(k, []).extend(g)
+    commands = setup + timed.pop(0, [])
+    starts = []
+    for a in scenario.aircraft:
+        lat, lon = mapping.to_latlon(a.x_nm, a.y_nm)
+        starts.append([float(lat), float(lon), float(a.speed_kt), float(math_to_compass_deg(a.heading_deg))])
     job = {
         "settings": cfg,
         "workdir": str(Path(workdir) if workdir else default_workdir()),
         "commands": commands,
+        "timed": sorted(timed.items()),
+        "log_stride": int(stride),
+        "start": starts,
         "perf": "OPENAPTAS" if perf.upper() == "OPENAP" and not allow_traps else perf.upper(),
         "allow_traps": bool(allow_traps),
         "envelope_kt": list(scenario.speed_limits_kt),
@@ -205,25 +244,33 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
     if job["perf"] == "OPENAPTAS":
         _check_openap_limits(report, scenario.speed_limits_kt)
 
-    # logged lat/lon/TAS/heading -> planar Trajectory (internal units), frozen after arrival
+    # logged lat/lon/TAS/heading -> planar Trajectory (internal units): held at the start state before
+    # its creation, frozen from its arrival on, active in between
     R = scenario.workspace_radius_nm
     lat, lon, tas, hdg, alive = data["lat"], data["lon"], data["tas_kt"], data["hdg_deg"], data["alive"]
     x, y = mapping.to_planar(lat, lon)  # (K+1, A)
     theta = np.unwrap(np.radians(compass_to_math_deg(hdg)), axis=0)
     states = np.stack((x / R, y / R, theta, tas / nm_per_min_to_kt(R)), -1).transpose(1, 0, 2)  # (A, K+1, 4)
-    active = alive.T.copy()  # (A, K+1): True while flying; False from the arrival sample on
+    active = alive.T.copy()  # (A, K+1): True while flying; False before the entry and from the arrival sample on
     arrived_at = data["arrival_index"]
     for i, k in enumerate(arrived_at):
         if k >= 0:
             states[i, k + 1:] = states[i, k]
             active[i, k:] = False
     st = torch.from_numpy(states).unsqueeze(0)
-    dt_min = float(cfg["simdt"]) / 60.0
+    dt_min = stride * simdt / 60.0
     traj = Trajectory(states=st, inputs=torch.zeros(1, st.shape[1], st.shape[2] - 1, 2, dtype=st.dtype),
                       active=torch.from_numpy(active).unsqueeze(0),
                       goals=torch.zeros(1, st.shape[1], 1, 3, dtype=st.dtype), dt=dt_min,
                       steps_per_segment=st.shape[2] - 1, length_scale_nm=R)
-    metrics = scenario_metrics(traj, scenario)
+    # each aircraft counted from the sample it was created at (scenario_metrics' round(enter_min / dt)
+    # on entries on nftorch's 0.1 min grid; one never created: after the last sample)
+    entry = data["entry_index"]
+    entry_step = None if not scenario.has_entries else torch.from_numpy(
+        np.where(entry >= 0, entry, st.shape[2])).long()
+    metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt,
+                              scenario.direct_distance_nm(),
+                              destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2], entry_step=entry_step)
     metrics.wall_time_s = float(report["run_s"])
     return BlueSkyRun(scenario, resolution.upper(), traj, metrics, report, float(report["init_s"]),
                       float(report["run_s"]))

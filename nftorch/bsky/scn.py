@@ -17,6 +17,10 @@ from typing import Any, Sequence
 from .mapping import BlueSkyMapping, mapping_error_bounds, math_to_compass_deg, tas_to_cas_kt
 from .worker import BLUESKY_DIST, BLUESKY_VERSION
 
+#: nftorch's vehicle substep (minutes; ``simulate``'s and the MPC loop's ``dt``): an aircraft with
+#: ``enter_min`` is in the air from substep ``round(enter_min / dt)`` on (docs/model.md, "Entries over time")
+ENTRY_DT_MIN = 0.1
+
 
 _ID_OK = set("ABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789")
 
@@ -38,8 +42,9 @@ def _num(v: float, decimals: int) -> str:
     return "0" if float(s) == 0.0 else s.rstrip("0").rstrip(".") if "." in s else s
 
 
-def aircraft_commands(scenario: Any, mapping: BlueSkyMapping | None = None) -> list[str]:
-    """``CRE`` + ``ADDWPT`` (+ per-aircraft ``ZONER`` if radii differ) for every aircraft."""
+def aircraft_command_groups(scenario: Any, mapping: BlueSkyMapping | None = None) -> list[list[str]]:
+    """Each aircraft's commands, in scenario order: ``CRE`` + ``ADDWPT`` (+ ``ZONER`` if radii differ,
+    + ``RESOOFF`` for a non-cooperative aircraft: it does not resolve, the others resolve against it)."""
     mapping = mapping or BlueSkyMapping()
     callsigns = [bluesky_callsign(a.id) for a in scenario.aircraft]
     from ..errors import ConfigError
@@ -48,17 +53,38 @@ def aircraft_commands(scenario: Any, mapping: BlueSkyMapping | None = None) -> l
         raise ConfigError("aircraft ids must stay distinct once upper-cased for BlueSky")
     fl = f"FL{mapping.flight_level}"
     radii = {a.radius_nm for a in scenario.aircraft}
-    lines = []
+    groups = []
     for cs, a in zip(callsigns, scenario.aircraft):
         lat, lon = mapping.to_latlon(a.x_nm, a.y_nm)
         dlat, dlon = mapping.to_latlon(a.dest_x_nm, a.dest_y_nm)
         cas = tas_to_cas_kt(a.speed_kt, mapping.altitude_ft)
-        lines.append(f"CRE {cs} {mapping.actype} {_num(lat, 8)} {_num(lon, 8)} "
-                     f"{_num(math_to_compass_deg(a.heading_deg), 6)} {fl} {_num(cas, 4)}")
+        lines = [f"CRE {cs} {mapping.actype} {_num(lat, 8)} {_num(lon, 8)} "
+                 f"{_num(math_to_compass_deg(a.heading_deg), 6)} {fl} {_num(cas, 4)}"]
         if len(radii) > 1:
             lines.append(f"ZONER {_num(2.0 * a.radius_nm, 6)} {cs}")
         lines.append(f"ADDWPT {cs} {_num(dlat, 8)} {_num(dlon, 8)} {fl}")
-    return lines
+        if not a.cooperative:
+            lines.append(f"RESOOFF {cs}")
+        groups.append(lines)
+    return groups
+
+
+def aircraft_commands(scenario: Any, mapping: BlueSkyMapping | None = None) -> list[str]:
+    """The commands of :func:`aircraft_command_groups`, every aircraft's in scenario order (all at
+    t = 0: :func:`entry_steps` and the ``.scn`` export's time stamps create them at their entries)."""
+    return [c for g in aircraft_command_groups(scenario, mapping) for c in g]
+
+
+def entry_time_s(enter_min: float, entry_dt_min: float = ENTRY_DT_MIN) -> float:
+    """When an aircraft entering at ``enter_min`` is in the air in nftorch: at substep
+    ``round(enter_min / dt)`` of the ``dt = entry_dt_min`` vehicle substep (seconds)."""
+    return round(enter_min / entry_dt_min) * entry_dt_min * 60.0
+
+
+def entry_steps(scenario: Any, simdt_s: float, entry_dt_min: float = ENTRY_DT_MIN) -> list[int]:
+    """The simulator step (of ``simdt_s``) each aircraft is created at: the first whose time reaches its
+    nftorch entry time :func:`entry_time_s` (0 for an aircraft in the air from the start)."""
+    return [max(0, math.ceil(entry_time_s(a.enter_min, entry_dt_min) / simdt_s - 1e-6)) for a in scenario.aircraft]
 
 
 def conflict_commands(scenario: Any, resolution: str = "MVP", dtlook_s: float = 300.0,
@@ -78,7 +104,7 @@ def conflict_commands(scenario: Any, resolution: str = "MVP", dtlook_s: float = 
 
 # ------------------------------------------------------------------------------ .scn export
 def _timestamp(t_s: float) -> str:
-    h, rem = divmod(max(0.0, t_s), 3600.0)
+    h, rem = divmod(round(max(0.0, t_s), 2), 3600.0)
     m, s = divmod(rem, 60.0)
     return f"{int(h):02d}:{int(m):02d}:{s:05.2f}"
 
@@ -142,9 +168,9 @@ def scn_text(scenario: Any, mapping: BlueSkyMapping | None = None, *, resolution
         "#   models of their own (ENVELOPE, or OpenAP with its limits as TAS: see nftorch/bsky).",
     ]
     setup = conflict_commands(scenario, resolution, dtlook_s, rfach, detection)
+    groups = aircraft_command_groups(scenario, mapping)
     if trajectory_csv is None:
         head.append("# Route: one waypoint at each destination.")
-        cmds = setup + aircraft_commands(scenario, mapping)
     else:
         from ..io import read_trajectory_csv
 
@@ -152,22 +178,33 @@ def scn_text(scenario: Any, mapping: BlueSkyMapping | None = None, *, resolution
         head.append(f"# Route: nftorch's executed trajectory ({Path(trajectory_csv).name}): a waypoint every "
                     f"{waypoint_every_min:g} min with the speed (CAS) of the leg after it, then the destination.")
         fl = f"FL{mapping.flight_level}"
-        cmds = list(setup)
-        for a in scenario.aircraft:
+        for g, a in zip(groups, scenario.aircraft):
             cs = bluesky_callsign(a.id)
-            one = aircraft_commands(dataclasses.replace(scenario, aircraft=(a,)), mapping)
-            cmds += [c for c in one if not c.startswith("ADDWPT")]
+            tail = [c for c in g if c.startswith("RESOOFF")]
+            g[:] = [c for c in g if not c.startswith(("ADDWPT", "RESOOFF"))]
             pts = wps[a.id]
             cas = [tas_to_cas_kt(p[3], mapping.altitude_ft) for p in pts]
-            cmds.append(f"SPD {cs} {_num(cas[0], 2)}")
+            g.append(f"SPD {cs} {_num(cas[0], 2)}")
             for k, (_, x, y, _) in enumerate(pts):
                 lat, lon = mapping.to_latlon(x, y)
                 spd = cas[k + 1] if k + 1 < len(pts) else cas[k]
-                cmds.append(f"ADDWPT {cs} {_num(lat, 8)} {_num(lon, 8)} {fl} {_num(spd, 2)}")
+                g.append(f"ADDWPT {cs} {_num(lat, 8)} {_num(lon, 8)} {fl} {_num(spd, 2)}")
             dlat, dlon = mapping.to_latlon(a.dest_x_nm, a.dest_y_nm)
-            cmds.append(f"ADDWPT {cs} {_num(dlat, 8)} {_num(dlon, 8)} {fl}")
-            cmds.append(f"VNAV {cs} ON")
-    body = [f"{_timestamp(0.0)}>{c}" for c in cmds]
+            g.append(f"ADDWPT {cs} {_num(dlat, 8)} {_num(dlon, 8)} {fl}")
+            g.append(f"VNAV {cs} ON")
+            g.extend(tail)
+    if scenario.has_entries:
+        head += ["# Entries: an aircraft with enter_min > 0 is created at its time stamp, enter_min * 60 s "
+                 "(BlueSky creates it at the first",
+                 f"#   simulator step that reaches it; nftorch puts it in the air at substep round(enter_min / "
+                 f"{ENTRY_DT_MIN:g} min))."]
+    if not all(a.cooperative for a in scenario.aircraft):
+        head.append("# Non-cooperative aircraft (cooperative: false): RESOOFF, they fly their route and do not "
+                    "resolve; the others resolve against them.")
+    at0 = [c for g, a in zip(groups, scenario.aircraft) if a.enter_min <= 0.0 for c in g]
+    body = [f"{_timestamp(0.0)}>{c}" for c in setup + at0]
+    later = sorted(((a.enter_min, i) for i, a in enumerate(scenario.aircraft) if a.enter_min > 0.0))
+    body += [f"{_timestamp(60.0 * t)}>{c}" for t, i in later for c in groups[i]]
     return "\n".join(head + body + [f"{_timestamp(0.0)}>OP", ""])
 
 
@@ -176,8 +213,9 @@ def export_scn(scenario: Any, path: str | os.PathLike, trajectory_csv: str | os.
                waypoint_every_min: float = 0.5, dtlook_s: float = 300.0, rfach: float = 1.05) -> Path:
     """Write ``scenario`` (a Scenario, built-in name or file) as a BlueSky ``.scn`` file, atomically.
 
-    Every aircraft is created at t = 0 at one flight level with its TAS, and flies to its
-    destination by a waypoint or, with ``trajectory_csv`` (a run's ``trajectory.csv``), along
+    Every aircraft is created at one flight level with its TAS, at t = 0 or, with ``enter_min > 0``,
+    under the time stamp ``enter_min * 60`` s (``HH:MM:SS.ss>``; a non-cooperative one gets ``RESOOFF``),
+    and flies to its destination by a waypoint or, with ``trajectory_csv`` (a run's ``trajectory.csv``), along
     nftorch's executed trajectory as waypoints every ``waypoint_every_min`` with speeds.
     ``resolution`` is ``MVP`` or ``OFF`` (``RESO OFF`` replays the trajectory without BlueSky's
     own resolution; detection stays on, so BlueSky still reports conflicts). Returns the path.

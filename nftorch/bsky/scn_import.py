@@ -28,7 +28,11 @@ What becomes an aircraft of the scenario (the commands that define traffic):
   its speed, or where it would leave the workspace (its protected disc inside), as ``import-adsb``
   takes a recorded flight's destination. The destination heading is the bearing from the start
   (the scenario default).
-* time stamps: an aircraft created at ``t`` enters at ``enter_min = t / 60``. Commands for it at a
+* ``RESOOFF acid`` at its creation: the aircraft does not resolve, a non-cooperative aircraft of the
+  scenario (``cooperative: false``; BlueSky toggles the flag, so does the import). ``RESOOFF`` is
+  what ``export-scn`` writes for one.
+* time stamps: an aircraft created at ``t`` enters at ``enter_min = t / 60`` (``export-scn`` writes
+  an aircraft with ``enter_min > 0`` under ``enter_min * 60`` s, to 0.01 s). Commands for it at a
   later time (turns, speed and level changes, route edits, ``DEL``) are manoeuvres nftorch's
   planner decides, not traffic; they are listed as not mapped.
 
@@ -354,6 +358,7 @@ class _Flight:
     lnav: bool = False
     zone_nm: float | None = None
     drop: str | None = None
+    resooff: bool = False
 
 
 @dataclass
@@ -389,6 +394,8 @@ class _Reader:
         name, args = cmd.name, cmd.args
         if name in _CRE:
             return self.create(cmd)
+        if name == "RESOOFF" and args:
+            return self.resooff(cmd)
         if name in SETTINGS_COMMANDS:
             self.ignored[name] += 1
             return None
@@ -448,6 +455,18 @@ class _Reader:
         if drop:
             self.skip(cmd, drop.rsplit(" ", 1)[0])
         return None
+
+    def resooff(self, cmd: ScnCommand) -> None:
+        """``RESOOFF acid ...``: each named aircraft's "does not resolve" flag toggles, as in BlueSky; one
+        that ends with it set is non-cooperative. Only at the aircraft's creation (later: not mapped)."""
+        for acid in cmd.args:
+            f = self.flights.get(acid.upper())
+            if f is None:
+                self.skip(cmd, "names no aircraft created before it")
+            elif cmd.t_s != f.t_s:
+                self.skip(cmd, "a manoeuvre after the aircraft's creation (the planner's to decide)")
+            else:
+                f.resooff = not f.resooff
 
     def zone(self, cmd: ScnCommand) -> None:
         radius = float(cmd.args[0]) if cmd.args and cmd.args[0] else -1.0
@@ -607,6 +626,8 @@ def scn_scenario(path: str | Path, *, center: Sequence[float] | None = None, rad
              "dest_x_nm": dx, "dest_y_nm": dy, "radius_nm": r, "type": f.actype or None}
         if f.t_s > 0:
             d["enter_min"] = f.t_s / 60.0
+        if f.resooff:
+            d["cooperative"] = False
         levels[round(f.alt_ft / 100.0)] += 1
         kept.append((f, {**d, "_reason": reason, "_tas": tas}))
     aircraft, info = [], []

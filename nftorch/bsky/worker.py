@@ -11,6 +11,8 @@ shadows nothing."""
 from __future__ import annotations
 
 import json
+import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -106,35 +108,103 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
     run([f"PERF {job['perf']}"])
     if PerfBase.selected().__name__.upper() != job["perf"]:
         raise RuntimeError(f"performance model not selected: {PerfBase.selected().__name__}")
+    simdt = float(job["settings"]["simdt"])
+    stride = int(job["log_stride"])
+    timed = [(int(k), list(c)) for k, c in job["timed"]]  # (simulator step, commands) after t = 0
     if job.get("scn"):
-        # a .scn file, parsed by BlueSky's own reader; all its commands are at t = 0 (IC would
-        # reset the simulator, and with it the performance model chosen above)
+        # a .scn file, parsed by BlueSky's own reader; a command stamped t is stacked at the first
+        # simulator step whose time reaches t (as BlueSky's scenario stack does; IC would reset the
+        # simulator, and with it the performance model chosen above)
         from bluesky.stack.simstack import readscn
 
-        lines = readscn(job["scn"])
-        if any(t != 0.0 for t, _ in lines):
-            raise RuntimeError("only .scn files with every command at 00:00:00 are supported")
-        job["commands"] = [c for _, c in lines if c.strip().upper() != "OP"]
+        at: dict[int, list[str]] = {}
+        for t, c in readscn(job["scn"]):
+            if c.strip().upper() != "OP":
+                at.setdefault(max(0, math.ceil(t / simdt - 1e-6)), []).append(c)
         if job.get("plugin_source"):  # RESO NFTORCH flies the file's traffic: its RESO line selects nftorch
-            job["commands"] = [x for c in job["commands"] for x in
-                               (["PLUGIN LOAD NFTORCH", "RESO NFTORCH"] if c.strip().upper().startswith("RESO ") else [c])]
-    run(job["commands"])
+            at = {k: [x for c in cs for x in (["PLUGIN LOAD NFTORCH", "RESO NFTORCH"]
+                                               if c.strip().upper().startswith("RESO ") else [c])]
+                  for k, cs in at.items()}
+        job["commands"] = at.pop(0, [])
+        timed = sorted(at.items())
+    ids = job["callsigns"]
+    index = {cs: i for i, cs in enumerate(ids)}
+    n = len(ids)
+    traf = bs.traf
+    cd, cr = traf.cd, traf.cr
+    nan = [None] * n
+    back = {k: list(nan) for k in ("tas_readback_kt", "cas_kt", "mach", "alt_readback_ft", "rpz_nm",
+                                   "dtlookahead_s", "vmin_kt", "vmax_kt")}
+    oap = {k: list(nan) for k in ("actype", "cas_lo_kt", "cas_hi_kt", "mmo")}
+    slot: list[int] = []  # scenario index of each aircraft in BlueSky, in BlueSky's order
+    created_step = np.full(n, -1, dtype=np.int64)
+    alive = np.zeros(n, dtype=bool)
+    all_commands: list[str] = []
+
+    def created_by(cmds):
+        out = []
+        for c in cmds:
+            words = re.split(r"[\s,]+", c.strip())
+            if words and words[0].upper() in ("CRE", "CREATE") and len(words) > 1:
+                out.append(words[1].upper())
+        return out
+
+    def create(k, cmds):
+        """Stack one step's commands; read back the aircraft they create (ids, TAS, zone, look-ahead,
+        limits) and refuse any that is not as asked."""
+        run(cmds)
+        all_commands.extend(cmds)
+        new = created_by(cmds)
+        if not new:
+            return
+        m = len(new)
+        if (any(cs not in index or created_step[index[cs]] >= 0 for cs in new)
+                or len(traf.id) != len(slot) + m or list(traf.id[-m:]) != new):
+            raise RuntimeError(f"aircraft not created as asked: {traf.id} (wanted {new} at step {k})")
+        idx = [index[cs] for cs in new]
+        sl = slice(len(traf.id) - m, None)
+        vals = {"tas_readback_kt": np.asarray(traf.tas[sl]) / aero.kts, "cas_kt": np.asarray(traf.cas[sl]) / aero.kts,
+                "mach": np.asarray(traf.M[sl]), "alt_readback_ft": np.asarray(traf.alt[sl]) / aero.ft,
+                "rpz_nm": np.asarray(cd.rpz[sl]) / aero.nm, "dtlookahead_s": np.asarray(cd.dtlookahead[sl]),
+                "vmin_kt": np.asarray(traf.perf.vmin[sl]) / aero.kts, "vmax_kt": np.asarray(traf.perf.vmax[sl]) / aero.kts}
+        for key, v in vals.items():
+            for i, x in zip(idx, v.tolist()):
+                back[key][i] = x
+        want = np.asarray(job["speeds_kt"])[idx]
+        if np.max(np.abs(vals["tas_readback_kt"] - want)) > 0.05:
+            raise RuntimeError(f"BlueSky TAS {vals['tas_readback_kt'].tolist()} of {new} differs from the "
+                               f"scenario's {want.tolist()} kt")
+        if job["perf"] in ("OPENAP", "OPENAPTAS"):  # OpenAP's own limits, for the run to check ours against
+            from bluesky.traffic.performance.openap.perfoap import OpenAP
+
+            cas_lo, cas_hi = OpenAP._construct_v_limits(traf.perf)
+            for key, v in (("actype", list(traf.perf.actype)[sl]), ("cas_lo_kt", (cas_lo[sl] / aero.kts).tolist()),
+                           ("cas_hi_kt", (cas_hi[sl] / aero.kts).tolist()),
+                           ("mmo", np.asarray(traf.perf.mmo[sl]).tolist())):
+                for i, x in zip(idx, v):
+                    oap[key][i] = x
+        if not np.allclose(vals["rpz_nm"], np.asarray(job["expect_rpz_nm"])[idx], atol=1e-9):
+            raise RuntimeError(f"protected zones {vals['rpz_nm'].tolist()} nm of {new} are not the requested "
+                               f"{np.asarray(job['expect_rpz_nm'])[idx].tolist()}")
+        if not np.allclose(vals["dtlookahead_s"], job["expect_dtlook_s"], atol=1e-9):
+            raise RuntimeError(f"look-ahead {vals['dtlookahead_s'].tolist()} s of {new} is not the requested "
+                               f"{job['expect_dtlook_s']}")
+        if tas_limits_as == "TAS" and np.any(vals["vmin_kt"] > vals["vmax_kt"]):
+            raise RuntimeError(f"the performance model's TAS limits {list(zip(vals['vmin_kt'], vals['vmax_kt']))} kt "
+                               f"are empty at {vals['alt_readback_ft'][0]:g} ft (the type cannot fly the envelope "
+                               f"{job['envelope_kt']} kt)")
+        slot.extend(idx)
+        created_step[idx] = k
+        alive[idx] = True
+
+    tas_limits_as = {"ENVELOPE": "TAS", "OPENAPTAS": "TAS", "OPENAP": "CAS"}.get(job["perf"], "unknown")
+    create(0, job["commands"])
     # bearing check of the geo functions in use, called as StateBased.detect calls them (ownship
     # and intruder are the same arrays): the bearing of (j, i) must be that of (i, j) + 180
     plat, plon = np.asmatrix(np.array([0.0, 1.0])), np.asmatrix(np.array([0.0, 0.0]))
     q, _ = geo.kwikqdrdist_matrix(plat, plon, plat, plon)
     q = np.asarray(q)
     bearing_ok = abs(((q[1, 0] - q[0, 1]) % 360.0) - 180.0) < 1e-6
-    traf = bs.traf
-    ids = job["callsigns"]
-    if list(traf.id) != ids:
-        raise RuntimeError(f"aircraft not created as asked: {traf.id}")
-    tas_back = (np.asarray(traf.tas) / aero.kts).tolist()
-    tas_err = max(abs(a - b) for a, b in zip(tas_back, job["speeds_kt"]))
-    if tas_err > 0.05:
-        raise RuntimeError(f"BlueSky TAS {tas_back} differs from the scenario's {job['speeds_kt']} kt")
-    alt_back = (np.asarray(traf.alt) / aero.ft).tolist()
-    cd, cr = traf.cd, traf.cr
     report = {
         "bluesky_version": __import__("importlib.metadata").metadata.version(BLUESKY_DIST),
         "settings": job["settings"],
@@ -143,100 +213,107 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
         "cd_method": type(cd._refobj if hasattr(cd, "_refobj") else cd).__name__,
         "cr_method": type(cr._refobj if hasattr(cr, "_refobj") else cr).__name__,
         "perf_model": PerfBase.selected().__name__,
-        "rpz_nm": (np.asarray(cd.rpz) / aero.nm).tolist(),
-        "dtlookahead_s": np.asarray(cd.dtlookahead).tolist(),
         "resofach": float(cr.resofach),
         "simdt_s": float(bs.sim.simdt),
-        "tas_readback_kt": tas_back,
-        "cas_kt": (np.asarray(traf.cas) / aero.kts).tolist(),
-        "mach": np.asarray(traf.M).tolist(),
-        "alt_readback_ft": alt_back,
+        "log_every_s": stride * simdt,
         "envelope_tas_kt": job["envelope_kt"],
-        "vmin_vmax_kt": [(np.asarray(traf.perf.vmin) / aero.kts).tolist(),
-                         (np.asarray(traf.perf.vmax) / aero.kts).tolist()],
-        "vmin_vmax_as": {"ENVELOPE": "TAS", "OPENAPTAS": "TAS", "OPENAP": "CAS"}.get(job["perf"], "unknown"),
-        "commands": job["commands"],
+        "vmin_vmax_as": tas_limits_as,
     }
-    if job["perf"] in ("OPENAP", "OPENAPTAS"):  # OpenAP's own limits, for the run to check ours against
-        from bluesky.traffic.performance.openap.perfoap import OpenAP
-
-        cas_lo, cas_hi = OpenAP._construct_v_limits(traf.perf)
-        report["openap"] = {"actype": list(traf.perf.actype),
-                            "cas_limits_kt": [(cas_lo / aero.kts).tolist(), (cas_hi / aero.kts).tolist()],
-                            "mmo": np.asarray(traf.perf.mmo).tolist()}
-    if report["vmin_vmax_as"] == "TAS":
-        vlo, vhi = report["vmin_vmax_kt"]
-        if any(a > b for a, b in zip(vlo, vhi)):
-            raise RuntimeError(f"the performance model's TAS limits {list(zip(vlo, vhi))} kt are empty at "
-                               f"{alt_back[0]:g} ft (the type cannot fly the envelope {job['envelope_kt']} kt)")
-        report["filed_outside_limits"] = [cs for cs, v, a, b in zip(ids, job["speeds_kt"], vlo, vhi)
-                                          if not a - 1e-6 <= v <= b + 1e-6]
-    want_rpz = np.asarray(job["expect_rpz_nm"])
-    if not np.allclose(report["rpz_nm"], want_rpz, atol=1e-9):
-        raise RuntimeError(f"protected zones {report['rpz_nm']} nm are not the requested {want_rpz.tolist()}")
-    if not np.allclose(report["dtlookahead_s"], job["expect_dtlook_s"], atol=1e-9):
-        raise RuntimeError(f"look-ahead {report['dtlookahead_s']} s is not the requested {job['expect_dtlook_s']}")
     if not bearing_ok and not job["allow_traps"]:
         raise RuntimeError(f"geo functions {report['geo_functions']} have the one-sided bearing bug")
-    if abs(bs.sim.simdt - float(job["settings"]["simdt"])) > 1e-9:
+    if abs(bs.sim.simdt - simdt) > 1e-9:
         raise RuntimeError(f"simdt {bs.sim.simdt} is not the requested {job['settings']['simdt']}")
     init_s = time.perf_counter() - t0
 
     k_per_nm = job["deg_per_nm"]
     dest = np.asarray(job["dest"], dtype=float)
     delta2 = job["arrival_radius_nm"] ** 2
-    n = len(ids)
-    max_steps = int(round(job["max_minutes"] * 60.0 / float(job["settings"]["simdt"])))
-    rows = {k: [] for k in ("lat", "lon", "tas_kt", "hdg_deg", "alt_ft", "alive")}
-    last = {"lat": np.zeros(n), "lon": np.zeros(n), "tas_kt": np.zeros(n), "hdg_deg": np.zeros(n),
-            "alt_ft": np.zeros(n)}
-    arrival = np.full(n, -1, dtype=np.int64)
-    alive = np.ones(n, dtype=bool)
+    max_steps = int(round(job["max_minutes"] * 60.0 / simdt))
+    start = np.asarray(job["start"], dtype=float).reshape(n, 4)  # before its creation: at its start state
+    last = {"lat": start[:, 0].copy(), "lon": start[:, 1].copy(), "tas_kt": start[:, 2].copy(),
+            "hdg_deg": start[:, 3].copy(), "alt_ft": np.full(n, float(job["altitude_ft"]))}
+    rows = {k: [] for k in (*last, "alive")}
+    arrival = np.full(n, -1, dtype=np.int64)  # log row of the arrival
     sim_t = [0.0]
 
-    def record(k):
-        idx = {cs: j for j, cs in enumerate(traf.id)}
-        arrived_now = []
-        for i, cs in enumerate(ids):
-            j = idx.get(cs)
-            if j is not None:
-                last["lat"][i], last["lon"][i] = traf.lat[j], traf.lon[j]
-                last["tas_kt"][i], last["hdg_deg"][i] = traf.tas[j] / aero.kts, traf.hdg[j]
-                last["alt_ft"][i] = traf.alt[j] / aero.ft
-                x, y = last["lon"][i] / k_per_nm, last["lat"][i] / k_per_nm
-                if (x - dest[i, 0]) ** 2 + (y - dest[i, 1]) ** 2 < delta2:
-                    arrived_now.append(i)
-        for i in arrived_now:
-            arrival[i] = k
-            alive[i] = False
-            traf.delete(traf.id.index(ids[i]))
-        for key in last:
-            rows[key].append(last[key].copy())
-        rows["alive"].append(alive.copy())
+    def take(sel, j):
+        """``last`` of the aircraft ``sel`` (scenario indices) from BlueSky's rows ``j``."""
+        last["lat"][sel], last["lon"][sel] = np.asarray(traf.lat)[j], np.asarray(traf.lon)[j]
+        last["tas_kt"][sel], last["hdg_deg"][sel] = np.asarray(traf.tas)[j] / aero.kts, np.asarray(traf.hdg)[j]
+        last["alt_ft"][sel] = np.asarray(traf.alt)[j] / aero.ft
+
+    def step(k):
+        """Arrivals at simulator step ``k`` (deleted from BlueSky), then the log row if ``k`` is one."""
+        if len(traf.id) != len(slot):
+            raise RuntimeError(f"BlueSky has {len(traf.id)} aircraft, the run {len(slot)}")
+        row = -(-k // stride)  # the first log row at or after step k
+        if slot:
+            s = np.asarray(slot)
+            x, y = np.asarray(traf.lon) / k_per_nm, np.asarray(traf.lat) / k_per_nm
+            hit = np.flatnonzero((x - dest[s, 0]) ** 2 + (y - dest[s, 1]) ** 2 < delta2)
+            if hit.size:
+                take(s[hit], hit)
+                for i in sorted(s[hit].tolist()):  # in scenario order, one at a time
+                    arrival[i] = row
+                    alive[i] = False
+                    j = traf.id.index(ids[i])
+                    traf.delete(j)
+                    del slot[j]
+        if k % stride == 0:
+            if slot:
+                take(np.asarray(slot), slice(None))
+            for key in last:
+                rows[key].append(last[key].copy())
+            rows["alive"].append(alive.copy())
 
     t1 = time.perf_counter()
-    record(0)
+    step(0)
+    if bs.sim.state == bs.INIT:  # sim.step starts the clock only once there is traffic: start it now
+        bs.sim.op()
+    pending = list(timed)
     with contextlib.redirect_stdout(log):
-        for k in range(1, max_steps + 1):
-            if not alive.any():
-                break
+        k = 0
+        while k < max_steps and (alive.any() or pending):
+            k += 1
             bs.sim.step()
-            record(k)
+            while pending and pending[0][0] <= k:
+                create(k, pending.pop(0)[1])
+            step(k)
+        while k % stride:  # the last log row: the run ends on one
+            k += 1
+            bs.sim.step()
+            step(k)
         sim_t[0] = bs.sim.simt
     run_s = time.perf_counter() - t1
+    if abs(sim_t[0] - k * simdt) > 1e-6:
+        raise RuntimeError(f"BlueSky's clock {sim_t[0]} s is not the run's {k * simdt} s")
+    entry = np.where(created_step >= 0, -(-created_step // stride), -1)
     report.update({
+        "tas_readback_kt": back["tas_readback_kt"], "cas_kt": back["cas_kt"], "mach": back["mach"],
+        "alt_readback_ft": back["alt_readback_ft"], "rpz_nm": back["rpz_nm"], "dtlookahead_s": back["dtlookahead_s"],
+        "vmin_vmax_kt": [back["vmin_kt"], back["vmax_kt"]],
+        "commands": all_commands,
+        "created_s": [None if c < 0 else float(c * simdt) for c in created_step.tolist()],
+        "not_created": [cs for cs, c in zip(ids, created_step.tolist()) if c < 0],
         "init_s": init_s, "run_s": run_s, "simulated_s": sim_t[0],
         "bluesky_conflict_pairs": sorted(sorted(p) for p in {frozenset(p) for p in cd.confpairs_all}),
         "bluesky_los_pairs": sorted(sorted(p) for p in {frozenset(p) for p in cd.lospairs_all}),
+        "bluesky_conflicts": len(cd.confpairs_all), "bluesky_losses": len(cd.lospairs_all),
         "echo": [t for t, _ in echoes][-50:],
     })
+    if job["perf"] in ("OPENAP", "OPENAPTAS"):
+        report["openap"] = {"actype": oap["actype"], "cas_limits_kt": [oap["cas_lo_kt"], oap["cas_hi_kt"]],
+                            "mmo": oap["mmo"]}
+    if tas_limits_as == "TAS":
+        report["filed_outside_limits"] = [cs for cs, v, a, b in zip(ids, job["speeds_kt"], back["vmin_kt"], back["vmax_kt"])
+                                          if a is not None and not a - 1e-6 <= v <= b + 1e-6]
     if job.get("plugin_source"):  # what nftorch did inside BlueSky (RESO NFTORCH)
         controller = getattr(cr, "controller", None)
         report["nftorch"] = {"plans": controller.plans if controller else 0,
                              "refused": controller.refused if controller else [],
                              "log": controller.log if controller else []}
     arrays = {key: np.asarray(v) for key, v in rows.items()}
-    np.savez(out_path, arrival_index=arrival, report=np.array(json.dumps(report)), **arrays)
+    np.savez(out_path, arrival_index=arrival, entry_index=entry, report=np.array(json.dumps(report)), **arrays)
     return 0
 
 
