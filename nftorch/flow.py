@@ -32,7 +32,11 @@ The flow, per aircraft (all draws from ``numpy.random.default_rng([seed, 36])``,
   one's entry is checked at its own entry), so the rule holds for every pair of the result. Bearings,
   directions and speeds are untouched; the delays (``FlowSample.delay_min``) thin nothing, they only
   shift entries, more of them at higher density (docs/sector.md). The rule is on the unresolved
-  tracks: a resolving aircraft may still be near an entry point.
+  tracks, and an aircraft that leaves within 5 min of an entry is also taken up to 2 min late (every
+  0.25 min, :data:`LATE_MIN`): a resolved aircraft runs late, and without the allowance an aircraft
+  could enter where another was just leaving (flow-5-s100: F0046 entered 1.2 nm from the
+  exit point F0034 had left nominally 0.1 min before; the resolved F0034, half a minute late, was 4.4
+  nm away). A resolving aircraft later than that, or off its track, may still be near an entry point.
 
 The *workspace* (the domain the vehicles fly in) is a larger disc around the sector, 300 nm by
 default: the on-board model is in units of the workspace radius and was tuned at 300 nm (its sensing
@@ -70,6 +74,12 @@ WORKSPACE_RADIUS_NM = 300.0
 MIN_CHORD_NM = 20.0
 #: an entry keeps its nominal track clear of every other for this long, minutes
 ENTRY_LEAD_MIN = 1.0
+#: the entry rule also takes each aircraft that leaves within :data:`LEAVING_MIN` of an entry as if it
+#: left up to this late, minutes, in steps of :data:`LATE_STEP_MIN`: a resolved aircraft runs late, and
+#: one leaving late must not meet an aircraft entering where it leaves
+LATE_MIN = 2.0
+LATE_STEP_MIN = 0.25
+LEAVING_MIN = 5.0
 #: entry times are multiples of this, minutes: the default integration step (``ModelConfig.dt_min``),
 #: at which simulate and the MPC loop enter an aircraft (substep ``round(enter_min / dt)``)
 ENTRY_GRID_MIN = 0.1
@@ -233,10 +243,17 @@ def sample_flow(density: float, seed: int, *, hours: float = HOURS, warmup_min: 
     radii = np.full(n, r)
     steps = _on_grid(np.arange(0.0, MAX_DELAY_MIN + 1e-9, ENTRY_GRID_MIN))
     chunks = [steps[:1]] + [steps[i:i + 25] for i in range(1, len(steps), 25)]  # no delay first
+    shifts = np.arange(0.0, LATE_MIN + 1e-9, LATE_STEP_MIN)  # (S,) minutes late, 0 first
     for k in range(n):
-        near = np.nonzero(enter[:k] + duration[:k] > times[k])[0]  # accepted, not yet out at the draw
-        acc = (enter[near], start[near], vel[near], enter[near] + duration[near], radii[near], lead)
+        near = np.nonzero(enter[:k] + duration[:k] + LATE_MIN > times[k])[0]  # accepted, maybe not out yet
+        out = enter[near] + duration[near]
         for cand in chunks:
+            # the aircraft leaving within LEAVING_MIN of one of these entry times, each also taken late
+            leaving = np.nonzero(out < times[k] + cand[-1] + LEAVING_MIN)[0]
+            copies = np.concatenate((np.arange(near.size), np.tile(leaving, shifts.size - 1)))
+            late = np.concatenate((np.zeros(near.size), np.repeat(shifts[1:], leaving.size)))
+            m = near[copies]
+            acc = (enter[m] + late, start[m], vel[m], out[copies] + late, radii[m], lead)
             ok = _entry_clear(times[k] + cand, start[k], vel[k], duration[k], r, *acc)
             if ok.any():
                 enter[k] = _on_grid(times[k] + cand[int(np.argmax(ok))])

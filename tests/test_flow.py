@@ -85,6 +85,28 @@ def test_no_entry_starts_within_a_minute_of_a_loss_of_separation():
         assert d[live].min() >= 5.0 - 1e-9
 
 
+def test_no_entry_meets_an_aircraft_leaving_up_to_two_minutes_late():
+    # flow-5-s100 before the allowance: F0046 entered 1.2 nm from where F0034 had left 0.1 min before
+    from nftorch.flow import LATE_MIN, LATE_STEP_MIN, LEAVING_MIN
+
+    f = sample_flow(20.0, 100)
+    t_in, out, drawn = f.enter_min, f.exit_min(), f.enter_min - f.delay_min
+    h = np.radians(f.heading_deg)
+    v = np.stack((np.cos(h), np.sin(h)), -1) * (f.speed_kt / 60.0)[:, None]
+    i, j = np.nonzero((out[:, None] < t_in[None, :] + LEAVING_MIN) & (drawn[:, None] < drawn[None, :]))
+    checked = 0
+    for late in np.arange(LATE_STEP_MIN, LATE_MIN + 1e-9, LATE_STEP_MIN):  # i leaving late, j entering
+        for s in np.linspace(0.0, 1.0, 41):  # j's first minute
+            t = t_in[j] + s
+            live = (t >= t_in[i] + late) & (t <= out[i] + late) & (t <= out[j])
+            pi = f.start_nm[i] + v[i] * (t - t_in[i] - late)[:, None]
+            pj = f.start_nm[j] + v[j] * (t - t_in[j])[:, None]
+            d = np.hypot(*(pi - pj).T)
+            checked += int(live.sum())
+            assert d[live].min() >= 5.0 - 1e-9
+    assert checked > 1000
+
+
 def test_flow_encounter_is_a_valid_scenario_with_entries_and_its_window():
     sc = flow_encounter(5, 3)
     f = sample_flow(5, 3)
