@@ -84,3 +84,18 @@ def test_mvp_resolves_against_a_non_cooperative_aircraft_on_any_log_interval(tmp
 def test_log_interval_must_be_whole_steps():
     with pytest.raises(ConfigError, match="log_every_s"):
         nbs.run_bluesky(ENTRIES, "OFF", log_every_s=0.7)
+
+
+@needs_bluesky
+def test_an_aircraft_resolving_past_its_destination_has_arrived():
+    """BlueSky ends a route abeam its last waypoint (LNAV off): A, resolving against the non-cooperative
+    N right at its destination, passes it 4.4 nm off; it has arrived there (not flown on for ever)."""
+    past = Scenario.from_dict({"name": "past", "workspace_radius_nm": 300.0, "aircraft": [
+        {"id": "A", "x_nm": -40.0, "y_nm": 0.0, "heading_deg": 0.0, "speed_kt": 454.0, "dest_x_nm": 0.0, "dest_y_nm": 0.0},
+        {"id": "N", "x_nm": 0.0, "y_nm": -40.0, "heading_deg": 90.0, "speed_kt": 454.0, "dest_x_nm": 0.0,
+         "dest_y_nm": 40.0, "cooperative": False}]})
+    run = nbs.run_bluesky(past, "MVP", max_minutes=15.0)
+    (end,) = run.report["arrived_past_route_end"]
+    assert end["id"] == "A" and end["distance_nm"] > 2.0
+    assert run.metrics.all_arrived and run.metrics.arrival_time_min["A"] == pytest.approx(end["t_s"] / 60.0)
+    assert run.report["simulated_s"] < 11.0 * 60.0  # N home at 10.3 min: the run ended then

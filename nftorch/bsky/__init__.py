@@ -39,7 +39,12 @@ The mapping (:class:`BlueSkyMapping`), used both by the run and by the export:
   ``rpz_i = 2 r_i`` that is exactly ``r_i + r_j`` when radii are equal (all built-ins) and a
   conservative (larger) zone otherwise.
 * arrival: as in nftorch, an aircraft within ``Delta = 2 nm`` (planar) of its destination has
-  arrived and leaves: the run deletes it from BlueSky at that step.
+  arrived and leaves: the run deletes it from BlueSky at that step. So has one that BlueSky flies past
+  its destination: BlueSky's LNAV ends the route when the aircraft is abeam its last waypoint (its
+  ``actwp.reached``) and switches off, and an aircraft still resolving there may be further than
+  ``Delta`` (on ``flow-5-s1`` under MVP 2 of 159, 2.2-2.3 nm off); it would fly on straight for ever
+  (nftorch's aircraft capture their destination). The report lists them (``arrived_past_route_end``:
+  id, time, distance).
 * entries (``enter_min > 0``, a flow or a recorded day): the aircraft is created (its ``CRE``,
   ``ADDWPT``, ... commands) at the first simulator step whose time reaches its nftorch entry time,
   ``round(enter_min / 0.1 min)`` substeps of nftorch's 0.1 min vehicle substep

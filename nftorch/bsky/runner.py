@@ -139,7 +139,8 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
     first simulator step whose time reaches its nftorch entry time, substep ``round(enter_min /
     entry_dt_min)`` of nftorch's 0.1 min substep (:func:`~nftorch.bsky.scn.entry_steps`); its id, TAS,
     zone, look-ahead and limits are read back then. Before it the trajectory holds it at its start state,
-    not ``active``; from its arrival on (deleted from BlueSky) frozen, not ``active``. The run ends when
+    not ``active``; from its arrival on (within the mapping's arrival radius of its destination, or past
+    it: BlueSky ended its route abeam it; deleted from BlueSky) frozen, not ``active``. The run ends when
     every aircraft has entered and arrived, or after ``max_minutes``. A non-cooperative aircraft
     (``cooperative: false``) gets ``RESOOFF``: it flies its route and does not resolve, the others do
     resolve against it (:mod:`nftorch.bsky`, "Non-cooperative aircraft").

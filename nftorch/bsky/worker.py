@@ -139,6 +139,8 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
     slot: list[int] = []  # scenario index of each aircraft in BlueSky, in BlueSky's order
     created_step = np.full(n, -1, dtype=np.int64)
     alive = np.zeros(n, dtype=bool)
+    lnav = np.zeros(n, dtype=bool)  # BlueSky's LNAV at the last step: it goes off at the end of the route
+    route_end: list[dict] = []
     all_commands: list[str] = []
 
     def created_by(cmds):
@@ -196,6 +198,7 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
         slot.extend(idx)
         created_step[idx] = k
         alive[idx] = True
+        lnav[idx] = np.asarray(traf.swlnav[sl], dtype=bool)
 
     tas_limits_as = {"ENVELOPE": "TAS", "OPENAPTAS": "TAS", "OPENAP": "CAS"}.get(job["perf"], "unknown")
     create(0, job["commands"])
@@ -250,7 +253,15 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
         if slot:
             s = np.asarray(slot)
             x, y = np.asarray(traf.lon) / k_per_nm, np.asarray(traf.lat) / k_per_nm
-            hit = np.flatnonzero((x - dest[s, 0]) ** 2 + (y - dest[s, 1]) ** 2 < delta2)
+            d2 = (x - dest[s, 0]) ** 2 + (y - dest[s, 1]) ** 2
+            # arrived: within Delta of its destination, or past it: BlueSky switched LNAV off on reaching
+            # the last waypoint of its route (abeam it, perhaps further than Delta after a resolution)
+            now = np.asarray(traf.swlnav, dtype=bool)
+            ended = lnav[s] & ~now & np.asarray(traf.actwp.swlastwp, dtype=bool)
+            lnav[s] = now
+            hit = np.flatnonzero((d2 < delta2) | ended)
+            for j in np.flatnonzero(ended & ~(d2 < delta2)).tolist():
+                route_end.append({"id": ids[s[j]], "t_s": k * simdt, "distance_nm": float(np.sqrt(d2[j]))})
             if hit.size:
                 take(s[hit], hit)
                 for i in sorted(s[hit].tolist()):  # in scenario order, one at a time
@@ -295,6 +306,7 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
         "commands": all_commands,
         "created_s": [None if c < 0 else float(c * simdt) for c in created_step.tolist()],
         "not_created": [cs for cs, c in zip(ids, created_step.tolist()) if c < 0],
+        "arrived_past_route_end": route_end,
         "init_s": init_s, "run_s": run_s, "simulated_s": sim_t[0],
         "bluesky_conflict_pairs": sorted(sorted(p) for p in {frozenset(p) for p in cd.confpairs_all}),
         "bluesky_los_pairs": sorted(sorted(p) for p in {frozenset(p) for p in cd.lospairs_all}),
