@@ -130,7 +130,10 @@ def measure(window, traj: Trajectory, recorded: dict | None) -> dict[str, Any]:
     ids = sc.ids
     direct_min = {a.id: d / a.speed_kt * 60.0 for a, d in zip(sc.aircraft, sc.direct_distance_nm())}
     flight = {i: m.flight_time_min(i) for i in ids}
-    ratios = [flight[i] / direct_min[i] for i in ids if flight[i] is not None and direct_min[i] > 0.5]
+    ratio = {i: flight[i] / direct_min[i] for i in ids if flight[i] is not None and direct_min[i] > 0.5}
+    ratios = list(ratio.values())
+    enter = {a.id: a.enter_min for a in sc.aircraft}
+    free = {a.id for a in sc.aircraft if not a.cooperative}
     row: dict[str, Any] = {
         "aircraft": sc.n_aircraft, "los_pairs": m.los_count, "closest_nm": m.min_separation_nm,
         "arrived": sum(v is not None for v in flight.values()), "all_arrived": m.all_arrived,
@@ -138,7 +141,13 @@ def measure(window, traj: Trajectory, recorded: dict | None) -> dict[str, Any]:
         "max_accel_kt_s": m.max_accel_kt_s, "max_bank_ratio": m.max_bank_ratio,
         "max_envelope_excess_kt": m.max_envelope_excess_kt, "min_speed_kt": m.min_speed_kt,
         "max_speed_kt": m.max_speed_kt, "flight_time_min": flight, "path_length_nm": m.path_length_nm,
+        # who: the aircraft above 1.3x their direct time, and each loss of separation (kept in results.json)
+        "time_ratio_outliers": [{"id": i, "ratio": ratio[i], "enter_min": enter[i], "flight_min": flight[i],
+                                 "direct_min": direct_min[i]}
+                                for i in sorted((i for i in ratio if ratio[i] > 1.3), key=lambda i: -ratio[i])],
+        "los_events": [{**e, "both_non_cooperative": all(p in free for p in e["pair"])} for e in m.los_events],
     }
+    row["los_pairs_non_cooperative"] = sum(e["both_non_cooperative"] for e in row["los_events"])
     extra = [v for v in m.extra_path_fraction.values() if v is not None]
     row["extra_path_vs_direct_mean"] = statistics.fmean(extra) if extra else None
     try:
@@ -220,7 +229,9 @@ HEAD = ["scenario", "way", "aircraft", "LoS pairs", "closest (nm)", "home", "tim
 
 def table_row(name: str, way: str, r: dict) -> list:
     pct = lambda v: fmt(None if v is None else 100.0 * v, ".2f") + (" %" if v is not None else "")  # noqa: E731
-    return [name, way, r["aircraft"], r["los_pairs"], fmt(r["closest_nm"], ".2f"),
+    nc = r.get("los_pairs_non_cooperative")
+    los = f"{r['los_pairs']}" + (f" ({nc} between two non-coop.)" if nc else "")
+    return [name, way, r["aircraft"], los, fmt(r["closest_nm"], ".2f"),
             f"{r['arrived']}/{r['aircraft']}", f"{fmt(r['time_ratio_max'], '.2f')} ({r['time_ratio_over_1_3']})",
             f"{fmt(r.get('delay_vs_recorded_median_min'), '.2f')} / {fmt(r.get('delay_vs_recorded_max_min'), '.1f')}",
             pct(r.get("extra_path_vs_recorded_mean")), pct(r.get("extra_path_vs_direct_mean")),
@@ -305,6 +316,12 @@ def main(argv=None) -> int:
              "of the same aircraft (arrived in both). Conflicts and LoS per flight hour: BlueSky's state-based "
              "test (5 nm, 5 min), each pair once per conflict; in `recorded`, the vertically separated pairs a "
              "flattened layer puts in one plane.", "", "## Aircraft left out", ""] + [f"- {n}" for n in notes or ["none"]]
+    slow = [f"- {name} {way}: " + ", ".join(f"{o['id']} {o['ratio']:.2f}x (entered {o['enter_min']:.0f} min, "
+                                           f"{o['flight_min']:.0f} of {o['direct_min']:.0f} min)" for o in r["time_ratio_outliers"][:8])
+            + (f", and {len(r['time_ratio_outliers']) - 8} more" if len(r["time_ratio_outliers"]) > 8 else "")
+            for name, res in results.items() for way, r in res["runs"].items()
+            if way != "recorded" and r.get("time_ratio_outliers")]
+    lines += ["", "## Aircraft above 1.3x their direct time", ""] + (slow or ["- none"])
     atomic_write_text(out / "table.md", "\n".join(lines) + "\n")
     write_result_json(out / "results.json", {"args": asdict(args), "planner": cfg.to_dict(), "commit": commit,
                                              "warnings": notes, "scenarios": results})
