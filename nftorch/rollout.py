@@ -9,7 +9,9 @@ segment (used for goals relative to the aircraft's predicted position). An aircr
 within ``arrival_radius`` of its *final destination* has arrived: it leaves the sector, i.e. it is
 frozen in place and removed from every other aircraft's field from that substep on. Entries are
 the mirror image (``entry_step``): until the substep it enters at, an aircraft is frozen at its
-entry state and in no one's field, nor in the on-board filter's; from then on it flies.
+entry state and in no one's field, nor in the on-board filter's; from then on it flies. An aircraft
+with a recorded track (:attr:`ClosedLoop.tracks`, given the rollout's ``time_min``) is at its track's
+state at every substep whatever the others do, and is sensed there.
 
 Everything is a differentiable torch computation (in-place updates only of fresh intermediates
 that autograd does not save).
@@ -40,6 +42,8 @@ from .physics.pairs import near_pairs as _near_pairs
 from .physics.pairs import pair_reach as _pair_reach
 from .physics.substep import Loop as _Loop
 from .physics.substep import OwnRoute as _OwnRoute
+from .physics.substep import Tracks
+from .physics.substep import replay_states as _replay_states
 from .physics.substep import fused_law as _fused_law
 from .physics.substep import substep as _substep
 from .units import nm_per_min_to_kt, rad_to_deg, wrap_angle
@@ -135,6 +139,11 @@ class ClosedLoop:
             have), or with ``own_route_constant`` straight on at constant velocity (how the ground
             predicts them, from their state); everyone else senses them as any aircraft. None: all
             cooperative.
+        tracks: the recorded tracks of the non-cooperative aircraft that have one
+            (:class:`~nftorch.physics.substep.Tracks`, times on the scenario's clock): a rollout given the
+            time of its start (``rollout(..., time_min=...)``) replays them, each such aircraft at its
+            track's state at every substep whatever its law and the others do; not with
+            ``own_route_constant`` (the ground's prediction, from the state). None: no track.
     """
 
     radii: torch.Tensor
@@ -154,6 +163,7 @@ class ClosedLoop:
     filed_speed: torch.Tensor | None = None
     own_route: torch.Tensor | None = None
     own_route_constant: bool = False
+    tracks: Tracks | None = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0):
@@ -176,7 +186,7 @@ class ClosedLoop:
     def select(self, index: torch.Tensor) -> "ClosedLoop":
         """This loop for the aircraft ``index`` (``(P,)`` long, in that order) alone: every per-aircraft
         tensor (radii, destinations, per-aircraft speed bounds, acceleration limits, filed speeds, own
-        routes) sliced, the rest shared."""
+        routes, tracks) sliced, the rest shared."""
         n = self.n_aircraft
 
         def pick(v):
@@ -185,7 +195,14 @@ class ClosedLoop:
         return replace(self, radii=self.radii[index], destinations=self.destinations[index],
                        speed_range=None if self.speed_range is None else tuple(pick(v) for v in self.speed_range),
                        accel_max=pick(self.accel_max), filed_speed=pick(self.filed_speed),
-                       own_route=pick(self.own_route))
+                       own_route=pick(self.own_route),
+                       tracks=None if self.tracks is None else self.tracks.select(index))
+
+    @property
+    def replays(self) -> bool:
+        """True if a rollout of this loop replays recorded tracks (some aircraft has one, and the loop is
+        not the ground's constant-velocity prediction)."""
+        return self.tracks is not None and not self.own_route_constant and bool(self.tracks.mask.any())
 
     def to(self, device=None, dtype=None) -> "ClosedLoop":
         return replace(
@@ -391,6 +408,8 @@ def _near_pair_bounds(lp: _Loop, loop: ClosedLoop, x0: torch.Tensor) -> _Loop:
     hi = lp.speed_range[1]
     top = float(hi.max()) if isinstance(hi, torch.Tensor) else float(hi)
     speed_max = max(top, float(x0[..., 3].max()))
+    if lp.replay is not None:  # a replayed aircraft moves as its track does
+        speed_max = max(speed_max, float(loop.tracks.bound[loop.tracks.mask].max()))
     if not math.isfinite(speed_max):
         return lp
     lp = lp._replace(speed_max=speed_max)
@@ -422,10 +441,12 @@ def _run_chunk(lp: _Loop, substep, n_steps: int, carry: tuple, seg: tuple, k0: i
             travel = m * lp.dt * lp.speed_max * (1.0 + 1e-6)
             flying = carry[6] if entries is None else entries.flying_or_entering(carry[6], k0 + k, m)
             lp = lp._replace(onboard=listing(carry[0], carry[1], flying, travel))
-        if entries is None:
+        replay = None if lp.replay is None else tuple(v[k0 + k] for v in lp.replay[1:])
+        if entries is None and replay is None:
             carry, accel, omega = substep(lp, carry, seg)
         else:
-            carry, accel, omega = substep(lp, carry, seg, enters=entries.at(k0 + k + 1))
+            carry, accel, omega = substep(lp, carry, seg, None, None if entries is None else entries.at(k0 + k + 1),
+                                          replay)
         out.append(carry[:4] + (accel, omega, carry[6]))
     return carry, out
 
@@ -491,6 +512,7 @@ def rollout(
     backward: str = "auto",
     near_pairs: bool = True,
     entry_step: torch.Tensor | None = None,
+    time_min: float | None = None,
 ) -> Trajectory:
     """Roll the closed loop out from ``x0`` ``(B, A, 4)`` over ``n_segments`` goal segments.
 
@@ -526,6 +548,10 @@ def rollout(
             state, out of every field and on-board filter, and flies from sample ``k`` on (``k > K``:
             not in this rollout); ``k <= 0``: ``active0`` decides. Masks, as for arrivals; a rollout
             where some aircraft enters takes the autograd backward (``backward="manual"`` refuses it).
+        time_min: the time of ``x0`` on the scenario's clock (minutes; substep ``k`` ends at ``time_min + k
+            dt``): the loop's recorded tracks (:attr:`ClosedLoop.tracks`) are replayed at those times.
+            Needed when the loop replays tracks (:attr:`ClosedLoop.replays`; ConfigError without it),
+            unused otherwise.
 
     Returns:
         the :class:`Trajectory` (``K = n_segments * steps_per_segment`` substeps).
@@ -542,7 +568,12 @@ def rollout(
     if backward not in ("auto", "manual", "autograd"):
         raise ConfigError(f"backward must be 'auto', 'manual' or 'autograd', got {backward!r}")
     entries = _entries(entry_step, loop.n_aircraft, x0.shape[0], n_segments * steps_per_segment, x0.device)
+    replays = loop.replays
+    if replays and (time_min is None or not math.isfinite(time_min)):
+        raise ConfigError(f"rollout: the loop replays recorded tracks: give time_min, the time of x0 on the "
+                          f"scenario's clock (minutes), got {time_min!r}")
     why_not = (adjoint.supported(loop) or (None if entries is None else "aircraft entering during the rollout")
+               or ("recorded tracks replayed" if replays else None)
                or (None if loop.own_route is None or not bool(loop.own_route.any()) else "non-cooperative aircraft"))
     if backward == "manual" and (why_not or compile):
         raise ConfigError(f"backward='manual' is not available for {why_not or 'compile=True'}")
@@ -559,6 +590,11 @@ def rollout(
         raise ConfigError(f"checkpoint must be a bool, a number of substeps >= 0 or None, got {checkpoint!r}")
     fused = _fused_law(loop.law)
     lp = _prepare(loop, x0.dtype, x0.device)
+    if replays:  # every replayed state of the rollout at once: substep k ends at time_min + k dt
+        times = time_min + loop.dt * torch.arange(1, n_segments * steps_per_segment + 1, dtype=torch.float64)
+        states = _replay_states(loop.tracks, times)
+        mask = loop.tracks.mask.to(device=x0.device).unsqueeze(-1)
+        lp = lp._replace(replay=(mask,) + tuple(v.to(dtype=x0.dtype, device=x0.device) for v in states))
     substep = _CompiledSubstep(_substep) if compile else _substep
 
     if loop.wind is not None:

@@ -32,6 +32,15 @@ only between aircraft with the same ``enter_min``. ``Scenario.to_dict`` writes t
 they differ from their defaults, so a closed encounter (everyone at 0, all cooperative) is written,
 and digested, as before.
 
+Recorded tracks (optional per aircraft, only with ``"cooperative": false``): ``track``, a list of
+samples ``[t_min, x_nm, y_nm]`` (times on the scenario's clock, strictly increasing, the first at or
+after ``enter_min``, at the start if at ``enter_min``; the last at the destination, within
+:data:`TRACK_TOLERANCE_NM`; every sample strictly inside the workspace). The aircraft then flies that
+track whatever the others do: from its start at ``enter_min`` through the samples, at the linear
+interpolation of the time, and arrives at the destination at the end of the track (docs/model.md,
+"Non-cooperative aircraft"). ``nftorch import-adsb --from --to --non-cooperative F`` writes one per
+non-cooperative aircraft (its recorded samples of its stay). ``Scenario.save`` writes each sample on one line.
+
 Built-ins (usable by name in :func:`resolve_scenario`): ``paper3``, ``paper6``, ``ring-N``
 (:func:`ring`), ``random-N-sSEED`` (:func:`random_encounter`), ``traffic-N-sSEED``
 (:func:`traffic_encounter`), ``super-N`` (BlueSky's ``SYN SUPER``, :mod:`nftorch.bsky.super`) and
@@ -66,11 +75,15 @@ DEFAULT_RADIUS_NM = 2.5
 
 _AC_REQUIRED = ("id", "x_nm", "y_nm", "heading_deg", "speed_kt", "dest_x_nm", "dest_y_nm")
 _AC_KEYS = _AC_REQUIRED + ("dest_heading_deg", "radius_nm", "accel_limit_kt_s", "type", "enter_min",
-                           "cooperative")
+                           "cooperative", "track")
 #: keys of an aircraft that are not numbers (validated by ``Aircraft`` itself)
-_AC_NON_REAL = ("accel_limit_kt_s", "type", "cooperative")
+_AC_NON_REAL = ("accel_limit_kt_s", "type", "cooperative", "track")
 #: optional keys of an aircraft and the defaults at which ``Aircraft.to_dict`` leaves them out
-_AC_DEFAULTS = {"accel_limit_kt_s": None, "type": None, "enter_min": 0.0, "cooperative": True}
+_AC_DEFAULTS = {"accel_limit_kt_s": None, "type": None, "enter_min": 0.0, "cooperative": True, "track": None}
+#: how far (nm) a track's sample at ``enter_min`` may be from the start, and its last from the destination
+TRACK_TOLERANCE_NM = 1e-5
+#: the most samples one aircraft's track may have
+MAX_TRACK_SAMPLES = 100000
 _TOP_REQUIRED = ("name", "workspace_radius_nm", "aircraft")
 _TOP_KEYS = ("name", "workspace_radius_nm", "speed_limits_kt", "accel_limit_kt_s", "aircraft")
 #: the largest longitudinal acceleration limit a scenario may set (kt/s)
@@ -127,6 +140,41 @@ def _cooperative(value: Any, where: str) -> bool:
     return bool(value)
 
 
+def _track(value: Any, where: str, ac: "Aircraft") -> tuple[tuple[float, float, float], ...] | None:
+    """A recorded track: ``[[t_min, x_nm, y_nm], ...]`` as a tuple of float triples, or None (module
+    docstring); ScenarioError on one line naming the first bad sample otherwise."""
+    if value is None:
+        return None
+    if ac.cooperative:
+        raise ScenarioError(f"{where}: track needs cooperative: false (a cooperative aircraft flies the ground's "
+                            f"plans, not a recorded track)")
+    if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)) or not value:
+        raise ScenarioError(f"{where}: track must be a non-empty list of [t_min, x_nm, y_nm] samples, got "
+                            f"{type(value).__name__} {value!r:.60}")
+    if len(value) > MAX_TRACK_SAMPLES:
+        raise ScenarioError(f"{where}: track has {len(value)} samples, at most {MAX_TRACK_SAMPLES} supported")
+    rows = []
+    for i, sample in enumerate(value):
+        if isinstance(sample, (str, bytes)) or not isinstance(sample, (list, tuple)) or len(sample) != 3:
+            raise ScenarioError(f"{where}: track[{i}] must be [t_min, x_nm, y_nm], got {sample!r:.60}")
+        row = tuple(_real(v, where, f"track[{i}][{k}]") for k, v in enumerate(sample))
+        if rows and not row[0] > rows[-1][0]:
+            raise ScenarioError(f"{where}: track times must increase: track[{i}] at {row[0]} min is not after "
+                                f"track[{i - 1}] at {rows[-1][0]} min")
+        rows.append(row)
+    t0, x0, y0 = rows[0]
+    if not t0 >= ac.enter_min:
+        raise ScenarioError(f"{where}: track starts at {t0} min, before enter_min {ac.enter_min} min")
+    if t0 == ac.enter_min and not math.hypot(x0 - ac.x_nm, y0 - ac.y_nm) <= TRACK_TOLERANCE_NM:
+        raise ScenarioError(f"{where}: track[0] at enter_min is at ({x0}, {y0}) nm, not at the start "
+                            f"({ac.x_nm}, {ac.y_nm}) nm")
+    _, x1, y1 = rows[-1]
+    if not math.hypot(x1 - ac.dest_x_nm, y1 - ac.dest_y_nm) <= TRACK_TOLERANCE_NM:
+        raise ScenarioError(f"{where}: the track's last sample ({x1}, {y1}) nm is not the destination "
+                            f"({ac.dest_x_nm}, {ac.dest_y_nm}) nm (a track ends where the aircraft leaves)")
+    return tuple(rows)
+
+
 def _bearing_deg(dx: float, dy: float) -> float:
     """Bearing of ``(dx, dy)`` in degrees in [0, 360), mathematical convention."""
     b = math.degrees(math.atan2(dy, dx)) % 360.0
@@ -153,7 +201,8 @@ class Aircraft:
     """One aircraft: start state, destination pose and protected radius (interface units); ``type``, its
     ICAO aircraft type for the fuel model (None: :data:`DEFAULT_AIRCRAFT_TYPE`); ``enter_min``, when it
     enters the air at its start state (minutes, >= 0); ``cooperative``, whether it flies the ground's
-    plans (False: it flies its own route whatever the others do)."""
+    plans (False: it flies its own route whatever the others do); ``track``, a non-cooperative aircraft's
+    recorded track, ``((t_min, x_nm, y_nm), ...)`` (None: it flies straight at its destination)."""
 
     id: str
     x_nm: float
@@ -168,6 +217,7 @@ class Aircraft:
     type: str | None = None
     enter_min: float = 0.0
     cooperative: bool = True
+    track: tuple[tuple[float, float, float], ...] | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.id, str) or not self.id.strip():
@@ -180,6 +230,7 @@ class Aircraft:
         object.__setattr__(self, "type", _aircraft_type(self.type, where))
         object.__setattr__(self, "enter_min", _enter_min(self.enter_min, where))
         object.__setattr__(self, "cooperative", _cooperative(self.cooperative, where))
+        object.__setattr__(self, "track", _track(self.track, where, self))
         if not 0.0 < self.speed_kt <= MAX_SPEED_KT:
             raise ScenarioError(f"{where}: speed_kt must be in (0, {MAX_SPEED_KT:g}] kt, got {self.speed_kt}")
         if not 0.0 < self.radius_nm <= MAX_WORKSPACE_NM:
@@ -201,12 +252,14 @@ class Aircraft:
         return cls(id=d["id"], **vals)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-style dict with every key (``accel_limit_kt_s``, ``type``, ``enter_min`` and ``cooperative``
-        only when they differ from their defaults)."""
+        """JSON-style dict with every key (``accel_limit_kt_s``, ``type``, ``enter_min``, ``cooperative`` and
+        ``track`` only when they differ from their defaults; a track as a list of ``[t, x, y]`` lists)."""
         d = dataclasses.asdict(self)
         for key, default in _AC_DEFAULTS.items():
             if d[key] == default and type(d[key]) is type(default):
                 del d[key]
+        if "track" in d:
+            d["track"] = [list(row) for row in d["track"]]
         return d
 
 
@@ -253,6 +306,13 @@ class Scenario:
                     raise ScenarioError(
                         f"aircraft {ac.id!r}: {what} ({x}, {y}) nm with protected radius {ac.radius_nm} nm "
                         f"lies outside the workspace of radius {R} nm")
+            if ac.track is not None:
+                pts = np.array(ac.track)
+                out = np.flatnonzero(~(np.hypot(pts[:, 1], pts[:, 2]) < R))
+                if len(out):
+                    t, x, y = ac.track[out[0]]
+                    raise ScenarioError(f"aircraft {ac.id!r}: track[{out[0]}] ({x}, {y}) nm at {t} min lies outside "
+                                        f"the workspace of radius {R} nm")
         q = np.array([[ac.x_nm, ac.y_nm] for ac in acs])
         r = np.array([ac.radius_nm for ac in acs])
         dist = np.hypot(q[:, None, 0] - q[None, :, 0], q[:, None, 1] - q[None, :, 1])
@@ -296,6 +356,8 @@ class Scenario:
 
         path = Path(path)
         text = json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
+        if any(a.track is not None for a in self.aircraft):  # one line per track sample
+            text = _TRACK_ROW_RE.sub(r"[\1, \2, \3]", text)
         try:
             return atomic_write_text(path, text)
         except OSError as e:
@@ -372,6 +434,11 @@ class Scenario:
     def direct_distance_nm(self) -> tuple[float, ...]:
         """Straight-line start-to-destination distance of each aircraft, nm."""
         return tuple(math.hypot(a.dest_x_nm - a.x_nm, a.dest_y_nm - a.y_nm) for a in self.aircraft)
+
+
+_NUMBER = r"(-?[0-9][0-9.eE+-]*)"
+#: a list of three numbers as ``json.dumps(indent=2)`` writes it (only track samples are such lists)
+_TRACK_ROW_RE = re.compile(r"\[\s*" + r",\s*".join([_NUMBER] * 3) + r"\s*\]")
 
 
 def _reject_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:

@@ -15,12 +15,14 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
+import numpy as np
 import torch
 
 from .errors import ConfigError
 from .metrics import Metrics, scenario_metrics
 from .physics.control import ControlGains, make_control_law
 from .physics.field import FieldParams
+from .physics.substep import Tracks
 from .rollout import ClosedLoop, Trajectory, check_finite, entry_samples, hold_speed, rollout
 from .scenario import Scenario
 from .modes import SpeedEnvelope, coerce_modes
@@ -217,7 +219,65 @@ def build_closed_loop(
         accel_max=accel_max,
         filed_speed=filed,
         own_route=None if all(a.cooperative for a in scenario.aircraft) else ~scenario.cooperative_mask(device),
+        tracks=scenario_tracks(scenario, model.dt_min, device),
     )
+
+
+def scenario_tracks(scenario: Scenario, dt_min: float, device=None) -> Tracks | None:
+    """The recorded tracks of ``scenario``'s aircraft (``Aircraft.track``) as the rollout replays them
+    (:class:`~nftorch.physics.substep.Tracks`, internal units), or None if no aircraft has one. Each
+    aircraft's polyline is its start at ``enter_min`` (unless its first sample is at ``enter_min``) and its
+    samples; a segment's heading is its direction (a segment of length 0 keeps the previous heading, or
+    the start's), unwrapped along the track from the start heading, and its speed its length over its
+    duration (float64; the rollout casts them to its dtype). ``dt_min``, the integration step, gives the entry sample (``round(enter_min / dt)``, as
+    :func:`entry_steps`) from which the first replayed move is counted in ``bound``."""
+    if all(a.track is None for a in scenario.aircraft):
+        return None
+    r = scenario.workspace_radius_nm
+    rows = []
+    for a in scenario.aircraft:
+        if a.track is None:
+            rows.append(None)
+            continue
+        pts = np.array(a.track, dtype=np.float64)
+        if pts[0, 0] > a.enter_min:
+            pts = np.vstack(([[a.enter_min, a.x_nm, a.y_nm]], pts))
+        if len(pts) == 1:
+            pts = np.vstack((pts, pts + [[1.0, 0.0, 0.0]]))
+        rows.append(pts)
+    n_pts = max(len(p) for p in rows if p is not None)
+    n_air = scenario.n_aircraft
+    t = np.tile(np.arange(n_pts, dtype=np.float64), (n_air, 1))
+    xy = np.zeros((n_air, n_pts, 2))
+    theta = np.zeros((n_air, n_pts - 1))
+    speed = np.zeros((n_air, n_pts - 1))
+    bound = np.zeros(n_air)
+    for i, (a, pts) in enumerate(zip(scenario.aircraft, rows)):
+        if pts is None:
+            continue
+        n = len(pts)
+        t[i, :n], xy[i, :n] = pts[:, 0], pts[:, 1:] / r
+        t[i, n:] = pts[-1, 0] + np.arange(1, n_pts - n + 1)  # padding: at the last point, at speed 0
+        xy[i, n:] = xy[i, n - 1]
+        d = np.diff(xy[i, :n], axis=0)
+        length = np.hypot(d[:, 0], d[:, 1])
+        start = math.radians(a.heading_deg)
+        heading = np.arctan2(d[:, 1], d[:, 0])
+        last = start
+        for k in range(n - 1):  # a segment of length 0 keeps the heading before it
+            if length[k] > 0.0:
+                last = heading[k]
+            heading[k] = last
+        heading = np.unwrap(heading)
+        heading += 2.0 * math.pi * round((start - heading[0]) / (2.0 * math.pi))
+        theta[i, :n - 1], theta[i, n - 1:] = heading, heading[-1]
+        speed[i, :n - 1] = length / np.diff(pts[:, 0])
+        first = (round(a.enter_min / dt_min) + 1) * dt_min  # the end of its first substep in the air
+        p = np.array([np.interp(first, pts[:, 0], pts[:, 1]), np.interp(first, pts[:, 0], pts[:, 2])]) / r
+        bound[i] = max(float(speed[i, :n - 1].max()), math.hypot(*(p - [a.x_nm / r, a.y_nm / r])) / dt_min)
+    mask = torch.tensor([p is not None for p in rows], dtype=torch.bool, device=device)
+    return Tracks(mask, *(torch.tensor(v, dtype=torch.float64, device=device)
+                          for v in (t, xy[..., 0], xy[..., 1], theta, speed, bound)))
 
 
 def filed_speeds_kt(scenario: Scenario, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
@@ -323,12 +383,12 @@ def simulate(
             fly = None if entries is None else flying_in_chunk(active, entries - k0, n_steps)
             if fly is None or bool(fly.all()):
                 part = rollout(loop, state, goals, 1, n_steps, active0=active,
-                               entry_step=None if entries is None else entries - k0)
+                               entry_step=None if entries is None else entries - k0, time_min=k0 * model.dt_min)
             else:  # only the aircraft in the air or entering in this chunk: the others are frozen, out of every field
                 idx = fly.nonzero().squeeze(1)
                 part = rollout(loop.select(idx), state[:, idx], goals[:, idx], 1, n_steps,
                                active0=None if active is None else active[:, idx],
-                               entry_step=(entries - k0)[idx]).scatter(idx, scenario.n_aircraft, state[0],
+                               entry_step=(entries - k0)[idx], time_min=k0 * model.dt_min).scatter(idx, scenario.n_aircraft, state[0],
                                                                         loop.destinations)
             check_finite(part, scenario.ids, where="simulate", start_time_min=k0 * model.dt_min)
             parts.append(part)

@@ -27,8 +27,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "flight, its destination where it left or where it was at T2 (--horizon is not used)")
     p.add_argument("--to", dest="end", metavar="T2", help="the end of the --from window")
     p.add_argument("--non-cooperative", type=float, default=0.0, metavar="FRACTION",
-                   help="with --from/--to: this fraction of the aircraft are cooperative: false (they fly straight at "
-                        "their destination whatever the others do), chosen by --seed (default 0)")
+                   help="with --from/--to: this fraction of the aircraft are cooperative: false (each carries its "
+                        "recorded track in the scenario and flies it whatever the others do), chosen by --seed "
+                        "(default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the --non-cooperative choice (default 0)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--layer", nargs=2, type=int, default=[340, 380], metavar=("FL_LO", "FL_HI"),

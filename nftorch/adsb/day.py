@@ -31,6 +31,13 @@ are vertically separated). Each drop is listed in one :class:`~nftorch.adsb.snap
 The recorded tracks (``recorded``: ``{id: (n, 5) [t_min, x, y, heading, speed]}``, ``t_min`` from
 ``T1``, from the entry to the destination) are written beside the scenario, as for a snapshot; the
 envelope is widened to hold every recorded speed, as for a snapshot.
+
+A non-cooperative aircraft (``non_cooperative``) carries its recorded track in the scenario itself
+(the aircraft's ``track``, :func:`scenario_track`): its recorded samples strictly between its entry and
+its destination, at the recording's own resolution (10 s in the Swiss sample; no resampling, which
+would cut the corners of its turns: a chord of 1 min at 450 kt is 7.5 nm), times and positions rounded
+to 1e-6, then its destination. It flies that track whatever the others do (docs/model.md,
+"Non-cooperative aircraft"), so the scenario file alone replays it.
 """
 
 from __future__ import annotations
@@ -91,6 +98,10 @@ class Window(Snapshot):
         meta = super().metadata()
         meta.update({"time_end_utc": self.end.isoformat(), "grid_min": GRID_MIN, "min_stay_min": MIN_STAY_MIN,
                      "non_cooperative": self.non_cooperative, "non_cooperative_seed": self.seed,
+                     **({"non_cooperative_tracks": "each non-cooperative aircraft flies its recorded track (its "
+                                                   "scenario track: the recorded samples of its stay, then its "
+                                                   "destination; nftorch.adsb.day.scenario_track)"}
+                        if self.non_cooperative else {}),
                      "entries": "each flight enters where and when it entered the layer and workspace in level "
                                 "flight; its destination is where it left them, its recording ended or the window "
                                 "closed (nftorch.adsb.day)"})
@@ -167,6 +178,21 @@ def _route(f, grid: tuple, entry: int, end: int, t1: float) -> np.ndarray:
     return np.array(rows, dtype=float)
 
 
+def scenario_track(route: np.ndarray, enter_min: float, dest: tuple[float, float]) -> list[list[float]]:
+    """The ``track`` of a non-cooperative aircraft from its recorded ``route`` (rows ``[t_min, x, y, ...]``
+    from its entry to its destination, :func:`_route`): the samples strictly between (times and positions
+    rounded to 1e-6 min and nm, kept while the rounded times increase after ``enter_min`` and before the
+    end), then the end's time (rounded) at ``dest``, the aircraft's destination (exactly)."""
+    end = round(float(route[-1, 0]), 6)
+    rows, before = [], enter_min
+    for t, x, y in route[1:-1, :3]:
+        t = round(float(t), 6)
+        if before < t < end:
+            rows.append([t, round(float(x), 6), round(float(y), 6)])
+            before = t
+    return rows + [[end, float(dest[0]), float(dest[1])]]
+
+
 def _position_at(route: np.ndarray, t_min: float) -> tuple[float, float] | None:
     if not route[0, 0] - 1e-9 <= t_min <= route[-1, 0] + 1e-9:
         return None
@@ -177,8 +203,8 @@ def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None =
                 non_cooperative: float = 0.0, seed: int = 0) -> Window:
     """The scenario of ``recording`` from ``t1`` to ``t2`` (pandas Timestamps, UTC) in ``sector``
     (module docstring). ``non_cooperative``: the fraction of its aircraft made ``cooperative: false``
-    (``round(fraction N)`` of them, a permutation seeded by ``seed``; they fly straight at their
-    destination at their filed speed, docs/model.md). ConfigError if the window is empty or outside
+    (``round(fraction N)`` of them, a permutation seeded by ``seed``; each carries its recorded track,
+    :func:`scenario_track`, and flies it whatever the others do, docs/model.md). ConfigError if the window is empty or outside
     the recording or the fraction is not in [0, 1]; :class:`~nftorch.adsb.snapshot.NoAircraftError` if
     no flight qualifies."""
     if isinstance(non_cooperative, bool) or not (isinstance(non_cooperative, (int, float))
@@ -255,9 +281,11 @@ def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None =
         start, stop = route[0], route[-1]
         recorded[ids[n]] = route
         speeds.append(route[:, 4])
+        enter_min = round(float(start[0]), 6)
+        track = scenario_track(route, enter_min, (float(stop[1]), float(stop[2]))) if own else None
         aircraft.append(Aircraft(ids[n], float(start[1]), float(start[2]), float(start[3]), float(start[4]),
                                  float(stop[1]), float(stop[2]), float(stop[3]), sector.protected_radius_nm,
-                                 enter_min=round(float(start[0]), 6), cooperative=not bool(own)))
+                                 enter_min=enter_min, cooperative=not bool(own), track=track))
         flights.append(FlightStay(ids[n], f.icao24, f.callsign, round(alt, 1), round(float(start[0]), 4),
                                   round(float(stop[0]), 4), reason, not bool(own)))
     allspeeds = np.concatenate(speeds)
@@ -301,4 +329,4 @@ def _stay_ids(flights: list) -> list[str]:
     return ids
 
 
-__all__ = ["FlightStay", "GRID_MIN", "MIN_STAY_MIN", "Window", "take_window", "window_name"]
+__all__ = ["FlightStay", "GRID_MIN", "MIN_STAY_MIN", "Window", "scenario_track", "take_window", "window_name"]

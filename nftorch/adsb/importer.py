@@ -117,7 +117,8 @@ def import_adsb_window(source: str | os.PathLike, start, end, out: str | os.Path
     destination is where it left, its recording ended or the window closed. ``layer``,
     ``radius_nm``, ``center``, ``protected_radius_nm`` and ``min_lead_min`` as for :func:`import_adsb`
     (the lead is counted from each entry); ``non_cooperative`` the fraction of aircraft made
-    ``cooperative: false``, chosen by ``seed`` (:func:`~nftorch.adsb.day.take_window`). Returns the written window (``.scenario``, ``.recorded``,
+    ``cooperative: false``, chosen by ``seed``, each with its recorded track as its scenario ``track``
+    (:func:`~nftorch.adsb.day.take_window`, :func:`~nftorch.adsb.day.scenario_track`). Returns the written window (``.scenario``, ``.recorded``,
     ``.paths``); the aircraft left out are listed in an :class:`ADSBWarning`."""
     found = window(source, start, end, **kwargs)
     write_snapshot(found, out, recorded=write_recorded)

@@ -18,6 +18,11 @@ Non-cooperative aircraft (``Loop.own_route``) fly their own route whatever the o
 commands are replaced, after the law and the on-board filter, by :func:`own_route_control` (straight
 at the destination at the filed speed, or, as the ground predicts them, straight on at constant
 velocity). The others sense them as any aircraft.
+
+Aircraft with a recorded track (``Loop.replay``, :class:`Tracks`; non-cooperative aircraft of a recorded
+day) fly it: after the vehicle step, their state is replaced by the track's at the substep's end time
+(:func:`replay_states`, computed for the whole rollout at once), position linearly interpolated between
+the samples, heading and speed those of the track's segment. The others then sense that state.
 """
 
 from __future__ import annotations
@@ -69,6 +74,48 @@ def own_route_control(route: OwnRoute, x: torch.Tensor, y: torch.Tensor, theta: 
                          torch.where(m, omega, control.omega))
 
 
+class Tracks(NamedTuple):
+    """The recorded tracks a rollout replays (internal units), each aircraft's a polyline of ``L`` points
+    (shorter ones padded: their last point repeated at later times, so that past its end an aircraft stays
+    at it, at speed 0).
+
+    mask: ``(A,)`` bool, the aircraft with a track; t: ``(A, L)`` the points' times on the scenario's clock
+    (minutes, increasing); x, y: ``(A, L)`` the points; theta, u: ``(A, L - 1)`` each segment's heading
+    (unwrapped along the track) and speed (length / duration); bound: ``(A,)`` the most an aircraft's replayed
+    position moves in one substep, per minute (its fastest segment, or its first move after its entry), which
+    the rollout's speed bound must cover. Rows of aircraft without a track are unused."""
+
+    mask: torch.Tensor
+    t: torch.Tensor
+    x: torch.Tensor
+    y: torch.Tensor
+    theta: torch.Tensor
+    u: torch.Tensor
+    bound: torch.Tensor
+
+    def select(self, index: torch.Tensor) -> "Tracks":
+        """The tracks of the aircraft ``index`` (``(P,)`` long) alone."""
+        return Tracks(*(v[index] for v in self))
+
+
+def replay_states(tracks: Tracks, times: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The tracks' states at ``times`` ``(K,)`` (minutes on the scenario's clock): ``(x, y, theta, u, cos
+    theta, sin theta)``, each ``(K, A, 1)``. Position: the linear interpolation on the segment holding the
+    time (clamped to the first point before the track, to the last after it); heading and speed: that
+    segment's. One ``searchsorted`` and gathers: no loop over aircraft or times."""
+    t = tracks.t
+    n_air, n_pts = t.shape
+    tau = times.to(t).unsqueeze(0).expand(n_air, -1).contiguous()  # (A, K)
+    j = (torch.searchsorted(t.contiguous(), tau, right=True) - 1).clamp(0, n_pts - 2)  # segment index
+    t0, t1 = t.gather(1, j), t.gather(1, j + 1)
+    frac = ((tau - t0) / (t1 - t0)).clamp(0.0, 1.0)
+    x0, y0 = tracks.x.gather(1, j), tracks.y.gather(1, j)
+    x = x0 + frac * (tracks.x.gather(1, j + 1) - x0)
+    y = y0 + frac * (tracks.y.gather(1, j + 1) - y0)
+    theta, u = tracks.theta.gather(1, j), tracks.u.gather(1, j)
+    return tuple(v.t().unsqueeze(-1) for v in (x, y, theta, u, torch.cos(theta), torch.sin(theta)))
+
+
 class Loop(NamedTuple):
     """Per-rollout constants of the substep (aircraft-first layout)."""
 
@@ -93,6 +140,7 @@ class Loop(NamedTuple):
     pairs: PairList | None = None  # the near pairs of the current chunk (set by the rollout); None: all pairs
     onboard: Callable | None = None  # the law's on-board filter of its output (a law's ``onboard_filter``); None: none
     own_route: OwnRoute | None = None  # non-cooperative aircraft; None: everyone flies the law
+    replay: tuple | None = None  # (mask (A, 1), then x, y, theta, u, cos, sin (K, A, 1)): recorded tracks flown; None: none
 
 
 def fused_law(law) -> bool:
@@ -102,7 +150,8 @@ def fused_law(law) -> bool:
 
 
 def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None,
-            enters: torch.Tensor | None = None) -> tuple[tuple, torch.Tensor, torch.Tensor]:
+            enters: torch.Tensor | None = None,
+            replay: tuple | None = None) -> tuple[tuple, torch.Tensor, torch.Tensor]:
     """One closed-loop substep on components, aircraft first.
 
     ``carry = (x, y, theta, u, cos theta, sin theta, active)``, each ``(A, B)``; ``seg`` the
@@ -115,6 +164,11 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None,
     ``(A, B)`` bool (:func:`nftorch.rollout.rollout`'s ``entry_step``): not flying until now, frozen at
     their entry state, they fly from the next substep on (unless they enter inside their arrival disc),
     as arrivals leave: ``active = (active | enters) & not arrived``.
+
+    ``replay``: None, or the replayed aircraft's (``lp.replay[0]``) state at the end of this substep,
+    ``(x, y, theta, u, cos theta, sin theta)`` each ``(A, 1)`` (one time of :func:`replay_states`): their
+    state is that, whatever their law and the others do, and their inputs those it implies (the change of
+    speed and heading over the substep, per minute).
 
     ``tape``: None (plain), or a dict that receives the fields of
     :class:`~nftorch.physics.adjoint.Tape` (fused path of the model
@@ -151,15 +205,24 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None,
         cos_phase = torch.cos(x.unsqueeze(-1) * kx + y.unsqueeze(-1) * ky + phi)  # (A, B, M)
         new_x = new_x + lp.dt * ((cos_phase * ax).sum(-1) + mx)
         new_y = new_y + lp.dt * ((cos_phase * ay).sum(-1) + my)
+    new_theta, new_u, accel, new_cos, new_sin = new.theta, new.u, new.accel, new.cos_theta, new.sin_theta
+    if replay is not None:  # recorded tracks flown: the track's state, whatever the law commanded
+        m = lp.replay[0]
+        rx, ry, rtheta, ru, rcos, rsin = replay
+        new_x, new_y = torch.where(m, rx, new_x), torch.where(m, ry, new_y)
+        accel = torch.where(m, (ru - u) / lp.dt, accel)
+        omega = torch.where(m, (rtheta - theta) / lp.dt, omega)
+        new_theta, new_u = torch.where(m, rtheta, new_theta), torch.where(m, ru, new_u)
+        new_cos, new_sin = torch.where(m, rcos, new_cos), torch.where(m, rsin, new_sin)
     if tape is not None:
         tape.update(active=active, x=x, y=y, cos_t=cos_t, sin_t=sin_t)
     x = torch.where(active, new_x, x)
     y = torch.where(active, new_y, y)
-    theta = torch.where(active, new.theta, theta)
-    u = torch.where(active, new.u, u)
-    accel = torch.where(active, new.accel, lp.zero)
+    theta = torch.where(active, new_theta, theta)
+    u = torch.where(active, new_u, u)
+    accel = torch.where(active, accel, lp.zero)
     omega = torch.where(active, omega, lp.zero)
-    cos_t, sin_t = new.cos_theta, new.sin_theta
+    cos_t, sin_t = new_cos, new_sin
     if enters is not None:  # aircraft entering now fly from their (frozen) entry state
         enters = enters & ~active
         active = active | enters

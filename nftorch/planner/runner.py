@@ -6,7 +6,9 @@ float64 from the true state, in the plant's wind if one is given), until every a
 plans for the aircraft in the air and those whose entry its flight plan announces within the look-ahead
 (:class:`~nftorch.planner.prediction.Announced`; ``config.announce_min``, default the horizon ``N T``), and
 in a scenario with entries it plans and rolls out those aircraft alone
-(:class:`~nftorch.planner.prediction.PlannedSubset`). The planner sees the state through
+(:class:`~nftorch.planner.prediction.PlannedSubset`). A non-cooperative aircraft with a recorded track
+(``Aircraft.track``) flies it in the plant (each segment's rollout is given its time on the scenario's
+clock), while the plans predict it from its state at constant velocity. The planner sees the state through
 the ground link's surveillance (faults, noise) and its goals reach the aircraft through the uplink;
 with ``config.faults.link_aware`` each plan predicts the aircraft it will not reach (yet) as they fly
 (:meth:`~nftorch.faults.GroundLink.unplanned`), and with ``config.faults.survey_margin_sigmas`` it clears
@@ -188,13 +190,14 @@ def run_closed_loop(
             fly = None if entering is None else flying_in_chunk(active.unsqueeze(0), entering, cfg.steps_per_segment)
             with torch.inference_mode():
                 if fly is None or bool(fly.all()):
-                    part = rollout(flown, state.unsqueeze(0), goals_now[None, :, None, :], 1,
-                                   cfg.steps_per_segment, active.unsqueeze(0), entry_step=entering)
+                    part = rollout(flown, state.unsqueeze(0), goals_now[None, :, None, :], 1, cfg.steps_per_segment,
+                                   active.unsqueeze(0), entry_step=entering, time_min=k0 * plant.dt)
                 else:  # the aircraft in the air or entering in this segment alone, as simulate flies them
                     idx = fly.nonzero().squeeze(1)
                     part = rollout(flown.select(idx), state[idx].unsqueeze(0), goals_now[idx][None, :, None, :], 1,
                                    cfg.steps_per_segment, active[idx].unsqueeze(0),
-                                   entry_step=entering[idx]).scatter(idx, scenario.n_aircraft, state, goals_now)
+                                   entry_step=entering[idx], time_min=k0 * plant.dt
+                                   ).scatter(idx, scenario.n_aircraft, state, goals_now)
             try:
                 check_finite(part, scenario.ids, where=f"MPC step {step}", start_time_min=t_min)
             except NumericalError as exc:
