@@ -400,7 +400,10 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
         nbs, why = _mvp_runner()
         if nbs is None:
             return {"encounter": name, "planner": planner, "skipped": why}
-        run = nbs.run_bluesky(scenario, "MVP", max_minutes=minutes, perf=MVP_PERF[planner])
+        # a flow is logged at nftorch's 0.1 min sample, the detection interval of every flows row (an encounter
+        # at every 0.5 s simulator step, as before)
+        log = {"log_every_s": 60.0 * flows_block.DETECTION_INTERVAL_MIN, "timeout_s": 6 * 3600.0} if flow else {}
+        run = nbs.run_bluesky(scenario, "MVP", max_minutes=minutes, perf=MVP_PERF[planner], **log)
         traj = run.trajectory
         extra["perf_model"] = run.report.get("perf_model")
     else:
