@@ -78,6 +78,20 @@ def test_mvp_resolves_against_a_non_cooperative_aircraft_on_any_log_interval(tmp
     both = act6[:, inside] & act[:, rows[inside]]
     assert both.sum() > 0.9 * act6.sum()  # the arrival rows differ (logged at the next sample)
     assert np.abs(pos6[:, inside][both] - pos[:, rows[inside]][both]).max() < 1e-9
+    # an aircraft arriving between two 6 s samples is logged at the next one where it flies then: its
+    # position at its arrival (deletion) dead-reckoned on at its speed and heading
+    late = 0
+    for i in range(3):
+        k05 = int(np.flatnonzero(~act[i] & (np.arange(act.shape[1]) > ENTRY_ROW))[0])  # deleted at that step
+        k6 = int(np.flatnonzero(~act6[i] & (np.arange(act6.shape[1]) > 25))[0])
+        dt_min = k6 * 0.1 - k05 / 120.0
+        assert 0.0 <= dt_min < 0.1
+        late += dt_min > 0
+        speed = run.trajectory.speeds_kt[0, i, k05].item() / 60.0
+        theta = run.trajectory.states[0, i, k05, 2].item()
+        ahead = pos[i, k05] + speed * dt_min * np.array([np.cos(theta), np.sin(theta)])
+        assert np.abs(pos6[i, k6] - ahead).max() < 1e-6
+    assert late  # (the test would not exercise it otherwise)
 
 
 @needs_bluesky

@@ -148,8 +148,9 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
     ``log_every_s``: the trajectory's sample interval, a whole number of ``simdt`` steps (None: every
     step, as :data:`~nftorch.sector_metrics.BLUESKY_DETECTION` assumes). The flight does not depend on
     it: arrivals are checked and entries created every simulator step; an aircraft arriving between two
-    samples is logged at the next one, where it was deleted. ``log_every_s=6`` samples at nftorch's
-    0.1 min."""
+    samples arrives at the next one, logged where it would be then (dead-reckoned from its deletion at
+    its speed and heading, so that every sample's positions are of one time). ``log_every_s=6`` samples
+    at nftorch's 0.1 min."""
     import subprocess
     import tempfile
 

@@ -1,7 +1,8 @@
 """BlueSky stack commands of a scenario and the ``.scn`` export (``nftorch export-scn``).
 
 The file writes the commands of :func:`aircraft_commands` and :func:`conflict_commands` with timestamps
-(``ASAS CSTATEBASED``), plus, optionally, nftorch's executed trajectory as waypoints with speeds; its
+(``ASAS CSTATEBASED``; an aircraft with ``enter_min > 0`` under ``enter_min * 60`` s, a non-cooperative
+one with ``RESOOFF``), plus, optionally, nftorch's executed trajectory as waypoints with speeds; its
 comments explain the performance-model trap, which a ``.scn`` cannot avoid (:mod:`nftorch.bsky`)."""
 
 from __future__ import annotations

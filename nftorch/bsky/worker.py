@@ -237,6 +237,7 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
             "hdg_deg": start[:, 3].copy(), "alt_ft": np.full(n, float(job["altitude_ft"]))}
     rows = {k: [] for k in (*last, "alive")}
     arrival = np.full(n, -1, dtype=np.int64)  # log row of the arrival
+    deleted_s = np.full(n, np.inf)  # when it was deleted from BlueSky
     sim_t = [0.0]
 
     def take(sel, j):
@@ -266,6 +267,7 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
                 take(s[hit], hit)
                 for i in sorted(s[hit].tolist()):  # in scenario order, one at a time
                     arrival[i] = row
+                    deleted_s[i] = k * simdt
                     alive[i] = False
                     j = traf.id.index(ids[i])
                     traf.delete(j)
@@ -273,6 +275,13 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
         if k % stride == 0:
             if slot:
                 take(np.asarray(slot), slice(None))
+            late = np.flatnonzero((arrival == k // stride) & (deleted_s < k * simdt))
+            if late.size:  # arrived since the last row: logged where it flies at the row's time (dead reckoning)
+                go = last["tas_kt"][late] * (k * simdt - deleted_s[late]) / 3600.0 * k_per_nm
+                h = np.radians(last["hdg_deg"][late])
+                last["lat"][late] += go * np.cos(h)
+                last["lon"][late] += go * np.sin(h)
+                deleted_s[late] = k * simdt
             for key in last:
                 rows[key].append(last[key].copy())
             rows["alive"].append(alive.copy())
