@@ -33,13 +33,16 @@ they differ from their defaults, so a closed encounter (everyone at 0, all coope
 and digested, as before.
 
 Recorded tracks (optional per aircraft, only with ``"cooperative": false``): ``track``, a list of
-samples ``[t_min, x_nm, y_nm]`` (times on the scenario's clock, strictly increasing, the first at or
-after ``enter_min``, at the start if at ``enter_min``; the last at the destination, within
+samples ``[t_min, x_nm, y_nm]`` or, with the recorded velocity, ``[t_min, x_nm, y_nm, heading_deg,
+speed_kt]`` (all samples of a track alike; times on the scenario's clock, strictly increasing, the
+first at or after ``enter_min``, at the start if at ``enter_min``; the last at the destination, within
 :data:`TRACK_TOLERANCE_NM`; every sample strictly inside the workspace). The aircraft then flies that
 track whatever the others do: from its start at ``enter_min`` through the samples, at the linear
-interpolation of the time, and arrives at the destination at the end of the track (docs/model.md,
-"Non-cooperative aircraft"). ``nftorch import-adsb --from --to --non-cooperative F`` writes one per
-non-cooperative aircraft (its recorded samples of its stay). ``Scenario.save`` writes each sample on one line.
+interpolation of the time (heading and speed interpolated too, or, without them, each segment's
+direction and length over duration), and arrives at the destination at the end of the track
+(docs/model.md, "Non-cooperative aircraft"). ``nftorch import-adsb --from --to --non-cooperative F``
+writes one per non-cooperative aircraft (its recorded samples of its stay, with their velocity).
+``Scenario.save`` writes each sample on one line.
 
 Built-ins (usable by name in :func:`resolve_scenario`): ``paper3``, ``paper6``, ``ring-N``
 (:func:`ring`), ``random-N-sSEED`` (:func:`random_encounter`), ``traffic-N-sSEED``
@@ -140,35 +143,41 @@ def _cooperative(value: Any, where: str) -> bool:
     return bool(value)
 
 
-def _track(value: Any, where: str, ac: "Aircraft") -> tuple[tuple[float, float, float], ...] | None:
-    """A recorded track: ``[[t_min, x_nm, y_nm], ...]`` as a tuple of float triples, or None (module
-    docstring); ScenarioError on one line naming the first bad sample otherwise."""
+def _track(value: Any, where: str, ac: "Aircraft") -> tuple[tuple[float, ...], ...] | None:
+    """A recorded track: ``[[t_min, x_nm, y_nm(, heading_deg, speed_kt)], ...]`` as a tuple of float
+    tuples, or None (module docstring); ScenarioError on one line naming the first bad sample otherwise."""
     if value is None:
         return None
     if ac.cooperative:
         raise ScenarioError(f"{where}: track needs cooperative: false (a cooperative aircraft flies the ground's "
                             f"plans, not a recorded track)")
     if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)) or not value:
-        raise ScenarioError(f"{where}: track must be a non-empty list of [t_min, x_nm, y_nm] samples, got "
-                            f"{type(value).__name__} {value!r:.60}")
+        raise ScenarioError(f"{where}: track must be a non-empty list of [t_min, x_nm, y_nm] or [t_min, x_nm, y_nm, "
+                            f"heading_deg, speed_kt] samples, got {type(value).__name__} {value!r:.60}")
     if len(value) > MAX_TRACK_SAMPLES:
         raise ScenarioError(f"{where}: track has {len(value)} samples, at most {MAX_TRACK_SAMPLES} supported")
-    rows = []
+    rows: list[tuple[float, ...]] = []
     for i, sample in enumerate(value):
-        if isinstance(sample, (str, bytes)) or not isinstance(sample, (list, tuple)) or len(sample) != 3:
-            raise ScenarioError(f"{where}: track[{i}] must be [t_min, x_nm, y_nm], got {sample!r:.60}")
+        width = len(rows[0]) if rows else None
+        if (isinstance(sample, (str, bytes)) or not isinstance(sample, (list, tuple))
+                or len(sample) not in ((3, 5) if width is None else (width,))):
+            form = ("[t_min, x_nm, y_nm] or [t_min, x_nm, y_nm, heading_deg, speed_kt]" if width is None
+                    else f"{width} numbers, as track[0]")
+            raise ScenarioError(f"{where}: track[{i}] must be {form}, got {sample!r:.60}")
         row = tuple(_real(v, where, f"track[{i}][{k}]") for k, v in enumerate(sample))
         if rows and not row[0] > rows[-1][0]:
             raise ScenarioError(f"{where}: track times must increase: track[{i}] at {row[0]} min is not after "
                                 f"track[{i - 1}] at {rows[-1][0]} min")
+        if len(row) == 5 and not 0.0 <= row[4] <= MAX_SPEED_KT:
+            raise ScenarioError(f"{where}: track[{i}] speed_kt must be in [0, {MAX_SPEED_KT:g}] kt, got {row[4]}")
         rows.append(row)
-    t0, x0, y0 = rows[0]
+    t0, x0, y0 = rows[0][:3]
     if not t0 >= ac.enter_min:
         raise ScenarioError(f"{where}: track starts at {t0} min, before enter_min {ac.enter_min} min")
     if t0 == ac.enter_min and not math.hypot(x0 - ac.x_nm, y0 - ac.y_nm) <= TRACK_TOLERANCE_NM:
         raise ScenarioError(f"{where}: track[0] at enter_min is at ({x0}, {y0}) nm, not at the start "
                             f"({ac.x_nm}, {ac.y_nm}) nm")
-    _, x1, y1 = rows[-1]
+    x1, y1 = rows[-1][1:3]
     if not math.hypot(x1 - ac.dest_x_nm, y1 - ac.dest_y_nm) <= TRACK_TOLERANCE_NM:
         raise ScenarioError(f"{where}: the track's last sample ({x1}, {y1}) nm is not the destination "
                             f"({ac.dest_x_nm}, {ac.dest_y_nm}) nm (a track ends where the aircraft leaves)")
@@ -202,7 +211,8 @@ class Aircraft:
     ICAO aircraft type for the fuel model (None: :data:`DEFAULT_AIRCRAFT_TYPE`); ``enter_min``, when it
     enters the air at its start state (minutes, >= 0); ``cooperative``, whether it flies the ground's
     plans (False: it flies its own route whatever the others do); ``track``, a non-cooperative aircraft's
-    recorded track, ``((t_min, x_nm, y_nm), ...)`` (None: it flies straight at its destination)."""
+    recorded track, ``((t_min, x_nm, y_nm[, heading_deg, speed_kt]), ...)`` (None: it flies straight at
+    its destination)."""
 
     id: str
     x_nm: float
@@ -217,7 +227,7 @@ class Aircraft:
     type: str | None = None
     enter_min: float = 0.0
     cooperative: bool = True
-    track: tuple[tuple[float, float, float], ...] | None = None
+    track: tuple[tuple[float, ...], ...] | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.id, str) or not self.id.strip():
@@ -357,7 +367,7 @@ class Scenario:
         path = Path(path)
         text = json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n"
         if any(a.track is not None for a in self.aircraft):  # one line per track sample
-            text = _TRACK_ROW_RE.sub(r"[\1, \2, \3]", text)
+            text = _TRACK_ROW_RE.sub(lambda m: "[" + " ".join(m.group(0)[1:-1].split()) + "]", text)
         try:
             return atomic_write_text(path, text)
         except OSError as e:
@@ -437,8 +447,9 @@ class Scenario:
 
 
 _NUMBER = r"(-?[0-9][0-9.eE+-]*)"
-#: a list of three numbers as ``json.dumps(indent=2)`` writes it (only track samples are such lists)
-_TRACK_ROW_RE = re.compile(r"\[\s*" + r",\s*".join([_NUMBER] * 3) + r"\s*\]")
+#: a list of three or five numbers as ``json.dumps(indent=2)`` writes it (only track samples are such lists)
+_TRACK_ROW_RE = re.compile(r"\[\s*" + r",\s*".join([_NUMBER] * 3) + r"(?:,\s*" + r",\s*".join([_NUMBER] * 2)
+                           + r")?\s*\]")
 
 
 def _reject_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:

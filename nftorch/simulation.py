@@ -225,11 +225,13 @@ def build_closed_loop(
 
 def scenario_tracks(scenario: Scenario, dt_min: float, device=None) -> Tracks | None:
     """The recorded tracks of ``scenario``'s aircraft (``Aircraft.track``) as the rollout replays them
-    (:class:`~nftorch.physics.substep.Tracks`, internal units), or None if no aircraft has one. Each
-    aircraft's polyline is its start at ``enter_min`` (unless its first sample is at ``enter_min``) and its
-    samples; a segment's heading is its direction (a segment of length 0 keeps the previous heading, or
-    the start's), unwrapped along the track from the start heading, and its speed its length over its
-    duration (float64; the rollout casts them to its dtype). ``dt_min``, the integration step, gives the entry sample (``round(enter_min / dt)``, as
+    (:class:`~nftorch.physics.substep.Tracks`, internal units, float64: the rollout casts them to its
+    dtype), or None if no aircraft has one. Each aircraft's polyline is its start at ``enter_min`` (unless
+    its first sample is at ``enter_min``) and its samples. Heading and speed: the samples' own (the
+    recorded velocity, interpolated along each segment; the start's are the aircraft's heading and speed)
+    or, for samples without them, each segment's direction (a segment of length 0 keeps the previous
+    heading, or the start's) and length over duration; headings unwrapped along the track from the start
+    heading. ``dt_min``, the integration step, gives the entry sample (``round(enter_min / dt)``, as
     :func:`entry_steps`) from which the first replayed move is counted in ``bound``."""
     if all(a.track is None for a in scenario.aircraft):
         return None
@@ -241,43 +243,52 @@ def scenario_tracks(scenario: Scenario, dt_min: float, device=None) -> Tracks | 
             continue
         pts = np.array(a.track, dtype=np.float64)
         if pts[0, 0] > a.enter_min:
-            pts = np.vstack(([[a.enter_min, a.x_nm, a.y_nm]], pts))
+            start = [a.enter_min, a.x_nm, a.y_nm] + ([a.heading_deg, a.speed_kt] if pts.shape[1] == 5 else [])
+            pts = np.vstack((start, pts))
         if len(pts) == 1:
-            pts = np.vstack((pts, pts + [[1.0, 0.0, 0.0]]))
+            pts = np.vstack((pts, pts + np.eye(1, pts.shape[1])))  # one sample: held there for a minute
         rows.append(pts)
     n_pts = max(len(p) for p in rows if p is not None)
     n_air = scenario.n_aircraft
     t = np.tile(np.arange(n_pts, dtype=np.float64), (n_air, 1))
     xy = np.zeros((n_air, n_pts, 2))
-    theta = np.zeros((n_air, n_pts - 1))
-    speed = np.zeros((n_air, n_pts - 1))
+    theta = np.zeros((2, n_air, n_pts - 1))  # at each segment's start and end
+    speed = np.zeros((2, n_air, n_pts - 1))
     bound = np.zeros(n_air)
     for i, (a, pts) in enumerate(zip(scenario.aircraft, rows)):
         if pts is None:
             continue
         n = len(pts)
-        t[i, :n], xy[i, :n] = pts[:, 0], pts[:, 1:] / r
+        t[i, :n], xy[i, :n] = pts[:, 0], pts[:, 1:3] / r
         t[i, n:] = pts[-1, 0] + np.arange(1, n_pts - n + 1)  # padding: at the last point, at speed 0
         xy[i, n:] = xy[i, n - 1]
         d = np.diff(xy[i, :n], axis=0)
         length = np.hypot(d[:, 0], d[:, 1])
+        chord = length / np.diff(pts[:, 0])
         start = math.radians(a.heading_deg)
-        heading = np.arctan2(d[:, 1], d[:, 0])
-        last = start
-        for k in range(n - 1):  # a segment of length 0 keeps the heading before it
-            if length[k] > 0.0:
-                last = heading[k]
-            heading[k] = last
-        heading = np.unwrap(heading)
-        heading += 2.0 * math.pi * round((start - heading[0]) / (2.0 * math.pi))
-        theta[i, :n - 1], theta[i, n - 1:] = heading, heading[-1]
-        speed[i, :n - 1] = length / np.diff(pts[:, 0])
+        if pts.shape[1] == 5:  # the recorded velocity at each sample
+            heading = np.unwrap(np.radians(pts[:, 3]))
+            heading += 2.0 * math.pi * round((start - heading[0]) / (2.0 * math.pi))
+            u = kt_to_nm_per_min(pts[:, 4]) / r
+            theta[0, i, :n - 1], theta[1, i, :n - 1] = heading[:-1], heading[1:]
+            speed[0, i, :n - 1], speed[1, i, :n - 1] = u[:-1], u[1:]
+        else:  # each segment's direction and length / duration
+            heading = np.arctan2(d[:, 1], d[:, 0])
+            last = start
+            for k in range(n - 1):  # a segment of length 0 keeps the heading before it
+                if length[k] > 0.0:
+                    last = heading[k]
+                heading[k] = last
+            heading = np.unwrap(heading)
+            heading += 2.0 * math.pi * round((start - heading[0]) / (2.0 * math.pi))
+            theta[:, i, :n - 1], speed[:, i, :n - 1] = heading, chord
+        theta[:, i, n - 1:] = heading[-1]
         first = (round(a.enter_min / dt_min) + 1) * dt_min  # the end of its first substep in the air
         p = np.array([np.interp(first, pts[:, 0], pts[:, 1]), np.interp(first, pts[:, 0], pts[:, 2])]) / r
-        bound[i] = max(float(speed[i, :n - 1].max()), math.hypot(*(p - [a.x_nm / r, a.y_nm / r])) / dt_min)
+        bound[i] = max(float(chord.max()), math.hypot(*(p - [a.x_nm / r, a.y_nm / r])) / dt_min)
     mask = torch.tensor([p is not None for p in rows], dtype=torch.bool, device=device)
     return Tracks(mask, *(torch.tensor(v, dtype=torch.float64, device=device)
-                          for v in (t, xy[..., 0], xy[..., 1], theta, speed, bound)))
+                          for v in (t, xy[..., 0], xy[..., 1], theta[0], theta[1], speed[0], speed[1], bound)))
 
 
 def filed_speeds_kt(scenario: Scenario, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:

@@ -149,6 +149,8 @@ BAD_TRACKS = [
     (dict(track=[[ENTER, -99.0, 0.0]] + n_track()), "not at the start"),
     (dict(track=n_track()[:-1]), "is not the destination"),
     (dict(track=[[1.1, -400.0, 0.0]] + n_track()), "outside the workspace"),
+    (dict(track=[[1.1, -99.0, 0.0, 0.0, 450.0]] + n_track()), "track[1] must be 5 numbers, as track[0]"),
+    (dict(track=[[1.1, -99.0, 0.0, 0.0, -1.0]]), "track[0] speed_kt must be in [0, 5000] kt"),
 ]
 
 
@@ -183,8 +185,8 @@ def test_the_import_writes_a_track_for_exactly_the_non_cooperative_aircraft(tmp_
         route = win.recorded[a.id]  # [t, x, y, heading, speed] from the entry to the destination
         track = np.array(a.track)
         assert len(track) == len(route) - 1  # every recorded sample after the entry (10 s), then the end
-        np.testing.assert_allclose(track[:-1], route[1:-1, :3], rtol=0, atol=1e-6)
-        assert tuple(track[-1, 1:]) == (a.dest_x_nm, a.dest_y_nm)
+        np.testing.assert_allclose(track[:-1], route[1:-1, :5], rtol=0, atol=1e-6)  # with the recorded velocity
+        assert tuple(track[-1, 1:3]) == (a.dest_x_nm, a.dest_y_nm)
     # the scenario file alone replays them: the flown positions are the recorded ones
     traj = simulate(sc, minutes=30.0).trajectory
     for a in free:
@@ -195,3 +197,9 @@ def test_the_import_writes_a_track_for_exactly_the_non_cooperative_aircraft(tmp_
         rec = np.stack((np.interp(times[air], route[:, 0], route[:, 1]),
                         np.interp(times[air], route[:, 0], route[:, 2])), -1)
         np.testing.assert_allclose(pos[air], rec, rtol=0, atol=2e-6)
+        # heading and ground speed: the recorded ones (ADS-B's velocity), interpolated
+        speeds = traj.speeds_kt[0, k].numpy()[air]
+        np.testing.assert_allclose(speeds, np.interp(times[air], route[:, 0], route[:, 4]), rtol=0, atol=1e-5)
+        heading = np.degrees(traj.states[0, k, :, 2].numpy()[air])
+        recorded = np.interp(times[air], route[:, 0], np.degrees(np.unwrap(np.radians(route[:, 3]))))
+        np.testing.assert_allclose((heading - recorded + 180.0) % 360.0 - 180.0, 0.0, rtol=0, atol=1e-5)

@@ -34,9 +34,12 @@ envelope is widened to hold every recorded speed, as for a snapshot.
 
 A non-cooperative aircraft (``non_cooperative``) carries its recorded track in the scenario itself
 (the aircraft's ``track``, :func:`scenario_track`): its recorded samples strictly between its entry and
-its destination, at the recording's own resolution (10 s in the Swiss sample; no resampling, which
-would cut the corners of its turns: a chord of 1 min at 450 kt is 7.5 nm), times and positions rounded
-to 1e-6, then its destination. It flies that track whatever the others do (docs/model.md,
+its destination with their recorded velocity (heading and ground speed), at the recording's own
+resolution (10 s in the Swiss sample; no resampling, which would cut the corners of its turns: a chord
+of 1 min at 450 kt is 7.5 nm), rounded to 1e-6, then its destination. The recorded velocity, not the
+positions' differences, gives its heading and speed: over 10 s the recorded positions' differences
+range over 24-900 kt on the Swiss FL380 day (ADS-B positions and times jitter), the ground speeds over
+398-503 kt. It flies that track whatever the others do (docs/model.md,
 "Non-cooperative aircraft"), so the scenario file alone replays it.
 """
 
@@ -179,18 +182,19 @@ def _route(f, grid: tuple, entry: int, end: int, t1: float) -> np.ndarray:
 
 
 def scenario_track(route: np.ndarray, enter_min: float, dest: tuple[float, float]) -> list[list[float]]:
-    """The ``track`` of a non-cooperative aircraft from its recorded ``route`` (rows ``[t_min, x, y, ...]``
-    from its entry to its destination, :func:`_route`): the samples strictly between (times and positions
-    rounded to 1e-6 min and nm, kept while the rounded times increase after ``enter_min`` and before the
-    end), then the end's time (rounded) at ``dest``, the aircraft's destination (exactly)."""
+    """The ``track`` of a non-cooperative aircraft from its recorded ``route`` (rows ``[t_min, x, y, heading,
+    speed]`` from its entry to its destination, :func:`_route`): the samples strictly between, as ``[t_min,
+    x_nm, y_nm, heading_deg, speed_kt]`` (the recorded velocity, what ADS-B gives; every value rounded to
+    1e-6, kept while the rounded times increase after ``enter_min`` and before the end), then the end's
+    (rounded) at ``dest``, the aircraft's destination (exactly)."""
     end = round(float(route[-1, 0]), 6)
     rows, before = [], enter_min
-    for t, x, y in route[1:-1, :3]:
+    for t, x, y, heading, speed in route[1:-1, :5]:
         t = round(float(t), 6)
         if before < t < end:
-            rows.append([t, round(float(x), 6), round(float(y), 6)])
+            rows.append([t] + [round(float(v), 6) for v in (x, y, heading, speed)])
             before = t
-    return rows + [[end, float(dest[0]), float(dest[1])]]
+    return rows + [[end, float(dest[0]), float(dest[1]), round(float(route[-1, 3]), 6), round(float(route[-1, 4]), 6)]]
 
 
 def _position_at(route: np.ndarray, t_min: float) -> tuple[float, float] | None:

@@ -80,17 +80,21 @@ class Tracks(NamedTuple):
     at it, at speed 0).
 
     mask: ``(A,)`` bool, the aircraft with a track; t: ``(A, L)`` the points' times on the scenario's clock
-    (minutes, increasing); x, y: ``(A, L)`` the points; theta, u: ``(A, L - 1)`` each segment's heading
-    (unwrapped along the track) and speed (length / duration); bound: ``(A,)`` the most an aircraft's replayed
-    position moves in one substep, per minute (its fastest segment, or its first move after its entry), which
-    the rollout's speed bound must cover. Rows of aircraft without a track are unused."""
+    (minutes, increasing); x, y: ``(A, L)`` the points; theta0, theta1, u0, u1: ``(A, L - 1)`` each segment's
+    heading (unwrapped along the track) and speed at its start and at its end (the recorded velocity at
+    the points; without one, the segment's direction and length / duration at both ends); bound: ``(A,)``
+    the most an aircraft's replayed position moves in one substep, per minute (its fastest segment, or its
+    first move after its entry), which the rollout's speed bound must cover. Rows of aircraft without a
+    track are unused."""
 
     mask: torch.Tensor
     t: torch.Tensor
     x: torch.Tensor
     y: torch.Tensor
-    theta: torch.Tensor
-    u: torch.Tensor
+    theta0: torch.Tensor
+    theta1: torch.Tensor
+    u0: torch.Tensor
+    u1: torch.Tensor
     bound: torch.Tensor
 
     def select(self, index: torch.Tensor) -> "Tracks":
@@ -100,19 +104,23 @@ class Tracks(NamedTuple):
 
 def replay_states(tracks: Tracks, times: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """The tracks' states at ``times`` ``(K,)`` (minutes on the scenario's clock): ``(x, y, theta, u, cos
-    theta, sin theta)``, each ``(K, A, 1)``. Position: the linear interpolation on the segment holding the
-    time (clamped to the first point before the track, to the last after it); heading and speed: that
-    segment's. One ``searchsorted`` and gathers: no loop over aircraft or times."""
+    theta, sin theta)``, each ``(K, A, 1)``, linearly interpolated on the segment holding the time (clamped
+    to the first point before the track, to the last after it). One ``searchsorted`` and gathers: no loop
+    over aircraft or times."""
     t = tracks.t
     n_air, n_pts = t.shape
     tau = times.to(t).unsqueeze(0).expand(n_air, -1).contiguous()  # (A, K)
     j = (torch.searchsorted(t.contiguous(), tau, right=True) - 1).clamp(0, n_pts - 2)  # segment index
     t0, t1 = t.gather(1, j), t.gather(1, j + 1)
     frac = ((tau - t0) / (t1 - t0)).clamp(0.0, 1.0)
-    x0, y0 = tracks.x.gather(1, j), tracks.y.gather(1, j)
-    x = x0 + frac * (tracks.x.gather(1, j + 1) - x0)
-    y = y0 + frac * (tracks.y.gather(1, j + 1) - y0)
-    theta, u = tracks.theta.gather(1, j), tracks.u.gather(1, j)
+
+    def lerp(start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
+        a = start.gather(1, j)
+        return a + frac * (end.gather(1, j) - a)
+
+    x = lerp(tracks.x[:, :-1], tracks.x[:, 1:])
+    y = lerp(tracks.y[:, :-1], tracks.y[:, 1:])
+    theta, u = lerp(tracks.theta0, tracks.theta1), lerp(tracks.u0, tracks.u1)
     return tuple(v.t().unsqueeze(-1) for v in (x, y, theta, u, torch.cos(theta), torch.sin(theta)))
 
 
