@@ -67,6 +67,7 @@ import numpy as np
 import torch
 
 from .errors import ScenarioError
+from .flow import FLOW_NAME
 from .units import NOMINAL_SPEED_KT, deg_to_rad
 
 MAX_WORKSPACE_NM = 1e5
@@ -645,7 +646,7 @@ _RING_RE = re.compile(r"ring-(\d{1,6})")
 _RANDOM_RE = re.compile(r"random-(\d{1,6})-s(\d{1,18})")
 _TRAFFIC_RE = re.compile(r"traffic-(\d{1,6})-s(\d{1,18})")
 _SUPER_RE = re.compile(r"super-(\d{1,6})")  # BlueSky's SYN SUPER (nftorch.bsky.super)
-_FLOW_RE = re.compile(r"flow-(\d{1,4}(?:\.\d{1,3})?)-s(\d{1,18})(?:-nc(\d{1,3}))?")  # nftorch.flow
+_FLOW_RE = FLOW_NAME  # nftorch.flow's built-in flows
 BUILTIN_NAMES = tuple(BUILTIN_SCENARIOS) + ("ring-N", "random-N-sSEED", "traffic-N-sSEED", "super-N",
                                             "flow-D-sSEED[-ncPERCENT]")
 
