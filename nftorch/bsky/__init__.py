@@ -42,7 +42,8 @@ The mapping (:class:`BlueSkyMapping`), used both by the run and by the export:
   arrived and leaves: the run deletes it from BlueSky at that step. So has one that BlueSky flies past
   its destination: BlueSky's LNAV ends the route when the aircraft is abeam its last waypoint (its
   ``actwp.reached``) and switches off, and an aircraft still resolving there may be further than
-  ``Delta`` (on ``flow-5-s1`` under MVP 2 of 159, 2.2-2.3 nm off); it would fly on straight for ever
+  ``Delta`` (under MVP, ``flow-5-s1-nc20``: 1 of 159, 2.8 nm off; ``flow-5-s1`` as drawn before
+  1165033: 2, 2.2-2.3 nm off, and they flew through the sector's traffic); it would fly on straight for ever
   (nftorch's aircraft capture their destination). The report lists them (``arrived_past_route_end``:
   id, time, distance).
 * entries (``enter_min > 0``, a flow or a recorded day): the aircraft is created (its ``CRE``,
