@@ -37,10 +37,10 @@ A non-cooperative aircraft (``non_cooperative``) carries its recorded track in t
 its destination with their recorded velocity (heading and ground speed), at the recording's own
 resolution (10 s in the Swiss sample; no resampling, which would cut the corners of its turns: a chord
 of 1 min at 450 kt is 7.5 nm), rounded to 1e-6, then its destination. The recorded velocity, not the
-positions' differences, gives its heading and speed: over 10 s the recorded positions' differences
-range over 24-900 kt on the Swiss FL380 day (ADS-B positions and times jitter), the ground speeds over
-398-503 kt. It flies that track whatever the others do (docs/model.md,
-"Non-cooperative aircraft"), so the scenario file alone replays it.
+positions' differences, gives its heading and speed: over 10 s the recorded positions of the Swiss
+FL380 day's non-cooperative aircraft move at 0-900 kt (2 % of the intervals outside 248-587 kt: ADS-B
+positions and times jitter), their recorded ground speeds 415-495 kt. It flies that track whatever the
+others do (docs/model.md, "Non-cooperative aircraft"), so the scenario file alone replays it.
 """
 
 from __future__ import annotations
