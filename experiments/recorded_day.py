@@ -11,6 +11,10 @@ where and when it entered in level flight and its destination is where it left. 
     recorded   the recorded flights, from their entries to their destinations
     onboard    the on-board layer alone (``nftorch.simulate``: no ground plan, every uplink silent)
     nftorch    the default resolver (``MPCPlanner(MPCConfig(seed=...))``), flying everything from entry
+    mvp        BlueSky's MVP with its OpenAP performance model (``nftorch.bsky.run_bluesky(..., perf="OPENAP")``,
+               the flyable MVP: A321 limits at FL330), each aircraft created at its entry, logged every
+               0.1 min; needs ``pip install -e ".[bluesky]"`` (skipped with a note without it). Its
+               non-cooperative aircraft fly their route (``RESOOFF``), not their recorded track
 
 and measured by the code nftorch's runs use (:func:`nftorch.metrics.scenario_metrics`,
 :func:`nftorch.metrics.fuel_summary` with OpenAP when installed, :func:`nftorch.sector_metrics.flown_sector_metrics`):
@@ -19,7 +23,6 @@ time at its filed speed (the issue's 1.3x), delay, extra path and extra fuel aga
 flown, conflicts and LoS per flight hour, IPR, the vehicle's limits, wall and plan time. Writes
 ``table.md``, ``results.json``, ``day_tracks.png`` (the flattened day: recorded and flown tracks
 coloured by entry time) and ``day_in_air.png`` (aircraft in the air against time) into ``--out``.
-BlueSky MVP on the same day is not flown here yet (``export-scn`` writes no entry times).
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ from nftorch.metrics import fuel_summary, scenario_metrics  # noqa: E402
 from nftorch.rollout import Trajectory  # noqa: E402
 from nftorch.sector_metrics import flown_sector_metrics  # noqa: E402
 
-WAYS = ("recorded", "onboard", "nftorch")
+WAYS = ("recorded", "onboard", "nftorch", "mvp")
 
 
 @dataclass
@@ -67,10 +70,11 @@ class Args:
     levels: bool = True
     """also fly each flight level apart (as flown: aircraft on different levels are vertically separated)"""
     ways: str = ",".join(WAYS)
-    """ways to fly each scenario (comma-separated: recorded, onboard, nftorch)"""
+    """ways to fly each scenario (comma-separated: recorded, onboard, nftorch, mvp)"""
     non_cooperative: float = 0.0
     """fraction of the aircraft made cooperative: false (import-adsb --non-cooperative; chosen by --nc-seed):
-    they fly straight at their destination whatever the others do, and the others must keep clear"""
+    they fly their recorded track whatever the others do (in BlueSky: their route), and the others must keep
+    clear"""
     nc_seed: int = 0
     """seed of the non-cooperative choice"""
     seed: int = 0
@@ -114,6 +118,12 @@ def fly(window, way: str, cfg: MPCConfig, minutes: float) -> tuple[Trajectory, f
         traj = recorded_trajectory(window, cfg.model.dt_min)
     elif way == "onboard":
         traj = simulate(sc, minutes=minutes, model=cfg.model).trajectory
+    elif way == "mvp":
+        from nftorch.bsky import run_bluesky
+
+        run = run_bluesky(sc, "MVP", perf="OPENAP", max_minutes=minutes, log_every_s=6.0, timeout_s=6 * 3600.0)
+        traj = run.trajectory
+        extra["arrived_past_route_end"] = len(run.report.get("arrived_past_route_end") or [])
     else:
         run = MPCPlanner(replace(cfg, max_minutes=minutes)).run(sc, progress=False)
         traj = run.trajectory
@@ -256,6 +266,13 @@ def main(argv=None) -> int:
     unknown = [w for w in ways if w not in WAYS]
     if unknown:
         raise SystemExit(f"recorded_day.py: unknown ways {unknown} (choose from {', '.join(WAYS)})")
+    if "mvp" in ways:
+        from nftorch.bsky import bluesky_available
+
+        ok, why = bluesky_available()
+        if not ok:
+            print(f"recorded_day.py: BlueSky MVP skipped ({why}); install it with pip install -e \".[bluesky]\"")
+            ways = tuple(w for w in ways if w != "mvp")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = MPCConfig(seed=args.seed)
@@ -307,7 +324,7 @@ def main(argv=None) -> int:
     lines = [f"# A recorded day: {args.source} {args.start} to {args.end}", "",
              f"FL{args.layer_lo}-FL{args.layer_hi} flattened (`flat`) and by flight level, 300 nm workspace"
              + (f", {100 * args.non_cooperative:g} % of the aircraft non-cooperative (seed {args.nc_seed}: they fly "
-                "straight at their destination)" if args.non_cooperative else "") + "; planner "
+                "their recorded tracks; in BlueSky their routes)" if args.non_cooperative else "") + "; planner "
              f"`MPCConfig` (samples {cfg.search.samples}, seed {cfg.seed}); nftorch commit {commit}"
              + (" (quick budget)" if args.quick else "") + ".", "",
              markdown_table(HEAD, table), "",
