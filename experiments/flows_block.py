@@ -289,3 +289,63 @@ def plot_plan_time(rows_by: dict[str, list[dict]], path: Path) -> None:
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8)
     savefig_atomic(fig, path)
+
+
+def worst_aircraft(name: str, track_path: Path, count: int = 6) -> list[tuple[int, float]]:
+    """The ``count`` aircraft of flow ``name`` with the largest extra path in its saved 1-min track
+    (``tracks/PLANNER/NAME.npz``): ``[(index, extra path fraction), ...]``, largest first. From 1-min samples,
+    so an aircraft's path is short by up to a minute's flight (a direct flight reads slightly below 0)."""
+    from nftorch import resolve_scenario
+
+    sc = resolve_scenario(name)
+    z = np.load(track_path)
+    pos, act = z["positions_nm"], z["active"]
+    direct = np.asarray(sc.direct_distance_nm())
+    extra = np.full(sc.n_aircraft, -np.inf)
+    for a in range(sc.n_aircraft):
+        k = np.flatnonzero(act[a])
+        if k.size > 1 and direct[a] > 0:
+            p = pos[a, k[0]:min(k[-1] + 2, pos.shape[1])]
+            extra[a] = np.hypot(*np.diff(p, axis=0).T).sum() / direct[a] - 1.0
+    order = np.argsort(-extra)[:count]
+    return [(int(a), float(extra[a])) for a in order if np.isfinite(extra[a])]
+
+
+def plot_worst_tracks(rows: list[dict], planner: str, tracks_dir: Path, path: Path) -> bool:
+    """The tracks of the six aircraft with the largest extra path over ``planner``'s flows (each with the
+    traffic in the air while it flew, grey; its entry a dot, its destination a cross). False (nothing
+    written) where a flow's track is missing (tracks are not committed)."""
+    from nftorch import resolve_scenario
+    from nftorch.io import savefig_atomic
+
+    found = []
+    for r in rows:
+        track = tracks_dir / planner / f"{r['encounter']}.npz"
+        if not track.exists():
+            return False
+        found += [(extra, r["encounter"], a, track) for a, extra in worst_aircraft(r["encounter"], track)]
+    found = sorted(found, reverse=True)[:6]
+    if not found:
+        return False
+    fig = Figure(figsize=(12, 8), layout="constrained")
+    for ax, (extra, name, a, track) in zip(fig.subplots(2, 3).ravel(), found):
+        sc = resolve_scenario(name)
+        z = np.load(track)
+        pos, act = z["positions_nm"], z["active"]
+        k = np.flatnonzero(act[a])
+        during = act[:, k[0]:k[-1] + 1]
+        for b in np.flatnonzero(during.any(1)):
+            kb = k[0] + np.flatnonzero(during[b])
+            ax.plot(pos[b, kb, 0], pos[b, kb, 1], color="0.82", lw=0.4)
+        ax.plot(pos[a, k, 0], pos[a, k, 1], color="C3", lw=1.3)
+        ax.plot(*pos[a, k[0]], "o", color="C2")
+        ac = sc.aircraft[a]
+        ax.plot(ac.dest_x_nm, ac.dest_y_nm, "kx")
+        ax.set_title(f"{name} {ac.id}: +{100 * extra:.0f} % path, {k[0]}-{k[-1]} min", fontsize=8)
+        ax.set_aspect("equal")
+        lim = 1.05 * max(100.0, float(np.abs(pos[a, k]).max()))
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+    fig.suptitle(f"{planner}: the six aircraft with the largest extra path over the flows flown (1-min tracks)")
+    savefig_atomic(fig, path, dpi=90)
+    return True

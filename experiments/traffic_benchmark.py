@@ -1041,6 +1041,10 @@ def main(argv=None) -> int:
     if has_flows:
         flows_block.plot_against_density(flows_by, out / "flows.png")
         flows_block.plot_plan_time(flows_by, out / "flows_plan_time.png")
+        for p in flows_by:
+            if p != "straight" and not flows_block.plot_worst_tracks(flows_by[p], p, tracks_dir,
+                                                                       out / f"flows_worst_{p}.png"):
+                print(f"traffic: flows_worst_{p}.png left as it is (tracks missing under {tracks_dir})")
     for p in rows_by:
         if p == "straight":
             continue

@@ -79,7 +79,7 @@ CASES = [
          contains=tuple(("table.md", f"| {p} |") for p in ("straight", "nftorch", "paper")), slow=True),
     Case("experiments/traffic_benchmark.py", ("--quick", "--family", "flows", "--planners", "straight,nftorch",
                                               "--out", "{out}"),
-         ("table.md", "summary.json", "results.jsonl", "flows.png", "flows_plan_time.png"),
+         ("table.md", "summary.json", "results.jsonl", "flows.png", "flows_plan_time.png", "flows_worst_nftorch.png"),
          contains=tuple(("table.md", f"| D = 1 | {p} |") for p in ("straight", "nftorch")), slow=True),
     Case("experiments/unassisted.py", ("--quick", "--out", "{out}"),
          ("table.md", "results.jsonl", "summary.json", "closest.png"),
