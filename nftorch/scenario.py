@@ -419,7 +419,7 @@ class Scenario:
 
     def subset(self, index: Sequence[int] | torch.Tensor) -> "Scenario":
         """The scenario of the aircraft ``index`` (in that order) alone: their own start, destination,
-        radius, speed, limits, type, entry and cooperation; the name, workspace, envelope and the
+        radius, speed, limits, type, entry, cooperation and track; the name, workspace, envelope and the
         scenario's acceleration limit are this one's."""
         idx = index.tolist() if isinstance(index, torch.Tensor) else list(index)
         return Scenario(self.name, self.workspace_radius_nm, tuple(self.aircraft[k] for k in idx),

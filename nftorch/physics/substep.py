@@ -21,8 +21,9 @@ velocity). The others sense them as any aircraft.
 
 Aircraft with a recorded track (``Loop.replay``, :class:`Tracks`; non-cooperative aircraft of a recorded
 day) fly it: after the vehicle step, their state is replaced by the track's at the substep's end time
-(:func:`replay_states`, computed for the whole rollout at once), position linearly interpolated between
-the samples, heading and speed those of the track's segment. The others then sense that state.
+(:func:`replay_states`, computed for the whole rollout at once): position, heading and speed linearly
+interpolated between the samples (heading and speed the recorded ones, or each segment's direction and
+length / duration). The others then sense that state.
 """
 
 from __future__ import annotations
