@@ -68,6 +68,10 @@ HOURS = 3.0
 WARMUP_MIN = 30.0
 #: the default speeds, kt (uniform)
 SPEED_RANGE_KT = (400.0, 500.0)
+#: each flow aircraft's exit gate (``Aircraft.exit_gate_nm``), nm: it has left the sector once abeam its exit
+#: point within this distance, as a handover at the boundary; without it an aircraft displaced more than the
+#: 2 nm arrival radius near its exit must come round again (flow-15-s100: loops of 50-100 nm, 12 % mean extra path)
+EXIT_GATE_NM = 5.0
 #: the default workspace radius, nm (see the module docstring)
 WORKSPACE_RADIUS_NM = 300.0
 #: shortest crossing chord drawn, nm
@@ -275,7 +279,8 @@ def flow_scenario_dict(density: float, seed: int, hours: float = HOURS, warmup_m
                        non_cooperative: float = 0.0, **flow) -> dict:
     """The flow as a scenario dict (``Scenario.from_dict``'s format), name ``flow-{density:g}-s{seed}``:
     aircraft ``F0001``... in entry order, each entering at ``enter_min`` at its entry point, heading
-    and speed, its destination the exit point with the track as destination heading. ``flow`` passes
+    and speed, its destination the exit point with the track as destination heading and an exit gate of
+    :data:`EXIT_GATE_NM` (it has left once abeam the exit point within that distance). ``flow`` passes
     on to :func:`sample_flow`; its window is :func:`measurement_window` ``(hours, warmup_min)``.
     ``Scenario.from_dict(flow_scenario_dict(D, seed, ...))`` is the scenario; ``resolve_scenario``
     builds ``flow-D-sSEED[-ncP]`` so. (A dict, so that this module does not import
@@ -303,7 +308,8 @@ def flow_scenario_dict(density: float, seed: int, hours: float = HOURS, warmup_m
         aircraft.append({"id": f"F{k + 1:04d}", "x_nm": float(sx), "y_nm": float(sy), "heading_deg": h,
                          "speed_kt": float(sample.speed_kt[k]), "dest_x_nm": float(dx), "dest_y_nm": float(dy),
                          "dest_heading_deg": h, "radius_nm": float(radius_nm),
-                         "enter_min": float(sample.enter_min[k]), **({"cooperative": False} if free[k] else {})})
+                         "enter_min": float(sample.enter_min[k]), "exit_gate_nm": EXIT_GATE_NM,
+                         **({"cooperative": False} if free[k] else {})})
     suffix = f"-nc{100.0 * non_cooperative:g}" if non_cooperative else ""
     return {"name": f"flow-{density:g}-s{seed}{suffix}", "workspace_radius_nm": float(workspace_radius_nm),
             "aircraft": aircraft}

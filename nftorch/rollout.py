@@ -41,6 +41,7 @@ from .physics.field import FieldParams, field_constants
 from .physics.pairs import near_pairs as _near_pairs
 from .physics.pairs import pair_reach as _pair_reach
 from .physics.substep import Loop as _Loop
+from .physics.substep import arrived as _arrived
 from .physics.substep import OwnRoute as _OwnRoute
 from .physics.substep import Tracks
 from .physics.substep import replay_states as _replay_states
@@ -144,6 +145,9 @@ class ClosedLoop:
             time of its start (``rollout(..., time_min=...)``) replays them, each such aircraft at its
             track's state at every substep whatever its law and the others do; not with
             ``own_route_constant`` (the ground's prediction, from the state). None: no track.
+        exit_gate: ``(A,)`` each aircraft's exit-gate half-width (normalised; negative: none), or None:
+            an aircraft has also arrived once abeam its destination (across its destination heading) or
+            past it, within that distance of it (:attr:`nftorch.scenario.Aircraft.exit_gate_nm`).
     """
 
     radii: torch.Tensor
@@ -164,6 +168,7 @@ class ClosedLoop:
     own_route: torch.Tensor | None = None
     own_route_constant: bool = False
     tracks: Tracks | None = None
+    exit_gate: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0):
@@ -196,7 +201,8 @@ class ClosedLoop:
                        speed_range=None if self.speed_range is None else tuple(pick(v) for v in self.speed_range),
                        accel_max=pick(self.accel_max), filed_speed=pick(self.filed_speed),
                        own_route=pick(self.own_route),
-                       tracks=None if self.tracks is None else self.tracks.select(index))
+                       tracks=None if self.tracks is None else self.tracks.select(index),
+                       exit_gate=None if self.exit_gate is None else self.exit_gate[index])
 
     @property
     def replays(self) -> bool:
@@ -369,7 +375,17 @@ def _prepare(loop: ClosedLoop, dtype: torch.dtype, device) -> _Loop:
                  accel_max=accel_max, filed_speed=filed, own_route=own_route,
                  onboard=None if onboard is None else onboard(loop.radii.to(dtype=dtype, device=device),
                                                                loop.length_scale_nm, speed_range=speed_range,
-                                                               accel_max=accel_max))
+                                                               accel_max=accel_max),
+                 gate=_gate(loop, dtype, device))
+
+
+def _gate(loop: ClosedLoop, dtype, device) -> tuple | None:
+    """The substep's exit gates of ``loop`` (cos, sin of each destination heading, half-width; (A, 1) each;
+    an aircraft without a gate has half-width -1, which nothing is within), or None."""
+    if loop.exit_gate is None:
+        return None
+    heading = loop.destinations[:, 2].to(dtype=dtype, device=device).unsqueeze(-1)
+    return torch.cos(heading), torch.sin(heading), loop.exit_gate.to(dtype=dtype, device=device).unsqueeze(-1)
 
 
 #: near pairs are used when they are at most this fraction of all pairs (below, the dense pair
@@ -605,8 +621,7 @@ def rollout(
     active = torch.ones_like(x, dtype=torch.bool) if active0 is None else active0.t().contiguous()
     if entries is not None:  # not in the air before their entry
         active = active & (entries.step <= 0)
-    ex, ey = x - lp.dest_x, y - lp.dest_y
-    active = active & (torch.addcmul(ex * ex, ey, ey) >= lp.delta2)
+    active = active & ~_arrived(lp, x, y)
     n_air, batch = x.shape
     if manual:  # each chunk one ManualChunk; it takes (x, y, theta, u, active) and makes its own cos/sin
         consts = adjoint.make_consts(lp)

@@ -79,11 +79,12 @@ DEFAULT_RADIUS_NM = 2.5
 
 _AC_REQUIRED = ("id", "x_nm", "y_nm", "heading_deg", "speed_kt", "dest_x_nm", "dest_y_nm")
 _AC_KEYS = _AC_REQUIRED + ("dest_heading_deg", "radius_nm", "accel_limit_kt_s", "type", "enter_min",
-                           "cooperative", "track")
+                           "cooperative", "track", "exit_gate_nm")
 #: keys of an aircraft that are not numbers (validated by ``Aircraft`` itself)
-_AC_NON_REAL = ("accel_limit_kt_s", "type", "cooperative", "track")
+_AC_NON_REAL = ("accel_limit_kt_s", "type", "cooperative", "track", "exit_gate_nm")
 #: optional keys of an aircraft and the defaults at which ``Aircraft.to_dict`` leaves them out
-_AC_DEFAULTS = {"accel_limit_kt_s": None, "type": None, "enter_min": 0.0, "cooperative": True, "track": None}
+_AC_DEFAULTS = {"accel_limit_kt_s": None, "type": None, "enter_min": 0.0, "cooperative": True, "track": None,
+                "exit_gate_nm": None}
 #: how far (nm) a track's sample at ``enter_min`` may be from the start, and its last from the destination
 TRACK_TOLERANCE_NM = 1e-5
 #: the most samples one aircraft's track may have
@@ -94,6 +95,17 @@ _TOP_KEYS = ("name", "workspace_radius_nm", "speed_limits_kt", "accel_limit_kt_s
 MAX_ACCEL_KT_S = 100.0
 #: the aircraft type of an aircraft whose ``type`` is None (the fuel model's, :mod:`nftorch.fuel`)
 DEFAULT_AIRCRAFT_TYPE = "A320"
+
+
+def _exit_gate(value: Any, where: str) -> float | None:
+    """An exit gate's half-width: None, or a positive finite number of nm up to the workspace limit."""
+    if value is None:
+        return None
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not 0.0 < value <= MAX_WORKSPACE_NM:
+        raise ScenarioError(f"{where}: exit_gate_nm must be null or a number of nm in (0, {MAX_WORKSPACE_NM:g}], "
+                            f"got {value!r:.60}")
+    return float(value)
 
 
 def _real(value: Any, where: str, key: str) -> float:
@@ -213,7 +225,10 @@ class Aircraft:
     enters the air at its start state (minutes, >= 0); ``cooperative``, whether it flies the ground's
     plans (False: it flies its own route whatever the others do); ``track``, a non-cooperative aircraft's
     recorded track, ``((t_min, x_nm, y_nm[, heading_deg, speed_kt]), ...)`` (None: it flies straight at
-    its destination)."""
+    its destination); ``exit_gate_nm``, the half-width of its exit gate: it has also arrived when it
+    passes abeam its destination (the line through it across the destination heading) within this
+    distance of it, as an aircraft leaving a sector is handed over at its boundary (None: only within
+    the arrival radius of the destination point)."""
 
     id: str
     x_nm: float
@@ -229,6 +244,7 @@ class Aircraft:
     enter_min: float = 0.0
     cooperative: bool = True
     track: tuple[tuple[float, ...], ...] | None = None
+    exit_gate_nm: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.id, str) or not self.id.strip():
@@ -242,6 +258,7 @@ class Aircraft:
         object.__setattr__(self, "enter_min", _enter_min(self.enter_min, where))
         object.__setattr__(self, "cooperative", _cooperative(self.cooperative, where))
         object.__setattr__(self, "track", _track(self.track, where, self))
+        object.__setattr__(self, "exit_gate_nm", _exit_gate(self.exit_gate_nm, where))
         if not 0.0 < self.speed_kt <= MAX_SPEED_KT:
             raise ScenarioError(f"{where}: speed_kt must be in (0, {MAX_SPEED_KT:g}] kt, got {self.speed_kt}")
         if not 0.0 < self.radius_nm <= MAX_WORKSPACE_NM:

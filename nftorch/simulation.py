@@ -220,6 +220,9 @@ def build_closed_loop(
         filed_speed=filed,
         own_route=None if all(a.cooperative for a in scenario.aircraft) else ~scenario.cooperative_mask(device),
         tracks=scenario_tracks(scenario, model.dt_min, device),
+        exit_gate=None if all(a.exit_gate_nm is None for a in scenario.aircraft) else torch.tensor(
+            [-1.0 if a.exit_gate_nm is None else a.exit_gate_nm / r for a in scenario.aircraft], dtype=dtype,
+            device=device),
     )
 
 

@@ -128,6 +128,8 @@ def supported(loop) -> str | None:
         return "acceleration-limited vehicle (accel_max)"
     if loop.filed_speed is not None:
         return "the filed speed (filed_speed)"
+    if getattr(loop, "exit_gate", None) is not None:
+        return "exit gates (exit_gate)"
     return None
 
 

@@ -124,6 +124,20 @@ def replay_states(tracks: Tracks, times: torch.Tensor) -> tuple[torch.Tensor, ..
     return tuple(v.t().unsqueeze(-1) for v in (x, y, theta, u, torch.cos(theta), torch.sin(theta)))
 
 
+def arrived(lp: "Loop", x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``(A, B)`` bool: the aircraft at ``x, y`` that have arrived: within the arrival radius of their
+    destination, or, with an exit gate (``lp.gate``), abeam their destination or past it (along the
+    destination heading) within the gate's half-width of it."""
+    ex, ey = x - lp.dest_x, y - lp.dest_y
+    done = torch.addcmul(ex * ex, ey, ey) < lp.delta2
+    if lp.gate is not None:
+        c, s, half = lp.gate
+        along = torch.addcmul(ex * c, ey, s)
+        lateral = torch.addcmul(ey * c, ex, -s)
+        done = done | ((along >= lp.zero) & (lateral.abs() <= half))
+    return done
+
+
 class Loop(NamedTuple):
     """Per-rollout constants of the substep (aircraft-first layout)."""
 
@@ -149,6 +163,7 @@ class Loop(NamedTuple):
     onboard: Callable | None = None  # the law's on-board filter of its output (a law's ``onboard_filter``); None: none
     own_route: OwnRoute | None = None  # non-cooperative aircraft; None: everyone flies the law
     replay: tuple | None = None  # (mask (A, 1), then x, y, theta, u, cos, sin (K, A, 1)): recorded tracks flown; None: none
+    gate: tuple | None = None  # exit gates (cos, sin of the destination heading, half-width; each (A, 1)); None: none
 
 
 def fused_law(law) -> bool:
@@ -235,7 +250,6 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None,
         enters = enters & ~active
         active = active | enters
         cos_t, sin_t = torch.where(enters, torch.cos(theta), cos_t), torch.where(enters, torch.sin(theta), sin_t)
-    ex, ey = x - lp.dest_x, y - lp.dest_y
-    active = active & (torch.addcmul(ex * ex, ey, ey) >= lp.delta2)
+    active = active & ~arrived(lp, x, y)
     # cos/sin of the new heading serve the next substep; for frozen aircraft they are never used
     return (x, y, theta, u, cos_t, sin_t, active), accel, omega
