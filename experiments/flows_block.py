@@ -347,5 +347,5 @@ def plot_worst_tracks(rows: list[dict], planner: str, tracks_dir: Path, path: Pa
         ax.set_xlim(-lim, lim)
         ax.set_ylim(-lim, lim)
     fig.suptitle(f"{planner}: the six aircraft with the largest extra path over the flows flown (1-min tracks)")
-    savefig_atomic(fig, path, dpi=90)
+    savefig_atomic(fig, path, dpi=60)
     return True
