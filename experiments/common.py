@@ -45,6 +45,13 @@ from nftorch.tables import fmt, markdown_table  # noqa: F401 - re-exported for t
 RUNS = "runs"  #: gitignored folder of the quick (smoke) runs' outputs, :func:`default_out`
 
 
+def percent_cell(fraction: float) -> str:
+    """A fraction as a percentage table cell (``0.0123`` -> ``1.23%``); n/a where nothing was measured."""
+    import math
+
+    return "n/a" if not math.isfinite(fraction) else f"{100 * fraction:.2f}%"
+
+
 def field_docs(cls: type) -> dict[str, str]:
     """``{field: docstring}`` from the string literals written right below the fields of ``cls``."""
     try:

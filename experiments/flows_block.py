@@ -24,11 +24,8 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from common import fmt, markdown_table
+from common import fmt, markdown_table, percent_cell as _percent
 
-#: the sector metrics kept in a row (:class:`nftorch.sector_metrics.SectorMetrics` fields)
-SECTOR_FIELDS = ("conflicts", "losses", "flight_hours", "conflicts_per_hour", "losses_per_hour", "ipr",
-                 "severity_mean", "severity_max")
 #: the detection interval every resolver's conflicts are counted at (minutes): nftorch's sample
 DETECTION_INTERVAL_MIN = 0.1
 #: issue 36: no loss of separation and IPR 1 up to this density
@@ -78,8 +75,7 @@ def flow_fields(traj, scenario, result=None) -> dict:
     m = flown_sector_metrics(traj, scenario, window_min=window_of(scenario.name), interval_min=DETECTION_INTERVAL_MIN)
     free = {a.id for a in scenario.aircraft if not a.cooperative}
     events = [{**e, "both_non_cooperative": all(p in free for p in e["pair"])} for e in m.los_events]
-    d = m.to_dict()
-    sector = {k: d[k] for k in SECTOR_FIELDS}
+    sector = m.summary()
     sector.update(window_min=list(m.window_min), interval_min=m.interval_min, lookahead_min=m.lookahead_min,
                   losses_non_cooperative=sum(e["both_non_cooperative"] for e in events), los_events=events[:50])
     fields = {"sector": sector, "n_non_cooperative": len(free),
@@ -193,10 +189,6 @@ def table(rows_by: dict[str, list[dict]]) -> str:
                 fmt(a["max_bank_ratio"], ".2f", none="") if a["audited"] else "",
                 fmt(a["max_envelope_excess_kt"], ".1f", none="") if a["audited"] else ""])
     return markdown_table(headers, body)
-
-
-def _percent(fraction: float) -> str:
-    return "n/a" if not math.isfinite(fraction) else f"{100 * fraction:.2f}%"
 
 
 def targets(rows_by: dict[str, list[dict]], resolver: str = "nftorch", reference: str = "mvp-openap") -> list[str]:

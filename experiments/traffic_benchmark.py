@@ -96,6 +96,7 @@ from tqdm.auto import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import flows_block  # noqa: E402
 from common import explicit_options, fmt, level_name, level_of, markdown_table, parse_args  # noqa: E402
+from common import percent_cell as _percent  # noqa: E402
 
 PLANNERS = ("straight", "nftorch", "paper", "mvp", "mvp-openap")
 #: BlueSky's performance model of each MVP resolver (:func:`nftorch.bsky.runner.run_bluesky`'s ``perf``)
@@ -604,11 +605,6 @@ def table(rows_by: dict[str, list[dict]]) -> str:
 def dense_groups(rows_by: dict[str, list[dict]]) -> list[tuple[int, int]]:
     """The density family's groups present in ``rows_by``: traffic-N by N, then ring-N by N."""
     return sorted({dense_group(r["encounter"]) for rows in rows_by.values() for r in rows})
-
-
-def _percent(fraction: float) -> str:
-    """A fraction as a percentage cell; n/a where nothing was measured (no aircraft home)."""
-    return "n/a" if not math.isfinite(fraction) else f"{100 * fraction:.2f}%"
 
 
 def dense_table(rows_by: dict[str, list[dict]]) -> str:

@@ -263,6 +263,16 @@ class SectorMetrics:
     lookahead_min: float = LOOKAHEAD_MIN
     interval_min: float = 0.0
 
+    #: the counts and rates of :meth:`summary` (no events, no settings)
+    SUMMARY_FIELDS = ("conflicts", "losses", "flight_hours", "conflicts_per_hour", "losses_per_hour", "ipr",
+                      "severity_mean", "severity_max")
+
+    def summary(self) -> dict[str, Any]:
+        """The counts and rates (:attr:`SUMMARY_FIELDS`) and the window, JSON-style (NaN as None): what a
+        results row keeps."""
+        d = self.to_dict()
+        return {**{k: d[k] for k in self.SUMMARY_FIELDS}, "window_min": d["window_min"]}
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-style dict, NaN written as None."""
         def clean(v: Any) -> Any:

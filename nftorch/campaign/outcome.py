@@ -103,11 +103,6 @@ def result_row(encounter: Encounter, result, wall_time_s: float) -> dict[str, An
     return row
 
 
-#: the :class:`~nftorch.sector_metrics.SectorMetrics` fields a row's ``sector`` keeps
-SECTOR_FIELDS = ("conflicts", "losses", "flight_hours", "conflicts_per_hour", "losses_per_hour", "ipr",
-                 "severity_mean", "severity_max")
-
-
 def sector_fields(result) -> dict[str, Any] | None:
     """The row's ``sector`` of a finished run: None for a closed encounter (everyone in the air from t = 0)."""
     sc = result.scenario
@@ -123,9 +118,7 @@ def sector_fields(result) -> dict[str, Any] | None:
                                                    arrival_radius_nm=result.config.model.arrival_radius_nm,
                                                    max_minutes=1e6), sc,
                                       window_min=window)
-    d = m.to_dict()
-    return {**{k: d[k] for k in SECTOR_FIELDS}, "window_min": d["window_min"],
-            "unresolved_conflicts": unresolved.conflicts,
+    return {**m.summary(), "unresolved_conflicts": unresolved.conflicts,
             "dep": _finite(domino_effect_parameter(m, unresolved))}
 
 
