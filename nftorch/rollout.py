@@ -41,7 +41,7 @@ from .physics.field import FieldParams, field_constants
 from .physics.pairs import near_pairs as _near_pairs
 from .physics.pairs import pair_reach as _pair_reach
 from .physics.substep import Loop as _Loop
-from .physics.substep import arrived as _arrived
+from .physics.substep import not_arrived as _not_arrived
 from .physics.substep import OwnRoute as _OwnRoute
 from .physics.substep import Tracks
 from .physics.substep import replay_states as _replay_states
@@ -621,7 +621,7 @@ def rollout(
     active = torch.ones_like(x, dtype=torch.bool) if active0 is None else active0.t().contiguous()
     if entries is not None:  # not in the air before their entry
         active = active & (entries.step <= 0)
-    active = active & ~_arrived(lp, x, y)
+    active = active & _not_arrived(lp, x, y)
     n_air, batch = x.shape
     if manual:  # each chunk one ManualChunk; it takes (x, y, theta, u, active) and makes its own cos/sin
         consts = adjoint.make_consts(lp)

@@ -125,18 +125,19 @@ def replay_states(tracks: Tracks, times: torch.Tensor) -> tuple[torch.Tensor, ..
     return tuple(v.t().unsqueeze(-1) for v in (x, y, theta, u, torch.cos(theta), torch.sin(theta)))
 
 
-def arrived(lp: "Loop", x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """``(A, B)`` bool: the aircraft at ``x, y`` that have arrived: within the arrival radius of their
-    destination, or, with an exit gate (``lp.gate``), abeam their destination or past it (along the
-    destination heading) within the gate's half-width of it."""
+def not_arrived(lp: "Loop", x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``(A, B)`` bool: the aircraft at ``x, y`` that have not arrived. An aircraft has arrived within the
+    arrival radius of its destination, or, with an exit gate (``lp.gate``), abeam its destination or past
+    it (along the destination heading) within the gate's half-width of it. Without gates this is the one
+    comparison of the substep's arrival test."""
     ex, ey = x - lp.dest_x, y - lp.dest_y
-    done = torch.addcmul(ex * ex, ey, ey) < lp.delta2
+    flying = torch.addcmul(ex * ex, ey, ey) >= lp.delta2
     if lp.gate is not None:
         c, s, half = lp.gate
         along = torch.addcmul(ex * c, ey, s)
         lateral = torch.addcmul(ey * c, ex, -s)
-        done = done | ((along >= lp.zero) & (lateral.abs() <= half))
-    return done
+        flying = flying & ((along < lp.zero) | (lateral.abs() > half))
+    return flying
 
 
 class Loop(NamedTuple):
@@ -251,6 +252,6 @@ def substep(lp: Loop, carry: tuple, seg: tuple, tape: dict | None = None,
         enters = enters & ~active
         active = active | enters
         cos_t, sin_t = torch.where(enters, torch.cos(theta), cos_t), torch.where(enters, torch.sin(theta), sin_t)
-    active = active & ~arrived(lp, x, y)
+    active = active & not_arrived(lp, x, y)
     # cos/sin of the new heading serve the next substep; for frozen aircraft they are never used
     return (x, y, theta, u, cos_t, sin_t, active), accel, omega
