@@ -14,6 +14,11 @@ from the flown samples alone. Four checks, each over every aircraft's consecutiv
   ``phi`` defaults to 30 deg;
 * ``acceleration``: ``|dV/dt|`` from consecutive speeds, in kt/s, against a limit (default 1 kt/s).
 
+The last three judge the vehicle: an aircraft flying a recorded track (a non-cooperative aircraft's
+``track``, replayed by ``simulate`` and the MPC plant) is judged on separation alone, its speeds and
+turns being the recording's (``replayed``; :func:`audit_run` takes them from the scenario). A
+non-cooperative aircraft without a track flies its route on the vehicle and is judged on all four.
+
 A rate belongs to the interval between two rows and is reported at the later row's time. The CSV
 holds every number to :data:`~nftorch.io.CSV_DECIMALS` decimals, so a check fails only when the
 rounding cannot explain it: a rate is judged by its smallest value consistent with the rounded
@@ -30,7 +35,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Collection, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -161,6 +166,8 @@ class Audit:
         aircraft: per aircraft id, its four checks (separation: its closest approach to any other).
         slowest, fastest: the extreme flown speeds (kt); sharpest_turn: the largest heading rate
             (deg/min), at whatever speed (the heading-rate check ranks turns by bank ratio instead).
+        replayed: the aircraft flying a recorded track, judged on separation only (their envelope,
+            heading-rate and acceleration checks have no sample; the extremes leave them out).
     """
 
     scenario: str
@@ -174,6 +181,7 @@ class Audit:
     slowest: Extreme | None = None
     fastest: Extreme | None = None
     sharpest_turn: Extreme | None = None
+    replayed: tuple[str, ...] = ()
 
     @property
     def passed(self) -> bool:
@@ -282,12 +290,14 @@ def _separation(ids: Sequence[str], rows: torch.Tensor, valid: torch.Tensor, rad
 
 def audit_tracks(tracks: Mapping[str, np.ndarray], radii_nm: Mapping[str, float],
                  speed_limits_kt: tuple[float, float], limits: AuditLimits = AuditLimits(),
-                 scenario: str = "", accel_limits_kt_s: Mapping[str, float | None] | None = None) -> Audit:
+                 scenario: str = "", accel_limits_kt_s: Mapping[str, float | None] | None = None,
+                 replayed: Collection[str] = ()) -> Audit:
     """The audit of ``tracks`` (``{id: (n, 5) [t_min, x_nm, y_nm, heading_deg, speed_kt]}``, as
     :func:`nftorch.io.read_trajectory_csv` returns them) with each aircraft's protected radius
     ``radii_nm`` and the envelope ``speed_limits_kt``; see the module docstring. An aircraft's own
     acceleration limit in ``accel_limits_kt_s`` (kt/s; None or absent: ``limits``') replaces
-    ``limits.accel_limit_kt_s`` for it."""
+    ``limits.accel_limit_kt_s`` for it. The aircraft ``replayed`` (flying recorded tracks) are judged
+    on separation only."""
     if not tracks or any(len(v) == 0 for v in tracks.values()):
         raise ConfigError("audit: no trajectory rows" if not tracks else
                           f"audit: aircraft {next(k for k, v in tracks.items() if len(v) == 0)!r} has no rows")
@@ -299,14 +309,16 @@ def audit_tracks(tracks: Mapping[str, np.ndarray], radii_nm: Mapping[str, float]
     q = limits.resolution
     rows, valid = _padded(tracks)  # (A, L, 5), (A, L)
     t, hdg, spd = rows[..., 0], deg_to_rad(rows[..., 3]), rows[..., 4]
+    replayed = tuple(a for a in ids if a in set(replayed))
+    vehicle = valid & torch.tensor([a not in replayed for a in ids])[:, None]  # the rows the vehicle flew
 
     # envelope, per sample
     excess = envelope_excess_kt(spd, lo, hi)
     tol = torch.full_like(excess, limits.envelope_tolerance_kt)
-    envelope = _worst(ids, "envelope", "kt", excess, tol, excess, excess - q / 2 > tol, valid, t, spd)
+    envelope = _worst(ids, "envelope", "kt", excess, tol, excess, excess - q / 2 > tol, vehicle, t, spd)
 
     # rates, per interval between consecutive rows; judged at the later row's speed
-    interval = valid[:, 1:] & valid[:, :-1]  # (A, L - 1)
+    interval = vehicle[:, 1:] & vehicle[:, :-1]  # (A, L - 1)
     dt = torch.diff(t, dim=-1)
     t_end, v_end = t[:, 1:], spd[:, 1:]
     accel = speed_rate_kt_s(spd, t).abs()
@@ -340,8 +352,8 @@ def audit_tracks(tracks: Mapping[str, np.ndarray], radii_nm: Mapping[str, float]
         t_range_min=(float(t[valid].min()), float(t[valid].max())), speed_limits_kt=(lo, hi), limits=limits,
         checks=tuple(r[0] for r in results),
         aircraft={a: tuple(r[1][i] for r in results) for i, a in enumerate(ids)},
-        slowest=extreme(spd, valid, t, spd, largest=False), fastest=extreme(spd, valid, t, spd),
-        sharpest_turn=extreme(rad_to_deg(omega), interval, t_end, v_end))
+        slowest=extreme(spd, vehicle, t, spd, largest=False), fastest=extreme(spd, vehicle, t, spd),
+        sharpest_turn=extreme(rad_to_deg(omega), interval, t_end, v_end), replayed=replayed)
 
 
 def audit_run(run_dir: str | Path, limits: AuditLimits = AuditLimits()) -> Audit:
@@ -354,7 +366,8 @@ def audit_run(run_dir: str | Path, limits: AuditLimits = AuditLimits()) -> Audit
     _, scenario, tracks = read_run_dir(run_dir)
     radii = {a.id: a.radius_nm for a in scenario.aircraft}
     own = dict(zip(scenario.ids, scenario.accel_limits_kt_s(None)))  # the scenario's or aircraft's own
+    replayed = [a.id for a in scenario.aircraft if a.track is not None]
     try:
-        return audit_tracks(tracks, radii, scenario.speed_limits_kt, limits, scenario.name, own)
+        return audit_tracks(tracks, radii, scenario.speed_limits_kt, limits, scenario.name, own, replayed)
     except ConfigError as e:
         raise ConfigError(f"{run_dir}: {e}") from None

@@ -287,15 +287,18 @@ def format_audit(audit) -> str:
 
     lo, hi = audit.speed_limits_kt
     t0, t1 = audit.t_range_min
-    lines = [f"audit of {audit.scenario or 'a run'}: {audit.n_aircraft} aircraft, {audit.n_samples} samples, "
-             f"{t0:g}-{t1:g} min"]
+    replayed = (f" ({len(audit.replayed)} flying recorded tracks: judged on separation only)"
+                if audit.replayed else "")
+    lines = [f"audit of {audit.scenario or 'a run'}: {audit.n_aircraft} aircraft{replayed}, {audit.n_samples} "
+             f"samples, {t0:g}-{t1:g} min"]
     labels = {"separation": "separation", "envelope": "envelope excess", "heading_rate": "heading rate",
               "acceleration": "acceleration"}
     specs = {"separation": ".3f", "envelope": ".2f", "heading_rate": ".1f", "acceleration": ".2f"}
     for name, c in zip(CHECKS, audit.checks):
         head = f"{labels[name]:<16} {_fmt(c.value, specs[name]):>9} {c.unit:<7}  limit {_fmt(c.limit, specs[name])} {c.unit}"
         if c.value is None:
-            lines.append(f"{head}  PASS  (no sample: single aircraft)")
+            why = "single aircraft" if name == "separation" else "every aircraft flies a recorded track"
+            lines.append(f"{head}  PASS  (no sample: {why})")
             continue
         failing = audit.failing_aircraft(name)
         where = f"{', '.join(c.aircraft)} at {c.t_min:.2f} min"
@@ -309,8 +312,9 @@ def format_audit(audit) -> str:
                  f"{len(failing)} of {audit.n_aircraft} aircraft" if not c.passed else "")
         lines.append(f"{head}  {'PASS' if c.passed else 'FAIL'}  {where}{count}")
     s, f, turn = audit.slowest, audit.fastest, audit.sharpest_turn
-    lines.append(f"speed            {s.value:.1f} kt ({s.aircraft} at {s.t_min:.2f} min) to {f.value:.1f} kt "
-                 f"({f.aircraft} at {f.t_min:.2f} min)")
+    if s is not None:
+        lines.append(f"speed            {s.value:.1f} kt ({s.aircraft} at {s.t_min:.2f} min) to {f.value:.1f} kt "
+                     f"({f.aircraft} at {f.t_min:.2f} min)")
     if turn is not None:
         lines.append(f"sharpest turn    {turn.value:.1f} deg/min ({turn.aircraft} at {turn.t_min:.2f} min, "
                      f"at {turn.speed_kt:.1f} kt)")

@@ -10,6 +10,8 @@ per flight (delay, time ratio) is measured from the aircraft's entry (``entry_ti
   least once; ``los_events`` lists them with the time and distance of the closest approach.
 * ``max_speed_kt`` / ``min_speed_kt`` / ``speed_violation_fraction``: over the samples at which an
   aircraft is flying (before it arrives); the fraction counts aircraft-samples outside the envelope.
+  Like the flyability maxima below, they are the vehicle's: over the aircraft whose motion the
+  vehicle produces, not the replayed ones (``replayed``).
 * Flyability, the quantities :mod:`nftorch.audit` checks (NaN where nothing was flown):
   ``max_envelope_excess_kt``, how far a flown speed lies outside the envelope (0 inside), over the
   same samples as ``min_speed_kt``; ``max_accel_kt_s``, ``max_turn_rate_deg_min`` and
@@ -20,6 +22,12 @@ per flight (delay, time ratio) is measured from the aircraft's entry (``entry_ti
   The bank ratio is :func:`nftorch.audit.bank_ratio` at :data:`BANK_LIMIT_DEG`: ``|omega| V / (g
   tan 30 deg)``, ``V`` the speed the substep ends with (the one it is flown at), i.e. the tangent of
   the bank the turn needs over ``tan 30 deg``; above 1, beyond the 30 deg bank limit.
+* ``replayed``: the aircraft that fly a recorded track (a non-cooperative aircraft's ``track``,
+  :func:`nftorch.physics.substep.replay_states`), whose speed changes and turns are the recording's,
+  not the vehicle's: left out of the speeds, the envelope figures and the flyability maxima, counted
+  in everything else (separation, arrivals, paths). A non-cooperative aircraft without a track flies
+  its route on the vehicle and is counted. None when no aircraft is replayed (then left out of
+  ``to_dict``).
 * ``arrival_time_min``: first time an aircraft is within ``Delta`` of its destination (after its
   entry), else None; ``entry_time_min``: when each aircraft entered, None for a closed encounter
   (everyone from the start; then left out of ``to_dict``).
@@ -75,11 +83,13 @@ class Metrics:
     max_turn_rate_deg_min: float = math.nan
     max_bank_ratio: float = math.nan
     entry_time_min: dict[str, float] | None = None
+    replayed: list[str] | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        if d["entry_time_min"] is None:  # a closed encounter: written as before entries existed
-            del d["entry_time_min"]
+        for key in ("entry_time_min", "replayed"):  # a closed encounter of the vehicle alone: as before
+            if d[key] is None:
+                del d[key]
         return d
 
     def flight_time_min(self, name: str) -> float | None:
@@ -131,13 +141,18 @@ def compute_metrics(
     start_time_min: float = 0.0,
     destinations_nm: torch.Tensor | None = None,
     entry_step: torch.Tensor | None = None,
+    replayed: torch.Tensor | None = None,
 ) -> Metrics:
     """Metrics of candidate 0 of ``traj`` (the executed trajectory); ``entry_step`` ``(A,)``, the sample
-    each aircraft entered at (:func:`~nftorch.rollout.entry_samples`; None: everyone from the start)."""
+    each aircraft entered at (:func:`~nftorch.rollout.entry_samples`; None: everyone from the start);
+    ``replayed`` ``(A,)`` bool, the aircraft flying a recorded track (:func:`replayed_mask`; None or all
+    False: none), left out of the speed and flyability figures."""
     pos = traj.positions_nm[0].double()  # (A, K+1, 2)
     speed = traj.speeds_kt[0].double()  # (A, K+1)
     active = traj.active[0]  # (A, K+1)
     n = len(ids)
+    replayed = torch.zeros(n, dtype=torch.bool) if replayed is None else replayed.to(torch.bool).cpu()
+    vehicle = active & ~replayed[:, None]  # (A, K+1): the samples the vehicle flies
     times = traj.times_min.double() + start_time_min
 
     # separation between aircraft both flying; an aircraft's arrival sample still counts
@@ -151,7 +166,7 @@ def compute_metrics(
               for i, j in zip(pi.tolist(), pj.tolist())]
 
     lo, hi = speed_limits_kt
-    flown_speed = speed[active]
+    flown_speed = speed[vehicle]
     if flown_speed.numel():
         max_speed, min_speed = float(flown_speed.max()), float(flown_speed.min())
         outside = ((flown_speed < lo) | (flown_speed > hi)).double().mean()
@@ -161,7 +176,7 @@ def compute_metrics(
         violation = 0.0
 
     # flyability: each substep k -> k+1 an aircraft starts flying, at the speed it ends with
-    stepping = active[:, :-1]  # (A, K)
+    stepping = vehicle[:, :-1]  # (A, K)
     t = times.expand_as(speed)  # (A, K+1)
     accel = speed_rate_kt_s(speed, t).abs()[stepping]
     omega = turn_rate_rad_min(traj.states[0, ..., 2].double(), t).abs()  # (A, K) rad/min
@@ -202,7 +217,15 @@ def compute_metrics(
         max_bank_ratio=_max(ratio),
         entry_time_min=None if entry_step is None else {
             ids[i]: start_time_min + int(entry_step[i]) * traj.dt for i in range(n)},
+        replayed=[ids[i] for i in replayed.nonzero().flatten().tolist()] or None,
     )
+
+
+def replayed_mask(scenario: Scenario) -> torch.Tensor | None:
+    """``(A,)`` bool: the aircraft of ``scenario`` that fly a recorded track (``Aircraft.track``), as
+    ``simulate`` and the MPC plant replay it; None if none has one."""
+    mask = torch.tensor([a.track is not None for a in scenario.aircraft], dtype=torch.bool)
+    return mask if bool(mask.any()) else None
 
 
 def scenario_entry_samples(traj: Trajectory, scenario: Scenario, start_time_min: float = 0.0) -> torch.Tensor | None:
@@ -215,11 +238,12 @@ def scenario_entry_samples(traj: Trajectory, scenario: Scenario, start_time_min:
 
 def scenario_metrics(traj: Trajectory, scenario: Scenario, start_time_min: float = 0.0) -> Metrics:
     """:func:`compute_metrics` of ``traj`` flown from ``scenario``: its aircraft's radii, speed limits,
-    direct distances, destinations (arrival read at the destination) and entries."""
+    direct distances, destinations (arrival read at the destination), entries and replayed tracks."""
     return compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt,
                            scenario.direct_distance_nm(), start_time_min=start_time_min,
                            destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2],
-                           entry_step=scenario_entry_samples(traj, scenario, start_time_min))
+                           entry_step=scenario_entry_samples(traj, scenario, start_time_min),
+                           replayed=replayed_mask(scenario))
 
 
 @dataclass
@@ -231,7 +255,8 @@ class EncounterSummary:
     ``extra_path``: fraction of the direct route, over arrived aircraft; ``envelope_violation``:
     fraction of flying aircraft-samples outside the speed envelope; ``max_turn_rate_deg_min``: the
     largest executed turn rate, and ``max_bank_deg`` the bank angle a coordinated turn at that rate
-    and the flown speed needs, ``atan(omega V / g)``, over all flying samples; ``max_time_ratio``: the largest
+    and the flown speed needs, ``atan(omega V / g)``, over all flying samples of the aircraft the
+    vehicle flies (not those of ``Metrics.replayed``); ``max_time_ratio``: the largest
     arrival time over direct time (same direct time as the delay), over arrived aircraft whose direct
     time is at least :data:`MIN_RATIO_DIRECT_MIN` (an arrival time is resolved to one sample, so below
     that the ratio measures the sampling: a straight flight 0.2 nm outside its arrival disc gives 4.3).
@@ -304,7 +329,9 @@ def encounter_summary(traj: Trajectory, metrics: Metrics, initial_speeds_kt: tup
             ratios.append(ratio)
         if metrics.extra_path_fraction[name] is not None:
             extras.append(metrics.extra_path_fraction[name])
-    flying = traj.active[0, :, :-1]
+    flying = traj.active[0, :, :-1].clone()
+    if metrics.replayed:  # a recorded track's turns are the recording's, not the vehicle's
+        flying[[ids.index(name) for name in metrics.replayed]] = False
     omega = traj.inputs[0, :, :, 1].abs().double()  # rad/min
     speed = kt_to_nm_per_min(traj.speeds_kt[0, :, 1:].double())  # nm/min after each substep
     omega = torch.where(flying, omega, torch.zeros_like(omega))
