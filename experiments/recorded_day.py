@@ -6,7 +6,9 @@
 Needs the extra ``pip install -e ".[traffic]"``. ``import-adsb --from --to`` (:mod:`nftorch.adsb.day`) turns
 ``--source`` between ``--start`` and ``--end`` into one scenario with entries per flight level of
 ``--layer-lo``..``--layer-hi`` (``fl340`` ...) and one of the flattened layer (``flat``): each flight enters
-where and when it entered in level flight and its destination is where it left. Each scenario is flown:
+where and when it entered in level flight and its destination is where it left, with an exit gate of
+``--exit-gate`` nm (5, as the flows'; 0: none): it has arrived once abeam its destination within that
+distance (docs/model.md, "Exit gates"). Each scenario is flown:
 
     recorded   the recorded flights, from their entries to their destinations
     onboard    the on-board layer alone (``nftorch.simulate``: no ground plan, every uplink silent)
@@ -77,6 +79,8 @@ class Args:
     clear"""
     nc_seed: int = 0
     """seed of the non-cooperative choice"""
+    exit_gate: float = 5.0
+    """every aircraft's exit gate half-width, nm (import-adsb --exit-gate; 0: none, arrival in the 2 nm disc only)"""
     seed: int = 0
     """planner seed"""
     samples: int = 0
@@ -283,7 +287,7 @@ def main(argv=None) -> int:
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ADSBWarning)
-        nc = dict(non_cooperative=args.non_cooperative, seed=args.nc_seed)
+        nc = dict(non_cooperative=args.non_cooperative, seed=args.nc_seed, exit_gate_nm=args.exit_gate)
         windows = {"flat": import_adsb_window(args.source, args.start, args.end, out / "scenarios",
                                               layer=(args.layer_lo, args.layer_hi), **nc)}
         if args.levels:  # --quick: the top level only
@@ -322,7 +326,8 @@ def main(argv=None) -> int:
     commit = git_commit()
     table = [table_row(name, way, r) for name, res in results.items() for way, r in res["runs"].items()]
     lines = [f"# A recorded day: {args.source} {args.start} to {args.end}", "",
-             f"FL{args.layer_lo}-FL{args.layer_hi} flattened (`flat`) and by flight level, 300 nm workspace"
+             f"FL{args.layer_lo}-FL{args.layer_hi} flattened (`flat`) and by flight level, 300 nm workspace, "
+             + (f"exit gates {args.exit_gate:g} nm" if args.exit_gate else "no exit gates (arrival within 2 nm)")
              + (f", {100 * args.non_cooperative:g} % of the aircraft non-cooperative (seed {args.nc_seed}: they fly "
                 "their recorded tracks; in BlueSky their routes)" if args.non_cooperative else "") + "; planner "
              f"`MPCConfig` (samples {cfg.search.samples}, seed {cfg.seed}); nftorch commit {commit}"

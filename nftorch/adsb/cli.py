@@ -31,6 +31,11 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "recorded track in the scenario and flies it whatever the others do), chosen by --seed "
                         "(default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the --non-cooperative choice (default 0)")
+    p.add_argument("--exit-gate", type=float, default=None, metavar="NM",
+                   help="with --from/--to: every aircraft's exit gate half-width (default 5, as the built-in flows; "
+                        "0: none, arrival within 2 nm of the destination only): each destination is where the flight "
+                        "flew on out of the workspace, layer, recording or window, so it has arrived once abeam it "
+                        "within NM")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--layer", nargs=2, type=int, default=[340, 380], metavar=("FL_LO", "FL_HI"),
                    help="altitude layer in flight levels, both included (default 340 380)")
@@ -68,8 +73,12 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("import-adsb: give either --at TIME or both --from T1 and --to T2")
     if args.non_cooperative and not windowed:
         raise ConfigError("import-adsb: --non-cooperative needs --from and --to")
+    if args.exit_gate is not None and not windowed:
+        raise ConfigError("import-adsb: --exit-gate needs --from and --to")
     options = dict(layer=tuple(args.layer), radius_nm=args.radius, center=args.center, min_lead_min=args.min_lead)
     window_options = dict(options, non_cooperative=args.non_cooperative, seed=args.seed)
+    if args.exit_gate is not None:
+        window_options["exit_gate_nm"] = args.exit_gate
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ADSBWarning)
         if windowed and args.by_level:
@@ -95,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{s.paths['scenario']}: {sc.n_aircraft} aircraft {when}"
               + (f", {len(s.dropped)} dropped" if s.dropped else "")
               + (f", envelope widened to [{lo:g}, {hi:g}] kt" if s.envelope_widened else "")
+              + ((f", exit gates {s.exit_gate_nm:g} nm" if s.exit_gate_nm else ", no exit gates") if windowed else "")
               + f"; recorded: {s.paths['recorded'].name}")
     first = snaps[0].paths["scenario"]
     levels = (f" on {len(by_level)} flight levels ({', '.join(f'FL{v:03d}' for v in sorted(by_level))})"

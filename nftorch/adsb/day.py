@@ -19,6 +19,13 @@ snapshot. A maximal run of present grid times is one *stay*:
   or the workspace, or where it was when its recording ended or the window closed at ``T2``
   (:attr:`FlightStay.reason`); the destination heading is its recorded track there.
 
+Every destination is an exit: the flight flew on past it, out of the workspace, the layer, the recorded
+area or the window. So each aircraft gets an exit gate (``Aircraft.exit_gate_nm``, :data:`EXIT_GATE_NM` =
+5 nm by default, the built-in flows' ``nftorch.flow.EXIT_GATE_NM``; ``exit_gate_nm=None`` or 0: none): it
+has arrived once abeam its destination within the gate's half-width, as a sector hands an aircraft over
+near the agreed exit point (docs/model.md, "Exit gates"). Without one an aircraft displaced more than the
+2 nm arrival radius near its destination must come round for the point, as on the flows.
+
 A stay shorter than :data:`MIN_STAY_MIN` after its entry is left out (a flight crossing a corner of
 the workspace); a flight that leaves and comes back has one aircraft per stay (ids ``NAME``,
 ``NAME-2``, ...). Entries are then checked in time order, as a snapshot checks its start: an
@@ -52,6 +59,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError
+from ..flow import EXIT_GATE_NM as FLOW_EXIT_GATE_NM
 from ..scenario import DEFAULT_SPEED_LIMITS_KT, Aircraft, Scenario
 from .snapshot import ADSBWarning, NoAircraftError, Recording, Sector, Snapshot, _speed_mismatch
 
@@ -59,6 +67,8 @@ from .snapshot import ADSBWarning, NoAircraftError, Recording, Sector, Snapshot,
 GRID_MIN = 0.1
 #: a stay shorter than this after its entry is left out (min)
 MIN_STAY_MIN = 1.0
+#: each aircraft's exit gate by default (``Aircraft.exit_gate_nm``), nm: as the built-in flows'
+EXIT_GATE_NM = FLOW_EXIT_GATE_NM
 
 
 @dataclass(frozen=True)
@@ -87,6 +97,7 @@ class Window(Snapshot):
     end: object = None  # pandas Timestamp (UTC)
     non_cooperative: float = 0.0  # the fraction made cooperative: false, chosen by seed
     seed: int = 0
+    exit_gate_nm: float | None = None  # every aircraft's exit gate; None: none
 
     def most_in_the_air(self) -> int:
         """The most aircraft in the air at once (from their entries and destinations' recorded times)."""
@@ -101,6 +112,7 @@ class Window(Snapshot):
         meta = super().metadata()
         meta.update({"time_end_utc": self.end.isoformat(), "grid_min": GRID_MIN, "min_stay_min": MIN_STAY_MIN,
                      "non_cooperative": self.non_cooperative, "non_cooperative_seed": self.seed,
+                     "exit_gate_nm": self.exit_gate_nm,
                      **({"non_cooperative_tracks": "each non-cooperative aircraft flies its recorded track (its "
                                                    "scenario track: the recorded samples of its stay, then its "
                                                    "destination; nftorch.adsb.day.scenario_track)"}
@@ -204,16 +216,18 @@ def _position_at(route: np.ndarray, t_min: float) -> tuple[float, float] | None:
 
 
 def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None = None,
-                non_cooperative: float = 0.0, seed: int = 0) -> Window:
+                non_cooperative: float = 0.0, seed: int = 0, exit_gate_nm: float | None = EXIT_GATE_NM) -> Window:
     """The scenario of ``recording`` from ``t1`` to ``t2`` (pandas Timestamps, UTC) in ``sector``
     (module docstring). ``non_cooperative``: the fraction of its aircraft made ``cooperative: false``
     (``round(fraction N)`` of them, a permutation seeded by ``seed``; each carries its recorded track,
-    :func:`scenario_track`, and flies it whatever the others do, docs/model.md). ConfigError if the window is empty or outside
-    the recording or the fraction is not in [0, 1]; :class:`~nftorch.adsb.snapshot.NoAircraftError` if
-    no flight qualifies."""
+    :func:`scenario_track`, and flies it whatever the others do, docs/model.md). ``exit_gate_nm``: every
+    aircraft's exit gate (None or 0: none). ConfigError if the window is empty or outside the recording,
+    the fraction is not in [0, 1] or the gate is not None or a number of nm in [0, the workspace radius];
+    :class:`~nftorch.adsb.snapshot.NoAircraftError` if no flight qualifies."""
     if isinstance(non_cooperative, bool) or not (isinstance(non_cooperative, (int, float))
                                                   and 0.0 <= non_cooperative <= 1.0):
         raise ConfigError(f"non-cooperative fraction must be in [0, 1], got {non_cooperative!r:.60}")
+    gate = exit_gate(exit_gate_nm, sector.radius_nm)
     vectors = recording.vectors
     first, last = vectors.span
     fmt = "%Y-%m-%dT%H:%M:%SZ"
@@ -289,7 +303,8 @@ def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None =
         track = scenario_track(route, enter_min, (float(stop[1]), float(stop[2]))) if own else None
         aircraft.append(Aircraft(ids[n], float(start[1]), float(start[2]), float(start[3]), float(start[4]),
                                  float(stop[1]), float(stop[2]), float(stop[3]), sector.protected_radius_nm,
-                                 enter_min=enter_min, cooperative=not bool(own), track=track))
+                                 enter_min=enter_min, cooperative=not bool(own), track=track,
+                                 exit_gate_nm=gate))
         flights.append(FlightStay(ids[n], f.icao24, f.callsign, round(alt, 1), round(float(start[0]), 4),
                                   round(float(stop[0]), 4), reason, not bool(own)))
     allspeeds = np.concatenate(speeds)
@@ -298,7 +313,19 @@ def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None =
     scenario = Scenario(label, sector.radius_nm, tuple(aircraft), speed_limits_kt=limits)
     dropped = tuple(mismatched + overlaps + imminent)
     return Window(scenario, t1, sector, recorded, tuple(flights), dropped, limits != DEFAULT_SPEED_LIMITS_KT,
-                  vectors.source, end=t2, non_cooperative=float(non_cooperative), seed=int(seed))
+                  vectors.source, end=t2, non_cooperative=float(non_cooperative), seed=int(seed),
+                  exit_gate_nm=gate)
+
+
+def exit_gate(value, radius_nm: float) -> float | None:
+    """A window's exit gate half-width: None for None or 0, else a finite number of nm in (0, ``radius_nm``]
+    (ConfigError otherwise)."""
+    if value is None:
+        return None
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not 0.0 <= value <= radius_nm:
+        raise ConfigError(f"exit gate must be a number of nm in [0, {radius_nm:g}] (0: none), got {value!r:.60}")
+    return float(value) or None
 
 
 def _closest_after(route: np.ndarray, other: np.ndarray, t_in: float, minutes: float) -> tuple[float, float]:
@@ -333,4 +360,5 @@ def _stay_ids(flights: list) -> list[str]:
     return ids
 
 
-__all__ = ["FlightStay", "GRID_MIN", "MIN_STAY_MIN", "Window", "scenario_track", "take_window", "window_name"]
+__all__ = ["EXIT_GATE_NM", "FlightStay", "GRID_MIN", "MIN_STAY_MIN", "Window", "exit_gate", "scenario_track",
+           "take_window", "window_name"]

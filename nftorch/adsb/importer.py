@@ -29,7 +29,7 @@ from ..io import dumps_strict
 from .project import SectorPlane
 from .read import StateVectors, load_state_vectors
 from .recorded import write_recorded_csv
-from .day import Window, take_window
+from .day import EXIT_GATE_NM, Window, take_window
 from .snapshot import MIN_LEAD_MIN, ADSBWarning, NoAircraftError, Recording, Sector, Snapshot, take_snapshot
 from .times import snapshot_times
 
@@ -101,12 +101,13 @@ def _sector(vectors: StateVectors, layer, radius_nm, center, horizon_min, protec
 def window(source: str | os.PathLike | StateVectors, start, end, *, layer: Sequence[int] = DEFAULT_LAYER_FL,
            radius_nm: float = DEFAULT_RADIUS_NM, center: Sequence[float] | None = None,
            protected_radius_nm: float = 2.5, min_lead_min: float = MIN_LEAD_MIN, non_cooperative: float = 0.0,
-           seed: int = 0) -> Window:
+           seed: int = 0, exit_gate_nm: float | None = EXIT_GATE_NM) -> Window:
     """The window of ``source`` from ``start`` to ``end`` (see :func:`import_adsb_window`), not written."""
     vectors = source if isinstance(source, StateVectors) else load_state_vectors(source)
     sector = _sector(vectors, layer, radius_nm, center, DEFAULT_HORIZON_MIN, protected_radius_nm, min_lead_min)
     t1, t2 = (_one_time(value, vectors, option) for value, option in ((start, "--from"), (end, "--to")))
-    return take_window(Recording(vectors, sector.plane), t1, t2, sector, non_cooperative=non_cooperative, seed=seed)
+    return take_window(Recording(vectors, sector.plane), t1, t2, sector, non_cooperative=non_cooperative, seed=seed,
+                       exit_gate_nm=exit_gate_nm)
 
 
 def import_adsb_window(source: str | os.PathLike, start, end, out: str | os.PathLike, *,
@@ -118,8 +119,10 @@ def import_adsb_window(source: str | os.PathLike, start, end, out: str | os.Path
     ``radius_nm``, ``center``, ``protected_radius_nm`` and ``min_lead_min`` as for :func:`import_adsb`
     (the lead is counted from each entry); ``non_cooperative`` the fraction of aircraft made
     ``cooperative: false``, chosen by ``seed``, each with its recorded track as its scenario ``track``
-    (:func:`~nftorch.adsb.day.take_window`, :func:`~nftorch.adsb.day.scenario_track`). Returns the written window (``.scenario``, ``.recorded``,
-    ``.paths``); the aircraft left out are listed in an :class:`ADSBWarning`."""
+    (:func:`~nftorch.adsb.day.take_window`, :func:`~nftorch.adsb.day.scenario_track`); ``exit_gate_nm`` every
+    aircraft's exit gate (default 5 nm, as the flows'; None or 0: none; its destination is an exit). Returns the
+    written window (``.scenario``, ``.recorded``, ``.paths``); the aircraft left out are listed in an
+    :class:`ADSBWarning`."""
     found = window(source, start, end, **kwargs)
     write_snapshot(found, out, recorded=write_recorded)
     return found
