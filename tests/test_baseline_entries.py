@@ -38,3 +38,45 @@ def test_an_entry_moves_a_crossing_out_of_conflict():
     later = scenario_metrics(fly_straight(_scenario(3.0)), _scenario(3.0))
     assert together.min_separation_nm < 1.0
     assert later.min_separation_nm > 5.0 and math.isfinite(later.min_separation_nm)
+
+
+# ------------------------------------------------------------------ recorded tracks (issue 36)
+def _replay_scenario(gate: bool) -> Scenario:
+    """tests/test_replay.py's crossing: N replays its track east then north-east through the origin, where
+    C, flying north, meets it. With ``gate``, N's exit gate (20 nm, destination heading 305 deg, across
+    its last leg) takes it out about 20 nm before the end of its track."""
+    from test_replay import c_aircraft, n_aircraft
+
+    n = n_aircraft()
+    if gate:
+        n = Aircraft("N", n.x_nm, n.y_nm, n.heading_deg, n.speed_kt, n.dest_x_nm, n.dest_y_nm, 305.0,
+                     enter_min=n.enter_min, cooperative=False, track=n.track, exit_gate_nm=20.0)
+    return Scenario("replay", 300.0, (c_aircraft(90.0), n))
+
+
+@pytest.mark.parametrize("gate", [False, True])
+def test_a_replayed_aircraft_flies_its_track_unresolved_as_in_simulate(gate):
+    from nftorch import simulate
+    from test_replay import expected_nm
+
+    sc = _replay_scenario(gate)
+    straight = fly_straight(sc)
+    flown = simulate(sc, minutes=40.0, progress=False)
+    k = min(straight.states.shape[2], flown.trajectory.states.shape[2])
+    # N's samples: the replayed ones, in the air over the same samples
+    assert torch.equal(straight.active[0, 1, :k], flown.trajectory.active[0, 1, :k])
+    assert not straight.active[0, 1, k:].any() and not flown.trajectory.active[0, 1, k:].any()
+    assert torch.allclose(straight.states[0, 1, :k], flown.trajectory.states[0, 1, :k], rtol=0, atol=1e-12)
+    air = straight.active[0, 1]
+    times = straight.times_min.numpy()[air.numpy()]
+    assert torch.allclose(straight.positions_nm[0, 1, air].double(),
+                          torch.from_numpy(expected_nm(sc.aircraft[1], times)), rtol=0, atol=1e-9)
+    unresolved, resolved = scenario_metrics(straight, sc), flown.metrics
+    assert unresolved.arrival_time_min["N"] == resolved.arrival_time_min["N"]
+    assert unresolved.path_length_nm["N"] == pytest.approx(resolved.path_length_nm["N"], abs=1e-9)
+    if gate:  # out through the gate, well before the end of its track
+        assert unresolved.arrival_time_min["N"] < sc.aircraft[1].track[-1][0] - 2.0
+    # unresolved, C meets N at the origin: the conflict the resolver faces
+    assert unresolved.min_separation_nm < 1.0 and resolved.min_separation_nm >= 5.0
+    # C still flies straight at its destination
+    assert unresolved.extra_path_fraction["C"] == pytest.approx(0.0, abs=1e-12)
