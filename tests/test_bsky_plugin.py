@@ -33,8 +33,8 @@ SEPARATION_TOL_NM = 0.25
 ARRIVAL_TOL_MIN = 0.25
 
 D = 40.0 / math.sqrt(2.0)
-#: two cooperative aircraft crossing at right angles and a non-cooperative one (no destination known to
-#: nftorch: in BlueSky it has no route) through the same point at the same time: 10.7 min to fly
+#: two cooperative aircraft crossing at right angles and a non-cooperative one (in BlueSky its route and
+#: RESOOFF, which the plugin reads as not cooperative) through the same point at the same time: 10.7 min to fly
 CROSSING = Scenario.from_dict({"name": "cross-2-nc", "workspace_radius_nm": 300.0, "aircraft": [
     {"id": "AC1", "x_nm": -40.0, "y_nm": 0.0, "heading_deg": 0.0, "speed_kt": 450.0, "dest_x_nm": 40.0, "dest_y_nm": 0.0},
     {"id": "AC2", "x_nm": 0.0, "y_nm": -40.0, "heading_deg": 90.0, "speed_kt": 450.0, "dest_x_nm": 0.0, "dest_y_nm": 40.0},
@@ -86,7 +86,9 @@ def test_reso_nftorch_in_bluesky_flies_what_nftorch_alone_predicts(tmp_path):
     run = nbs.run_bluesky(CROSSING, "NFTORCH", max_minutes=20.0)
     rep = run.report
     assert rep["cr_method"] == "NFTORCH" and rep["perf_model"] == "Envelope"
-    assert "PLUGIN LOAD NFTORCH" in rep["commands"] and not any(c.startswith("ADDWPT NC3") for c in rep["commands"])
+    assert "PLUGIN LOAD NFTORCH" in rep["commands"]
+    nc3 = [c for c in rep["commands"] if c.split()[1:2] == ["NC3"]]  # as under MVP: its route and RESOOFF
+    assert [c.split()[0] for c in nc3] == ["CRE", "ADDWPT", "RESOOFF"]
     log = rep["nftorch"]["log"]
     assert rep["nftorch"]["refused"] == []
     # a plan every T = 3 min over the 10.7 min flight, NC3 in every one as non-cooperative
@@ -102,11 +104,13 @@ def test_reso_nftorch_in_bluesky_flies_what_nftorch_alone_predicts(tmp_path):
         assert mb.arrival_time_min[ac] == pytest.approx(ma.arrival_time_min[ac], abs=ARRIVAL_TOL_MIN), ac
     # the cooperative aircraft manoeuvred: they did not simply fly straight
     assert max(mb.extra_path_fraction[a] for a in ("AC1", "AC2")) > 0.002
-    # NC3 (no route in BlueSky) was never commanded: BlueSky flew its CRE heading throughout
+    # NC3 was never commanded: BlueSky's autopilot flew its route, as with no resolution at all
     i = CROSSING.ids.index("NC3")
-    nc_heading = np.degrees(run.trajectory.states[0, i, :, 2].numpy())
-    flying = run.trajectory.active[0, i].numpy()
-    assert np.abs(nc_heading[flying] - 135.0).max() < 1e-6
+    unresolved = nbs.run_bluesky(CROSSING, "OFF", max_minutes=20.0).trajectory
+    flown, alone_flown = (t.active[0, i].numpy() for t in (run.trajectory, unresolved))
+    k = min(len(flown), len(alone_flown))  # each run ends when its last aircraft has arrived
+    assert np.array_equal(flown[:k], alone_flown[:k]) and not flown[k:].any() and not alone_flown[k:].any()
+    np.testing.assert_array_equal(run.trajectory.states[0, i, :k].numpy(), unresolved.states[0, i, :k].numpy())
     audit = _audit(run.trajectory, CROSSING, tmp_path, "bluesky")
     assert audit.passed, [c for c in audit.checks if not c.passed]
     assert _audit(alone.trajectory, CROSSING, tmp_path, "alone").passed

@@ -34,7 +34,14 @@ The mapping (:class:`BlueSkyMapping`), used both by the run and by the export:
   (``perf="OPENAP"``) reads it.
 * route: each aircraft to its destination by one waypoint at the same flight level
   (``ADDWPT acid lat lon FL330``; ``DEST`` is not used: it adds a waypoint at altitude 0, which
-  makes VNAV descend).
+  makes VNAV descend). A non-cooperative aircraft with a recorded ``track`` flies the track instead
+  (:func:`~nftorch.bsky.scn.track_waypoints`): from its start at its entry, a waypoint every 0.5 min
+  (:data:`~nftorch.bsky.scn.TRACK_WAYPOINT_EVERY_MIN`) and one at the track's end (its destination),
+  each with the speed (CAS) of the leg after it, the leg's length along the track over its duration,
+  so BlueSky keeps the recording's timing (``SPD`` of the first leg, ``VNAV ON``). BlueSky's autopilot flies it with
+  its own turns (fly-by waypoints at its 25 deg bank: a recorded turn's corner is cut) and
+  acceleration; the metrics leave it out of the vehicle's figures, as a replayed aircraft in
+  nftorch's runs (:attr:`~nftorch.metrics.Metrics.replayed`).
 * protected zone: BlueSky compares a pair's distance with ``max(rpz_i, rpz_j)``; with
   ``rpz_i = 2 r_i`` that is exactly ``r_i + r_j`` when radii are equal (all built-ins) and a
   conservative (larger) zone otherwise.
@@ -70,8 +77,11 @@ The mapping (:class:`BlueSkyMapping`), used both by the run and by the export:
   used). While in conflict, BlueSky's ``resumenav`` still switches the non-cooperative aircraft to its
   resolution's track and speed, which for it are its own current ground velocity: it holds its track
   until past the closest point of approach instead of following LNAV, the same on a straight route to
-  its destination (nftorch's non-cooperative aircraft fly straight at theirs). Under ``RESO NFTORCH`` a
-  non-cooperative aircraft has no route and no ``RESOOFF`` (the plugin knows it by its missing route).
+  its destination (nftorch's non-cooperative aircraft fly straight at theirs), and off its recorded
+  track if it flies one. Under ``RESO NFTORCH`` a non-cooperative aircraft has its route (or track) and
+  ``RESOOFF`` as well: the plugin reads ``RESOOFF`` (``resooffac``) as not cooperative, predicts it
+  from its state and never commands it, so BlueSky's autopilot flies its route throughout (nftorch's
+  controller does not switch it to a resolution track while in conflict, as MVP's ``resumenav`` does).
 * long runs: ``run_bluesky(..., log_every_s=6.0)`` logs every 12th step (nftorch's 0.1 min sample)
   instead of every 0.5 s ``simdt``; the flight is the same (arrivals are checked and entries created
   every step). Sector metrics of such a log detect every 0.1 min (``interval_min`` 0.1), not at
@@ -133,7 +143,7 @@ from .mapping import (FT_M, KTS_MS, NM_M, R_EARTH_M, BlueSkyMapping, cas_to_tas_
 from .runner import BLUESKY_VERSION, FAIR_SETTINGS, BlueSkyRun, bluesky_available, default_workdir, run_bluesky
 from .scn import (ENTRY_DT_MIN, add_export_arguments, aircraft_command_groups, aircraft_commands, bluesky_callsign,
                   build_export_parser, conflict_commands, entry_steps, entry_time_s, export_scn, export_scn_main,
-                  run_export_scn, scn_text, trajectory_waypoints)
+                  run_export_scn, scn_text, track_waypoints, trajectory_waypoints)
 from .worker import BLUESKY_DIST
 
 __all__ = [
@@ -170,5 +180,6 @@ __all__ = [
     "scn_text",
     "tas_to_cas_kt",
     "tas_to_mach",
+    "track_waypoints",
     "trajectory_waypoints",
 ]

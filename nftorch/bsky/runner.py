@@ -142,8 +142,11 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
     not ``active``; from its arrival on (within the mapping's arrival radius of its destination, or past
     it: BlueSky ended its route abeam it; deleted from BlueSky) frozen, not ``active``. The run ends when
     every aircraft has entered and arrived, or after ``max_minutes``. A non-cooperative aircraft
-    (``cooperative: false``) gets ``RESOOFF``: it flies its route and does not resolve, the others do
-    resolve against it (:mod:`nftorch.bsky`, "Non-cooperative aircraft").
+    (``cooperative: false``) gets ``RESOOFF``, under ``NFTORCH`` too: it flies its route, or its
+    recorded ``track`` as waypoints with speeds (:func:`~nftorch.bsky.scn.track_waypoints`), and does
+    not resolve, the others do resolve against it; the plugin never commands it (:mod:`nftorch.bsky`,
+    "Non-cooperative aircraft"). The metrics leave an aircraft flying a recorded track out of the
+    vehicle's figures, as for nftorch's runs (:attr:`~nftorch.metrics.Metrics.replayed`).
 
     ``log_every_s``: the trajectory's sample interval, a whole number of ``simdt`` steps (None: every
     step, as :data:`~nftorch.sector_metrics.BLUESKY_DETECTION` assumes). The flight does not depend on
@@ -158,7 +161,7 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
     import torch
 
     from ..errors import ConfigError
-    from ..metrics import compute_metrics
+    from ..metrics import compute_metrics, replayed_mask
     from ..rollout import Trajectory
     from ..scenario import resolve_scenario
 
@@ -187,11 +190,8 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
     if nftorch_reso:  # BlueSky's plugin mechanism: the plugin file, PLUGIN LOAD, then RESO (before ZONER & co.)
         at = setup.index("RESO OFF")
         setup[at:at + 1] = [f"PLUGIN LOAD {PLUGIN_NAME}", f"RESO {PLUGIN_NAME}"]
-        # an aircraft that is not cooperative has no destination nftorch knows: no route in BlueSky (it
-        # flies straight on, as nftorch's non-cooperative aircraft fly straight at their destination)
-        for g, a in zip(groups, scenario.aircraft):
-            if not a.cooperative:
-                g[:] = [c for c in g if not c.startswith(("ADDWPT ", "RESOOFF "))]
+        # a non-cooperative aircraft keeps its route (or track) and RESOOFF, as under MVP: the plugin
+        # reads RESOOFF as not cooperative and never commands it (BlueSky's autopilot flies it)
     steps = entry_steps(scenario, simdt, entry_dt_min)
     timed: dict[int, list[str]] = {}
     for k, g in zip(steps, groups):
@@ -272,7 +272,8 @@ def run_bluesky(scenario: Any, resolution: str = "MVP", *, mapping: BlueSkyMappi
         np.where(entry >= 0, entry, st.shape[2])).long()
     metrics = compute_metrics(traj, scenario.ids, scenario.radii(dtype=torch.float64), scenario.speed_limits_kt,
                               scenario.direct_distance_nm(),
-                              destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2], entry_step=entry_step)
+                              destinations_nm=scenario.destinations(dtype=torch.float64)[:, :2], entry_step=entry_step,
+                              replayed=replayed_mask(scenario))
     metrics.wall_time_s = float(report["run_s"])
     return BlueSkyRun(scenario, resolution.upper(), traj, metrics, report, float(report["init_s"]),
                       float(report["run_s"]))

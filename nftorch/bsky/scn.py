@@ -2,8 +2,9 @@
 
 The file writes the commands of :func:`aircraft_commands` and :func:`conflict_commands` with timestamps
 (``ASAS CSTATEBASED``; an aircraft with ``enter_min > 0`` under ``enter_min * 60`` s, a non-cooperative
-one with ``RESOOFF``), plus, optionally, nftorch's executed trajectory as waypoints with speeds; its
-comments explain the performance-model trap, which a ``.scn`` cannot avoid (:mod:`nftorch.bsky`)."""
+one with ``RESOOFF``, and one with a recorded track along it as waypoints with speeds), plus,
+optionally, nftorch's executed trajectory as waypoints with speeds; its comments explain the
+performance-model trap, which a ``.scn`` cannot avoid (:mod:`nftorch.bsky`)."""
 
 from __future__ import annotations
 
@@ -21,6 +22,10 @@ from .worker import BLUESKY_DIST, BLUESKY_VERSION
 #: nftorch's vehicle substep (minutes; ``simulate``'s and the MPC loop's ``dt``): an aircraft with
 #: ``enter_min`` is in the air from substep ``round(enter_min / dt)`` on (docs/model.md, "Entries over time")
 ENTRY_DT_MIN = 0.1
+#: minutes between the waypoints of a recorded track flown in BlueSky (:func:`track_waypoints`): the
+#: export's default for an executed trajectory (``--waypoint-every``); a 10 s recording's samples are
+#: 1.3 nm apart at 450 kt, within BlueSky's turn anticipation of a fly-by waypoint
+TRACK_WAYPOINT_EVERY_MIN = 0.5
 
 
 _ID_OK = set("ABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789")
@@ -43,9 +48,37 @@ def _num(v: float, decimals: int) -> str:
     return "0" if float(s) == 0.0 else s.rstrip("0").rstrip(".") if "." in s else s
 
 
-def aircraft_command_groups(scenario: Any, mapping: BlueSkyMapping | None = None) -> list[list[str]]:
-    """Each aircraft's commands, in scenario order: ``CRE`` + ``ADDWPT`` (+ ``ZONER`` if radii differ,
-    + ``RESOOFF`` for a non-cooperative aircraft: it does not resolve, the others resolve against it)."""
+def _route_commands(cs: str, a: Any, mapping: BlueSkyMapping, waypoints: Sequence | None) -> list[str]:
+    """Aircraft ``a``'s route: one ``ADDWPT`` at its destination or, with ``waypoints`` (``[(t_min, x_nm,
+    y_nm, leg_tas_kt), ...]``, :func:`trajectory_waypoints`), ``SPD`` of the first leg, a waypoint at each
+    with the speed (CAS) of the leg after it (BlueSky flies a waypoint's speed on the leg after it), the
+    destination unless the last waypoint is at it, and ``VNAV ON``."""
+    fl = f"FL{mapping.flight_level}"
+    dlat, dlon = mapping.to_latlon(a.dest_x_nm, a.dest_y_nm)
+    dest = f"ADDWPT {cs} {_num(dlat, 8)} {_num(dlon, 8)} {fl}"
+    if waypoints is None:
+        return [dest]
+    cas = [tas_to_cas_kt(p[3], mapping.altitude_ft) for p in waypoints]
+    lines = [f"SPD {cs} {_num(cas[0], 2)}"]
+    for k, (_, x, y, _) in enumerate(waypoints):
+        lat, lon = mapping.to_latlon(x, y)
+        spd = cas[k + 1] if k + 1 < len(waypoints) else cas[k]
+        lines.append(f"ADDWPT {cs} {_num(lat, 8)} {_num(lon, 8)} {fl} {_num(spd, 2)}")
+    if math.hypot(waypoints[-1][1] - a.dest_x_nm, waypoints[-1][2] - a.dest_y_nm) > 1e-6:
+        lines.append(dest)
+    return lines + [f"VNAV {cs} ON"]
+
+
+def aircraft_command_groups(scenario: Any, mapping: BlueSkyMapping | None = None,
+                            waypoints: dict[str, Sequence] | None = None,
+                            track_every_min: float = TRACK_WAYPOINT_EVERY_MIN) -> list[list[str]]:
+    """Each aircraft's commands, in scenario order: ``CRE`` + its route (+ ``ZONER`` if radii differ,
+    + ``RESOOFF`` for a non-cooperative aircraft: it does not resolve, the others resolve against it).
+
+    The route (:func:`_route_commands`): the aircraft's ``waypoints`` if given (an executed trajectory's,
+    :func:`trajectory_waypoints`), else, for a non-cooperative aircraft with a recorded ``track``, the
+    track as waypoints every ``track_every_min`` with the speeds that keep its timing
+    (:func:`track_waypoints`), else one waypoint at its destination."""
     mapping = mapping or BlueSkyMapping()
     callsigns = [bluesky_callsign(a.id) for a in scenario.aircraft]
     from ..errors import ConfigError
@@ -54,16 +87,19 @@ def aircraft_command_groups(scenario: Any, mapping: BlueSkyMapping | None = None
         raise ConfigError("aircraft ids must stay distinct once upper-cased for BlueSky")
     fl = f"FL{mapping.flight_level}"
     radii = {a.radius_nm for a in scenario.aircraft}
+    waypoints = waypoints or {}
     groups = []
     for cs, a in zip(callsigns, scenario.aircraft):
         lat, lon = mapping.to_latlon(a.x_nm, a.y_nm)
-        dlat, dlon = mapping.to_latlon(a.dest_x_nm, a.dest_y_nm)
         cas = tas_to_cas_kt(a.speed_kt, mapping.altitude_ft)
         lines = [f"CRE {cs} {mapping.actype} {_num(lat, 8)} {_num(lon, 8)} "
                  f"{_num(math_to_compass_deg(a.heading_deg), 6)} {fl} {_num(cas, 4)}"]
         if len(radii) > 1:
             lines.append(f"ZONER {_num(2.0 * a.radius_nm, 6)} {cs}")
-        lines.append(f"ADDWPT {cs} {_num(dlat, 8)} {_num(dlon, 8)} {fl}")
+        route = waypoints.get(a.id)
+        if route is None and a.track is not None:
+            route = track_waypoints(a, track_every_min)
+        lines += _route_commands(cs, a, mapping, route)
         if not a.cooperative:
             lines.append(f"RESOOFF {cs}")
         groups.append(lines)
@@ -110,6 +146,29 @@ def _timestamp(t_s: float) -> str:
     return f"{int(h):02d}:{int(m):02d}:{s:05.2f}"
 
 
+def _waypoints_along(rows: Any, every_min: float) -> list[tuple[float, float, float, float]]:
+    """``[(t_min, x_nm, y_nm, leg_tas_kt), ...]`` along ``rows`` ``(n, 5)`` ``[t, x, y, heading, speed]``:
+    at the first row at or after ``t0 + every_min, t0 + 2 every_min, ...`` and at the last row, with the
+    speed of the leg from the previous waypoint (or the first row): flown distance over time."""
+    import numpy as np
+
+    t = rows[:, 0]
+    marks = list(np.arange(t[0] + every_min, t[-1] - 1e-9, every_min)) + [t[-1]]
+    wps, prev = [], 0
+    for tm in marks:
+        k = int(np.searchsorted(t, tm - 1e-9))
+        k = min(k, len(t) - 1)
+        sel = np.flatnonzero((t >= t[prev] - 1e-9) & (t <= t[k] + 1e-9))
+        if t[k] - t[prev] > 1e-9:  # flown distance / time: the speed that keeps the timing
+            dist = np.hypot(np.diff(rows[sel, 1]), np.diff(rows[sel, 2])).sum()
+            speed = 60.0 * dist / (t[k] - t[prev])
+        else:
+            speed = float(rows[k, 4])
+        wps.append((float(t[k]), float(rows[k, 1]), float(rows[k, 2]), float(speed)))
+        prev = k
+    return wps
+
+
 def trajectory_waypoints(tracks: dict, scenario: Any, every_min: float = 0.5) -> dict[str, list]:
     """Waypoints along an executed trajectory, from :func:`nftorch.io.read_trajectory_csv` rows.
 
@@ -117,7 +176,6 @@ def trajectory_waypoints(tracks: dict, scenario: Any, every_min: float = 0.5) ->
     every_min, ...`` and at its last row (its arrival), where ``leg_tas_kt`` is the speed of the
     leg from the waypoint's predecessor (or the start) to it: flown distance over time (BlueSky
     flies a waypoint's speed on the leg *after* it, so the export shifts it by one)."""
-    import numpy as np
     from ..errors import ConfigError
 
     out: dict[str, list] = {}
@@ -125,22 +183,27 @@ def trajectory_waypoints(tracks: dict, scenario: Any, every_min: float = 0.5) ->
         rows = tracks.get(a.id)
         if rows is None or len(rows) < 2:
             raise ConfigError(f"trajectory has no rows for aircraft {a.id!r}")
-        t = rows[:, 0]
-        marks = list(np.arange(t[0] + every_min, t[-1] - 1e-9, every_min)) + [t[-1]]
-        wps, prev = [], 0
-        for tm in marks:
-            k = int(np.searchsorted(t, tm - 1e-9))
-            k = min(k, len(t) - 1)
-            sel = np.flatnonzero((t >= t[prev] - 1e-9) & (t <= t[k] + 1e-9))
-            if t[k] - t[prev] > 1e-9:  # flown distance / time: the speed that keeps the timing
-                dist = np.hypot(np.diff(rows[sel, 1]), np.diff(rows[sel, 2])).sum()
-                speed = 60.0 * dist / (t[k] - t[prev])
-            else:
-                speed = float(rows[k, 4])
-            wps.append((float(t[k]), float(rows[k, 1]), float(rows[k, 2]), float(speed)))
-            prev = k
-        out[a.id] = wps
+        out[a.id] = _waypoints_along(rows, every_min)
     return out
+
+
+def track_waypoints(aircraft: Any, every_min: float = TRACK_WAYPOINT_EVERY_MIN) -> list[tuple]:
+    """Waypoints along a non-cooperative aircraft's recorded ``track``, as :func:`trajectory_waypoints`
+    along an executed trajectory: from its start at ``enter_min`` (where the track is replayed from,
+    :func:`nftorch.simulation.scenario_tracks`) through the samples, a waypoint every ``every_min`` and
+    one at the track's last sample (its destination), each with the speed of the leg before it (the
+    track's length over its time: flown at it, the aircraft keeps the recording's timing)."""
+    import numpy as np
+
+    pts = np.array(aircraft.track, dtype=np.float64)
+    if pts.shape[1] == 3:  # positions only: heading and speed matter only for a leg of no duration
+        pts = np.column_stack((pts, np.full(len(pts), aircraft.heading_deg), np.full(len(pts), aircraft.speed_kt)))
+    if pts[0, 0] > aircraft.enter_min:
+        start = [aircraft.enter_min, aircraft.x_nm, aircraft.y_nm, aircraft.heading_deg, aircraft.speed_kt]
+        pts = np.vstack((start, pts))
+    if len(pts) == 1:  # one sample at the entry: the destination, reached at once
+        pts = np.vstack((pts, pts + np.eye(1, 5)))
+    return _waypoints_along(pts, every_min)
 
 
 def scn_text(scenario: Any, mapping: BlueSkyMapping | None = None, *, resolution: str = "MVP",
@@ -169,31 +232,16 @@ def scn_text(scenario: Any, mapping: BlueSkyMapping | None = None, *, resolution
         "#   models of their own (ENVELOPE, or OpenAP with its limits as TAS: see nftorch/bsky).",
     ]
     setup = conflict_commands(scenario, resolution, dtlook_s, rfach, detection)
-    groups = aircraft_command_groups(scenario, mapping)
     if trajectory_csv is None:
+        groups = aircraft_command_groups(scenario, mapping)
         head.append("# Route: one waypoint at each destination.")
     else:
         from ..io import read_trajectory_csv
 
         wps = trajectory_waypoints(read_trajectory_csv(trajectory_csv), scenario, waypoint_every_min)
+        groups = aircraft_command_groups(scenario, mapping, wps)
         head.append(f"# Route: nftorch's executed trajectory ({Path(trajectory_csv).name}): a waypoint every "
                     f"{waypoint_every_min:g} min with the speed (CAS) of the leg after it, then the destination.")
-        fl = f"FL{mapping.flight_level}"
-        for g, a in zip(groups, scenario.aircraft):
-            cs = bluesky_callsign(a.id)
-            tail = [c for c in g if c.startswith("RESOOFF")]
-            g[:] = [c for c in g if not c.startswith(("ADDWPT", "RESOOFF"))]
-            pts = wps[a.id]
-            cas = [tas_to_cas_kt(p[3], mapping.altitude_ft) for p in pts]
-            g.append(f"SPD {cs} {_num(cas[0], 2)}")
-            for k, (_, x, y, _) in enumerate(pts):
-                lat, lon = mapping.to_latlon(x, y)
-                spd = cas[k + 1] if k + 1 < len(pts) else cas[k]
-                g.append(f"ADDWPT {cs} {_num(lat, 8)} {_num(lon, 8)} {fl} {_num(spd, 2)}")
-            dlat, dlon = mapping.to_latlon(a.dest_x_nm, a.dest_y_nm)
-            g.append(f"ADDWPT {cs} {_num(dlat, 8)} {_num(dlon, 8)} {fl}")
-            g.append(f"VNAV {cs} ON")
-            g.extend(tail)
     if scenario.has_entries:
         head += ["# Entries: an aircraft with enter_min > 0 is created at its time stamp, enter_min * 60 s "
                  "(BlueSky creates it at the first",
@@ -202,6 +250,9 @@ def scn_text(scenario: Any, mapping: BlueSkyMapping | None = None, *, resolution
     if not all(a.cooperative for a in scenario.aircraft):
         head.append("# Non-cooperative aircraft (cooperative: false): RESOOFF, they fly their route and do not "
                     "resolve; the others resolve against them.")
+    if trajectory_csv is None and any(a.track is not None for a in scenario.aircraft):
+        head.append(f"# Recorded tracks: a non-cooperative aircraft with one flies it as waypoints every "
+                    f"{TRACK_WAYPOINT_EVERY_MIN:g} min with the speed (CAS) of the leg after it.")
     at0 = [c for g, a in zip(groups, scenario.aircraft) if a.enter_min <= 0.0 for c in g]
     body = [f"{_timestamp(0.0)}>{c}" for c in setup + at0]
     later = sorted(((a.enter_min, i) for i, a in enumerate(scenario.aircraft) if a.enter_min > 0.0))
