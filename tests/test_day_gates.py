@@ -99,3 +99,16 @@ def test_an_aircraft_displaced_near_its_exit_leaves_through_the_gate_instead_of_
     gated, point = times
     assert gated is not None and gated < 1.0  # 3 nm at 480 kt: 0.4 min
     assert point is None or point > 2.0
+
+
+def test_an_aircraft_entering_past_its_exit_line_gets_no_gate(tmp_path) -> None:
+    # CCC003 enters at the centre flying east, turns at (40, 0) after 5 min onto track 210 (120 deg right)
+    # and its recording ends 1 min later near (36, -7): along its destination heading the entry is 12 nm
+    # past the destination, so a gate across the exit would have it leave at once; AAA001 flies straight
+    path = recording(tmp_path, flight("aaa001", -40.0, 30.0, 90.0, minutes=(-5.0, 60.0)),
+                     flight("ccc003", 0.0, 0.0, 90.0, minutes=(-5.0, 5.0)),
+                     flight("ccc003", 60.0, 40.0 * 3.0 ** 0.5 / 2.0, 210.0, minutes=(5.0 + 1.0 / 6.0, 6.0)))
+    win = window(tmp_path, path)
+    gates = {a.id: a.exit_gate_nm for a in win.scenario.aircraft}
+    assert gates == {"AAA001": 5.0, "CCC003": None}
+    assert dict(zip(win.scenario.ids, (f.reason for f in win.flights)))["CCC003"] == "recording ends"

@@ -24,7 +24,10 @@ area or the window. So each aircraft gets an exit gate (``Aircraft.exit_gate_nm`
 5 nm by default, the built-in flows' ``nftorch.flow.EXIT_GATE_NM``; ``exit_gate_nm=None`` or 0: none): it
 has arrived once abeam its destination within the gate's half-width, as a sector hands an aircraft over
 near the agreed exit point (docs/model.md, "Exit gates"). Without one an aircraft displaced more than the
-2 nm arrival radius near its destination must come round for the point, as on the flows.
+2 nm arrival radius near its destination must come round for the point, as on the flows. An aircraft that
+enters abeam its destination or past it (along its destination heading: its recorded track turned more
+than 90 deg on the way) gets none, as a gate it starts beyond would let it leave at once far from its
+destination (HFY312P on the Swiss day).
 
 A stay shorter than :data:`MIN_STAY_MIN` after its entry is left out (a flight crossing a corner of
 the workspace); a flight that leaves and comes back has one aircraft per stay (ids ``NAME``,
@@ -97,7 +100,7 @@ class Window(Snapshot):
     end: object = None  # pandas Timestamp (UTC)
     non_cooperative: float = 0.0  # the fraction made cooperative: false, chosen by seed
     seed: int = 0
-    exit_gate_nm: float | None = None  # every aircraft's exit gate; None: none
+    exit_gate_nm: float | None = None  # the aircraft's exit gate (but those entering past their exit line); None: none
 
     def most_in_the_air(self) -> int:
         """The most aircraft in the air at once (from their entries and destinations' recorded times)."""
@@ -221,7 +224,7 @@ def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None =
     (module docstring). ``non_cooperative``: the fraction of its aircraft made ``cooperative: false``
     (``round(fraction N)`` of them, a permutation seeded by ``seed``; each carries its recorded track,
     :func:`scenario_track`, and flies it whatever the others do, docs/model.md). ``exit_gate_nm``: every
-    aircraft's exit gate (None or 0: none). ConfigError if the window is empty or outside the recording,
+    aircraft's exit gate but those entering abeam their destination or past it (None or 0: none). ConfigError if the window is empty or outside the recording,
     the fraction is not in [0, 1] or the gate is not None or a number of nm in [0, the workspace radius];
     :class:`~nftorch.adsb.snapshot.NoAircraftError` if no flight qualifies."""
     if isinstance(non_cooperative, bool) or not (isinstance(non_cooperative, (int, float))
@@ -301,10 +304,12 @@ def take_window(recording: Recording, t1, t2, sector: Sector, name: str | None =
         speeds.append(route[:, 4])
         enter_min = round(float(start[0]), 6)
         track = scenario_track(route, enter_min, (float(stop[1]), float(stop[2]))) if own else None
+        behind = ((start[1] - stop[1]) * math.cos(math.radians(stop[3]))
+                  + (start[2] - stop[2]) * math.sin(math.radians(stop[3]))) < 0.0  # entry behind the exit line
         aircraft.append(Aircraft(ids[n], float(start[1]), float(start[2]), float(start[3]), float(start[4]),
                                  float(stop[1]), float(stop[2]), float(stop[3]), sector.protected_radius_nm,
                                  enter_min=enter_min, cooperative=not bool(own), track=track,
-                                 exit_gate_nm=gate))
+                                 exit_gate_nm=gate if behind else None))
         flights.append(FlightStay(ids[n], f.icao24, f.callsign, round(alt, 1), round(float(start[0]), 4),
                                   round(float(stop[0]), 4), reason, not bool(own)))
     allspeeds = np.concatenate(speeds)
