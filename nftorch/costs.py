@@ -130,8 +130,11 @@ Penalty = Callable[[torch.Tensor], torch.Tensor]
 
 def _counted(traj: Trajectory) -> torch.Tensor:
     """``(B, A, K)`` bool: the samples the constraints apply to, 1..K of aircraft flying at the start
-    of the substep that leads to them."""
-    return traj.active[:, :, :-1]
+    of the substep that leads to them (an arrival's last sample) or at its end (an entry's first
+    sample: an aircraft is in the air from its entry on, so a loss of separation at the very sample
+    it enters at counts, as every metric counts it). Without entries the second set is inside the
+    first, so a closed encounter's samples are those flying at the start of the substep."""
+    return traj.active[:, :, :-1] | traj.active[:, :, 1:]
 
 
 def _planned(flying: torch.Tensor, ctx: CostContext) -> torch.Tensor:

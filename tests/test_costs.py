@@ -173,3 +173,17 @@ def test_a_cost_is_refinable_only_with_a_softened_surrogate_of_its_own():
     finally:
         COSTS.pop(Hard.name, None)
         COSTS.pop(Changed.name, None)
+
+
+def test_a_loss_of_separation_at_an_entry_sample_is_infeasible():
+    # aircraft 1 enters at sample 1, 4 nm from aircraft 0, then both part: the entry sample is in the
+    # air, as the metrics count it (flow-15-s100: F0398 entered 4.99 nm from F0397 in a cleared plan)
+    pos = [[[[0, 0], [10, 0], [20, 0]], [[14, 0], [14, 0], [14, 30]]]]
+    head = [[[0.0, 0.0, 0.0], [math.pi / 2] * 3]]
+    speeds = [[[454, 454, 454], [454, 454, 454]]]
+    entering = make_traj(pos, speeds, head, active=[[[True, True, True], [False, True, True]]])
+    assert float(constraint_violation(entering, CTX)) > 0
+    share = aircraft_violation(entering, CTX)[0]
+    assert float(share[0]) == pytest.approx(float(share[1])) and float(share[1]) > 0
+    later = make_traj(pos, speeds, head, active=[[[True, True, True], [False, False, True]]])  # enters at sample 2, 30 nm off
+    assert float(constraint_violation(later, CTX)) == 0
