@@ -26,8 +26,9 @@ has arrived once abeam its destination within the gate's half-width, as a sector
 near the agreed exit point (docs/model.md, "Exit gates"). Without one an aircraft displaced more than the
 2 nm arrival radius near its destination must come round for the point, as on the flows. An aircraft that
 enters abeam its destination or past it (along its destination heading: its recorded track turned more
-than 90 deg on the way) gets none, as a gate it starts beyond would let it leave at once far from its
-destination (HFY312P on the Swiss day).
+than 90 deg on the way, or its recorded track angle disagrees with where its positions go) gets none, as
+a gate it starts beyond would let it leave at once far from its destination (on the Swiss day HFY312P,
+whose recorded track points south while its positions move north-west).
 
 A stay shorter than :data:`MIN_STAY_MIN` after its entry is left out (a flight crossing a corner of
 the workspace); a flight that leaves and comes back has one aircraft per stay (ids ``NAME``,
