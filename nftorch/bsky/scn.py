@@ -23,8 +23,8 @@ from .worker import BLUESKY_DIST, BLUESKY_VERSION
 #: ``enter_min`` is in the air from substep ``round(enter_min / dt)`` on (docs/model.md, "Entries over time")
 ENTRY_DT_MIN = 0.1
 #: minutes between the waypoints of a recorded track flown in BlueSky (:func:`track_waypoints`): the
-#: export's default for an executed trajectory (``--waypoint-every``); a 10 s recording's samples are
-#: 1.3 nm apart at 450 kt, within BlueSky's turn anticipation of a fly-by waypoint
+#: export's default for an executed trajectory (``--waypoint-every``), not every sample of a 10 s
+#: recording (1.3 nm apart at 450 kt)
 TRACK_WAYPOINT_EVERY_MIN = 0.5
 
 
