@@ -70,8 +70,9 @@ WARMUP_MIN = 30.0
 SPEED_RANGE_KT = (400.0, 500.0)
 #: each flow aircraft's exit gate (``Aircraft.exit_gate_nm``), nm: it has left the sector once abeam its exit
 #: point within this distance, as a handover at the boundary; without it an aircraft displaced more than the
-#: 2 nm arrival radius near its exit must come round again (flow-15-s100: loops of 50-100 nm, 12 % mean extra path)
-EXIT_GATE_NM = 5.0
+#: 2 nm arrival radius near its exit must come round again (flow-15-s100: loops of 50-100 nm, 12 % mean extra
+#: path; with a 5 nm gate still 14 aircraft above 20 %, with 10 nm 5: docs/model.md, "Exit gates")
+EXIT_GATE_NM = 10.0
 #: the default workspace radius, nm (see the module docstring)
 WORKSPACE_RADIUS_NM = 300.0
 #: shortest crossing chord drawn, nm

@@ -42,9 +42,9 @@ def two_flights(tmp_path):
                      flight("bbb002", 0.0, 130.0, 180.0, speed_kt=420.0, minutes=(10.0, 60.0)))
 
 
-def test_every_aircraft_of_a_window_gets_the_flows_exit_gate_by_default(tmp_path) -> None:
+def test_every_aircraft_of_a_window_gets_the_day_exit_gate_by_default(tmp_path) -> None:
     win = window(tmp_path, two_flights(tmp_path))
-    assert EXIT_GATE_NM == FLOW_GATE == 5.0
+    assert EXIT_GATE_NM == 5.0 and FLOW_GATE == 10.0
     assert [a.exit_gate_nm for a in win.scenario.aircraft] == [5.0, 5.0]
     assert [f.reason for f in win.flights] == ["left workspace", "window ends"]
     assert [a.exit_gate_nm for a in load_scenario(win.paths["scenario"]).aircraft] == [5.0, 5.0]

@@ -21,7 +21,7 @@ snapshot. A maximal run of present grid times is one *stay*:
 
 Every destination is an exit: the flight flew on past it, out of the workspace, the layer, the recorded
 area or the window. So each aircraft gets an exit gate (``Aircraft.exit_gate_nm``, :data:`EXIT_GATE_NM` =
-5 nm by default, the built-in flows' ``nftorch.flow.EXIT_GATE_NM``; ``exit_gate_nm=None`` or 0: none): it
+5 nm by default, the gate the Swiss day was measured with; the built-in flows have 10 nm; ``exit_gate_nm=None`` or 0: none): it
 has arrived once abeam its destination within the gate's half-width, as a sector hands an aircraft over
 near the agreed exit point (docs/model.md, "Exit gates"). Without one an aircraft displaced more than the
 2 nm arrival radius near its destination must come round for the point, as on the flows. An aircraft that
@@ -62,7 +62,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError
-from ..flow import EXIT_GATE_NM as FLOW_EXIT_GATE_NM
 from ..scenario import DEFAULT_SPEED_LIMITS_KT, Aircraft, Scenario
 from .snapshot import ADSBWarning, NoAircraftError, Recording, Sector, Snapshot, _speed_mismatch
 
@@ -70,8 +69,9 @@ from .snapshot import ADSBWarning, NoAircraftError, Recording, Sector, Snapshot,
 GRID_MIN = 0.1
 #: a stay shorter than this after its entry is left out (min)
 MIN_STAY_MIN = 1.0
-#: each aircraft's exit gate by default (``Aircraft.exit_gate_nm``), nm: as the built-in flows'
-EXIT_GATE_NM = FLOW_EXIT_GATE_NM
+#: each aircraft's exit gate by default (``Aircraft.exit_gate_nm``), nm: the gate the recorded day was
+#: measured with (half the built-in flows' ``nftorch.flow.EXIT_GATE_NM``, which is 10 nm)
+EXIT_GATE_NM = 5.0
 
 
 @dataclass(frozen=True)
