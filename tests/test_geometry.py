@@ -88,7 +88,9 @@ def test_the_soft_barrier_and_its_gradient_are_the_inline_codes(dtype):
         if new:
             value = soft_barrier(traj, ctx, temps)
         else:
-            old = _old_soft_separation(traj.positions_nm[:, :, 1:], active[:, :, :-1], radii, temps)
+            # the samples of an aircraft flying at the start or the end of the substep leading to them
+            counted = active[:, :, :-1] | active[:, :, 1:]
+            old = _old_soft_separation(traj.positions_nm[:, :, 1:], counted, radii, temps)
             value = 0.0 + temps.w_sep * old * traj.dt / 2
         (grad,) = torch.autograd.grad(value.sum(), xy)
         values.append(value.detach())
