@@ -125,7 +125,8 @@ def fly(window, way: str, cfg: MPCConfig, minutes: float) -> tuple[Trajectory, f
     elif way == "mvp":
         from nftorch.bsky import run_bluesky
 
-        run = run_bluesky(sc, "MVP", perf="OPENAP", max_minutes=minutes, log_every_s=6.0, timeout_s=6 * 3600.0)
+        run = run_bluesky(bluesky_ids(sc), "MVP", perf="OPENAP", max_minutes=minutes, log_every_s=6.0,
+                          timeout_s=6 * 3600.0)
         traj = run.trajectory
         extra["arrived_past_route_end"] = len(run.report.get("arrived_past_route_end") or [])
     else:
@@ -135,6 +136,22 @@ def fly(window, way: str, cfg: MPCConfig, minutes: float) -> tuple[Trajectory, f
         extra["steps"] = run.mpc_steps
         extra["fallback_steps"] = len(run.fallback_steps)
     return traj, time.perf_counter() - t0, extra
+
+
+def bluesky_ids(sc):
+    """``sc`` with ids BlueSky takes as callsigns (letters and digits): a later stay's ``NAME-2`` becomes
+    ``NAME2`` (``NAME2X``... if taken). The trajectory keeps the scenario's order, so rows are measured on
+    ``sc`` itself."""
+    taken, ids = set(), []
+    for a in sc.aircraft:
+        cs = "".join(ch for ch in a.id.upper() if ch.isascii() and ch.isalnum())[:15] or "AC"
+        while cs in taken:
+            cs = (cs + "X")[-16:]
+        taken.add(cs)
+        ids.append(cs)
+    if ids == [a.id for a in sc.aircraft]:
+        return sc
+    return replace(sc, aircraft=tuple(replace(a, id=i) for a, i in zip(sc.aircraft, ids)))
 
 
 def measure(window, traj: Trajectory, recorded: dict | None) -> dict[str, Any]:
@@ -256,6 +273,36 @@ def table_row(name: str, way: str, r: dict) -> list:
             fmt(r.get("plan_time_s_per_step"), ".2f")]
 
 
+def write_outputs(args, cfg, results: dict, notes: list, out: Path, partial: bool) -> None:
+    """table.md and results.json of the scenarios flown so far (written after each, so that a run stopped
+    part-way keeps them; ``partial`` says so in both)."""
+    commit = git_commit()
+    table = [table_row(name, way, r) for name, res in results.items() for way, r in res["runs"].items()]
+    lines = [f"# A recorded day: {args.source} {args.start} to {args.end}", "",
+             f"FL{args.layer_lo}-FL{args.layer_hi} flattened (`flat`) and by flight level, 300 nm workspace, "
+             + (f"exit gates {args.exit_gate:g} nm" if args.exit_gate else "no exit gates (arrival within 2 nm)")
+             + (f", {100 * args.non_cooperative:g} % of the aircraft non-cooperative (seed {args.nc_seed}: they fly "
+                "their recorded tracks; in BlueSky their routes)" if args.non_cooperative else "") + "; planner "
+             f"`MPCConfig` (samples {cfg.search.samples}, seed {cfg.seed}); nftorch commit {commit}"
+             + (" (quick budget)" if args.quick else "") + "."
+             + (" **Partial: the scenarios flown so far.**" if partial else ""), "",
+             markdown_table(HEAD, table), "",
+             "Time / direct: each aircraft's flight time from its entry over its direct distance at its filed speed "
+             "(the largest, and how many exceed 1.3x). Delay, extra path and extra fuel against the recorded flight "
+             "of the same aircraft (arrived in both). Conflicts and LoS per flight hour: BlueSky's state-based "
+             "test (5 nm, 5 min), each pair once per conflict; in `recorded`, the vertically separated pairs a "
+             "flattened layer puts in one plane.", "", "## Aircraft left out", ""] + [f"- {n}" for n in notes or ["none"]]
+    slow = [f"- {name} {way}: " + ", ".join(f"{o['id']} {o['ratio']:.2f}x (entered {o['enter_min']:.0f} min, "
+                                           f"{o['flight_min']:.0f} of {o['direct_min']:.0f} min)" for o in r["time_ratio_outliers"][:8])
+            + (f", and {len(r['time_ratio_outliers']) - 8} more" if len(r["time_ratio_outliers"]) > 8 else "")
+            for name, res in results.items() for way, r in res["runs"].items()
+            if way != "recorded" and r.get("time_ratio_outliers")]
+    lines += ["", "## Aircraft above 1.3x their direct time", ""] + (slow or ["- none"])
+    atomic_write_text(out / "table.md", "\n".join(lines) + "\n")
+    write_result_json(out / "results.json", {"args": asdict(args), "planner": cfg.to_dict(), "commit": commit,
+                                             "warnings": notes, "scenarios": results, "partial": partial})
+
+
 def main(argv=None) -> int:
     args = parse_args(Args, argv)
     from nftorch.adsb._deps import require
@@ -321,32 +368,11 @@ def main(argv=None) -> int:
                          "runs": {w: {k: v for k, v in r.items() if k not in ("flight_time_min", "path_length_nm",
                                                                              "fuel_kg")}
                                   for w, r in rows.items()}}
-    plot_tracks(windows["flat"], flat_trajs, out / "day_tracks.png")
+        write_outputs(args, cfg, results, notes, out, partial=name != list(windows)[-1])
+        if name == "flat":
+            plot_tracks(windows["flat"], flat_trajs, out / "day_tracks.png")
+            flat_trajs.clear()
     plot_in_air(curves, cfg.model.dt_min, args.start, out / "day_in_air.png")
-    commit = git_commit()
-    table = [table_row(name, way, r) for name, res in results.items() for way, r in res["runs"].items()]
-    lines = [f"# A recorded day: {args.source} {args.start} to {args.end}", "",
-             f"FL{args.layer_lo}-FL{args.layer_hi} flattened (`flat`) and by flight level, 300 nm workspace, "
-             + (f"exit gates {args.exit_gate:g} nm" if args.exit_gate else "no exit gates (arrival within 2 nm)")
-             + (f", {100 * args.non_cooperative:g} % of the aircraft non-cooperative (seed {args.nc_seed}: they fly "
-                "their recorded tracks; in BlueSky their routes)" if args.non_cooperative else "") + "; planner "
-             f"`MPCConfig` (samples {cfg.search.samples}, seed {cfg.seed}); nftorch commit {commit}"
-             + (" (quick budget)" if args.quick else "") + ".", "",
-             markdown_table(HEAD, table), "",
-             "Time / direct: each aircraft's flight time from its entry over its direct distance at its filed speed "
-             "(the largest, and how many exceed 1.3x). Delay, extra path and extra fuel against the recorded flight "
-             "of the same aircraft (arrived in both). Conflicts and LoS per flight hour: BlueSky's state-based "
-             "test (5 nm, 5 min), each pair once per conflict; in `recorded`, the vertically separated pairs a "
-             "flattened layer puts in one plane.", "", "## Aircraft left out", ""] + [f"- {n}" for n in notes or ["none"]]
-    slow = [f"- {name} {way}: " + ", ".join(f"{o['id']} {o['ratio']:.2f}x (entered {o['enter_min']:.0f} min, "
-                                           f"{o['flight_min']:.0f} of {o['direct_min']:.0f} min)" for o in r["time_ratio_outliers"][:8])
-            + (f", and {len(r['time_ratio_outliers']) - 8} more" if len(r["time_ratio_outliers"]) > 8 else "")
-            for name, res in results.items() for way, r in res["runs"].items()
-            if way != "recorded" and r.get("time_ratio_outliers")]
-    lines += ["", "## Aircraft above 1.3x their direct time", ""] + (slow or ["- none"])
-    atomic_write_text(out / "table.md", "\n".join(lines) + "\n")
-    write_result_json(out / "results.json", {"args": asdict(args), "planner": cfg.to_dict(), "commit": commit,
-                                             "warnings": notes, "scenarios": results})
     print(f"wrote {out / 'table.md'}, results.json, day_tracks.png, day_in_air.png")
     return 0
 
