@@ -69,6 +69,9 @@ class CostContext:
     speed and turn rate are not the plan's to keep, so only their separation from others is checked.
     filed_speeds_kt: None, or ``(A,)`` the filed speeds a speed change is measured from (the
     ``detour`` cost's ``S(i)``).
+    uncommanded: None, or ``(A,)`` bool, aircraft no plan commands (non-cooperative): the separation of
+    a pair of two of them is no plan's to keep, so it is not checked (each one's separation from the
+    commanded aircraft is).
     """
 
     destinations_nm: torch.Tensor
@@ -78,6 +81,7 @@ class CostContext:
     check_separation: bool = True
     unplanned: torch.Tensor | None = None
     filed_speeds_kt: torch.Tensor | None = None
+    uncommanded: torch.Tensor | None = None
 
 
 class CostEval(NamedTuple):
@@ -205,6 +209,9 @@ def aircraft_violation(traj: Trajectory, ctx: CostContext) -> torch.Tensor:
         x = torch.where(flying, states[..., 0], park)  # (B, A, K)
         y = torch.where(flying, states[..., 1], 0.0)
         near = _boxes_within(states[..., 0], states[..., 1], flying, i, j, limit.squeeze(-1))
+        if ctx.uncommanded is not None:  # two aircraft no plan commands: no plan's separation to keep
+            unc = ctx.uncommanded.to(states.device)
+            near = near & ~(unc[i] & unc[j])
         i, j, limit = i[near], j[near], limit[near]
         chunk = max(1, _PAIR_CHUNK // max(1, x.shape[0] * i.numel()))
         intrusion = torch.zeros(x.shape[0], i.numel(), dtype=dtype, device=states.device)  # (B, P)
@@ -261,6 +268,9 @@ def soft_barrier(traj: Trajectory, ctx: CostContext, temps: SoftCostTemps) -> to
         dist = masked_pairwise_distances(pos[..., 0], pos[..., 1], flying, differentiable=True)
         limit = (ctx.radii_nm.unsqueeze(0) + ctx.radii_nm.unsqueeze(1)).to(dist).unsqueeze(-1) + temps.margin_nm
         pen = hinge(limit - dist, temps.tau_sep_nm)
+        if ctx.uncommanded is not None:  # as in aircraft_violation: no pair of two uncommanded aircraft
+            unc = ctx.uncommanded.to(pen.device)
+            pen = torch.where((unc.unsqueeze(0) & unc.unsqueeze(1)).view(1, n, n, 1), torch.zeros_like(pen), pen)
         total = total + temps.w_sep * pen.sum((1, 2, 3)) * traj.dt / 2
     return total
 

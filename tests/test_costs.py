@@ -187,3 +187,17 @@ def test_a_loss_of_separation_at_an_entry_sample_is_infeasible():
     assert float(share[0]) == pytest.approx(float(share[1])) and float(share[1]) > 0
     later = make_traj(pos, speeds, head, active=[[[True, True, True], [False, False, True]]])  # enters at sample 2, 30 nm off
     assert float(constraint_violation(later, CTX)) == 0
+
+
+def test_two_uncommanded_aircraft_are_no_plans_separation_to_keep():
+    # aircraft 0 and 1 4 nm apart at sample 1: a violation unless both are uncommanded (non-cooperative)
+    pos = [[[[0, 0], [10, 0], [20, 0]], [[14, 0], [14, 0], [14, 30]]]]
+    head = [[[0.0, 0.0, 0.0], [math.pi / 2] * 3]]
+    traj = make_traj(pos, [[[454] * 3, [454] * 3]], head)
+    both = CostContext(CTX.destinations_nm, CTX.radii_nm, CTX.speed_limits_kt, uncommanded=torch.tensor([True, True]))
+    one = CostContext(CTX.destinations_nm, CTX.radii_nm, CTX.speed_limits_kt, uncommanded=torch.tensor([True, False]))
+    assert float(constraint_violation(traj, both)) == 0
+    assert float(constraint_violation(traj, one)) == float(constraint_violation(traj, CTX)) > 0
+    from nftorch.costs import SoftCostTemps, soft_barrier
+    assert float(soft_barrier(traj, both, SoftCostTemps())) == 0
+    assert float(soft_barrier(traj, one, SoftCostTemps())) > 0

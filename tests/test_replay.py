@@ -203,3 +203,16 @@ def test_the_import_writes_a_track_for_exactly_the_non_cooperative_aircraft(tmp_
         heading = np.degrees(traj.states[0, k, :, 2].numpy()[air])
         recorded = np.interp(times[air], route[:, 0], np.degrees(np.unwrap(np.radians(route[:, 3]))))
         np.testing.assert_allclose((heading - recorded + 180.0) % 360.0 - 180.0, 0.0, rtol=0, atol=1e-5)
+
+
+def test_a_step_does_not_fall_back_on_two_non_cooperative_aircraft_meeting():
+    # two non-cooperative aircraft head-on (no plan can part them), a cooperative one far away: the
+    # step clears a plan (flow-10-s101-nc20 fell back in 53 steps on such pairs before)
+    from nftorch import MPCConfig, MPCPlanner
+    from nftorch.scenario import Aircraft, Scenario
+    ac = [Aircraft("N1", -40.0, 0.0, 0.0, 450.0, 60.0, 0.0, 0.0, cooperative=False),
+          Aircraft("N2", 40.0, 0.0, 180.0, 450.0, -60.0, 0.0, 180.0, cooperative=False),
+          Aircraft("C", 0.0, -80.0, 90.0, 450.0, 0.0, 80.0, 90.0)]
+    sc = Scenario("two-non-cooperative", 300.0, tuple(ac))
+    plan, info = MPCPlanner(MPCConfig().with_options(samples=8, horizon=2, seed=0)).plan(sc)
+    assert not info.fallback and info.feasible_count > 0

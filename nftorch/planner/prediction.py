@@ -259,11 +259,12 @@ class Predictor:
             radii = radii + margin_nm.to(radii)
         filed = filed_speeds_kt(scenario, dtype=self.dtype) if self.config.model.filed_speed else None
         unchecked = None if unplanned is None else unplanned.unheld  # only their separation is checked
-        if not all(a.cooperative for a in scenario.aircraft):  # nor is a non-cooperative aircraft's plan
-            own = ~scenario.cooperative_mask()
+        own = None
+        if not all(a.cooperative for a in scenario.aircraft):  # nor is a non-cooperative aircraft's plan,
+            own = ~scenario.cooperative_mask()  # nor the separation of two of them
             unchecked = own if unchecked is None else unchecked | own
         costs = CostContext(dest, radii, scenario.speed_limits_kt, turn_rate_limit=limit,
-                            unplanned=unchecked, filed_speeds_kt=filed)
+                            unplanned=unchecked, filed_speeds_kt=filed, uncommanded=own)
         return StepContext(scenario, state, active, self.loops.calm(scenario, self.dtype), costs, unplanned,
                            entry_step)
 
