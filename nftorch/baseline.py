@@ -16,7 +16,7 @@ import math
 import torch
 
 
-from .physics.substep import replay_states
+from .physics.substep import outside_gate, replay_states
 from .scenario import Scenario
 from .rollout import Trajectory, entry_samples
 from .units import deg_to_rad, kt_to_nm_per_min
@@ -83,11 +83,11 @@ def _replay(scenario: Scenario, states: torch.Tensor, active: torch.Tensor, ente
     dest = torch.tensor([[a.dest_x_nm, a.dest_y_nm] for a in scenario.aircraft], dtype=torch.float64) / r
     ex, ey = states[..., 0] - dest[:, :1], states[..., 1] - dest[:, 1:]
     flying = ex * ex + ey * ey >= (arrival_radius_nm / r) ** 2
-    for i, a in enumerate(scenario.aircraft):
-        if a.track is not None and a.exit_gate_nm is not None:
-            c, s = math.cos(deg_to_rad(a.dest_heading_deg)), math.sin(deg_to_rad(a.dest_heading_deg))
-            through = (ex[i] * c + ey[i] * s >= 0.0) & ((ey[i] * c - ex[i] * s).abs() <= a.exit_gate_nm / r)
-            flying[i] &= ~through
+    if any(a.track is not None and a.exit_gate_nm is not None for a in scenario.aircraft):
+        heading = torch.tensor([deg_to_rad(a.dest_heading_deg) for a in scenario.aircraft], dtype=torch.float64)
+        half = torch.tensor([a.exit_gate_nm / r if a.track is not None and a.exit_gate_nm is not None else -1.0
+                             for a in scenario.aircraft], dtype=torch.float64)  # -1: no gate (or not replayed)
+        flying &= outside_gate(ex, ey, (heading.cos()[:, None], heading.sin()[:, None], half[:, None]))
     entered = k[None] >= enter[:, None]
     in_air = entered & torch.cumprod((flying | ~entered).to(torch.long), dim=1).bool()
     arrival = (entered & ~in_air).to(torch.long).argmax(1)  # the first sample after it left; 0: never

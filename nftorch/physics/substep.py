@@ -133,11 +133,19 @@ def not_arrived(lp: "Loop", x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     ex, ey = x - lp.dest_x, y - lp.dest_y
     flying = torch.addcmul(ex * ex, ey, ey) >= lp.delta2
     if lp.gate is not None:
-        c, s, half = lp.gate
-        along = torch.addcmul(ex * c, ey, s)
-        lateral = torch.addcmul(ey * c, ex, -s)
-        flying = flying & ((along < lp.zero) | (lateral.abs() > half))
+        flying = flying & outside_gate(ex, ey, lp.gate, lp.zero)
     return flying
+
+
+def outside_gate(ex: torch.Tensor, ey: torch.Tensor, gate: tuple, zero: "torch.Tensor | float" = 0.0) -> torch.Tensor:
+    """bool: the aircraft at ``(ex, ey)`` from their destinations that have not passed their exit gates
+    (``gate``: cos, sin of each destination heading and the gate's half-width, broadcast against ``ex``; a
+    negative half-width is no gate): short of the destination along its heading, or farther than the
+    half-width abeam it."""
+    c, s, half = gate
+    along = torch.addcmul(ex * c, ey, s)
+    lateral = torch.addcmul(ey * c, ex, -s)
+    return (along < zero) | (lateral.abs() > half)
 
 
 class Loop(NamedTuple):
