@@ -16,7 +16,8 @@ distance (docs/model.md, "Exit gates"). Each scenario is flown:
     mvp        BlueSky's MVP with its OpenAP performance model (``nftorch.bsky.run_bluesky(..., perf="OPENAP")``,
                the flyable MVP: A321 limits at FL330), each aircraft created at its entry, logged every
                0.1 min; needs ``pip install -e ".[bluesky]"`` (skipped with a note without it). Its
-               non-cooperative aircraft fly their route (``RESOOFF``), not their recorded track
+               non-cooperative aircraft (``RESOOFF``) fly their recorded track as waypoints every 0.5 min
+               (:func:`nftorch.bsky.track_waypoints`)
 
 and measured by the code nftorch's runs use (:func:`nftorch.metrics.scenario_metrics`,
 :func:`nftorch.metrics.fuel_summary` with OpenAP when installed, :func:`nftorch.sector_metrics.flown_sector_metrics`):
@@ -75,7 +76,7 @@ class Args:
     """ways to fly each scenario (comma-separated: recorded, onboard, nftorch, mvp)"""
     non_cooperative: float = 0.0
     """fraction of the aircraft made cooperative: false (import-adsb --non-cooperative; chosen by --nc-seed):
-    they fly their recorded track whatever the others do (in BlueSky: their route), and the others must keep
+    they fly their recorded track whatever the others do (in BlueSky: as waypoints every 0.5 min), and the others must keep
     clear"""
     nc_seed: int = 0
     """seed of the non-cooperative choice"""
@@ -282,7 +283,7 @@ def write_outputs(args, cfg, results: dict, notes: list, out: Path, partial: boo
              f"FL{args.layer_lo}-FL{args.layer_hi} flattened (`flat`) and by flight level, 300 nm workspace, "
              + (f"exit gates {args.exit_gate:g} nm" if args.exit_gate else "no exit gates (arrival within 2 nm)")
              + (f", {100 * args.non_cooperative:g} % of the aircraft non-cooperative (seed {args.nc_seed}: they fly "
-                "their recorded tracks; in BlueSky their routes)" if args.non_cooperative else "") + "; planner "
+                "their recorded tracks; in BlueSky as waypoints every 0.5 min)" if args.non_cooperative else "") + "; planner "
              f"`MPCConfig` (samples {cfg.search.samples}, seed {cfg.seed}); nftorch commit {commit}"
              + (" (quick budget)" if args.quick else "") + "."
              + (" **Partial: the scenarios flown so far.**" if partial else ""), "",

@@ -285,7 +285,8 @@ def _import(args: Args, folder: Path, key: dict, layer: tuple[int, int] | None) 
 def recorded_names(args: Args, out: Path, may_import: bool = True) -> list[str]:
     """The recorded snapshots of ``--recorded`` at ``--recorded-at``, flattened (``OUT/recorded/``) and at
     every level of ``--recorded-levels`` (``OUT/recorded/flL/``, named ``flL/NAME``): imported the first
-    time (needs the ``traffic`` extra) unless not ``may_import``, reused from the manifests afterwards."""
+    time (needs the ``traffic`` extra) unless not ``may_import``, reused from the manifests afterwards.
+    Snapshots not imported yet are named in a notice only when the run's ``--family`` flies them."""
     if not args.recorded:
         return []
     key = {"source": args.recorded, "at": args.recorded_at}
@@ -298,8 +299,9 @@ def recorded_names(args: Args, out: Path, may_import: bool = True) -> list[str]:
         if found is None:
             what = f"{args.recorded} at {args.recorded_at}" + ("" if layer is None else f", FL{layer[0]}")
             if not may_import:
-                print(f"traffic: no recorded snapshots of {what} in {folder}; the report covers the others "
-                      f"(a run of the benchmark without --report-only imports them)")
+                if args.family in ("all", "benchmark"):
+                    print(f"traffic: no recorded snapshots of {what} in {folder}; the report covers the others "
+                          f"(a run of the benchmark without --report-only imports them)")
                 continue
             from nftorch.adsb import _deps
 

@@ -392,3 +392,16 @@ def test_a_loss_between_two_non_cooperative_aircraft_is_shown_apart(tmp_path):
     md = (tmp_path / "table.md").read_text()
     assert "| D = 5, 20 % non-coop. | nftorch |" in md
     assert "(1 between two non-coop.)" in md
+
+
+def test_a_flows_report_does_not_name_recorded_snapshots_it_never_flies(tmp_path, capsys):
+    bench = load_experiment("traffic_benchmark")
+    rows = [_flow_row("flow-5-s100", "straight", 5, 5, 0.0), _flow_row("flow-5-s100", "nftorch", 4, 0, 0.01)]
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert bench.main(["--report-only", "--family", "flows", "--planners", "straight,nftorch",
+                       "--flow-densities", "5", "--flow-seeds-per-density", "1", "--flow-non-cooperative", "0",
+                       "--out", str(tmp_path)]) == 0  # --recorded left at its default
+    assert "no recorded snapshots" not in capsys.readouterr().out
+    assert bench.main(["--report-only", "--family", "benchmark", "--planners", "nftorch", "--sizes", "",
+                       "--rings", "", "--recorded-levels", "", "--out", str(tmp_path)]) == 0
+    assert "no recorded snapshots of switzerland" in capsys.readouterr().out  # a family that flies them names them
