@@ -7,9 +7,12 @@
     python experiments/traffic_benchmark.py --family dense --quick --planners nftorch,mvp-openap --out /tmp/d
     python experiments/traffic_benchmark.py --family flows --planners straight,nftorch,mvp-openap \
         --out experiments/results/flows                              # the flows block alone (issue 36)
+    python experiments/traffic_benchmark.py --family super --planners straight,nftorch,mvp,mvp-openap \
+        --out experiments/results/super                              # BlueSky's super conflict (issue 37)
 
-Three families, each with its own tables (``--family`` chooses which are flown: ``all``, the default,
-``benchmark``, ``dense`` or ``flows``; the report covers every encounter of the options that has rows):
+Four families, each with its own tables (``--family`` chooses which are flown: ``all``, the default,
+``benchmark``, ``dense``, ``flows`` or ``super``; the report covers every encounter of the options that has
+rows):
 
 * **The benchmark** (issue 13): ``traffic-N-sSEED`` (:func:`nftorch.scenario.traffic_encounter`) for every
   ``N`` of ``--sizes`` and ``--seeds-per-size`` seeds from ``--first-seed`` on (seeds never used to tune the
@@ -41,6 +44,11 @@ Three families, each with its own tables (``--family`` chooses which are flown: 
   plan time and the flyability figures, then issue 36's targets against ``mvp-openap``; ``flows.png`` plots
   each against D, ``flows_plan_time.png`` plan time per step against the aircraft in the air. The
   ``paper`` preset is not flown on flows.
+* **BlueSky's super conflict** (issue 37; :mod:`nftorch.bsky.super`): ``super-N`` for every ``N`` of
+  ``--super-sizes`` (8-32: N aircraft on a 30 nm ring flying at its centre at 510.7 kt, BlueSky's ``SYN
+  SUPER N``), each flown by nftorch with ``--super-seeds`` planner seeds (``super-N`` is seed 0,
+  ``super-N-pK`` seed K: the geometry has no seed of its own) and once by the deterministic resolvers
+  (straight, MVP). BlueSky flies it at its own FL200. Its table is the density family's, per N.
 
 Resolvers (``--planners``, the same for every family):
 
@@ -114,7 +122,9 @@ MVP_LIMITS = {
                   "as TAS within the envelope (Mach 0.79 = 459.5 kt on top)",
 }
 #: what ``--family`` may choose
-FAMILIES = ("all", "benchmark", "dense", "flows")
+FAMILIES = ("all", "benchmark", "dense", "flows", "super")
+#: resolvers whose runs have no seed: they fly each super-N once (its planner-seed variants are nftorch's)
+DETERMINISTIC = ("straight", "mvp", "mvp-openap")
 #: the separation intrusion severity is measured against (nm): ``(5 nm - closest) / 5 nm``
 SEPARATION_NM = 5.0
 #: issue 33: no loss of separation at all in the density family up to this N
@@ -163,9 +173,15 @@ class Args:
     the flow planner was built)"""
     flow_non_cooperative: str = "0,0.2"
     """fractions of non-cooperative aircraft, each a set of the same flows (flow-D-sSEED-ncP; comma-separated)"""
+    super_sizes: str = "8,12,16,24,32"
+    """aircraft counts N of BlueSky's super conflict super-N (issue 37; comma-separated, empty for none)"""
+    super_seeds: int = 2
+    """planner seeds of nftorch (and paper) per super-N (super-N is seed 0, super-N-pK seed K); straight and
+    MVP are deterministic and fly each super-N once"""
     family: str = "all"
-    """which encounters to fly: all, benchmark (sizes, rings, recorded), dense (the density family) or flows
-    (the flows block); the report covers every encounter of the options that has rows"""
+    """which encounters to fly: all, benchmark (sizes, rings, recorded), dense (the density family), flows
+    (the flows block) or super (BlueSky's super conflict); the report covers every encounter of the options
+    that has rows"""
     planners: str = "straight,nftorch,paper,mvp,mvp-openap"
     """resolvers to run: straight, nftorch, paper, mvp (BlueSky MVP, no performance model), mvp-openap
     (BlueSky MVP with OpenAP: the flyable one)"""
@@ -209,14 +225,38 @@ def flow_names_of(args: Args) -> list[str]:
                                   [float(v) for v in args.flow_non_cooperative.split(",") if v.strip()])
 
 
+def super_names(args: Args) -> list[str]:
+    """BlueSky's super conflict: super-N of --super-sizes, with its planner-seed variants super-N-pK."""
+    return [f"super-{n}" + (f"-p{k}" if k else "") for n in _ints(args.super_sizes)
+            for k in range(max(1, args.super_seeds))]
+
+
+def is_seed_variant(name: str) -> bool:
+    """A super-N-pK: the same encounter as super-N, for another planner seed."""
+    return name.startswith("super-") and "-p" in name
+
+
+def planner_seed(name: str) -> int:
+    """The planner seed of encounter ``name``: a traffic-N-sSEED's or random-N-sSEED's seed, a super-N-pK's
+    K, else 0."""
+    if name.startswith(("traffic-", "random-")):
+        return int(name.rsplit("-s", 1)[1])
+    return int(name.rsplit("-p", 1)[1]) if is_seed_variant(name) else 0
+
+
+#: the kinds of encounter a density-style table groups by N (:func:`dense_group`)
+GROUP_KINDS = ("traffic", "ring", "super")
+
+
 def dense_group(name: str) -> tuple[int, int]:
-    """``(kind, N)`` of a density-family encounter, its group in the table: kind 0 for traffic-N, 1 for ring-N."""
+    """``(kind, N)`` of a density-family or super-conflict encounter, its group in the table: the index of
+    traffic-N, ring-N or super-N in :data:`GROUP_KINDS`."""
     kind, n = name.split("-")[:2]
-    return (1 if kind == "ring" else 0), int(n)
+    return GROUP_KINDS.index(kind), int(n)
 
 
 def group_label(group: tuple[int, int]) -> str:
-    return f"{'ring' if group[0] else 'traffic'}-{group[1]}"
+    return f"{GROUP_KINDS[group[0]]}-{group[1]}"
 
 
 def recorded_dir(out: str | Path) -> Path:
@@ -225,13 +265,15 @@ def recorded_dir(out: str | Path) -> Path:
 
 def scenario_source(name: str, out: str | Path) -> str:
     """What :func:`nftorch.resolve_scenario` reads for encounter ``name``: a recorded snapshot's file
-    under ``OUT/recorded/``, else the built-in name."""
+    under ``OUT/recorded/``, else the built-in name (a super-N-pK's is super-N)."""
+    if is_seed_variant(name):
+        return name.rsplit("-p", 1)[0]
     path = recorded_dir(out) / f"{name}.json"
     return str(path) if path.exists() else name
 
 
 def is_recorded(name: str) -> bool:
-    return not name.startswith(("traffic-", "ring-", "random-"))
+    return not name.startswith(("traffic-", "ring-", "random-", "super-"))
 
 
 def is_flattened(name: str) -> bool:
@@ -381,7 +423,7 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
     from nftorch.metrics import encounter_summary, scenario_metrics
 
     scenario = resolve_scenario(scenario_source(name, args.out))
-    seed = int(name.rsplit("-s", 1)[1]) if name.startswith(("traffic-", "random-")) else 0
+    seed = planner_seed(name)
     started = time.perf_counter()
     extra: dict = {"vehicle": VEHICLE.get(planner)}
     delta = 2.0
@@ -406,6 +448,11 @@ def run_one(name: str, planner: str, args: Args, tracks_dir: str) -> dict:
         # a flow is logged at nftorch's 0.1 min sample, the detection interval of every flows row (an encounter
         # at every 0.5 s simulator step, as before)
         log = {"log_every_s": 60.0 * flows_block.DETECTION_INTERVAL_MIN, "timeout_s": 6 * 3600.0} if flow else {}
+        if name.startswith("super-"):  # BlueSky's own SYN SUPER level
+            from nftorch.bsky.mapping import BlueSkyMapping
+            from nftorch.bsky.super import SUPER_ALTITUDE_FT
+
+            log["mapping"] = BlueSkyMapping(flight_level=round(SUPER_ALTITUDE_FT / 100))
         run = nbs.run_bluesky(scenario, "MVP", max_minutes=minutes, perf=MVP_PERF[planner], **log)
         traj = run.trajectory
         extra["perf_model"] = run.report.get("perf_model")
@@ -609,6 +656,13 @@ def dense_groups(rows_by: dict[str, list[dict]]) -> list[tuple[int, int]]:
     return sorted({dense_group(r["encounter"]) for rows in rows_by.values() for r in rows})
 
 
+def group_summaries(rows_by: dict[str, list[dict]]) -> dict[str, dict[str, dict]]:
+    """Per group of :func:`dense_groups` (e.g. ``traffic-40``), each resolver's :func:`aggregate`."""
+    return {group_label(g): {p: aggregate(sel) for p, rs in rows_by.items()
+                             if (sel := [r for r in rs if dense_group(r["encounter"]) == g])}
+            for g in dense_groups(rows_by)}
+
+
 def dense_table(rows_by: dict[str, list[dict]]) -> str:
     """The density family, one line per group (traffic-N, ring-N) and resolver."""
     headers = ["encounters", "resolver", "LoS (enc.)", "LoS pairs", "closest min / median (nm)",
@@ -750,8 +804,8 @@ def plot_frontier(rows_by: dict[str, list[dict]], path: Path) -> None:
 
 
 def plot_dense(rows_by: dict[str, list[dict]], path: Path) -> None:
-    """The density family against N: encounters with a loss of separation and mean extra path, per
-    resolver (traffic-N: a line over N; ring-N: markers)."""
+    """The density family (or the super conflicts) against N: encounters with a loss of separation and mean
+    extra path, per resolver (traffic-N, ring-N and super-N: a line each over N)."""
     from nftorch.io import savefig_atomic
 
     from matplotlib.ticker import MaxNLocator
@@ -761,13 +815,13 @@ def plot_dense(rows_by: dict[str, list[dict]], path: Path) -> None:
     for k, (planner, rows) in enumerate(rows_by.items()):
         color = f"C{PLANNERS.index(planner) if planner in PLANNERS else 0}"
         shift = 0.4 * (k - (len(rows_by) - 1) / 2)  # side by side, so that equal counts stay visible
-        for kind, style in ((0, dict(marker="o", ls="-")), (1, dict(marker="D", ls=":"))):
+        for kind, style in ((0, dict(marker="o", ls="-")), (1, dict(marker="D", ls=":")), (2, dict(marker="s", ls="--"))):
             groups = [g for g in dense_groups({planner: rows}) if g[0] == kind]
             if not groups:
                 continue
             stats = [aggregate([r for r in rows if dense_group(r["encounter"]) == g]) for g in groups]
             sizes = [g[1] for g in groups]
-            label = f"{planner}: {'ring' if kind else 'traffic'}-N"
+            label = f"{planner}: {GROUP_KINDS[kind]}-N"
             ax1.plot([n + shift for n in sizes], [a["los_encounters"] for a in stats], color=color, label=label,
                      **style)
             ax2.plot(sizes, [100 * a["extra_mean"] for a in stats], color=color, label=label, **style)
@@ -845,8 +899,9 @@ def plot_tracks(rows: list[dict], planner: str, tracks_dir: Path, path: Path) ->
 
 def quick_budget(args: Args, argv: list[str]) -> Args:
     """``--quick``'s tiny budget; an option given explicitly in ``argv`` keeps its value."""
-    dense, flows = args.family == "dense", args.family == "flows"
+    dense, flows, supers = args.family == "dense", args.family == "flows", args.family == "super"
     budget = {"sizes": "2,3", "seeds_per_size": 1, "rings": "", "recorded": "",
+              "super_sizes": "4" if supers else "", "super_seeds": 1,
               "dense_sizes": "40" if dense else "", "dense_seeds_per_size": 1, "dense_rings": "",
               "flow_densities": "1" if flows else "", "flow_seeds_per_density": 1, "flow_non_cooperative": "0",
               "samples": 16, "max_minutes": 30.0 if dense else 90.0,
@@ -883,12 +938,15 @@ def main(argv=None) -> int:
         args, out, may_import=not args.report_only and args.family in ("all", "benchmark"))))
     dense = list(dict.fromkeys(dense_names(args)))
     flows = list(dict.fromkeys(flow_names_of(args)))
-    names = list(dict.fromkeys(bench_names + dense + flows))
-    fly = {"all": names, "benchmark": bench_names, "dense": dense, "flows": flows}[args.family]
+    supers = list(dict.fromkeys(super_names(args)))
+    names = list(dict.fromkeys(bench_names + dense + flows + supers))
+    fly = {"all": names, "benchmark": bench_names, "dense": dense, "flows": flows, "super": supers}[args.family]
     done = {(r["encounter"], r["planner"]) for r in load_rows(results)}
-    # the paper preset is not flown on flows (it gets nobody home from N = 20 up in the benchmark)
+    # the paper preset is not flown on flows (it gets nobody home from N = 20 up in the benchmark); a
+    # deterministic resolver flies a super-N once, not its planner-seed variants
     todo = [] if args.report_only else [(n, p) for n in fly for p in planners if (n, p) not in done
-                                        and not (p == "paper" and flows_block.is_flow(n))]
+                                        and not (p == "paper" and flows_block.is_flow(n))
+                                        and not (p in DETERMINISTIC and is_seed_variant(n))]
     print(f"traffic: {len(fly)} encounters ({args.family}) x {len(planners)} resolvers, {len(todo)} runs to do "
           f"-> {out}", flush=True)
     started = time.perf_counter()
@@ -916,13 +974,14 @@ def main(argv=None) -> int:
     # each resolver over the encounters it has flown (a resolver may be run on a subset, e.g. the
     # paper preset with --seeds-per-size 3); where the sets differ, a second table compares them all on
     # the encounters every resolver has flown
-    in_bench, in_dense, in_flows = set(bench_names), set(dense), set(flows)
+    in_bench, in_dense, in_flows, in_super = set(bench_names), set(dense), set(flows), set(supers)
     # a resolver with no rows in a family (not flown yet) is left out of its tables, and named
     def flown_by(wanted: set[str]) -> dict[str, list[dict]]:
         return {p: rs for p in planners if (rs := [r for r in rows if r["planner"] == p and r["encounter"] in wanted])}
 
     rows_by, dense_by, flows_by = flown_by(in_bench), flown_by(in_dense), flown_by(in_flows)
-    has_bench, has_dense, has_flows = bool(rows_by), bool(dense_by), bool(flows_by)
+    super_by = flown_by(in_super)
+    has_bench, has_dense, has_flows, has_super = bool(rows_by), bool(dense_by), bool(flows_by), bool(super_by)
 
     def family(keep) -> dict[str, list[dict]]:
         return {p: [r for r in rs if keep(r["encounter"])] for p, rs in rows_by.items()}
@@ -952,9 +1011,10 @@ def main(argv=None) -> int:
                   f"from seed {args.dense_first_seed}, rings {args.dense_rings or 'none'}")
     flows_what = (f"flows: densities {args.flow_densities or 'none'}, {args.flow_seeds_per_density} seeds per density "
                   f"from seed {args.flow_first_seed}, non-cooperative fractions {args.flow_non_cooperative}")
+    super_what = f"super conflicts: sizes {args.super_sizes or 'none'}, {args.super_seeds} planner seeds"
     md = ["# Traffic benchmark", "",
           f"Command: `{cmd}` (sizes {args.sizes}, {args.seeds_per_size} seeds per size from seed {args.first_seed}; "
-          f"rings {args.rings or 'none'}; {recorded}; {dense_what}; {flows_what}; "
+          f"rings {args.rings or 'none'}; {recorded}; {dense_what}; {flows_what}; {super_what}; "
           f"{args.samples} samples; cap {args.max_minutes:g} min). "
           f"Wall time of this invocation: {time.perf_counter() - started:.0f} s on {os.cpu_count()} cores "
           f"with {args.workers} workers."
@@ -1022,20 +1082,33 @@ def main(argv=None) -> int:
         if flow_targets:
             md += ["Issue 36's targets (0 LoS and IPR 1.0 up to D = 20, fewer LoS than the flyable MVP at 30; DEP at "
                    "most MVP's; extra path at most MVP's + 0.2 point):", ""] + flow_targets + [""]
+    if has_super:
+        md += [f"## BlueSky's super conflict (issue 37; {super_what.removeprefix('super conflicts: ')})", "",
+               "super-N (nftorch.bsky.super; docs/bluesky.md): BlueSky's `SYN SUPER N`, N aircraft on a 30 nm ring "
+               "flying at its centre at 510.7 kt (CAS 200 m/s at FL200), each to its antipode. nftorch flies each "
+               "with every planner seed (encounters = N x seeds), straight and MVP once; BlueSky flies it at FL200. "
+               "Columns as the density family's.", "",
+               dense_table(super_by), ""] + [line + "\n" for line in notes(list(super_by), rows)]
+        if "mvp-openap" in super_by:
+            md += ["Here BlueSky flies at FL200, not FL330: OpenAP's A321 is capped at its VMO, 350 kt CAS = 463 kt TAS "
+                   "at FL200, below the ring's 510.7 kt, so the mvp-openap aircraft slow down (a delay, and extra fuel "
+                   "below 0 against the filed speed).", ""]
+        md += unflown(super_by)
     atomic_write_text(out / "table.md", "\n".join(md) + "\n")
     write_result_json(out / "summary.json", {
         "args": vars(args), "summary": summary,
         "summary_common": {p: aggregate(rs) for p, rs in common_by.items()},
         "summary_families": {f: {p: aggregate(rs) for p, rs in by.items() if rs} for f, by in families.items()},
-        "summary_dense": {group_label(g): {p: aggregate(sel) for p, rs in dense_by.items()
-                                           if (sel := [r for r in rs if dense_group(r["encounter"]) == g])}
-                          for g in dense_groups(dense_by)},
-        "summary_flows": flows_block.summaries(flows_by)})
+        "summary_dense": group_summaries(dense_by),
+        "summary_flows": flows_block.summaries(flows_by),
+        "summary_super": group_summaries(super_by)})
     if has_bench:  # the benchmark's figures are left as they are when it has no rows (a --family dense run)
         plot_against_n(rows_by, out / "extra_path_delay.png")
         plot_frontier(rows_by, out / "frontier.png")
     if has_dense:
         plot_dense(dense_by, out / "dense.png")
+    if has_super:
+        plot_dense(super_by, out / "super.png")
     if has_flows:
         flows_block.plot_against_density(flows_by, out / "flows.png")
         flows_block.plot_plan_time(flows_by, out / "flows_plan_time.png")

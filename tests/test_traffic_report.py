@@ -405,3 +405,59 @@ def test_a_flows_report_does_not_name_recorded_snapshots_it_never_flies(tmp_path
     assert bench.main(["--report-only", "--family", "benchmark", "--planners", "nftorch", "--sizes", "",
                        "--rings", "", "--recorded-levels", "", "--out", str(tmp_path)]) == 0
     assert "no recorded snapshots of switzerland" in capsys.readouterr().out  # a family that flies them names them
+
+
+def test_super_conflicts_get_their_own_table_with_nftorch_over_its_planner_seeds(tmp_path):
+    bench = load_experiment("traffic_benchmark")
+    assert bench.super_names(bench.Args(super_sizes="8,16", super_seeds=2)) == [
+        "super-8", "super-8-p1", "super-16", "super-16-p1"]
+    assert bench.planner_seed("super-16-p1") == 1 and bench.planner_seed("super-16") == 0
+    assert bench.scenario_source("super-16-p1", tmp_path) == "super-16"
+    assert not bench.is_recorded("super-16-p1")
+    rows = [_dense_row("super-16", "nftorch", 5.5), _dense_row("super-16-p1", "nftorch", 4.0),
+            _dense_row("super-16", "mvp-openap", 5.1)]
+    _write(tmp_path, rows)
+    assert bench.main(["--report-only", "--family", "super", "--planners", "nftorch,mvp-openap", "--super-sizes", "16",
+                       "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "table.md").read_text()
+    assert "## BlueSky's super conflict" in md
+    assert _cells(_line(md, "super-16", "nftorch"))[2] == "1 / 2"  # both planner seeds, one lost separation
+    assert _cells(_line(md, "super-16", "mvp-openap"))[2] == "0 / 1"  # deterministic: flown once
+    summary = json.loads((tmp_path / "summary.json").read_text())["summary_super"]["super-16"]
+    assert summary["nftorch"]["encounters"] == 2 and summary["mvp-openap"]["encounters"] == 1
+    assert (tmp_path / "super.png").exists()
+
+
+def test_a_deterministic_resolver_is_not_flown_again_on_a_planner_seed_variant(tmp_path, monkeypatch):
+    bench = load_experiment("traffic_benchmark")
+    flown = []
+
+    def fake(name, planner, args, tracks_dir):
+        flown.append((name, planner))
+        return _dense_row(name, planner, 6.0)
+
+    monkeypatch.setattr(bench, "run_one", fake)
+    monkeypatch.setattr(bench, "ProcessPoolExecutor", _InlinePool)
+    assert bench.main(["--family", "super", "--planners", "straight,nftorch", "--super-sizes", "8",
+                       "--super-seeds", "2", "--out", str(tmp_path)]) == 0
+    assert sorted(flown) == [("super-8", "nftorch"), ("super-8", "straight"), ("super-8-p1", "nftorch")]
+
+
+class _InlinePool:
+    """A ProcessPoolExecutor stand-in that runs each job at once in this process."""
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        fut = Future()
+        fut.set_result(fn(*args))
+        return fut
