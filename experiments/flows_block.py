@@ -195,7 +195,10 @@ def targets(rows_by: dict[str, list[dict]], resolver: str = "nftorch", reference
     """Issue 36's targets per group, for ``resolver`` against the flyable MVP ``reference`` on the flows both
     flew: 0 LoS and IPR 1 up to D = :data:`CLEAN_UP_TO_D`, fewer LoS than the reference above it; DEP at
     most the reference's; extra path at most the reference's + 0.2 point. "open" where the reference has
-    no rows (or DEP no unresolved rows)."""
+    no rows (or DEP no unresolved rows). A LoS between two non-cooperative aircraft is nobody's to prevent
+    (neither is commanded, and the unresolved flight has it too): the LoS targets count the others, and IPR
+    1.0 on the conflicts a resolver can act on holds exactly when none of those is left (every LoS is a
+    conflict)."""
     mine = rows_by.get(resolver, [])
     theirs = {r["encounter"]: r for r in rows_by.get(reference, [])}
     ref = _unresolved(rows_by)
@@ -204,15 +207,22 @@ def targets(rows_by: dict[str, list[dict]], resolver: str = "nftorch", reference
         sel = [r for r in mine if flow_group(r["encounter"]) == g]
         a = aggregate(sel, ref)
         checks = []
+        free = a["losses_non_cooperative"]
+        apart = f", {free} between two non-coop. not counted" if free else ""
         if g[1] <= CLEAN_UP_TO_D:
-            checks.append(("0 LoS", a["losses"] == 0, f"{a['losses']} LoS"))
-            checks.append(("IPR 1.0", a["ipr"] == 1.0 or not a["conflicts"], f"IPR {fmt(a['ipr'], '.3f')}"))
+            mine_los = a["losses"] - free
+            checks.append(("0 LoS", mine_los == 0, f"{mine_los} LoS{apart}"))
+            if free:
+                checks.append(("IPR 1.0 on the conflicts a resolver can act on", mine_los == 0,
+                               f"{mine_los} LoS outside pairs of two non-coop."))
+            else:
+                checks.append(("IPR 1.0", a["ipr"] == 1.0 or not a["conflicts"], f"IPR {fmt(a['ipr'], '.3f')}"))
         both = [r for r in sel if r["encounter"] in theirs]
         if both:
             m, t = aggregate(both, ref), aggregate([theirs[r["encounter"]] for r in both], ref)
             if g[1] > CLEAN_UP_TO_D:
-                checks.append((f"fewer LoS than {reference}", m["losses"] < t["losses"] or m["losses"] == 0,
-                               f"{m['losses']} vs {t['losses']}"))
+                ml, tl = m["losses"] - m["losses_non_cooperative"], t["losses"] - t["losses_non_cooperative"]
+                checks.append((f"fewer LoS than {reference}", ml < tl or ml == 0, f"{ml} vs {tl}{apart}"))
             if math.isfinite(m["dep"]) and math.isfinite(t["dep"]):
                 checks.append((f"DEP <= {reference}'s", m["dep"] <= t["dep"], f"{m['dep']:.3f} vs {t['dep']:.3f}"))
             if math.isfinite(m["extra_mean"]) and math.isfinite(t["extra_mean"]):

@@ -461,3 +461,23 @@ class _InlinePool:
         fut = Future()
         fut.set_result(fn(*args))
         return fut
+
+
+def test_the_flow_targets_do_not_count_a_loss_between_two_non_cooperative_aircraft(tmp_path):
+    bench = load_experiment("traffic_benchmark")
+    name = "flow-5-s100-nc20"
+    free = {"pair": ["F1", "F2"], "severity": 0.1, "both_non_cooperative": True}
+    mine = {"pair": ["F1", "F3"], "severity": 0.1, "both_non_cooperative": False}
+    rows = [_flow_row(name, "straight", 5, 5, 0.0), _flow_row(name, "nftorch", 4, 1, 0.01, [free])]
+    args = ["--report-only", "--family", "flows", "--planners", "straight,nftorch", "--flow-densities", "5",
+            "--flow-seeds-per-density", "1", "--flow-non-cooperative", "0.2", "--out", str(tmp_path)]
+    _write(tmp_path, rows)
+    assert bench.main(args) == 0
+    target = next(line for line in (tmp_path / "table.md").read_text().splitlines() if line.startswith("- D = 5"))
+    assert "0 LoS: met (0 LoS, 1 between two non-coop. not counted)" in target
+    assert "IPR 1.0 on the conflicts a resolver can act on: met" in target
+    rows[1] = _flow_row(name, "nftorch", 4, 2, 0.01, [free, mine])
+    _write(tmp_path, rows)
+    assert bench.main(args) == 0
+    target = next(line for line in (tmp_path / "table.md").read_text().splitlines() if line.startswith("- D = 5"))
+    assert "0 LoS: not met (1 LoS, 1 between two non-coop. not counted)" in target
