@@ -22,6 +22,7 @@ from nftorch import MPCConfig, MPCPlanner, Scenario  # noqa: E402
 from nftorch import bsky as nbs  # noqa: E402
 from nftorch.audit import AuditLimits, audit_tracks  # noqa: E402
 from nftorch.bsky import plugin  # noqa: E402
+from nftorch.bsky.mapping import BlueSkyMapping, ScnPlane, compass_to_math_deg, math_to_compass_deg  # noqa: E402
 from nftorch.io import read_trajectory_csv, write_trajectory_csv  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -204,3 +205,220 @@ def test_the_controller_replans_for_newcomers_keeps_its_plan_when_refused_and_re
     cmd = c.update(61.5 + 180.0, lost, 1.0)
     assert c.plans == 3 and len(c.refused) == 1 and "overlap" in c.refused[0]
     assert list(cmd.controlled) == [False, True, True, False]
+
+
+# ------------------------------------------------------------------------------ the centre
+#: a detached BlueSky flying ``commands`` with RESO NFTORCH (imported), the run's settings and an
+#: ENVELOPE performance model as run_bluesky's; logs BlueSky's great-circle separation and the arrivals
+#: (within 2 nm of the route's end, then deleted), and the replies to the ``probe`` commands
+_FLY = """
+import contextlib, io, json, math, sys
+from pathlib import Path
+import numpy as np
+from nftorch.bsky.runner import FAIR_SETTINGS, default_workdir
+from nftorch.bsky.worker import _write_settings
+job = json.loads(Path(sys.argv[1]).read_text())
+cfg = Path(sys.argv[1]).resolve().with_name("settings.cfg")
+_write_settings(cfg, FAIR_SETTINGS, default_workdir())
+with contextlib.redirect_stdout(io.StringIO()):
+    import bluesky as bs
+    bs.init(mode="sim", detached=True, workdir=str(default_workdir()), configfile=str(cfg))
+import nftorch.bsky.reso as reso
+from bluesky.tools import aero
+from bluesky.traffic.performance.perfbase import PerfBase
+lo, hi = (v * aero.kts for v in job["envelope_kt"])
+class Envelope(PerfBase):
+    def create(self, n=1):
+        super().create(n)
+        self.vmin[-n:] = lo
+        self.vmax[-n:] = hi
+    def limits(self, intent_v, intent_vs, intent_h, ax):
+        return np.clip(intent_v, self.vmin, self.vmax), intent_vs, intent_h
+echoes = []
+bs.net.send = lambda topic, data="", to_group=b"": echoes.append(data.get("text", "")) \\
+    if topic == "ECHO" and isinstance(data, dict) else None
+def run(cmds):
+    n0 = len(echoes)
+    for c in cmds:
+        bs.stack.stack(c)
+    bs.stack.process()
+    return echoes[n0:]
+replies = [run([c]) for c in job["probe"]]
+run(job["commands"])
+traf = bs.traf
+dest = dict(zip(traf.id, job["dest"]))
+def gc(lat1, lon1, lat2, lon2):
+    p1, p2 = np.radians(lat1), np.radians(lat2)
+    c = np.sin(p1) * np.sin(p2) + np.cos(p1) * np.cos(p2) * np.cos(np.radians(lon2 - lon1))
+    return 6371000.0 / 1852.0 * np.arccos(np.clip(c, -1.0, 1.0))
+arrival, sep = {}, math.inf
+bs.sim.op()
+for k in range(int(job["max_s"] / bs.sim.simdt)):
+    bs.sim.step()
+    lat, lon = np.asarray(traf.lat), np.asarray(traf.lon)
+    n = len(traf.id)
+    for i in range(n):
+        for j in range(i + 1, n):
+            sep = min(sep, float(gc(lat[i], lon[i], lat[j], lon[j])))
+    for i in reversed(range(n)):
+        if gc(lat[i], lon[i], *dest[traf.id[i]]) < 2.0:
+            arrival[traf.id[i]] = bs.sim.simt / 60.0
+            traf.delete(i)
+    if not len(traf.id):
+        break
+c = reso.NFTORCH.implinstance().controller
+print(json.dumps({"arrival_min": arrival, "min_sep_nm": sep, "replies": replies, "plans": c.plans,
+                  "refused": c.refused, "centers": [p["center"] for p in c.log],
+                  "cooperative": [p["cooperative"] for p in c.log]}))
+"""
+
+
+def _placed(scenario, plane: ScnPlane) -> tuple[list[str], list[list[float]]]:
+    """``scenario``'s BlueSky commands (as run_bluesky's) with every position moved by ``plane`` (the
+    export's (0, 0) frame taken to ``plane``'s centre, north up there) and headings turned with it; the
+    routes' ends (lat, lon)."""
+    from nftorch.bsky.scn import aircraft_command_groups, conflict_commands
+
+    m = BlueSkyMapping()
+    out, ends = [], []
+    for group in aircraft_command_groups(scenario, m):
+        for c in group:
+            w = c.split()
+            if w[0] == "CRE":
+                lat, lon = plane.latlon(*m.to_planar(float(w[3]), float(w[4])))
+                hdg = plane.compass_deg(lat, lon, float(compass_to_math_deg(float(w[5]))))
+                w[3:6] = [f"{lat:.8f}", f"{lon:.8f}", f"{hdg:.6f}"]
+            elif w[0] == "ADDWPT":
+                lat, lon = plane.latlon(*m.to_planar(float(w[2]), float(w[3])))
+                w[2:4] = [f"{lat:.8f}", f"{lon:.8f}"]
+                ends.append([lat, lon])
+            out.append(" ".join(w))
+    setup = conflict_commands(scenario, "OFF", 300.0, 1.05, "STATEBASED")
+    setup[setup.index("RESO OFF")] = "RESO NFTORCH"
+    return ["PERF ENVELOPE", *setup, *out], ends
+
+
+def _fly_placed(tmp_path: Path, name: str, plane: ScnPlane, probe=()) -> dict:
+    import json
+    import os
+
+    commands, ends = _placed(CROSSING, plane)
+    job = tmp_path / name / "job.json"
+    job.parent.mkdir()
+    job.write_text(json.dumps({"commands": commands, "dest": ends, "max_s": 900.0, "probe": list(probe),
+                               "envelope_kt": list(CROSSING.speed_limits_kt)}))
+    out = subprocess.run([sys.executable, "-c", _FLY, str(job)], capture_output=True, text=True, timeout=600,
+                         cwd=job.parent, env={**os.environ, "OMP_NUM_THREADS": "1",
+                                              "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)})
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_reso_nftorch_flies_a_scenario_around_47n_8e_as_around_0_0(tmp_path):
+    """CROSSING placed around 47 N 8 E (BlueSky's sphere turned: the same distances, north up at the
+    centre) and flown headless with RESO NFTORCH and no centre set: the automatic centre is the middle of
+    the traffic, and the separation and arrivals are those of the same scenario around (0, 0), whose
+    automatic centre is (0, 0) (the export's frame), within the tolerances above. NFTORCH CENTER answers
+    and refuses as a BlueSky command does."""
+    zero = _fly_placed(tmp_path, "zero", ScnPlane(0.0, 0.0))
+    swiss = _fly_placed(tmp_path, "swiss", ScnPlane(47.0, 8.0), probe=[
+        "NFTORCH", "NFTORCH CENTER 47 8", "NFTORCH CENTER", "NFTORCH CENTER AUTO", "NFTORCH CENTER 95 0"])
+    assert all(c == [0.0, 0.0] for c in zero["centers"])  # exactly: the identity plane
+    assert all(c == pytest.approx([47.0, 8.0], abs=0.01) for c in swiss["centers"])
+    for run in (zero, swiss):
+        assert run["refused"] == [] and run["plans"] == 4  # every T over the 10.7 min
+        assert all(c == [True, True, False] for c in run["cooperative"])  # NC3's RESOOFF read at 47 N too
+        assert sorted(run["arrival_min"]) == ["AC1", "AC2", "NC3"]
+        assert run["min_sep_nm"] > 5.0  # BlueSky's own distances: no loss of separation (2 x 2.5 nm)
+    assert swiss["min_sep_nm"] == pytest.approx(zero["min_sep_nm"], abs=SEPARATION_TOL_NM)
+    for ac in CROSSING.ids:
+        assert swiss["arrival_min"][ac] == pytest.approx(zero["arrival_min"][ac], abs=ARRIVAL_TOL_MIN), ac
+    said = [r[-1] if r else "" for r in swiss["replies"]]
+    assert "automatic" in said[0] and said[1] == said[2] and "47.0000, 8.0000 (set by NFTORCH CENTER)" in said[1]
+    assert "automatic" in said[3] and "latitude must be in (-90, 90)" in said[4]
+
+
+def test_the_plane_round_trips_positions_and_headings_and_is_exactly_the_export_frame_at_0_0():
+    """Without BlueSky: ScnPlane.latlon inverts xy_nm and compass_deg inverts heading_deg at any centre;
+    centred on (0, 0) both are the export's mapping bit for bit (x = lon * 60, no heading turned), so
+    TrafficPicture.from_latlon with no plane is what it was before there was a centre."""
+    m = BlueSkyMapping()
+    lat = np.array([0.3, -0.7, 0.01, np.nan])
+    lon = np.array([-0.2, 0.9, 4.0, np.nan])
+    zero = ScnPlane()
+    x, y = zero.planar(lat, lon)
+    ex, ey = m.to_planar(lat, lon)
+    assert np.array_equal(x, ex, equal_nan=True) and np.array_equal(y, ey, equal_nan=True)
+    assert not zero.north_turns_deg(lat, lon).any()
+    for h in (0.0, 12.5, 90.0, 271.0, 359.9):
+        assert zero.compass_deg(0.3, -0.2, h) == math_to_compass_deg(h)
+    for c in ((47.0, 8.0), (-33.9, 151.2), (64.1, -21.9), (0.0, 179.5)):
+        plane = ScnPlane(*c)
+        for px, py in ((0.0, 0.0), (120.0, -40.0), (-250.0, 180.0), (3.0, 299.0)):
+            la, lo = plane.latlon(px, py)
+            assert plane.xy_nm(la, lo) == pytest.approx((px, py), abs=1e-7)
+            assert plane.latlon(*plane.xy_nm(la, lo)) == pytest.approx((la, lo), abs=1e-9)
+            for h in (0.0, 33.0, 180.0, 301.5):
+                back = plane.heading_deg(la, lo, plane.compass_deg(la, lo, h))
+                assert abs((back - h + 180.0) % 360.0 - 180.0) < 1e-9
+        assert plane.latlon(0.0, 0.0) == pytest.approx(c, abs=1e-12)
+    # north up at the centre, turned off it: 40 nm east of 47 N 8 E true north is the meridians'
+    # convergence, (40 / 60) tan 47 = 0.71 deg, left of the plane's north
+    swiss = ScnPlane(47.0, 8.0)
+    east = swiss.latlon(40.0, 0.0)
+    assert swiss.north_turn_deg(47.0, 8.0) == pytest.approx(0.0, abs=1e-12)
+    assert swiss.north_turn_deg(*east) == pytest.approx(-40.0 / 60.0 * math.tan(math.radians(47.0)), abs=0.005)
+    # the picture: positions and destinations through the plane, headings turned, commands turned back
+    args = (["A", "B"], [east[0], 47.5], [east[1], 8.3], [10.0, 250.0], [450.0, 440.0], [450.0, 440.0],
+            [47.2, np.nan], [8.1, np.nan], [2.5, 2.5], [True, True], [366.0, 366.0], [540.0, 540.0],
+            [25.0, 25.0], [3.9, 3.9])
+    pic = plugin.TrafficPicture.from_latlon(*args, plane=swiss)
+    assert (pic.x_nm[0], pic.y_nm[0]) == pytest.approx((40.0, 0.0), abs=1e-7)
+    assert (pic.dest_x_nm[0], pic.dest_y_nm[0]) == pytest.approx(swiss.xy_nm(47.2, 8.1))
+    assert list(pic.cooperative) == [True, False]  # no destination: non-cooperative, in any plane
+    for i in range(2):
+        assert pic.heading_deg[i] == pytest.approx(swiss.heading_deg(args[1][i], args[2][i], args[3][i]))
+        assert pic.compass_deg(i, pic.heading_deg[i]) == pytest.approx(args[3][i], abs=1e-9)
+    assert pic.heading_deg[0] == pytest.approx(compass_to_math_deg(10.0 + swiss.north_turn_deg(*east)))
+    flat = plugin.TrafficPicture.from_latlon(*args)  # no plane: the export's frame, as before
+    assert np.array_equal(flat.x_nm, np.asarray(args[2]) * 60.0) and np.array_equal(flat.y_nm, np.asarray(args[1]) * 60.0)
+    assert np.array_equal(flat.heading_deg, compass_to_math_deg(np.asarray(args[3])))
+    assert flat.compass_deg(0, 123.0) == math_to_compass_deg(123.0)
+
+
+def test_the_controller_centres_on_the_traffic_and_commands_tracks_in_true_north():
+    """Without BlueSky: the automatic centre is (0, 0) for traffic inside the workspace around it and the
+    middle of the traffic elsewhere; a set centre wins and a new one drops the plan in force. The same
+    two aircraft around 47 N 8 E and around (0, 0) get the same plan and the same commands, each track
+    turned back to true north at its aircraft."""
+    c = plugin.NftorchController()
+    assert c.plane_for([0.5, -1.0], [2.0, 1.0], [np.nan, 3.0], [np.nan, -2.0]).identity
+    c = plugin.NftorchController()
+    far = c.plane_for([46.0, 47.5], [7.0, 9.5], [48.0, np.nan], [8.0, np.nan])
+    assert (far.lat_deg, far.lon_deg) == (47.0, 8.25)
+    assert c.plane_for([10.0], [10.0], [np.nan], [np.nan]) is far  # fixed once chosen
+    assert plugin.NftorchController(center=(47.0, 8.0)).plane_for([0.0], [0.0], [1.0], [1.0]).lat_deg == 47.0
+
+    def picture(plane):
+        xy, hdg, dest = [(-60.0, 0.0), (0.0, -60.0)], [0.0, 90.0], [(60.0, 0.0), (0.0, 60.0)]
+        lat, lon = zip(*(plane.latlon(*p) for p in xy))
+        dlat, dlon = zip(*(plane.latlon(*p) for p in dest))
+        compass = [plane.compass_deg(a, o, h) for a, o, h in zip(lat, lon, hdg)]
+        n = 2
+        return plugin.TrafficPicture.from_latlon(["A", "B"], lat, lon, compass, [450.0] * n, [450.0] * n, dlat,
+                                                 dlon, [2.5] * n, [True] * n, [366.0] * n, [540.0] * n,
+                                                 [25.0] * n, [3.9] * n, plane=plane)
+
+    at_zero, at_swiss = plugin.NftorchController(center=(0.0, 0.0)), plugin.NftorchController(center=(47.0, 8.0))
+    p0, p1 = (picture(c.plane_for([], [], [], [])) for c in (at_zero, at_swiss))
+    assert p0.north_turn_deg is not None and not p0.north_turn_deg.any()
+    c0, c1 = at_zero.update(0.0, p0, 1.0), at_swiss.update(0.0, p1, 1.0)
+    assert c0.controlled.all() and c1.controlled.all()
+    assert at_zero.log[0]["center"] == [0.0, 0.0] and at_swiss.log[0]["center"] == [47.0, 8.0]
+    turns = p1.north_turn_deg
+    assert abs(turns[0]) > 0.5  # 60 nm west of 47 N 8 E: a turn worth testing
+    for i in range(2):
+        assert c1.tas_kt[i] == pytest.approx(c0.tas_kt[i], abs=1e-6)
+        assert (c1.trk_deg[i] + turns[i] - c0.trk_deg[i] + 180.0) % 360.0 - 180.0 == pytest.approx(0.0, abs=1e-6)
+    at_swiss.set_center((46.0, 7.0))
+    assert at_swiss._step is None and at_swiss.plane.lat_deg == 46.0 and at_swiss.plans == 1

@@ -1,4 +1,5 @@
-"""The planar -> BlueSky mapping (:class:`BlueSkyMapping`, headings, the mapping's error bounds),
+"""The planar -> BlueSky mapping (:class:`BlueSkyMapping`, headings, the mapping's error bounds), the
+same mapping centred anywhere (:class:`ScnPlane`),
 BlueSky's ISA speed conversions and the TAS speed limits of the ``OPENAP`` run
 (:func:`performance_tas_limits_kt`), repeated so that none of them needs BlueSky (see :mod:`nftorch.bsky`)."""
 
@@ -7,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 #: BlueSky's constants (bluesky.tools.aero), repeated so the mapping needs no BlueSky
 KTS_MS = 0.514444  # BlueSky's m/s per knot
@@ -86,6 +87,131 @@ def mapping_error_bounds(extent_nm: float, deg_per_nm: float = 1.0 / 60.0) -> tu
     nm_per_deg = R_EARTH_M * math.pi / 180.0 / NM_M  # 60.0405 nm per degree on BlueSky's sphere
     k = nm_per_deg * deg_per_nm
     return k * math.cos(math.radians(extent_nm * deg_per_nm)), k
+
+
+# ------------------------------------------------------------------------- a plane anywhere
+@dataclass(frozen=True)
+class ScnPlane:
+    """The export's mapping centred on ``(lat_deg, lon_deg)``: BlueSky's sphere rotated so that
+    the centre is at (0, 0) with north up there, then :meth:`BlueSkyMapping.to_planar`.
+
+    The rotation keeps every distance on the sphere, so BlueSky's distances and planar ones agree
+    within :func:`mapping_error_bounds` of the largest distance from the centre, at any latitude.
+    Centred on (0, 0) it is the identity: :meth:`xy_nm` is ``mapping.to_planar`` and headings are not
+    turned, exactly (the frame of ``export-scn`` and of :func:`~nftorch.bsky.run_bluesky`).
+    ``import-scn`` reads files in it and ``RESO NFTORCH`` flies BlueSky's traffic in it."""
+
+    lat_deg: float = 0.0
+    lon_deg: float = 0.0
+    mapping: BlueSkyMapping = dataclasses.field(default_factory=BlueSkyMapping)
+
+    def __post_init__(self) -> None:
+        from ..adsb.project import check_centre
+
+        check_centre(self.lat_deg, self.lon_deg)
+
+    @property
+    def identity(self) -> bool:
+        return self.lat_deg == 0.0 and self.lon_deg == 0.0
+
+    def _rotate(self, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        """A vector of the sphere in the frame whose (0, 0) is the centre."""
+        p0, l0 = math.radians(self.lat_deg), math.radians(self.lon_deg)
+        x, y, z = v
+        x, y = x * math.cos(l0) + y * math.sin(l0), -x * math.sin(l0) + y * math.cos(l0)
+        return x * math.cos(p0) + z * math.sin(p0), y, -x * math.sin(p0) + z * math.cos(p0)
+
+    def _unrotate(self, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The inverse of :meth:`_rotate`."""
+        p0, l0 = math.radians(self.lat_deg), math.radians(self.lon_deg)
+        x, y, z = v
+        x, z = x * math.cos(p0) - z * math.sin(p0), x * math.sin(p0) + z * math.cos(p0)
+        return x * math.cos(l0) - y * math.sin(l0), x * math.sin(l0) + y * math.cos(l0), z
+
+    @staticmethod
+    def _latlon_of(v: tuple[float, float, float]) -> tuple[float, float]:
+        x, y, z = v
+        return math.degrees(math.asin(max(-1.0, min(1.0, z)))), math.degrees(math.atan2(y, x))
+
+    @staticmethod
+    def _unit(lat: float, lon: float) -> tuple[float, float, float]:
+        p, lam = math.radians(lat), math.radians(lon)
+        return math.cos(p) * math.cos(lam), math.cos(p) * math.sin(lam), math.sin(p)
+
+    def latlon_centred(self, lat: float, lon: float) -> tuple[float, float]:
+        """``(lat, lon)`` degrees in the rotated frame (the centre at (0, 0))."""
+        if self.identity:
+            return lat, lon
+        return self._latlon_of(self._rotate(self._unit(lat, lon)))
+
+    def xy_nm(self, lat: float, lon: float) -> tuple[float, float]:
+        """Planar ``(x, y)`` nm of a position."""
+        return self.mapping.to_planar(*self.latlon_centred(lat, lon))
+
+    def latlon(self, x_nm: float, y_nm: float) -> tuple[float, float]:
+        """``(lat, lon)`` degrees of a planar position: the inverse of :meth:`xy_nm` (longitude in
+        (-180, 180], up to rounding)."""
+        clat, clon = self.mapping.to_latlon(x_nm, y_nm)
+        if self.identity:
+            return clat, clon
+        return self._latlon_of(self._unrotate(self._unit(clat, clon)))
+
+    def north_turn_deg(self, lat: float, lon: float) -> float:
+        """The compass angle, in the rotated frame, of true north at a position (0 for the identity)."""
+        if self.identity:
+            return 0.0
+        p, lam = math.radians(lat), math.radians(lon)
+        north = self._rotate((-math.sin(p) * math.cos(lam), -math.sin(p) * math.sin(lam), math.cos(p)))
+        rp, rl = (math.radians(v) for v in self.latlon_centred(lat, lon))
+        n2 = (-math.sin(rp) * math.cos(rl), -math.sin(rp) * math.sin(rl), math.cos(rp))
+        e2 = (-math.sin(rl), math.cos(rl), 0.0)
+        dot = lambda a, b: sum(u * w for u, w in zip(a, b))  # noqa: E731
+        return math.degrees(math.atan2(dot(north, e2), dot(north, n2)))
+
+    def heading_deg(self, lat: float, lon: float, compass_deg: float) -> float:
+        """nftorch's heading (counter-clockwise from east, [0, 360)) of a true compass heading at a position."""
+        h = float(compass_to_math_deg(compass_deg + self.north_turn_deg(lat, lon)))
+        return 0.0 if h >= 360.0 else h
+
+    def compass_deg(self, lat: float, lon: float, heading_deg: float) -> float:
+        """The true compass heading ([0, 360)) at a position of nftorch's heading ``heading_deg``: the
+        inverse of :meth:`heading_deg` (the identity gives :func:`math_to_compass_deg`, exactly)."""
+        c = math_to_compass_deg(heading_deg)
+        if self.identity:
+            return c
+        c = (c - self.north_turn_deg(lat, lon)) % 360.0
+        return 0.0 if c >= 360.0 else c
+
+    # arrays (one entry per aircraft): the identity as the mapping's array arithmetic, exactly
+    def planar(self, lat: Any, lon: Any) -> tuple[Any, Any]:
+        """:meth:`xy_nm` of arrays of positions (NaN in, NaN out)."""
+        import numpy as np
+
+        lat, lon = np.asarray(lat, dtype=float), np.asarray(lon, dtype=float)
+        if self.identity:
+            return self.mapping.to_planar(lat, lon)
+        x, y = np.full(lat.shape, np.nan), np.full(lat.shape, np.nan)
+        for i in np.ndindex(lat.shape):
+            if math.isfinite(lat[i]) and math.isfinite(lon[i]):
+                x[i], y[i] = self.xy_nm(float(lat[i]), float(lon[i]))
+        return x, y
+
+    def north_turns_deg(self, lat: Any, lon: Any) -> Any:
+        """:meth:`north_turn_deg` of arrays of positions (zeros for the identity)."""
+        import numpy as np
+
+        lat, lon = np.asarray(lat, dtype=float), np.asarray(lon, dtype=float)
+        out = np.zeros(lat.shape)
+        if not self.identity:
+            for i in np.ndindex(lat.shape):
+                out[i] = self.north_turn_deg(float(lat[i]), float(lon[i]))
+        return out
+
+
+def range_middle(lats: Sequence[float], lons: Sequence[float]) -> tuple[float, float]:
+    """The middle of the latitude and longitude ranges of some positions (``import-scn``'s and ``RESO
+    NFTORCH``'s default centre; positions across the antimeridian are not unwrapped)."""
+    return (min(lats) + max(lats)) / 2.0, (min(lons) + max(lons)) / 2.0
 
 
 # ----------------------------------------------------------------- ISA (as bluesky.tools.aero)

@@ -20,7 +20,9 @@ settings file) loads it and ``RESO NFTORCH`` selects it. In detached Python, imp
 What is sent each BlueSky step, and why (docs/bluesky.md has the whole story): nftorch's executed
 flight is the on-board law flying the uplinked goal from the aircraft's *true* state, re-planned every
 ``T``. So every ASAS interval ``h`` (``asas_dt``, 1 s in the fair settings) the controller maps
-BlueSky's state of every aircraft it knows into nftorch's plane (:class:`~nftorch.bsky.mapping.BlueSkyMapping`),
+BlueSky's state of every aircraft it knows into nftorch's plane (:class:`~nftorch.bsky.mapping.ScnPlane`:
+BlueSky's sphere turned so that the controller's centre is at (0, 0), north up there, then
+:class:`~nftorch.bsky.mapping.BlueSkyMapping`; see "The centre" below),
 rolls the step's closed loop (the plan's current segment goal, the speed hold or fallback flight of the
 plan, the on-board MVP backup, the other aircraft as ADS-B gives them) out for one substep ``dt`` and
 commands ``theta + (theta_1 - theta) h / dt`` and ``u + (u_1 - u) h / dt``: the law's turn rate and
@@ -29,6 +31,19 @@ a commanded value, so a command that asks for no more than the vehicle's limits 
 limit is lowered to BlueSky's ``bankdef`` and its acceleration limit to ``axmax``) is reached within
 ``h`` and BlueSky flies the law's rates. (Commanding the planned trajectory's heading instead would be
 open loop between plans: BlueSky's flight drifts from the prediction and nothing corrects it.)
+
+The centre. nftorch flies in a plane around one centre (its workspace is the disc of
+``workspace_radius_nm`` around it): :class:`NftorchController`'s ``center`` ``(lat, lon)``, or, with
+none (BlueSky: the settings ``nftorch_center_lat``/``nftorch_center_lon`` unset and no ``NFTORCH
+CENTER``), chosen when the controller first sees aircraft (:meth:`NftorchController.plane_for`): (0, 0)
+if every position and destination of that traffic lies inside the workspace around (0, 0) (the frame of
+``export-scn`` files and :func:`~nftorch.bsky.run_bluesky`, flown exactly as in that frame: the
+identity plane, no heading turned), else the middle of its latitude and longitude ranges (as
+``import-scn`` centres a file). Positions and headings go into the plane through it
+(:meth:`TrafficPicture.from_latlon`), and the commanded track back out (true north at the aircraft,
+:meth:`~nftorch.bsky.mapping.ScnPlane.compass_deg`), so nftorch flies a scenario around 47 N 8 E as it
+flies the same scenario around (0, 0), within the mapping's error bounds
+(:func:`~nftorch.bsky.mapping.mapping_error_bounds`).
 """
 
 from __future__ import annotations
@@ -41,7 +56,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .mapping import BlueSkyMapping, compass_to_math_deg, math_to_compass_deg
+from .mapping import BlueSkyMapping, ScnPlane, compass_to_math_deg, math_to_compass_deg, range_middle
 
 #: the plugin file written into BlueSky's ``plugins/`` directory (BlueSky parses its ``init_plugin``)
 PLUGIN_FILE = "nftorch_reso.py"
@@ -103,7 +118,9 @@ class TrafficPicture:
     nftorch); dest_x_nm, dest_y_nm (NaN: no destination nftorch knows, a non-cooperative aircraft);
     radius_nm (BlueSky's ``rpz / 2``); cooperative (False also for BlueSky's ``RESOOFF`` aircraft);
     lo_kt, hi_kt (BlueSky's performance limits on TAS at the aircraft's altitude); bank_deg (BlueSky's
-    ``bankdef``); accel_kt_s (BlueSky's ``axmax``)."""
+    ``bankdef``); accel_kt_s (BlueSky's ``axmax``); north_turn_deg (the plane's turn of true north at
+    each aircraft, :meth:`~nftorch.bsky.mapping.ScnPlane.north_turn_deg`; None: zero, a picture made in
+    the plane itself): headings in are turned by it, commanded tracks out by its opposite."""
 
     ids: list[str]
     x_nm: np.ndarray
@@ -119,18 +136,35 @@ class TrafficPicture:
     hi_kt: np.ndarray
     bank_deg: np.ndarray
     accel_kt_s: np.ndarray
+    north_turn_deg: np.ndarray | None = None
 
     @classmethod
     def from_latlon(cls, ids: Sequence[str], lat, lon, hdg_compass, tas_kt, filed_kt, dest_lat, dest_lon,
                     radius_nm, cooperative, lo_kt, hi_kt, bank_deg, accel_kt_s,
-                    mapping: BlueSkyMapping | None = None) -> "TrafficPicture":
-        m = mapping or BlueSkyMapping()
+                    mapping: BlueSkyMapping | None = None, plane: ScnPlane | None = None) -> "TrafficPicture":
+        """BlueSky's arrays (degrees, true compass headings) in the plane ``plane`` (default: centred on
+        (0, 0) with ``mapping``, the identity: ``x = lon / deg_per_nm``, ``y = lat / deg_per_nm``)."""
+        if plane is not None and mapping is not None and plane.mapping != mapping:
+            raise ValueError("from_latlon: give the mapping through the plane, not both")
+        p = plane or ScnPlane(0.0, 0.0, mapping or BlueSkyMapping())
         f = lambda v: np.asarray(v, dtype=float).copy()  # noqa: E731
-        x, y = m.to_planar(f(lat), f(lon))
-        dx, dy = m.to_planar(f(dest_lat), f(dest_lon))
-        return cls(list(ids), x, y, compass_to_math_deg(f(hdg_compass)), f(tas_kt), f(filed_kt), dx, dy, f(radius_nm),
+        x, y = p.planar(f(lat), f(lon))
+        dx, dy = p.planar(f(dest_lat), f(dest_lon))
+        turn = p.north_turns_deg(f(lat), f(lon))
+        heading = compass_to_math_deg(f(hdg_compass)) if p.identity else compass_to_math_deg(f(hdg_compass) + turn)
+        return cls(list(ids), x, y, heading, f(tas_kt), f(filed_kt), dx, dy, f(radius_nm),
                    np.asarray(cooperative, dtype=bool) & np.isfinite(dx) & np.isfinite(dy), f(lo_kt), f(hi_kt),
-                   f(bank_deg), f(accel_kt_s))
+                   f(bank_deg), f(accel_kt_s), turn)
+
+    def compass_deg(self, i: int, heading_deg: float) -> float:
+        """nftorch's heading ``heading_deg`` of aircraft ``i`` as a true compass heading at its position
+        (the inverse of the picture's turn of its heading)."""
+        c = math_to_compass_deg(heading_deg)
+        turn = 0.0 if self.north_turn_deg is None else float(self.north_turn_deg[i])
+        if turn == 0.0:
+            return c
+        c = (c - turn) % 360.0
+        return 0.0 if c >= 360.0 else c
 
 
 @dataclass
@@ -163,31 +197,74 @@ class NftorchController:
         config: the planner (default ``MPCConfig()``: T = 3 min, N = 6, the default vehicle); its
             vehicle's bank limit and acceleration limit are lowered to BlueSky's where BlueSky's are
             smaller (:meth:`vehicle`).
-        workspace_radius_nm: nftorch's workspace, a disc around BlueSky's (0, 0) in the mapping's
-            plane; an aircraft whose protected disc is not inside it is not seen by nftorch (BlueSky
-            flies it) and a destination outside it is unknown to nftorch.
+        workspace_radius_nm: nftorch's workspace, a disc around the centre in the plane; an aircraft
+            whose protected disc is not inside it is not seen by nftorch (BlueSky flies it) and a
+            destination outside it is unknown to nftorch.
         mapping: the planar -> BlueSky mapping (:class:`~nftorch.bsky.mapping.BlueSkyMapping`).
+        center: ``(lat, lon)`` degrees of the plane's centre; None: chosen when the controller first
+            sees aircraft (:meth:`plane_for`; the module docstring's "The centre").
 
     Attributes ``plans`` (the number of MPC steps so far), ``refused`` (plan steps nftorch could not make,
-    with the reason: see :meth:`update`) and ``log`` (one dict per plan step).
+    with the reason: see :meth:`update`), ``log`` (one dict per plan step, with the plane's centre) and
+    ``plane`` (the :class:`~nftorch.bsky.mapping.ScnPlane` in use; None until :meth:`plane_for` fixes it).
     """
 
     def __init__(self, config: Any = None, *, workspace_radius_nm: float = 300.0,
-                 mapping: BlueSkyMapping | None = None):
+                 mapping: BlueSkyMapping | None = None, center: Sequence[float] | None = None):
         from ..planner import MPCConfig
 
         self.config = config or MPCConfig()
         self.workspace_radius_nm = float(workspace_radius_nm)
         self.mapping = mapping or BlueSkyMapping()
-        self._planner = None
-        self._planner_model = None
+        self.center: tuple[float, float] | None = None
+        self.plane: ScnPlane | None = None
         self._step: _Step | None = None
         self._dest_heading: dict[str, float] = {}
+        self.set_center(center)
+        self._planner = None
+        self._planner_model = None
         self._filed: dict[str, float] = {}
         self._arrived: set[str] = set()
         self.plans = 0
         self.refused: list[str] = []
         self.log: list[dict] = []
+
+    # ---------------------------------------------------------------------------- the plane
+    def set_center(self, center: Sequence[float] | None) -> None:
+        """Fly around ``center`` ``(lat, lon)`` from now on (None: the automatic centre, chosen at the next
+        :meth:`plane_for`). A new centre drops the plan in force (the next update plans in the new plane)
+        and the destination headings, which are planar; arrivals and filed speeds are kept."""
+        if center is not None:
+            if len(center) != 2:
+                from ..errors import ConfigError
+
+                raise ConfigError(f"center must be (lat, lon), got {center!r}")
+            center = (float(center[0]), float(center[1]))
+            plane = ScnPlane(center[0], center[1], self.mapping)  # checks the centre
+        else:
+            plane = None
+        self.center, self.plane = center, plane
+        self._step = None
+        self._dest_heading = {}
+
+    def plane_for(self, lat, lon, dest_lat, dest_lon) -> ScnPlane:
+        """The plane the controller flies in, fixed at the first call with aircraft: around ``center``
+        if given; else (0, 0) if every position and (finite) destination of this traffic is inside the
+        workspace around (0, 0), else the middle of their latitude and longitude ranges."""
+        if self.plane is not None:
+            return self.plane
+        lats = [float(v) for v in np.concatenate([np.ravel(lat), np.ravel(dest_lat)])]
+        lons = [float(v) for v in np.concatenate([np.ravel(lon), np.ravel(dest_lon)])]
+        pts = [(a, o) for a, o in zip(lats, lons) if math.isfinite(a) and math.isfinite(o)]
+        identity = ScnPlane(0.0, 0.0, self.mapping)
+        if not pts:
+            return identity  # nothing to centre on yet: not fixed
+        x, y = identity.planar([p[0] for p in pts], [p[1] for p in pts])
+        if np.all(np.hypot(x, y) < self.workspace_radius_nm):
+            self.plane = identity
+        else:
+            self.plane = ScnPlane(*range_middle([p[0] for p in pts], [p[1] for p in pts]), self.mapping)
+        return self.plane
 
     # ------------------------------------------------------------------ vehicle and scenario
     def vehicle(self, picture: TrafficPicture, coop: np.ndarray):
@@ -331,7 +408,7 @@ class NftorchController:
             if i is None or not coop[i] or not step.scenario.aircraft[k].cooperative or not bool(active[k]):
                 continue
             out.controlled[i] = True
-            out.trk_deg[i] = math_to_compass_deg(math.degrees(float(theta[k])))
+            out.trk_deg[i] = picture.compass_deg(i, math.degrees(float(theta[k])))
             out.tas_kt[i] = float(np.clip(float(u_kt[k]), picture.lo_kt[i], picture.hi_kt[i]))
         return out
 
@@ -356,5 +433,6 @@ class NftorchController:
         self._step = _Step(t_s, scenario, plan.predicted.goals[0].to(torch.float64), flown, plan.z, info, ids)
         self.plans += 1
         self.log.append({"t_s": t_s, "aircraft": ids, "cooperative": [a.cooperative for a in scenario.aircraft],
+                         "center": None if self.plane is None else [self.plane.lat_deg, self.plane.lon_deg],
                          "fallback": bool(info.fallback), "feasible": int(info.feasible_count),
                          "plan_time_s": float(info.plan_time_s)})

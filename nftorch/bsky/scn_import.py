@@ -80,11 +80,10 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ..adsb.importer import DEFAULT_HORIZON_MIN, DEFAULT_RADIUS_NM
-from ..adsb.project import check_centre
 from ..adsb.snapshot import LEVEL_TOLERANCE_FT
 from ..errors import ConfigError, ScenarioError
-from .mapping import (KTS_MS, BlueSkyMapping, cas_to_tas_kt, compass_to_math_deg, mach_to_tas_kt,
-                      mapping_error_bounds)
+from .mapping import (KTS_MS, BlueSkyMapping, ScnPlane, cas_to_tas_kt, mach_to_tas_kt, mapping_error_bounds,
+                      range_middle)  # ScnPlane: the plane, also nftorch.bsky.scn_import.ScnPlane
 
 #: BlueSky's default protected zone (settings ``asas_pzr``, nm): nftorch radius 2.5 nm
 BLUESKY_ZONE_NM = 5.0
@@ -282,60 +281,6 @@ def speed_tas_kt(speed: tuple[str, float], altitude_ft: float) -> float:
     """True airspeed (kt) of a parsed CAS or Mach at ``altitude_ft``, ISA."""
     kind, v = speed
     return mach_to_tas_kt(v, altitude_ft) if kind == "mach" else cas_to_tas_kt(v, altitude_ft)
-
-
-# ------------------------------------------------------------------------------------ the plane
-@dataclass(frozen=True)
-class ScnPlane:
-    """The export's mapping centred on ``(lat_deg, lon_deg)``: BlueSky's sphere rotated so that
-    the centre is at (0, 0) with north up there, then :meth:`BlueSkyMapping.to_planar`."""
-
-    lat_deg: float = 0.0
-    lon_deg: float = 0.0
-    mapping: BlueSkyMapping = field(default_factory=BlueSkyMapping)
-
-    def __post_init__(self) -> None:
-        check_centre(self.lat_deg, self.lon_deg)
-
-    @property
-    def identity(self) -> bool:
-        return self.lat_deg == 0.0 and self.lon_deg == 0.0
-
-    def _rotate(self, v: tuple[float, float, float]) -> tuple[float, float, float]:
-        """A vector of the sphere in the frame whose (0, 0) is the centre."""
-        p0, l0 = math.radians(self.lat_deg), math.radians(self.lon_deg)
-        x, y, z = v
-        x, y = x * math.cos(l0) + y * math.sin(l0), -x * math.sin(l0) + y * math.cos(l0)
-        return x * math.cos(p0) + z * math.sin(p0), y, -x * math.sin(p0) + z * math.cos(p0)
-
-    def latlon_centred(self, lat: float, lon: float) -> tuple[float, float]:
-        """``(lat, lon)`` degrees in the rotated frame (the centre at (0, 0))."""
-        if self.identity:
-            return lat, lon
-        p, lam = math.radians(lat), math.radians(lon)
-        x, y, z = self._rotate((math.cos(p) * math.cos(lam), math.cos(p) * math.sin(lam), math.sin(p)))
-        return math.degrees(math.asin(max(-1.0, min(1.0, z)))), math.degrees(math.atan2(y, x))
-
-    def xy_nm(self, lat: float, lon: float) -> tuple[float, float]:
-        """Planar ``(x, y)`` nm of a position."""
-        return self.mapping.to_planar(*self.latlon_centred(lat, lon))
-
-    def north_turn_deg(self, lat: float, lon: float) -> float:
-        """The compass angle, in the rotated frame, of true north at a position (0 for the identity)."""
-        if self.identity:
-            return 0.0
-        p, lam = math.radians(lat), math.radians(lon)
-        north = self._rotate((-math.sin(p) * math.cos(lam), -math.sin(p) * math.sin(lam), math.cos(p)))
-        rp, rl = (math.radians(v) for v in self.latlon_centred(lat, lon))
-        n2 = (-math.sin(rp) * math.cos(rl), -math.sin(rp) * math.sin(rl), math.cos(rp))
-        e2 = (-math.sin(rl), math.cos(rl), 0.0)
-        dot = lambda a, b: sum(u * w for u, w in zip(a, b))  # noqa: E731
-        return math.degrees(math.atan2(dot(north, e2), dot(north, n2)))
-
-    def heading_deg(self, lat: float, lon: float, compass_deg: float) -> float:
-        """nftorch's heading (counter-clockwise from east, [0, 360)) of a true compass heading at a position."""
-        h = float(compass_to_math_deg(compass_deg + self.north_turn_deg(lat, lon)))
-        return 0.0 if h >= 360.0 else h
 
 
 # --------------------------------------------------------------------------------- the aircraft
@@ -576,8 +521,7 @@ def scn_scenario(path: str | Path, *, center: Sequence[float] | None = None, rad
         if "dpn" in header or not pts:
             center = (0.0, 0.0)
         else:
-            lats, lons = [p[0] for p in pts], [p[1] for p in pts]
-            center = ((min(lats) + max(lats)) / 2.0, (min(lons) + max(lons)) / 2.0)
+            center = range_middle([p[0] for p in pts], [p[1] for p in pts])
     if len(center) != 2:
         raise ConfigError(f"center must be (lat, lon), got {center!r}")
     plane = ScnPlane(float(center[0]), float(center[1]), mapping)
