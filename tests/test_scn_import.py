@@ -253,3 +253,73 @@ def test_import_needs_no_bluesky():
             "c.build_parser(); print('bluesky' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# ------------------------------------------------------------------------------ by level
+_LEVELS = "\n".join([
+    "00:00:00.00>CRE A1 B744 0.0 -0.5 90 FL330 280",
+    "00:00:00.00>CRE A2 B744 -0.5 0.0 0 33150 280",     # FL330: within 200 ft
+    "00:00:00.00>CRE B1 B744 0.0 0.5 270 FL350 280",
+    "00:00:00.00>CRE C1 B744 0.2 0.2 270 33500 280",    # between FL330 and FL340: on no level
+    "00:00:00.00>CRE D1 B744 0.3 0.0 180 FL370 280",
+    "00:00:00.00>CRE D2 B744 0.3 0.01 180 FL370 280",   # overlaps D1 at the start: left out
+    "00:00:00.00>CRE D3 B744 0.3 0.01 180 FL350 280",   # the same place, another level: kept
+    "00:00:00.00>CRE E1 B744 EHAM 90 FL330 280",        # an airport: left out
+    "00:00:00.00>WIND 0 0 FL330 270 40",
+]) + "\n"
+
+
+def test_by_level_writes_one_scenario_per_level_present_with_one_warning(tmp_path, capsys):
+    """``import-scn --by-level``: DIR/flL/ for each level present (the aircraft within 200 ft of it),
+    in one plane (the flattened import's positions), one warning for the file without the other
+    levels' aircraft in it, one line per scenario and a summary as import-adsb --by-level's."""
+    path = _write(tmp_path, _LEVELS, "lv.scn")
+    out = tmp_path / "o"
+    assert cli.main(["import-scn", str(path), "--out", str(out), "--by-level"]) == 0
+    std = capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir()) == ["fl330", "fl350", "fl370"]
+    ids = {lv: load_scenario(out / lv / "lv.json").ids for lv in ("fl330", "fl350", "fl370")}
+    assert ids == {"fl330": ("A1", "A2"), "fl350": ("B1", "D3"), "fl370": ("D1",)}
+    err = std.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("nftorch: warning: lv.scn: 3 aircraft left out:"), err
+    for word in ("C1 (at 33500 ft, more than 200 ft off every flight level (multiples of FL10))", "E1", "EHAM",
+                 "D2 (its protected zone overlaps D1's", "WIND"):
+        assert word in err[0], word
+    assert "outside the layer" not in err[0] and "flattened" not in err[0]
+    lines = std.out.strip().splitlines()
+    assert lines[-1].startswith("3 scenario(s) on 3 flight level(s) (FL330, FL350, FL370); run one with: nftorch "
+                                f"run --scenario {out / 'fl330' / 'lv.json'} --out runs/fl330-lv")
+    assert lines[0] == f"{out / 'fl330' / 'lv.json'}: 2 aircraft, 1 left out"  # E1, on FL330
+    flat = {a.id: a for a in scn_scenario(path).scenario.aircraft}  # every level flattened, one plane
+    assert "D3" not in flat  # flattened, D3 overlaps D1, 2000 ft below it
+    for lv, acs in ids.items():
+        meta = json.loads((out / lv / "lv.scn.json").read_text())
+        assert meta["level_fl"] == int(lv[2:]) and meta["layer_fl"] == [int(lv[2:])] * 2
+        assert (meta["center_lat_deg"], meta["center_lon_deg"]) == pytest.approx((-0.1, 0.0))
+        for a in load_scenario(out / lv / "lv.json").aircraft:
+            if a.id == "D3":
+                continue
+            assert (a.x_nm, a.y_nm, a.heading_deg) == pytest.approx((flat[a.id].x_nm, flat[a.id].y_nm,
+                                                                     flat[a.id].heading_deg))
+
+
+def test_by_level_in_a_layer_skips_empty_levels_and_refuses_a_file_with_none(tmp_path, capsys):
+    """--layer with --by-level: the layer's levels (FL_LO + k 10), aircraft outside it left out; a level
+    whose aircraft nftorch cannot fly is not written and named in the warning; a file with no level to
+    fly is one error line and status 2."""
+    text = _LEVELS + "00:00:00.00>CRE F1 B744 0.1 0.1 90 FL340 0\n"  # FL340: no speed, nothing else there
+    out = tmp_path / "o"
+    assert cli.main(["import-scn", str(_write(tmp_path, text, "lv.scn")), "--out", str(out), "--by-level",
+                     "--layer", "330", "360"]) == 0
+    err = capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["fl330", "fl350"]
+    for word in ("D1 (at 37000 ft, outside the layer FL330-FL360)", "F1 (no speed",
+                 "1 flight level(s) with no aircraft nftorch can fly, not written: FL340",
+                 "C1 (at 33500 ft, more than 200 ft off every flight level (FL330, FL340, ... up to FL360))"):
+        assert word in err, word
+    none = "\n".join(["00:00:00.00>CRE A1 B744 0 0 90 33500 280", "00:00:00.00>CRE A2 B744 EHAM 90 FL330 280"]) + "\n"
+    args = ["import-scn", str(_write(tmp_path, none, "none.scn")), "--out", str(tmp_path / "n"), "--by-level"]
+    assert cli.main(args) == 2
+    one_error_line(capsys.readouterr().err, "no aircraft nftorch can fly on any flight level", "A1 (at 33500 ft",
+                   "A2 (created at 'EHAM'")
+    assert not (tmp_path / "n").exists()

@@ -65,6 +65,11 @@ are not traffic: they are listed in the metadata only. A file with no aircraft t
 Writes ``DIR/NAME.json`` (the scenario) and ``DIR/NAME.scn.json`` (where it came from: source,
 centre, plane, layer, the mapping's error bounds, each aircraft's callsign, type, level, speed as
 given, destination reason, who was left out and why, what was not mapped or ignored).
+
+By level (``--by-level``, :func:`import_scn_by_level`): one scenario per flight level present in the
+file, into ``DIR/flL/``, as ``import-adsb --by-level``: each aircraft on the level within 200 ft of its
+``CRE`` altitude (multiples of FL10, or ``FL_LO + k 10`` in ``--layer``), the levels in one plane (the
+whole file's centre), one warning for the file.
 """
 
 from __future__ import annotations
@@ -79,7 +84,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..adsb.importer import DEFAULT_HORIZON_MIN, DEFAULT_RADIUS_NM
+from ..adsb.importer import DEFAULT_HORIZON_MIN, DEFAULT_RADIUS_NM, LEVEL_STEP_FL
 from ..adsb.snapshot import LEVEL_TOLERANCE_FT
 from ..errors import ConfigError, ScenarioError
 from .mapping import (KTS_MS, BlueSkyMapping, ScnPlane, cas_to_tas_kt, mach_to_tas_kt, mapping_error_bounds,
@@ -491,6 +496,48 @@ def _straight_destination(x: float, y: float, heading_deg: float, tas_kt: float,
     return x + exit_nm * ex, y + exit_nm * ey, "workspace edge"
 
 
+def _check_options(radius_nm: float, layer: Sequence[int] | None, horizon_min: float) -> None:
+    if not (math.isfinite(radius_nm) and radius_nm > 0):
+        raise ConfigError(f"radius must be a positive number of nm, got {radius_nm}")
+    if not (math.isfinite(horizon_min) and horizon_min > 0):
+        raise ConfigError(f"horizon must be a positive number of minutes, got {horizon_min}")
+    if layer is not None and not (len(layer) == 2 and 0 <= layer[0] <= layer[1] <= 1000):
+        raise ConfigError(f"layer must be two flight levels 0 <= FL_LO <= FL_HI <= 1000, got {layer!r}")
+
+
+def _read(path: Path) -> tuple[list[int], dict[str, str], _Reader]:
+    """``(bad_lines, header, reader)``: the file read and folded into flights."""
+    commands, bad_lines, header = read_scn(path)
+    reader = _Reader()
+    reader.run(commands)
+    return bad_lines, header, reader
+
+
+def _default_center(flights: Sequence[_Flight], header: dict[str, str]) -> tuple[float, float]:
+    """The frame an ``export-scn`` header states ((0, 0)), else the middle of the file's latitude and
+    longitude ranges (start positions, routes and destinations of the aircraft not dropped)."""
+    pts = [(f.lat, f.lon) for f in flights if not f.drop] + \
+          [p for f in flights if not f.drop for p in f.route + [f.dest] if p is not None]
+    if "dpn" in header or not pts:
+        return 0.0, 0.0
+    return range_middle([p[0] for p in pts], [p[1] for p in pts])
+
+
+def _notes(left_out: Sequence[str], unmapped: dict[str, list[str]], bad_lines: Sequence[int]) -> list[str]:
+    """The parts of a file's warning: aircraft left out, commands not mapped, lines skipped."""
+    notes = []
+    if left_out:
+        notes.append(f"{len(left_out)} aircraft left out: {'; '.join(left_out)}")
+    if unmapped:
+        notes.append("not mapped: " + "; ".join(
+            f"{why} ({len(items)}): {', '.join(items[:4])}{f', and {len(items) - 4} more' if len(items) > 4 else ''}"
+            for why, items in unmapped.items()))
+    if bad_lines:
+        notes.append(f"{len(bad_lines)} line(s) without a valid HH:MM:SS.ss> time stamp, skipped as BlueSky does: "
+                     f"{', '.join(map(str, bad_lines[:20]))}{' ...' if len(bad_lines) > 20 else ''}")
+    return notes
+
+
 def scn_scenario(path: str | Path, *, center: Sequence[float] | None = None, radius_nm: float = DEFAULT_RADIUS_NM,
                  layer: Sequence[int] | None = None, horizon_min: float = DEFAULT_HORIZON_MIN,
                  name: str | None = None) -> ScnImport:
@@ -501,27 +548,23 @@ def scn_scenario(path: str | Path, *, center: Sequence[float] | None = None, rad
     ``layer``: ``(FL_LO, FL_HI)``, None for every level; ``horizon_min``: how far ahead the
     destination of an aircraft without a route lies. NoTrafficError if no aircraft is left to fly;
     what is not mapped is in ``ScnImport.warning`` (:func:`import_scn` issues it as a :class:`ScnWarning`)."""
+    return _scn_scenario(Path(path), center=center, radius_nm=radius_nm, layer=layer, horizon_min=horizon_min,
+                         name=name)
+
+
+def _scn_scenario(path: Path, *, center: Sequence[float] | None, radius_nm: float, layer: Sequence[int] | None,
+                  horizon_min: float, name: str | None, level: int | None = None) -> ScnImport:
+    """:func:`scn_scenario`; with ``level``, the scenario of that one flight level of a by-level import
+    (``layer`` is ``(level, level)``): the aircraft of other levels are not listed as left out and no
+    flattening is noted."""
     from ..scenario import DEFAULT_SPEED_LIMITS_KT, MAX_SPEED_KT, Aircraft, Scenario
 
-    path = Path(path)
-    if not (math.isfinite(radius_nm) and radius_nm > 0):
-        raise ConfigError(f"radius must be a positive number of nm, got {radius_nm}")
-    if not (math.isfinite(horizon_min) and horizon_min > 0):
-        raise ConfigError(f"horizon must be a positive number of minutes, got {horizon_min}")
-    if layer is not None and not (len(layer) == 2 and 0 <= layer[0] <= layer[1] <= 1000):
-        raise ConfigError(f"layer must be two flight levels 0 <= FL_LO <= FL_HI <= 1000, got {layer!r}")
-    commands, bad_lines, header = read_scn(path)
-    reader = _Reader()
-    reader.run(commands)
+    _check_options(radius_nm, layer, horizon_min)
+    bad_lines, header, reader = _read(path)
     flights = list(reader.flights.values())
     mapping = BlueSkyMapping(deg_per_nm=float(header["dpn"])) if "dpn" in header else BlueSkyMapping()
     if center is None:
-        pts = [(f.lat, f.lon) for f in flights if not f.drop] + \
-              [p for f in flights if not f.drop for p in f.route + [f.dest] if p is not None]
-        if "dpn" in header or not pts:
-            center = (0.0, 0.0)
-        else:
-            center = range_middle([p[0] for p in pts], [p[1] for p in pts])
+        center = _default_center(flights, header)
     if len(center) != 2:
         raise ConfigError(f"center must be (lat, lon), got {center!r}")
     plane = ScnPlane(float(center[0]), float(center[1]), mapping)
@@ -536,6 +579,8 @@ def scn_scenario(path: str | Path, *, center: Sequence[float] | None = None, rad
             left_out.append(f"{f.callsign} ({f.drop})")
             continue
         if not _layer_ok(f.alt_ft, layer):
+            if level is not None:  # on another level: in its own scenario, or listed by the by-level import
+                continue
             left_out.append(f"{f.callsign} (at {f.alt_ft:.0f} ft, outside the layer FL{layer[0]:03d}-FL{layer[1]:03d})")
             continue
         tas = speed_tas_kt(f.speed, f.alt_ft) if f.speed[1] > 0 else 0.0
@@ -586,20 +631,13 @@ def scn_scenario(path: str | Path, *, center: Sequence[float] | None = None, rad
         info.append({"callsign": f.callsign, "type": f.actype, "created_s": f.t_s, "line": f.line,
                      "altitude_ft": f.alt_ft, "speed_as_given": {f.speed[0]: f.speed[1]}, "tas_kt": round(tas, 4),
                      "destination_reason": reason, "orig": f.orig})
-    notes = []
-    if left_out:
-        notes.append(f"{len(left_out)} aircraft left out: {'; '.join(left_out)}")
-    if reader.unmapped:
-        notes.append("not mapped: " + "; ".join(
-            f"{why} ({len(items)}): {', '.join(items[:4])}{f', and {len(items) - 4} more' if len(items) > 4 else ''}"
-            for why, items in reader.unmapped.items()))
-    if bad_lines:
-        notes.append(f"{len(bad_lines)} line(s) without a valid HH:MM:SS.ss> time stamp, skipped as BlueSky does: "
-                     f"{', '.join(map(str, bad_lines[:20]))}{' ...' if len(bad_lines) > 20 else ''}")
+    notes = _notes(left_out, reader.unmapped, bad_lines)
     if layer is None and len(levels) > 1:
         notes.append(f"{sum(levels.values())} aircraft on {len(levels)} flight levels "
                      f"({', '.join(f'FL{v:03d}' for v in sorted(levels))}) flattened into one plane: vertically "
                      "separated crossings count as conflicts (--layer FL_LO FL_HI takes one layer)")
+    if not aircraft and level is not None:  # the by-level import lists the level as skipped, and why
+        return ScnImport(None, {"level_fl": level, "left_out": left_out, "not_mapped": reader.unmapped}, None)
     if not aircraft:
         raise NoTrafficError(f"{path}: no aircraft nftorch can fly ({len(flights)} created): {' -- '.join(notes)}"
                              if notes else f"{path}: no aircraft nftorch can fly (no CRE)")
@@ -616,6 +654,7 @@ def scn_scenario(path: str | Path, *, center: Sequence[float] | None = None, rad
         "source": str(path), "name": label, "center_lat_deg": plane.lat_deg, "center_lon_deg": plane.lon_deg,
         "deg_per_nm": mapping.deg_per_nm, "frame": "export-scn header" if "dpn" in header else "centred",
         "workspace_radius_nm": float(radius_nm), "layer_fl": None if layer is None else list(layer),
+        "level_fl": level,
         "horizon_min": horizon_min, "speed_limits_kt": list(limits),
         "bluesky_to_planar_distance_ratio": [lo, hi], "extent_nm": extent,
         "aircraft": info, "left_out": left_out, "not_mapped": reader.unmapped,
@@ -632,12 +671,96 @@ def import_scn(path: str | Path, out: str | Path, **options) -> ScnImport:
     result = scn_scenario(path, **options)
     if result.warning:
         warnings.warn(result.warning, ScnWarning, stacklevel=2)
+    return _write(result, out)
+
+
+def _write(result: ScnImport, out: str | Path) -> ScnImport:
+    from ..io import atomic_write_text, dumps_strict
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     name = result.scenario.name
     result.paths["scenario"] = result.scenario.save(out / f"{name}.json")
     result.paths["metadata"] = atomic_write_text(out / f"{name}.scn.json", dumps_strict(result.metadata))
     return result
+
+
+def flight_level(alt_ft: float, base_fl: int = 0, step_fl: int = LEVEL_STEP_FL) -> int | None:
+    """The flight level ``base_fl + k step_fl`` within 200 ft of ``alt_ft`` (``import-adsb --by-level``'s
+    levels and tolerance), None if it is further than that from every one."""
+    level = base_fl + step_fl * round((alt_ft / 100.0 - base_fl) / step_fl)
+    return level if abs(alt_ft - 100.0 * level) <= LEVEL_TOLERANCE_FT else None
+
+
+def import_scn_by_level(path: str | Path, out: str | Path, *, layer: Sequence[int] | None = None,
+                        step_fl: int = LEVEL_STEP_FL, center: Sequence[float] | None = None,
+                        radius_nm: float = DEFAULT_RADIUS_NM, horizon_min: float = DEFAULT_HORIZON_MIN,
+                        name: str | None = None) -> dict[int, ScnImport]:
+    """:func:`import_scn` one flight level at a time: every level present in the file, each into
+    ``out/flL/`` (``NAME.json``, ``NAME.scn.json``), as ``import-adsb --by-level`` writes them.
+
+    An aircraft's level is that of its ``CRE`` altitude (the level the import flies it at; an ``ALT`` at
+    its creation more than 200 ft off it is a vertical manoeuvre, not mapped, as in the flattened
+    import): the level ``L`` within 200 ft of it, ``L`` a multiple of ``step_fl`` (10: the 1000 ft
+    cruise levels), or, with ``layer`` ``(FL_LO, FL_HI)``, one of ``FL_LO, FL_LO + step_fl, ..., FL_HI``
+    (import-adsb's levels of a layer), aircraft outside the layer left out. An aircraft further than
+    200 ft from every level is left out. The levels share the centre (``center``, else the whole
+    file's, as :func:`scn_scenario` chooses it) and so the plane. What no level's scenario holds is one
+    :class:`ScnWarning` for the file (aircraft left out on each level and between levels, commands not
+    mapped, levels where nothing is left to fly, which are not written); NoTrafficError if no level has
+    an aircraft to fly. Returns the written imports by level."""
+    path = Path(path)
+    _check_options(radius_nm, layer, horizon_min)
+    if isinstance(step_fl, bool) or not isinstance(step_fl, int) or step_fl <= 0:
+        raise ConfigError(f"step_fl must be a positive whole number of flight levels, got {step_fl!r}")
+    bad_lines, header, reader = _read(path)
+    flights = list(reader.flights.values())
+    if center is None:
+        center = _default_center(flights, header)
+    base = 0 if layer is None else int(layer[0])
+    grid = f"multiples of FL{step_fl}" if layer is None else \
+        f"FL{base:03d}, FL{base + step_fl:03d}, ... up to FL{int(layer[1]):03d}"
+    levels: dict[int, int] = Counter()
+    left_out: list[str] = []
+    for f in flights:
+        if f.drop:
+            continue  # listed by every level's import
+        level = flight_level(f.alt_ft, base, step_fl)
+        if not _layer_ok(f.alt_ft, layer):
+            left_out.append(f"{f.callsign} (at {f.alt_ft:.0f} ft, outside the layer FL{layer[0]:03d}-FL{layer[1]:03d})")
+        elif level is None or (layer is not None and level > layer[1]):
+            left_out.append(f"{f.callsign} (at {f.alt_ft:.0f} ft, more than {LEVEL_TOLERANCE_FT:.0f} ft off every "
+                            f"flight level ({grid}))")
+        else:
+            levels[level] += 1
+    found: dict[int, ScnImport] = {}
+    unmapped: dict[str, list[str]] = {}
+    skipped = []
+    for level in sorted(levels):
+        res = _scn_scenario(path, center=center, radius_nm=radius_nm, layer=(level, level), horizon_min=horizon_min,
+                            name=name, level=level)
+        left_out.extend(w for w in res.metadata["left_out"] if w not in left_out)
+        for why, items in res.metadata["not_mapped"].items():
+            have = unmapped.setdefault(why, [])
+            have.extend(i for i in items if i not in have)
+        if res.scenario is None:
+            skipped.append(f"FL{level:03d}")
+        else:
+            found[level] = res
+    if not levels:  # nothing on any level: each dropped aircraft's reason, from the flattened reading
+        left_out = [f"{f.callsign} ({f.drop})" for f in flights if f.drop] + left_out
+        unmapped = reader.unmapped
+    notes = _notes(left_out, unmapped, bad_lines)
+    if skipped:
+        notes.append(f"{len(skipped)} flight level(s) with no aircraft nftorch can fly, not written: {', '.join(skipped)}")
+    if not found:
+        raise NoTrafficError(f"{path}: no aircraft nftorch can fly on any flight level ({len(flights)} created): "
+                             f"{' -- '.join(notes)}" if notes else f"{path}: no aircraft nftorch can fly (no CRE)")
+    if notes:
+        warnings.warn(f"{path.name}: {' -- '.join(notes)}", ScnWarning, stacklevel=2)
+    for level, res in found.items():
+        _write(res, Path(out) / f"fl{level}")
+    return found
 
 
 # ------------------------------------------------------------------------------------ the command
@@ -653,6 +776,11 @@ def configure(p) -> None:
     p.add_argument("--layer", nargs=2, type=int, default=None, metavar=("FL_LO", "FL_HI"),
                    help="take only aircraft within 200 ft of these flight levels, both included (default: every "
                         "level, flattened into one plane)")
+    p.add_argument("--by-level", action="store_true",
+                   help="one scenario per flight level present in the file (multiples of FL10, or FL_LO, FL_LO + 10, "
+                        "..., FL_HI with --layer; each aircraft within 200 ft of its level, by its CRE altitude) into "
+                        "DIR/flL/, as import-adsb --by-level: aircraft on different levels are vertically separated, "
+                        "which the planar model cannot see (without it every level is one plane)")
     p.add_argument("--horizon", type=float, default=DEFAULT_HORIZON_MIN, metavar="MIN",
                    help="destination of an aircraft without a route: straight ahead this many minutes later, or "
                         "where it would leave the workspace (default 30)")
@@ -661,18 +789,28 @@ def configure(p) -> None:
 
 def run(args) -> int:
     """Run ``import-scn`` on parsed ``args``: the warning and a summary line; errors raise (nftorch.cli)."""
+    options = dict(center=args.center, radius_nm=args.radius, layer=None if args.layer is None else tuple(args.layer),
+                   horizon_min=args.horizon, name=args.name)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ScnWarning)
-        result = import_scn(args.source, args.out, center=args.center, radius_nm=args.radius,
-                            layer=None if args.layer is None else tuple(args.layer), horizon_min=args.horizon,
-                            name=args.name)
+        if args.by_level:
+            by_level = import_scn_by_level(args.source, args.out, **options)
+            results = [by_level[level] for level in sorted(by_level)]
+        else:
+            results = [import_scn(args.source, args.out, **options)]
     for w in caught:
         if issubclass(w.category, ScnWarning):
             print(f"nftorch: warning: {' '.join(str(w.message).split())}", file=sys.stderr)
         else:
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)
-    sc, path = result.scenario, result.paths["scenario"]
-    print(f"{path}: {sc.n_aircraft} aircraft"
-          + (f", {len(result.metadata['left_out'])} left out" if result.metadata["left_out"] else "")
-          + f"; run it with: nftorch run --scenario {path} --out runs/{sc.name}")
+    for result in results:
+        sc, path = result.scenario, result.paths["scenario"]
+        print(f"{path}: {sc.n_aircraft} aircraft"
+              + (f", {len(result.metadata['left_out'])} left out" if result.metadata["left_out"] else "")
+              + ("" if args.by_level else f"; run it with: nftorch run --scenario {path} --out runs/{sc.name}"))
+    if args.by_level:
+        first = results[0].paths["scenario"]
+        print(f"{len(results)} scenario(s) on {len(results)} flight level(s) "
+              f"({', '.join(f'FL{v:03d}' for v in sorted(by_level))}); run one with: nftorch run --scenario {first} "
+              f"--out runs/{first.parent.name}-{first.stem}")
     return 0
