@@ -119,7 +119,8 @@ def test_reso_nftorch_in_bluesky_flies_what_nftorch_alone_predicts(tmp_path):
 
 def test_detached_python_selects_nftorch_by_importing_it(tmp_path):
     """The other discovery path: ``bs.init(mode="sim", detached=True)``, ``import nftorch.bsky.reso``,
-    ``RESO NFTORCH``; the aircraft with a route is then flown by nftorch from the first ASAS interval."""
+    ``RESO NFTORCH``; the aircraft with a route is then flown by nftorch from the first ASAS interval, in
+    the plane centred where BlueSky's settings ``nftorch_center_lat``/``_lon`` say (both, or neither)."""
     code = f"""
 import contextlib, io
 import bluesky as bs
@@ -127,6 +128,12 @@ with contextlib.redirect_stdout(io.StringIO()):
     bs.init(mode="sim", detached=True, workdir={str(nbs.default_workdir())!r})
 import nftorch.bsky.reso
 from bluesky.traffic.asas import ConflictResolution
+bs.settings.nftorch_center_lat = 0.25
+try:
+    nftorch.bsky.reso.settings_center()
+except Exception as e:
+    print(type(e).__name__, "both" in str(e))
+bs.settings.nftorch_center_lon = 0.0
 bs.stack.stack("PERF OPENAP")
 bs.stack.stack("RESO NFTORCH")
 bs.stack.stack("CRE A1 A321 0 -0.5 90 FL330 280")
@@ -137,11 +144,12 @@ for _ in range(40):
     bs.sim.step()
 cr = bs.traf.cr
 print(ConflictResolution.selected().__name__, cr.controller.plans, list(map(bool, cr.active)))
+print(cr.controller.log[0]["center"])
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                          cwd=tmp_path, env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
     assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.strip().splitlines()[-1] == "NFTORCH 1 [True, False]"
+    assert out.stdout.strip().splitlines()[-3:] == ["ConfigError True", "NFTORCH 1 [True, False]", "[0.25, 0.0]"]
 
 
 @pytest.mark.slow
