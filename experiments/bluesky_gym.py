@@ -51,6 +51,8 @@ class Args:
     """comma-separated policies (nftorch, mvp, straight)"""
     out: str = "experiments/results/bluesky_gym"
     """output directory"""
+    tuned: str = ""
+    """the seeds the adapter's choices were tuned on (written into table.md)"""
     quick: bool = False
     """tiny budget for the smoke test: 2 episodes (explicit options win)"""
 
@@ -139,14 +141,14 @@ def main() -> int:
                 with open(out / "episodes.jsonl", "a", encoding="utf-8") as f:  # the run so far, episode by episode
                     f.write(json.dumps({"env": env_id, "policy": name, **eps[-1]}) + "\n")
             load.append(os.getloadavg()[0])
-            text = write(out, results, seeds, load)  # after each policy: a long run keeps what it has done
+            text = write(out, results, seeds, load, args.tuned)  # after each policy: a long run keeps what it has done
         env.close()
     print(text)
     print(json.dumps({"out": str(out)}))
     return 0
 
 
-def write(out: Path, results: dict, seeds: list[int], load: list[float]) -> str:
+def write(out: Path, results: dict, seeds: list[int], load: list[float], tuned: str = "") -> str:
     """table.md, results.json and bluesky_gym.png of the environments done so far; returns the table."""
     from nftorch.bsky import gym as ngym
 
@@ -165,7 +167,9 @@ def write(out: Path, results: dict, seeds: list[int], load: list[float]) -> str:
             "versions": {k: version(k) for k in ("bluesky-gym", "bluesky-simulator", "gymnasium", "numpy", "torch")},
             "python": platform.python_version(), "load_1min": [round(x, 2) for x in load],
             "windfield_patch": "nftorch.bsky.gym.patch_windfield (BlueSky 1.1.1 under numpy >= 2.3)",
-            "other_radius_nm": ngym.OTHER_RADIUS_NM}
+            "other_radius_nm": ngym.OTHER_RADIUS_NM, "separation_buffer_nm": ngym.SEPARATION_BUFFER_NM,
+            "gym_law": ngym.GYM_LAW, "plan_period_min": ngym.GYM_PLAN_PERIOD_MIN, "reduced_replan_s": ngym.REDUCED_REPLAN_S,
+            "tuned_on": tuned}
     write_result_json(out / "results.json", {"meta": meta, "summary": summary, "nftorch_vs": vs, "episodes": results})
 
     headers = ["environment", "policy", "episodes", "reward mean (sd)", "intrusions / episode",
@@ -183,7 +187,9 @@ def write(out: Path, results: dict, seeds: list[int], load: list[float]) -> str:
             f"`{meta['command']}` at `{commit[:7]}`; seeds {seeds[0]}-{seeds[-1]} (the same episodes for every policy); "
             f"bluesky-gym {meta['versions']['bluesky-gym']}, bluesky-simulator {meta['versions']['bluesky-simulator']}, "
             f"numpy {meta['versions']['numpy']} (BlueSky's wind field patched: docs/bluesky.md, \"BlueSky-Gym\"). "
-            f"Load (1 min) {min(load):.1f}-{max(load):.1f}.\n\n"
+            f"Load (1 min) {min(load):.1f}-{max(load):.1f}. nftorch: law {ngym.GYM_LAW}, planning buffer "
+            f"{ngym.SEPARATION_BUFFER_NM} nm, T = {ngym.GYM_PLAN_PERIOD_MIN} min."
+            + (f" Tuned on: {tuned}." if tuned else "") + "\n\n"
             + markdown_table(headers, rows, ["", "", "right", "right", "right", "right", "right", "right", "right", "right"])
             + "\n\nIntrusions: the environments' count, intruder-steps within 5 nm of the agent. Drift: heading minus the "
               "bearing to the waypoint. Closest: the agent's closest approach at the ends of the actions (where the environments count intrusions).\n\n"

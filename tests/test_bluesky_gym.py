@@ -49,8 +49,10 @@ def test_the_picture_is_the_agent_cooperative_to_its_waypoint_and_the_others_not
     assert pic.cooperative.tolist() == [True, False, False]
     assert np.isnan(pic.dest_x_nm[1:]).all() and np.isnan(pic.dest_y_nm[1:]).all()
     assert (pic.dest_x_nm[0], pic.dest_y_nm[0]) == pytest.approx(plane.xy_nm(52.0, 4.8))
-    # the environments' 5 nm between the agent and any other aircraft is the pair's r_i + r_j
-    assert pic.radius_nm[0] + pic.radius_nm[1:] == pytest.approx([ngym.INTRUSION_NM] * 2)
+    # the environments' 5 nm between the agent and any other aircraft, and the planning buffer, are the
+    # pair's r_i + r_j
+    assert pic.radius_nm[0] + pic.radius_nm[1:] == pytest.approx([ngym.INTRUSION_NM + ngym.SEPARATION_BUFFER_NM] * 2)
+    assert ngym.SEPARATION_BUFFER_NM > 0
     # distances in the plane are BlueSky's (the sphere's) to well under 1 %, east-west as north-south
     for j, where in ((1, east), (2, north)):
         d = math.hypot(pic.x_nm[j] - pic.x_nm[0], pic.y_nm[j] - pic.y_nm[0])
@@ -142,3 +144,67 @@ print(json.dumps({"ids": pic.ids, "coop": pic.cooperative.tolist(), "dest": [pic
     assert r["dest"][0] == pytest.approx(0.0, abs=0.01) and 100 / 1.852 - 1 < r["dest"][1] < 150 / 1.852 + 1  # due north
     assert r["mvp"] is not None and abs(ngym.wrap180(r["mvp"][0] - r["hdg"])) > 1.0
     assert r["plans"] == 1 and r["nf"] is not None
+
+
+def test_in_bluesky_nftorchs_heading_command_does_not_zig_zag_from_one_5_s_action_to_the_next():
+    """SectorCREnv-v0 seed 4: the agent starts 6.6 nm from an aircraft on a near-parallel track. With the
+    on-board MVP backup (``dnf-mvp``) in the loop the heading step alternated sign at almost every 5 s action
+    (the escape and the resume test switching each other on and off: 17 reversals of about 8 deg in the
+    first 24 actions with the agent's zone at 5 nm, 4 with the planning buffer); the gym's vehicle
+    (:data:`~nftorch.bsky.gym.GYM_LAW`, no backup) turns smoothly (1 reversal, its first manoeuvre)."""
+    code = r"""
+import json, numpy as np, torch
+torch.set_num_threads(1)
+from nftorch.bsky import gym as g
+env = g.make_env("SectorCREnv-v0")
+g.reset(env, 4)
+pol = g.NftorchPolicy(); pol.reset(env, 4)
+a = []
+for _ in range(24):
+    x = pol.act(env)
+    a.append(float(x[0]))
+    env.step(x)
+print(json.dumps(a))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=400, cwd=REPO)
+    assert out.returncode == 0, out.stderr[-3000:]
+    a = json.loads(out.stdout.strip().splitlines()[-1])
+    turns = [v for v in a if abs(v) > 0.05]  # heading steps above 1.1 deg
+    reversals = sum(1 for p, q in zip(turns, turns[1:]) if p * q < 0)
+    assert reversals <= 2, a
+
+
+def _policy(follow_zone=True):
+    """An NftorchPolicy for the sector environment set up without BlueSky (what ``reset`` sets)."""
+    pol = ngym.NftorchPolicy(follow_zone=follow_zone)
+    pol.spec = ngym.SPECS["SectorCREnv-v0"]
+    pol.target, pol.filed_kt, pol.t_s = (52.0, 4.8), 296.0, 0.0
+    pol.plane = ScnPlane(*CENTRE)
+    pol.controller = NftorchController(ngym.gym_config(0), workspace_radius_nm=300.0, mapping=pol.plane.mapping)
+    pol.uncontrolled = pol.reduced_plans = pol.zone_follows = 0
+    pol._reduced, pol._replan_at = False, 0.0
+    return pol
+
+
+def test_inside_an_intrusion_the_plan_in_force_is_flown_with_the_zone_that_fits_now():
+    """The agent starts 3 nm from another aircraft: nftorch plans with the zone reduced to what fits; 5 s
+    later the other aircraft is 3.6 nm away and the same plan (same goals, no new plan step) is flown with
+    the zone grown to what fits then, so the field keeps pushing the agent out of the intrusion instead of
+    holding it outside the zone of the plan's moment."""
+    north = 3.0 / 60.0
+    pol = _policy()
+    assert pol.command(state([(CENTRE[0] + north, CENTRE[1], 0.0)]), 5.0) is not None
+    step = pol.controller._step
+    assert step.scenario.aircraft[0].radius_nm == pytest.approx(ngym.agent_radius_nm([3.0]), abs=0.02)
+    assert step.scenario.aircraft[0].radius_nm < 3.0
+    pol.t_s = 5.0
+    pol.command(state([(CENTRE[0] + 3.6 / 60.0, CENTRE[1], 0.0)]), 5.0)
+    now = pol.controller._step
+    assert pol.controller.plans == 1 and now.goals is step.goals
+    assert now.scenario.aircraft[0].radius_nm == pytest.approx(ngym.agent_radius_nm([3.6]), abs=0.02)
+    # without following, the plan's zone stays the one it was made with
+    fixed = _policy(follow_zone=False)
+    fixed.command(state([(CENTRE[0] + north, CENTRE[1], 0.0)]), 5.0)
+    fixed.t_s = 5.0
+    fixed.command(state([(CENTRE[0] + 3.6 / 60.0, CENTRE[1], 0.0)]), 5.0)
+    assert fixed.controller._step.scenario.aircraft[0].radius_nm == pytest.approx(ngym.agent_radius_nm([3.0]), abs=0.02)

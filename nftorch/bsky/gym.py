@@ -32,8 +32,9 @@ The centre is fixed for the episode: the sector environment's ``CENTER``, the ag
 horizontal one. The agent is the one cooperative aircraft (its destination the waypoint, its filed
 speed its TAS at the start); every other aircraft is ``cooperative: false`` (predicted at constant
 velocity, never commanded). The environments count an intrusion at 5 nm between the agent and an
-intruder and never between two intruders, so the 5 nm is given to the agent's pairs as ``r_agent +
-r_other``: the agent gets ``5 - OTHER_RADIUS_NM`` and the others :data:`OTHER_RADIUS_NM`, so that
+intruder and never between two intruders, so the 5 nm and a planning buffer
+(:data:`SEPARATION_BUFFER_NM`, 0.5 nm) are given to the agent's pairs as ``r_agent + r_other``: the agent
+gets ``5 + SEPARATION_BUFFER_NM - OTHER_RADIUS_NM`` and the others :data:`OTHER_RADIUS_NM`, so that
 intruders passing close to each other (common at the sector's density) are not protected discs
 overlapping at a plan step, which nftorch's scenarios refuse. Two other aircraft within ``2
 OTHER_RADIUS_NM`` of each other: the one farther from the agent is left out of that picture.
@@ -45,13 +46,20 @@ clipped to ``[-1, 1]``: a command beyond one action's reach is approached over s
 
 **The policies** (:class:`NftorchPolicy`, :class:`MvpPolicy`, :class:`StraightPolicy`):
 
-* nftorch: :class:`~nftorch.bsky.plugin.NftorchController` (``RESO NFTORCH``'s controller) plans with
+* nftorch: :class:`~nftorch.bsky.plugin.NftorchController` (``RESO NFTORCH``'s controller, planner
+  :func:`gym_config`: ``MPCConfig()`` with the on-board law :data:`GYM_LAW`, the saturated dipolar law
+  without the default vehicle's MVP backup, whose escape and resume test switch each other on and off at
+  the 6 s substep beside an aircraft on a near-parallel track: held for the 5 s actions, a heading command
+  alternating about 8 deg action to action) plans with
   the ground MPC every ``T`` and whenever an aircraft it has not planned with appears, and its on-board
   loop is rolled out from BlueSky's state over the action's interval; the command is the loop's track and
   speed at the interval's end (the plugin's command is the law's rate held for one ASAS interval, ``h <=
   dt``; an action lasts 5 s or 50 s, and for ``h > dt`` the loop is rolled ``ceil(h / dt)`` substeps).
   In the horizontal environment, which has no speed action, the speed envelope is the agent's TAS
-  +- 0.5 kt: nftorch plans heading only.
+  +- 0.5 kt: nftorch plans heading only. Inside an intrusion the agent's zone is what fits
+  (:func:`agent_radius_nm`); nftorch plans with it every :data:`REDUCED_REPLAN_S`, and between plans the
+  plan in force is flown with the zone that fits at each action (its on-board loop rebuilt, same goals:
+  ``NftorchPolicy._follow_zone``), so that the zone's edge stays at the intruder as the distance opens.
 * MVP: BlueSky's own ``StateBased.detect`` (look-ahead ``asas_dtlookahead``, 5 nm, BlueSky's ``hpz``)
   and ``MVP.MVP`` (the resolution of one pair, margin ``asas_marh``) computed for the agent against
   every other aircraft, summed as ``MVP.resolve`` sums them, capped to the performance limits; heading
@@ -87,6 +95,18 @@ AGENT = "KL001"
 INTRUSION_NM = 5.0
 #: the protected radius given to the other aircraft (the agent's is ``INTRUSION_NM`` minus it)
 OTHER_RADIUS_NM = 0.05
+#: the gym vehicle's on-board law: the saturated dipolar law, without the on-board MVP backup of the default
+#: vehicle (``dnf-mvp``). Beside an aircraft on a near-parallel track the backup's escape and its resume test
+#: switch each other on and off from one 6 s substep to the next; held for the environment's 5 s actions
+#: that is a heading command alternating about 8 deg from action to action (the module docstring)
+GYM_LAW = "dnf-saturated"
+#: the gym's plan period T (min): the others fly straight, so nftorch's prediction of them is exact and a
+#: plan goes stale only through the agent's own flight (BlueSky's against nftorch's vehicle)
+GYM_PLAN_PERIOD_MIN = 3.0
+#: the separation the agent plans for beyond the environments' 5 nm (nm): its zone is ``INTRUSION_NM +
+#: SEPARATION_BUFFER_NM - OTHER_RADIUS_NM``, so that the difference between nftorch's prediction (6 s substeps,
+#: its vehicle) and BlueSky's flight does not turn a plan that keeps 5 nm into an intrusion
+SEPARATION_BUFFER_NM = 0.5
 #: while the agent's zone is reduced (:func:`agent_radius_nm`), nftorch plans again this often (s), and at
 #: once when the full zone fits again
 REDUCED_REPLAN_S = 30.0
@@ -108,6 +128,15 @@ SPECS = {
     "SectorCREnv-v0": EnvSpec("SectorCREnv-v0", 22.5, 20.0 / 3.0, 5 * 1.0),
     "HorizontalCREnv-v0": EnvSpec("HorizontalCREnv-v0", 45.0, None, 10 * 5.0),
 }
+
+
+def gym_config(seed: int = 0):
+    """The planner the nftorch policy uses by default: ``MPCConfig()`` with the vehicle's law :data:`GYM_LAW`,
+    the plan period :data:`GYM_PLAN_PERIOD_MIN` and ``seed``."""
+    from ..planner import MPCConfig
+
+    c = MPCConfig()
+    return replace(c, seed=int(seed), sampling_time_min=GYM_PLAN_PERIOD_MIN, model=replace(c.model, law=GYM_LAW))
 
 
 # ------------------------------------------------------------------------------ the environment
@@ -267,13 +296,19 @@ def picture(state: AgentState, plane: ScnPlane, *, speed_hold: bool = False) -> 
                           np.full(m, state.accel_kt_s))
 
 
+def full_radius_nm() -> float:
+    """The agent's protected radius outside an intrusion: ``INTRUSION_NM + SEPARATION_BUFFER_NM -
+    OTHER_RADIUS_NM``."""
+    return INTRUSION_NM + SEPARATION_BUFFER_NM - OTHER_RADIUS_NM
+
+
 def agent_radius_nm(distances_nm) -> float:
     """The agent's protected radius: ``INTRUSION_NM - OTHER_RADIUS_NM``, or, inside an intrusion (another
     aircraft nearer than that), what fits: the nearest distance minus ``OTHER_RADIUS_NM`` and a 0.05 nm
     margin (at least 0.05 nm). nftorch refuses a scenario with overlapping protected discs, and the
     environments start aircraft anywhere, 5 nm apart or not: the reduced zone lets nftorch plan out of the
     intrusion (its field repels most strongly at the edge of the zone) instead of not planning at all."""
-    full = INTRUSION_NM - OTHER_RADIUS_NM
+    full = full_radius_nm()
     d = np.asarray(distances_nm, dtype=float)
     if d.size == 0:
         return full
@@ -350,25 +385,26 @@ class NftorchPolicy(_TargetPolicy):
 
     name = "nftorch"
 
-    def __init__(self, config: Any = None):
+    def __init__(self, config: Any = None, *, follow_zone: bool = True):
         self.config = config
+        self.follow_zone = follow_zone
 
     def reset(self, env, seed: int) -> None:
-        from ..planner import MPCConfig
-
         super().reset(env, seed)
         self.plane = plane_for(env)
-        self.controller = NftorchController(replace(self.config or MPCConfig(), seed=int(seed)),
+        config = gym_config(seed) if self.config is None else replace(self.config, seed=int(seed))
+        self.controller = NftorchController(config,
                                             workspace_radius_nm=300.0, mapping=self.plane.mapping)
         self.uncontrolled = 0
         self.reduced_plans = 0
+        self.zone_follows = 0
         self._reduced = False
         self._replan_at = 0.0
 
     def command(self, state: AgentState, h_s: float) -> tuple[float, float] | None:
         """(true track deg, TAS kt) for the agent over the next ``h_s`` seconds, or None (no plan)."""
         pic = picture(state, self.plane, speed_hold=self.spec.d_cas_ms is None)
-        reduced = pic.radius_nm[0] < INTRUSION_NM - OTHER_RADIUS_NM - 1e-9
+        reduced = pic.radius_nm[0] < full_radius_nm() - 1e-9
         ctrl = self.controller
         step = ctrl._step
         forced = None
@@ -376,11 +412,14 @@ class NftorchPolicy(_TargetPolicy):
             # the full zone fits again after a plan with it reduced, or the agent is inside an intrusion:
             # plan now (the plan in force made due)
             forced = ctrl._step = replace(step, t_s=self.t_s - ctrl.config.sampling_time_min * 60.0)
+        if self.follow_zone and forced is None and step is not None:
+            self._follow_zone(pic)
+        plans = ctrl.plans
         cmd = ctrl.update(self.t_s, pic, h_s)
         if forced is not None and ctrl._step is forced:  # refused: the plan in force goes on as it was
             ctrl._step = step
             cmd = ctrl.update(self.t_s, pic, h_s)
-        if ctrl._step is not step and ctrl._step is not forced:  # a new plan
+        if ctrl.plans != plans:  # a new plan
             self._reduced = reduced
             self.reduced_plans += int(reduced)
             if reduced:
@@ -393,6 +432,29 @@ class NftorchPolicy(_TargetPolicy):
         if h_s > dt_s + 1e-9:
             trk_plane, tas = self._rolled(pic, h_s, dt_s)
         return true_compass_deg(self.plane, float(state.lat[0]), float(state.lon[0]), trk_plane), tas
+
+    def _follow_zone(self, pic: TrafficPicture) -> None:
+        """The plan in force flown with the agent's zone of this picture: its on-board loop rebuilt (same
+        goals) when the zone differs from the one it was planned with, so that inside an intrusion the zone's
+        edge stays at the nearest intruder as the distance changes and the field keeps pushing the agent out."""
+        import torch
+
+        from ..rollout import fallback_flight, hold_speed
+
+        ctrl = self.controller
+        step = ctrl._step
+        if AGENT in ctrl._arrived or ctrl._planner is None or list(pic.ids) != step.ids:
+            return
+        k = step.ids.index(AGENT)
+        if abs(step.scenario.aircraft[k].radius_nm - float(pic.radius_nm[0])) < 1e-3:
+            return
+        seen = np.ones(len(pic.ids), dtype=bool)
+        scenario = ctrl.scenario(pic, seen, pic.cooperative.copy())
+        plant = ctrl._planner.closed_loop(scenario, torch.float64)
+        info = step.info
+        flown = hold_speed(plant, True) if info.speed_hold else fallback_flight(plant, info.plain_field)
+        ctrl._step = replace(step, scenario=scenario, flown=flown)
+        self.zone_follows += 1
 
     def _rolled(self, pic: TrafficPicture, h_s: float, dt_s: float) -> tuple[float, float]:
         """The on-board loop of the plan in force rolled ``ceil(h / dt)`` substeps from the picture (as
@@ -437,7 +499,8 @@ class NftorchPolicy(_TargetPolicy):
     def stats(self) -> dict:
         c = self.controller
         return {"plans": c.plans, "refused": len(c.refused), "fallback": sum(e["fallback"] for e in c.log),
-                "uncontrolled_steps": self.uncontrolled, "reduced_zone_plans": self.reduced_plans}
+                "uncontrolled_steps": self.uncontrolled, "reduced_zone_plans": self.reduced_plans,
+                "zone_follows": self.zone_follows, "plan_s": round(sum(e["plan_time_s"] for e in c.log), 1)}
 
 
 @dataclass
