@@ -803,9 +803,11 @@ def plot_frontier(rows_by: dict[str, list[dict]], path: Path) -> None:
     savefig_atomic(fig, path)
 
 
-def plot_dense(rows_by: dict[str, list[dict]], path: Path) -> None:
-    """The density family (or the super conflicts) against N: encounters with a loss of separation and mean
-    extra path, per resolver (traffic-N, ring-N and super-N: a line each over N)."""
+def plot_dense(rows_by: dict[str, list[dict]], path: Path, share: bool = False) -> None:
+    """The density family (or the super conflicts) against N: encounters with a loss of separation (their
+    share of the resolver's encounters with ``share``: when resolvers fly different numbers, as nftorch's
+    planner seeds on super-N) and mean extra path, per resolver (traffic-N, ring-N and super-N: a line each
+    over N)."""
     from nftorch.io import savefig_atomic
 
     from matplotlib.ticker import MaxNLocator
@@ -822,18 +824,22 @@ def plot_dense(rows_by: dict[str, list[dict]], path: Path) -> None:
             stats = [aggregate([r for r in rows if dense_group(r["encounter"]) == g]) for g in groups]
             sizes = [g[1] for g in groups]
             label = f"{planner}: {GROUP_KINDS[kind]}-N"
-            ax1.plot([n + shift for n in sizes], [a["los_encounters"] for a in stats], color=color, label=label,
-                     **style)
+            lost = [a["los_encounters"] / a["encounters"] if share else a["los_encounters"] for a in stats]
+            ax1.plot([n + shift for n in sizes], lost, color=color, label=label, **style)
             ax2.plot(sizes, [100 * a["extra_mean"] for a in stats], color=color, label=label, **style)
-    ax1.set_ylabel("encounters with a loss of separation")
-    ax1.yaxis.set_major_locator(MaxNLocator(integer=True))
-    ax1.set_ylim(-0.5, max(1.0, ax1.get_ylim()[1]) + 0.5)
+    if share:
+        ax1.set_ylabel("share of the encounters with a loss of separation")
+        ax1.set_ylim(-0.05, 1.05)
+    else:
+        ax1.set_ylabel("encounters with a loss of separation")
+        ax1.yaxis.set_major_locator(MaxNLocator(integer=True))
+        ax1.set_ylim(-0.5, max(1.0, ax1.get_ylim()[1]) + 0.5)
     ax2.set_ylabel("mean extra path over encounters (%)")
     for ax in (ax1, ax2):
         ax.set_xlabel("aircraft N")
         ax.grid(alpha=0.3)
-    if ax1.get_legend_handles_labels()[0]:
-        ax1.legend(fontsize=7, loc="upper left")
+    if ax1.get_legend_handles_labels()[0]:  # with shares, in the extra path panel, whose upper left is free
+        (ax2 if share else ax1).legend(*ax1.get_legend_handles_labels(), fontsize=7, loc="upper left")
     savefig_atomic(fig, path)
 
 
@@ -1108,7 +1114,7 @@ def main(argv=None) -> int:
     if has_dense:
         plot_dense(dense_by, out / "dense.png")
     if has_super:
-        plot_dense(super_by, out / "super.png")
+        plot_dense(super_by, out / "super.png", share=True)
     if has_flows:
         flows_block.plot_against_density(flows_by, out / "flows.png")
         flows_block.plot_plan_time(flows_by, out / "flows_plan_time.png")
