@@ -187,6 +187,8 @@ class Args:
     (BlueSky MVP with OpenAP: the flyable one)"""
     samples: int = 300
     """proposals per MPC step (nftorch and paper)"""
+    search_rounds: int = 6
+    """nftorch's search rounds per MPC step (the default's 6; fewer: larger rollouts, a shallower search)"""
     max_minutes: float = 240.0
     """closed-loop time cap"""
     workers: int = 2
@@ -361,7 +363,8 @@ def planner_config(planner: str, args: Args, seed: int):
     from nftorch import MPCConfig
 
     if planner == "nftorch":
-        return MPCConfig().with_options(samples=args.samples, max_minutes=args.max_minutes, seed=seed)
+        return MPCConfig().with_options(samples=args.samples, search_rounds=args.search_rounds,
+                                        max_minutes=args.max_minutes, seed=seed)
     if planner == "paper":
         return MPCConfig.paper(samples=args.samples, max_minutes=args.max_minutes, seed=seed)
     raise ValueError(planner)
@@ -1021,7 +1024,7 @@ def main(argv=None) -> int:
     md = ["# Traffic benchmark", "",
           f"Command: `{cmd}` (sizes {args.sizes}, {args.seeds_per_size} seeds per size from seed {args.first_seed}; "
           f"rings {args.rings or 'none'}; {recorded}; {dense_what}; {flows_what}; {super_what}; "
-          f"{args.samples} samples; cap {args.max_minutes:g} min). "
+          f"{args.samples} samples in {args.search_rounds} rounds; cap {args.max_minutes:g} min). "
           f"Wall time of this invocation: {time.perf_counter() - started:.0f} s on {os.cpu_count()} cores "
           f"with {args.workers} workers."
           + (f" Encounters in the first table ({covered}): {n_enc}"

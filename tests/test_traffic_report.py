@@ -481,3 +481,13 @@ def test_the_flow_targets_do_not_count_a_loss_between_two_non_cooperative_aircra
     assert bench.main(args) == 0
     target = next(line for line in (tmp_path / "table.md").read_text().splitlines() if line.startswith("- D = 5"))
     assert "0 LoS: not met (1 LoS, 1 between two non-coop. not counted)" in target
+
+
+def test_the_nftorch_rows_search_with_the_rounds_asked_for():
+    bench = load_experiment("traffic_benchmark")
+    default = bench.planner_config("nftorch", bench.Args(), 0)
+    from nftorch import MPCConfig
+
+    assert default.search == MPCConfig().search  # the default resolver unless asked otherwise
+    small = bench.planner_config("nftorch", bench.Args(samples=60, search_rounds=2), 3)
+    assert (small.search.samples, small.search.rounds, small.seed) == (60, 2, 3)
