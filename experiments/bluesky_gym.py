@@ -187,7 +187,8 @@ def write(out: Path, results: dict, seeds: list[int], load: list[float], tuned: 
             f"`{meta['command']}` at `{commit[:7]}`; seeds {seeds[0]}-{seeds[-1]} (the same episodes for every policy); "
             f"bluesky-gym {meta['versions']['bluesky-gym']}, bluesky-simulator {meta['versions']['bluesky-simulator']}, "
             f"numpy {meta['versions']['numpy']} (BlueSky's wind field patched: docs/bluesky.md, \"BlueSky-Gym\"). "
-            f"Load (1 min) {min(load):.1f}-{max(load):.1f}. nftorch: law {ngym.GYM_LAW}, planning buffer "
+            f"Load (1 min) {min(load):.1f}-{max(load):.1f}. nftorch: law "
+            f"{', '.join(f'{ngym.GYM_LAW[e]} ({e})' for e in results)}, planning buffer "
             f"{ngym.SEPARATION_BUFFER_NM} nm, T = {ngym.GYM_PLAN_PERIOD_MIN} min."
             + (f" Tuned on: {tuned}." if tuned else "") + "\n\n"
             + markdown_table(headers, rows, ["", "", "right", "right", "right", "right", "right", "right", "right", "right"])

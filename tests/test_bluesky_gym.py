@@ -151,7 +151,8 @@ def test_in_bluesky_nftorchs_heading_command_does_not_zig_zag_from_one_5_s_actio
     on-board MVP backup (``dnf-mvp``) in the loop the heading step alternated sign at almost every 5 s action
     (the escape and the resume test switching each other on and off: 17 reversals of about 8 deg in the
     first 24 actions with the agent's zone at 5 nm, 4 with the planning buffer); the gym's vehicle
-    (:data:`~nftorch.bsky.gym.GYM_LAW`, no backup) turns smoothly (1 reversal, its first manoeuvre)."""
+    (:data:`~nftorch.bsky.gym.GYM_LAW` of the sector environment, no backup) turns smoothly (1 reversal,
+    its first manoeuvre)."""
     code = r"""
 import json, numpy as np, torch
 torch.set_num_threads(1)

@@ -47,10 +47,10 @@ clipped to ``[-1, 1]``: a command beyond one action's reach is approached over s
 **The policies** (:class:`NftorchPolicy`, :class:`MvpPolicy`, :class:`StraightPolicy`):
 
 * nftorch: :class:`~nftorch.bsky.plugin.NftorchController` (``RESO NFTORCH``'s controller, planner
-  :func:`gym_config`: ``MPCConfig()`` with the on-board law :data:`GYM_LAW`, the saturated dipolar law
-  without the default vehicle's MVP backup, whose escape and resume test switch each other on and off at
-  the 6 s substep beside an aircraft on a near-parallel track: held for the 5 s actions, a heading command
-  alternating about 8 deg action to action) plans with
+  :func:`gym_config`: ``MPCConfig()`` with the on-board law :data:`GYM_LAW`; in the sector environment the
+  saturated dipolar law without the default vehicle's MVP backup, whose escape and resume test switch each
+  other on and off at the 6 s substep beside an aircraft on a near-parallel track: held for the 5 s actions,
+  a heading command alternating about 8 deg action to action) plans with
   the ground MPC every ``T`` and whenever an aircraft it has not planned with appears, and its on-board
   loop is rolled out from BlueSky's state over the action's interval; the command is the loop's track and
   speed at the interval's end (the plugin's command is the law's rate held for one ASAS interval, ``h <=
@@ -95,11 +95,14 @@ AGENT = "KL001"
 INTRUSION_NM = 5.0
 #: the protected radius given to the other aircraft (the agent's is ``INTRUSION_NM`` minus it)
 OTHER_RADIUS_NM = 0.05
-#: the gym vehicle's on-board law: the saturated dipolar law, without the on-board MVP backup of the default
-#: vehicle (``dnf-mvp``). Beside an aircraft on a near-parallel track the backup's escape and its resume test
-#: switch each other on and off from one 6 s substep to the next; held for the environment's 5 s actions
-#: that is a heading command alternating about 8 deg from action to action (the module docstring)
-GYM_LAW = "dnf-saturated"
+#: the gym vehicle's on-board law, per environment. In the sector environment, the saturated dipolar law
+#: without the on-board MVP backup of the default vehicle (``dnf-mvp``): beside an aircraft on a near-parallel
+#: track the backup's escape and its resume test switch each other on and off from one 6 s substep to the
+#: next, and held for the environment's 5 s actions that is a heading command alternating about 8 deg from
+#: action to action (the module docstring). The horizontal environment's 50 s action is read at the end of
+#: a 9-substep rollout, where the backup does not show through; it keeps the default vehicle's law
+#: (seeds 100-109, scratch: 0 intrusions with ``dnf-mvp``, 9 with ``dnf-saturated``)
+GYM_LAW = {"SectorCREnv-v0": "dnf-saturated", "HorizontalCREnv-v0": "dnf-mvp"}
 #: the gym's plan period T (min): the others fly straight, so nftorch's prediction of them is exact and a
 #: plan goes stale only through the agent's own flight (BlueSky's against nftorch's vehicle)
 GYM_PLAN_PERIOD_MIN = 3.0
@@ -130,13 +133,14 @@ SPECS = {
 }
 
 
-def gym_config(seed: int = 0):
-    """The planner the nftorch policy uses by default: ``MPCConfig()`` with the vehicle's law :data:`GYM_LAW`,
-    the plan period :data:`GYM_PLAN_PERIOD_MIN` and ``seed``."""
+def gym_config(seed: int = 0, env_id: str = "SectorCREnv-v0"):
+    """The planner the nftorch policy uses by default in ``env_id``: ``MPCConfig()`` with the vehicle's law
+    ``GYM_LAW[env_id]``, the plan period :data:`GYM_PLAN_PERIOD_MIN` and ``seed``."""
     from ..planner import MPCConfig
 
     c = MPCConfig()
-    return replace(c, seed=int(seed), sampling_time_min=GYM_PLAN_PERIOD_MIN, model=replace(c.model, law=GYM_LAW))
+    return replace(c, seed=int(seed), sampling_time_min=GYM_PLAN_PERIOD_MIN,
+                   model=replace(c.model, law=GYM_LAW[env_id]))
 
 
 # ------------------------------------------------------------------------------ the environment
@@ -392,7 +396,7 @@ class NftorchPolicy(_TargetPolicy):
     def reset(self, env, seed: int) -> None:
         super().reset(env, seed)
         self.plane = plane_for(env)
-        config = gym_config(seed) if self.config is None else replace(self.config, seed=int(seed))
+        config = gym_config(seed, self.spec.env_id) if self.config is None else replace(self.config, seed=int(seed))
         self.controller = NftorchController(config,
                                             workspace_radius_nm=300.0, mapping=self.plane.mapping)
         self.uncontrolled = 0
