@@ -307,8 +307,8 @@ def full_radius_nm() -> float:
 
 
 def agent_radius_nm(distances_nm) -> float:
-    """The agent's protected radius: ``INTRUSION_NM - OTHER_RADIUS_NM``, or, inside an intrusion (another
-    aircraft nearer than that), what fits: the nearest distance minus ``OTHER_RADIUS_NM`` and a 0.05 nm
+    """The agent's protected radius: :func:`full_radius_nm` (5 nm and the planning buffer, less
+    ``OTHER_RADIUS_NM``), or, inside an intrusion (another aircraft nearer than that), what fits: the nearest distance minus ``OTHER_RADIUS_NM`` and a 0.05 nm
     margin (at least 0.05 nm). nftorch refuses a scenario with overlapping protected discs, and the
     environments start aircraft anywhere, 5 nm apart or not: the reduced zone lets nftorch plan out of the
     intrusion (its field repels most strongly at the edge of the zone) instead of not planning at all."""
