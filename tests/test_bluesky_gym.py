@@ -15,7 +15,6 @@ import pytest
 pytest.importorskip("bluesky_gym")
 
 from nftorch.bsky import gym as ngym  # noqa: E402
-from nftorch.bsky.mapping import math_to_compass_deg  # noqa: E402
 from nftorch.bsky.plugin import NftorchController  # noqa: E402
 from nftorch.bsky.scn_import import ScnPlane  # noqa: E402
 
@@ -101,7 +100,7 @@ def test_the_planes_compass_goes_back_to_true_north_away_from_the_centre():
     turn = plane.north_turn_deg(*where)
     assert abs(turn) > 0.3
     for compass in (0.0, 45.0, 200.0):
-        back = ngym.true_compass_deg(plane, *where, math_to_compass_deg(plane.heading_deg(*where, compass)))
+        back = plane.compass_deg(*where, plane.heading_deg(*where, compass))
         assert back == pytest.approx(compass, abs=1e-9)
 
 

@@ -83,7 +83,7 @@ from typing import Any
 
 import numpy as np
 
-from .mapping import BlueSkyMapping, math_to_compass_deg
+from .mapping import BlueSkyMapping, compass_to_math_deg, math_to_compass_deg
 from .plugin import NftorchController, TrafficPicture
 from .scn_import import ScnPlane
 
@@ -320,12 +320,6 @@ def agent_radius_nm(distances_nm) -> float:
 
 
 # ------------------------------------------------------------------------------ command -> action
-def true_compass_deg(plane: ScnPlane, lat: float, lon: float, plane_compass_deg: float) -> float:
-    """A compass direction in the plane (``math_to_compass_deg`` of an nftorch heading) -> true compass at
-    ``(lat, lon)``: the inverse of ``ScnPlane.heading_deg``, which adds the plane's north turn there."""
-    return (float(plane_compass_deg) - plane.north_turn_deg(lat, lon)) % 360.0
-
-
 def wrap180(a: float) -> float:
     return (float(a) + 180.0) % 360.0 - 180.0
 
@@ -435,7 +429,7 @@ class NftorchPolicy(_TargetPolicy):
         dt_s = step.flown.dt * 60.0
         if h_s > dt_s + 1e-9:
             trk_plane, tas = self._rolled(pic, h_s, dt_s)
-        return true_compass_deg(self.plane, float(state.lat[0]), float(state.lon[0]), trk_plane), tas
+        return self.plane.compass_deg(float(state.lat[0]), float(state.lon[0]), compass_to_math_deg(trk_plane)), tas
 
     def _follow_zone(self, pic: TrafficPicture) -> None:
         """The plan in force flown with the agent's zone of this picture: its on-board loop rebuilt (same
