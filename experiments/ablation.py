@@ -13,7 +13,7 @@ flyable vehicle with its local search, rounds and repair; ``--preset paper``: ``
     (c) sampler, same time   the sampler alone with as many proposals as (b) costs in wall time
                              (calibrated in this run on the first scenario, two timed guesses)
     (d) refine only          paper preset: one candidate (the warm start) refined, no sampling;
-        fewer + refine       default preset: ``refined_samples`` proposals (in rounds of 50) and
+        fewer + refine       default preset: ``refined_samples`` proposals (in the default's rounds) and
                              (b)'s refinement, near (a)'s plan time
     (e) learned-30 / -300    the learned proposal of ``--proposal``, 30 and ``samples`` proposals
                              (only when the checkpoint exists and was trained for the preset's
@@ -87,8 +87,8 @@ class Args:
     paper3, paper6 and n_random random encounters)"""
     seeds: str = "0,1"
     """planner seeds: every method flies every encounter with each (paired)"""
-    samples: int = 300
-    """proposals per MPC step for the sampler rows"""
+    samples: int = 0
+    """proposals per MPC step for the sampler rows (0: the preset's, default 60, paper 300)"""
     refine_steps: int = 3
     """Adam steps of the refinement rows"""
     refine_top_k: int = 0
@@ -97,8 +97,8 @@ class Args:
     """refinement learning rate in logit space (0: the preset's, default 0.1, paper 0.3)"""
     refine_when: str = "manoeuvre"
     """steps refined (always, manoeuvre, fallback; the paper preset refines always)"""
-    refined_samples: int = 150
-    """default preset, row (d): proposals per step before (b)'s refinement (rounds of 50)"""
+    refined_samples: int = 30
+    """default preset, row (d): proposals per step before (b)'s refinement (in the default's round size)"""
     n_random: int = 20
     """paper preset: seeded random encounters (3-6 aircraft) besides paper3 and paper6"""
     first_seed: int = 500
@@ -130,6 +130,7 @@ def resolved(args: Args) -> Args:
     refine = PAPER_REFINE if paper else DEFAULT_REFINE
     args = replace(args, refine_top_k=args.refine_top_k or refine["top_k"], refine_lr=args.refine_lr or refine["lr"],
                    cost=args.cost or ("distance" if paper else "detour"),
+                   samples=args.samples or (MPCConfig.paper() if paper else MPCConfig()).search.samples,
                    max_minutes=args.max_minutes or (90.0 if paper else 240.0),
                    refine_when="always" if paper else args.refine_when,
                    out=args.out or ("experiments/results/ablation" + ("" if paper else "/default")))
@@ -163,8 +164,9 @@ def base_config(args: Args, seed: int) -> MPCConfig:
 
 
 def _rounds(samples: int) -> int:
-    """The default search's rounds for ``samples`` proposals: rounds of 50 (6 for 300), at least 1."""
-    return max(1, min(samples, round(samples / 50)))
+    """The default search's rounds for ``samples`` proposals: rounds of its own size (30: 2 for 60), at least 1."""
+    search = MPCConfig().search
+    return max(1, min(samples, round(samples * search.rounds / search.samples)))
 
 
 def learned_rows(args: Args, base: MPCConfig) -> tuple[dict[str, MPCConfig], str | None]:

@@ -78,7 +78,7 @@ class Args:
     encounters: str = "traffic-12..30/6:101-102"
     """default-planner checkpoint: the fresh encounters flown (train_proposal.py's syntax)"""
     budgets: str = ""
-    """proposals per MPC step to compare (comma separated; empty: 30,300 for a default-planner
+    """proposals per MPC step to compare (comma separated; empty: 30,60,300 for a default-planner
     checkpoint, 10,30,100,300 for a paper-planner one)"""
     seeds: int = 0
     """planner seeds: per encounter (default-planner checkpoint; 0: 1) or per start state in the
@@ -87,7 +87,7 @@ class Args:
     """default-planner checkpoint: share of the local kernel in a redraw (negative: the checkpoint's)"""
     small_rounds: int = 0
     """default-planner checkpoint: search rounds of the variants below the largest budget (0: the
-    default's 6; rounds are budget, not planner: the checkpoint accepts any)"""
+    default's, 2; rounds are budget, not planner: the checkpoint accepts any)"""
     variants: str = ""
     """default-planner checkpoint: only these variants (comma separated, e.g. local-30,learned-30,local-300;
     empty: local and learned at every budget; local at the largest budget is always flown, the reference)"""
@@ -255,7 +255,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         args.out = default_out("eval_proposal", "experiments/results/proposal_default" if default
                                else "experiments/results/proposal", args.quick)
     if not args.budgets:
-        args.budgets = "30,300" if default else "10,30,100,300"
+        args.budgets = "30,60,300" if default else "10,30,100,300"
     if not args.seeds:
         args.seeds = 1 if default else 3
     return main_default(args, probe) if default else main_paper(args)

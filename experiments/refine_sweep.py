@@ -10,8 +10,8 @@ its dense and N = 20-30 encounters, ``--preset paper`` paper3, paper6 and ``n_ra
 encounters; every ``state_stride``-th step), exactly as the ablation's same-state probes. Two
 families:
 
-    sampler        ``samples`` (paper: {300, 1000, 3000, 10000}; default: {300, 600, 1200} in
-                   rounds of 50), no refinement
+    sampler        ``samples`` (paper: {300, 1000, 3000, 10000}; default: {60, 120, 240, 480} in
+                   the default's rounds of 30), no refinement
     refine s/k     the first sample count, then ``s`` Adam steps on the top ``k`` sampled plans
                    (paper: s in {1, 3, 10}, k in {1, 4, 16}, every step; default: s in {1, 3, 6},
                    k in {1, 4}, on the steps ``refine_when`` names)
@@ -47,7 +47,7 @@ from nftorch.refine import RefineConfig  # noqa: E402
 
 PRESET_GRIDS = {  # samples, refine steps, top-k, lr of each preset
     "paper": ("300,1000,3000,10000", "1,3,10", "1,4,16", 0.3),
-    "default": ("300,600,1200", "1,3,6", "1,4", 0.1),
+    "default": ("60,120,240,480", "1,3,6", "1,4", 0.1),
 }
 
 

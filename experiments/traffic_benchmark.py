@@ -185,10 +185,10 @@ class Args:
     planners: str = "straight,nftorch,paper,mvp,mvp-openap"
     """resolvers to run: straight, nftorch, paper, mvp (BlueSky MVP, no performance model), mvp-openap
     (BlueSky MVP with OpenAP: the flyable one)"""
-    samples: int = 300
-    """proposals per MPC step (nftorch and paper)"""
-    search_rounds: int = 6
-    """nftorch's search rounds per MPC step (the default's 6; fewer: larger rollouts, a shallower search)"""
+    samples: int = 0
+    """proposals per MPC step (nftorch and paper; 0: each planner's own, the default's 60 and the paper's 300)"""
+    search_rounds: int = 0
+    """nftorch's search rounds per MPC step (0: the default's 2; fewer: larger rollouts, a shallower search)"""
     max_minutes: float = 240.0
     """closed-loop time cap"""
     workers: int = 2
@@ -363,11 +363,18 @@ def planner_config(planner: str, args: Args, seed: int):
     from nftorch import MPCConfig
 
     if planner == "nftorch":
-        return MPCConfig().with_options(samples=args.samples, search_rounds=args.search_rounds,
-                                        max_minutes=args.max_minutes, seed=seed)
+        budget = {k: v for k, v in (("samples", args.samples), ("search_rounds", args.search_rounds)) if v}
+        return MPCConfig().with_options(max_minutes=args.max_minutes, seed=seed, **budget)
     if planner == "paper":
-        return MPCConfig.paper(samples=args.samples, max_minutes=args.max_minutes, seed=seed)
+        budget = {"samples": args.samples} if args.samples else {}
+        return MPCConfig.paper(max_minutes=args.max_minutes, seed=seed, **budget)
     raise ValueError(planner)
+
+
+def budget_what(args: Args) -> str:
+    """The search budget of a run, as the report's command line names it."""
+    nf, pp = planner_config("nftorch", args, 0).search, planner_config("paper", args, 0).search
+    return f"nftorch {nf.samples} samples in {nf.rounds} rounds, paper preset {pp.samples} in {pp.rounds}"
 
 
 def _mvp_runner():
@@ -1024,7 +1031,7 @@ def main(argv=None) -> int:
     md = ["# Traffic benchmark", "",
           f"Command: `{cmd}` (sizes {args.sizes}, {args.seeds_per_size} seeds per size from seed {args.first_seed}; "
           f"rings {args.rings or 'none'}; {recorded}; {dense_what}; {flows_what}; {super_what}; "
-          f"{args.samples} samples in {args.search_rounds} rounds; cap {args.max_minutes:g} min). "
+          f"{budget_what(args)}; cap {args.max_minutes:g} min). "
           f"Wall time of this invocation: {time.perf_counter() - started:.0f} s on {os.cpu_count()} cores "
           f"with {args.workers} workers."
           + (f" Encounters in the first table ({covered}): {n_enc}"

@@ -102,7 +102,11 @@ class Args:
     test_seed_start: int = 100000
     """paper preset: first seed of the held-out test scenarios"""
     samples: int = 300
-    """proposals per MPC step of the data-generating planner"""
+    """proposals per MPC step of the data-generating planner (a larger search than the default's 60, so that
+    the kernel learns from better plans than its own budget finds)"""
+    search_rounds: int = 6
+    """default preset: search rounds of the data-generating planner (6 rounds of 50: the committed checkpoint's
+    data, drawn when 300 in 6 was the default)"""
     horizon: int = 6
     """MPC horizon N the proposal is trained for"""
     cost: str = ""
@@ -200,7 +204,7 @@ def planner_config(args: Args, seed: int = 0) -> MPCConfig:
         return MPCConfig.paper(samples=args.samples, horizon=args.horizon, cost=cost,
                                max_minutes=args.max_minutes, seed=seed, warm_start=False)
     return MPCConfig(cost=cost, horizon=args.horizon, max_minutes=args.max_minutes,
-                     seed=seed).with_options(samples=args.samples)
+                     seed=seed).with_options(samples=args.samples, search_rounds=args.search_rounds)
 
 
 def n_aircraft_of(seed: int, quick: bool = False) -> int:

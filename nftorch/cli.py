@@ -170,7 +170,9 @@ def format_run_summary(result: Mapping) -> str:
     plan_time = result.get("plan_time_s")
     per_step = plan_time / steps if steps and isinstance(plan_time, (int, float)) else None
     fallback = result.get("fallback_steps") or []
-    lines = [f"planner: cost {cfg.get('cost')}, {cfg.get('search', {}).get('samples')} samples, horizon {cfg.get('horizon')} "
+    search = cfg.get('search', {})
+    lines = [f"planner: cost {cfg.get('cost')}, {search.get('samples')} samples in {search.get('rounds')} rounds, "
+             f"horizon {cfg.get('horizon')} "
              f"x {_fmt(cfg.get('sampling_time_min'), 'g')} min, seed {cfg.get('seed')}",
              f"MPC steps: {steps}; plan time {_fmt(plan_time, '.2f')} s ({_fmt(per_step, '.3f')} s/step); "
              f"fallback steps: " + (f"{len(fallback)} ({', '.join(map(str, fallback[:10]))}"

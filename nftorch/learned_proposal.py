@@ -89,7 +89,7 @@ KERNELS = ("full", "local")
 #: is checked on its own, the horizon by the network's shape);
 #: everything else of ``MPCConfig.to_dict()`` is the planner's signature
 PLANNER_FREE = ("seed", "max_minutes", "dtype", "domain", "refine", "horizon", "announce_min")
-SEARCH_FREE = ("samples", "proposal", "rounds", "warm_start", "verify")
+SEARCH_FREE = ("samples", "proposal", "rounds", "warm_start", "verify", "escalate_rounds", "escalate_size")
 _LOG_S_RANGE = (-6.0, 1.5)
 _MU_MAX = 8.0
 

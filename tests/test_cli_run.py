@@ -315,7 +315,7 @@ def test_run_summary_names_fallback_steps():
     from nftorch.cli import format_run_summary
 
     base = {"planner": MPCConfig().to_dict(), "mpc_steps": 4, "plan_time_s": 2.0, "fallback_steps": []}
-    assert "fallback steps: none" in format_run_summary(base) and "300 samples" in format_run_summary(base)
+    assert "fallback steps: none" in format_run_summary(base) and "60 samples in 2 rounds" in format_run_summary(base)
     text = format_run_summary({**base, "fallback_steps": [3]})
     assert "fallback steps: 1 (3)" in text
     assert "plain field" not in text

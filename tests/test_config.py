@@ -49,7 +49,8 @@ def test_the_paper_preset_is_the_default_with_the_papers_settings():
     assert (paper.search.proposal, paper.search.select, paper.search.rounds, paper.repair.rounds) == (
         "uniform", "chain", 1, 0)
     assert (paper.fallback.tolerance, paper.faults.link_aware, paper.faults.survey_margin_sigmas) == (0.0, False, 0.0)
-    assert paper.search.samples == 50 and MPCConfig.paper().search.samples == MPCConfig().search.samples
+    assert paper.search.samples == 50 and MPCConfig.paper().search.samples == 300  # Table 2's maxsteps
+    assert (MPCConfig().search.samples, MPCConfig().search.rounds) == (60, 2)  # the default's budget
     assert (paper.search.verify, MPCConfig().search.verify) == (0, 300)  # the float64 check is not the paper's
 
 
@@ -79,12 +80,18 @@ def test_a_campaign_file_written_before_the_grouping_reads_as_todays_config():
     # and the search it was flown with: no float64 check of the cleared plan (fields added since take
     # their old values)
     assert MPCConfig.from_dict({**old, "seed": 0}) == MPCConfig(model=ModelConfig.legacy(),
-                                                                search=SearchConfig(verify=0))
+                                                                search=SearchConfig(samples=300, rounds=6, verify=0,
+                                                                                    escalate_rounds=0))
     assert MPCConfig.from_dict({"model": {"bank_limit_deg": 25.0}}).model == ModelConfig(bank_limit_deg=25.0)
     assert MPCConfig.from_dict(MPCConfig().to_dict()) == MPCConfig()  # today's files read as written
     written = MPCConfig().to_dict()  # a grouped file written before search.verify: the planner that flew it
     del written["search"]["verify"]
     assert MPCConfig.from_dict(written) == MPCConfig(search=SearchConfig(verify=0))
+    before = MPCConfig().to_dict()  # written when the default searched 300 in 6 rounds: read as written
+    before["search"].update(samples=300, rounds=6)
+    del before["search"]["escalate_rounds"], before["search"]["escalate_size"]  # nor did it escalate
+    old_search = MPCConfig.from_dict(before).search
+    assert (old_search.samples, old_search.rounds, old_search.escalate_rounds) == (300, 6, 0)
     assert MPCConfig.from_dict({"search": {"samples": 30}}).search.verify == 300  # a partial one: today's
     # a knob that no longer exists is accepted only at the value it always had
     with pytest.raises(ConfigError, match="repair_polish no longer exists"):

@@ -195,8 +195,9 @@ def test_encounter_specs():
 def test_the_dataset_key_names_the_planner():
     tp = load_experiment("train_proposal")
     a = tp.Args(preset="default", encounters="traffic-2..3:1")
-    assert tp.data_config(a)["planner"] == {k: v for k, v in MPCConfig().to_dict().items() if k != "seed"}
-    assert tp.data_config(a)["planner_digest"] == planner_digest(MPCConfig())
+    data_planner = MPCConfig().with_options(samples=300, search_rounds=6)  # the default with the data's larger search
+    assert tp.data_config(a)["planner"] == {k: v for k, v in data_planner.to_dict().items() if k != "seed"}
+    assert tp.data_config(a)["planner_digest"] == planner_digest(data_planner)
     paths = {tp.data_path(a), tp.data_path(tp.Args(preset="default", max_minutes=60.0)),
              tp.data_path(tp.Args(preset="default", cost="distance")), tp.data_path(tp.Args(preset="paper")),
              tp.data_path(tp.Args(preset="paper", samples=100))}

@@ -286,6 +286,36 @@ def test_repair_rounds_search_on_before_a_fallback(repair, blind, added, fallbac
         assert not unheld.held and not unheld.fallback and unheld.feasible_count > 0
 
 
+@pytest.mark.parametrize("rounds, blind, escalated", [
+    (4, 1, 0),  # the search cleared a plan: no escalation
+    (4, 2, 1),  # the first escalation round clears one and the escalation stops
+    (4, 4, 3),  # the third
+    (4, 9, 4),  # none clears: every round drawn, then the repair in rounds of their size
+    (0, 9, 0),  # no escalation: the repair in rounds of the last search round's size
+])
+def test_a_step_that_clears_nothing_escalates_its_search_before_the_repair(rounds, blind, escalated):
+    sc = Scenario("head-on", 300.0, (
+        Aircraft("AC1", -60.0, 10.0, 0.0, 450.0, 200.0, 10.0, 0.0),
+        Aircraft("AC2", 60.0, -10.0, 180.0, 470.0, -200.0, -10.0, 180.0),
+    ))
+    cfg = MPCConfig().with_options(samples=40, search_rounds=2, escalate_rounds=rounds, escalate_size=25,
+                                   repair_rounds=1)
+    planner = _blinded(MPCPlanner(cfg), blind)
+    ctx, start, candidates = _stages(planner, sc)
+    after = planner._step.escalate(ctx, start, candidates, planner.generator)
+    assert len(candidates) == 40 + 25 * escalated
+    assert after.sizes == start.sizes + [25] * escalated
+    assert candidates.any_feasible is (blind < 2 + escalated)
+    planner._step.repair(ctx, after, candidates, planner.generator)
+    repaired = 0 if blind < 2 + escalated else (25 if escalated else 20)
+    assert len(candidates) == 40 + 25 * escalated + repaired
+
+
+def test_the_default_escalates_and_the_paper_preset_does_not():
+    assert (MPCConfig().search.escalate_rounds, MPCConfig().search.escalate_size) == (4, 50)
+    assert MPCConfig.paper().search.escalate_rounds == 0
+
+
 def _no_feasible_plan() -> tuple[Scenario, torch.Tensor]:
     """Four aircraft planned from a state where AC1 and AC2 fly 3 nm apart side by side, so that no
     plan is feasible and every repair round runs; AC3 and AC4, head-on 20 nm apart 100 nm north, are
@@ -312,8 +342,8 @@ def test_a_fallback_step_is_flown_in_the_field_its_candidates_were_scored_in(fal
     # hold (in the fallback field) and every aircraft flies the chosen one that way
     sc = _head_on(10.0)
     # (on the vehicle before issue 33: fallback steps fly without the hold; the default's backup clears a plan)
-    cfg = MPCConfig().with_options(samples=24, search_rounds=2, repair_rounds=0, max_minutes=3.0, seed=0,
-                    model=ModelConfig.legacy(fallback_heading_goal_range=fallback_range))
+    cfg = MPCConfig().with_options(samples=24, search_rounds=2, repair_rounds=0, escalate_rounds=0, max_minutes=3.0,
+                                   seed=0, model=ModelConfig.legacy(fallback_heading_goal_range=fallback_range))
     result = MPCPlanner(cfg).run(sc)
     plan, info = MPCPlanner(cfg).plan(sc, initial_state(sc)[0], None, None, internal=True)
     assert not info.speed_hold and not result.plan_infos[0].speed_hold

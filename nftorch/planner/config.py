@@ -64,7 +64,10 @@ class SearchConfig:
 
     Attributes:
         samples: candidates per MPC step (``maxsteps`` of Table 2). More find better and more often
-            feasible plans; plan time grows linearly with them.
+            feasible plans; plan time grows with them, and faster with the rounds they are drawn in
+            (each round is a batched rollout). The default's 60 in 2 rounds flies the dense traffic
+            as 300 in 6 did at about 0.4x the plan time (docs/model.md, MPC step 2); the paper
+            preset draws Table 2's 300 in one round.
         proposal: the proposal ``g``: a registered name (``local``: redraw the aircraft in an
             encounter around the anchors; ``uniform``: Table 2's uniform draw), a learned-proposal
             checkpoint ``.pt``, or a proposal object.
@@ -102,11 +105,17 @@ class SearchConfig:
             candidates set aside on the dense steps where the best float32 plans do not hold in
             float64. 0: off (plans are flown as cleared in float32). No effect with
             ``dtype="float64"`` or with refinement.
+        escalate_rounds: a step whose search rounds clear no plan draws up to this many more search
+            rounds (each around the best candidates so far, as the later rounds), stopping at the first
+            that clears one, before its repair; the repair's rounds then take their size. So the small
+            default budget searches as the earlier default's 300 in 6 rounds did, but only on the steps
+            that need it (docs/model.md, MPC step 2). 0: none.
+        escalate_size: candidates per escalation round (and per repair round after one).
     """
 
-    samples: int = 300
+    samples: int = 60
     proposal: Any = "local"
-    rounds: int = 6
+    rounds: int = 2
     anchors: int = 2
     encounter_nm: float = 40.0
     warm_start: bool = True
@@ -115,6 +124,8 @@ class SearchConfig:
     annealing: AnnealingSchedule = field(default_factory=AnnealingSchedule)
     chain_best: ChainBest = ChainBest.FIRST
     verify: int = 300
+    escalate_rounds: int = 4
+    escalate_size: int = 50
 
     def __post_init__(self) -> None:
         coerce_modes(self, select=Select, acceptance=Acceptance, chain_best=ChainBest)
@@ -125,6 +136,8 @@ class SearchConfig:
         _positive("search anchors", self.anchors, int)
         _positive("encounter_nm", self.encounter_nm)
         _nonnegative("search verify", self.verify, int)
+        _nonnegative("search escalate_rounds", self.escalate_rounds, int)
+        _positive("search escalate_size", self.escalate_size, int)
         if not isinstance(self.warm_start, bool):
             raise ConfigError(f"warm_start must be True or False, got {self.warm_start!r}")
 
@@ -310,14 +323,14 @@ class MPCConfig:
 
     @classmethod
     def paper(cls, **options) -> "MPCConfig":
-        """The paper's planner (``--preset paper``): cost (13), the uniform proposal ``g`` drawn in
+        """The paper's planner (``--preset paper``): cost (13), 300 samples of the uniform proposal ``g`` drawn in
         one round and Table 2's chain with its index range and the latest state on ties, no float64
         check of the cleared plan, no repair,
         the least-violating fallback, no fault handling, the goal domain without the extend rule,
         and :meth:`ModelConfig.paper`. ``options`` as :meth:`with_options`."""
         base = cls(cost="distance", domain=GoalDomain(extend=False), model=ModelConfig.paper(),
-                   search=SearchConfig(proposal="uniform", rounds=1, select=Select.CHAIN, chain_best=ChainBest.PAPER,
-                                       verify=0),
+                   search=SearchConfig(samples=300, proposal="uniform", rounds=1, select=Select.CHAIN,
+                                       chain_best=ChainBest.PAPER, verify=0, escalate_rounds=0),
                    repair=RepairConfig(rounds=0), fallback=FallbackConfig(tolerance=0.0),
                    faults=FaultsConfig(link_aware=False, survey_margin_sigmas=0.0))
         return base.with_options(**options)
@@ -402,6 +415,8 @@ OPTIONS: dict[str, str] = {
     "annealing": "search.annealing",
     "chain_best": "search.chain_best",
     "verify": "search.verify",
+    "escalate_rounds": "search.escalate_rounds",
+    "escalate_size": "search.escalate_size",
     # repair
     "repair_rounds": "repair.rounds",
     "repair_mode": "repair.mode",
@@ -452,8 +467,8 @@ WRITTEN_SEARCH_KEYS = ("samples", "proposal", "rounds", "anchors", "encounter_nm
 WRITTEN_FLAT_SEARCH_KEYS = ("samples", "proposal", "search_rounds", "round_anchors", "encounter_distance_nm",
                             "warm_start", "select", "acceptance", "annealing", "chain_best")
 #: search fields added since, with the value a whole search written before them had (issue 33): such a
-#: file reads as the planner that flew it (no float64 check of the cleared plan)
-SEARCH_FIELDS_SINCE = {"verify": 0}
+#: file reads as the planner that flew it (no float64 check of the cleared plan, no escalation)
+SEARCH_FIELDS_SINCE = {"verify": 0, "escalate_rounds": 0}
 
 #: flat options of grouped-away settings that no longer exist, with the only value they may hold in
 #: an old campaign file (the value they had whenever a committed result was made)

@@ -8,7 +8,9 @@
 2. :meth:`~PlanStep.search`: ``search.samples`` candidates drawn from the proposal ``g`` in
    ``search.rounds`` rounds, each rolled out in one batch and scored into the step's
    :class:`Candidates`; round 0 around the anchors, every later round around the best so far;
-3. :meth:`~PlanStep.repair`: if nothing is feasible, up to ``repair.rounds`` more rounds
+3. :meth:`~PlanStep.escalate`: if nothing is feasible, up to ``search.escalate_rounds`` more search
+   rounds of ``search.escalate_size``, until one clears a plan;
+   :meth:`~PlanStep.repair`: if still nothing is feasible, up to ``repair.rounds`` more rounds
    (``min-conflict``: each candidate the least-violating one with a single conflicting aircraft's
    plan redrawn);
 4. :meth:`~PlanStep.choose`: the annealing chain over the costs (Table 2), and the applied
@@ -250,7 +252,7 @@ class SampledStep:
 
 class PlanStep:
     """One MPC step without refinement, in stages (see the module docstring):
-    :meth:`start` -> :meth:`search` -> :meth:`repair` -> :meth:`choose` -> :meth:`fall_back` ->
+    :meth:`start` -> :meth:`search` -> :meth:`escalate` -> :meth:`repair` -> :meth:`choose` -> :meth:`fall_back` ->
     :meth:`verify`."""
 
     def __init__(self, config: MPCConfig, proposal, predictor: Predictor):
@@ -272,6 +274,7 @@ class PlanStep:
             candidates = Candidates(self.predictor.k_wind)
             self.search(ctx, start, candidates, generator)
             if len(start.sizes) > 1:  # an iterated search that found nothing feasible searches on
+                start = self.escalate(ctx, start, candidates, generator)
                 self.repair(ctx, start, candidates, generator)
             rolled_out = time.perf_counter()
             chain, choice = self.choose(candidates, generator)
@@ -329,6 +332,24 @@ class PlanStep:
                 top = candidates.ranking()[: self.config.search.anchors]
                 z, log_g = self.proposal.sample(replace(first, anchors=candidates.z[top]), n_r, generator)
             candidates.add(z, log_g, *self.predictor.evaluate(ctx, z))
+
+    def escalate(self, ctx: StepContext, start: SearchStart, candidates: Candidates,
+                 generator: torch.Generator) -> SearchStart:
+        """A step whose search rounds cleared no plan: up to ``search.escalate_rounds`` more rounds of
+        ``search.escalate_size``, each drawn around the ``search.anchors`` best candidates so far as the
+        later search rounds are, stopping at the first that clears a plan. Returns ``start`` with the
+        rounds drawn added to its sizes (so the repair's rounds take their size)."""
+        search = self.config.search
+        drawn = []
+        for _ in range(search.escalate_rounds):
+            if candidates.any_feasible:
+                break
+            top = candidates.ranking()[: search.anchors]
+            z, log_g = self.proposal.sample(replace(start.context, anchors=candidates.z[top]), search.escalate_size,
+                                            generator)
+            candidates.add(z, log_g, *self.predictor.evaluate(ctx, z))
+            drawn.append(search.escalate_size)
+        return replace(start, sizes=start.sizes + drawn) if drawn else start
 
     def repair(self, ctx: StepContext, start: SearchStart, candidates: Candidates,
                generator: torch.Generator) -> None:
