@@ -447,8 +447,9 @@ def test_the_committed_campaign_resumes_under_the_planner_that_flew_it():
     # before issue 33 (ModelConfig.legacy()). A change of the planner (or a new planner field) makes the
     # directory refuse to resume and its report describe another planner: restart it, or, for a field
     # without effect on it, record the field in campaign.json. Today's default differs in its vehicle and in
-    # its float64 check of cleared plans (search.verify, which a file written before it reads as off): the
-    # campaign is to be flown again under it (issue 33).
+    # its search: the float64 check of cleared plans (search.verify, which a file written before it reads as
+    # off), 60 samples in 2 rounds instead of 300 in 6, and the escalation (read as off): the campaign is to
+    # be flown again under it (issue 33).
     from nftorch.campaign.store import read_config
     from nftorch.planner import SearchConfig
     from nftorch.simulation import ModelConfig
@@ -461,7 +462,9 @@ def test_the_committed_campaign_resumes_under_the_planner_that_flew_it():
         return CampaignConfig(spec=stored.spec, seed=stored.seed, planner=planner_to_dict(config),
                               encounter_count=stored.encounter_count, digest=stored.digest)
 
-    assert stored.differences(under(MPCConfig(model=ModelConfig.legacy(), search=SearchConfig(verify=0)))) == []
+    then = SearchConfig(samples=300, rounds=6, verify=0, escalate_rounds=0)  # the search it was flown with
+    assert stored.differences(under(MPCConfig(model=ModelConfig.legacy(), search=then))) == []
     changed = stored.differences(under(MPCConfig()))
-    assert "planner.search.verify" in changed
-    assert all(d.startswith("planner.model.") for d in changed if d != "planner.search.verify")
+    search = {"planner.search.verify", "planner.search.samples", "planner.search.rounds", "planner.search.escalate_rounds"}
+    assert search <= set(changed)
+    assert all(d.startswith("planner.model.") for d in changed if d not in search)

@@ -241,7 +241,8 @@ def test_closed_encounters_simulate_bit_for_bit_as_before() -> None:
 
 
 def test_a_closed_encounter_is_planned_bit_for_bit_as_before() -> None:
-    r = MPCPlanner(samples=20, max_minutes=6.0).run(resolve_scenario("traffic-10-s1"))
+    # the search as it was when the reference was taken (6 rounds, no escalation)
+    r = MPCPlanner(samples=20, search_rounds=6, escalate_rounds=0, max_minutes=6.0).run(resolve_scenario("traffic-10-s1"))
     assert _digest_run(r.trajectory.states, r.trajectory.active, r.applied_z) == _BEFORE[
         "mpc traffic-10-s1 samples=20 6 min"]
 
@@ -250,7 +251,7 @@ def test_a_closed_encounter_is_planned_bit_for_bit_as_before() -> None:
 def test_closed_encounters_are_planned_bit_for_bit_as_before_long() -> None:
     for name, kw, key in (("paper3", dict(samples=20), "mpc paper3 samples=20"),
                           ("traffic-10-s1", dict(samples=30, max_minutes=15.0), "mpc traffic-10-s1 samples=30 15 min")):
-        r = MPCPlanner(**kw).run(resolve_scenario(name))
+        r = MPCPlanner(search_rounds=6, escalate_rounds=0, **kw).run(resolve_scenario(name))  # the search of then
         assert _digest_run(r.trajectory.states, r.trajectory.active, r.applied_z) == _BEFORE[key], name
 
 
