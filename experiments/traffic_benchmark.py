@@ -844,7 +844,9 @@ def plot_dense(rows_by: dict[str, list[dict]], path: Path, share: bool = False) 
         ax1.set_ylabel("encounters with a loss of separation")
         ax1.yaxis.set_major_locator(MaxNLocator(integer=True))
         ax1.set_ylim(-0.5, max(1.0, ax1.get_ylim()[1]) + 0.5)
-    ax2.set_ylabel("mean extra path over encounters (%)")
+    ax2.set_ylabel("mean extra path over encounters (%, log)")
+    ax2.set_yscale("log")  # 0.1-3 % crossings beside 10-140 % rings (MVP without performance, the paper preset)
+    ax2.set_ylim(bottom=0.01)  # straight flight's rounding (1e-14 %) off the axis
     for ax in (ax1, ax2):
         ax.set_xlabel("aircraft N")
         ax.grid(alpha=0.3)
