@@ -262,14 +262,17 @@ def test_rows_from_before_the_fuel_and_audit_fields_show_blanks(tmp_path):
 
     bench = load_experiment("traffic_benchmark")
     committed = Path(__file__).resolve().parents[1] / "experiments" / "results" / "traffic" / "results.jsonl"
-    old = [r for r in bench.load_rows(committed)
-           if r["encounter"] in ("traffic-2-s1000", "ring-32") and r["planner"] in ("nftorch", "mvp")]
-    assert len(old) == 4 and not any("mean_extra_fuel_fraction" in r or "max_accel_kt_s" in r for r in old)
+    new_fields = ("mean_extra_fuel_fraction", "max_extra_fuel_fraction", "total_extra_fuel_kg", "fuel_type",
+                  "fuel_altitude_ft", "max_accel_kt_s", "max_bank_ratio", "max_envelope_excess_kt", "vehicle")
+    old = [{k: v for k, v in r.items() if k not in new_fields} for r in bench.load_rows(committed)  # as written before
+           if r["encounter"] in ("traffic-2-s1000", "ring-24") and r["planner"] in ("nftorch", "mvp")]
+    assert len(old) == 4
+    ring = next(r for r in old if r["encounter"] == "ring-24" and r["planner"] == "nftorch")
     fuelled = {**_row("traffic-2-s1001", "nftorch", 0.01), "mean_extra_fuel_fraction": 0.004,
                "total_extra_fuel_kg": 12.0, "fuel_type": "A321", "fuel_altitude_ft": 33000.0}
     _write(tmp_path, old + [fuelled])
     assert bench.main(["--report-only", "--planners", "nftorch,mvp", "--sizes", "2", "--seeds-per-size", "2",
-                       "--rings", "32", "--recorded", "", "--dense-sizes", "", "--dense-rings", "32",
+                       "--rings", "24", "--recorded", "", "--dense-sizes", "", "--dense-rings", "24",
                        "--out", str(tmp_path)]) == 0
     md = (tmp_path / "table.md").read_text()
     first = md.split("##")[0]
@@ -278,7 +281,8 @@ def test_rows_from_before_the_fuel_and_audit_fields_show_blanks(tmp_path):
     assert _cells(_line(first, "nftorch", "3"))[column] == "0.40% / 12 kg (1 enc.)"  # one of the three has fuel
     assert "A321 at FL330" in md
     dense = md.split("## Density family")[1]
-    assert _line(dense, "ring-32", "nftorch", "0 / 1").endswith("|  | 1.23 | 9 |  |  |  |")  # no fuel, no audit
+    assert _line(dense, "ring-24", "nftorch", "0 / 1").endswith(  # no fuel, no audit
+        f"|  | {ring['plan_time_per_step_s']:.2f} | {ring['fallback_steps']} |  |  |  |")
     summary = json.loads((tmp_path / "summary.json").read_text())["summary"]["mvp"]
     assert summary["fuel_encounters"] == 0 and summary["audit_encounters"] == 0
 

@@ -65,9 +65,9 @@ class SearchConfig:
     Attributes:
         samples: candidates per MPC step (``maxsteps`` of Table 2). More find better and more often
             feasible plans; plan time grows with them, and faster with the rounds they are drawn in
-            (each round is a batched rollout). The default's 60 in 2 rounds flies the dense traffic
-            as 300 in 6 did at about 0.4x the plan time (docs/model.md, MPC step 2); the paper
-            preset draws Table 2's 300 in one round.
+            (each round is a batched rollout). The default's 60 in 2 rounds (with ``escalate_rounds``)
+            flies the dense traffic with about 0.1 point more extra path than 300 in 6 at about 0.4x
+            the plan time (docs/model.md, MPC step 2); the paper preset draws Table 2's 300 in one round.
         proposal: the proposal ``g``: a registered name (``local``: redraw the aircraft in an
             encounter around the anchors; ``uniform``: Table 2's uniform draw), a learned-proposal
             checkpoint ``.pt``, or a proposal object.
