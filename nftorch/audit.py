@@ -9,8 +9,8 @@ from the flown samples alone. Four checks, each over every aircraft's consecutiv
 * ``envelope``: how far a flown speed lies outside the scenario's ``speed_limits_kt``
   ``[lo, hi]`` (0 inside), against a tolerance (default 0.5 kt);
 * ``heading_rate``: ``|omega|``, the wrapped heading change over the time between two rows,
-  against the bank-limited rate ``g tan(phi) / V`` at the speed ``V`` the interval was flown at
-  (the later row's: the integrator moves an aircraft at its new speed, ``q+ = q + dt u+``);
+  against the bank-limited rate ``g tan(phi) / V`` at the faster of the interval's two speeds (the
+  speed moves monotonically between them, so the turn is judged at every speed it was flown at);
   ``phi`` defaults to 30 deg;
 * ``acceleration``: ``|dV/dt|`` from consecutive speeds, in kt/s, against a limit (default 1 kt/s).
 
@@ -317,10 +317,12 @@ def audit_tracks(tracks: Mapping[str, np.ndarray], radii_nm: Mapping[str, float]
     tol = torch.full_like(excess, limits.envelope_tolerance_kt)
     envelope = _worst(ids, "envelope", "kt", excess, tol, excess, excess - q / 2 > tol, vehicle, t, spd)
 
-    # rates, per interval between consecutive rows; judged at the later row's speed
+    # rates, per interval between consecutive rows; reported at the later row, the turn judged at
+    # the interval's faster end
     interval = vehicle[:, 1:] & vehicle[:, :-1]  # (A, L - 1)
     dt = torch.diff(t, dim=-1)
     t_end, v_end = t[:, 1:], spd[:, 1:]
+    v_fast = torch.maximum(spd[:, :-1], v_end)
     accel = speed_rate_kt_s(spd, t).abs()
     accel_lo = (torch.diff(spd, dim=-1).abs() - q).clamp_min(0.0) / ((dt + q) * S_PER_MIN)
     own = accel_limits_kt_s or {}
@@ -330,10 +332,10 @@ def audit_tracks(tracks: Mapping[str, np.ndarray], radii_nm: Mapping[str, float]
 
     omega = turn_rate_rad_min(hdg, t).abs()  # rad/min
     omega_lo = (wrap_angle(torch.diff(hdg, dim=-1)).abs() - deg_to_rad(q)).clamp_min(0.0) / (dt + q)
-    allowed = G_NM_PER_MIN2 * math.tan(deg_to_rad(limits.bank_deg)) / kt_to_nm_per_min(v_end.clamp_min(1e-9))
-    fails = bank_ratio(omega_lo, (v_end - q / 2).clamp_min(0.0), limits.bank_deg) > 1.0
+    allowed = G_NM_PER_MIN2 * math.tan(deg_to_rad(limits.bank_deg)) / kt_to_nm_per_min(v_fast.clamp_min(1e-9))
+    fails = bank_ratio(omega_lo, (v_fast - q / 2).clamp_min(0.0), limits.bank_deg) > 1.0
     heading = _worst(ids, "heading_rate", "deg/min", rad_to_deg(omega), rad_to_deg(allowed),
-                     bank_ratio(omega, v_end, limits.bank_deg), fails, interval, t_end, v_end)
+                     bank_ratio(omega, v_fast, limits.bank_deg), fails, interval, t_end, v_fast)
 
     separation = _separation(ids, rows, valid, torch.tensor([float(radii_nm[a]) for a in ids],
                                                             dtype=torch.float64), q)

@@ -20,8 +20,9 @@ per flight (delay, time ratio) is measured from the aircraft's entry (``entry_ti
   over ``dt``: what a trajectory CSV shows, and measurable on any trajectory, a BlueSky one with
   no recorded inputs included; on nftorch's own they equal the applied ``inputs`` to rounding).
   The bank ratio is :func:`nftorch.audit.bank_ratio` at :data:`BANK_LIMIT_DEG`: ``|omega| V / (g
-  tan 30 deg)``, ``V`` the speed the substep ends with (the one it is flown at), i.e. the tangent of
-  the bank the turn needs over ``tan 30 deg``; above 1, beyond the 30 deg bank limit.
+  tan 30 deg)``, ``V`` the faster of the substep's two speeds (so the turn is judged at every speed
+  it is flown at), i.e. the tangent of the bank the turn needs over ``tan 30 deg``; above 1, beyond
+  the 30 deg bank limit.
 * ``replayed``: the aircraft that fly a recorded track (a non-cooperative aircraft's ``track``,
   :func:`nftorch.physics.substep.replay_states`), whose speed changes and turns are the recording's,
   not the vehicle's: left out of the speeds, the envelope figures and the flyability maxima, counted
@@ -180,7 +181,7 @@ def compute_metrics(
     t = times.expand_as(speed)  # (A, K+1)
     accel = speed_rate_kt_s(speed, t).abs()[stepping]
     omega = turn_rate_rad_min(traj.states[0, ..., 2].double(), t).abs()  # (A, K) rad/min
-    ratio = bank_ratio(omega, speed[:, 1:], BANK_LIMIT_DEG)[stepping]
+    ratio = bank_ratio(omega, torch.maximum(speed[:, :-1], speed[:, 1:]), BANK_LIMIT_DEG)[stepping]
 
     arrival = traj.arrival_step(entry_step)[0]
     k_total = active.shape[-1]

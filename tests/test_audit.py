@@ -132,6 +132,19 @@ def test_the_heading_rate_is_judged_at_the_flown_speed(tmp_path):
     assert verdict[90.0, 100.0].ratio == pytest.approx(90.0 / 378.2, rel=1e-3)
 
 
+def test_a_turn_while_slowing_is_judged_at_the_faster_end_of_its_interval():
+    # slowing 402 -> 396 kt over one interval at the rate a 30 deg bank allows at 396 kt: 1.5 % beyond
+    # the bank at 402 kt, the speed the interval starts at (the audit judges every speed it was flown at)
+    rate = rad_to_deg(bank_limited_turn_rate(30.0, 396.0))
+    speeds = [402.0] * 11 + [396.0] * (STEPS - 10)
+    heading = np.concatenate((np.zeros(11), rate * DT * np.arange(1, STEPS - 9)))
+    check = audit_tracks({"T": np.round(_track(speeds, heading, 0.0), 4)}, {"T": 5.0}, (366.0, 540.0),
+                         AuditLimits(accel_limit_kt_s=10.0)).check("heading_rate")
+    assert not check.passed
+    assert check.ratio == pytest.approx(402.0 / 396.0, rel=2e-3)
+    assert check.limit == pytest.approx(rad_to_deg(bank_limited_turn_rate(30.0, 402.0)), rel=1e-3)
+
+
 def test_the_csv_rounding_is_no_violation_but_more_is(tmp_path):
     # a turn exactly at the bank limit, rounded to 4 decimals, passes; 1 % beyond it fails (a rate may
     # be 0.1 % high at 0.1 min between rows: each time is rounded to 1e-4 min)

@@ -228,10 +228,11 @@ def _digest_run(*tensors: torch.Tensor) -> str:
 
 # digests of runs at 811eb3a, before entries existed (this machine's torch 2.13 CPU build): a closed
 # encounter must be flown and planned bit for bit as then. They are of the default vehicle and planner:
-# a deliberate change of either changes them too (then recompute them at the commit before the change)
-_BEFORE = {"simulate paper3 300": "69c40dd2918fe1ff", "simulate traffic-10-s1 120": "df46e101ad041cb8",
-           "mpc paper3 samples=20": "8cd6ac4fc782e683", "mpc traffic-10-s1 samples=30 15 min": "9cbdb9f9dade3557",
-           "mpc traffic-10-s1 samples=20 6 min": "6312cd6e36df60a8"}
+# a deliberate change of either changes them too (then recompute them at the commit before the change).
+# Recomputed on 2026-12-25 when the bank limit moved to the faster end of a step (physics/dynamics.py)
+_BEFORE = {"simulate paper3 300": "9c88d1e25f5838eb", "simulate traffic-10-s1 120": "9bf48d98418d95b1",
+           "mpc paper3 samples=20": "7cc469c00359cfbe", "mpc traffic-10-s1 samples=30 15 min": "b415391fb8a34c03",
+           "mpc traffic-10-s1 samples=20 6 min": "e482a54e0ac2f2d5"}
 
 
 def test_closed_encounters_simulate_bit_for_bit_as_before() -> None:

@@ -573,15 +573,16 @@ def test_the_culled_intent_test_equals_the_dense_reference():
 
 def test_the_resume_rule_keeps_separation_where_the_plain_backup_loses_it():
     # traffic-30-s2028, one of the backup's tuning encounters (never the benchmark's): the on-board layer
-    # alone lost 3 pairs (2.52 nm) when aircraft out of conflict turned back to their goals together;
-    # holding until the law is clear ("dnf-mvp-resume"): 0 (measured 5.98 nm)
+    # alone lost 3 pairs (2.52 nm) when aircraft out of conflict turned back to their goals together
+    # (1 pair, 4.95 nm, since the bank limit is taken at the faster end of a step); holding until the law
+    # is clear ("dnf-mvp-resume"): 0
     from nftorch.physics.backup import MVPResumeLaw
     from nftorch.scenario import resolve_scenario
 
     assert CONTROL_LAWS["dnf-mvp-resume"] is MVPResumeLaw and MVPResumeLaw().backup.resume_when_clear
     sc = resolve_scenario("traffic-30-s2028")
     plain = simulate(sc, minutes=40, model=ModelConfig(law="dnf-mvp")).metrics
-    assert plain.los_count > 0 and plain.min_separation_nm < 3.0
+    assert plain.los_count > 0 and plain.min_separation_nm < 5.0
     m = simulate(sc, minutes=40, model=ModelConfig(law="dnf-mvp-resume")).metrics
     assert m.los_count == 0 and m.min_separation_nm > 5.0
     assert m.max_accel_kt_s <= 1.0 + 1e-9 and m.max_bank_ratio <= 1.0 + 1e-9

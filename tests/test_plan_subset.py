@@ -54,12 +54,12 @@ def _alone(flow: Scenario, index: torch.Tensor) -> Scenario:
 
 def test_a_flow_step_is_the_plan_of_its_aircraft_alone() -> None:
     flow, state, active = _flow_step()
-    planner = MPCPlanner(samples=40, search_rounds=6)  # rounds deep enough that a drawn candidate wins
+    planner = MPCPlanner(samples=40, search_rounds=8)  # rounds deep enough that a drawn candidate wins
     known = _known(flow, active, planner.config)
     idx = known.planned.nonzero().squeeze(-1)
     assert 0 < int(active.sum()) < idx.numel() < flow.n_aircraft  # in the air, announced, and later ones
     plan, info = planner.plan(flow, state, known, internal=True)
-    alone, info_alone = MPCPlanner(samples=40, search_rounds=6).plan(_alone(flow, idx), state[idx],
+    alone, info_alone = MPCPlanner(samples=40, search_rounds=8).plan(_alone(flow, idx), state[idx],
                                                    Announced(known.flying[idx], known.entry_step[idx]), internal=True)
     assert torch.equal(plan.z[idx], alone.z)
     assert torch.equal(plan.goals_nm[idx], alone.goals_nm) and torch.equal(plan.goal_headings_deg[idx],
@@ -81,7 +81,7 @@ def test_a_flow_step_is_the_plan_of_its_aircraft_alone() -> None:
 
 def test_aircraft_not_yet_announced_do_not_change_a_step() -> None:
     flow, state, active = _flow_step()
-    cfg = MPCConfig().with_options(samples=40, search_rounds=6)
+    cfg = MPCConfig().with_options(samples=40, search_rounds=8)
     known = _known(flow, active, cfg)
     keep = known.planned.clone()
     keep[-5:] = True  # the five last entries (over 100 min ahead) stay, the other unannounced ones go

@@ -44,6 +44,20 @@ def test_the_acceleration_limit_bounds_every_speed_change_of_a_step():
     assert torch.allclose(limited.accel, u.new_tensor([[2.0, -2.0, 0.01]]))
 
 
+def test_the_bank_limit_holds_at_both_ends_of_a_step_whose_speed_changes():
+    # a hard turn demand while the speed moves 1.0 -> 0.8 (slowing) or 1.0 -> 1.2 (speeding up): the
+    # turn rate is held to g tan(phi) / V at the faster of the two speeds, so the bank is within the
+    # limit at every speed the step is flown at (at the slower end alone it would be 1.25x at 1.0)
+    u = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
+    control = ControlOutput(forcing=torch.tensor([[-50.0, 50.0]], dtype=torch.float64), damping=u * 0,
+                            omega=u * 0 + 100.0)
+    out = step_components(u * 0, u * 0, u * 0, u, control, 0.1, lateral_accel_max=2.0,
+                          accel_max=torch.tensor([[2.0]], dtype=torch.float64))
+    assert torch.allclose(out.u, u.new_tensor([[0.8, 1.2]]))
+    assert torch.allclose(out.omega, u.new_tensor([[2.0 / 1.0, 2.0 / 1.2]]))  # lateral accel / faster end
+    assert bool((out.omega * torch.maximum(u, out.u) <= 2.0 + 1e-12).all())
+
+
 def test_the_limit_comes_from_the_aircraft_the_scenario_or_the_model():
     sc = Scenario("s", 300.0, (Aircraft("A", -50.0, 0.0, 0.0, 450.0, 50.0, 0.0, 0.0, accel_limit_kt_s=2.0),
                                Aircraft("B", -50.0, 40.0, 0.0, 450.0, 50.0, 40.0, 0.0)), accel_limit_kt_s=0.5)

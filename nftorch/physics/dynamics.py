@@ -79,7 +79,9 @@ def step_components(
         u_new = torch.minimum(torch.maximum(u_new, u - step), u + step)
     omega = control.omega
     if lateral_accel_max is not None:
-        limit = lateral_accel_max / u_new.clamp_min(1e-9)
+        # at the faster end of the step: the speed moves monotonically from u to u+ within it,
+        # so the turn is inside the bank limit at every speed the step is flown at
+        limit = lateral_accel_max / torch.maximum(u, u_new).clamp_min(1e-9)
         omega = torch.minimum(torch.maximum(omega, -limit), limit)
     theta_new = torch.add(theta, omega, alpha=dt)
     cos_new, sin_new = torch.cos(theta_new), torch.sin(theta_new)
