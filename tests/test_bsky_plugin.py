@@ -224,7 +224,7 @@ import contextlib, io, json, math, sys
 from pathlib import Path
 import numpy as np
 from nftorch.bsky.runner import FAIR_SETTINGS, default_workdir
-from nftorch.bsky.worker import _write_settings
+from nftorch.bsky.worker import _write_settings, envelope_perf
 job = json.loads(Path(sys.argv[1]).read_text())
 cfg = Path(sys.argv[1]).resolve().with_name("settings.cfg")
 _write_settings(cfg, FAIR_SETTINGS, default_workdir())
@@ -233,15 +233,7 @@ with contextlib.redirect_stdout(io.StringIO()):
     bs.init(mode="sim", detached=True, workdir=str(default_workdir()), configfile=str(cfg))
 import nftorch.bsky.reso as reso
 from bluesky.tools import aero
-from bluesky.traffic.performance.perfbase import PerfBase
-lo, hi = (v * aero.kts for v in job["envelope_kt"])
-class Envelope(PerfBase):
-    def create(self, n=1):
-        super().create(n)
-        self.vmin[-n:] = lo
-        self.vmax[-n:] = hi
-    def limits(self, intent_v, intent_vs, intent_h, ax):
-        return np.clip(intent_v, self.vmin, self.vmax), intent_vs, intent_h
+envelope_perf(*(v * aero.kts for v in job["envelope_kt"]))
 echoes = []
 bs.net.send = lambda topic, data="", to_group=b"": echoes.append(data.get("text", "")) \\
     if topic == "ECHO" and isinstance(data, dict) else None
@@ -253,6 +245,8 @@ def run(cmds):
     return echoes[n0:]
 replies = [run([c]) for c in job["probe"]]
 run(job["commands"])
+from bluesky.traffic.performance.perfbase import PerfBase
+perf = PerfBase.selected().__name__
 traf = bs.traf
 dest = dict(zip(traf.id, job["dest"]))
 def gc(lat1, lon1, lat2, lon2):
@@ -275,7 +269,7 @@ for k in range(int(job["max_s"] / bs.sim.simdt)):
     if not len(traf.id):
         break
 c = reso.NFTORCH.implinstance().controller
-print(json.dumps({"arrival_min": arrival, "min_sep_nm": sep, "replies": replies, "plans": c.plans,
+print(json.dumps({"perf": perf, "arrival_min": arrival, "min_sep_nm": sep, "replies": replies, "plans": c.plans,
                   "refused": c.refused, "centers": [p["center"] for p in c.log],
                   "cooperative": [p["cooperative"] for p in c.log]}))
 """
@@ -334,6 +328,7 @@ def test_reso_nftorch_flies_a_scenario_around_47n_8e_as_around_0_0(tmp_path):
     assert all(c == [0.0, 0.0] for c in zero["centers"])  # exactly: the identity plane
     assert all(c == pytest.approx([47.0, 8.0], abs=0.01) for c in swiss["centers"])
     for run in (zero, swiss):
+        assert run["perf"] == "Envelope"  # PERF ENVELOPE took (a collected class would leave PerfBase)
         assert run["refused"] == [] and run["plans"] == 4  # every T over the 10.7 min
         assert all(c == [True, True, False] for c in run["cooperative"])  # NC3's RESOOFF read at 47 N too
         assert sorted(run["arrival_min"]) == ["AC1", "AC2", "NC3"]

@@ -33,6 +33,36 @@ def _write_settings(path: Path, settings: dict[str, Any], workdir: Path) -> None
     path.write_text("\n".join(lines) + "\n")
 
 
+#: the performance models :func:`envelope_perf` defined, kept alive (BlueSky refers to them weakly)
+_DEFINED: list[type] = []
+
+
+def envelope_perf(lo_ms: float, hi_ms: float) -> type:  # pragma: no cover - runs where BlueSky runs
+    """Define BlueSky's ``ENVELOPE`` performance model (``PERF ENVELOPE``): a ``PerfBase`` whose speed
+    limits are the TAS envelope ``[lo_ms, hi_ms]`` (m/s) and nothing else. Call it after ``bs.init``;
+    defining the class registers it with BlueSky.
+
+    BlueSky finds performance models through ``PerfBase.__subclasses__()``, which holds its subclasses
+    weakly: a class nobody refers to is collected and ``PERF ENVELOPE`` then answers "doesn't exist"
+    and leaves the previous model flying. The class is therefore kept here (``_DEFINED``)."""
+    import numpy as np
+    from bluesky.traffic.performance.perfbase import PerfBase
+
+    class Envelope(PerfBase):
+        """Performance limits = the scenario's TAS envelope, nothing else."""
+
+        def create(self, n=1):
+            super().create(n)
+            self.vmin[-n:] = lo_ms
+            self.vmax[-n:] = hi_ms
+
+        def limits(self, intent_v, intent_vs, intent_h, ax):
+            return np.clip(intent_v, self.vmin, self.vmax), intent_vs, intent_h
+
+    _DEFINED.append(Envelope)
+    return Envelope
+
+
 def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in the child process
     import contextlib
     import io
@@ -62,16 +92,7 @@ def _worker(job_path: str, out_path: str) -> int:  # pragma: no cover - runs in 
 
     lo, hi = (v * aero.kts for v in job["envelope_kt"])
 
-    class Envelope(PerfBase):
-        """Performance limits = the scenario's TAS envelope, nothing else."""
-
-        def create(self, n=1):
-            super().create(n)
-            self.vmin[-n:] = lo
-            self.vmax[-n:] = hi
-
-        def limits(self, intent_v, intent_vs, intent_h, ax):
-            return np.clip(intent_v, self.vmin, self.vmax), intent_vs, intent_h
+    envelope_perf(lo, hi)  # PERF ENVELOPE
 
     if job["perf"] == "OPENAPTAS":
         from bluesky.traffic.performance.openap.perfoap import OpenAP
