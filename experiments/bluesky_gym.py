@@ -48,7 +48,7 @@ class Args:
     envs: str = "SectorCREnv-v0,HorizontalCREnv-v0"
     """comma-separated environment ids"""
     policies: str = "straight,mvp,nftorch"
-    """comma-separated policies (nftorch, mvp, straight)"""
+    """comma-separated policies (nftorch, nftorch-mvp: nftorch with MVP as its escape over fallback plans, mvp, straight)"""
     out: str = "experiments/results/bluesky_gym"
     """output directory"""
     tuned: str = ""

@@ -208,3 +208,38 @@ def test_inside_an_intrusion_the_plan_in_force_is_flown_with_the_zone_that_fits_
     fixed.t_s = 5.0
     fixed.command(state([(CENTRE[0] + 3.6 / 60.0, CENTRE[1], 0.0)]), 5.0)
     assert fixed.controller._step.scenario.aircraft[0].radius_nm == pytest.approx(ngym.agent_radius_nm([3.0]), abs=0.02)
+
+
+def test_nftorch_mvp_flies_mvps_escape_only_over_a_fallback_plan_while_mvp_resolves(monkeypatch):
+    """``nftorch-mvp``: MVP's resolution is computed at every action (its pairs and resume rule stay
+    current), and flown only while the plan in force is a fallback plan and MVP has a resolution in force;
+    otherwise nftorch's own command is the action."""
+    from types import SimpleNamespace
+
+    calls = []
+
+    class FakeMvp:
+        escape = None
+
+        def resolution(self, traf):
+            calls.append(traf)
+            return self.escape
+
+    nft_action = np.array([0.25, -0.5])
+    monkeypatch.setattr(ngym.NftorchPolicy, "act", lambda self, env: nft_action)
+    pol = ngym.NftorchMvpPolicy()
+    pol._mvp, pol.mvp_steps = FakeMvp(), 0
+    pol._action = lambda trk, tas: np.array([trk, tas])
+    pol.controller = SimpleNamespace(_step=None)
+
+    def act(fallback, escape):
+        pol._mvp.escape = escape
+        pol.controller._step = None if fallback is None else SimpleNamespace(info=SimpleNamespace(fallback=fallback))
+        return pol.act(None)
+
+    assert np.array_equal(act(True, (123.0, 150.0)), [123.0, 150.0])  # a fallback plan, MVP resolving
+    assert np.array_equal(act(True, None), nft_action)  # a fallback plan, nothing for MVP to resolve
+    assert np.array_equal(act(False, (123.0, 150.0)), nft_action)  # a cleared plan
+    assert np.array_equal(act(None, (123.0, 150.0)), nft_action)  # no plan yet
+    assert len(calls) == 4 and pol.mvp_steps == 1
+    assert ngym.POLICIES["nftorch-mvp"] is ngym.NftorchMvpPolicy and pol.name == "nftorch-mvp"

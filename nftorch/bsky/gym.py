@@ -44,7 +44,7 @@ makes the environment command them: the heading step ``(trk - hdg) / D_HEADING``
 environment, the CAS step (the TAS turned into CAS with the aircraft's own CAS/TAS ratio), each
 clipped to ``[-1, 1]``: a command beyond one action's reach is approached over several actions.
 
-**The policies** (:class:`NftorchPolicy`, :class:`MvpPolicy`, :class:`StraightPolicy`):
+**The policies** (:class:`NftorchPolicy`, :class:`MvpPolicy`, :class:`NftorchMvpPolicy`, :class:`StraightPolicy`):
 
 * nftorch: :class:`~nftorch.bsky.plugin.NftorchController` (``RESO NFTORCH``'s controller, planner
   :func:`gym_config`: ``MPCConfig()`` with the on-board law :data:`GYM_LAW`; in the sector environment the
@@ -67,6 +67,8 @@ clipped to ``[-1, 1]``: a command beyond one action's reach is approached over s
   The resolution is held while any of its pairs is not past its closest point of approach or is
   within ``5 nm * asas_marh`` (BlueSky's ``resumenav``), then the agent heads direct to its waypoint at
   its start CAS (BlueSky's return to the route).
+* nftorch-mvp (:class:`NftorchMvpPolicy`): nftorch, with MVP's resolution (as above) flown while the plan
+  in force is a fallback plan (no candidate kept the planned separation) and MVP has a resolution in force.
 * straight: the zero action (hold heading and speed).
 
 The environments run BlueSky 1.1.1, whose ``Windfield.getdata`` returns ``float(v)`` of a one-element
@@ -606,7 +608,40 @@ class _MvpSelf:
     resofacv: float
 
 
-POLICIES = {"nftorch": NftorchPolicy, "mvp": MvpPolicy, "straight": StraightPolicy}
+class NftorchMvpPolicy(NftorchPolicy):
+    """nftorch, with BlueSky's MVP as the agent's escape while the plan in force is a fallback plan.
+
+    A fallback plan is one the ground MPC flies because no candidate kept the planned separation
+    (:attr:`~nftorch.planner.PlanInfo.fallback`): the field alone then steers the agent among aircraft that
+    fly straight whatever it does. Over such a plan, whenever MVP (:class:`MvpPolicy`'s detection and
+    resolution, with its resume rule) has a resolution in force for the agent, the agent flies MVP's
+    resolution; otherwise, and over every cleared plan, it flies nftorch's command. MVP's detection runs at
+    every action so its pairs are in force as they would be under MVP alone."""
+
+    name = "nftorch-mvp"
+
+    def reset(self, env, seed: int) -> None:
+        super().reset(env, seed)
+        self._mvp = MvpPolicy()
+        self._mvp.reset(env, seed)
+        self.mvp_steps = 0
+
+    def act(self, env) -> np.ndarray:
+        import bluesky as bs
+
+        escape = self._mvp.resolution(bs.traf)  # every action: MVP's pairs and resume rule stay current
+        action = super().act(env)
+        step = self.controller._step
+        if escape is not None and step is not None and bool(step.info.fallback):
+            self.mvp_steps += 1
+            return self._action(escape[0], escape[1])
+        return action
+
+    def stats(self) -> dict:
+        return {**super().stats(), "mvp_escape_steps": self.mvp_steps}
+
+
+POLICIES = {"nftorch": NftorchPolicy, "nftorch-mvp": NftorchMvpPolicy, "mvp": MvpPolicy, "straight": StraightPolicy}
 
 
 # ------------------------------------------------------------------------------ an episode
