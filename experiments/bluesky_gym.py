@@ -155,6 +155,9 @@ def write(out: Path, results: dict, seeds: list[int], load: list[float], tuned: 
     summary = {env: {p: summarize(eps) for p, eps in res.items()} for env, res in results.items()}
     vs = {env: {p: paired(res["nftorch"], res[p]) for p in res if p != "nftorch"}
           for env, res in results.items() if "nftorch" in res}
+    # every other nftorch policy (nftorch-mvp) against the non-nftorch ones, episode by episode
+    vs_more = {env: {a: {p: paired(res[a], res[p]) for p in res if not p.startswith("nftorch")}
+                     for a in res if a.startswith("nftorch") and a != "nftorch"} for env, res in results.items()}
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).resolve().parent).stdout.strip()
@@ -170,7 +173,9 @@ def write(out: Path, results: dict, seeds: list[int], load: list[float], tuned: 
             "other_radius_nm": ngym.OTHER_RADIUS_NM, "separation_buffer_nm": ngym.SEPARATION_BUFFER_NM,
             "gym_law": ngym.GYM_LAW, "plan_period_min": ngym.GYM_PLAN_PERIOD_MIN, "reduced_replan_s": ngym.REDUCED_REPLAN_S,
             "tuned_on": tuned}
-    write_result_json(out / "results.json", {"meta": meta, "summary": summary, "nftorch_vs": vs, "episodes": results})
+    write_result_json(out / "results.json", {"meta": meta, "summary": summary, "nftorch_vs": vs,
+                                             **({"variants_vs": vs_more} if any(vs_more.values()) else {}),
+                                             "episodes": results})
 
     headers = ["environment", "policy", "episodes", "reward mean (sd)", "intrusions / episode",
                "episodes with an intrusion", "mean drift (rad)", "closest (nm): min / median", "steps mean", "reached"]
@@ -181,8 +186,10 @@ def write(out: Path, results: dict, seeds: list[int], load: list[float], tuned: 
                          fmt(s["intrusions_mean"], ".3f"), s["episodes_with_intrusion"], fmt(s["drift_mean_rad"], ".4f"),
                          fmt(s['closest_min_nm'], '.2f') + " / " + fmt(s['closest_median_nm'], '.2f'), fmt(s["steps_mean"], ".1f"),
                          s["reached"] if env.startswith("Horizontal") else "-"])
-    prow = [[env, p, v["fewer_intrusions"], v["more_intrusions"], v["reward_higher"], fmt(v["reward_diff_mean"], ".3f")]
+    prow = [[env, "nftorch", p, v["fewer_intrusions"], v["more_intrusions"], v["reward_higher"], fmt(v["reward_diff_mean"], ".3f")]
             for env, d in vs.items() for p, v in d.items()]
+    prow += [[env, a, p, v["fewer_intrusions"], v["more_intrusions"], v["reward_higher"], fmt(v["reward_diff_mean"], ".3f")]
+             for env, d in vs_more.items() for a, dd in d.items() for p, v in dd.items()]
     text = (f"# BlueSky-Gym: nftorch, BlueSky MVP and flying straight as the policy\n\n"
             f"`{meta['command']}` at `{commit[:7]}`; seeds {seeds[0]}-{seeds[-1]} (the same episodes for every policy); "
             f"bluesky-gym {meta['versions']['bluesky-gym']}, bluesky-simulator {meta['versions']['bluesky-simulator']}, "
@@ -195,9 +202,9 @@ def write(out: Path, results: dict, seeds: list[int], load: list[float], tuned: 
             + "\n\nIntrusions: the environments' count, intruder-steps within 5 nm of the agent. Drift: heading minus the "
               "bearing to the waypoint. Closest: the agent's closest approach at the ends of the actions (where the environments count intrusions).\n\n"
               "## nftorch against the others, episode by episode (same seeds)\n\n"
-            + markdown_table(["environment", "against", "nftorch fewer intrusions", "nftorch more intrusions",
-                              "nftorch reward higher", "reward difference mean"], prow,
-                             ["", "", "right", "right", "right", "right"])
+            + markdown_table(["environment", "policy", "against", "fewer intrusions", "more intrusions",
+                              "reward higher", "reward difference mean"], prow,
+                             ["", "", "", "right", "right", "right", "right"])
             + "\n\nbluesky-gym 0.2.0 ships no baseline figures for these environments (package source and README); "
               "none is compared.\n")
     atomic_write_text(out / "table.md", text)

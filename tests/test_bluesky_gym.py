@@ -243,3 +243,25 @@ def test_nftorch_mvp_flies_mvps_escape_only_over_a_fallback_plan_while_mvp_resol
     assert np.array_equal(act(None, (123.0, 150.0)), nft_action)  # no plan yet
     assert len(calls) == 4 and pol.mvp_steps == 1
     assert ngym.POLICIES["nftorch-mvp"] is ngym.NftorchMvpPolicy and pol.name == "nftorch-mvp"
+
+
+def test_the_gym_table_pairs_each_nftorch_policy_with_the_others_episode_by_episode(tmp_path):
+    """experiments/bluesky_gym.py's table: nftorch and nftorch-mvp each against MVP and straight, on the same
+    seeds (fewer / more intrusions, reward higher), and results.json keeps both pairings."""
+    from experiment_scripts import load_experiment
+
+    script = load_experiment("bluesky_gym")
+
+    def eps(intrusions, rewards):
+        return [{"seed": s, "reward": r, "intrusions": i, "drift_rad": 0.1, "steps": 10, "reached": True,
+                 "closest_nm": 5.0} for s, (i, r) in enumerate(zip(intrusions, rewards))]
+
+    results = {"SectorCREnv-v0": {"straight": eps([5, 5, 5], [-5.0, -5.0, -5.0]), "mvp": eps([2, 0, 4], [-2.0, 0.0, -4.0]),
+                                  "nftorch-mvp": eps([1, 1, 4], [-1.0, -3.0, -4.0]), "nftorch": eps([3, 0, 9], [-3.0, 0.0, -9.0])}}
+    text = script.write(tmp_path, results, [0, 1, 2], [1.0])
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert data["variants_vs"]["SectorCREnv-v0"]["nftorch-mvp"]["mvp"] == {
+        "fewer_intrusions": 1, "more_intrusions": 1, "reward_higher": 1, "reward_diff_mean": pytest.approx(-2.0 / 3.0)}
+    assert data["nftorch_vs"]["SectorCREnv-v0"]["mvp"]["more_intrusions"] == 2
+    assert "| SectorCREnv-v0 | nftorch-mvp | mvp | 1 | 1 | 1 |" in text
+    assert "| SectorCREnv-v0 | nftorch | mvp | 0 | 2 | 0 |" in text
