@@ -186,10 +186,10 @@ def write(out: Path, results: dict, seeds: list[int], load: list[float], tuned: 
                          fmt(s["intrusions_mean"], ".3f"), s["episodes_with_intrusion"], fmt(s["drift_mean_rad"], ".4f"),
                          fmt(s['closest_min_nm'], '.2f') + " / " + fmt(s['closest_median_nm'], '.2f'), fmt(s["steps_mean"], ".1f"),
                          s["reached"] if env.startswith("Horizontal") else "-"])
-    prow = [[env, "nftorch", p, v["fewer_intrusions"], v["more_intrusions"], v["reward_higher"], fmt(v["reward_diff_mean"], ".3f")]
-            for env, d in vs.items() for p, v in d.items()]
-    prow += [[env, a, p, v["fewer_intrusions"], v["more_intrusions"], v["reward_higher"], fmt(v["reward_diff_mean"], ".3f")]
-             for env, d in vs_more.items() for a, dd in d.items() for p, v in dd.items()]
+    pairs = [(env, "nftorch", p, v) for env, d in vs.items() for p, v in d.items()]
+    pairs += [(env, a, p, v) for env, d in vs_more.items() for a, dd in d.items() for p, v in dd.items()]
+    prow = [[env, a, p, v["fewer_intrusions"], v["more_intrusions"], v["reward_higher"], fmt(v["reward_diff_mean"], ".3f")]
+            for env, a, p, v in pairs]
     text = (f"# BlueSky-Gym: nftorch, BlueSky MVP and flying straight as the policy\n\n"
             f"`{meta['command']}` at `{commit[:7]}`; seeds {seeds[0]}-{seeds[-1]} (the same episodes for every policy); "
             f"bluesky-gym {meta['versions']['bluesky-gym']}, bluesky-simulator {meta['versions']['bluesky-simulator']}, "

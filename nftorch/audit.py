@@ -26,7 +26,7 @@ numbers (difference less one quantum, time step plus one), a speed is judged at 
 rounding interval that favours it, and a distance is allowed two quanta.
 
 The rates are batched pure functions over tensors (:func:`speed_rate_kt_s`, :func:`turn_rate_rad_min`,
-:func:`bank_ratio`, :func:`envelope_excess_kt`); :func:`nftorch.metrics.compute_metrics` measures
+:func:`bank_ratio`, :func:`interval_speed_kt`, :func:`envelope_excess_kt`); :func:`nftorch.metrics.compute_metrics` measures
 an executed trajectory with the same functions.
 """
 
@@ -70,6 +70,14 @@ def bank_ratio(turn_rate: torch.Tensor, speed_kt: torch.Tensor, bank_deg: float 
     bank-limited rate ``g tan(phi) / V`` (:func:`nftorch.units.bank_limited_turn_rate`). Above 1: a
     turn beyond the bank limit ``phi`` at the flown speed."""
     return turn_rate.abs() * kt_to_nm_per_min(speed_kt) / (G_NM_PER_MIN2 * math.tan(deg_to_rad(bank_deg)))
+
+
+def interval_speed_kt(speed_kt: torch.Tensor) -> torch.Tensor:
+    """``(..., T - 1)`` the speed a turn between consecutive samples of ``(..., T)`` speeds is judged at:
+    the faster end of its interval. The speed moves monotonically between the two samples (one
+    integrator step, :func:`nftorch.physics.dynamics.step_components`, limits the turn the same way),
+    so a turn within the bank limit there is within it at every speed the interval is flown at."""
+    return torch.maximum(speed_kt[..., :-1], speed_kt[..., 1:])
 
 
 def envelope_excess_kt(speed_kt: torch.Tensor, lo_kt: float, hi_kt: float) -> torch.Tensor:
@@ -322,7 +330,7 @@ def audit_tracks(tracks: Mapping[str, np.ndarray], radii_nm: Mapping[str, float]
     interval = vehicle[:, 1:] & vehicle[:, :-1]  # (A, L - 1)
     dt = torch.diff(t, dim=-1)
     t_end, v_end = t[:, 1:], spd[:, 1:]
-    v_fast = torch.maximum(spd[:, :-1], v_end)
+    v_fast = interval_speed_kt(spd)
     accel = speed_rate_kt_s(spd, t).abs()
     accel_lo = (torch.diff(spd, dim=-1).abs() - q).clamp_min(0.0) / ((dt + q) * S_PER_MIN)
     own = accel_limits_kt_s or {}

@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import torch
 
-from .audit import bank_ratio, envelope_excess_kt, speed_rate_kt_s, turn_rate_rad_min
+from .audit import bank_ratio, envelope_excess_kt, interval_speed_kt, speed_rate_kt_s, turn_rate_rad_min
 from .fuel import DEFAULT_ALTITUDE_FT, direct_fuel_kg, fuel_burnt_kg, fuel_conditions
 from .physics.geometry import masked_pairwise_distances, step_lengths
 from .rollout import Trajectory, entry_samples
@@ -181,7 +181,7 @@ def compute_metrics(
     t = times.expand_as(speed)  # (A, K+1)
     accel = speed_rate_kt_s(speed, t).abs()[stepping]
     omega = turn_rate_rad_min(traj.states[0, ..., 2].double(), t).abs()  # (A, K) rad/min
-    ratio = bank_ratio(omega, torch.maximum(speed[:, :-1], speed[:, 1:]), BANK_LIMIT_DEG)[stepping]
+    ratio = bank_ratio(omega, interval_speed_kt(speed), BANK_LIMIT_DEG)[stepping]
 
     arrival = traj.arrival_step(entry_step)[0]
     k_total = active.shape[-1]
