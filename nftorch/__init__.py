@@ -17,7 +17,7 @@ from .physics.field import FieldParams
 from .planner import MPCConfig, MPCPlanner, Plan, PlanInfo, RunResult
 from .costs import COSTS, register_cost
 from . import learned_proposal as _learned_proposal  # noqa: F401 - registers the ".pt" proposal loader
-from .physics import backup as _backup  # noqa: F401 - registers the "dnf-mvp" control law (on-board MVP backup)
+from .physics import backup as _backup  # noqa: F401 - registers the "dnf-mvp" and "dnf-mvp-resume" control laws (on-board MVP backup)
 from .proposals import PROPOSALS, register_proposal
 from .sampler import AnnealingSchedule, annealing_sampler
 from .scenario import Aircraft, Scenario, load_scenario, paper3, paper6, random_encounter, resolve_scenario, ring

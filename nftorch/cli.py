@@ -95,12 +95,12 @@ def _configure_simulate(p: argparse.ArgumentParser) -> None:
                    help="simulated time limit in minutes (default 300; stops early once all have arrived)")
     p.add_argument("--preset", choices=("default", "legacy", "paper", "paper-nf"), default="default",
                    help="on-board loop: 'default' (the flyable vehicle: 30 deg bank, speed envelope held, 1 kt/s, "
-                        "the filed speed, the on-board MVP backup dnf-mvp; d_s = 3.5 nm, K_theta = 3/min), 'legacy' "
+                        "the filed speed, the on-board MVP backup dnf-mvp-resume; d_s = 3.5 nm, K_theta = 3/min), 'legacy' "
                         "(the default before issue 33: the field brakes freely, no acceleration limit, law dnf-saturated), "
                         "'paper' (the paper MPC's loop: d_s = 100 nm, K_theta = 1/min, no bank limit) or 'paper-nf' "
                         "(the pure-NF figures 3, 4, 11: law dnf, K_u = 0.015, K_b = 1, product coupling)")
     p.add_argument("--law", default=None, metavar="NAME",
-                   help="control law (default: the preset's; the default preset's is dnf-mvp)")
+                   help="control law (default: the preset's; the default preset's is dnf-mvp-resume)")
     p.add_argument("--no-plots", action="store_true", help="write result.json and trajectory.csv only")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float64",
                    help="floating-point precision of the rollout (default float64)")

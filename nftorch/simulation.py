@@ -42,9 +42,11 @@ class ModelConfig:
     :meth:`legacy` the default before issue 33.
 
     Attributes:
-        law: registered control-law name: ``"dnf-mvp"`` (default: the saturated law with the on-board
-            MVP escape of :mod:`nftorch.physics.backup`), ``"dnf-saturated"`` (the saturated law
-            alone), ``"dnf"``.
+        law: registered control-law name: ``"dnf-mvp-resume"`` (default: the saturated law with the
+            on-board MVP escape of :mod:`nftorch.physics.backup` and its resume rule: an aircraft out
+            of conflict turns back to its goal only where that turn is clear), ``"dnf-mvp"`` (the
+            escape without the resume rule: the default until 2026-12-25), ``"dnf-saturated"`` (the
+            saturated law alone), ``"dnf"``.
         gains: control gains (internal units, see :class:`ControlGains`).
         field: navigation-function parameters (internal units).
         dt_min: integration step in minutes.
@@ -90,13 +92,13 @@ class ModelConfig:
             times it, and capped so that the law never commands a speed above it
             (:func:`~nftorch.physics.control.hold_filed_speed`). An aircraft with nothing in conflict
             then flies its filed speed whatever its goal's distance, and slows below it only where the
-            field brakes it; an on-board escape (``dnf-mvp``) may still command any speed in the
+            field brakes it; an on-board escape (``dnf-mvp-resume``) may still command any speed in the
             envelope. A speed change is a manoeuvre the ``detour`` cost counts. Needs a law with a
-            finite cruise bound (``dnf-saturated``, ``dnf-mvp``). False: the law's own speed, which
+            finite cruise bound (``dnf-saturated``, ``dnf-mvp``, ``dnf-mvp-resume``). False: the law's own speed, which
             settles at its peak (454-483 kt over the goal domain, above most filed speeds).
     """
 
-    law: str = "dnf-mvp"
+    law: str = "dnf-mvp-resume"
     gains: ControlGains = field(default_factory=ControlGains)
     field: FieldParams = field(default_factory=FieldParams)
     dt_min: float = 0.1
@@ -128,7 +130,7 @@ class ModelConfig:
         if not isinstance(self.filed_speed, bool):
             raise ConfigError(f"filed_speed must be true or false, got {self.filed_speed!r}")
         if self.filed_speed and not math.isfinite(law.cruise_speed()):
-            raise ConfigError(f"filed_speed needs a law with a finite cruise bound (dnf-saturated, dnf-mvp), "
+            raise ConfigError(f"filed_speed needs a law with a finite cruise bound (dnf-saturated, dnf-mvp, dnf-mvp-resume), "
                               f"not {self.law!r}")
         self.fallback_field  # validates fallback_heading_goal_range against the field
         if self.terminal_range_nm is not None and self.field.f_level > 0:

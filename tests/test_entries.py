@@ -229,10 +229,11 @@ def _digest_run(*tensors: torch.Tensor) -> str:
 # digests of runs at 811eb3a, before entries existed (this machine's torch 2.13 CPU build): a closed
 # encounter must be flown and planned bit for bit as then. They are of the default vehicle and planner:
 # a deliberate change of either changes them too (then recompute them at the commit before the change).
-# Recomputed on 2026-12-25 when the bank limit moved to the faster end of a step (physics/dynamics.py)
-_BEFORE = {"simulate paper3 300": "9c88d1e25f5838eb", "simulate traffic-10-s1 120": "9bf48d98418d95b1",
-           "mpc paper3 samples=20": "7cc469c00359cfbe", "mpc traffic-10-s1 samples=30 15 min": "b415391fb8a34c03",
-           "mpc traffic-10-s1 samples=20 6 min": "e482a54e0ac2f2d5"}
+# Recomputed on 2026-12-25 when the bank limit moved to the faster end of a step (physics/dynamics.py), and
+# again on 2026-12-25 when the default law became "dnf-mvp-resume" (simulation.ModelConfig.law)
+_BEFORE = {"simulate paper3 300": "0326556eaa1ece69", "simulate traffic-10-s1 120": "2966585fe0f3dd3a",
+           "mpc paper3 samples=20": "8e29c68940057ce8", "mpc traffic-10-s1 samples=30 15 min": "2a730e09db7d241e",
+           "mpc traffic-10-s1 samples=20 6 min": "1187b774fd565d95"}
 
 
 def test_closed_encounters_simulate_bit_for_bit_as_before() -> None:

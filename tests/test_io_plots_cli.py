@@ -252,7 +252,7 @@ def test_cli_simulate_paper_nf_preset(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("preset, vehicle", [
-    ("default", ("dnf-mvp", "always", 1.0, True)),
+    ("default", ("dnf-mvp-resume", "always", 1.0, True)),
     ("legacy", ("dnf-saturated", "cleared-plans", None, False)),
 ])
 def test_cli_simulate_flies_the_presets_vehicle(tmp_path, capsys, preset, vehicle):

@@ -122,6 +122,6 @@ def test_the_paper_preset_keeps_the_unconstrained_vehicle():
     assert paper.filed_speed is False and paper.law == "dnf-saturated"
     default = ModelConfig()
     assert default.accel_limit_kt_s == 1.0 and default.speed_envelope == "always" and default.bank_limit_deg == 30.0
-    assert default.filed_speed and default.law == "dnf-mvp"
+    assert default.filed_speed and default.law == "dnf-mvp-resume"
     legacy = ModelConfig.legacy()
     assert legacy.accel_limit_kt_s is None and legacy.speed_envelope == "cleared-plans" and not legacy.filed_speed

@@ -102,8 +102,9 @@ OTHER_RADIUS_NM = 0.05
 #: track the backup's escape and its resume test switch each other on and off from one 6 s substep to the
 #: next, and held for the environment's 5 s actions that is a heading command alternating about 8 deg from
 #: action to action (the module docstring). The horizontal environment's 50 s action is read at the end of
-#: a 9-substep rollout, where the backup does not show through; it keeps the default vehicle's law
-#: (seeds 100-109, scratch: 0 intrusions with ``dnf-mvp``, 9 with ``dnf-saturated``)
+#: a 9-substep rollout, where the backup does not show through; it keeps the backup without the default
+#: vehicle's resume rule, the law its committed results were flown with (seeds 100-109, scratch: 0 intrusions
+#: with ``dnf-mvp``, 9 with ``dnf-saturated``; ``dnf-mvp-resume`` not measured there)
 GYM_LAW = {"SectorCREnv-v0": "dnf-saturated", "HorizontalCREnv-v0": "dnf-mvp"}
 #: the gym's plan period T (min): the others fly straight, so nftorch's prediction of them is exact and a
 #: plan goes stale only through the agent's own flight (BlueSky's against nftorch's vehicle)

@@ -1,6 +1,6 @@
 """On-board backup: the saturated dipolar law with an MVP escape on ADS-B state (issue 33).
 
-The law ``"dnf-mvp"`` (:class:`MVPBackupLaw`) is the default saturated dipolar law
+The law ``"dnf-mvp"`` (:class:`MVPBackupLaw`) is the saturated dipolar law
 (:class:`~nftorch.physics.control.SaturatedDipolarNFLaw`, eq. (7)-(11)) everywhere but for the
 aircraft that see a conflict. Every substep, from the positions and velocities of the aircraft
 flying within ``sensing_range_nm`` of it (what ADS-B gives it), each aircraft computes BlueSky's MVP
@@ -36,7 +36,9 @@ it sees, flying their current velocities (the same conflict test,
 :func:`~nftorch.physics.mvp.intent_conflicts`); where it is not, it holds its current velocity
 (``omega = 0``, ``a = 0``) for the substep. So a pair an escape has resolved does not turn back into
 its conflict as soon as it is out of it: it turns back once that turn is clear, past the CPA or far
-enough apart. An aircraft whose law stays clear flies the law's commands, bit for bit.
+enough apart. An aircraft whose law stays clear flies the law's commands, bit for bit. With the rule
+the law is ``"dnf-mvp-resume"`` (:class:`MVPResumeLaw`), the default vehicle's law
+(:class:`~nftorch.simulation.ModelConfig`).
 
 The law keeps the fused substep (it changes no method of the built-in law): the rollout asks it for
 an :meth:`~MVPBackupLaw.onboard_filter` on the scenario's radii, length scale, speed envelope and
