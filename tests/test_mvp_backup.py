@@ -575,7 +575,7 @@ def test_the_resume_rule_keeps_separation_where_the_plain_backup_loses_it():
     # traffic-30-s2028, one of the backup's tuning encounters (never the benchmark's): the on-board layer
     # alone lost 3 pairs (2.52 nm) when aircraft out of conflict turned back to their goals together
     # (1 pair, 4.95 nm, since the bank limit is taken at the faster end of a step); holding until the law
-    # is clear ("dnf-mvp-resume"): 0
+    # is clear ("dnf-mvp-resume", the default vehicle's law since 2026-12-25): 0
     from nftorch.physics.backup import MVPResumeLaw
     from nftorch.scenario import resolve_scenario
 
@@ -583,6 +583,6 @@ def test_the_resume_rule_keeps_separation_where_the_plain_backup_loses_it():
     sc = resolve_scenario("traffic-30-s2028")
     plain = simulate(sc, minutes=40, model=ModelConfig(law="dnf-mvp")).metrics
     assert plain.los_count > 0 and plain.min_separation_nm < 5.0
-    m = simulate(sc, minutes=40, model=ModelConfig(law="dnf-mvp-resume")).metrics
+    m = simulate(sc, minutes=40).metrics  # the default vehicle
     assert m.los_count == 0 and m.min_separation_nm > 5.0
     assert m.max_accel_kt_s <= 1.0 + 1e-9 and m.max_bank_ratio <= 1.0 + 1e-9
