@@ -383,9 +383,10 @@ def bench_plan(args: Args, reference) -> dict[str, Any]:
 
 
 #: the vehicles of the plan time against N: the default (``ModelConfig()``: the flyable vehicle with the on-board
-#: MVP backup, "dnf-mvp"), the same with the backup's resume rule ("dnf-mvp-resume"), the flyable vehicle without
-#: the backup, and the default before issue 33
-VEHICLES = {"default": ModelConfig(), "resume": ModelConfig(law="dnf-mvp-resume"),
+#: MVP backup and its resume rule, "dnf-mvp-resume"), the same without the resume rule ("dnf-mvp", the default
+#: until 2026-12-25; the committed tables before then call the default "default" and the rule "resume"), the
+#: flyable vehicle without the backup, and the default before issue 33
+VEHICLES = {"default": ModelConfig(), "no-resume": ModelConfig(law="dnf-mvp"),
             "dnf-saturated": ModelConfig(law="dnf-saturated"), "legacy": ModelConfig.legacy()}
 
 #: the parts of a substep (nothing nested between them): ``part: [(file, function, caller file or None)]``
