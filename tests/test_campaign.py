@@ -468,3 +468,17 @@ def test_the_committed_campaign_resumes_under_the_planner_that_flew_it():
     search = {"planner.search.verify", "planner.search.samples", "planner.search.rounds", "planner.search.escalate_rounds"}
     assert search <= set(changed)
     assert all(d.startswith("planner.model.") for d in changed if d not in search)
+
+
+def test_the_campaign_under_way_resumes_under_todays_default_planner():
+    # experiments/results/campaign/traffic-2-30-flyable is the 2,000-encounter campaign flown again under today's
+    # default (issue 33; started 2026-12-25, resumed sitting by sitting). A change of the default planner makes the
+    # directory refuse to resume: then finish it under the planner that started it, or start another directory.
+    from nftorch.campaign.store import read_config
+
+    directory = Path(__file__).resolve().parents[1] / "experiments/results/campaign/traffic-2-30-flyable"
+    stored = read_config(directory)
+    assert stored is not None and stored.spec == "traffic-2..30:0-1999" and stored.encounter_count == 2000
+    today = CampaignConfig(spec=stored.spec, seed=stored.seed, planner=planner_to_dict(MPCConfig()),
+                           encounter_count=stored.encounter_count, digest=stored.digest)
+    assert stored.differences(today) == []
