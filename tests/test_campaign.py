@@ -215,10 +215,12 @@ def test_report_flyability_block_counts_what_was_measured_and_says_na_for_the_re
     new = [dict(base, id="new-a", **dict(fly, max_envelope_excess_kt=0.3)),  # outside, within the tolerance
            dict(base, id="new-b", **dict(fly, min_speed_kt=21.7, max_envelope_excess_kt=344.3, max_accel_kt_s=58.0,
                                          max_turn_rate_deg_min=528.0, max_bank_ratio=1.0 + 1e-12)),
-           dict(base, id="new-c", **dict(fly, max_speed_kt=541.0, max_envelope_excess_kt=1.0, max_bank_ratio=1.2))]
+           dict(base, id="new-c", **dict(fly, max_speed_kt=541.0, max_envelope_excess_kt=1.0, max_bank_ratio=1.2,
+                                         max_accel_kt_s=1.0 + 7.6e-14))]  # a saturated speed change, to rounding
     f = summarize(old + new)["flyability"]
     assert f["beyond_envelope_tolerance"] == {"count": 2, "n": 3, "rate": pytest.approx(2 / 3)}
     assert f["over_accel_limit"]["count"] == 1 and f["beyond_bank_limit"]["count"] == 1  # 1 + 1e-12 is the limit
+    assert f["max_accel_kt_s"]["id"] == "new-b"  # 1 kt/s to rounding is the limit, not beyond it
     assert f["slowest_kt"] == {"value": 21.7, "id": "new-b"} and f["fastest_kt"] == {"value": 541.0, "id": "new-c"}
     assert f["max_accel_kt_s"] == {"value": 58.0, "id": "new-b"} and f["max_bank_ratio"]["id"] == "new-c"
     md = format_markdown(summarize(old + new))

@@ -32,7 +32,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cost", choices=sorted(COSTS), default=None,
                    help="MPC cost (overrides --planner-config; default: the default planner's, detour)")
     p.add_argument("--samples", type=_positive_int, default=None, metavar="K",
-                   help="proposals per MPC step (overrides --planner-config; default 300)")
+                   help="proposals per MPC step (overrides --planner-config; default: the default planner's, 60)")
     p.add_argument("--max-minutes", type=_positive_float, default=None, metavar="M",
                    help="simulated time limit per encounter (overrides --planner-config; default 240)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
