@@ -444,14 +444,20 @@ def test_cli_stop_after_zero_runs_nothing_and_says_how_to_go_on(tmp_path, capsys
     assert read_rows(tmp_path) == {}
 
 
+def _stored_under(stored: CampaignConfig, config: MPCConfig) -> CampaignConfig:
+    """A stored campaign's config with its planner replaced by ``config``."""
+    return CampaignConfig(spec=stored.spec, seed=stored.seed, planner=planner_to_dict(config),
+                          encounter_count=stored.encounter_count, digest=stored.digest)
+
+
 def test_the_committed_campaign_resumes_under_the_planner_that_flew_it():
     # experiments/results/campaign/traffic-2-30 is issue 17's campaign of the default planner on the vehicle
     # before issue 33 (ModelConfig.legacy()). A change of the planner (or a new planner field) makes the
     # directory refuse to resume and its report describe another planner: restart it, or, for a field
     # without effect on it, record the field in campaign.json. Today's default differs in its vehicle and in
     # its search: the float64 check of cleared plans (search.verify, which a file written before it reads as
-    # off), 60 samples in 2 rounds instead of 300 in 6, and the escalation (read as off): the campaign is to
-    # be flown again under it (issue 33).
+    # off), 60 samples in 2 rounds instead of 300 in 6, and the escalation (read as off): the campaign is being
+    # flown again under it (traffic-2-30-flyable, issue 33).
     from nftorch.campaign.store import read_config
     from nftorch.planner import SearchConfig
     from nftorch.simulation import ModelConfig
@@ -460,13 +466,9 @@ def test_the_committed_campaign_resumes_under_the_planner_that_flew_it():
     stored = read_config(directory)
     assert stored is not None and not stored.faults
 
-    def under(config):
-        return CampaignConfig(spec=stored.spec, seed=stored.seed, planner=planner_to_dict(config),
-                              encounter_count=stored.encounter_count, digest=stored.digest)
-
     then = SearchConfig(samples=300, rounds=6, verify=0, escalate_rounds=0)  # the search it was flown with
-    assert stored.differences(under(MPCConfig(model=ModelConfig.legacy(), search=then))) == []
-    changed = stored.differences(under(MPCConfig()))
+    assert stored.differences(_stored_under(stored, MPCConfig(model=ModelConfig.legacy(), search=then))) == []
+    changed = stored.differences(_stored_under(stored, MPCConfig()))
     search = {"planner.search.verify", "planner.search.samples", "planner.search.rounds", "planner.search.escalate_rounds"}
     assert search <= set(changed)
     assert all(d.startswith("planner.model.") for d in changed if d not in search)
@@ -481,6 +483,4 @@ def test_the_campaign_under_way_resumes_under_todays_default_planner():
     directory = Path(__file__).resolve().parents[1] / "experiments/results/campaign/traffic-2-30-flyable"
     stored = read_config(directory)
     assert stored is not None and stored.spec == "traffic-2..30:0-1999" and stored.encounter_count == 2000
-    today = CampaignConfig(spec=stored.spec, seed=stored.seed, planner=planner_to_dict(MPCConfig()),
-                           encounter_count=stored.encounter_count, digest=stored.digest)
-    assert stored.differences(today) == []
+    assert stored.differences(_stored_under(stored, MPCConfig())) == []

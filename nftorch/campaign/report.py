@@ -44,11 +44,9 @@ FIGURES = {"histograms": "report_histograms.png", "by_aircraft": "report_by_airc
 PERCENTILES = (50, 90, 95, 99, 100)
 WORST = 10
 CONFIDENCE = 0.95
-#: a bank ratio counts as beyond the bank limit above 1 + this (a saturated turn reads 1 to rounding)
-BANK_RATIO_TOLERANCE = 1e-6
-#: a speed change counts as beyond the acceleration limit above the limit times 1 + this (a saturated speed change
-#: reads the limit to rounding: 1.0000000000000757 kt/s in float64)
-ACCEL_TOLERANCE = 1e-6
+#: a figure counts as beyond a vehicle limit above the limit times 1 + this: a saturated turn or speed change reads
+#: its limit to rounding (a bank ratio of 1, 1.0000000000000757 kt/s in float64)
+SATURATION_TOLERANCE = 1e-6
 
 
 def _rate(k: int, n: int) -> dict[str, Any]:
@@ -116,8 +114,8 @@ def flyability(rows: Sequence[Mapping[str, Any]], limits: AuditLimits = AuditLim
     return {
         "leaving_envelope": _count(rows, "envelope_violation_fraction", 0.0),
         "beyond_envelope_tolerance": _count(rows, "max_envelope_excess_kt", limits.envelope_tolerance_kt),
-        "over_accel_limit": _count(rows, "max_accel_kt_s", limits.accel_limit_kt_s * (1.0 + ACCEL_TOLERANCE)),
-        "beyond_bank_limit": _count(rows, "max_bank_ratio", 1.0 + BANK_RATIO_TOLERANCE),
+        "over_accel_limit": _count(rows, "max_accel_kt_s", limits.accel_limit_kt_s * (1.0 + SATURATION_TOLERANCE)),
+        "beyond_bank_limit": _count(rows, "max_bank_ratio", 1.0 + SATURATION_TOLERANCE),
         "slowest_kt": _extreme(rows, "min_speed_kt", largest=False),
         "fastest_kt": _extreme(rows, "max_speed_kt"),
         "max_accel_kt_s": _extreme(rows, "max_accel_kt_s"),
