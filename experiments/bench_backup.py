@@ -58,7 +58,8 @@ tables and written to ``DIR/bench_backup.md`` and ``DIR/bench_backup.json`` (wit
   (``PYTHONPATH=tree``, this script), the trees in turn, ``tree_rounds`` times; each tree keeps its
   best, beside its ratio to the first tree and whether its digests are the first tree's (the same
   plans and, from the 15-min state, the same flown state). The process CPU seconds of each step are
-  kept beside the wall seconds (less sensitive to other processes on a shared machine).
+  kept beside the wall seconds (less sensitive to other processes on a shared machine), and the torch
+  operations one more (untimed) call dispatches: deterministic, so it compares trees on a loaded machine.
 """
 
 from __future__ import annotations
@@ -843,13 +844,16 @@ def bench_plan_step(args: Args) -> list[dict[str, Any]]:
                     best = info
                 times.append(wall)
                 digests.add(plan_digest(plan, info))
-            rows.append({"N": n, "state": st, "seconds": min(times), "all_seconds": times,
+            counter = OpCounter()  # one more call, untimed: the operations it dispatches (deterministic)
+            with counter:
+                timed_plan(model, scenario, state, active, previous)
+            rows.append({"N": n, "state": st, "seconds": min(times), "all_seconds": times, "torch_ops": counter.count,
                          "cpu_seconds": min(cpu), "all_cpu_seconds": cpu,
                          "rollout_time_s": best.rollout_time_s, "chain_time_s": best.chain_time_s,
                          "feasible": best.feasible_count, "fallback": best.fallback,
                          "digest": ",".join(sorted(digests)), "load_1min": os.getloadavg()[0]})
-            print(f"plan step N={n} {st}: {min(times):.3f} s, {min(cpu):.3f} CPU s (digest {rows[-1]['digest']})",
-                  flush=True)
+            print(f"plan step N={n} {st}: {min(times):.3f} s, {min(cpu):.3f} CPU s, {counter.count} torch operations "
+                  f"(digest {rows[-1]['digest']})", flush=True)
     return rows
 
 
@@ -879,9 +883,10 @@ def bench_trees(args: Args) -> dict[str, Any]:
             best = min(mine, key=lambda row: row["seconds"])
             digests = {row["digest"] for row in mine}
             cpu = min(t for row in mine for t in row["all_cpu_seconds"])
-            first = first or (best["seconds"], digests, cpu)
+            first = first or (best["seconds"], digests, cpu, best["torch_ops"])
             rows.append({"N": key[0], "state": key[1], "tree": tree, "commit": commits[tree],
                          "seconds": best["seconds"], "all_seconds": [t for row in mine for t in row["all_seconds"]],
+                         "torch_ops": best["torch_ops"], "ops_over_first": best["torch_ops"] / first[3],
                          "cpu_seconds": cpu, "all_cpu_seconds": [t for row in mine for t in row["all_cpu_seconds"]],
                          "over_first": best["seconds"] / first[0], "cpu_over_first": cpu / first[2],
                          "same_plan": digests == first[1],
@@ -892,12 +897,13 @@ def bench_trees(args: Args) -> dict[str, Any]:
 def trees_md(report: dict[str, Any]) -> list[str]:
     t = report["trees"]
     rows = [[r["N"], r["state"], r["commit"], fmt(r["seconds"], ".3f"), fmt(r["over_first"], ".2f"),
-             fmt(r["cpu_seconds"], ".3f"), fmt(r["cpu_over_first"], ".2f"),
-             "yes" if r["same_plan"] else "**no**", " ".join(fmt(v, ".2f") for v in r["all_seconds"]),
+             fmt(r["cpu_seconds"], ".3f"), fmt(r["cpu_over_first"], ".2f"), r["torch_ops"],
+             fmt(r["ops_over_first"], ".3f"), "yes" if r["same_plan"] else "**no**", " ".join(fmt(v, ".2f") for v in r["all_seconds"]),
              " ".join(fmt(v, ".1f") for v in r["load_1min"])] for r in t["rows"]]
     return ["", f"## Plan step per tree (default vehicle, best of {report['args']['plan_rounds']} x "
             f"{report['args']['tree_rounds']}, trees in turn)", "",
-            markdown_table(["N", "state", "commit", "s", "/ first", "CPU s", "CPU / first", "same plan", "every s",
+            markdown_table(["N", "state", "commit", "s", "/ first", "CPU s", "CPU / first", "torch ops", "ops / first",
+                            "same plan", "every s",
                             "1-min load"], rows)]
 
 
@@ -918,9 +924,10 @@ def main(argv=None) -> dict[str, Any]:
         else:
             report["plan_step"] = bench_plan_step(args)
             md = "\n".join(["# Plan step", "", markdown_table(
-                ["N", "state", "s", "rollout s", "chain s", "feasible", "digest", "1-min load"],
+                ["N", "state", "s", "rollout s", "chain s", "torch ops", "feasible", "digest", "1-min load"],
                 [[r["N"], r["state"], fmt(r["seconds"], ".3f"), fmt(r["rollout_time_s"], ".3f"), fmt(r["chain_time_s"], ".3f"),
-                  r["feasible"], r["digest"], fmt(r["load_1min"], ".1f")] for r in report["plan_step"]])]) + "\n"
+                  r["torch_ops"], r["feasible"], r["digest"], fmt(r["load_1min"], ".1f")]
+                 for r in report["plan_step"]])]) + "\n"
         report["load_after"] = list(os.getloadavg())
         report["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
         print(md)

@@ -77,7 +77,8 @@ def test_mvp_components_on_the_listed_pairs_is_the_culled_result_bit_for_bit(dty
         for travel in (0.0, 0.03):
             pairs = candidate_pairs(x, y, act, radii, margin=MARGIN, sensing_range=RANGE, travel=travel)
             res = mvp_components(x, y, vx, vy, act, radii, pairs=pairs, **kw)
-            for a, b in zip(res, ref):
+            assert res.intent_conflict is None and ref.intent_conflict is None
+            for a, b in zip(res[:-1], ref[:-1]):
                 assert torch.equal(a, b)
 
 

@@ -33,7 +33,7 @@ limit.
 an aircraft without a conflict flies the default law's commands where the velocity they settle at
 (heading ``theta + omega / K_theta``, speed ``forcing / damping``) is itself clear of every aircraft
 it sees, flying their current velocities (the same conflict test,
-:func:`~nftorch.physics.mvp.intent_conflicts`); where it is not, it holds its current velocity
+:func:`~nftorch.physics.mvp.intent_conflicts`, run with the resolution's in one test); where it is not, it holds its current velocity
 (``omega = 0``, ``a = 0``) for the substep. So a pair an escape has resolved does not turn back into
 its conflict as soon as it is out of it: it turns back once that turn is clear, past the CPA or far
 enough apart. An aircraft whose law stays clear flies the law's commands, bit for bit. With the rule
@@ -57,7 +57,7 @@ import torch
 from ..errors import ConfigError
 from .control import ControlGains, ControlOutput, SaturatedDipolarNFLaw, register_control_law
 from .geometry import hypot
-from .mvp import MVPPairs, _consts, _scalars, candidate_pairs, intent_conflicts, mvp_components
+from .mvp import Intent, MVPPairs, _consts, _scalars, candidate_pairs, mvp_components
 
 
 #: the resume rule tests an aircraft whose law turns it by more than this (rad) or changes its speed by
@@ -141,20 +141,21 @@ class MVPFilter:
         g = self.gains
         n, batch = x.shape
         vx, vy = u * cos_t, u * sin_t  # (A, B)
-        res = mvp_components(x, y, vx, vy, active, self.radii, look_ahead=self.look_ahead, margin=self.margin,
-                             sensing_range=self.sensing_range, pairs=self.pairs)
-        if self.resume_when_clear:  # an aircraft out of conflict whose law would turn it into one flies on
-            pairs = self.pairs if self.pairs is not None else candidate_pairs(
-                x, y, active, self.radii, margin=self.margin, sensing_range=self.sensing_range, travel=0.0)
+        pairs, intent = self.pairs, None
+        if self.resume_when_clear:  # the intent test of the resume rule, run with the resolution's test
+            if pairs is None:
+                pairs = candidate_pairs(x, y, active, self.radii, margin=self.margin,
+                                        sensing_range=self.sensing_range, travel=0.0)
             speed = control.forcing / control.damping  # the speed the law's command settles at
             turn = control.omega / g.k_theta  # and the turn to the heading it settles at
             tol = _scalars(x, RESUME_TOLERANCE)[0]
             changing = (turn.abs() > tol) | ((speed - u).abs() > tol * u)  # the others fly on: nothing to test
             heading = theta + turn
-            hold = intent_conflicts(x, y, vx, vy, speed * torch.cos(heading), speed * torch.sin(heading), active,
-                                    pairs, look_ahead=self.look_ahead, sensing_range=self.sensing_range,
-                                    changing=changing)
-            hold &= ~res.conflict
+            intent = Intent(speed * torch.cos(heading), speed * torch.sin(heading), changing)
+        res = mvp_components(x, y, vx, vy, active, self.radii, look_ahead=self.look_ahead, margin=self.margin,
+                             sensing_range=self.sensing_range, pairs=pairs, intent=intent)
+        if intent is not None:  # an aircraft out of conflict whose law would turn it into one flies on
+            hold = res.intent_conflict & ~res.conflict
             control = ControlOutput(torch.where(hold, control.damping * u, control.forcing), control.damping,
                                     torch.where(hold, _consts(x).zero, control.omega))
         if res.pair_i.numel() == 0:  # no conflict anywhere in the batch: the law's commands as they are

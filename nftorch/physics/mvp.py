@@ -86,6 +86,8 @@ class MVPComponents(NamedTuple):
     conflict: ``(A, B)`` bool, the aircraft has at least one conflict.
     push_total: ``(A, B)`` ``sum_j conflict_ij s_ij / |tcpa_ij|``.
     pair_i, pair_j, pair_b: ``(K,)`` the conflicts as unordered pairs ``i < j`` of candidate ``b``.
+    intent_conflict: ``(A, B)`` bool, given an :class:`Intent`: the aircraft whose intended velocity
+        would be in conflict (:func:`intent_conflicts`); else None.
     """
 
     dvx: torch.Tensor
@@ -95,6 +97,17 @@ class MVPComponents(NamedTuple):
     pair_i: torch.Tensor
     pair_j: torch.Tensor
     pair_b: torch.Tensor
+    intent_conflict: torch.Tensor | None = None
+
+
+class Intent(NamedTuple):
+    """The velocities ``(tx, ty)`` (each ``(A, B)``) the aircraft intend to fly, for the intent test of
+    :func:`mvp_components` (:func:`intent_conflicts`); ``changing`` ``(A, B)`` bool, the aircraft to
+    test (the others are not flagged), or None: all."""
+
+    tx: torch.Tensor
+    ty: torch.Tensor
+    changing: torch.Tensor | None = None
 
 
 def mvp_resolution(
@@ -194,6 +207,7 @@ def mvp_components(
     margin: float,
     sensing_range: float,
     pairs: MVPPairs | None = None,
+    intent: Intent | None = None,
 ) -> MVPComponents:
     """:func:`mvp_resolution` on aircraft-first components: ``x, y, vx, vy`` and ``active`` (or None)
     each ``(A, B)``, ``radii`` ``(A,)``; evaluated on culled pair lists (module docstring).
@@ -202,24 +216,34 @@ def mvp_components(
     (the aircraft-pair cull by boxes is then skipped and the range test runs on those entries only);
     None: culled here. The result is the same.
 
+    ``intent``: with ``pairs``, also :func:`intent_conflicts` of those velocities on those entries, as
+    ``intent_conflict``: the same result, with the entries' gather and the rule's test shared with the
+    resolution's (one test on both lists: fewer operations a substep).
+
     Differentiable in the positions and velocities (the culls only choose the pairs). The culls are
     data-dependent (``nonzero``, and an early return when no pair is left): free on the CPU, a
     synchronisation each on a GPU."""
     n, batch = x.shape
+    if intent is not None and pairs is None:
+        raise ValueError("mvp_components: an intent test needs the candidate pairs")
     if active is not None and bool(active.all()):
         active = None  # everyone flying: no flying test
     slack = _slack(x.dtype)
+    intended = None  # with an intent: (rel (4, M), zone2 (M,), owner (M,)) of its entries still to test
     if pairs is not None:
         if pairs.zone.numel() == 0:
-            return _no_conflict(x, pairs.index[0])
+            return _no_conflict(x, pairs.index[0], None if intent is None else _flags(x))
         m = pairs.zone.numel()
         both = pairs.index[:2].view(-1)  # (2 K',) [j B + b, i B + b]
-        ends = torch.stack((x, y, vx, vy)).view(4, -1).index_select(1, both)  # (4, 2 K')
-        rel = ends[:, :m] - ends[:, m:]  # (4, K'): j relative to i
+        comps = (x, y, vx, vy) if intent is None else (x, y, vx, vy, intent.tx, intent.ty)
+        ends = torch.stack(comps).view(len(comps), -1).index_select(1, both)  # (4 or 6, 2 K')
+        rel = ends[:4, :m] - ends[:4, m:]  # (4, K'): j relative to i
         zone2_p, flying = pairs.zone2, None
         if active is not None:
-            ends = active.view(-1).index_select(0, both)
-            flying = ends[:m] & ends[m:]
+            alive = active.view(-1).index_select(0, both)
+            flying = alive[:m] & alive[m:]
+        if intent is not None:
+            intended = _intent_entries(ends, pairs, intent.changing, flying)
     else:
         comps = torch.stack((x, y, vx, vy))  # (4, A, B)
         pi, pj = _near_aircraft_pairs(comps[:2], active, sensing_range)  # (P,) aircraft pairs i < j
@@ -244,10 +268,12 @@ def mvp_components(
         maybe &= dist2 <= in_range
         if flying is not None:
             maybe &= flying
+    c = _consts(x)
+    range2, ahead, head_on_fraction = _scalars(x, sensing_range * sensing_range, look_ahead, HEAD_ON_FRACTION)
     if pairs is not None:
         k = maybe.nonzero().squeeze(1)  # (K,) into the entries
         if k.numel() == 0:
-            return _no_conflict(x, k)
+            return _no_conflict(x, k, None if intended is None else _intent_flags(x, intended, range2, ahead))
         cand = rel.index_select(1, k)  # (4, K): d, v
         zone = pairs.zone.index_select(0, k)
     else:
@@ -257,15 +283,21 @@ def mvp_components(
         cand = rel.view(4, -1).index_select(1, p * batch + b)  # (4, K): d, v
         zone = zone_p.index_select(0, p)
     dx, dy = cand[0], cand[1]
-    c = _consts(x)
-    range2, ahead, head_on_fraction = _scalars(x, sensing_range * sensing_range, look_ahead, HEAD_ON_FRACTION)
 
     # the rule's test (module docstring), on the candidates; x and y stacked where they take the same
     # operations
-    in_conflict, dist2, tcpa, cx, cy, dcpa2 = _conflict_test(cand, zone * zone, range2, ahead, c)
+    held = None
+    if intended is None:
+        in_conflict, dist2, tcpa, cx, cy, dcpa2 = _conflict_test(cand, zone * zone, range2, ahead, c)
+    else:  # one test on the resolution's candidates and the intent's entries, then split
+        kk = cand.shape[1]
+        tested = _conflict_test(torch.cat((cand, intended[0]), 1), torch.cat((zone * zone, intended[1])), range2,
+                                ahead, c)
+        held = _flags(x).index_fill_(0, intended[2][tested[0][kk:]], True).view(n, batch)
+        in_conflict, dist2, tcpa, cx, cy, dcpa2 = (t[:kk] for t in tested)
     hit = in_conflict.nonzero().squeeze(1)
     if hit.numel() == 0:
-        return _no_conflict(x, hit)
+        return _no_conflict(x, hit, held)
     dx, dy, dist2, cx, cy, dcpa2, zone, tcpa = torch.stack(
         (dx, dy, dist2, cx, cy, dcpa2, zone, tcpa)).index_select(1, hit)  # the conflicts
     if pairs is not None:
@@ -296,7 +328,43 @@ def mvp_components(
     signed = torch.cat((pushes, pushes * c.sign), 1)
     dvx, dvy, push_total = scale.new_zeros(3, n * batch).index_add_(1, own, signed).view(3, n, batch).unbind(0)
     conflict = torch.zeros(n * batch, dtype=torch.bool, device=x.device).index_fill_(0, own, True).view(n, batch)
-    return MVPComponents(dvx, dvy, conflict, push_total, i, j, b)
+    return MVPComponents(dvx, dvy, conflict, push_total, i, j, b, held)
+
+
+def _intent_entries(ends: torch.Tensor, pairs: MVPPairs, changing: torch.Tensor | None,
+                    flying: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The intent test's entries (:func:`intent_conflicts`) from the components ``ends`` ``(6, 2 K')``
+    ``[x, y, vx, vy, tx, ty]`` gathered at the candidate entries' two ends ``[j B + b, i B + b]``: both
+    orientations (the ownship ``i``, then ``j``), kept where the ownship is ``changing`` (all if None)
+    and, where ``flying`` ``(K',)`` is given, both fly. Returns ``(rel (4, M), zone2 (M,), owner (M,))``:
+    the intruder's position and velocity relative to the ownship's position and intent, the zone
+    radius squared, the ownship's flattened index."""
+    m = pairs.zone.numel()
+    own = torch.cat((ends[:, m:], ends[:, :m]), 1)  # the ownship's components, i then j; ends: the intruder's
+    rel = torch.cat((ends[:2] - own[:2], ends[2:4] - own[4:6]))  # (4, 2 K')
+    owner = torch.cat((pairs.index[1], pairs.index[0]))
+    zone2 = pairs.zone2.repeat(2)
+    keep = None if changing is None else changing.view(-1).index_select(0, owner)
+    if flying is not None:
+        keep = flying.repeat(2) if keep is None else keep & flying.repeat(2)
+    if keep is not None:
+        k = keep.nonzero().squeeze(1)
+        rel, zone2, owner = rel.index_select(1, k), zone2.index_select(0, k), owner.index_select(0, k)
+    return rel, zone2, owner
+
+
+def _flags(x: torch.Tensor) -> torch.Tensor:
+    """``(A B,)`` bool, all False: flags of the flattened ``(A, B)`` components (filled in place)."""
+    return torch.zeros(x.numel(), dtype=torch.bool, device=x.device)
+
+
+def _intent_flags(x: torch.Tensor, intended: tuple[torch.Tensor, torch.Tensor, torch.Tensor], range2: torch.Tensor,
+                  ahead: torch.Tensor) -> torch.Tensor:
+    """``(A, B)`` bool: the owners of the intent entries ``intended`` (:func:`_intent_entries`) that the
+    rule's test (``range2``, ``ahead``: :func:`_conflict_test`) flags."""
+    rel, zone2, owner = intended
+    hit = _conflict_test(rel, zone2, range2, ahead, _consts(x))[0]
+    return _flags(x).index_fill_(0, owner[hit], True).view(x.shape)
 
 
 def _conflict_test(rel: torch.Tensor, zone2: torch.Tensor, range2: torch.Tensor, ahead: torch.Tensor, c: "_Consts"):
@@ -326,29 +394,17 @@ def intent_conflicts(x: torch.Tensor, y: torch.Tensor, vx: torch.Tensor, vy: tor
     component ``(A, B)``, ``active`` ``(A, B)`` bool or None, the candidate entries ``pairs`` of
     :func:`candidate_pairs`. Each aircraft knows its own intent and only the state of the others (ADS-B).
     ``changing``: ``(A, B)`` bool, the aircraft to test (the others are not flagged), or None: all."""
-    n, batch = x.shape
-    flagged = torch.zeros(n * batch, dtype=torch.bool, device=x.device)
     if pairs.zone.numel() == 0:
-        return flagged.view(n, batch)
-    owner = torch.cat((pairs.index[1], pairs.index[0]))  # (2 K,) the ownship: i, then j
-    other = torch.cat((pairs.index[0], pairs.index[1]))
-    zone2 = pairs.zone2.repeat(2)
-    if changing is not None:
-        keep = changing.view(-1).index_select(0, owner).nonzero().squeeze(1)
-        owner, other, zone2 = owner.index_select(0, keep), other.index_select(0, keep), zone2.index_select(0, keep)
-        if owner.numel() == 0:
-            return flagged.view(n, batch)
-    pos = torch.stack((x, y)).view(2, -1)
-    rel = torch.cat((pos.index_select(1, other) - pos.index_select(1, owner),  # the intruder relative to the ownship
-                     torch.stack((vx, vy)).view(2, -1).index_select(1, other)  # at its velocity, the ownship at its intent
-                     - torch.stack((tx, ty)).view(2, -1).index_select(1, owner)))  # (4, M)
-    c = _consts(x)
-    range2, ahead = _scalars(x, sensing_range * sensing_range, look_ahead)
-    hit = _conflict_test(rel, zone2, range2, ahead, c)[0]
+        return _flags(x).view(x.shape)
+    m = pairs.zone.numel()
+    both = pairs.index[:2].view(-1)  # (2 K',) [j B + b, i B + b]
+    ends = torch.stack((x, y, vx, vy, tx, ty)).view(6, -1).index_select(1, both)
+    flying = None
     if active is not None and not bool(active.all()):
-        flying = active.view(-1)
-        hit &= flying.index_select(0, owner) & flying.index_select(0, other)
-    return flagged.index_fill_(0, owner[hit], True).view(n, batch)
+        alive = active.view(-1).index_select(0, both)
+        flying = alive[:m] & alive[m:]
+    range2, ahead = _scalars(x, sensing_range * sensing_range, look_ahead)
+    return _intent_flags(x, _intent_entries(ends, pairs, changing, flying), range2, ahead)
 
 
 class _Consts(NamedTuple):
@@ -398,10 +454,14 @@ def _slack(dtype: torch.dtype) -> float:
     return max(_CULL_SLACK, 1e4 * torch.finfo(dtype).eps)
 
 
-def _no_conflict(x: torch.Tensor, empty: torch.Tensor) -> MVPComponents:
-    """:class:`MVPComponents` of a batch without any conflict (``empty``: a ``(0,)`` index tensor)."""
+def _no_conflict(x: torch.Tensor, empty: torch.Tensor, intent_conflict: torch.Tensor | None = None) -> MVPComponents:
+    """:class:`MVPComponents` of a batch without any conflict (``empty``: a ``(0,)`` index tensor;
+    ``intent_conflict``: the intent test's flags, flat or ``(A, B)``, or None)."""
     dvx, dvy, push_total = x.new_zeros(3, *x.shape).unbind(0)
-    return MVPComponents(dvx, dvy, torch.zeros_like(x, dtype=torch.bool), push_total, empty, empty, empty)
+    if intent_conflict is not None:
+        intent_conflict = intent_conflict.view(x.shape)
+    return MVPComponents(dvx, dvy, torch.zeros_like(x, dtype=torch.bool), push_total, empty, empty, empty,
+                         intent_conflict)
 
 
 def _near_aircraft_pairs(xy: torch.Tensor, active: torch.Tensor | None,
