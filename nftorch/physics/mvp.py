@@ -286,18 +286,18 @@ def mvp_components(
 
     # the rule's test (module docstring), on the candidates; x and y stacked where they take the same
     # operations
-    held = None
+    intent_flags = None
     if intended is None:
         in_conflict, dist2, tcpa, cx, cy, dcpa2 = _conflict_test(cand, zone * zone, range2, ahead, c)
     else:  # one test on the resolution's candidates and the intent's entries, then split
         kk = cand.shape[1]
         tested = _conflict_test(torch.cat((cand, intended[0]), 1), torch.cat((zone * zone, intended[1])), range2,
                                 ahead, c)
-        held = _flags(x).index_fill_(0, intended[2][tested[0][kk:]], True).view(n, batch)
+        intent_flags = _flags(x).index_fill_(0, intended[2][tested[0][kk:]], True).view(n, batch)
         in_conflict, dist2, tcpa, cx, cy, dcpa2 = (t[:kk] for t in tested)
     hit = in_conflict.nonzero().squeeze(1)
     if hit.numel() == 0:
-        return _no_conflict(x, hit, held)
+        return _no_conflict(x, hit, intent_flags)
     dx, dy, dist2, cx, cy, dcpa2, zone, tcpa = torch.stack(
         (dx, dy, dist2, cx, cy, dcpa2, zone, tcpa)).index_select(1, hit)  # the conflicts
     if pairs is not None:
@@ -328,7 +328,7 @@ def mvp_components(
     signed = torch.cat((pushes, pushes * c.sign), 1)
     dvx, dvy, push_total = scale.new_zeros(3, n * batch).index_add_(1, own, signed).view(3, n, batch).unbind(0)
     conflict = torch.zeros(n * batch, dtype=torch.bool, device=x.device).index_fill_(0, own, True).view(n, batch)
-    return MVPComponents(dvx, dvy, conflict, push_total, i, j, b, held)
+    return MVPComponents(dvx, dvy, conflict, push_total, i, j, b, intent_flags)
 
 
 def _intent_entries(ends: torch.Tensor, pairs: MVPPairs, changing: torch.Tensor | None,
