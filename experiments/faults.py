@@ -49,8 +49,8 @@ from nftorch.wind import WindConfig  # noqa: E402
 class Args:
     """Safety and efficiency of the MPC + navigation-function loop under ground faults and wind."""
 
-    samples: int = 100
-    """proposals per MPC step"""
+    samples: int = 0
+    """proposals per MPC step (0: the default planner's own, 60)"""
     n_random: int = 20
     """seeded random encounters besides paper3, paper6 and ring-8"""
     scenarios: str = ""
@@ -142,6 +142,14 @@ def last_arrival(result) -> float:
     return max(values) if all(v is not None for v in values) else math.nan
 
 
+def base_config(args: Args, horizon: int) -> MPCConfig:
+    """The planner every condition modifies: the default ``MPCConfig()`` with ``args``' seed, time cap,
+    link awareness and survey margin, and its own search unless ``--samples`` sets the proposals."""
+    budget = {"samples": args.samples} if args.samples else {}  # 0: the default planner's own search
+    return MPCConfig().with_options(**budget, seed=args.seed, max_minutes=args.max_minutes, horizon=horizon,
+                                    link_aware=args.link_aware, survey_margin_sigmas=args.survey_margin_sigmas)
+
+
 def main(argv=None) -> int:
     args = parse_args(Args, argv)
     if args.quick:
@@ -149,8 +157,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     horizon = 3 if args.quick else MPCConfig().horizon
-    base = MPCConfig().with_options(samples=args.samples, seed=args.seed, max_minutes=args.max_minutes, horizon=horizon,
-                     link_aware=args.link_aware, survey_margin_sigmas=args.survey_margin_sigmas)
+    base = base_config(args, horizon)
     scs = encounters(args)
     conds = conditions(args)
     if args.conditions.strip():
@@ -214,7 +221,7 @@ def main(argv=None) -> int:
         f"{f' --survey-margin-sigmas {args.survey_margin_sigmas:g}' if args.survey_margin_sigmas != Args.survey_margin_sigmas else ''}"
         f"{f' --out {args.out}' if args.out != Args.out else ''}`; the default planner "
         f"(cost `{base.cost}`, proposal `{base.search.proposal}`), "
-        f"{args.samples} samples, horizon {horizon}; link loss {args.link_start:g}-{args.link_end:g} min for every "
+        f"{base.search.samples} samples, horizon {horizon}; link loss {args.link_start:g}-{args.link_end:g} min for every "
         f"aircraft; wind levels {args.wind_kt} kt (uniform east component and random component of that size, "
         f"correlation 150 nm); expected-value planning over {args.wind_samples} realisations.", "",
         "Encounters: " + ", ".join(s.name for s in scs), "",

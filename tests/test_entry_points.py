@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from experiment_scripts import load_experiment
-from nftorch import cli
+from nftorch import MPCConfig, cli
 from test_experiments_smoke import CASES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -131,3 +131,10 @@ def test_real_traffic_map_time_takes_a_time_of_day_and_names_the_choices_when_it
     assert pick(snaps, "switzerland-20180801T1200Z") is snaps[1]
     with pytest.raises(ConfigError, match="11:00, 12:00"):
         pick(snaps, "13:00")
+
+
+def test_the_fault_study_flies_the_default_planners_own_search_unless_told():
+    faults = load_experiment("faults")
+    horizon = MPCConfig().horizon
+    assert faults.base_config(faults.Args(), horizon).search == MPCConfig().search
+    assert faults.base_config(faults.Args(samples=300), horizon).search.samples == 300
