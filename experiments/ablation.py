@@ -185,6 +185,15 @@ def learned_rows(args: Args, base: MPCConfig) -> tuple[dict[str, MPCConfig], str
             f"(e) learned-{base.search.samples}": base.with_options(proposal=str(checkpoint))}, None
 
 
+def sampler_config(args: Args, base: MPCConfig, samples: int) -> MPCConfig:
+    """The sampler alone with ``samples`` proposals a step: row (c), and what its calibration times. The
+    default preset searches them in rounds of its own size (:func:`_rounds`)."""
+    options = dict(samples=samples)
+    if args.preset == "default":
+        options["search_rounds"] = _rounds(samples)
+    return base.with_options(**options)
+
+
 def methods(args: Args, base: MPCConfig, same_time_samples: int | None) -> dict[str, MPCConfig]:
     refine = RefineConfig(steps=args.refine_steps, top_k=args.refine_top_k, lr=args.refine_lr, when=args.refine_when)
     rows = {"(a) sampler": base, "(b) sampler+refine": replace(base, refine=refine)}
@@ -194,10 +203,7 @@ def methods(args: Args, base: MPCConfig, same_time_samples: int | None) -> dict[
         rows["(d) fewer + refine"] = base.with_options(samples=args.refined_samples,
                                                        search_rounds=_rounds(args.refined_samples), refine=refine)
     if same_time_samples is not None:
-        options = dict(samples=same_time_samples)
-        if args.preset == "default":
-            options["search_rounds"] = _rounds(same_time_samples)
-        rows["(c) sampler, same time"] = base.with_options(**options)
+        rows["(c) sampler, same time"] = sampler_config(args, base, same_time_samples)
     rows.update(learned_rows(args, base)[0])
     return dict(sorted(rows.items()))
 
@@ -244,9 +250,10 @@ def _time_per_step(config: MPCConfig, scenario) -> float:
     return run.plan_time_s / run.mpc_steps
 
 
-def calibrate_same_time(base: MPCConfig, scenario, samples: int, t_a: float, t_b: float,
+def calibrate_same_time(args: Args, base: MPCConfig, scenario, samples: int, t_a: float, t_b: float,
                         rounds: int = 3) -> tuple[int, float]:
-    """Samples per step at which the sampler alone costs (b)'s plan time ``t_b`` on ``scenario``.
+    """Samples per step at which the sampler alone (row (c), :func:`sampler_config`) costs (b)'s plan time
+    ``t_b`` on ``scenario``.
 
     The plan time is far from proportional to the samples (per-operation overhead dominates small
     batches), so guesses are timed: the first is ``samples * t_b / t_a``, each next one a secant step
@@ -256,7 +263,7 @@ def calibrate_same_time(base: MPCConfig, scenario, samples: int, t_a: float, t_b
     points = [(samples, t_a)]
     n = max(samples + 1, round(samples * t_b / t_a))
     for _ in range(rounds):
-        t = _time_per_step(base.with_options(samples=n), scenario)
+        t = _time_per_step(sampler_config(args, base, n), scenario)
         points.append((n, t))
         if abs(t - t_b) <= 0.1 * t_b:
             break
@@ -300,6 +307,7 @@ def same_state_costs(config: MPCConfig, probes, warmup: bool = False) -> tuple[l
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = resolved(parse_args(Args, argv))
     t_start = time.perf_counter()
     init_worker()  # one torch thread per process (two were 40-250x slower under load, docs/performance.md)
@@ -320,7 +328,7 @@ def main(argv=None) -> int:
     t_a = calib_a.plan_time_s / calib_a.mpc_steps
     calib_b = MPCPlanner(methods(args, base, None)["(b) sampler+refine"]).run(scs[0], progress=False)
     t_b = calib_b.plan_time_s / calib_b.mpc_steps
-    same_time, t_c = calibrate_same_time(base, scs[0], args.samples, t_a, t_b)
+    same_time, t_c = calibrate_same_time(args, base, scs[0], args.samples, t_a, t_b)
     print(f"calibration: (a) {t_a:.3f} s/step, (b) {t_b:.3f} s/step -> (c) uses {same_time} samples "
           f"({t_c:.3f} s/step)")
 
@@ -374,7 +382,7 @@ def main(argv=None) -> int:
                f"on {args.refine_when} steps")
     md = [
         f"# Ablation ({args.preset} preset): sampled against gradient-refined waypoints", "",
-        f"Command: `python experiments/ablation.py{' --quick' if args.quick else ''} --preset {args.preset}`"
+        f"Command: `{' '.join(['python experiments/ablation.py', *argv])}` (preset {args.preset})"
         f" at {commit}; cost `{args.cost}`, {args.samples} samples, {refined}; planner seeds {seeds} (paired). "
         f"(c) uses {same_time} samples (calibrated on {scs[0].name}: (a) {t_a:.3f} s/step, (b) {t_b:.3f} s/step, "
         f"(c) {t_c:.3f} s/step)" + (f"; (d) {args.refined_samples} samples and (b)'s refinement" if args.preset ==

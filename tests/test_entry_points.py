@@ -138,3 +138,22 @@ def test_the_fault_study_flies_the_default_planners_own_search_unless_told():
     horizon = MPCConfig().horizon
     assert faults.base_config(faults.Args(), horizon).search == MPCConfig().search
     assert faults.base_config(faults.Args(samples=300), horizon).search.samples == 300
+
+
+def test_the_ablations_equal_time_sampler_is_calibrated_on_the_configuration_it_flies(monkeypatch):
+    """Row (c) of the default preset searches in rounds of the default's size; its calibration must time that
+    configuration, not the same samples in the default's two rounds (which cost a fraction of it)."""
+    ablation = load_experiment("ablation")
+    args = ablation.resolved(ablation.Args(preset="default"))
+    base = ablation.base_config(args, 0)
+    timed = []
+
+    def fake_time(config, scenario):  # plan time grows with the rollouts a step makes
+        timed.append(config)
+        return 0.3 * config.search.rounds
+
+    monkeypatch.setattr(ablation, "_time_per_step", fake_time)
+    n, _ = ablation.calibrate_same_time(args, base, None, args.samples, 0.6, 2.4)
+    flown = ablation.methods(args, base, n)["(c) sampler, same time"]
+    assert any(c.search == flown.search for c in timed)
+    assert flown.search.rounds == ablation._rounds(n) > base.search.rounds
