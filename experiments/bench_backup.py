@@ -898,7 +898,8 @@ def trees_md(report: dict[str, Any]) -> list[str]:
     t = report["trees"]
     rows = [[r["N"], r["state"], r["commit"], fmt(r["seconds"], ".3f"), fmt(r["over_first"], ".2f"),
              fmt(r["cpu_seconds"], ".3f"), fmt(r["cpu_over_first"], ".2f"), r["torch_ops"],
-             fmt(r["ops_over_first"], ".3f"), "yes" if r["same_plan"] else "**no**", " ".join(fmt(v, ".2f") for v in r["all_seconds"]),
+             fmt(r["ops_over_first"], ".3f"), "yes" if r["same_plan"] else "**no**",
+             " ".join(fmt(v, ".2f") for v in r["all_seconds"]),
              " ".join(fmt(v, ".1f") for v in r["load_1min"])] for r in t["rows"]]
     return ["", f"## Plan step per tree (default vehicle, best of {report['args']['plan_rounds']} x "
             f"{report['args']['tree_rounds']}, trees in turn)", "",

@@ -33,8 +33,8 @@ limit.
 an aircraft without a conflict flies the default law's commands where the velocity they settle at
 (heading ``theta + omega / K_theta``, speed ``forcing / damping``) is itself clear of every aircraft
 it sees, flying their current velocities (the same conflict test,
-:func:`~nftorch.physics.mvp.intent_conflicts`, run with the resolution's in one test); where it is not, it holds its current velocity
-(``omega = 0``, ``a = 0``) for the substep. So a pair an escape has resolved does not turn back into
+:func:`~nftorch.physics.mvp.intent_conflicts`, run with the resolution's in one test); where it is
+not, it holds its current velocity (``omega = 0``, ``a = 0``) for the substep. So a pair an escape has resolved does not turn back into
 its conflict as soon as it is out of it: it turns back once that turn is clear, past the CPA or far
 enough apart. An aircraft whose law stays clear flies the law's commands, bit for bit. With the rule
 the law is ``"dnf-mvp-resume"`` (:class:`MVPResumeLaw`), the default vehicle's law
