@@ -234,14 +234,10 @@ def mvp_components(
         if pairs.zone.numel() == 0:
             return _no_conflict(x, pairs.index[0], None if intent is None else _flags(x))
         m = pairs.zone.numel()
-        both = pairs.index[:2].view(-1)  # (2 K',) [j B + b, i B + b]
         comps = (x, y, vx, vy) if intent is None else (x, y, vx, vy, intent.tx, intent.ty)
-        ends = torch.stack(comps).view(len(comps), -1).index_select(1, both)  # (4 or 6, 2 K')
+        ends, flying = _entry_ends(pairs, comps, active)  # (4 or 6, 2 K'), (K',) or None
         rel = ends[:4, :m] - ends[:4, m:]  # (4, K'): j relative to i
-        zone2_p, flying = pairs.zone2, None
-        if active is not None:
-            alive = active.view(-1).index_select(0, both)
-            flying = alive[:m] & alive[m:]
+        zone2_p = pairs.zone2
         if intent is not None:
             intended = _intent_entries(ends, pairs, intent.changing, flying)
     else:
@@ -331,6 +327,20 @@ def mvp_components(
     return MVPComponents(dvx, dvy, conflict, push_total, i, j, b, intent_flags)
 
 
+def _entry_ends(pairs: MVPPairs, comps: tuple[torch.Tensor, ...],
+                active: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The ``(A, B)`` components ``comps`` gathered at the candidate entries' two ends, ``(len(comps), 2 K')``
+    columns ``[j B + b, i B + b]``, and ``(K',)`` bool: both ends flying (None if ``active`` is None)."""
+    m = pairs.zone.numel()
+    both = pairs.index[:2].view(-1)
+    ends = torch.stack(comps).view(len(comps), -1).index_select(1, both)
+    flying = None
+    if active is not None:
+        alive = active.view(-1).index_select(0, both)
+        flying = alive[:m] & alive[m:]
+    return ends, flying
+
+
 def _intent_entries(ends: torch.Tensor, pairs: MVPPairs, changing: torch.Tensor | None,
                     flying: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The intent test's entries (:func:`intent_conflicts`) from the components ``ends`` ``(6, 2 K')``
@@ -396,13 +406,9 @@ def intent_conflicts(x: torch.Tensor, y: torch.Tensor, vx: torch.Tensor, vy: tor
     ``changing``: ``(A, B)`` bool, the aircraft to test (the others are not flagged), or None: all."""
     if pairs.zone.numel() == 0:
         return _flags(x).view(x.shape)
-    m = pairs.zone.numel()
-    both = pairs.index[:2].view(-1)  # (2 K',) [j B + b, i B + b]
-    ends = torch.stack((x, y, vx, vy, tx, ty)).view(6, -1).index_select(1, both)
-    flying = None
-    if active is not None and not bool(active.all()):
-        alive = active.view(-1).index_select(0, both)
-        flying = alive[:m] & alive[m:]
+    if active is not None and bool(active.all()):
+        active = None  # everyone flying: no flying test
+    ends, flying = _entry_ends(pairs, (x, y, vx, vy, tx, ty), active)
     range2, ahead = _scalars(x, sensing_range * sensing_range, look_ahead)
     return _intent_flags(x, _intent_entries(ends, pairs, changing, flying), range2, ahead)
 
