@@ -1,0 +1,127 @@
+"""Paired comparison of planner variants flown on the same encounters (traffic benchmark rows).
+
+    python experiments/compare_variants.py BASE.jsonl VARIANT.jsonl [VARIANT.jsonl ...] \
+        [--names today,float64,...] [--planner nftorch] [--reference mvp-openap] [--out TABLE.md]
+
+Each file is a ``results.jsonl`` of ``experiments/traffic_benchmark.py``. The rows of ``--planner`` in
+the first file are the base; every other file's rows of that planner are paired with them by encounter
+(an encounter missing from the base is left out), and the ``--reference`` rows of the first file (by
+default the flyable MVP, ``mvp-openap``) are shown beside them. Per group (``traffic-N`` by N, each ring
+alone): encounters with a loss of separation, the closest approach, the mean extra path (mean over the
+encounters), in how many encounters the variant's extra path is lower / higher than the base's, fallback
+steps, the median plan time per step, and whether every sample held the vehicle's limits (0.5 kt
+envelope excess, 1 kt/s, bank ratio 1). Plan times of different files are only comparable if the runs
+were made side by side: the table says which file each figure is from, not how loaded the machine was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+#: the vehicle limits a row must hold (the audit's: envelope excess in kt, acceleration in kt/s, bank ratio)
+LIMITS = {"max_envelope_excess_kt": 0.5, "max_accel_kt_s": 1.0 + 1e-9, "max_bank_ratio": 1.0 + 1e-9}
+
+
+def load(path: Path, planner: str) -> dict[str, dict]:
+    """The rows of ``planner`` in ``path`` by encounter (the last row of an encounter wins, as in the benchmark)."""
+    rows = {}
+    with open(path) as f:
+        for line in f:
+            if line.strip():
+                row = json.loads(line)
+                if row.get("planner") == planner and "skipped" not in row:
+                    rows[row["encounter"]] = row
+    return rows
+
+
+def group(encounter: str) -> str:
+    """``traffic-N`` for ``traffic-N-sSEED``, else the encounter itself (a ring)."""
+    return encounter.rsplit("-s", 1)[0] if encounter.startswith("traffic-") else encounter
+
+
+def _order(g: str) -> tuple:
+    head, _, n = g.rpartition("-")
+    return (head != "traffic", head, int(n) if n.isdigit() else 0)
+
+
+def within_limits(row: dict) -> bool:
+    return all(row.get(k) is None or row[k] <= v for k, v in LIMITS.items())
+
+
+def summary(rows: dict[str, dict], names: list[str]) -> dict:
+    """One variant's figures over the encounters ``names``."""
+    r = [rows[e] for e in names]
+    return {
+        "los": sum(1 for x in r if x["los_pairs"] > 0),
+        "closest": min(x["closest_approach_nm"] for x in r),
+        "extra": 100 * statistics.fmean(x["mean_extra_path"] for x in r),
+        "fallback": sum(x.get("fallback_steps", 0) for x in r),
+        "plan": statistics.median(x["plan_time_per_step_s"] for x in r) if all("plan_time_per_step_s" in x for x in r)
+        else None,
+        "home": all(x["all_arrived"] for x in r),
+        "limits": all(within_limits(x) for x in r),
+    }
+
+
+def table(base: dict[str, dict], variants: list[dict[str, dict]], names: list[str], reference: dict[str, dict]) -> str:
+    by_group = defaultdict(list)
+    for e in base:
+        if all(e in v for v in variants):
+            by_group[group(e)].append(e)
+    head = ["group", "n", "encounters with LoS", "closest (nm)", "mean extra path (%)", "lower / higher than "
+            + names[0], "fallback steps", "plan s/step (median)", "all home, limits held"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for g in sorted(by_group, key=_order):
+        es = sorted(by_group[g])
+        s = [summary(base, es)] + [summary(v, es) for v in variants]
+        ref = [e for e in es if e in reference]
+        rs = summary(reference, ref) if ref else None
+        cells = [g, str(len(es))]
+        ref_los = f" (ref {rs['los']})" if rs else ""
+        ref_extra = f" (ref {rs['extra']:.2f})" if rs else ""
+        cells.append(" / ".join(str(x["los"]) for x in s) + ref_los)
+        cells.append(" / ".join(f"{x['closest']:.2f}" for x in s))
+        cells.append(" / ".join(f"{x['extra']:.2f}" for x in s) + ref_extra)
+        cells.append(" ; ".join(f"{sum(v[e]['mean_extra_path'] < base[e]['mean_extra_path'] for e in es)} / "
+                                f"{sum(v[e]['mean_extra_path'] > base[e]['mean_extra_path'] for e in es)}" for v in variants))
+        cells.append(" / ".join(str(x["fallback"]) for x in s))
+        cells.append(" / ".join("-" if x["plan"] is None else f"{x['plan']:.2f}" for x in s))
+        cells.append(" / ".join("yes" if x["home"] and x["limits"] else "**no**" for x in s))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("files", nargs="+", type=Path, help="results.jsonl files: the base first, then the variants")
+    p.add_argument("--names", default="", help="comma-separated names of the files' variants (default: their folders)")
+    p.add_argument("--planner", default="nftorch", help="the planner whose rows are compared (default nftorch)")
+    p.add_argument("--reference", default="mvp-openap", help="rows of the first file shown beside (default mvp-openap)")
+    p.add_argument("--out", type=Path, help="also write the table there")
+    args = p.parse_args(argv)
+    if len(args.files) < 2:
+        p.error("give a base file and at least one variant")
+    names = args.names.split(",") if args.names else [f.parent.name for f in args.files]
+    if len(names) != len(args.files):
+        p.error(f"--names has {len(names)} names for {len(args.files)} files")
+    for f in args.files:
+        if not f.is_file():
+            p.error(f"no such file: {f}")
+    base, *variants = (load(f, args.planner) for f in args.files)
+    if not base:
+        p.error(f"{args.files[0]} has no {args.planner!r} rows")
+    text = (f"Variants: {' / '.join(names)} (cells in that order; 'ref' is {args.reference} on the same encounters)\n\n"
+            + table(base, variants, names, load(args.files[0], args.reference)))
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
