@@ -1,11 +1,11 @@
 """Paired comparison of planner variants flown on the same encounters (traffic benchmark rows).
 
-    python experiments/compare_variants.py BASE.jsonl VARIANT.jsonl [VARIANT.jsonl ...] \
-        [--names today,float64,...] [--planner nftorch] [--reference mvp-openap] [--out TABLE.md]
+    python experiments/compare_variants.py --base BASE.jsonl --variants A.jsonl,B.jsonl \
+        [--names today,a,b] [--planner nftorch] [--reference mvp-openap] [--out TABLE.md]
 
 Each file is a ``results.jsonl`` of ``experiments/traffic_benchmark.py``. The rows of ``--planner`` in
-the first file are the base; every other file's rows of that planner are paired with them by encounter
-(an encounter missing from the base is left out), and the ``--reference`` rows of the first file (by
+the base file are the base; every variant file's rows of that planner are paired with them by encounter
+(an encounter missing from any file is left out), and the ``--reference`` rows of the base file (by
 default the flyable MVP, ``mvp-openap``) are shown beside them. Per group (``traffic-N`` by N, each ring
 alone): encounters with a loss of separation, the closest approach, the mean extra path (mean over the
 encounters), in how many encounters the variant's extra path is lower / higher than the base's, fallback
@@ -16,12 +16,15 @@ were made side by side: the table says which file each figure is from, not how l
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import markdown_table, parse_args  # noqa: E402
 
 #: the vehicle limits a row must hold (the audit's: envelope excess in kt, acceleration in kt/s, bank ratio)
 LIMITS = {"max_envelope_excess_kt": 0.5, "max_accel_kt_s": 1.0 + 1e-9, "max_bank_ratio": 1.0 + 1e-9}
@@ -69,59 +72,72 @@ def summary(rows: dict[str, dict], names: list[str]) -> dict:
 
 
 def table(base: dict[str, dict], variants: list[dict[str, dict]], names: list[str], reference: dict[str, dict]) -> str:
+    """The markdown table: one row per group, each cell the variants' figures in ``names``' order."""
     by_group = defaultdict(list)
     for e in base:
         if all(e in v for v in variants):
             by_group[group(e)].append(e)
-    head = ["group", "n", "encounters with LoS", "closest (nm)", "mean extra path (%)", "lower / higher than "
-            + names[0], "fallback steps", "plan s/step (median)", "all home, limits held"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    headers = ["group", "n", "encounters with LoS", "closest (nm)", "mean extra path (%)",
+               f"lower / higher than {names[0]}", "fallback steps", "plan s/step (median)", "all home, limits held"]
+    rows = []
     for g in sorted(by_group, key=_order):
         es = sorted(by_group[g])
         s = [summary(base, es)] + [summary(v, es) for v in variants]
         ref = [e for e in es if e in reference]
         rs = summary(reference, ref) if ref else None
-        cells = [g, str(len(es))]
-        ref_los = f" (ref {rs['los']})" if rs else ""
-        ref_extra = f" (ref {rs['extra']:.2f})" if rs else ""
-        cells.append(" / ".join(str(x["los"]) for x in s) + ref_los)
-        cells.append(" / ".join(f"{x['closest']:.2f}" for x in s))
-        cells.append(" / ".join(f"{x['extra']:.2f}" for x in s) + ref_extra)
-        cells.append(" ; ".join(f"{sum(v[e]['mean_extra_path'] < base[e]['mean_extra_path'] for e in es)} / "
-                                f"{sum(v[e]['mean_extra_path'] > base[e]['mean_extra_path'] for e in es)}" for v in variants))
-        cells.append(" / ".join(str(x["fallback"]) for x in s))
-        cells.append(" / ".join("-" if x["plan"] is None else f"{x['plan']:.2f}" for x in s))
-        cells.append(" / ".join("yes" if x["home"] and x["limits"] else "**no**" for x in s))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        rows.append([
+            g, len(es),
+            " / ".join(str(x["los"]) for x in s) + (f" (ref {rs['los']})" if rs else ""),
+            " / ".join(f"{x['closest']:.2f}" for x in s),
+            " / ".join(f"{x['extra']:.2f}" for x in s) + (f" (ref {rs['extra']:.2f})" if rs else ""),
+            " ; ".join(f"{sum(v[e]['mean_extra_path'] < base[e]['mean_extra_path'] for e in es)} / "
+                       f"{sum(v[e]['mean_extra_path'] > base[e]['mean_extra_path'] for e in es)}" for v in variants),
+            " / ".join(str(x["fallback"]) for x in s),
+            " / ".join("-" if x["plan"] is None else f"{x['plan']:.2f}" for x in s),
+            " / ".join("yes" if x["home"] and x["limits"] else "**no**" for x in s),
+        ])
+    return markdown_table(headers, rows)
+
+
+@dataclass
+class Args:
+    """Paired comparison of planner variants flown on the same encounters (traffic benchmark rows)."""
+
+    base: str = ""
+    """the base variant's results.jsonl (for example experiments/results/traffic/results.jsonl)"""
+    variants: str = ""
+    """the variants' results.jsonl files (comma-separated)"""
+    names: str = ""
+    """names of the base and the variants (comma-separated; default: their folders)"""
+    planner: str = "nftorch"
+    """the planner whose rows are compared"""
+    reference: str = "mvp-openap"
+    """the planner of the base file whose rows are shown beside (ref)"""
+    out: str = ""
+    """also write the table to this file"""
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("files", nargs="+", type=Path, help="results.jsonl files: the base first, then the variants")
-    p.add_argument("--names", default="", help="comma-separated names of the files' variants (default: their folders)")
-    p.add_argument("--planner", default="nftorch", help="the planner whose rows are compared (default nftorch)")
-    p.add_argument("--reference", default="mvp-openap", help="rows of the first file shown beside (default mvp-openap)")
-    p.add_argument("--out", type=Path, help="also write the table there")
-    args = p.parse_args(argv)
-    if len(args.files) < 2:
-        p.error("give a base file and at least one variant")
-    names = args.names.split(",") if args.names else [f.parent.name for f in args.files]
-    if len(names) != len(args.files):
-        p.error(f"--names has {len(names)} names for {len(args.files)} files")
-    for f in args.files:
+    args = parse_args(Args, argv)
+    files = [Path(args.base)] + [Path(v) for v in args.variants.split(",") if v]
+    if not args.base or len(files) < 2:
+        raise SystemExit("compare_variants: give --base and at least one file in --variants")
+    names = args.names.split(",") if args.names else [f.parent.name for f in files]
+    if len(names) != len(files):
+        raise SystemExit(f"compare_variants: --names has {len(names)} names for {len(files)} files")
+    for f in files:
         if not f.is_file():
-            p.error(f"no such file: {f}")
-    base, *variants = (load(f, args.planner) for f in args.files)
+            raise SystemExit(f"compare_variants: no such file: {f}")
+    base, *variants = (load(f, args.planner) for f in files)
     if not base:
-        p.error(f"{args.files[0]} has no {args.planner!r} rows")
+        raise SystemExit(f"compare_variants: {files[0]} has no {args.planner!r} rows")
     text = (f"Variants: {' / '.join(names)} (cells in that order; 'ref' is {args.reference} on the same encounters)\n\n"
-            + table(base, variants, names, load(args.files[0], args.reference)))
+            + table(base, variants, names, load(files[0], args.reference)))
     print(text)
     if args.out:
-        args.out.write_text(text + "\n")
+        Path(args.out).write_text(text + "\n", encoding="utf-8")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())
