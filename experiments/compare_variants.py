@@ -16,7 +16,6 @@ were made side by side: the table says which file each figure is from, not how l
 
 from __future__ import annotations
 
-import json
 import statistics
 import sys
 from collections import defaultdict
@@ -25,21 +24,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import markdown_table, parse_args  # noqa: E402
+from traffic_benchmark import load_rows  # noqa: E402
 
 #: the vehicle limits a row must hold (the audit's: envelope excess in kt, acceleration in kt/s, bank ratio)
 LIMITS = {"max_envelope_excess_kt": 0.5, "max_accel_kt_s": 1.0 + 1e-9, "max_bank_ratio": 1.0 + 1e-9}
 
 
-def load(path: Path, planner: str) -> dict[str, dict]:
-    """The rows of ``planner`` in ``path`` by encounter (the last row of an encounter wins, as in the benchmark)."""
-    rows = {}
-    with open(path) as f:
-        for line in f:
-            if line.strip():
-                row = json.loads(line)
-                if row.get("planner") == planner and "skipped" not in row:
-                    rows[row["encounter"]] = row
-    return rows
+def by_encounter(rows: list[dict], planner: str) -> dict[str, dict]:
+    """The rows of ``planner`` by encounter (the last row of an encounter wins, as in the benchmark)."""
+    return {r["encounter"]: r for r in rows if r.get("planner") == planner and "skipped" not in r}
 
 
 def group(encounter: str) -> str:
@@ -128,11 +121,12 @@ def main(argv: list[str] | None = None) -> int:
     for f in files:
         if not f.is_file():
             raise SystemExit(f"compare_variants: no such file: {f}")
-    base, *variants = (load(f, args.planner) for f in files)
+    rows = [load_rows(f) for f in files]
+    base, *variants = (by_encounter(r, args.planner) for r in rows)
     if not base:
         raise SystemExit(f"compare_variants: {files[0]} has no {args.planner!r} rows")
     text = (f"Variants: {' / '.join(names)} (cells in that order; 'ref' is {args.reference} on the same encounters)\n\n"
-            + table(base, variants, names, load(files[0], args.reference)))
+            + table(base, variants, names, by_encounter(rows[0], args.reference)))
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n", encoding="utf-8")
